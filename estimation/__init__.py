@@ -1,0 +1,4 @@
+"""Observations to states: factor graphs, filters, smoothers, marginals, metrics.
+
+Reads `frontend`'s observation types; no video, no files.
+"""

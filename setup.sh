@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Set up skygraph on a fresh Debian machine: system libraries, .venv, the package.
+# Safe to run again: every step checks before it installs.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+# open3d needs libusb at import; ffmpeg writes H.264 (OpenCV writes only mp4v).
+need=()
+for pkg in libusb-1.0-0 ffmpeg; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
+done
+if [ ${#need[@]} -gt 0 ]; then
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  echo "setup: installing Debian packages: ${need[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "is ignored" || true
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 | grep -v "is ignored" || true
+.venv/bin/python -c "import skygraph, cv2, gtsam" || { echo "setup: the install failed"; exit 1; }
+echo "setup: ready (.venv/bin/skygraph)"

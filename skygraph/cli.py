@@ -1,0 +1,70 @@
+"""The `skygraph` command: one console script, one module per subcommand.
+
+Each `skygraph/cmd_<name>.py` has `HELP`, `add_arguments(parser)` and
+`run(args) -> int`. Modules are imported only for the command being run, so
+`skygraph --help` stays fast and heavy imports (open3d, gtsam) stay lazy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from skygraph import __version__
+
+#: name -> one-line help; the module is skygraph.cmd_<name>.
+COMMANDS: dict[str, str] = {
+    "calibrate": "calibrate a camera from chessboard or ChArUco images or video",
+    "detect": "detect fiducial markers in images or a video",
+    "simulate": "render a simulated flight with exact ground truth",
+    "track": "estimate camera poses and target trajectories from a flight",
+    "evaluate": "compare estimates with ground truth",
+    "demo": "simulate, track, evaluate and report on a built-in flight",
+}
+
+
+def build_parser(load: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="skygraph",
+        description="Centimetre-accurate ground truth from drone video of fiducial markers.",
+    )
+    parser.add_argument("--version", action="version", version=f"skygraph {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, help_text in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        # Only the command being run is imported; the others get a placeholder parser.
+        if load in (name, "*"):
+            importlib.import_module(f"skygraph.cmd_{name}").add_arguments(p)
+        else:
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from datasets.errors import DataFileError
+    from skygraph.errors import SkygraphError
+
+    return (SkygraphError, DataFileError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    module = importlib.import_module(f"skygraph.cmd_{args.command}")
+    try:
+        return int(module.run(args) or 0)
+    except _known_errors() as exc:
+        print(f"skygraph: error: {str(exc).strip()}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("skygraph: error: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
