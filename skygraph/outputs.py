@@ -1,0 +1,166 @@
+"""The CSV, TUM and JSON files of the contract: one writer and one reader each.
+
+Estimates (`track`) and ground truth (`simulate`) share these, so the two can
+never disagree on a column. Every file is written to a temporary name and moved
+into place, so an interrupted run never leaves half a file under the real name.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from skygraph.errors import InputError
+
+CAMERA_COLUMNS = ("t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw")
+TARGET_COLUMNS = ("t", "frame", "x", "y", "z", "std_x", "std_y", "std_z")
+TRUTH_TARGET_COLUMNS = ("t", "frame", "x", "y", "z")
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def write_csv(path: str | Path, columns: Sequence[str], rows: Iterable[Sequence]) -> None:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow(_format(v) for v in row)
+    atomic_write_text(path, buffer.getvalue())
+
+
+def _format(value) -> str:
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return ""
+    return f"{float(value):.6f}" if abs(float(value)) < 1e5 else repr(float(value))
+
+
+@dataclass(frozen=True)
+class Table:
+    """A CSV file read back: column name -> float array (empty cells are NaN)."""
+
+    path: Path
+    columns: dict[str, np.ndarray]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    def __len__(self) -> int:
+        return len(next(iter(self.columns.values()))) if self.columns else 0
+
+
+def read_csv(path: str | Path, required: Sequence[str]) -> Table:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    with path.open(newline="", encoding="utf-8") as handle:
+        reader = csv.reader(handle)
+        header = next(reader, None)
+        if header is None:
+            raise InputError(path, f"empty file (expected a header {','.join(required)})")
+        header = [h.strip() for h in header]
+        missing = [c for c in required if c not in header]
+        if missing:
+            raise InputError(path, f"missing column(s) {', '.join(missing)} (header is {','.join(header)})")
+        values: list[list[float]] = []
+        for line_no, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            if len(row) != len(header):
+                raise InputError(path, f"line {line_no}: expected {len(header)} values, got {len(row)}")
+            try:
+                values.append([float(v) if v.strip() else np.nan for v in row])
+            except ValueError:
+                raise InputError(path, f"line {line_no}: expected numbers, got {','.join(row)}") from None
+    array = np.array(values, dtype=float).reshape(-1, len(header))
+    return Table(path, {name: array[:, i] for i, name in enumerate(header)})
+
+
+# --- poses -----------------------------------------------------------------
+
+
+def quaternion_xyzw(world_R_cam: np.ndarray) -> np.ndarray:
+    """Hamilton quaternion, scalar last, of a rotation matrix (or a stack of them)."""
+    return Rotation.from_matrix(world_R_cam).as_quat()
+
+
+def rotation_from_xyzw(q: np.ndarray) -> np.ndarray:
+    return Rotation.from_quat(q).as_matrix()
+
+
+def write_camera_csv(path: str | Path, t_s: np.ndarray, frames: np.ndarray, world_T_cam: np.ndarray) -> None:
+    """camera.csv: the camera centre in the site frame and the rotation taking
+    OpenCV camera axes (x right, y down, z forward) to site axes."""
+    world_T_cam = np.asarray(world_T_cam).reshape(-1, 4, 4)
+    quats = quaternion_xyzw(world_T_cam[:, :3, :3]) if len(world_T_cam) else np.zeros((0, 4))
+    rows = (
+        (float(t), int(f), *world_T_cam[i, :3, 3], *quats[i])
+        for i, (t, f) in enumerate(zip(t_s, frames))
+    )
+    write_csv(path, CAMERA_COLUMNS, rows)
+
+
+def read_camera_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_s, frames, world_T_cam Nx4x4) from camera.csv."""
+    table = read_csv(path, CAMERA_COLUMNS)
+    n = len(table)
+    world_T_cam = np.tile(np.eye(4), (n, 1, 1))
+    if n:
+        world_T_cam[:, :3, :3] = rotation_from_xyzw(np.column_stack([table[c] for c in ("qx", "qy", "qz", "qw")]))
+        world_T_cam[:, :3, 3] = np.column_stack([table[c] for c in ("x", "y", "z")])
+    return table["t"], table["frame"].astype(int), world_T_cam
+
+
+def write_target_csv(path: str | Path, t_s, frames, site_t_target, std_m=None) -> None:
+    """<name>.csv: the target marker centre in the site frame, with 1-sigma per axis
+    (empty when unknown). Truth files leave out the std columns."""
+    site_t_target = np.asarray(site_t_target, dtype=float).reshape(-1, 3)
+    if std_m is None:
+        write_csv(path, TRUTH_TARGET_COLUMNS, ((float(t), int(f), *p) for t, f, p in zip(t_s, frames, site_t_target)))
+        return
+    std_m = np.asarray(std_m, dtype=float).reshape(-1, 3)
+    write_csv(path, TARGET_COLUMNS, ((float(t), int(f), *p, *s) for t, f, p, s in zip(t_s, frames, site_t_target, std_m)))
+
+
+def read_target_csv(path: str | Path) -> Table:
+    return read_csv(path, TRUTH_TARGET_COLUMNS)
+
+
+def write_tum(path: str | Path, t_s, site_t_target, world_q_xyzw=None) -> None:
+    """TUM trajectory format (evo): `timestamp tx ty tz qx qy qz qw`, space separated.
+    A marker centre without orientation gets the identity quaternion."""
+    site_t_target = np.asarray(site_t_target, dtype=float).reshape(-1, 3)
+    if world_q_xyzw is None:
+        world_q_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (len(site_t_target), 1))
+    lines = [
+        " ".join(f"{v:.9f}" if i == 0 else f"{v:.6f}" for i, v in enumerate((float(t), *p, *q)))
+        for t, p, q in zip(t_s, site_t_target, world_q_xyzw)
+    ]
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
