@@ -160,7 +160,7 @@ def test_pnp_with_0p2px_corner_noise_keeps_camera_within_centimetres(rng):
         rms.append(result.camera.reprojection_rms_px)
     # Camera centre and tilt trade off (0.1 deg of tilt is 3.5 cm at 20 m); the
     # target, seen through the same pose, keeps most of its accuracy.
-    assert np.median(camera_err) < 0.05 and max(camera_err) < 0.15
+    assert np.median(camera_err) < 0.03 and max(camera_err) < 0.06
     assert max(target_err) < 0.02
     assert 0.05 < np.median(rms) < 0.3  # the centre of four 0.2 px corners: ~0.1 px per axis
 
