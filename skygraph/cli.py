@@ -24,13 +24,22 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the contract's error line: usage, then `skygraph: error: ...` last."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        where = self.prog.removeprefix("skygraph").strip()
+        self.exit(2, f"skygraph: error: {where + ': ' if where else ''}{message}\n")
+
+
 def build_parser(load: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="skygraph",
         description="Centimetre-accurate ground truth from drone video of fiducial markers.",
     )
     parser.add_argument("--version", action="version", version=f"skygraph {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     for name, help_text in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         # Only the command being run is imported; the others get a placeholder parser.
