@@ -26,8 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="intersect target rays with the ground plane z = 0 instead of the marker's height, "
                              "as the paving paper did (biased for raised markers)")
     parser.add_argument("--params", metavar="detector.yaml", type=Path,
-                        help="marker detector settings: cv2.aruco.DetectorParameters fields by name, "
-                             "optional backend (auto, opencv, apriltag)")
+                        help="marker detector settings: cv2.aruco.DetectorParameters fields by OpenCV's names, "
+                             "plain YAML or as writeDetectorParameters writes them (as for skygraph detect)")
+    parser.add_argument("--backend", choices=["auto", "opencv", "apriltag"], default="auto",
+                        help="marker detector: auto (default: the AprilTag library for AprilTag families, "
+                             "else OpenCV), opencv or apriltag")
     parser.add_argument("--max-frames", metavar="N", type=int, help="stop after the first N frames")
     parser.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory (created if missing)")
 
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from datasets.video import iter_frames, probe_video
     from skygraph.config import load_camera, load_site
     from skygraph.errors import ConfigError, InputError
-    from skygraph.track import TrackInterrupted, TrackOptions, load_detector_config, track_frames, write_outputs
+    from skygraph.track import TrackInterrupted, TrackOptions, track_frames, write_outputs
 
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError("--max-frames", f"expected a positive number of frames, got {args.max_frames}")
@@ -53,13 +56,7 @@ def run(args: argparse.Namespace) -> int:
             f"image size {camera.width_px}x{camera.height_px} does not match the video's "
             f"{video.width_px}x{video.height_px} ({args.video}); calibrate at the video's resolution",
         )
-    from frontend.markers import MarkerDetector  # lazily: the detector backends are heavy to import
-
-    config = load_detector_config(args.params, site, args.site)
-    try:
-        detector = MarkerDetector(config)
-    except ValueError as exc:
-        raise ConfigError(args.params or args.site, str(exc)) from None
+    detector = _detector(args, site)
     options = TrackOptions(method=args.method, plane_z0=args.plane_z0)
     sources = {"video": str(args.video), "camera": str(args.camera), "site": str(args.site)}
     total = video.frame_count if args.max_frames is None else min(args.max_frames, video.frame_count or args.max_frames)
@@ -72,6 +69,23 @@ def run(args: argparse.Namespace) -> int:
     write_outputs(args.out, result, site, options, sources)
     _report(result, site)
     return 0
+
+
+def _detector(args: argparse.Namespace, site):
+    # Imported here: the detector backends are heavy, and `--help` should stay fast.
+    from frontend.markers import DetectorConfig, MarkerDetector
+    from skygraph.detector_config import load_detector_config
+    from skygraph.errors import ConfigError, warn
+
+    overrides = {} if args.params is None else load_detector_config(args.params)
+    try:
+        detector = MarkerDetector(DetectorConfig(site.dictionary, overrides, args.backend, args.site.parent))
+    except ValueError as exc:
+        raise ConfigError(args.params or args.site, str(exc)) from None
+    if detector.ignored_overrides:
+        warn(f"{args.params}: the apriltag backend ignores {', '.join(detector.ignored_overrides)} "
+             "(OpenCV detector settings; use --backend opencv to apply them)")
+    return detector
 
 
 def _report(result, site) -> None:

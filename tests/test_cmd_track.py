@@ -189,16 +189,14 @@ def test_bad_detector_field_names_the_params_file(flight, tmp_path, capsys):
     assert last.startswith(f"skygraph: error: {params}: adaptiveThreshWinSizeMinn") and "adaptiveThreshWinSizeMin" in last
 
 
-def test_detector_params_written_by_opencv_are_read(flight, tmp_path):
+def test_detector_params_written_by_opencv_are_used(flight, tmp_path):
     params = cv2.aruco.DetectorParameters()
-    params.adaptiveThreshWinSizeMin = 5
+    params.minMarkerPerimeterRate = 0.5  # larger than any marker in the video: nothing is found
     storage = cv2.FileStorage(str(tmp_path / "detector.yaml"), cv2.FILE_STORAGE_WRITE)
     params.writeDetectorParameters(storage)
     storage.release()
-    site = Site("DICT_4X4_50", 0.5, (), ())
-    config = skygraph.track.load_detector_config(tmp_path / "detector.yaml", site, flight / "site.yaml")
-    assert config.overrides["adaptiveThreshWinSizeMin"] == 5
-    # OpenCV 4's header, "%YAML:1.0", which PyYAML refuses.
-    (tmp_path / "old.yaml").write_text("%YAML:1.0\nbackend: opencv\nminMarkerPerimeterRate: 0.02\n")
-    config = skygraph.track.load_detector_config(tmp_path / "old.yaml", site, flight / "site.yaml")
-    assert config.backend == "opencv" and config.overrides["minMarkerPerimeterRate"] == 0.02
+    out = tmp_path / "o"
+    assert _track(flight, out, "--params", str(tmp_path / "detector.yaml"), "--max-frames", "2") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_with_camera"] == 0
+    assert summary["missing"]["camera"] == {"0 feature markers in view, need 4": 2}
