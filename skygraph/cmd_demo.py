@@ -63,11 +63,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cm(value) -> str:
+    return "    n/a" if value is None else f"{100 * value:7.2f}"
+
+
 def _print_comparison(rows) -> None:
     print("\n== comparison (horizontal error of each target, cm)")
     print(f"{'method':<10} {'target':<10} {'coverage':>8} {'p50':>7} {'p95':>7} {'rms':>7}  what")
     for name, what, metrics in rows:
         for target, m in metrics.get("targets", {}).items():
             h = m["horizontal"]
-            print(f"{name:<10} {target:<10} {100 * m['coverage']:7.1f}% {100 * h['p50']:7.2f} {100 * h['p95']:7.2f} "
-                  f"{100 * h['rms']:7.2f}  {what}")
+            coverage = "n/a" if m["coverage"] is None else f"{100 * m['coverage']:.1f}%"
+            print(f"{name:<10} {target:<10} {coverage:>8} {_cm(h['p50'])} {_cm(h['p95'])} {_cm(h['rms'])}  {what}")
