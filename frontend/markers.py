@@ -9,9 +9,10 @@ them:
 - `opencv`: cv2.aruco.ArucoDetector, tuned by DetectorParameters names.
 - `apriltag`: the AprilTag 3 C library through pupil-apriltags, the default for
   the AprilTag families it has (16h5, 25h9, 36h11). On the apriltag library's
-  own regression photos it finds all 47 reference tags, with corners within
-  0.14 px of the reference, where OpenCV's defaults find 36 with corners 1-3 px
-  off and CORNER_REFINE_APRILTAG finds 25.
+  own regression photos it finds all 47 reference tags, corners within 0.31 px
+  of the reference (RMS 0.04 px), where OpenCV's defaults find 36 with corners
+  1-3 px off and CORNER_REFINE_APRILTAG finds 25. It costs ~0.28 s a 4K frame at
+  full resolution (aprilTagQuadDecimate: 2 trades tags for speed).
 """
 
 from __future__ import annotations
@@ -56,7 +57,9 @@ PARAMETER_TYPES: dict[str, type] = {
 #: 0.2 px). OpenCV caps its window at 0.3 module widths, which on markers under
 #: ~40 px leaves a window too small to move (RMS 0.69 vs 0.76 unrefined); 0.75
 #: module widths gives 0.28-0.31 px there and the lowest board-fit residual on
-#: the five real ChArUco photos (0.64-0.76 px vs 0.79-0.96 px at 0.3).
+#: the five real ChArUco photos (0.64-0.76 px vs 0.79-0.96 px at 0.3). Its
+#: cost: small tags packed on the apriltag photos' cubes, median corner error
+#: 1.01 -> 0.80 px but the worst 3.3 -> 4.7 px, as windows reach the next edge.
 DEFAULT_OVERRIDES: Mapping[str, Any] = MappingProxyType({
     "cornerRefinementMethod": cv2.aruco.CORNER_REFINE_SUBPIX,
     "relativeCornerRefinmentWinSize": 0.75,
