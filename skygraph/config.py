@@ -27,7 +27,7 @@ DEFAULT_SURVEY_SIGMA_M = 0.05
 
 def load_camera(path: str | Path) -> CameraModel:
     path = Path(path)
-    _require_file(path)
+    require_file(path)
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError):  # OpenCV's parser raises SystemError on binary junk
@@ -82,15 +82,15 @@ def save_camera(path: str | Path, camera: CameraModel, comment: str | None = Non
 # YAML helpers
 
 
-def _require_file(path: Path) -> None:
+def require_file(path: Path) -> None:
     if not path.exists():
         raise ConfigError(path, "no such file")
     if not path.is_file():
         raise ConfigError(path, "not a file")
 
 
-def _load_yaml_mapping(path: Path) -> dict:
-    _require_file(path)
+def load_yaml_mapping(path: Path) -> dict:
+    require_file(path)
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
@@ -214,7 +214,7 @@ _TARGET_FIELDS = {"name", "marker_id", "marker_height", "kind", "working_width",
 
 def load_site(path: str | Path) -> Site:
     path = Path(path)
-    top = _Fields(path, _load_yaml_mapping(path))
+    top = _Fields(path, load_yaml_mapping(path))
     top.unknown(_SITE_FIELDS)
     dictionary = _check_dictionary(top)
     marker_size = top.number("marker_size", positive=True)
@@ -340,7 +340,7 @@ _VEHICLE_FIELDS = {"dictionary", "marker_id", "marker_size", "marker_height", "l
 
 def load_vehicle(path: str | Path) -> Vehicle:
     path = Path(path)
-    f = _Fields(path, _load_yaml_mapping(path))
+    f = _Fields(path, load_yaml_mapping(path))
     f.unknown(_VEHICLE_FIELDS)
     vehicle = Vehicle(
         dictionary=_check_dictionary(f),

@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 
 from frontend.markers import normalise_overrides
-from skygraph.config import _load_yaml_mapping, _require_file
+from skygraph.config import load_yaml_mapping, require_file
 from skygraph.errors import ConfigError, warn
 
 #: Keys in OpenCV's sample detector_params.yml that DetectorParameters no longer
@@ -36,8 +36,8 @@ def load_detector_config(path: str | Path) -> dict[str, bool | int | float]:
     Raises ConfigError naming the file and the bad field.
     """
     path = Path(path)
-    _require_file(path)
-    raw = _read_filestorage(path) if _is_filestorage(path) else _load_yaml_mapping(path)
+    require_file(path)
+    raw = _read_filestorage(path) if _is_filestorage(path) else load_yaml_mapping(path)
     extras = sorted(str(k) for k in raw if k in OPENCV_SAMPLE_EXTRAS)
     if extras:
         warn(f"{path}: ignoring {', '.join(extras)} (not DetectorParameters fields; OpenCV ignores them too)")
