@@ -1,0 +1,450 @@
+"""The smoother's problem: which variables exist, the factor graph over them, and a
+first guess for every one.
+
+Steps, as `estimation.smoother.smooth` runs them:
+
+1. `index_problem`: sort the frames, match detections to the site, decide the
+   variables: a camera per frame with a detection, a pose per feature marker
+   seen, a pose and twist per target per frame from its first to last sighting.
+2. `build_graph`: concatenate the factor families of estimation.factors.
+3. `initial_values`: cameras from the caller (the PnP baseline) where given,
+   else from a homography of the feature markers (numpy DLT, below); markers
+   and targets by intersecting corner rays with their planes; gaps interpolated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
+from estimation import factors, keys, noise
+from estimation.types import SmootherOptions
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One detected marker of the site in one frame."""
+
+    frame: int
+    marker_index: int
+    """Index in Site.feature_markers, or in Site.targets when is_target."""
+    is_target: bool
+    corners_px: np.ndarray
+    """4x2 measured pixels, remapped for gtsam.Cal3DS2 (factors.cal3ds2_pixels)."""
+    ideal_xy: np.ndarray
+    """4x2 undistorted points on the normalised image plane (for initialisation)."""
+    sigma_px: float
+
+
+@dataclass(frozen=True)
+class Problem:
+    """The variables and observations of one flight."""
+
+    site: Site
+    camera: CameraModel
+    camera_frames: tuple[int, ...]
+    """Frames with at least one site marker detected: each has a camera pose X(frame)."""
+    stamps_ns: Mapping[int, int]
+    """stamp_ns of every frame given."""
+    observations: tuple[Observation, ...]
+    features_seen: tuple[int, ...]
+    """Indices into Site.feature_markers of markers seen at least once."""
+    target_frames: Mapping[int, tuple[int, ...]]
+    """Target index -> every frame from its first to its last sighting."""
+    ignored_detections: int
+    """Detections of ids the site does not know (left out)."""
+
+    def frames_seen(self, marker_index: int, is_target: bool) -> int:
+        return sum(1 for o in self.observations if o.marker_index == marker_index and o.is_target == is_target)
+
+
+def index_problem(frames: Sequence[FrameDetections], site: Site, camera: CameraModel, options: SmootherOptions) -> Problem:
+    ordered = sorted(frames, key=lambda f: f.frame)
+    for a, b in zip(ordered, ordered[1:]):
+        if a.frame == b.frame:
+            raise ValueError(f"frames: expected each frame once, got frame {a.frame} twice")
+        if b.stamp_ns <= a.stamp_ns:
+            raise ValueError(
+                f"stamp_ns: expected to increase with the frame index, got {a.stamp_ns} at frame {a.frame} "
+                f"and {b.stamp_ns} at frame {b.frame}"
+            )
+    feature_index = {m.marker_id: i for i, m in enumerate(site.feature_markers)}
+    target_index = {t.marker_id: i for i, t in enumerate(site.targets)}
+    matched: list[tuple[int, int, bool, MarkerDetection]] = []
+    ignored = 0
+    camera_frames: list[int] = []
+    for frame in ordered:
+        seen = False
+        for detection in frame.markers:
+            if detection.marker_id in feature_index:
+                matched.append((frame.frame, feature_index[detection.marker_id], False, detection))
+            elif detection.marker_id in target_index:
+                matched.append((frame.frame, target_index[detection.marker_id], True, detection))
+            else:
+                ignored += 1
+                continue
+            seen = True
+        if seen:
+            camera_frames.append(frame.frame)
+    observations = _observations(matched, camera, options)
+    all_frames = [f.frame for f in ordered]
+    target_frames: dict[int, tuple[int, ...]] = {}
+    for t in range(len(site.targets)):
+        sightings = [o.frame for o in observations if o.is_target and o.marker_index == t]
+        if sightings:
+            first, last = min(sightings), max(sightings)
+            target_frames[t] = tuple(f for f in all_frames if first <= f <= last)
+    return Problem(
+        site=site,
+        camera=camera,
+        camera_frames=tuple(camera_frames),
+        stamps_ns={f.frame: f.stamp_ns for f in ordered},
+        observations=tuple(observations),
+        features_seen=tuple(sorted({o.marker_index for o in observations if not o.is_target})),
+        target_frames=target_frames,
+        ignored_detections=ignored,
+    )
+
+
+def _observations(matched, camera: CameraModel, options: SmootherOptions) -> list[Observation]:
+    if not matched:
+        return []
+    # One vectorised lens inversion for the whole flight, not one per marker.
+    corners = np.concatenate([d.corners_px for _, _, _, d in matched])
+    remapped = factors.cal3ds2_pixels(camera, corners).reshape(-1, 4, 2)
+    ideal = factors.undistort_normalised(camera, corners).reshape(-1, 4, 2)
+    return [
+        Observation(frame, index, is_target, remapped[i], ideal[i], noise.corner_sigma_px(detection, options))
+        for i, (frame, index, is_target, detection) in enumerate(matched)
+    ]
+
+
+def world_corner_keys(observation: Observation) -> list[int]:
+    if observation.is_target:
+        return [keys.target_corner_key(observation.marker_index, observation.frame, k) for k in range(keys.CORNERS)]
+    return [keys.feature_corner_key(observation.marker_index, k) for k in range(keys.CORNERS)]
+
+
+# --------------------------------------------------------------------------------------
+# The graph
+
+
+def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOptions) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[Observation, int]]]:
+    """The whole flight's graph, and (observation, index of its first projection
+    factor) for reading residuals back. `initial` supplies the yaw about which
+    the planar priors are centred."""
+    site, camera = problem.site, problem.camera
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    graph = gtsam.NonlinearFactorGraph()
+
+    # Feature markers: survey prior, rigid corners.
+    for m in problem.features_seen:
+        pose_key = keys.feature_key(m)
+        yaw = factors.yaw_of(initial.atPose3(pose_key))
+        graph.push_back(factors.feature_prior(m, site.feature_markers[m], yaw, options))
+        corner_keys = [keys.feature_corner_key(m, k) for k in range(keys.CORNERS)]
+        graph.push_back(factors.rigid_corners(pose_key, corner_keys, site.marker_size_m))
+
+    # Targets: planar priors and rigid corners per frame of the span, motion model along it.
+    for t, frames in problem.target_frames.items():
+        target = site.targets[t]
+        for frame in frames:
+            pose_key = keys.target_pose_key(t, frame)
+            yaw = factors.yaw_of(initial.atPose3(pose_key))
+            graph.push_back(factors.target_planar_priors(pose_key, target, yaw, options))
+        observed = sorted({o.frame for o in problem.observations if o.is_target and o.marker_index == t})
+        for frame in observed:
+            corner_keys = [keys.target_corner_key(t, frame, k) for k in range(keys.CORNERS)]
+            graph.push_back(factors.rigid_corners(keys.target_pose_key(t, frame), corner_keys, target.marker_size_m))
+        graph.push_back(factors.target_motion(t, target, frames, [problem.stamps_ns[f] for f in frames], options))
+
+    # Cameras: a random walk bridges frames with few markers.
+    graph.push_back(factors.camera_walk(problem.camera_frames, [problem.stamps_ns[f] for f in problem.camera_frames], options))
+    if options.refine_intrinsics:
+        graph.push_back(factors.intrinsics_prior(camera, options))
+
+    # Corner projections last, so their factor indices are easy to find again.
+    projections = []
+    for observation in problem.observations:
+        projections.append((observation, graph.size()))
+        model = noise.corner_noise(observation.sigma_px, options)
+        graph.push_back(
+            factors.corner_projections(
+                keys.camera_key(observation.frame), world_corner_keys(observation), observation.corners_px, model, calibration
+            )
+        )
+    return graph, projections
+
+
+# --------------------------------------------------------------------------------------
+# Initial guess
+
+
+def homography_dlt(plane_xy: np.ndarray, image_xy: np.ndarray) -> np.ndarray | None:
+    """3x3 H with image ~ H [x, y, 1] from >= 4 correspondences (normalised DLT,
+    Hartley's conditioning); None when the points are (nearly) collinear."""
+    if len(plane_xy) < 4:
+        return None
+
+    def conditioner(points):
+        centre = points.mean(axis=0)
+        scale = math.sqrt(2) / max(np.mean(np.linalg.norm(points - centre, axis=1)), 1e-12)
+        return np.array([[scale, 0, -scale * centre[0]], [0, scale, -scale * centre[1]], [0, 0, 1]])
+
+    Ta, Tb = conditioner(plane_xy), conditioner(image_xy)
+    a = (Ta @ np.c_[plane_xy, np.ones(len(plane_xy))].T).T
+    b = (Tb @ np.c_[image_xy, np.ones(len(image_xy))].T).T
+    rows = []
+    for (x, y, _), (u, v, _) in zip(a, b):
+        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
+        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
+    _, s, vt = np.linalg.svd(np.array(rows))
+    # A rank below 8 (collinear points) leaves a family of solutions.
+    if s[7] < 1e-9 * s[0]:
+        return None
+    H = np.linalg.inv(Tb) @ vt[-1].reshape(3, 3) @ Ta
+    return H / np.linalg.norm(H[:, :2]) * math.sqrt(2)
+
+
+def camera_from_homography(H: np.ndarray, plane_z_m: float) -> gtsam.Pose3 | None:
+    """world_T_cam from H mapping site (x, y) on the plane z = plane_z_m to the
+    normalised image plane: H ~ [r1 r2 t] of cam_T_plane."""
+    scale = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
+    r1, r2, t = scale * H[:, 0], scale * H[:, 1], scale * H[:, 2]
+    if t[2] < 0:  # the plane must lie in front of the camera
+        r1, r2, t = -r1, -r2, -t
+    u, _, vt = np.linalg.svd(np.c_[r1, r2, np.cross(r1, r2)])
+    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    cam_T_plane = gtsam.Pose3(gtsam.Rot3(R), t)
+    plane_T_world = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, -plane_z_m]))
+    world_T_cam = cam_T_plane.compose(plane_T_world).inverse()
+    if not np.all(np.isfinite(world_T_cam.matrix())):
+        return None
+    return world_T_cam
+
+
+def ray_plane(world_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) -> np.ndarray | None:
+    """Nx3 site points where the rays through ideal image points meet z = plane_z_m;
+    None if any ray misses (parallel, or the plane behind the camera)."""
+    R = world_T_cam.rotation().matrix()
+    origin = world_T_cam.translation()
+    directions = (R @ np.c_[ideal_xy, np.ones(len(ideal_xy))].T).T
+    if np.any(np.abs(directions[:, 2]) < 1e-9):
+        return None
+    s = (plane_z_m - origin[2]) / directions[:, 2]
+    if np.any(s <= 0):
+        return None
+    return origin + s[:, None] * directions
+
+
+def _yaw_from_corners(world_corners: np.ndarray) -> float:
+    """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
+    x_axis = (world_corners[1] - world_corners[0]) + (world_corners[2] - world_corners[3])
+    return float(np.arctan2(x_axis[1], x_axis[0]))
+
+
+def _circular_mean(angles: Sequence[float]) -> float:
+    return float(np.arctan2(np.mean(np.sin(angles)), np.mean(np.cos(angles))))
+
+
+def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
+    """A world_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
+
+    The caller's poses are kept. Other frames: a homography from the centres of
+    >= 4 feature markers (or, when no frame has four, from one marker's corners
+    with its yaw bootstrapped, `_bootstrap_yaws`); marker yaws from those
+    cameras; then a homography from the corners of every marker of known yaw in
+    view, twice, so that markers first seen beside others get their yaw too;
+    last, the nearest frame's pose for frames without a feature marker.
+    """
+    site = problem.site
+    by_frame: dict[int, list[Observation]] = {}
+    for o in problem.observations:
+        if not o.is_target:
+            by_frame.setdefault(o.frame, []).append(o)
+    plane_z = float(np.mean([site.feature_markers[m].site_t_marker[2] for m in problem.features_seen]))
+    fixed: dict[int, gtsam.Pose3] = {}
+    for frame in problem.camera_frames:
+        if given is not None and frame in given:
+            fixed[frame] = factors.pose3_from_matrix(given[frame])
+    cameras = dict(fixed)
+    for frame, seen in by_frame.items():
+        if frame in cameras or len(seen) < 4:
+            continue
+        plane = np.array([site.feature_markers[o.marker_index].site_t_marker[:2] for o in seen])
+        image = np.array([_centre(o.ideal_xy) for o in seen])
+        pose = _homography_camera(plane, image, plane_z)
+        if pose is not None:
+            cameras[frame] = pose
+    yaws = _feature_yaws(problem, by_frame, cameras)
+    if not yaws and problem.features_seen:
+        yaws = _bootstrap_yaws(problem, by_frame, plane_z)
+    local = factors.marker_corners_local(site.marker_size_m)
+    for _ in range(3):
+        for frame, seen in by_frame.items():
+            known = [o for o in seen if o.marker_index in yaws]
+            if frame in fixed or not known:
+                continue
+            plane, image = [], []
+            for o in known:
+                marker = site.feature_markers[o.marker_index]
+                pose = factors.planar_pose(marker.site_t_marker, yaws[o.marker_index])
+                plane.extend(pose.transformFrom(c)[:2] for c in local)
+                image.extend(o.ideal_xy)
+            pose = _homography_camera(np.array(plane), np.array(image), plane_z)
+            if pose is not None:
+                cameras[frame] = pose
+        yaws.update(_feature_yaws(problem, by_frame, cameras))
+    _fill_from_nearest(problem.camera_frames, cameras, problem.stamps_ns)
+    for m in problem.features_seen:
+        yaws.setdefault(m, 0.0)
+    return cameras, yaws
+
+
+def _homography_camera(plane_xy: np.ndarray, image_xy: np.ndarray, plane_z: float) -> gtsam.Pose3 | None:
+    H = homography_dlt(plane_xy, image_xy)
+    return camera_from_homography(H, plane_z) if H is not None else None
+
+
+def _centre(quad: np.ndarray) -> np.ndarray:
+    """Diagonal intersection of a quadrilateral (the projected centre of a square)."""
+    p0, p1, p2, p3 = quad
+    d02, d13 = p2 - p0, p3 - p1
+    denominator = d02[0] * d13[1] - d02[1] * d13[0]
+    if abs(denominator) < 1e-15:
+        return quad.mean(axis=0)
+    s = ((p1[0] - p0[0]) * d13[1] - (p1[1] - p0[1]) * d13[0]) / denominator
+    return p0 + s * d02
+
+
+def _feature_yaws(problem: Problem, by_frame, cameras) -> dict[int, float]:
+    samples: dict[int, list[float]] = {}
+    for frame, seen in by_frame.items():
+        if frame not in cameras:
+            continue
+        for o in seen:
+            z = problem.site.feature_markers[o.marker_index].site_t_marker[2]
+            corners = ray_plane(cameras[frame], o.ideal_xy, z)
+            if corners is not None:
+                samples.setdefault(o.marker_index, []).append(_yaw_from_corners(corners))
+    return {m: _circular_mean(v) for m, v in samples.items()}
+
+
+def _bootstrap_yaws(problem: Problem, by_frame, plane_z: float) -> dict[int, float]:
+    """No frame shows four feature markers: take the frame with the most, assume
+    the yaw of its first marker, place the camera from that marker's corners and
+    turn the guess so the other markers fall where the survey puts them."""
+    site = problem.site
+    frame, seen = max(by_frame.items(), key=lambda item: len(item[1]))
+    anchor = seen[0]
+    anchor_marker = site.feature_markers[anchor.marker_index]
+    local = factors.marker_corners_local(site.marker_size_m)
+    plane = np.array([factors.planar_pose(anchor_marker.site_t_marker, 0.0).transformFrom(c)[:2] for c in local])
+    H = homography_dlt(plane, anchor.ideal_xy)
+    pose = camera_from_homography(H, plane_z) if H is not None else None
+    if pose is None:
+        return {}
+    turns = []
+    for o in seen[1:]:
+        marker = site.feature_markers[o.marker_index]
+        hit = ray_plane(pose, _centre(o.ideal_xy)[None, :], marker.site_t_marker[2])
+        if hit is None:
+            continue
+        seen_dir = hit[0, :2] - anchor_marker.site_t_marker[:2]
+        survey_dir = marker.site_t_marker[:2] - anchor_marker.site_t_marker[:2]
+        turns.append(np.arctan2(survey_dir[1], survey_dir[0]) - np.arctan2(seen_dir[1], seen_dir[0]))
+    return {anchor.marker_index: _circular_mean(turns) if turns else 0.0}
+
+
+def _fill_from_nearest(frames: Sequence[int], poses: dict, stamps_ns: Mapping[int, int]) -> None:
+    known = sorted(poses)
+    if not known:
+        return
+    known_stamps = np.array([stamps_ns[f] for f in known])
+    for frame in frames:
+        if frame not in poses:
+            poses[frame] = poses[known[int(np.argmin(np.abs(known_stamps - stamps_ns[frame])))]]
+
+
+def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, options: SmootherOptions) -> gtsam.Values:
+    """A guess for every variable of `build_graph` (given: world_T_cam per frame, e.g. PnP)."""
+    site, camera = problem.site, problem.camera
+    values = gtsam.Values()
+    cameras, yaws = initial_cameras(problem, given)
+    if not cameras and problem.camera_frames:
+        # Nothing to anchor a guess to: a camera high above the first marker, looking down.
+        centre = site.feature_markers[problem.features_seen[0]].site_t_marker if problem.features_seen else np.zeros(3)
+        down = gtsam.Rot3(np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]]))
+        for frame in problem.camera_frames:
+            cameras[frame] = gtsam.Pose3(down, centre + [0.0, 0.0, 30.0])
+    for frame in problem.camera_frames:
+        values.insert(keys.camera_key(frame), cameras[frame])
+
+    for m in problem.features_seen:
+        marker = site.feature_markers[m]
+        pose = factors.planar_pose(marker.site_t_marker, yaws[m])
+        values.insert(keys.feature_key(m), pose)
+        for k, corner in enumerate(factors.marker_corners_local(site.marker_size_m)):
+            values.insert(keys.feature_corner_key(m, k), pose.transformFrom(corner))
+
+    for t, frames in problem.target_frames.items():
+        target = site.targets[t]
+        local = factors.marker_corners_local(target.marker_size_m)
+        poses = _initial_target_poses(problem, t, frames, cameras)
+        for frame in frames:
+            values.insert(keys.target_pose_key(t, frame), poses[frame])
+        for frame, twist in _finite_difference_twists(frames, poses, problem.stamps_ns).items():
+            values.insert(keys.target_velocity_key(t, frame), twist)
+        for o in problem.observations:
+            if o.is_target and o.marker_index == t:
+                for k, corner in enumerate(local):
+                    values.insert(keys.target_corner_key(t, o.frame, k), poses[o.frame].transformFrom(corner))
+
+    if options.refine_intrinsics:
+        values.insert(keys.calibration_key(), factors.cal3ds2(camera))
+    return values
+
+
+def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], cameras) -> dict[int, gtsam.Pose3]:
+    target = problem.site.targets[t]
+    sightings: dict[int, tuple[np.ndarray, float]] = {}
+    for o in problem.observations:
+        if o.is_target and o.marker_index == t:
+            corners = ray_plane(cameras[o.frame], o.ideal_xy, target.marker_height_m)
+            if corners is not None:
+                sightings[o.frame] = (corners.mean(axis=0), _yaw_from_corners(corners))
+    if not sightings:
+        # Every ray missed the plane (a camera guess looking up): start under the camera.
+        for frame in frames:
+            if frame in cameras:
+                below = cameras[frame].translation().copy()
+                below[2] = target.marker_height_m
+                sightings[frame] = (below, 0.0)
+                break
+    seen = sorted(sightings)
+    seen_stamps = np.array([problem.stamps_ns[f] for f in seen], dtype=float)
+    positions = np.array([sightings[f][0] for f in seen])
+    yaws = np.unwrap([sightings[f][1] for f in seen])
+    poses = {}
+    for frame in frames:
+        stamp = float(problem.stamps_ns[frame])
+        position = np.array([np.interp(stamp, seen_stamps, positions[:, i]) for i in range(3)])
+        position[2] = target.marker_height_m
+        poses[frame] = factors.planar_pose(position, float(np.interp(stamp, seen_stamps, yaws)))
+    return poses
+
+
+def _finite_difference_twists(frames: Sequence[int], poses, stamps_ns) -> dict[int, np.ndarray]:
+    """Body twist (rad/s, m/s) carrying each pose to the next; the last repeats."""
+    twists = {}
+    for f0, f1 in zip(frames, frames[1:]):
+        dt = (stamps_ns[f1] - stamps_ns[f0]) * 1e-9
+        twists[f0] = gtsam.Pose3.Logmap(poses[f0].between(poses[f1])) / dt
+    last = frames[-1]
+    twists[last] = twists[frames[-2]] if len(frames) > 1 else np.zeros(6)
+    return twists

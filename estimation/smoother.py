@@ -1,0 +1,237 @@
+"""Batch factor-graph smoother over a whole flight: detections in, smoothed states out.
+
+    result = smooth(frames, site, camera, SmootherOptions(), initial_world_T_cam=pnp_poses)
+
+Every corner of every detected marker, feature or target, is projected through
+the real lens model (gtsam.Cal3DS2) in C++ factors: a marker pose, four world
+corner points tied to it by ReferenceFrameFactorPoint3Pose3, each seen by a
+GenericProjectionFactorCal3DS2 (GeneralSFMFactor2Cal3DS2 when the intrinsics
+are refined). Why this and not the alternatives (timings from
+scripts/bench_smoother.py, see its docstring):
+
+- CustomFactor calls back into Python for every factor at every
+  linearisation, tens of times slower than a C++ factor per evaluation;
+- PlanarProjectionFactor3 projects a constant landmark through
+  Pose3::FromPose2(wTb) * bTc, so the marker pose must be its inverse,
+  marker_T_site, as a Pose2; survey priors, the target's fixed height and a
+  motion model on those inverse poses would couple yaw into translation
+  (a 1 mrad yaw error moves the inverse translation by 0.1 m at 100 m).
+
+Solve: Levenberg-Marquardt on the whole graph, then gtsam.Marginals for the
+covariances (fine for minutes of video; a chain-structured recovery is faster).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from frontend.types import CameraModel, FrameDetections, Site
+from estimation import factors, graph as graphs, keys
+from estimation.types import (
+    CONVERGED,
+    DEGENERATE,
+    FAILED,
+    MAX_ITERATIONS,
+    NO_DATA,
+    CameraState,
+    FeatureState,
+    SmootherOptions,
+    SmootherResult,
+    TargetState,
+    TargetTrack,
+)
+
+
+def smooth(
+    frames: Sequence[FrameDetections],
+    site: Site,
+    camera: CameraModel,
+    options: SmootherOptions = SmootherOptions(),
+    initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+) -> SmootherResult:
+    """Smooth a flight. `initial_world_T_cam` (frame -> 4x4, e.g. the PnP result)
+    seeds the cameras it covers; the rest start from a homography of the feature
+    markers. Expected failures are a status and a reason, not an exception."""
+    started = time.perf_counter()
+    problem = graphs.index_problem(frames, site, camera, options)
+    if not problem.camera_frames:
+        return SmootherResult(NO_DATA, "no frame shows a marker of the site", 0, 0.0, 0.0)
+    if not problem.features_seen:
+        return SmootherResult(
+            NO_DATA, "no feature marker seen in any frame: nothing ties the cameras to the site frame", 0, 0.0, 0.0
+        )
+
+    initial = graphs.initial_values(problem, initial_world_T_cam, options)
+    graph, projections = graphs.build_graph(problem, initial, options)
+    built = time.perf_counter()
+
+    initial_error = graph.error(initial)
+    if options.refine_intrinsics:
+        # Intrinsics free from a rough start fall into a wrong basin (focal length
+        # trading against altitude, the principal point against attitude): first
+        # converge with the calibration fixed, then free it.
+        fixed = replace(options, refine_intrinsics=False)
+        fixed_initial = gtsam.Values(initial)
+        fixed_initial.erase(keys.calibration_key())
+        fixed_graph, _ = graphs.build_graph(problem, fixed_initial, fixed)
+        status, reason, values, iterations = _optimise(fixed_graph, fixed_initial, fixed)
+        if values is not None:
+            values.insert(keys.calibration_key(), initial.atCal3DS2(keys.calibration_key()))
+            status, reason, values, more = _optimise(graph, values, options)
+            iterations += more
+    else:
+        status, reason, values, iterations = _optimise(graph, initial, options)
+    optimised = time.perf_counter()
+    if values is None:
+        return SmootherResult(status, reason, iterations, initial_error, float("nan"),
+                              corners=4 * len(problem.observations),
+                              timings_s=(("build", built - started), ("optimise", optimised - built)))
+
+    marginals = None
+    if options.compute_covariance:
+        try:
+            marginals = gtsam.Marginals(graph, values)
+        except RuntimeError as error:
+            status, reason = DEGENERATE, f"covariance recovery failed ({_first_line(error)}): the geometry leaves a state free"
+    cameras = _camera_states(problem, values, marginals, projections, graph)
+    if marginals is not None and status != DEGENERATE:
+        weakest = max(cameras, key=lambda c: float(np.max(c.rotation_std_rad)))
+        worst = float(np.max(weakest.rotation_std_rad))
+        if worst > options.max_camera_rotation_std_rad:
+            status = DEGENERATE
+            reason = (
+                f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
+                f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
+                f"({len(problem.features_seen)} seen) to fix the camera's attitude"
+            )
+    outliers, median_sigmas = _corner_residuals(graph, values, projections, options)
+    if median_sigmas > options.max_median_residual_sigma:
+        status = FAILED
+        reason = (
+            f"median corner residual {median_sigmas:.3g} sigmas after {iterations} iterations: a wrong local "
+            f"minimum or inconsistent data (the survey, the camera model or marker ids)"
+        )
+    finished = time.perf_counter()
+    return SmootherResult(
+        status=status,
+        reason=reason,
+        iterations=iterations,
+        initial_error=initial_error,
+        final_error=graph.error(values),
+        cameras=cameras,
+        targets=_target_tracks(problem, values, marginals),
+        features=_feature_states(problem, values, marginals),
+        outlier_corners=outliers,
+        corners=4 * len(problem.observations),
+        intrinsics=values.atCal3DS2(keys.calibration_key()).vector() if options.refine_intrinsics else None,
+        timings_s=(("build", built - started), ("optimise", optimised - built), ("covariance", finished - optimised)),
+    )
+
+
+def _optimise(graph, initial, options: SmootherOptions):
+    """LM one iteration at a time, so the reason it stopped can be told."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(options.max_iterations)
+    params.setRelativeErrorTol(options.relative_error_tol)
+    params.setAbsoluteErrorTol(options.absolute_error_tol)
+    try:
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+        error = optimizer.error()
+        while True:
+            optimizer.iterate()
+            new_error = optimizer.error()
+            if not np.isfinite(new_error):
+                return FAILED, f"error became {new_error} at iteration {optimizer.iterations()}", None, optimizer.iterations()
+            if gtsam.checkConvergence(options.relative_error_tol, options.absolute_error_tol, 0.0, error, new_error):
+                return (CONVERGED, f"error decrease {error - new_error:.3g} below tolerance after "
+                        f"{optimizer.iterations()} iterations", optimizer.values(), optimizer.iterations())
+            if optimizer.iterations() >= options.max_iterations:
+                return (MAX_ITERATIONS, f"stopped at max_iterations={options.max_iterations}, error still "
+                        f"decreasing by {error - new_error:.3g}", optimizer.values(), optimizer.iterations())
+            if optimizer.lambda_() > params.getlambdaUpperBound():
+                return (CONVERGED, f"no further decrease found (LM damping at its bound) after "
+                        f"{optimizer.iterations()} iterations", optimizer.values(), optimizer.iterations())
+            error = new_error
+    except RuntimeError as error:
+        text = _first_line(error)
+        if "Indeterminant" in text or "indeterminant" in text:
+            return DEGENERATE, f"the linear system is singular ({text}): some state is unobservable", None, 0
+        return FAILED, f"optimiser error: {text}", None, 0
+
+
+def _first_line(error: Exception) -> str:
+    lines = str(error).strip().splitlines()
+    return lines[0] if lines else type(error).__name__
+
+
+def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
+    R = pose.rotation().matrix()
+    return R @ cov6[3:, 3:] @ R.T
+
+
+def _camera_states(problem, values, marginals, projections, graph) -> tuple[CameraState, ...]:
+    squared: dict[int, list[float]] = {}
+    features_in_frame: dict[int, int] = {}
+    for observation, first in projections:
+        for i in range(first, first + keys.CORNERS):
+            squared.setdefault(observation.frame, []).append(float(np.sum(graph.at(i).unwhitenedError(values) ** 2)))
+        if not observation.is_target:
+            features_in_frame[observation.frame] = features_in_frame.get(observation.frame, 0) + 1
+    states = []
+    for frame in problem.camera_frames:
+        key = keys.camera_key(frame)
+        pose = values.atPose3(key)
+        states.append(
+            CameraState(
+                frame=frame,
+                stamp_ns=problem.stamps_ns[frame],
+                world_T_cam=pose.matrix(),
+                covariance=marginals.marginalCovariance(key) if marginals is not None else None,
+                markers_seen=features_in_frame.get(frame, 0),
+                reprojection_rms_px=float(np.sqrt(np.mean(squared[frame]))) if frame in squared else float("nan"),
+            )
+        )
+    return tuple(states)
+
+
+def _target_tracks(problem, values, marginals) -> tuple[TargetTrack, ...]:
+    tracks = []
+    for t, frames in problem.target_frames.items():
+        target = problem.site.targets[t]
+        observed = {o.frame for o in problem.observations if o.is_target and o.marker_index == t}
+        states = []
+        for frame in frames:
+            key = keys.target_pose_key(t, frame)
+            pose = values.atPose3(key)
+            cov = _translation_cov_world(pose, marginals.marginalCovariance(key)) if marginals is not None else None
+            states.append(TargetState(frame, problem.stamps_ns[frame], pose.translation(), factors.yaw_of(pose), cov,
+                                      frame in observed))
+        tracks.append(TargetTrack(target.name, target.marker_id, tuple(states)))
+    return tuple(tracks)
+
+
+def _feature_states(problem, values, marginals) -> tuple[FeatureState, ...]:
+    states = []
+    for m in problem.features_seen:
+        key = keys.feature_key(m)
+        pose = values.atPose3(key)
+        marker = problem.site.feature_markers[m]
+        cov = _translation_cov_world(pose, marginals.marginalCovariance(key)) if marginals is not None else None
+        states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
+                                   marker.site_t_marker, problem.frames_seen(m, False)))
+    return tuple(states)
+
+
+def _corner_residuals(graph, values, projections, options: SmootherOptions) -> tuple[int, float]:
+    """(corners beyond options.outlier_sigma, median corner residual in sigmas)."""
+    sigmas = []
+    for observation, first in projections:
+        for i in range(first, first + keys.CORNERS):
+            sigmas.append(np.linalg.norm(graph.at(i).unwhitenedError(values)) / observation.sigma_px)
+    sigmas = np.array(sigmas)
+    return int(np.sum(sigmas > options.outlier_sigma)), float(np.median(sigmas)) if len(sigmas) else 0.0

@@ -1,0 +1,285 @@
+"""The smoother's options and results: frozen dataclasses over numpy arrays (no gtsam).
+
+Frames: site = world = local ENU (x east, y north, z up), metres. Camera axes
+are OpenCV's (x right, y down, z along the optical axis); ``world_T_cam`` maps
+camera coordinates to site coordinates. A marker's own frame has x to its
+right, y to its top (as printed), z up out of its plane, origin at its centre.
+
+Covariances of poses are in GTSAM's Pose3 tangent order, stated once here:
+rotation (rad, about the body x, y, z axes) then translation (m, body axes),
+for the perturbation ``T * Exp(xi)``. Translation covariances named
+``cov_site_t_*`` are rotated into the site frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from frontend.types import TARGET_KINDS
+
+ROBUST_KERNELS = ("huber", "cauchy", "none")
+
+# SmootherResult.status values.
+CONVERGED = "converged"
+"""The relative or absolute error decrease fell below tolerance."""
+MAX_ITERATIONS = "max_iterations"
+"""Stopped at SmootherOptions.max_iterations; the estimate may still move."""
+DEGENERATE = "degenerate"
+"""The geometry does not fix the solution (see reason); estimates, if any, carry huge std."""
+NO_DATA = "no_data"
+"""Nothing to solve: no frames, or no feature marker ever seen."""
+FAILED = "failed"
+"""The optimiser stopped on an error (see reason)."""
+
+
+def _readonly(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    array = np.array(value, dtype=np.float64)
+    if array.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """White-noise-on-acceleration power spectral densities of one kind of equipment,
+    in the marker's body frame (see estimation.noise for where they come from)."""
+
+    accel_psd_m2_s3: float
+    """Horizontal acceleration PSD, m^2/s^3: velocity std grows as sqrt(q t)."""
+    yaw_accel_psd_rad2_s3: float
+    """Yaw acceleration PSD, rad^2/s^3."""
+    max_speed_mps: float
+    """1-sigma of the prior on the first velocity of a track, m/s."""
+
+    def __post_init__(self):
+        for name in ("accel_psd_m2_s3", "yaw_accel_psd_rad2_s3", "max_speed_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class SmootherOptions:
+    """Noise, robustness and stopping rules of the batch smoother."""
+
+    pixel_sigma_px: float = 0.5
+    """Corner 1-sigma, pixels, for a marker whose perimeter is at least
+    `full_quality_perimeter_px`."""
+    full_quality_perimeter_px: float = 160.0
+    """Below this perimeter (pixels) the corner sigma grows as full / perimeter:
+    small markers have fewer edge pixels for the sub-pixel corner fit."""
+    robust_kernel: str = "huber"
+    """M-estimator on corner projections: huber, cauchy or none."""
+    robust_k: float | None = None
+    """Kernel threshold in sigmas; None: 1.345 (Huber) or 2.3849 (Cauchy), 95 %
+    efficiency on Gaussian data."""
+    feature_tilt_sigma_rad: float = 0.01
+    """Roll/pitch 1-sigma of a feature marker about lying flat."""
+    feature_yaw_sigma_rad: float = 10.0
+    """Yaw 1-sigma of a feature marker: effectively free, the corners decide it."""
+    target_height_sigma_m: float = 0.02
+    """1-sigma of a target marker's height about Target.marker_height_m."""
+    target_tilt_sigma_rad: float = 0.02
+    """Roll/pitch 1-sigma of a target marker about flat (machines tilt a little on slopes)."""
+    camera_rotation_walk_rad_sqrt_s: float = 0.5
+    """Random walk of the camera attitude between frames, rad per sqrt(second)."""
+    camera_translation_walk_m_sqrt_s: float = 2.0
+    """Random walk of the camera position between frames, m per sqrt(second)
+    (loose: a following drone moves several m/s; it only bridges frames without markers)."""
+    motion_noise: tuple[tuple[str, MotionNoise], ...] | None = None
+    """Per-kind overrides of estimation.noise.DEFAULT_MOTION_NOISE."""
+    motion_noise_scale: float = 1.0
+    """Multiplies every acceleration PSD (and so the gap std by its square root)."""
+    refine_intrinsics: bool = False
+    """Estimate fx fy s cx cy k1 k2 p1 p2 (Cal3DS2) with a prior from the camera model."""
+    intrinsics_sigma: tuple[float, ...] | None = None
+    """1-sigma of that prior in Cal3DS2 order (fx fy s cx cy px, k1 k2 p1 p2);
+    None: 1 % of f, 1e-3 px skew, 1 % of the width for cx cy, 0.02 k1 k2, 0.002 p1 p2."""
+    max_iterations: int = 50
+    relative_error_tol: float = 1e-7
+    absolute_error_tol: float = 1e-9
+    compute_covariance: bool = True
+    """Recover marginal covariances (gtsam.Marginals); off for speed tests."""
+    outlier_sigma: float = 5.0
+    """A corner whose final residual exceeds this many sigmas is counted as an outlier."""
+    max_camera_rotation_std_rad: float = 0.1
+    """A camera whose rotation std exceeds this marks the solve DEGENERATE."""
+    max_median_residual_sigma: float = 3.0
+    """A solve whose median corner residual exceeds this many sigmas is FAILED (for
+    Gaussian noise the median of the 2-D residual is 1.18 sigma)."""
+
+    def __post_init__(self):
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ValueError(f"robust_kernel: expected one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
+        positive = (
+            "pixel_sigma_px", "full_quality_perimeter_px", "feature_tilt_sigma_rad", "feature_yaw_sigma_rad",
+            "target_height_sigma_m", "target_tilt_sigma_rad", "camera_rotation_walk_rad_sqrt_s",
+            "camera_translation_walk_m_sqrt_s", "motion_noise_scale", "outlier_sigma", "max_camera_rotation_std_rad",
+            "max_median_residual_sigma",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"{name}: expected a finite number > 0, got {value}")
+        if self.robust_k is not None and not self.robust_k > 0:
+            raise ValueError(f"robust_k: expected > 0 sigmas, got {self.robust_k}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations: expected >= 1, got {self.max_iterations}")
+        if self.intrinsics_sigma is not None and (
+            len(self.intrinsics_sigma) != 9 or not all(s > 0 for s in self.intrinsics_sigma)
+        ):
+            raise ValueError(f"intrinsics_sigma: expected 9 positive sigmas, got {self.intrinsics_sigma}")
+        for kind, _ in self.motion_noise or ():
+            if kind not in TARGET_KINDS:
+                raise ValueError(f"motion_noise: expected kinds among {', '.join(TARGET_KINDS)}, got {kind!r}")
+
+
+@dataclass(frozen=True)
+class CameraState:
+    """The smoothed camera of one frame."""
+
+    frame: int
+    stamp_ns: int
+    world_T_cam: np.ndarray
+    """4x4, OpenCV camera axes to site ENU, metres."""
+    covariance: np.ndarray | None
+    """6x6 in the Pose3 tangent order (rotation rad, translation m, body axes); None
+    when covariances were not computed."""
+    markers_seen: int
+    """Feature markers detected in this frame."""
+    reprojection_rms_px: float
+    """RMS corner residual (distorted pixels) of every marker seen in this frame."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "world_T_cam", _readonly(self.world_T_cam, (4, 4), "world_T_cam"))
+        if self.covariance is not None:
+            object.__setattr__(self, "covariance", _readonly(self.covariance, (6, 6), "covariance"))
+
+    @property
+    def site_t_cam(self) -> np.ndarray:
+        return self.world_T_cam[:3, 3]
+
+    @property
+    def cov_site_t_cam(self) -> np.ndarray | None:
+        """3x3 covariance of the camera centre in the site frame, m^2."""
+        if self.covariance is None:
+            return None
+        R = self.world_T_cam[:3, :3]
+        return R @ self.covariance[3:, 3:] @ R.T
+
+    @property
+    def rotation_std_rad(self) -> np.ndarray | None:
+        return None if self.covariance is None else np.sqrt(np.diag(self.covariance[:3, :3]))
+
+
+@dataclass(frozen=True)
+class TargetState:
+    """One target's marker in one frame, observed or bridged by the motion model."""
+
+    frame: int
+    stamp_ns: int
+    site_t_target: np.ndarray
+    """Marker centre in the site frame, metres."""
+    yaw_rad: float
+    """Marker x axis from east, counter-clockwise seen from above."""
+    cov_site_t_target: np.ndarray | None
+    """3x3 covariance of site_t_target, site axes, m^2; None when not computed."""
+    observed: bool
+    """The marker was detected in this frame (False: bridged by the motion model)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "site_t_target", _readonly(self.site_t_target, (3,), "site_t_target"))
+        if self.cov_site_t_target is not None:
+            object.__setattr__(self, "cov_site_t_target", _readonly(self.cov_site_t_target, (3, 3), "cov"))
+
+    @property
+    def std_m(self) -> np.ndarray:
+        """Per-axis 1-sigma (x, y, z), metres; NaN when not computed."""
+        if self.cov_site_t_target is None:
+            return np.full(3, np.nan)
+        return np.sqrt(np.diag(self.cov_site_t_target))
+
+
+@dataclass(frozen=True)
+class TargetTrack:
+    """A target from its first to its last sighting, one state per frame in between."""
+
+    name: str
+    marker_id: int
+    states: tuple[TargetState, ...]
+
+    @property
+    def frames(self) -> tuple[int, ...]:
+        return tuple(s.frame for s in self.states)
+
+
+@dataclass(frozen=True)
+class FeatureState:
+    """A feature marker as the whole flight sees it."""
+
+    marker_id: int
+    site_t_marker: np.ndarray
+    """Estimated centre, site frame, metres."""
+    yaw_rad: float
+    cov_site_t_marker: np.ndarray | None
+    """3x3, site axes, m^2; None when not computed."""
+    survey_site_t_marker: np.ndarray
+    """The surveyed centre the prior came from."""
+    frames_seen: int
+
+    def __post_init__(self):
+        object.__setattr__(self, "site_t_marker", _readonly(self.site_t_marker, (3,), "site_t_marker"))
+        object.__setattr__(self, "survey_site_t_marker", _readonly(self.survey_site_t_marker, (3,), "survey"))
+        if self.cov_site_t_marker is not None:
+            object.__setattr__(self, "cov_site_t_marker", _readonly(self.cov_site_t_marker, (3, 3), "cov"))
+
+    @property
+    def std_m(self) -> np.ndarray:
+        if self.cov_site_t_marker is None:
+            return np.full(3, np.nan)
+        return np.sqrt(np.diag(self.cov_site_t_marker))
+
+
+@dataclass(frozen=True)
+class SmootherResult:
+    """A batch solve of a whole flight: how it ended, and the states it found."""
+
+    status: str
+    """CONVERGED, MAX_ITERATIONS, DEGENERATE, NO_DATA or FAILED."""
+    reason: str
+    """Why it stopped, in words."""
+    iterations: int
+    initial_error: float
+    """0.5 * sum of squared whitened residuals (robust-weighted) at the initial guess."""
+    final_error: float
+    cameras: tuple[CameraState, ...] = ()
+    """One per frame with at least one detection, in frame order."""
+    targets: tuple[TargetTrack, ...] = ()
+    """One per target seen at least once, in Site.targets order."""
+    features: tuple[FeatureState, ...] = ()
+    """One per feature marker seen at least once, in Site.feature_markers order."""
+    outlier_corners: int = 0
+    """Corners left more than SmootherOptions.outlier_sigma sigmas from their projection."""
+    corners: int = 0
+    """Corner observations in the graph."""
+    intrinsics: np.ndarray | None = None
+    """Refined Cal3DS2 vector (fx fy s cx cy k1 k2 p1 p2) when intrinsics were refined."""
+    timings_s: tuple[tuple[str, float], ...] = ()
+    """Wall time of each stage: build, optimise, covariance (seconds)."""
+
+    @property
+    def ok(self) -> bool:
+        """An estimate worth using: converged, or stopped at the iteration limit."""
+        return self.status in (CONVERGED, MAX_ITERATIONS)
+
+    def camera_by_frame(self) -> dict[int, CameraState]:
+        return {c.frame: c for c in self.cameras}
+
+    def target(self, name: str) -> TargetTrack:
+        for track in self.targets:
+            if track.name == name:
+                return track
+        raise KeyError(f"no track for target {name!r}")
