@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "simulate": "render a simulated flight with exact ground truth",
     "track": "estimate camera poses and target trajectories from a flight",
     "evaluate": "compare estimates with ground truth",
+    "replay": "print an MCAP log's topics and export its CSVs",
     "demo": "simulate, track, evaluate and report on a built-in flight",
 }
 

@@ -12,7 +12,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Track the camera and every target of the site through a video. Writes, in --out, "
         "<target>.csv (t,frame,x,y,z,std_x,std_y,std_z; site frame, metres; the marker centre), "
-        "<target>.tum, camera.csv (t,frame,x,y,z,qx,qy,qz,qw) and summary.json."
+        "<target>.tum, camera.csv (t,frame,x,y,z,qx,qy,qz,qw), summary.json and run.mcap (replay it in Foxglove, "
+        "Lichtblick or Rerun, or with skygraph replay)."
     )
     parser.add_argument("video", metavar="VIDEO", type=Path, help="the flight video")
     parser.add_argument("--camera", metavar="camera.yaml", type=Path, required=True,
@@ -33,12 +34,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "else OpenCV), opencv or apriltag")
     parser.add_argument("--max-frames", metavar="N", type=int, help="stop after the first N frames")
     parser.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory (created if missing)")
+    from skygraph.mcap_log import add_log_arguments
+
+    add_log_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
     from datasets.video import iter_frames, probe_video
     from skygraph.config import load_camera, load_site
     from skygraph.errors import ConfigError, InputError
+    from skygraph.mcap_log import log_settings_from_args, open_run_log
     from skygraph.track import TrackInterrupted, TrackOptions, track_frames, write_outputs
 
     if args.max_frames is not None and args.max_frames < 1:
@@ -60,13 +67,18 @@ def run(args: argparse.Namespace) -> int:
     options = TrackOptions(method=args.method, plane_z0=args.plane_z0)
     sources = {"video": str(args.video), "camera": str(args.camera), "site": str(args.site)}
     total = video.frame_count if args.max_frames is None else min(args.max_frames, video.frame_count or args.max_frames)
-    try:
-        result = track_frames(iter_frames(args.video, stop=args.max_frames), detector, camera, site, options,
-                              video.fps, total)
-    except TrackInterrupted as interrupted:
-        write_outputs(args.out, interrupted.run, site, options, sources)
-        raise
-    write_outputs(args.out, result, site, options, sources)
+    log_settings = log_settings_from_args(args)
+    # The log's context finishes run.mcap (summary, indexes) however the run ends.
+    with open_run_log(args.out / "run.mcap", camera, site, options.method, video.fps, log_settings,
+                      {"options": asdict(options), "sources": sources},
+                      {"camera.yaml": args.camera, "site.yaml": args.site}) as log:
+        try:
+            result = track_frames(iter_frames(args.video, stop=args.max_frames), detector, camera, site, options,
+                                  video.fps, total, log)
+        except TrackInterrupted as interrupted:
+            write_outputs(args.out, interrupted.run, site, options, sources)
+            raise
+        write_outputs(args.out, result, site, options, sources)
     _report(result, site)
     return 0
 

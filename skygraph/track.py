@@ -35,6 +35,15 @@ class Frame(Protocol):
     image: np.ndarray
 
 
+class FrameLog(Protocol):
+    """Where a run is logged as it goes (skygraph.mcap_log.RunLog writes run.mcap)."""
+
+    def frame(self, image: np.ndarray, detections: FrameDetections, estimate: FrameEstimate,
+              timings_s: dict[str, float]) -> None: ...
+
+    def end(self, partial: bool = False, reason: str = "") -> None: ...
+
+
 @dataclass(frozen=True)
 class TrackOptions:
     method: str = "pnp"
@@ -79,8 +88,10 @@ def track_frames(
     options: TrackOptions,
     frame_rate_hz: float,
     total_frames: int | None = None,
+    log: FrameLog | None = None,
 ) -> TrackRun:
-    """Run the per-frame method over frames; raises TrackInterrupted on Ctrl-C."""
+    """Run the per-frame method over frames; raises TrackInterrupted on Ctrl-C.
+    `log`, when given, is told about every frame and about the end of the run."""
     from tqdm import tqdm
 
     known_ids = site.known_ids()
@@ -95,15 +106,24 @@ def track_frames(
                     dynamic_ncols=True)
     try:
         for video_frame in frames:
+            started = time.perf_counter()
             detections = detector.detect(video_frame.image, video_frame.frame, video_frame.stamp_ns, known_ids)
+            detected = time.perf_counter()
             estimates.append(estimate_frame(detections, camera, site, options.pnp, options.plane_z0))
+            if log is not None:
+                log.frame(video_frame.image, detections, estimates[-1],
+                          {"detect": detected - started, "estimate": time.perf_counter() - detected})
             progress.update(1)
             if len(estimates) % 25 == 0:
                 progress.set_postfix(camera=f"{sum(e.camera.ok for e in estimates)}/{len(estimates)}", refresh=False)
     except KeyboardInterrupt:
+        if log is not None:
+            log.end(partial=True, reason="interrupted")
         raise TrackInterrupted(result(partial=True)) from None
     finally:
         progress.close()
+    if log is not None:
+        log.end()
     return result(partial=False)
 
 
