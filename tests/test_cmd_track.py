@@ -111,7 +111,7 @@ def test_track_pnp_writes_contract_files_with_centimetre_targets(flight, tmp_pat
     centre_error = [np.linalg.norm(p[:3, 3] - camera_truth(f)[:3, 3]) for f, p in zip(frames, world_T_cam)]
     assert max(centre_error) < 0.02
     assert len((out / "roller1.tum").read_text().splitlines()) == len(expected_frames)
-    assert not (out / "run.mcap").exists()
+    assert (out / "run.mcap").is_file()
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "pnp" and summary["partial"] is False
