@@ -64,7 +64,7 @@ class TargetPreset:
 
 TARGET_PRESETS: dict[str, TargetPreset] = {
     "roller": TargetPreset("roller", 1.10, 2.0, 3.2, 1.9, -0.3, drum_diameter_m=1.1),
-    "trolley": TargetPreset("other", 0.85, 0.6, 0.9, 0.6, -0.1),
+    "trolley": TargetPreset("other", 0.85, 0.6, 1.0, 0.8, -0.1),
 }
 
 
@@ -104,8 +104,9 @@ class PavingConfig:
     """RMS of the slow attitude wander, per axis."""
     gimbal_pitch_deg: float = -90.0
     """-90 looks straight down; -80 tilts the view 10 deg to the north."""
-    supersample: int = 3
-    """Sub-samples per pixel per axis for markers and equipment."""
+    supersample: int = 4
+    """Sub-samples per pixel per axis for markers and equipment (2, 4, 8 sit exactly
+    on remap's 1/32 px grid: edges right to ~0.005 px at 4)."""
 
     def __post_init__(self):
         checks = (
@@ -131,7 +132,10 @@ class PavingConfig:
             raise ValueError(f"target: expected one of {', '.join(TARGET_PRESETS)}, got {self.target!r}")
         if self.altitude_m < TARGET_PRESETS[self.target].marker_height_m + 2:
             raise ValueError(f"altitude_m: expected at least 2 m above the target marker, got {self.altitude_m}")
-        aruco_dictionary(self.dictionary)
+        try:
+            aruco_dictionary(self.dictionary)
+        except ValueError as exc:
+            raise ValueError(f"dictionary: {exc}") from None
 
     @property
     def duration_s(self) -> float:
@@ -317,7 +321,10 @@ class FollowPath(HoverPath):
 
     def centre_at(self, t_s: float) -> np.ndarray:
         t, xy = self._grid
-        return np.array([np.interp(t_s, t, xy[:, 0]), np.interp(t_s, t, xy[:, 1]), self.altitude_m])
+        # A tilted camera stands back so that its optical axis meets the target's ground point.
+        back = self.altitude_m * math.tan(self.tilt_rad)
+        return np.array([np.interp(t_s, t, xy[:, 0]) + back * math.sin(self.yaw_rad),
+                         np.interp(t_s, t, xy[:, 1]) - back * math.cos(self.yaw_rad), self.altitude_m])
 
 
 # ---------------------------------------------------------------------------
@@ -536,7 +543,6 @@ def _ground_surface(config: PavingConfig, camera: PinholeCamera, world_T_cam: np
     """Road and shoulders under everything the camera sees, textured at about the
     ground sampling distance (1 to 5 cm per texel)."""
     lo, hi = _seen_ground(camera, world_T_cam)
-    lo[1], hi[1] = min(lo[1], -config.road_width_m), max(hi[1], config.road_width_m)
     texel = float(np.clip(config.altitude_m / camera.focal_px, 0.01, 0.05))
     cols, rows = int(math.ceil((hi[0] - lo[0]) / texel)), int(math.ceil((hi[1] - lo[1]) / texel))
     # Row 0 is the north edge (texture rows go down = south).
@@ -599,17 +605,20 @@ def _clutter(config: PavingConfig, markers, ground: Surface, rng, n_ids: int, fi
 
     ids = [i for i in range(first_free_id + 5, n_ids)]
     stray_ids = tuple(int(i) for i in rng.choice(ids, size=min(len(ids), (d.distractors + 1) // 2), replace=False)) if ids else ()
+    # On the shoulders, within the ground the camera sees.
     half_road = config.road_width_m / 2
-    x_lo = markers[0].site_t_marker[0] - 5
-    x_hi = markers[-1].site_t_marker[0] + 5
+    centre, half = ground.world_T_plane[:2, 3], np.array([ground.width_m, ground.height_m]) / 2 - 1.0
+    x_lo, x_hi = centre[0] - half[0], centre[0] + half[0]
     placed = [m.site_t_marker[:2] for m in markers]
     for k in range(d.distractors):
-        for _ in range(100):
-            xy = np.array([rng.uniform(x_lo, x_hi), rng.choice([-1, 1]) * rng.uniform(half_road + 0.4, half_road + 5.0)])
+        for _ in range(200):
+            side = rng.choice([-1.0, 1.0])
+            near, far = half_road + 0.5, max(half_road + 0.6, side * centre[1] + half[1])
+            xy = np.array([rng.uniform(x_lo, x_hi), side * rng.uniform(near, min(far, half_road + 5.0))])
             if all(np.linalg.norm(xy - p) > 1.5 for p in placed):
                 break
         placed.append(xy)
-        size = rng.uniform(0.25, 0.6)
+        size = rng.uniform(0.35, 0.6)
         T = flat_pose(xy[0], xy[1], 0.0, rng.uniform(-math.pi, math.pi))
         if k % 2 == 0 and k // 2 < len(stray_ids):
             surfaces.append(marker_surface(f"distractor{k}", config.dictionary, stray_ids[k // 2], size, T))

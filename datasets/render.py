@@ -26,7 +26,8 @@ import numpy as np
 
 from datasets.scene import PinholeCamera, Scene, Surface, invert
 
-#: Sub-samples per pixel per axis for marker-like surfaces (sharp edges).
+#: Sub-samples per pixel per axis for marker-like surfaces (sharp edges). Powers
+#: of two put the sub-samples exactly on cv2.remap's 1/32 px grid (3 is ~4x less exact).
 DEFAULT_SUPERSAMPLE = 4
 _COARSE_STEP_PX = 8
 _NEAR_M = 1e-3

@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dictionary", default="DICT_6X6_250", help="cv2.aruco predefined dictionary (default DICT_6X6_250)")
     parser.add_argument("--pass-length", type=float, default=None, metavar="M", help="length of a pass (default: fits the hover view; 25 m following)")
     parser.add_argument("--gimbal-pitch", type=float, default=-90.0, metavar="DEG", help="camera pitch, -90 straight down (default)")
-    parser.add_argument("--supersample", type=int, default=3, metavar="N", help="sub-samples per pixel per axis on markers (default 3)")
+    parser.add_argument("--supersample", type=int, default=4, metavar="N",
+                        help="sub-samples per pixel per axis on markers (default 4; 2, 4 and 8 are exact on remap's grid)")
     parser.add_argument("--crf", type=int, default=18, help="H.264 quality, lower is better (default 18)")
 
 

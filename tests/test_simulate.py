@@ -160,8 +160,8 @@ def test_degradations_change_the_image_and_detection_still_works():
     assert len(in_view & found_harsh) >= len(in_view) - 1  # one marker may be under the occluder
     assert clean.targets[0].marker_id in found_harsh
     strays = found_harsh - site_ids
-    assert strays <= set(harsh.distractor_ids)
-    assert set(harsh.distractor_ids) and harsh.distractor_ids[0] not in site_ids
+    assert strays and strays <= set(harsh.distractor_ids)  # markers the site does not know are in view
+    assert not set(harsh.distractor_ids) & site_ids
 
 
 def test_calibration_error_reports_a_wrong_camera():
