@@ -208,7 +208,7 @@ class PassPattern:
         return self.x_end_m - self.x_start_m
 
     @cached_property
-    def _profile(self) -> tuple[float, float, float]:
+    def profile(self) -> tuple[float, float, float]:
         """(cruise speed, ramp time, pass time) for one pass."""
         v = self.speed_mps
         ramp = math.pi * v / (2 * self.accel_mps2)
@@ -229,7 +229,7 @@ class PassPattern:
     def state(self, t_s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xy Nx2 of the marker's ground point, yaw N rad, velocity Nx2 m/s) at flight times."""
         t = np.atleast_1d(np.asarray(t_s, dtype=np.float64)) + self.time_offset_s
-        v, ramp, pass_s = self._profile
+        v, ramp, pass_s = self.profile
         period = pass_s + self.dwell_s
         k = np.floor(np.maximum(t, 0) / period).astype(np.int64)
         tau = np.clip(np.maximum(t, 0) - k * period, 0, pass_s)
@@ -465,7 +465,7 @@ def simulate_paving(config: PavingConfig,
     lanes = tuple(np.linspace(-lane_half, lane_half, max(1, math.ceil(2 * lane_half / (0.9 * preset.working_width_m)) + 1)))
     pattern = PassPattern(x_mid - length / 2, x_mid + length / 2, lanes, config.speed_mps)
     # Start cruising, a random way into the first pass, so short runs see motion.
-    v, ramp, pass_s = pattern._profile
+    v, ramp, pass_s = pattern.profile
     pattern = PassPattern(pattern.x_start_m, pattern.x_end_m, lanes, config.speed_mps,
                           time_offset_s=float(rng_motion.uniform(ramp, max(ramp, pass_s - ramp - 1.0))))
     target_path = TargetPath(pattern, preset.marker_height_m)

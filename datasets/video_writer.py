@@ -7,7 +7,8 @@ ffmpeg (or without libx264 in it), OpenCV's own mp4v writer is the fallback.
 Use it as a context manager: however the block ends (an exception, Ctrl-C),
 the encoder is closed properly and the frames written so far make a playable
 file. ffmpeg runs in its own session so that Ctrl-C reaches only us, and we
-then finish the file instead of ffmpeg dying half-way.
+then finish the file instead of ffmpeg dying half-way; if we are killed
+outright, ffmpeg sees its input end and finishes the file all the same.
 """
 
 from __future__ import annotations

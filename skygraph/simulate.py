@@ -241,5 +241,7 @@ def simulate_and_write(config: PavingConfig, out_dir: str | Path, crf: int = 18)
     try:
         flight = simulate_paving(config)
     except ValueError as exc:
-        raise ConfigError(None, str(exc)) from None
+        field_name, _, message = str(exc).partition(": ")
+        option = OPTION_OF_FIELD.get(field_name)
+        raise ConfigError(option, message if option else str(exc)) from None
     return write_paving(flight, out_dir, crf)
