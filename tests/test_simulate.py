@@ -13,7 +13,7 @@ import pytest
 
 from datasets.paving import PavingConfig, simulate_paving
 from datasets.render import Degradations
-from datasets.scene import CalibrationError, invert
+from datasets.scene import CalibrationError, invert, marker_corners_world
 from datasets.video import iter_frames, probe_video
 from datasets.video_writer import VideoWriter
 from skygraph.config import feature_spread, load_camera, load_site
@@ -67,8 +67,6 @@ def test_target_marker_is_rendered_where_its_truth_says(flight):
     for frame in (0, 39):
         found = _detect(flight.render_frame(frame))
         assert target.marker_id in found
-        from datasets.scene import marker_corners_world
-
         expected = flight.camera.project(marker_corners_world(target.world_T_marker(frame), target.marker_size_m),
                                          invert(flight.world_T_cam[frame]))
         assert np.abs(found[target.marker_id] - expected).max() < 1.2  # ~23 px marker: cornerSubPix's own bias
@@ -101,6 +99,14 @@ def test_site_layout_survey_and_target_motion():
     assert np.ptp(target.site_t_target[:, 1]) > 1.0  # lane changes across the road
     assert np.all(np.abs(target.site_t_target[:, 1]) < 4.0)  # on the road
     assert np.all(np.abs(np.degrees(target.yaw_rad)) < 20)  # rollers reverse without turning
+
+
+def test_trolley_target_is_a_low_marker_of_kind_other():
+    flight = simulate_paving(PavingConfig(seed=1, frames=50, width_px=640, target="trolley", speed_mps=1.0))
+    target = flight.targets[0]
+    assert (target.name, target.kind, target.marker_height_m) == ("trolley1", "other", 0.85)
+    speed = np.linalg.norm(np.diff(target.site_t_target[:, :2], axis=0), axis=1) * 25
+    assert speed.max() == pytest.approx(1.0, abs=0.05)
 
 
 def test_hover_jitter_is_a_slow_wander_of_centimetres_and_half_a_degree():
