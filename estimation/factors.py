@@ -201,7 +201,8 @@ def feature_prior(marker_index: int, marker: FeatureMarker, yaw_rad: float, opti
 
 
 def target_planar_priors(pose_key: int, target: Target, yaw_rad: float, options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
-    """A target marker stays at its height and flat; x, y and yaw are free."""
+    """A target marker stays flat at z = marker_height_m of the site frame (the ground
+    taken as z = 0, as the PnP baseline does); x, y and yaw are free."""
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PoseTranslationPrior3D(pose_key, np.array([0.0, 0.0, target.marker_height_m]), noise.target_height_noise(options)))
     graph.add(gtsam.PoseRotationPrior3D(pose_key, gtsam.Rot3.Yaw(yaw_rad), noise.target_tilt_noise(options)))

@@ -252,6 +252,9 @@ def _circular_mean(angles: Sequence[float]) -> float:
     return float(np.arctan2(np.mean(np.sin(angles)), np.mean(np.cos(angles))))
 
 
+_YAW_SAMPLES = 30
+
+
 def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
     """A world_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
 
@@ -259,8 +262,8 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) ->
     >= 4 feature markers (or, when no frame has four, from one marker's corners
     with its yaw bootstrapped, `_bootstrap_yaws`); marker yaws from those
     cameras; then a homography from the corners of every marker of known yaw in
-    view, twice, so that markers first seen beside others get their yaw too;
-    last, the nearest frame's pose for frames without a feature marker.
+    view, repeated while markers first seen beside others gain a yaw; last,
+    the nearest frame's pose for frames without a feature marker.
     """
     site = problem.site
     by_frame: dict[int, list[Observation]] = {}
@@ -273,9 +276,10 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) ->
         if given is not None and frame in given:
             fixed[frame] = factors.pose3_from_matrix(given[frame])
     cameras = dict(fixed)
-    for frame, seen in by_frame.items():
-        if frame in cameras or len(seen) < 4:
-            continue
+    # Centres only bootstrap the marker yaws: a spread of frames is enough.
+    with_four = [f for f, seen in by_frame.items() if len(seen) >= 4 and f not in cameras]
+    for frame in with_four[:: max(1, len(with_four) // _YAW_SAMPLES)]:
+        seen = by_frame[frame]
         plane = np.array([site.feature_markers[o.marker_index].site_t_marker[:2] for o in seen])
         image = np.array([_centre(o.ideal_xy) for o in seen])
         pose = _homography_camera(plane, image, plane_z)
@@ -285,11 +289,14 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) ->
     if not yaws and problem.features_seen:
         yaws = _bootstrap_yaws(problem, by_frame, plane_z)
     local = factors.marker_corners_local(site.marker_size_m)
-    for _ in range(3):
+    placed: dict[int, frozenset] = {}
+    while True:
         for frame, seen in by_frame.items():
             known = [o for o in seen if o.marker_index in yaws]
-            if frame in fixed or not known:
+            used = frozenset(o.marker_index for o in known)
+            if frame in fixed or not known or placed.get(frame) == used:
                 continue
+            placed[frame] = used
             plane, image = [], []
             for o in known:
                 marker = site.feature_markers[o.marker_index]
@@ -299,7 +306,10 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) ->
             pose = _homography_camera(np.array(plane), np.array(image), plane_z)
             if pose is not None:
                 cameras[frame] = pose
+        before = set(yaws)
         yaws.update(_feature_yaws(problem, by_frame, cameras))
+        if set(yaws) == before:
+            break
     _fill_from_nearest(problem.camera_frames, cameras, problem.stamps_ns)
     for m in problem.features_seen:
         yaws.setdefault(m, 0.0)
@@ -323,11 +333,14 @@ def _centre(quad: np.ndarray) -> np.ndarray:
 
 
 def _feature_yaws(problem: Problem, by_frame, cameras) -> dict[int, float]:
+    """Circular mean of each marker's yaw over up to _YAW_SAMPLES frames with a camera."""
     samples: dict[int, list[float]] = {}
     for frame, seen in by_frame.items():
         if frame not in cameras:
             continue
         for o in seen:
+            if len(samples.get(o.marker_index, ())) >= _YAW_SAMPLES:
+                continue
             z = problem.site.feature_markers[o.marker_index].site_t_marker[2]
             corners = ray_plane(cameras[frame], o.ideal_xy, z)
             if corners is not None:

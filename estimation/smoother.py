@@ -4,27 +4,40 @@
 
 Every corner of every detected marker, feature or target, is projected through
 the real lens model (gtsam.Cal3DS2) in C++ factors: a marker pose, four world
-corner points tied to it by ReferenceFrameFactorPoint3Pose3, each seen by a
+corner points tied to it by BearingRangeFactor3D, each seen by a
 GenericProjectionFactorCal3DS2 (GeneralSFMFactor2Cal3DS2 when the intrinsics
-are refined). Why this and not the alternatives (timings from
-scripts/bench_smoother.py, see its docstring):
+are refined); see estimation.factors. Measured against the alternatives
+(scripts/bench_smoother.py, 8,000 corners, one Gauss-Newton step: linearise,
+order, eliminate, solve):
 
-- CustomFactor calls back into Python for every factor at every
-  linearisation, tens of times slower than a C++ factor per evaluation;
-- PlanarProjectionFactor3 projects a constant landmark through
-  Pose3::FromPose2(wTb) * bTc, so the marker pose must be its inverse,
-  marker_T_site, as a Pose2; survey priors, the target's fixed height and a
-  motion model on those inverse poses would couple yaw into translation
-  (a 1 mrad yaw error moves the inverse translation by 0.1 m at 100 m).
+- bearing-range ties (chosen): 8.8 us per corner (linearise alone 2.0 us);
+- ReferenceFrameFactorPoint3Pose3 to shared local-corner variables: 16 us,
+  and numerically fragile: with 1e-6 m ties next to 5 cm survey priors
+  GTSAM's Cholesky declared the flight indeterminate (LM stalled at its first
+  step, Marginals threw);
+- CustomFactor projecting world_T_marker * corner in Python: 15 us per step,
+  13 us of it the Python linearisation alone, paid again at every error
+  evaluation of LM's trial steps;
+- PlanarProjectionFactor3: 5.3 us, the fastest, but it projects a constant
+  landmark through Pose3::FromPose2(wTb) * bTc, so the marker pose must be
+  its inverse, marker_T_site, as a Pose2 with its height dropped: the survey
+  prior on a marker's centre, a target's fixed height and any motion model
+  would act on that inverse, where yaw couples into translation (1 mrad of
+  yaw moves the inverse translation by 0.1 m at 100 m from the origin).
 
-Solve: Levenberg-Marquardt on the whole graph, then gtsam.Marginals for the
-covariances (fine for minutes of video; a chain-structured recovery is faster).
+Whole flights (hovering drone at 20 m, 6 feature markers, a roller, 28 corners
+a frame, 2 cores shared): 300 frames 0.04 s per LM iteration, 10 iterations,
+Marginals 0.7 s; 3,000 frames 0.47 s per iteration (elimination 80 %,
+linearisation 20 %), 9 iterations, Marginals 12 s.
+
+Solve: Levenberg-Marquardt on the whole graph, one iteration at a time so the
+reason it stops can be told, then gtsam.Marginals for the covariances (fine
+for minutes of video; a chain-structured recovery would be faster).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 from typing import Mapping, Sequence
 
 import gtsam
@@ -71,21 +84,7 @@ def smooth(
     built = time.perf_counter()
 
     initial_error = graph.error(initial)
-    if options.refine_intrinsics:
-        # Intrinsics free from a rough start fall into a wrong basin (focal length
-        # trading against altitude, the principal point against attitude): first
-        # converge with the calibration fixed, then free it.
-        fixed = replace(options, refine_intrinsics=False)
-        fixed_initial = gtsam.Values(initial)
-        fixed_initial.erase(keys.calibration_key())
-        fixed_graph, _ = graphs.build_graph(problem, fixed_initial, fixed)
-        status, reason, values, iterations = _optimise(fixed_graph, fixed_initial, fixed)
-        if values is not None:
-            values.insert(keys.calibration_key(), initial.atCal3DS2(keys.calibration_key()))
-            status, reason, values, more = _optimise(graph, values, options)
-            iterations += more
-    else:
-        status, reason, values, iterations = _optimise(graph, initial, options)
+    status, reason, values, iterations = _optimise(graph, initial, options)
     optimised = time.perf_counter()
     if values is None:
         return SmootherResult(status, reason, iterations, initial_error, float("nan"),
@@ -95,10 +94,15 @@ def smooth(
     marginals = None
     if options.compute_covariance:
         try:
-            marginals = gtsam.Marginals(graph, values)
+            marginals = _marginal_covariances(graph, values, problem)
         except RuntimeError as error:
-            status, reason = DEGENERATE, f"covariance recovery failed ({_first_line(error)}): the geometry leaves a state free"
-    cameras = _camera_states(problem, values, marginals, projections, graph)
+            status = DEGENERATE
+            reason = (f"covariance recovery failed ({_first_line(error)}): the geometry leaves a state free "
+                      f"({len(problem.features_seen)} feature markers seen)")
+    residuals_px = [
+        [_residual_px(graph.at(i), values) for i in range(first, first + keys.CORNERS)] for _, first in projections
+    ]
+    cameras = _camera_states(problem, values, marginals, projections, residuals_px)
     if marginals is not None and status != DEGENERATE:
         weakest = max(cameras, key=lambda c: float(np.max(c.rotation_std_rad)))
         worst = float(np.max(weakest.rotation_std_rad))
@@ -107,9 +111,11 @@ def smooth(
             reason = (
                 f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
                 f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
-                f"({len(problem.features_seen)} seen) to fix the camera's attitude"
+                f"({len(problem.features_seen)} feature markers seen) to fix the camera's attitude"
             )
-    outliers, median_sigmas = _corner_residuals(graph, values, projections, options)
+    sigmas = np.array([r / o.sigma_px for (o, _), rs in zip(projections, residuals_px) for r in rs])
+    outliers = int(np.sum(sigmas > options.outlier_sigma))
+    median_sigmas = float(np.median(sigmas))
     if median_sigmas > options.max_median_residual_sigma:
         status = FAILED
         reason = (
@@ -128,6 +134,7 @@ def smooth(
         features=_feature_states(problem, values, marginals),
         outlier_corners=outliers,
         corners=4 * len(problem.observations),
+        unknown_detections=problem.ignored_detections,
         intrinsics=values.atCal3DS2(keys.calibration_key()).vector() if options.refine_intrinsics else None,
         timings_s=(("build", built - started), ("optimise", optimised - built), ("covariance", finished - optimised)),
     )
@@ -164,6 +171,20 @@ def _optimise(graph, initial, options: SmootherOptions):
         return FAILED, f"optimiser error: {text}", None, 0
 
 
+def _marginal_covariances(graph, values, problem) -> dict[int, np.ndarray]:
+    """Marginal covariance of every reported pose (cameras, targets, feature markers);
+    RuntimeError when the system is singular (gtsam checks lazily, per key)."""
+    marginals = gtsam.Marginals(graph, values)
+    wanted = [keys.camera_key(f) for f in problem.camera_frames]
+    wanted += [keys.target_pose_key(t, f) for t, frames in problem.target_frames.items() for f in frames]
+    wanted += [keys.feature_key(m) for m in problem.features_seen]
+    covariances = {key: marginals.marginalCovariance(key) for key in wanted}
+    for key, cov in covariances.items():
+        if not np.all(np.isfinite(cov)):
+            raise RuntimeError(f"non-finite covariance of {gtsam.DefaultKeyFormatter(key)}")
+    return covariances
+
+
 def _first_line(error: Exception) -> str:
     lines = str(error).strip().splitlines()
     return lines[0] if lines else type(error).__name__
@@ -174,12 +195,11 @@ def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
     return R @ cov6[3:, 3:] @ R.T
 
 
-def _camera_states(problem, values, marginals, projections, graph) -> tuple[CameraState, ...]:
+def _camera_states(problem, values, marginals, projections, residuals_px) -> tuple[CameraState, ...]:
     squared: dict[int, list[float]] = {}
     features_in_frame: dict[int, int] = {}
-    for observation, first in projections:
-        for i in range(first, first + keys.CORNERS):
-            squared.setdefault(observation.frame, []).append(float(np.sum(graph.at(i).unwhitenedError(values) ** 2)))
+    for (observation, _), residuals in zip(projections, residuals_px):
+        squared.setdefault(observation.frame, []).extend(r * r for r in residuals)
         if not observation.is_target:
             features_in_frame[observation.frame] = features_in_frame.get(observation.frame, 0) + 1
     states = []
@@ -191,7 +211,7 @@ def _camera_states(problem, values, marginals, projections, graph) -> tuple[Came
                 frame=frame,
                 stamp_ns=problem.stamps_ns[frame],
                 world_T_cam=pose.matrix(),
-                covariance=marginals.marginalCovariance(key) if marginals is not None else None,
+                covariance=marginals[key] if marginals is not None else None,
                 markers_seen=features_in_frame.get(frame, 0),
                 reprojection_rms_px=float(np.sqrt(np.mean(squared[frame]))) if frame in squared else float("nan"),
             )
@@ -208,7 +228,7 @@ def _target_tracks(problem, values, marginals) -> tuple[TargetTrack, ...]:
         for frame in frames:
             key = keys.target_pose_key(t, frame)
             pose = values.atPose3(key)
-            cov = _translation_cov_world(pose, marginals.marginalCovariance(key)) if marginals is not None else None
+            cov = _translation_cov_world(pose, marginals[key]) if marginals is not None else None
             states.append(TargetState(frame, problem.stamps_ns[frame], pose.translation(), factors.yaw_of(pose), cov,
                                       frame in observed))
         tracks.append(TargetTrack(target.name, target.marker_id, tuple(states)))
@@ -221,17 +241,16 @@ def _feature_states(problem, values, marginals) -> tuple[FeatureState, ...]:
         key = keys.feature_key(m)
         pose = values.atPose3(key)
         marker = problem.site.feature_markers[m]
-        cov = _translation_cov_world(pose, marginals.marginalCovariance(key)) if marginals is not None else None
+        cov = _translation_cov_world(pose, marginals[key]) if marginals is not None else None
         states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
                                    marker.site_t_marker, problem.frames_seen(m, False)))
     return tuple(states)
 
 
-def _corner_residuals(graph, values, projections, options: SmootherOptions) -> tuple[int, float]:
-    """(corners beyond options.outlier_sigma, median corner residual in sigmas)."""
-    sigmas = []
-    for observation, first in projections:
-        for i in range(first, first + keys.CORNERS):
-            sigmas.append(np.linalg.norm(graph.at(i).unwhitenedError(values)) / observation.sigma_px)
-    sigmas = np.array(sigmas)
-    return int(np.sum(sigmas > options.outlier_sigma)), float(np.median(sigmas)) if len(sigmas) else 0.0
+def _residual_px(factor, values) -> float:
+    """A corner's reprojection error, pixels; infinite when the corner falls behind
+    the camera (gtsam raises a cheirality error for it)."""
+    try:
+        return float(np.linalg.norm(factor.unwhitenedError(values)))
+    except RuntimeError:
+        return float("inf")

@@ -28,7 +28,8 @@ CONVERGED = "converged"
 MAX_ITERATIONS = "max_iterations"
 """Stopped at SmootherOptions.max_iterations; the estimate may still move."""
 DEGENERATE = "degenerate"
-"""The geometry does not fix the solution (see reason); estimates, if any, carry huge std."""
+"""The geometry does not fix the solution (see reason): the estimates are returned
+but not to be trusted, with huge std or (singular system) no covariance."""
 NO_DATA = "no_data"
 """Nothing to solve: no frames, or no feature marker ever seen."""
 FAILED = "failed"
@@ -265,6 +266,8 @@ class SmootherResult:
     """Corners left more than SmootherOptions.outlier_sigma sigmas from their projection."""
     corners: int = 0
     """Corner observations in the graph."""
+    unknown_detections: int = 0
+    """Detections of ids that are neither a feature marker nor a target (left out)."""
     intrinsics: np.ndarray | None = None
     """Refined Cal3DS2 vector (fx fy s cx cy k1 k2 p1 p2) when intrinsics were refined."""
     timings_s: tuple[tuple[str, float], ...] = ()

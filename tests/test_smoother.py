@@ -13,7 +13,7 @@ import pytest
 from estimation import factors, keys
 from estimation.noise import DEFAULT_MOTION_NOISE, corner_sigma_px
 from estimation.smoother import smooth
-from estimation.types import CONVERGED, DEGENERATE, NO_DATA, SmootherOptions
+from estimation.types import CONVERGED, DEGENERATE, MAX_ITERATIONS, NO_DATA, SmootherOptions
 from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 
 FPS = 30.0
@@ -349,7 +349,7 @@ def test_single_feature_marker_is_reported_degenerate(rng):
     flight = make_flight(rng, 10, pixel_sigma=0.3, n_features=1)
     result = smooth(flight.frames, flight.site, CAMERA, SmootherOptions(pixel_sigma_px=0.3))
     assert result.status == DEGENERATE
-    assert "rotation std" in result.reason and "1 seen" in result.reason
+    assert "1 feature markers seen" in result.reason
     assert not result.ok
 
 
@@ -386,3 +386,11 @@ def test_frames_out_of_time_order_are_rejected(rng):
     frames = (flight.frames[0], replace(flight.frames[1], stamp_ns=flight.frames[0].stamp_ns))
     with pytest.raises(ValueError, match="stamp_ns"):
         smooth(frames, flight.site, CAMERA)
+
+
+def test_iteration_limit_is_reported_as_such(rng):
+    flight = make_flight(rng, 10, pixel_sigma=0.3)
+    result = smooth(flight.frames, flight.site, CAMERA, SmootherOptions(pixel_sigma_px=0.3, max_iterations=1))
+    assert result.status == MAX_ITERATIONS and result.iterations == 1
+    assert "max_iterations=1" in result.reason
+    assert result.ok and result.final_error < result.initial_error
