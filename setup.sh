@@ -17,7 +17,11 @@ if [ ${#need[@]} -gt 0 ]; then
 fi
 
 [ -x .venv/bin/python ] || python3 -m venv .venv
-.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "is ignored" || true
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" 2>&1 | grep -v "is ignored" || true
-.venv/bin/python -c "import skygraph, cv2, gtsam" || { echo "setup: the install failed"; exit 1; }
+# pip's build chatter goes to a log; it is shown only when the install fails.
+log=.venv/setup.log
+if ! { .venv/bin/python -m pip install --disable-pip-version-check --upgrade pip &&
+       .venv/bin/python -m pip install --disable-pip-version-check -e ".[test]"; } >"$log" 2>&1; then
+  tail -n 30 "$log"; echo "setup: pip install failed (full log: $log)"; exit 1
+fi
+.venv/bin/python -c "import skygraph, cv2, gtsam, open3d" || { echo "setup: the install is broken (see $log)"; exit 1; }
 echo "setup: ready (.venv/bin/skygraph)"
