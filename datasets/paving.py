@@ -6,8 +6,9 @@ are surveyed with 5 cm noise. A roller (marker 1.10 m above the ground) or a
 trolley works back and forth along the road in lanes, with smooth (raised
 cosine) accelerations and stops to reverse. A 4K DJI-like camera looks straight
 down, image top to the north, hovering with a slow jitter or following the
-target; any other flight (the PID follower of datasets/drone.py) plugs in
-through `simulate_paving(..., camera_path_factory=...)`.
+target: by default with the parking thesis's PID follower (datasets/drone.py,
+`PidFollowPath`), or with an idealised smooth follower (`FollowPath`). Any
+other flight plugs in through `simulate_paving(..., camera_path_factory=...)`.
 
 Everything is a plane, rendered exactly by datasets.render; the truth is the
 same geometry the renderer uses, so they cannot disagree.
@@ -22,6 +23,10 @@ from typing import Callable
 
 import numpy as np
 
+from datasets.drone import (
+    DisturbanceConfig, FollowCamera, FollowerConfig, FollowResult, MeasurementNoise, SimulationConfig, follow_trajectory,
+    world_T_cam_from_drone,
+)
 from datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from datasets.scene import (
     NADIR_R, CalibrationError, ImageTexture, PinholeCamera, Rig, Scene, Surface, UniformTexture, aruco_dictionary,
@@ -31,6 +36,16 @@ from datasets.scene import (
 
 #: (time s) -> world_T_cam, 4x4 (OpenCV camera axes to site axes).
 CameraPath = Callable[[float], np.ndarray]
+
+FOLLOW_MODES = ("pid", "smooth")
+"""pid: the parking thesis's decoupled PID follower flying datasets/drone.py's
+drone (nadir camera, yaws as the controller says, lags, altitude wander);
+smooth: a critically damped follower with velocity feed-forward at an exact
+height (keeps up at cruise; the one that can tilt the gimbal)."""
+
+DEFAULT_ORIGIN_LLA = (52.23631, 6.86102, 85.0)
+"""WGS84 origin of the simulated site's ENU frame: latitude, longitude (deg),
+ellipsoidal height (m); a road near Enschede (NL), ~38 m above sea level."""
 
 
 def dji_4k_camera() -> PinholeCamera:
@@ -81,7 +96,9 @@ class PavingConfig:
     altitude_m: float = 20.0
     """Camera height above the road."""
     follow: bool = False
-    """Follow the target (a smoothed follower) instead of hovering over the section."""
+    """Follow the target instead of hovering over the section."""
+    follow_mode: str = "pid"
+    """How it follows: a FOLLOW_MODES name."""
     target: str = "roller"
     """A TARGET_PRESETS name: roller (marker 1.10 m up) or trolley."""
     speed_mps: float = 1.5
@@ -107,6 +124,9 @@ class PavingConfig:
     supersample: int = 4
     """Sub-samples per pixel per axis for markers and equipment (2, 4, 8 sit exactly
     on remap's 1/32 px grid: edges right to ~0.005 px at 4)."""
+    origin_lla: tuple[float, float, float] = DEFAULT_ORIGIN_LLA
+    """Geodetic origin of the site's ENU frame (lat deg, lon deg, ellipsoidal height m),
+    for the GNSS outputs; the truth stays in ENU."""
 
     def __post_init__(self):
         checks = (
@@ -128,6 +148,15 @@ class PavingConfig:
         for name, ok, expected in checks:
             if not ok:
                 raise ValueError(f"{name}: expected {expected}, got {getattr(self, name)}")
+        if self.follow_mode not in FOLLOW_MODES:
+            raise ValueError(f"follow_mode: expected one of {', '.join(FOLLOW_MODES)}, got {self.follow_mode!r}")
+        if self.follow and self.follow_mode == "pid" and self.gimbal_pitch_deg != -90.0:
+            raise ValueError(f"gimbal_pitch_deg: expected -90 with the pid follower (its drone flies a nadir camera; "
+                             f"follow mode smooth can tilt), got {self.gimbal_pitch_deg}")
+        lat, lon, alt = (float(v) for v in self.origin_lla) if len(self.origin_lla) == 3 else (math.nan,) * 3
+        if not (-90 <= lat <= 90 and -180 <= lon <= 180 and -1000 <= alt <= 10000):
+            raise ValueError(f"origin_lla: expected latitude -90..90, longitude -180..180 degrees and a height of "
+                             f"-1000..10000 m, got {tuple(self.origin_lla)}")
         if self.target not in TARGET_PRESETS:
             raise ValueError(f"target: expected one of {', '.join(TARGET_PRESETS)}, got {self.target!r}")
         if self.altitude_m < TARGET_PRESETS[self.target].marker_height_m + 2:
@@ -327,6 +356,59 @@ class FollowPath(HoverPath):
                          np.interp(t_s, t, xy[:, 1]) - back * math.cos(self.yaw_rad), self.altitude_m])
 
 
+FOLLOW_HEADING_OFFSET_RAD = math.pi / 2
+"""The follower's yaw loop turns the drone's heading (the image top) onto the
+marker's x axis; it is given the marker's yaw plus this, as for a roof marker
+mounted turned (vehicle.yaml's marker_yaw_deg), so that the image top points
+north while the roller faces east: the road along the image's long side, as in
+the hover."""
+
+PID_PREROLL_S = 10.0
+"""The drone has followed for this long when the video starts (from rest, above
+the marker), so the first frame already shows the follower's steady lag."""
+
+
+@dataclass(frozen=True, eq=False)
+class PidFollowPath:
+    """The parking thesis's follower flying after the target (datasets/drone.py):
+    decoupled PID loops on the marker's image offset, image yaw and height (the
+    thesis's gains for this focal length, its dead bands and output limits),
+    first-order virtual-stick lag, gusts, an altitude wander of up to 1 m (which
+    the height loop, 0.25 m dead band, holds to a few decimetres), image
+    measurement noise. The drone is simulated on a 10 ms grid; the camera
+    pose between grid points is interpolated (position, yaw, height linearly)."""
+
+    result: FollowResult
+    """The drone on the grid: poses (x, y, yaw, height), commands, visibility."""
+
+    def pose_at(self, t_s: float) -> np.ndarray:
+        """[x_m, y_m, yaw_rad, height_m] of the drone at flight time t_s."""
+        t, poses = self.result.t_s, self.result.poses
+        return np.array([np.interp(t_s, t, poses[:, k]) for k in range(4)])
+
+    def __call__(self, t_s: float) -> np.ndarray:
+        return world_T_cam_from_drone(self.pose_at(t_s))
+
+
+def pid_follow_path(target: TargetPath, config: PavingConfig, rng: np.random.Generator,
+                    camera: PinholeCamera | None = None) -> PidFollowPath:
+    """Fly the thesis's follower after `target` over the whole flight (plus the
+    pre-roll and a second's margin for exposures). `camera` (default: the
+    config's) sets the follower's focal length and image size; the follower holds
+    config.altitude_m above the ground."""
+    camera = camera or dji_4k_camera().scaled(config.width_px / 3840)
+    fx = float(camera.camera_matrix[0, 0])
+    sim = SimulationConfig(
+        camera=FollowCamera(fx, camera.width_px, camera.height_px),
+        follower=FollowerConfig(hold_height_m=config.altitude_m).for_focal_length(fx),
+        marker_height_m=target.marker_height_m, disturbance=DisturbanceConfig(), noise=MeasurementNoise(),
+    )
+    dt = sim.physics_dt_s
+    t = np.arange(-PID_PREROLL_S, config.duration_s + 1.0 + dt / 2, dt)
+    xy, yaw, _ = target.pattern.state(t)
+    return PidFollowPath(follow_trajectory(np.column_stack([xy, yaw + FOLLOW_HEADING_OFFSET_RAD]), t, sim, rng))
+
+
 # ---------------------------------------------------------------------------
 # truth
 
@@ -477,7 +559,9 @@ def simulate_paving(config: PavingConfig,
             config.hover_jitter_m, config.hover_jitter_m, config.hover_jitter_m / 2,
             *(math.radians(config.hover_jitter_deg),) * 3))
         tilt = math.radians(config.gimbal_pitch_deg + 90.0)
-        if config.follow:
+        if config.follow and config.follow_mode == "pid":
+            camera_path = pid_follow_path(target_path, config, rng_motion, camera)
+        elif config.follow:
             camera_path = FollowPath((0.0, 0.0), config.altitude_m, jitter, tilt, target=target_path, t_end_s=config.duration_s)
         else:
             camera_path = HoverPath((x_mid, 0.0), config.altitude_m, jitter, tilt)
