@@ -122,7 +122,8 @@ def test_hover_jitter_is_a_slow_wander_of_centimetres_and_half_a_degree():
 
 
 def test_follow_keeps_the_target_near_the_image_centre():
-    flight = simulate_paving(PavingConfig(seed=5, frames=750, width_px=640, altitude_m=20.0, follow=True, speed_mps=2.5))
+    flight = simulate_paving(PavingConfig(seed=5, frames=750, width_px=640, altitude_m=20.0, follow=True, follow_mode="smooth",
+                                          speed_mps=2.5))
     target = flight.targets[0]
     lag = np.linalg.norm(flight.world_T_cam[:, :2, 3] - target.site_t_target[:, :2], axis=1)
     assert lag.max() < 1.5  # lags only while the target speeds up, slows or reverses
