@@ -15,11 +15,18 @@ One frame tree, rooted at `site` (the site's ENU frame, metres):
 | /diagnostics/frame                      | JSON (JSON Schema)         |          | every frame                 |
 | /log                                    | foxglove.Log               |          | status changes, start, end  |
 
+The log is written after the solve (skygraph.solve): poses, /tf and the
+trajectories are the method's estimates (`skygraph.solve.SolvedFrame`), the
+per-frame PnP's status and reason go into /diagnostics/frame beside them, and
+the images are JPEGs encoded in pass 1 and kept on disk until then
+(`ImageSpool`), so a long 4K flight needs no memory for its pictures.
+
 /tf_static places `marker/<id>` (feature markers) in `site`; /tf places
 `camera` and `equipment/<name>`. The `camera` frame has OpenCV's optical axes
 (x right, y down, z along the optical axis), which is also Foxglove's camera
 convention. Equipment frames carry the marker centre with the identity
-rotation (the per-frame method states no orientation).
+rotation (the contract's target files hold positions only; the smoother's
+marker yaw is not logged yet).
 
 Time: every message derived from frame k has `base_time_ns + stamp_ns` of
 frame k as log time, publish time and in-message timestamp; the wall clock
@@ -40,9 +47,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import tempfile
 import time
 from pathlib import Path
-from typing import IO, Any, Mapping, Sequence
+from typing import IO, Any, Mapping
 
 import cv2
 import numpy as np
@@ -68,6 +76,7 @@ from mcap_protobuf.schema import register_schema
 from frontend.pnp import FrameEstimate
 from frontend.types import CameraModel, FrameDetections, Site
 from skygraph.outputs import quaternion_xyzw
+from skygraph.solve import SolvedFrame, absence_reason
 
 SITE_FRAME = "site"
 CAMERA_FRAME = "camera"
@@ -133,12 +142,114 @@ class LogSettings:
 
 
 # ---------------------------------------------------------------------------
+# the logged images, from pass 1 to the log
+
+
+class ImageSchedule:
+    """Which frames get a logged image: `rate_hz` per second of video, on a fixed
+    schedule (not from each frame's own time, which would drift late), anew after a gap."""
+
+    def __init__(self, rate_hz: float, frame_rate_hz: float):
+        self._period_ns = 1e9 / rate_hz if rate_hz > 0 else math.inf
+        self._frame_period_ns = 1e9 / frame_rate_hz if frame_rate_hz > 0 else 0.0
+        self._next_ns: float | None = None
+
+    def due(self, stamp_ns: int) -> bool:
+        """Whether the frame at stamp_ns gets an image; call once per frame, in order."""
+        if not math.isfinite(self._period_ns):
+            return False
+        # A slack of half a frame keeps a 5 Hz schedule on a 10 fps video at every
+        # second frame, even when the container's stamps jitter by a few microseconds.
+        if self._next_ns is not None and stamp_ns < self._next_ns - 0.5 * self._frame_period_ns:
+            return False
+        due = stamp_ns if self._next_ns is None else self._next_ns
+        self._next_ns = due + self._period_ns if due + self._period_ns > stamp_ns else stamp_ns + self._period_ns
+        return True
+
+
+def logged_image_size(camera: CameraModel, settings: LogSettings) -> tuple[int, int]:
+    """(width, height) of the logged images: at most settings.image_width_px wide, never enlarged."""
+    return _logged_size(camera.width_px, camera.height_px, settings.image_width_px)
+
+
+def encode_log_image(image: np.ndarray, size: tuple[int, int], jpeg_quality: int) -> bytes | None:
+    """The BGR frame downscaled to `size` (area averaging) as JPEG bytes; None if encoding fails."""
+    width, height = size
+    if (image.shape[1], image.shape[0]) != (width, height):
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+    ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    return jpeg.tobytes() if ok else None
+
+
+class ImageSpool:
+    """The JPEGs run.mcap will hold, encoded while the video is read and kept in an
+    anonymous temporary file until the log is written after the solve. Only an
+    index (frame -> offset, length) stays in memory: an hour of video at 5 images
+    a second is 18,000 JPEGs, gigabytes that must not sit in RAM.
+    The file lives in `directory` (the output directory: /tmp may be a RAM disk) and
+    has no name, so it disappears with the process, however that ends."""
+
+    def __init__(self, camera: CameraModel, settings: LogSettings, frame_rate_hz: float,
+                 directory: str | Path | None = None):
+        self.size = logged_image_size(camera, settings)
+        self._quality = settings.jpeg_quality
+        self._schedule = ImageSchedule(settings.image_rate_hz, frame_rate_hz)
+        self._directory = None if directory is None else str(directory)
+        self._file: IO[bytes] | None = None
+        self._index: dict[int, tuple[int, int]] = {}
+        self.failed = 0
+        """Frames whose JPEG encoding failed (no image is logged for them)."""
+        self.bytes = 0
+        """Total size of the JPEGs kept."""
+
+    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool:
+        """Keep the frame's image if the schedule wants one; True when kept. Frames
+        must come in video order."""
+        if not self._schedule.due(stamp_ns):
+            return False
+        jpeg = encode_log_image(image, self.size, self._quality)
+        if jpeg is None:
+            self.failed += 1
+            return False
+        if self._file is None:
+            self._file = tempfile.TemporaryFile(dir=self._directory, prefix=".skygraph-images-")
+        offset = self._file.seek(0, 2)
+        self._file.write(jpeg)
+        self._index[frame] = (offset, len(jpeg))
+        self.bytes += len(jpeg)
+        return True
+
+    def jpeg(self, frame: int) -> bytes | None:
+        """The kept JPEG of `frame`, or None."""
+        where = self._index.get(frame)
+        if where is None or self._file is None:
+            return None
+        self._file.seek(where[0])
+        return self._file.read(where[1])
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._index.clear()
+
+    def __enter__(self) -> "ImageSpool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------
 # the run log
 
 
 class RunLog:
     """Writes one tracking run to MCAP. The pipeline calls `frame` once per video
-    frame and `end` once; leaving the `with` block (normally, on an exception or on
+    frame (after the solve, in video order) and `end` once; leaving the `with` block (normally, on an exception or on
     Ctrl-C) ends the run if it was not and finishes the file, so the summary and the
     chunk indexes are always written."""
 
@@ -160,19 +271,18 @@ class RunLog:
             Path(output).parent.mkdir(parents=True, exist_ok=True)
             self._owned = output = open(output, "wb")
         self.camera, self.site, self.method, self.settings = camera, site, method, settings
-        self._frame_period_ns = 1e9 / frame_rate_hz if frame_rate_hz > 0 else 0.0
         self._channels = _Channels(McapWriter(output, compression=CompressionType.ZSTD, index_types=IndexType.ALL,
                                               use_chunking=True, use_statistics=True, use_summary_offsets=True))
         self._channels.writer.start(profile="", library=f"skygraph/{_version('skygraph')} mcap/{_version('mcap')}")
-        self._image_size = _logged_size(camera.width_px, camera.height_px, settings.image_width_px)
+        self._image_size = logged_image_size(camera, settings)
         self._calibration = _calibration_template(camera, *self._image_size)
         self._feature_ids = {m.marker_id for m in site.feature_markers}
         self._target_ids = {t.marker_id: t.name for t in site.targets}
+        self._target_names = tuple(t.name for t in site.targets)
         self._trajectories: dict[str, list[np.ndarray]] = {t.name: [] for t in site.targets}
         self._status: dict[str, str | None] = {"camera": None, **{t.name: None for t in site.targets}}
         self._frames = 0
         self._last_ns: int | None = None
-        self._next_image_ns: float | None = None
         self._ended = self._finished = False
 
         config = dict(run_config or {})
@@ -194,14 +304,18 @@ class RunLog:
 
     # -- the pipeline's calls -------------------------------------------------
 
-    def frame(self, image: np.ndarray | None, detections: FrameDetections, estimate: FrameEstimate,
-              timings_s: Mapping[str, float] | None = None,
-              target_std_m: Mapping[str, Sequence[float]] | None = None) -> None:
-        """Everything about one frame, stamped with its time. `image`: the BGR frame as
-        decoded (None logs no picture); `timings_s`: stage durations in seconds;
-        `target_std_m`: target name -> 1-sigma per site axis (m), for methods that state one
-        (PoseInFrame has no covariance, so it goes into /diagnostics/frame)."""
+    def frame(self, detections: FrameDetections, measured: FrameEstimate, solved: SolvedFrame,
+              jpeg: bytes | None = None, timings_s: Mapping[str, float] | None = None) -> None:
+        """Everything about one frame, stamped with its time. `measured`: the per-frame
+        PnP estimate (its status and reasons go into the diagnostics); `solved`: the
+        method's estimates, which the poses, /tf and trajectories show; `jpeg`: the
+        frame as ImageSpool encoded it (None logs no picture); `timings_s`: stage
+        durations in seconds. The 1-sigma the method states per axis goes into
+        /diagnostics/frame (PoseInFrame has no covariance)."""
         started = time.perf_counter()
+        if not detections.frame == measured.frame == solved.frame:
+            raise ValueError(f"frame {detections.frame}: expected detections, PnP estimate and solution of one "
+                             f"frame, got frames {detections.frame}, {measured.frame} and {solved.frame}")
         t_ns = self.settings.base_time_ns + int(detections.stamp_ns)
         if self._last_ns is not None and t_ns < self._last_ns:
             raise ValueError(f"frame {detections.frame}: stamp {detections.stamp_ns} ns is before the previous frame's")
@@ -212,29 +326,29 @@ class RunLog:
         write = self._channels.write_proto
 
         transforms = []
-        if estimate.camera.ok:
-            pose = _pose(estimate.camera.world_T_cam[:3, 3], quaternion_xyzw(estimate.camera.world_T_cam[:3, :3]))
+        if solved.camera is not None:
+            world_T_cam = solved.camera.world_T_cam
+            pose = _pose(world_T_cam[:3, 3], quaternion_xyzw(world_T_cam[:3, :3]))
             transforms.append(_transform(t_ns, SITE_FRAME, CAMERA_FRAME, pose))
             write(TOPIC_CAMERA_POSE, _pose_in_frame(t_ns, pose), t_ns)
-        for target in estimate.targets:
-            if target.ok:
+        for target, name in zip(solved.targets, self._target_names):
+            if target is not None:
                 pose = _pose(target.site_t_target, (0.0, 0.0, 0.0, 1.0))
-                transforms.append(_transform(t_ns, SITE_FRAME, equipment_frame(target.name), pose))
-                write(equipment_pose_topic(target.name), _pose_in_frame(t_ns, pose), t_ns)
-                self._trajectories[target.name].append(np.array(target.site_t_target, dtype=float))
+                transforms.append(_transform(t_ns, SITE_FRAME, equipment_frame(name), pose))
+                write(equipment_pose_topic(name), _pose_in_frame(t_ns, pose), t_ns)
+                self._trajectories[name].append(np.array(target.site_t_target, dtype=float))
         if transforms:
             write(TOPIC_TF, FrameTransforms(transforms=transforms), t_ns)
 
-        image_logged = image is not None and self._image_due(t_ns)
-        if image_logged:
-            self._write_image(t_ns, image, detections)
-        self._log_status_changes(t_ns, estimate)
+        if jpeg is not None:
+            self._write_image(t_ns, jpeg, detections)
+        self._log_status_changes(t_ns, measured, solved)
 
         timings_ms = {name: round(seconds * 1e3, 3) for name, seconds in (timings_s or {}).items()}
         timings_ms["log"] = round((time.perf_counter() - started) * 1e3, 3)
         self._channels.write_json(TOPIC_DIAGNOSTICS, DIAGNOSTICS_SCHEMA, DIAGNOSTICS_JSON_SCHEMA,
-                                  _diagnostics(t_ns, detections, estimate, self._feature_ids, self._target_ids,
-                                               image_logged, timings_ms, target_std_m or {}), t_ns)
+                                  _diagnostics(t_ns, self.method, detections, measured, solved, self._feature_ids,
+                                               self._target_ids, jpeg is not None, timings_ms), t_ns)
 
     def end(self, partial: bool = False, reason: str = "") -> None:
         """The end of the run: trajectories (stamped with the last frame's time), a closing
@@ -257,6 +371,10 @@ class RunLog:
             self.log(t_ns, Log.INFO, f"run finished: {self._frames} frames")
         self._channels.writer.add_metadata(END_METADATA, {"frames": str(self._frames),
                                                           "partial": json.dumps(bool(partial))})
+
+    def warn(self, text: str) -> None:
+        """A /log warning at the time of the last frame logged (the start, before any)."""
+        self.log(self._last_ns if self._last_ns is not None else self.settings.base_time_ns, Log.WARNING, text)
 
     def log(self, t_ns: int, level: int, text: str) -> None:
         """A /log line (foxglove.Log level) at t_ns, which must not precede the last frame."""
@@ -302,28 +420,9 @@ class RunLog:
             self.log(t_ns, Log.WARNING, f"/camera/calibration leaves out {dist.size - 8} distortion terms beyond k6 "
                                         "(thin prism, tilt): viewers have no model for them")
 
-    def _image_due(self, t_ns: int) -> bool:
-        if self.settings.image_rate_hz <= 0:
-            return False
-        # A slack of half a frame keeps a 5 Hz schedule on a 10 fps video at every
-        # second frame, even when the container's stamps jitter by a few microseconds.
-        if self._next_image_ns is not None and t_ns < self._next_image_ns - 0.5 * self._frame_period_ns:
-            return False
-        period = 1e9 / self.settings.image_rate_hz
-        due = t_ns if self._next_image_ns is None else self._next_image_ns
-        # On schedule, not from the frame's own time (which would drift late); after a gap, anew.
-        self._next_image_ns = due + period if due + period > t_ns else t_ns + period
-        return True
-
-    def _write_image(self, t_ns: int, image: np.ndarray, detections: FrameDetections) -> None:
+    def _write_image(self, t_ns: int, jpeg: bytes, detections: FrameDetections) -> None:
         width, height = self._image_size
-        if (image.shape[1], image.shape[0]) != (width, height):
-            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-        ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
-        if not ok:
-            self.log(t_ns, Log.WARNING, f"frame {detections.frame}: JPEG encoding failed, no image logged")
-            return
-        picture = CompressedImage(frame_id=CAMERA_FRAME, data=jpeg.tobytes(), format="jpeg")
+        picture = CompressedImage(frame_id=CAMERA_FRAME, data=bytes(jpeg), format="jpeg")
         _stamp(picture.timestamp, t_ns)
         self._channels.write_proto(TOPIC_IMAGE, picture, t_ns)
         calibration = CameraCalibration()
@@ -334,10 +433,13 @@ class RunLog:
         self._channels.write_proto(TOPIC_ANNOTATIONS,
                                    _annotations(t_ns, detections, scale, self._feature_ids, self._target_ids), t_ns)
 
-    def _log_status_changes(self, t_ns: int, estimate: FrameEstimate) -> None:
-        """One /log line when an estimate is lost or regained, not one per frame."""
-        states = [("camera", estimate.camera.ok, estimate.camera.reason)]
-        states += [(t.name, t.ok, t.reason) for t in estimate.targets]
+    def _log_status_changes(self, t_ns: int, measured: FrameEstimate, solved: SolvedFrame) -> None:
+        """One /log line when the method's estimate is lost or regained, not one per frame;
+        the reason is the per-frame PnP's (the method had no measurement there)."""
+        states = [("camera", solved.camera is not None, absence_reason(measured.camera.reason, "", self.method))]
+        status = solved.target_status or ("",) * len(solved.targets)
+        states += [(t.name, s is not None, absence_reason(t.reason, word, self.method))
+                   for t, s, word in zip(measured.targets, solved.targets, status)]
         for name, ok, reason in states:
             status = "ok" if ok else reason
             previous = self._status[name]
@@ -345,9 +447,9 @@ class RunLog:
                 continue
             self._status[name] = status
             if ok and previous is not None:
-                self.log(t_ns, Log.INFO, f"frame {estimate.frame}: {name} estimate regained")
+                self.log(t_ns, Log.INFO, f"frame {solved.frame}: {name} estimate regained")
             elif not ok:
-                self.log(t_ns, Log.WARNING, f"frame {estimate.frame}: no {name} estimate: {reason}")
+                self.log(t_ns, Log.WARNING, f"frame {solved.frame}: no {name} estimate: {reason}")
 
 
 class _Channels:
@@ -533,27 +635,23 @@ def _annotations(t_ns: int, detections: FrameDetections, scale: tuple[float, flo
     return message
 
 
-def _std_or_none(std_m) -> list[float] | None:
-    """Three finite sigmas, or None (an unknown sigma is no number, so the CSV cell stays empty)."""
-    if std_m is None:
-        return None
-    std = [float(v) for v in np.asarray(std_m, dtype=float).ravel()]
-    if len(std) != 3:
-        raise ValueError(f"std_m: expected 3 sigmas (x, y, z), got {len(std)}")
-    return std if all(math.isfinite(v) for v in std) else None
+def _std_list(std_m) -> list[float] | None:
+    return None if std_m is None else [float(v) for v in std_m]
 
 
 def _finite(value: float) -> float | None:
     return float(value) if value is not None and math.isfinite(value) else None
 
 
-def _diagnostics(t_ns: int, detections: FrameDetections, estimate: FrameEstimate, feature_ids, target_ids,
-                 image_logged: bool, timings_ms: dict[str, float], target_std_m: Mapping[str, Sequence[float]]) -> dict:
-    camera = estimate.camera
+def _diagnostics(t_ns: int, method: str, detections: FrameDetections, measured: FrameEstimate, solved: SolvedFrame,
+                 feature_ids, target_ids, image_logged: bool, timings_ms: dict[str, float]) -> dict:
+    camera = measured.camera
+    status = solved.target_status or ("",) * len(solved.targets)
     return {
         "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
         "frame": int(detections.frame),
         "stamp_ns": int(detections.stamp_ns),
+        "method": method,
         "image_logged": image_logged,
         "detections": [
             {"id": m.marker_id, "role": _role(m.marker_id, feature_ids, target_ids),
@@ -566,16 +664,19 @@ def _diagnostics(t_ns: int, detections: FrameDetections, estimate: FrameEstimate
             "reason": camera.reason,
             "marker_ids": [int(i) for i in camera.marker_ids],
             "reprojection_rms_px": _finite(camera.reprojection_rms_px),
-            "std_m": None,
+            "estimated": solved.camera is not None,
+            "std_m": None if solved.camera is None else _std_list(solved.camera.std_site_t_cam_m),
         },
         "targets": {
             t.name: {
                 "status": t.status,
                 "reason": t.reason,
                 "plane_z_m": _finite(t.plane_z_m),
-                "std_m": _std_or_none(target_std_m.get(t.name)) if t.ok else None,
+                "estimated": s is not None,
+                "solve_status": s.status if s is not None else word,
+                "std_m": None if s is None else _std_list(s.std_m),
             }
-            for t in estimate.targets
+            for t, s, word in zip(measured.targets, solved.targets, status)
         },
         "timings_ms": timings_ms,
     }
@@ -587,12 +688,14 @@ _STD = {"description": "1-sigma per site axis x, y, z, metres; null when the met
 DIAGNOSTICS_JSON_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": DIAGNOSTICS_SCHEMA,
-    "description": "What one video frame gave: detections, estimate status per target, timings.",
+    "description": "What one video frame gave: detections, the per-frame PnP's status and reason (the "
+                   "measurement), whether the method estimated the camera and each target, its 1-sigma, timings.",
     "type": "object",
     "properties": {
         "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
         "frame": {"type": "integer", "description": "0-based index in the video"},
         "stamp_ns": {"type": "integer", "description": "frame time, ns from the first frame (log time - base_time_ns)"},
+        "method": {"type": "string", "description": "the method whose estimates the poses show"},
         "image_logged": {"type": "boolean"},
         "detections": {"type": "array", "items": {"type": "object", "properties": {
             "id": {"type": "integer"}, "role": {"type": "string"},
@@ -600,11 +703,14 @@ DIAGNOSTICS_JSON_SCHEMA = {
                            "items": {"type": "array", "items": {"type": "number"}}}}}},
         "rejected_ids": {"type": "array", "items": {"type": "integer"}},
         "camera": {"type": "object", "properties": {
-            "status": {"type": "string"}, "reason": {"type": "string"},
+            "status": {"type": "string", "description": "per-frame PnP"}, "reason": {"type": "string"},
             "marker_ids": {"type": "array", "items": {"type": "integer"}},
-            "reprojection_rms_px": _NUMBER_OR_NULL, "std_m": _STD}},
+            "reprojection_rms_px": _NUMBER_OR_NULL, "estimated": {"type": "boolean"}, "std_m": _STD}},
         "targets": {"type": "object", "additionalProperties": {"type": "object", "properties": {
-            "status": {"type": "string"}, "reason": {"type": "string"}, "plane_z_m": _NUMBER_OR_NULL,
+            "status": {"type": "string", "description": "per-frame PnP"}, "reason": {"type": "string"},
+            "plane_z_m": _NUMBER_OR_NULL, "estimated": {"type": "boolean"},
+            "solve_status": {"type": "string", "description": "the method's word on the frame, e.g. the filter's "
+                                                              "updated, predicted, rejected or lost"},
             "std_m": _STD}}},
         "timings_ms": {"type": "object", "additionalProperties": {"type": "number"}},
     },

@@ -1,9 +1,14 @@
-"""The `track` pipeline: video frames -> marker detections -> per-frame estimates -> contract files.
+"""The `track` pipeline: video -> detections and per-frame PnP (pass 1) -> solve -> contract files and run.mcap.
 
-Only the per-frame PnP method of the paving paper exists so far. The loop
-keeps every FrameEstimate, so an interrupted run can still write what it did
-(`TrackInterrupted` carries it); the CSV/TUM/JSON files are written by
-`write_outputs` through `skygraph.outputs`.
+1. `track_frames` streams the video once: markers, the per-frame PnP estimate
+   (the pnp method's answer, the filter's measurement, the smoother's initial
+   guess), and the log's downscaled JPEGs into an ImageSpool on disk. It keeps
+   every FrameDetections and FrameEstimate (a few kB a frame), never a frame.
+   Ctrl-C ends it early with what it has (`TrackRun.partial`).
+2. `solve_run` runs the method (skygraph.solve) on what pass 1 kept; a partial
+   run or a Ctrl-C during a slow solve falls back to pnp, and says so.
+3. `write_outputs` (CSV, TUM) and `log_run` (run.mcap, in log-time order) read
+   only the TrackSolution; `summary` adds the counts and times of each stage.
 """
 
 from __future__ import annotations
@@ -21,8 +26,10 @@ from estimation.metrics import update_rate_hz
 from frontend.pnp import FrameEstimate, PnPConfig, estimate_frame
 from frontend.types import CameraModel, FrameDetections, Site
 from skygraph.outputs import write_camera_csv, write_json, write_target_csv, write_tum
+from skygraph.solve import METHODS, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve
 
-METHODS = ("pnp",)
+#: Methods whose solve is quick enough to run on what an interrupted pass 1 read.
+QUICK_METHODS = ("pnp", "filter")
 
 
 class Detector(Protocol):
@@ -35,11 +42,21 @@ class Frame(Protocol):
     image: np.ndarray
 
 
-class FrameLog(Protocol):
-    """Where a run is logged as it goes (skygraph.mcap_log.RunLog writes run.mcap)."""
+class ImageStore(Protocol):
+    """Where pass 1 leaves the pictures the log will show (skygraph.mcap_log.ImageSpool)."""
 
-    def frame(self, image: np.ndarray, detections: FrameDetections, estimate: FrameEstimate,
-              timings_s: dict[str, float]) -> None: ...
+    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool: ...
+
+    def jpeg(self, frame: int) -> bytes | None: ...
+
+
+class FrameLog(Protocol):
+    """Where a solved run is logged (skygraph.mcap_log.RunLog writes run.mcap)."""
+
+    def frame(self, detections: FrameDetections, measured: FrameEstimate, solved: SolvedFrame,
+              jpeg: bytes | None = None, timings_s: dict[str, float] | None = None) -> None: ...
+
+    def warn(self, text: str) -> None: ...
 
     def end(self, partial: bool = False, reason: str = "") -> None: ...
 
@@ -47,37 +64,73 @@ class FrameLog(Protocol):
 @dataclass(frozen=True)
 class TrackOptions:
     method: str = "pnp"
-    """Estimation method; one of METHODS."""
+    """Estimation method; one of skygraph.solve.METHODS."""
     plane_z0: bool = False
-    """Intersect target rays with z = 0 instead of the marker's height (the paper's way)."""
+    """Intersect target rays with z = 0 instead of the marker's height (the paper's way; pnp only)."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    solve: SolveOptions = field(default_factory=SolveOptions)
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.plane_z0 and self.method != "pnp":
+            raise ValueError(f"plane_z0: the paper's z = 0 intersection is for the pnp method only, got "
+                             f"method {self.method} (it would bias the measurements the {self.method} uses)")
+
+
+@dataclass(frozen=True)
+class Timing:
+    wall_s: float
+    cpu_s: float
+    """Process CPU time (all threads), seconds."""
+
+    def as_dict(self) -> dict:
+        return {"wall_s": round(self.wall_s, 3), "cpu_s": round(self.cpu_s, 3)}
+
+
+class Stopwatch:
+    """Wall and process CPU time since it was made."""
+
+    def __init__(self):
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+
+    def read(self) -> Timing:
+        return Timing(time.perf_counter() - self._wall, time.process_time() - self._cpu)
 
 
 @dataclass(frozen=True)
 class TrackRun:
-    """What one run of the pipeline produced."""
+    """What pass 1 kept of the video."""
 
-    estimates: tuple[FrameEstimate, ...]
+    detections: tuple[FrameDetections, ...]
     """One per frame read, in video order."""
-    frames_read: int
+    estimates: tuple[FrameEstimate, ...]
+    """The per-frame PnP estimate of each frame read."""
+    timings_s: tuple[tuple[tuple[str, float], ...], ...]
+    """Per frame read, (stage, seconds) of detect, estimate and (when an image was kept) jpeg."""
     frame_rate_hz: float
     """The video's nominal frame rate (R of Equation 5)."""
-    wall_time_s: float
-    cpu_time_s: float
+    timing: Timing
     partial: bool = False
-    """True when the run was interrupted before the end of the video."""
+    """True when Ctrl-C ended pass 1 before the end of the video."""
+
+    @property
+    def frames_read(self) -> int:
+        return len(self.estimates)
 
 
-class TrackInterrupted(KeyboardInterrupt):
-    """Ctrl-C during tracking; `run` holds the frames processed so far."""
+def options_record(options: TrackOptions) -> dict:
+    """The options that shaped the estimates, for run.mcap's metadata (JSON-ready):
+    PnP's always, the filter's or the smoother's when that method ran."""
+    from dataclasses import asdict
 
-    def __init__(self, run: TrackRun):
-        super().__init__("interrupted")
-        self.run = run
+    record = {"method": options.method, "plane_z0": options.plane_z0, "pnp": asdict(options.pnp)}
+    if options.method == "filter":
+        record.update(rts=options.solve.rts, marker_height_sigma_m=options.solve.marker_height_sigma_m,
+                      filter=asdict(options.solve.filter))
+    elif options.method == "smoother":
+        record["smoother"] = asdict(options.solve.smoother)
+    return record
 
 
 def track_frames(
@@ -88,101 +141,160 @@ def track_frames(
     options: TrackOptions,
     frame_rate_hz: float,
     total_frames: int | None = None,
-    log: FrameLog | None = None,
+    images: ImageStore | None = None,
 ) -> TrackRun:
-    """Run the per-frame method over frames; raises TrackInterrupted on Ctrl-C.
-    `log`, when given, is told about every frame and about the end of the run."""
+    """Pass 1 over `frames`: detections and per-frame PnP for each, and the frame offered
+    to `images`. Ctrl-C stops it: the run so far comes back with partial=True."""
     from tqdm import tqdm
 
     known_ids = site.known_ids()
-    estimates: list[FrameEstimate] = []
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-
-    def result(partial: bool) -> TrackRun:
-        return TrackRun(tuple(estimates), len(estimates), frame_rate_hz,
-                        time.perf_counter() - wall0, time.process_time() - cpu0, partial)
-
+    # One append per frame: a Ctrl-C can never leave a frame half recorded.
+    rows: list[tuple[FrameDetections, FrameEstimate, tuple[tuple[str, float], ...]]] = []
+    clock = Stopwatch()
+    partial = False
+    cameras = 0
     progress = tqdm(total=total_frames or None, unit="frame", desc="track", file=sys.stderr, disable=None,
                     dynamic_ncols=True)
     try:
         for video_frame in frames:
             started = time.perf_counter()
-            detections = detector.detect(video_frame.image, video_frame.frame, video_frame.stamp_ns, known_ids)
+            found = detector.detect(video_frame.image, video_frame.frame, video_frame.stamp_ns, known_ids)
             detected = time.perf_counter()
-            estimates.append(estimate_frame(detections, camera, site, options.pnp, options.plane_z0))
-            if log is not None:
-                log.frame(video_frame.image, detections, estimates[-1],
-                          {"detect": detected - started, "estimate": time.perf_counter() - detected})
+            estimate = estimate_frame(found, camera, site, options.pnp, options.plane_z0)
+            estimated = time.perf_counter()
+            stages = (("detect", detected - started), ("estimate", estimated - detected))
+            if images is not None and images.offer(video_frame.frame, video_frame.stamp_ns, video_frame.image):
+                stages += (("jpeg", time.perf_counter() - estimated),)
+            rows.append((found, estimate, stages))
+            cameras += estimate.camera.ok
             progress.update(1)
-            if len(estimates) % 25 == 0:
-                progress.set_postfix(camera=f"{sum(e.camera.ok for e in estimates)}/{len(estimates)}", refresh=False)
+            if len(rows) % 25 == 0:
+                progress.set_postfix(camera=f"{cameras}/{len(rows)}", refresh=False)
     except KeyboardInterrupt:
-        if log is not None:
-            log.end(partial=True, reason="interrupted")
-        raise TrackInterrupted(result(partial=True)) from None
+        partial = True
     finally:
         progress.close()
-    if log is not None:
+        close = getattr(frames, "close", None)
+        if close is not None:
+            close()  # releases the video decoder now, not whenever the generator is collected
+    return TrackRun(tuple(r[0] for r in rows), tuple(r[1] for r in rows), tuple(r[2] for r in rows), frame_rate_hz,
+                    clock.read(), partial)
+
+
+def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOptions) -> tuple[TrackSolution, Timing]:
+    """The method's solution of what pass 1 read, and how long it took. A partial run
+    is solved only by a quick method (pnp, filter); a slow one (the smoother) gives way
+    to pnp then, as it does when Ctrl-C stops it. Raises ValueError on inconsistent
+    input (see skygraph.solve.solve); KeyboardInterrupt only from the pnp fallback itself."""
+    clock = Stopwatch()
+    if run.partial and options.method not in QUICK_METHODS:
+        solution = pnp_solution(run.estimates, site, options.method,
+                                f"interrupted after {run.frames_read} frames: the {options.method} is not run on a "
+                                f"partial flight; these are the per-frame pnp estimates")
+        return solution, clock.read()
+    try:
+        solution = solve(options.method, run.detections, run.estimates, camera, site, options.solve)
+    except KeyboardInterrupt:
+        solution = pnp_solution(run.estimates, site, options.method,
+                                f"interrupted during the {options.method} solve; these are the per-frame pnp estimates")
+    return solution, clock.read()
+
+
+def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: ImageStore | None = None,
+            interrupted: bool = False) -> None:
+    """Every frame of the run into `log`, in video (so log-time) order, then its end."""
+    from tqdm import tqdm
+
+    if len(solution.frames) != run.frames_read:
+        raise ValueError(f"solution: expected {run.frames_read} frames, got {len(solution.frames)}")
+    rows = zip(run.detections, run.estimates, solution.frames, run.timings_s)
+    for k, (detections, measured, solved, stages) in enumerate(
+            tqdm(rows, total=run.frames_read, unit="frame", desc="log", file=sys.stderr, disable=None,
+                 dynamic_ncols=True)):
+        log.frame(detections, measured, solved, None if images is None else images.jpeg(detections.frame),
+                  dict(stages))
+        if k == 0 and solution.fallback_reason:
+            log.warn(f"{solution.requested} gave no estimates: {solution.fallback_reason}")
+    if run.partial or interrupted:
+        log.end(partial=True, reason="interrupted")
+    else:
         log.end()
-    return result(partial=False)
 
 
-def summary(run: TrackRun, site: Site, options: TrackOptions, sources: dict[str, str] | None = None) -> dict:
-    """summary.json: counts, Equation 5 update rates (Hz), times, and why frames lack an estimate."""
+def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOptions,
+            timings: dict[str, Timing], sources: dict[str, str] | None = None) -> dict:
+    """summary.json: the method's counts and Equation 5 update rates (Hz) from the frames
+    with an estimate, why the others have none, what pass 1 measured, and the wall
+    and CPU time of each stage (`timings`: stage name -> Timing)."""
+    missing: dict[str, Counter] = {"camera": Counter(), **{t.name: Counter() for t in site.targets}}
+    for measured, solved in zip(run.estimates, solution.frames):
+        if solved.camera is None:
+            missing["camera"][absence_reason(measured.camera.reason, "", solution.label)] += 1
+        status = solved.target_status or ("",) * len(site.targets)
+        for target, answer, word in zip(measured.targets, solved.targets, status):
+            if answer is None:
+                missing[target.name][absence_reason(target.reason, word, solution.label)] += 1
+    frames_with = {t.name: solution.frames_with_target(k) for k, t in enumerate(site.targets)}
     camera_ok = [e.camera for e in run.estimates if e.camera.ok]
-    frames_with = {t.name: 0 for t in site.targets}
-    missing: dict[str, Counter] = {"camera": Counter(e.camera.reason for e in run.estimates if not e.camera.ok)}
-    for t in site.targets:
-        missing[t.name] = Counter()
-    for estimate in run.estimates:
-        for target in estimate.targets:
-            if target.ok:
-                frames_with[target.name] += 1
-            else:
-                missing[target.name][target.reason] += 1
 
     def rate(count: int) -> float:
         return update_rate_hz(count, run.frames_read, run.frame_rate_hz)
 
     rms = [c.reprojection_rms_px for c in camera_ok]
+    wall = sum(t.wall_s for t in timings.values())
+    cpu = sum(t.cpu_s for t in timings.values())
     return {
         "method": options.method,
+        **({"rts": options.solve.rts} if options.method == "filter" else {}),
+        "estimates_from": solution.label,
+        **({"fallback": solution.fallback_reason} if solution.fallback_reason else {}),
         "plane_z0": options.plane_z0,
         "partial": run.partial,
         **({"sources": sources} if sources else {}),
         "frames_read": run.frames_read,
         "frame_rate_hz": run.frame_rate_hz,
-        "frames_with_camera": len(camera_ok),
+        "frames_with_camera": solution.frames_with_camera,
         "frames_with_estimate": frames_with,
-        "update_rate_hz": {"camera": rate(len(camera_ok)), **{name: rate(n) for name, n in frames_with.items()}},
+        "update_rate_hz": {"camera": rate(solution.frames_with_camera),
+                           **{name: rate(n) for name, n in frames_with.items()}},
         "missing": {name: dict(counts.most_common()) for name, counts in missing.items()},
+        "pnp": {
+            "frames_with_camera": len(camera_ok),
+            "frames_with_estimate": {t.name: sum(e.targets[k].ok for e in run.estimates)
+                                     for k, t in enumerate(site.targets)},
+        },
+        **({"solver": dict(solution.details)} if solution.details else {}),
         "reprojection_rms_px_median": float(np.median(rms)) if rms else None,
         "feature_markers_used_mean": float(np.mean([c.markers_used for c in camera_ok])) if camera_ok else None,
-        "wall_time_s": round(run.wall_time_s, 3),
-        "cpu_time_s": round(run.cpu_time_s, 3),
-        "frames_per_second_processed": round(run.frames_read / run.wall_time_s, 2) if run.wall_time_s > 0 else None,
+        "timings": {name: t.as_dict() for name, t in timings.items()},
+        "wall_time_s": round(wall, 3),
+        "cpu_time_s": round(cpu, 3),
+        "frames_per_second_processed": round(run.frames_read / wall, 2) if wall > 0 else None,
     }
 
 
-def write_outputs(out_dir: str | Path, run: TrackRun, site: Site, options: TrackOptions,
-                  sources: dict[str, str] | None = None) -> None:
-    """DIR/<target>.csv and .tum for every target (header only when never estimated),
-    DIR/camera.csv and DIR/summary.json. Frames without an estimate are left out."""
+def write_outputs(out_dir: str | Path, solution: TrackSolution, site: Site) -> None:
+    """DIR/<target>.csv and .tum for every target (header only when never estimated) and
+    DIR/camera.csv, from the solution. Frames without an estimate are left out; a std
+    cell is empty where the method states no 1-sigma."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cameras = [e.camera for e in run.estimates if e.camera.ok]
+    cameras = [f for f in solution.frames if f.camera is not None]
     write_camera_csv(
         out / "camera.csv",
-        np.array([c.stamp_ns * 1e-9 for c in cameras]),
-        np.array([c.frame for c in cameras], dtype=int),
-        np.array([c.world_T_cam for c in cameras]).reshape(-1, 4, 4),
+        np.array([f.stamp_ns * 1e-9 for f in cameras]),
+        np.array([f.frame for f in cameras], dtype=int),
+        np.array([f.camera.world_T_cam for f in cameras]).reshape(-1, 4, 4),
     )
+    no_std = np.full(3, np.nan)
     for index, target in enumerate(site.targets):
-        found = [e.targets[index] for e in run.estimates if e.targets[index].ok]
+        found = [f for f in solution.frames if f.targets[index] is not None]
         t_s = np.array([f.stamp_ns * 1e-9 for f in found])
-        position = np.array([f.site_t_target for f in found]).reshape(-1, 3)
-        # The per-frame method states no uncertainty: the std cells stay empty.
-        write_target_csv(out / f"{target.name}.csv", t_s, [f.frame for f in found], position,
-                         np.full((len(found), 3), np.nan))
+        position = np.array([f.targets[index].site_t_target for f in found]).reshape(-1, 3)
+        std = np.array([no_std if f.targets[index].std_m is None else f.targets[index].std_m for f in found])
+        write_target_csv(out / f"{target.name}.csv", t_s, [f.frame for f in found], position, std.reshape(-1, 3))
         write_tum(out / f"{target.name}.tum", t_s, position)
-    write_json(out / "summary.json", summary(run, site, options, sources))
+
+
+def write_summary(out_dir: str | Path, data: dict) -> None:
+    write_json(Path(out_dir) / "summary.json", data)

@@ -174,11 +174,22 @@ def test_camera_image_size_must_match_the_video(flight, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_unbuilt_method_is_a_usage_error(flight, tmp_path, capsys):
+def test_unknown_method_is_a_usage_error(flight, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        _track(flight, tmp_path / "o", "--method", "smoother")
+        _track(flight, tmp_path / "o", "--method", "ransac")
     assert exit_info.value.code == 2
-    assert "invalid choice: 'smoother'" in capsys.readouterr().err
+    assert "invalid choice: 'ransac'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, expected", [
+    (["--rts"], "skygraph: error: --rts: expected --method filter"),
+    (["--method", "filter", "--plane-z0"], "skygraph: error: --plane-z0: expected --method pnp"),
+    (["--method", "smoother", "--plane-z0"], "skygraph: error: --plane-z0: expected --method pnp"),
+])
+def test_options_of_another_method_are_one_line_errors(flight, tmp_path, capsys, extra, expected):
+    assert _track(flight, tmp_path / "o", *extra) == 2
+    assert _last_error(capsys).startswith(expected)
+    assert not (tmp_path / "o").exists()
 
 
 def test_bad_detector_field_names_the_params_file(flight, tmp_path, capsys):

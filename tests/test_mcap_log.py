@@ -1,5 +1,6 @@
 """run.mcap as RunLog writes it, read back with mcap's own reader and every message
-decoded with the schema embedded in the file (no generated classes of ours)."""
+decoded with the schema embedded in the file (no generated classes of ours); the
+JPEG spool that carries the images from pass 1 to the log."""
 
 from __future__ import annotations
 
@@ -19,12 +20,14 @@ from skygraph.mcap_log import (
     DIAGNOSTICS_JSON_SCHEMA,
     END_METADATA,
     RUN_METADATA,
+    ImageSpool,
     LogSettings,
     RunLog,
     distortion_model,
     parse_start_time_ns,
 )
 from skygraph.replay import JsonDecoderFactory
+from skygraph.solve import SolvedCamera, SolvedFrame, SolvedTarget
 
 WIDTH, HEIGHT, FPS = 1920, 1080, 10.0
 K = np.array([[1400.0, 0.0, 959.5], [0.0, 1400.0, 539.5], [0.0, 0.0, 1.0]])
@@ -68,6 +71,13 @@ def _detections(frame: int, stamp_ns: int, rng) -> FrameDetections:
     return FrameDetections(frame, stamp_ns, tuple(markers), rejected_ids=(33,))
 
 
+def _solved(estimate, std=None) -> SolvedFrame:
+    """The per-frame estimate as the solve step hands it on, with `std` for every target."""
+    return SolvedFrame(estimate.frame, estimate.stamp_ns,
+                       SolvedCamera(estimate.camera.world_T_cam) if estimate.camera.ok else None,
+                       tuple(SolvedTarget(t.site_t_target, std) if t.ok else None for t in estimate.targets))
+
+
 def _stamps_ns(rng) -> list[int]:
     """10 fps with a few microseconds of container jitter."""
     return [round(k * 1e9 / FPS) + (0 if k == 0 else int(rng.integers(-5000, 5000))) for k in range(N_FRAMES)]
@@ -81,14 +91,16 @@ def _write(rng, settings=LogSettings(base_time_ns=BASE_NS), interrupt_at: int | 
     if image is None:
         image = cv2.cvtColor(np.tile(np.linspace(0, 255, WIDTH, dtype=np.uint8), (HEIGHT, 1)), cv2.COLOR_GRAY2BGR)
     try:
-        with RunLog(buffer, camera, site, "pnp", FPS, settings, {"options": {"plane_z0": False}}, ATTACHMENTS) as log:
+        with ImageSpool(camera, settings, FPS) as spool, RunLog(
+                buffer, camera, site, "pnp", FPS, settings, {"options": {"plane_z0": False}}, ATTACHMENTS) as log:
             for k, stamp in enumerate(_stamps_ns(rng)):
                 if k == interrupt_at:
                     raise KeyboardInterrupt
                 detections = _detections(k, stamp, rng)
                 estimate = estimate_frame(detections, camera, site)
-                log.frame(image, detections, estimate, {"detect": 0.01, "estimate": 0.002},
-                          None if std is None else {"roller1": std})
+                spool.offer(k, stamp, image)
+                log.frame(detections, estimate, _solved(estimate, std), spool.jpeg(k),
+                          {"detect": 0.01, "estimate": 0.002})
                 frames.append((detections, estimate))
             log.end()
     except KeyboardInterrupt:
@@ -316,7 +328,65 @@ def test_frames_going_back_in_time_are_refused(rng):
     camera, site = _camera(), _site()
     with RunLog(io.BytesIO(), camera, site, "pnp", FPS) as log:
         first = _detections(1, 100_000_000, rng)
-        log.frame(None, first, estimate_frame(first, camera, site))
+        estimate = estimate_frame(first, camera, site)
+        log.frame(first, estimate, _solved(estimate))
         earlier = _detections(0, 0, rng)
+        estimate = estimate_frame(earlier, camera, site)
         with pytest.raises(ValueError, match="before the previous frame"):
-            log.frame(None, earlier, estimate_frame(earlier, camera, site))
+            log.frame(earlier, estimate, _solved(estimate))
+
+
+def test_a_solution_of_another_frame_is_refused(rng):
+    camera, site = _camera(), _site()
+    with RunLog(io.BytesIO(), camera, site, "pnp", FPS) as log:
+        detections = _detections(0, 0, rng)
+        other = _detections(1, 100_000_000, rng)
+        with pytest.raises(ValueError, match="of one frame, got frames 0, 0 and 1"):
+            log.frame(detections, estimate_frame(detections, camera, site),
+                      _solved(estimate_frame(other, camera, site)))
+
+
+def test_the_spool_keeps_scheduled_jpegs_on_disk_in_a_file_without_a_name(rng, tmp_path):
+    settings = LogSettings(image_rate_hz=5.0)
+    picture = rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    with ImageSpool(_camera(), settings, FPS, directory=tmp_path) as spool:
+        kept = [k for k, stamp in enumerate(_stamps_ns(rng)) if spool.offer(k, stamp, picture)]
+        assert kept == list(range(0, N_FRAMES, 2))
+        assert list(tmp_path.iterdir()) == []  # anonymous: gone with the process, however it ends
+        assert len(spool) == len(kept) and spool.bytes > 100_000 * len(kept)  # noise JPEGs are large
+        decoded = cv2.imdecode(np.frombuffer(spool.jpeg(kept[-1]), np.uint8), cv2.IMREAD_COLOR)
+        assert decoded.shape == (720, 1280, 3)
+        assert spool.jpeg(1) is None
+    assert spool.jpeg(kept[0]) is None  # closed: nothing is left
+
+
+def test_the_log_shows_the_solved_estimates_and_the_measurement_beside_them(rng):
+    """A target the method bridges (PnP did not see it) still gets its pose, and no
+    /log line says it was lost; the camera's body-axis covariance is reported per site axis."""
+    camera, site = _camera(), _site()
+    yawed = np.eye(4)
+    yawed[:3, :3] = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]]  # camera x is north, y east
+    yawed[:3, 3] = [0.5, 0.2, 9.0]
+    covariance = np.diag([1e-6, 1e-6, 1e-6, 0.01**2, 0.02**2, 0.03**2])
+    buffer = io.BytesIO()
+    with RunLog(buffer, camera, site, "filter", FPS, LogSettings(image_rate_hz=0)) as log:
+        for k in range(3):
+            detections = _detections(k, k * 100_000_000, rng)
+            if k == 1:  # the roller's marker is not detected in this frame
+                detections = FrameDetections(k, detections.stamp_ns,
+                                             tuple(m for m in detections.markers if m.marker_id != ROLLER_ID))
+            estimate = estimate_frame(detections, camera, site)
+            bridged = SolvedTarget([1.0, 2.0, ROLLER_HEIGHT_M], [0.03, 0.04, 0.01], "predicted")
+            log.frame(detections, estimate, SolvedFrame(k, detections.stamp_ns, SolvedCamera(yawed, covariance),
+                                                        (bridged,)))
+    decoded = _decoded(buffer.getvalue())
+    poses = [d for _, c, _, d in decoded if c.topic == "/equipment/roller1/pose"]
+    assert len(poses) == 3 and [poses[1].pose.position.x, poses[1].pose.position.y] == [1.0, 2.0]
+    diagnostics = [d for _, c, _, d in decoded if c.topic == "/diagnostics/frame"]
+    roller = diagnostics[1]["targets"]["roller1"]
+    assert roller["status"] == "not_seen" and roller["estimated"] is True
+    assert roller["solve_status"] == "predicted" and roller["std_m"] == [0.03, 0.04, 0.01]
+    assert diagnostics[1]["method"] == "filter"
+    assert np.allclose(diagnostics[0]["camera"]["std_m"], [0.02, 0.01, 0.03])  # body x, y swapped on site axes
+    logs = [d.message for _, c, _, d in decoded if c.topic == "/log"]
+    assert not any("roller1 estimate" in text for text in logs)

@@ -22,6 +22,7 @@ from skygraph.config import save_camera, site_to_yaml
 from skygraph.mcap_log import END_METADATA, LogSettings, RunLog
 from skygraph.outputs import read_csv
 from skygraph.replay import export_csvs, iter_decoded, read_info
+from skygraph.solve import SolvedCamera, SolvedFrame, SolvedTarget
 
 WIDTH, HEIGHT, FPS = 640, 480, 10.0
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -214,11 +215,14 @@ def test_export_keeps_the_sigmas_a_method_states(tmp_path):
     for marker_id, centre in {**FEATURES, ROLLER_ID: _roller(0)}.items():
         corners, _ = cv2.projectPoints(np.asarray(centre) + square, rvec, tvec, K, None)
         markers.append(MarkerDetection(marker_id, corners.reshape(4, 2)))
-    with RunLog(tmp_path / "run.mcap", camera, site, "pnp", FPS, LogSettings(image_rate_hz=0)) as log:
+    with RunLog(tmp_path / "run.mcap", camera, site, "filter", FPS, LogSettings(image_rate_hz=0)) as log:
         for frame in range(3):
             detections = FrameDetections(frame, frame * 100_000_000, tuple(markers))
-            log.frame(None, detections, estimate_frame(detections, camera, site),
-                      target_std_m={"roller1": [0.004, 0.005, 0.0123456] if frame != 1 else [np.nan] * 3})
+            estimate = estimate_frame(detections, camera, site)
+            std = [0.004, 0.005, 0.0123456] if frame != 1 else [np.nan] * 3
+            solved = SolvedFrame(frame, detections.stamp_ns, SolvedCamera(estimate.camera.world_T_cam),
+                                 (SolvedTarget(estimate.targets[0].site_t_target, std),))
+            log.frame(detections, estimate, solved)
     export_csvs(tmp_path / "run.mcap", tmp_path / "again")
     lines = (tmp_path / "again" / "roller1.csv").read_text().splitlines()
     assert lines[1].endswith(",0.004000,0.005000,0.012346") and lines[2].endswith(",,,")

@@ -1,0 +1,328 @@
+"""The solve step of `skygraph track`: every method's answer in one shape, a TrackSolution.
+
+Pass 1 (skygraph.track) leaves, per frame read, the marker detections and the
+per-frame PnP estimate. `solve` turns them into the method's estimates:
+
+- pnp: the per-frame estimates as they are; no uncertainty is stated;
+- filter: per target, estimation.kalman's constant-velocity Kalman filter on the
+  PnP marker centres (`SolveOptions.rts` adds its RTS smoother); the camera stays
+  PnP's;
+- smoother: estimation.smoother's batch factor graph on every marker corner,
+  its cameras seeded with the PnP poses; a solve that does not end CONVERGED
+  or MAX_ITERATIONS falls back to pnp, and the solution says why.
+
+Everything downstream (CSV/TUM files, summary.json, run.mcap) reads only the
+TrackSolution, so no output depends on which method made it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from estimation.kalman import FilterOptions, filter_track, pnp_measurement_std, rts_smooth
+from estimation.types import SmootherOptions
+from frontend.pnp import FrameEstimate
+from frontend.types import CameraModel, FrameDetections, Site, Target
+
+METHODS = ("pnp", "filter", "smoother")
+
+
+def _readonly(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    array = np.array(value, dtype=np.float64)
+    if array.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """How the filter and the smoother are run."""
+
+    rts: bool = False
+    """filter: add the Rauch-Tung-Striebel backward pass (uses later frames too)."""
+    marker_height_sigma_m: float = 0.01
+    """filter: 1-sigma of a target's z. PnP puts the marker centre on the plane at
+    its marker_height from site.yaml, so z has no per-frame noise; what is
+    uncertain is that height itself (tape-measured on the machine to about a
+    centimetre, and held to that by a rigid frame on a road whose slope the
+    site's ENU plane already follows)."""
+    filter: FilterOptions = field(default_factory=FilterOptions)
+    smoother: SmootherOptions = field(default_factory=SmootherOptions)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.marker_height_sigma_m) and self.marker_height_sigma_m > 0):
+            raise ValueError(f"marker_height_sigma_m: expected > 0 m, got {self.marker_height_sigma_m}")
+
+
+@dataclass(frozen=True)
+class SolvedCamera:
+    """The camera of one frame as the method estimates it."""
+
+    world_T_cam: np.ndarray
+    """4x4, OpenCV camera axes to site ENU, metres."""
+    covariance: np.ndarray | None = None
+    """6x6 in GTSAM's Pose3 tangent order (rotation rad, then translation m, body
+    axes); None when the method states none."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "world_T_cam", _readonly(self.world_T_cam, (4, 4), "world_T_cam"))
+        if self.covariance is not None:
+            object.__setattr__(self, "covariance", _readonly(self.covariance, (6, 6), "covariance"))
+
+    @property
+    def site_t_cam(self) -> np.ndarray:
+        return self.world_T_cam[:3, 3]
+
+    @property
+    def std_site_t_cam_m(self) -> np.ndarray | None:
+        """1-sigma of the camera centre per site axis, metres (the body-axis
+        translation covariance rotated into the site frame); None when unknown."""
+        if self.covariance is None:
+            return None
+        R = self.world_T_cam[:3, :3]
+        std = np.sqrt(np.diag(R @ self.covariance[3:, 3:] @ R.T))
+        return std if np.all(np.isfinite(std)) else None
+
+
+@dataclass(frozen=True)
+class SolvedTarget:
+    """One target's marker centre in one frame as the method estimates it."""
+
+    site_t_target: np.ndarray
+    """Marker centre, site frame (ENU), metres."""
+    std_m: np.ndarray | None = None
+    """1-sigma per site axis x, y, z, metres; None when the method states none
+    (a partly unknown sigma counts as unknown, so every output leaves it out alike)."""
+    status: str = ""
+    """The method's word on this frame: filter updated/predicted/rejected,
+    smoother observed/bridged; "" for pnp."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "site_t_target", _readonly(self.site_t_target, (3,), "site_t_target"))
+        if self.std_m is not None:
+            std = _readonly(self.std_m, (3,), "std_m")
+            object.__setattr__(self, "std_m", std if np.all(np.isfinite(std)) and np.all(std >= 0) else None)
+
+
+@dataclass(frozen=True)
+class SolvedFrame:
+    """What the method says about one frame read; None where it has no estimate."""
+
+    frame: int
+    stamp_ns: int
+    camera: SolvedCamera | None
+    targets: tuple[SolvedTarget | None, ...]
+    """In Site.targets order."""
+    target_status: tuple[str, ...] = ()
+    """Per target, the method's word on a frame *without* an estimate (filter: lost),
+    "" otherwise; empty when the method says nothing (pnp)."""
+
+
+@dataclass(frozen=True)
+class TrackSolution:
+    """The answer of one method over every frame read."""
+
+    requested: str
+    """The method asked for, one of METHODS."""
+    method: str
+    """The method that produced the estimates: `requested`, or pnp after a fallback."""
+    label: str
+    """pnp, filter, filter_rts or smoother: names the trajectory in run.mcap."""
+    frames: tuple[SolvedFrame, ...]
+    """One per frame read, in video order."""
+    target_names: tuple[str, ...]
+    fallback_reason: str = ""
+    """Why `method` is not `requested` ("" when it is)."""
+    details: Mapping[str, Any] = field(default_factory=dict)
+    """Method-specific facts for summary.json (JSON-serialisable): filter counts per
+    target, the smoother's status, reason, iterations and errors."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "details", MappingProxyType(dict(self.details)))
+
+    @property
+    def frames_with_camera(self) -> int:
+        return sum(f.camera is not None for f in self.frames)
+
+    def frames_with_target(self, index: int) -> int:
+        return sum(f.targets[index] is not None for f in self.frames)
+
+    def states_std(self) -> bool:
+        """Whether any target estimate carries a 1-sigma."""
+        return any(t is not None and t.std_m is not None for f in self.frames for t in f.targets)
+
+
+def absence_reason(measured_reason: str, solve_status: str, label: str) -> str:
+    """Why a frame has no estimate: the per-frame PnP's reason (the method had no
+    measurement), prefixed by the method's own word when it has one (filter: lost)."""
+    reason = measured_reason or f"no {label} estimate"
+    return f"{solve_status}: {reason}" if solve_status else reason
+
+
+def _check(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate]) -> None:
+    if len(detections) != len(estimates):
+        raise ValueError(f"expected one PnP estimate per frame, got {len(estimates)} for {len(detections)} frames")
+    for d, e in zip(detections, estimates):
+        if d.frame != e.frame:
+            raise ValueError(f"PnP estimates: expected frame {d.frame}, got frame {e.frame}")
+
+
+def solve(
+    method: str,
+    detections: Sequence[FrameDetections],
+    pnp_estimates: Sequence[FrameEstimate],
+    camera: CameraModel,
+    site: Site,
+    options: SolveOptions = SolveOptions(),
+) -> TrackSolution:
+    """The estimates of `method` for every frame read. `detections` and
+    `pnp_estimates` are pass 1's, one each per frame, in video order. Raises
+    ValueError on an unknown method or inconsistent input (e.g. frame times that
+    do not increase)."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    _check(detections, pnp_estimates)
+    if method == "pnp":
+        return pnp_solution(pnp_estimates, site)
+    if method == "filter":
+        return _filter_solution(pnp_estimates, camera, site, options)
+    return _smoother_solution(detections, pnp_estimates, camera, site, options)
+
+
+# ---------------------------------------------------------------------------
+# pnp
+
+
+def pnp_solution(estimates: Sequence[FrameEstimate], site: Site, requested: str = "pnp",
+                 fallback_reason: str = "") -> TrackSolution:
+    """The per-frame estimates as a solution; `requested` and `fallback_reason` say
+    so when they stand in for another method."""
+    frames = tuple(
+        SolvedFrame(
+            e.frame, e.stamp_ns,
+            SolvedCamera(e.camera.world_T_cam) if e.camera.ok else None,
+            tuple(SolvedTarget(t.site_t_target) if t.ok else None for t in e.targets),
+        )
+        for e in estimates
+    )
+    details = {"fallback": {"from": requested, "reason": fallback_reason}} if fallback_reason else {}
+    return TrackSolution(requested, "pnp", "pnp", frames, tuple(t.name for t in site.targets), fallback_reason,
+                         details)
+
+
+# ---------------------------------------------------------------------------
+# filter
+
+
+def _filter_target(index: int, target: Target, estimates: Sequence[FrameEstimate], camera: CameraModel,
+                   site: Site, options: SolveOptions) -> tuple[list, list[str], dict]:
+    """Per frame read: the target's SolvedTarget or None, and the filter's status where
+    there is none; and the filter's counts."""
+    n = len(estimates)
+    t_s = np.array([e.stamp_ns for e in estimates], dtype=np.float64) * 1e-9
+    frames = np.array([e.frame for e in estimates], dtype=np.int64)
+    measured = np.full((n, 3), np.nan)
+    measurement_std = np.full((n, 3), np.nan)
+    bias_std = np.full(n, np.nan)
+    sigma_by_id = {m.marker_id: m.sigma_m for m in site.feature_markers}
+
+    ok = [i for i, e in enumerate(estimates) if e.targets[index].ok]
+    if ok:
+        cams = [estimates[i].camera for i in ok]
+        rms = np.array([c.reprojection_rms_px for c in cams])
+        # Ground sampling distance at the target: its distance below the camera
+        # over the focal length (a nadir view; the filter's floor covers the rest).
+        height = np.array([c.world_T_cam[2, 3] - estimates[i].targets[index].plane_z_m for c, i in zip(cams, ok)])
+        gsd = np.where(height > 0, height / camera.fx, np.nan)
+        used = np.array([c.markers_used for c in cams])
+        survey = np.array([math.sqrt(np.mean([sigma_by_id[m] ** 2 for m in c.marker_ids])) for c in cams])
+        white, bias = pnp_measurement_std(rms, gsd, used, survey, options.filter)
+        measured[ok] = [estimates[i].targets[index].site_t_target for i in ok]
+        measurement_std[ok] = np.column_stack([white, white, np.full(len(ok), options.marker_height_sigma_m)])
+        bias_std[ok] = bias
+
+    result = filter_track(t_s, frames, measured, measurement_std, options.filter, target.kind, bias_std_m=bias_std)
+    if options.rts:
+        result = rts_smooth(result)
+    solved: list[SolvedTarget | None] = [None] * n
+    status = [""] * n
+    estimated = result.estimated
+    for row, i in enumerate(np.searchsorted(frames, result.frame)):
+        if estimated[row]:
+            solved[i] = SolvedTarget(result.site_t_target[row], result.std_m[row], result.status[row])
+        else:
+            status[i] = result.status[row]
+    return solved, status, {**result.counts, "measurements": len(ok)}
+
+
+def _filter_solution(estimates: Sequence[FrameEstimate], camera: CameraModel, site: Site,
+                     options: SolveOptions) -> TrackSolution:
+    solved, status, counts = [], [], {}
+    for index, target in enumerate(site.targets):
+        target_solved, target_status, counts[target.name] = _filter_target(index, target, estimates, camera, site,
+                                                                           options)
+        solved.append(target_solved)
+        status.append(target_status)
+    frames = tuple(
+        SolvedFrame(
+            e.frame, e.stamp_ns,
+            SolvedCamera(e.camera.world_T_cam) if e.camera.ok else None,
+            tuple(track[i] for track in solved),
+            tuple(track[i] for track in status),
+        )
+        for i, e in enumerate(estimates)
+    )
+    label = "filter_rts" if options.rts else "filter"
+    return TrackSolution("filter", "filter", label, frames, tuple(t.name for t in site.targets),
+                         details={"rts": options.rts, "targets": counts})
+
+
+# ---------------------------------------------------------------------------
+# smoother
+
+
+def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
+                       camera: CameraModel, site: Site, options: SolveOptions) -> TrackSolution:
+    # gtsam is imported only when the smoother runs: pnp and filter runs do without it.
+    from estimation.smoother import smooth
+
+    initial = {e.frame: e.camera.world_T_cam for e in estimates if e.camera.ok}
+    result = smooth(detections, site, camera, options.smoother, initial)
+    details = {
+        "status": result.status, "reason": result.reason, "iterations": result.iterations,
+        "initial_error": _finite_or_none(result.initial_error), "final_error": _finite_or_none(result.final_error),
+        "corners": result.corners, "outlier_corners": result.outlier_corners,
+        "unknown_detections": result.unknown_detections,
+        "timings_s": {name: round(seconds, 3) for name, seconds in result.timings_s},
+    }
+    if not result.ok:
+        # DEGENERATE estimates come back "not to be trusted", FAILED and NO_DATA with none:
+        # the per-frame method, with its own acceptance checks, is the honest answer then.
+        fallback = pnp_solution(estimates, site, "smoother", f"smoother {result.status}: {result.reason}")
+        return TrackSolution("smoother", "pnp", "pnp", fallback.frames, fallback.target_names,
+                             fallback.fallback_reason, {**fallback.details, "smoother": details})
+
+    row_of = {e.frame: i for i, e in enumerate(estimates)}
+    cameras: list[SolvedCamera | None] = [None] * len(estimates)
+    for state in result.cameras:
+        cameras[row_of[state.frame]] = SolvedCamera(state.world_T_cam, state.covariance)
+    targets: list[list[SolvedTarget | None]] = [[None] * len(site.targets) for _ in estimates]
+    index_of = {t.name: k for k, t in enumerate(site.targets)}
+    for track in result.targets:
+        k = index_of[track.name]
+        for state in track.states:
+            targets[row_of[state.frame]][k] = SolvedTarget(state.site_t_target, state.std_m,
+                                                           "observed" if state.observed else "bridged")
+    frames = tuple(SolvedFrame(e.frame, e.stamp_ns, cameras[i], tuple(targets[i])) for i, e in enumerate(estimates))
+    return TrackSolution("smoother", "smoother", "smoother", frames, tuple(t.name for t in site.targets),
+                         details=details)
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
