@@ -19,6 +19,9 @@ from skygraph.errors import InputError
 METHODS = (
     ("pnp_paper", ["--method", "pnp", "--plane-z0"], "per-frame PnP, target on the z = 0 plane (the paving paper)"),
     ("pnp", ["--method", "pnp"], "per-frame PnP, target at its marker height"),
+    ("filter", ["--method", "filter"], "Kalman filter on the per-frame estimates"),
+    ("filter_rts", ["--method", "filter", "--rts"], "Kalman filter + RTS smoother"),
+    ("smoother", ["--method", "smoother"], "factor-graph batch smoother (all corners, survey priors)"),
 )
 
 

@@ -90,5 +90,5 @@ def test_demo_runs_end_to_end(tmp_path):
                              "--frames", "8", "--width", "640"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "comparison" in result.stdout
-    for method in ("pnp", "pnp_paper"):
+    for method in ("pnp", "pnp_paper", "filter", "filter_rts", "smoother"):
         assert (tmp_path / "demo" / method / "metrics.json").is_file()
