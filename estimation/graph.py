@@ -4,26 +4,33 @@ first guess for every one.
 Steps, as `estimation.smoother.smooth` runs them:
 
 1. `index_problem`: sort the frames, match detections to the site, decide the
-   variables: a camera per frame with a detection, a pose per feature marker
-   seen, a pose and twist per target per frame from its first to last sighting.
-2. `build_graph`: concatenate the factor families of estimation.factors.
+   variables: a camera per frame with a detection or a ground homography, a
+   pose per feature marker seen, a pose and twist per target per frame from
+   its first to last sighting or GPS fix; the aids (ground homographies, GPS
+   fixes) converted for the graph.
+2. `build_graph`: concatenate the factor families of estimation.factors,
+   estimation.homography_factors and estimation.gps_factors.
 3. `initial_values`: cameras from the caller (the PnP baseline) where given,
-   else from a homography of the feature markers (numpy DLT, below); markers
-   and targets by intersecting corner rays with their planes; gaps interpolated.
+   else from a homography of the feature markers (numpy DLT, below), else
+   carried along ground homographies from a posed frame; markers and targets
+   by intersecting corner rays with their planes (GPS fixes where a target is
+   unseen); gaps interpolated.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
+from frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
 from estimation import factors, keys, noise
-from estimation.types import SmootherOptions
+from estimation import gps_factors as gps
+from estimation import homography_factors as ground
+from estimation.types import GpsFixes, SmootherOptions
 
 
 @dataclass(frozen=True)
@@ -55,15 +62,34 @@ class Problem:
     features_seen: tuple[int, ...]
     """Indices into Site.feature_markers of markers seen at least once."""
     target_frames: Mapping[int, tuple[int, ...]]
-    """Target index -> every frame from its first to its last sighting."""
+    """Target index -> every frame from its first to its last sighting or GPS fix."""
     ignored_detections: int
     """Detections of ids the site does not know (left out)."""
+    ground: tuple[ground.GroundPairs, ...] = ()
+    """Ground homographies' point pairs, in the order given."""
+    target_fixes: Mapping[int, GpsFixes] = field(default_factory=dict)
+    """Target index -> its rover's fixes (on frames given)."""
+    camera_fixes: tuple[gps.CameraFix, ...] = ()
+    """The drone fixes used (on camera frames, thinned), with their bias indices."""
 
     def frames_seen(self, marker_index: int, is_target: bool) -> int:
         return sum(1 for o in self.observations if o.marker_index == marker_index and o.is_target == is_target)
 
 
-def index_problem(frames: Sequence[FrameDetections], site: Site, camera: CameraModel, options: SmootherOptions) -> Problem:
+def index_problem(
+    frames: Sequence[FrameDetections],
+    site: Site,
+    camera: CameraModel,
+    options: SmootherOptions,
+    *,
+    homographies: Sequence[HomographyObservation] = (),
+    target_gps: Mapping[str, GpsFixes] | None = None,
+    camera_gps: GpsFixes | None = None,
+) -> Problem:
+    """The variables and observations of a flight. Aids are optional: ground
+    homographies between frames given (each frame of one gets a camera), GPS
+    fixes of targets by name (fixes on frames not given are left out) and of
+    the drone."""
     ordered = sorted(frames, key=lambda f: f.frame)
     for a, b in zip(ordered, ordered[1:]):
         if a.frame == b.frame:
@@ -93,22 +119,52 @@ def index_problem(frames: Sequence[FrameDetections], site: Site, camera: CameraM
             camera_frames.append(frame.frame)
     observations = _observations(matched, camera, options)
     all_frames = [f.frame for f in ordered]
+    given = set(all_frames)
+    for h in homographies:
+        for frame in (h.frame_a, h.frame_b):
+            if frame not in given:
+                raise ValueError(f"homographies: expected frames among those given, got frame {frame} "
+                                 f"(homography {h.frame_a} -> {h.frame_b})")
+    camera_frames = sorted(set(camera_frames) | {f for h in homographies for f in (h.frame_a, h.frame_b)})
+    target_fixes = _target_fixes(site, target_gps, given)
     target_frames: dict[int, tuple[int, ...]] = {}
     for t in range(len(site.targets)):
         sightings = [o.frame for o in observations if o.is_target and o.marker_index == t]
+        if t in target_fixes:
+            sightings += [int(f) for f in target_fixes[t].frames]
         if sightings:
             first, last = min(sightings), max(sightings)
             target_frames[t] = tuple(f for f in all_frames if first <= f <= last)
+    stamps_ns = {f.frame: f.stamp_ns for f in ordered}
+    camera_fixes = () if camera_gps is None else gps.camera_fixes_used(
+        camera_gps, camera_frames, stamps_ns, options.camera_gps_interval_s)
     return Problem(
         site=site,
         camera=camera,
         camera_frames=tuple(camera_frames),
-        stamps_ns={f.frame: f.stamp_ns for f in ordered},
+        stamps_ns=stamps_ns,
         observations=tuple(observations),
         features_seen=tuple(sorted({o.marker_index for o in observations if not o.is_target})),
         target_frames=target_frames,
         ignored_detections=ignored,
+        ground=tuple(ground.ground_pairs(i, h, camera, options.ground_max_pairs) for i, h in enumerate(homographies)),
+        target_fixes=target_fixes,
+        camera_fixes=camera_fixes,
     )
+
+
+def _target_fixes(site: Site, target_gps: Mapping[str, GpsFixes] | None, given: set[int]) -> dict[int, GpsFixes]:
+    """Target index -> its fixes on frames given."""
+    index = {t.name: i for i, t in enumerate(site.targets)}
+    out = {}
+    for name, fixes in (target_gps or {}).items():
+        if name not in index:
+            raise ValueError(f"target_gps: expected names of the site's targets ({', '.join(index) or 'none'}), "
+                             f"got {name!r}")
+        keep = np.isin(fixes.frames, list(given))
+        if np.any(keep):
+            out[index[name]] = GpsFixes(fixes.frames[keep], fixes.site_t[keep], fixes.sigma_m[keep])
+    return out
 
 
 def _observations(matched, camera: CameraModel, options: SmootherOptions) -> list[Observation]:
@@ -167,6 +223,13 @@ def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOption
     graph.push_back(factors.camera_walk(problem.camera_frames, [problem.stamps_ns[f] for f in problem.camera_frames], options))
     if options.refine_intrinsics:
         graph.push_back(factors.intrinsics_prior(camera, options))
+
+    # Aids: ground landmarks between camera pairs, GPS on targets and the drone.
+    for pairs in problem.ground:
+        graph.push_back(ground.homography_factors(pairs, options, calibration))
+    for t, fixes in problem.target_fixes.items():
+        graph.push_back(gps.target_gps_factors(t, fixes, problem.target_frames[t], options))
+    graph.push_back(gps.camera_gps_factors(problem.camera_fixes, options))
 
     # Corner projections last, so their factor indices are easy to find again.
     projections = []
@@ -255,15 +318,17 @@ def _circular_mean(angles: Sequence[float]) -> float:
 _YAW_SAMPLES = 30
 
 
-def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
+def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
+                    ground_plane_z_m: float = 0.0) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
     """A world_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
 
     The caller's poses are kept. Other frames: a homography from the centres of
     >= 4 feature markers (or, when no frame has four, from one marker's corners
     with its yaw bootstrapped, `_bootstrap_yaws`); marker yaws from those
     cameras; then a homography from the corners of every marker of known yaw in
-    view, repeated while markers first seen beside others gain a yaw; last,
-    the nearest frame's pose for frames without a feature marker.
+    view, repeated while markers first seen beside others gain a yaw; then
+    along ground homographies (the plane z = ground_plane_z_m) to frames still
+    without a guess; last, the nearest frame's pose.
     """
     site = problem.site
     by_frame: dict[int, list[Observation]] = {}
@@ -310,6 +375,7 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None) ->
         yaws.update(_feature_yaws(problem, by_frame, cameras))
         if set(yaws) == before:
             break
+    _carry_along_homographies(problem, cameras, ground_plane_z_m)
     _fill_from_nearest(problem.camera_frames, cameras, problem.stamps_ns)
     for m in problem.features_seen:
         yaws.setdefault(m, 0.0)
@@ -374,6 +440,55 @@ def _bootstrap_yaws(problem: Problem, by_frame, plane_z: float) -> dict[int, flo
     return {anchor.marker_index: _circular_mean(turns) if turns else 0.0}
 
 
+def _carry_along_homographies(problem: Problem, cameras: dict[int, gtsam.Pose3], plane_z: float) -> None:
+    """Frames without a camera guess but with a ground homography to a frame with
+    one: resect them from the posed frame's rays on the ground, outwards from the
+    posed frames until nothing changes."""
+    pending = [p for p in problem.ground if len(p.ideal_a) >= 4]
+    changed = True
+    while changed and pending:
+        changed = False
+        for pairs in list(pending):
+            a_known, b_known = pairs.frame_a in cameras, pairs.frame_b in cameras
+            if a_known and b_known:
+                pending.remove(pairs)
+                continue
+            if not (a_known or b_known):
+                continue
+            pose = _resect_from_pairs(pairs, cameras[pairs.frame_a if a_known else pairs.frame_b], a_known, plane_z)
+            pending.remove(pairs)
+            if pose is not None:
+                cameras[pairs.frame_b if a_known else pairs.frame_a] = pose
+                changed = True
+
+
+def _resect_from_pairs(pairs: ground.GroundPairs, world_T_cam_known: gtsam.Pose3, known_is_a: bool,
+                       plane_z: float) -> gtsam.Pose3 | None:
+    """The other frame's camera: the known frame's rays meet the ground, and the
+    plane-to-image homography of those points gives the pose. None when fewer
+    than four rays meet it."""
+    known, other = (pairs.ideal_a, pairs.ideal_b) if known_is_a else (pairs.ideal_b, pairs.ideal_a)
+    hits = [ray_plane(world_T_cam_known, known[j : j + 1], plane_z) for j in range(len(known))]
+    ok = [j for j, hit in enumerate(hits) if hit is not None]
+    if len(ok) < 4:
+        return None
+    return _homography_camera(np.array([hits[j][0, :2] for j in ok]), other[ok], plane_z)
+
+
+def _ground_landmark_guesses(pairs: ground.GroundPairs, cameras: Mapping[int, gtsam.Pose3], plane_z: float) -> np.ndarray:
+    """Nx3: frame a's rays meet the ground (frame b's where a's miss, the point
+    below camera a where both do)."""
+    guesses = np.empty((len(pairs.ideal_a), 3))
+    for j in range(len(pairs.ideal_a)):
+        hit = ray_plane(cameras[pairs.frame_a], pairs.ideal_a[j : j + 1], plane_z)
+        if hit is None:
+            hit = ray_plane(cameras[pairs.frame_b], pairs.ideal_b[j : j + 1], plane_z)
+        if hit is None:
+            hit = np.array([[*cameras[pairs.frame_a].translation()[:2], plane_z]])
+        guesses[j] = hit[0]
+    return guesses
+
+
 def _fill_from_nearest(frames: Sequence[int], poses: dict, stamps_ns: Mapping[int, int]) -> None:
     known = sorted(poses)
     if not known:
@@ -388,7 +503,7 @@ def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, opt
     """A guess for every variable of `build_graph` (given: world_T_cam per frame, e.g. PnP)."""
     site, camera = problem.site, problem.camera
     values = gtsam.Values()
-    cameras, yaws = initial_cameras(problem, given)
+    cameras, yaws = initial_cameras(problem, given, options.ground_plane_z_m)
     if not cameras and problem.camera_frames:
         # Nothing to anchor a guess to: a camera high above the first marker, looking down.
         centre = site.feature_markers[problem.features_seen[0]].site_t_marker if problem.features_seen else np.zeros(3)
@@ -418,12 +533,20 @@ def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, opt
                 for k, corner in enumerate(local):
                     values.insert(keys.target_corner_key(t, o.frame, k), poses[o.frame].transformFrom(corner))
 
+    for pairs in problem.ground:
+        for key, point in zip(pairs.landmark_keys(), _ground_landmark_guesses(pairs, cameras, options.ground_plane_z_m)):
+            values.insert(key, point)
+    for index, bias in gps.initial_biases(problem.camera_fixes, cameras).items():
+        values.insert(keys.camera_gps_bias_key(index), bias)
+
     if options.refine_intrinsics:
         values.insert(keys.calibration_key(), factors.cal3ds2(camera))
     return values
 
 
 def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], cameras) -> dict[int, gtsam.Pose3]:
+    """Positions and yaws where corner rays meet the marker's plane, positions of
+    GPS fixes in frames without a sighting, interpolated in between."""
     target = problem.site.targets[t]
     sightings: dict[int, tuple[np.ndarray, float]] = {}
     for o in problem.observations:
@@ -431,24 +554,32 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
             corners = ray_plane(cameras[o.frame], o.ideal_xy, target.marker_height_m)
             if corners is not None:
                 sightings[o.frame] = (corners.mean(axis=0), _yaw_from_corners(corners))
-    if not sightings:
+    positions = {f: p for f, (p, _) in sightings.items()}
+    fixes = problem.target_fixes.get(t)
+    if fixes is not None:
+        for frame, site_t in zip(fixes.frames, fixes.site_t):
+            positions.setdefault(int(frame), np.array([site_t[0], site_t[1], target.marker_height_m]))
+    if not positions:
         # Every ray missed the plane (a camera guess looking up): start under the camera.
         for frame in frames:
             if frame in cameras:
                 below = cameras[frame].translation().copy()
                 below[2] = target.marker_height_m
-                sightings[frame] = (below, 0.0)
+                positions[frame] = below
                 break
+    placed = sorted(positions)
+    placed_stamps = np.array([problem.stamps_ns[f] for f in placed], dtype=float)
+    xyz = np.array([positions[f] for f in placed])
     seen = sorted(sightings)
     seen_stamps = np.array([problem.stamps_ns[f] for f in seen], dtype=float)
-    positions = np.array([sightings[f][0] for f in seen])
-    yaws = np.unwrap([sightings[f][1] for f in seen])
+    yaws = np.unwrap([sightings[f][1] for f in seen]) if seen else np.zeros(0)
     poses = {}
     for frame in frames:
         stamp = float(problem.stamps_ns[frame])
-        position = np.array([np.interp(stamp, seen_stamps, positions[:, i]) for i in range(3)])
+        position = np.array([np.interp(stamp, placed_stamps, xyz[:, i]) for i in range(3)])
         position[2] = target.marker_height_m
-        poses[frame] = factors.planar_pose(position, float(np.interp(stamp, seen_stamps, yaws)))
+        yaw = float(np.interp(stamp, seen_stamps, yaws)) if seen else 0.0
+        poses[frame] = factors.planar_pose(position, yaw)
     return poses
 
 

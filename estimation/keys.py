@@ -10,15 +10,19 @@ Symbols (gtsam.symbol_shorthand: a character in the top 8 bits, a 56-bit index):
 - ``V(t, frame)``: that marker's body-frame twist (Vector6, rad/s then m/s).
 - ``P(t, frame, k)``: corner k of target t's marker in the world frame (Point3).
 - ``K(0)``: the Cal3DS2 calibration, a variable only when intrinsics are refined.
+- ``G(h, j)``: ground landmark of point pair j of ground homography h (Point3,
+  world frame), h the homography's position in the list given to the smoother.
+- ``B(k)``: bias of the drone's GPS (Point3, m, site axes) over its k-th fix used.
 
 The (target, frame[, corner]) packing into one integer is done only by
-`_pack` / `unpack_target_key`.
+`_pack` / `unpack_target_key`, the (homography, pair) packing only by
+`ground_point_key` / `unpack_ground_key`.
 """
 
 from __future__ import annotations
 
 import gtsam
-from gtsam.symbol_shorthand import C, E, K, L, P, V, X
+from gtsam.symbol_shorthand import B, C, E, G, K, L, P, V, X
 
 CORNERS = 4
 _FRAME_BITS = 32
@@ -26,6 +30,9 @@ _CORNER_BITS = 2
 _TRACK_BITS = 56 - _FRAME_BITS - _CORNER_BITS  # a Symbol index holds 56 bits
 MAX_FRAME = (1 << _FRAME_BITS) - 1
 MAX_TARGETS = 1 << _TRACK_BITS
+_PAIR_BITS = 16
+MAX_PAIRS = 1 << _PAIR_BITS
+MAX_HOMOGRAPHIES = 1 << (56 - _PAIR_BITS)
 
 # gtsam's shorthands print lower case (X(3) is "x3"); compare what they make.
 _TARGET_CHARS = {gtsam.Symbol(E(0)).chr(), gtsam.Symbol(V(0)).chr(), gtsam.Symbol(P(0)).chr()}
@@ -57,6 +64,27 @@ def target_corner_key(target_index: int, frame: int, corner: int) -> int:
 
 def calibration_key() -> int:
     return K(0)
+
+
+def ground_point_key(homography_index: int, pair_index: int) -> int:
+    h, j = int(homography_index), int(pair_index)
+    if not 0 <= h < MAX_HOMOGRAPHIES:
+        raise ValueError(f"homography index: expected 0..{MAX_HOMOGRAPHIES - 1}, got {h}")
+    if not 0 <= j < MAX_PAIRS:
+        raise ValueError(f"pair index: expected 0..{MAX_PAIRS - 1}, got {j}")
+    return G((h << _PAIR_BITS) | j)
+
+
+def unpack_ground_key(key: int) -> tuple[int, int]:
+    """(homography index, pair index) of a G key."""
+    symbol = gtsam.Symbol(key)
+    if symbol.chr() != gtsam.Symbol(G(0)).chr():
+        raise ValueError(f"key {gtsam.DefaultKeyFormatter(key)}: expected a ground landmark key (G)")
+    return symbol.index() >> _PAIR_BITS, symbol.index() & (MAX_PAIRS - 1)
+
+
+def camera_gps_bias_key(fix_index: int) -> int:
+    return B(_check_index(fix_index, "GPS fix index"))
 
 
 def unpack_target_key(key: int) -> tuple[str, int, int, int]:

@@ -43,8 +43,9 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, Site
+from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from estimation import factors, graph as graphs, keys
+from estimation import homography_factors as ground
 from estimation.types import (
     CONVERGED,
     DEGENERATE,
@@ -53,6 +54,7 @@ from estimation.types import (
     NO_DATA,
     CameraState,
     FeatureState,
+    GpsFixes,
     SmootherOptions,
     SmootherResult,
     TargetState,
@@ -66,12 +68,23 @@ def smooth(
     camera: CameraModel,
     options: SmootherOptions = SmootherOptions(),
     initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+    *,
+    homographies: Sequence[HomographyObservation] = (),
+    target_gps: Mapping[str, GpsFixes] | None = None,
+    camera_gps: GpsFixes | None = None,
 ) -> SmootherResult:
     """Smooth a flight. `initial_world_T_cam` (frame -> 4x4, e.g. the PnP result)
     seeds the cameras it covers; the rest start from a homography of the feature
-    markers. Expected failures are a status and a reason, not an exception."""
+    markers. Expected failures are a status and a reason, not an exception.
+
+    Optional aids: `homographies`, ground homographies between frames given
+    (frontend.homography), keep cameras constrained where few markers are seen;
+    `target_gps`, a rover's fixes per target name, carry a target where its
+    marker is not seen; `camera_gps`, the drone's fixes (metre-level, with a
+    learnt bias: estimation.gps_factors)."""
     started = time.perf_counter()
-    problem = graphs.index_problem(frames, site, camera, options)
+    problem = graphs.index_problem(frames, site, camera, options, homographies=homographies,
+                                   target_gps=target_gps, camera_gps=camera_gps)
     if not problem.camera_frames:
         return SmootherResult(NO_DATA, "no frame shows a marker of the site", 0, 0.0, 0.0)
     if not problem.features_seen:
@@ -113,6 +126,10 @@ def smooth(
                 f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
                 f"({len(problem.features_seen)} feature markers seen) to fix the camera's attitude"
             )
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    ground_residuals = [ground.pair_residuals_px(p, values, options, calibration) for p in problem.ground]
+    ground_outliers = sum(int(np.sum(np.any(r > options.outlier_sigma * options.ground_pixel_sigma_px, axis=1)))
+                          for r in ground_residuals)
     sigmas = np.array([r / o.sigma_px for (o, _), rs in zip(projections, residuals_px) for r in rs])
     outliers = int(np.sum(sigmas > options.outlier_sigma))
     median_sigmas = float(np.median(sigmas))
@@ -137,6 +154,11 @@ def smooth(
         unknown_detections=problem.ignored_detections,
         intrinsics=values.atCal3DS2(keys.calibration_key()).vector() if options.refine_intrinsics else None,
         timings_s=(("build", built - started), ("optimise", optimised - built), ("covariance", finished - optimised)),
+        ground_pairs=sum(len(p.pixels_a) for p in problem.ground),
+        ground_outlier_pairs=ground_outliers,
+        gps_fixes=sum(len(f) for f in problem.target_fixes.values()) + len(problem.camera_fixes),
+        camera_gps_bias_m=(values.atPoint3(keys.camera_gps_bias_key(problem.camera_fixes[-1].bias_index))
+                           if problem.camera_fixes else None),
     )
 
 

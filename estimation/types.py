@@ -21,6 +21,9 @@ import numpy as np
 from frontend.types import TARGET_KINDS
 
 ROBUST_KERNELS = ("huber", "cauchy", "none")
+HUBER_GPS_K = 2.0
+"""Huber threshold of GPS factors, sigmas: looser than the corners' 1.345, as a
+fix's sigma is the receiver's own guess and multipath errors have long tails."""
 
 # SmootherResult.status values.
 CONVERGED = "converged"
@@ -111,6 +114,26 @@ class SmootherOptions:
     max_median_residual_sigma: float = 3.0
     """A solve whose median corner residual exceeds this many sigmas is FAILED (for
     Gaussian noise the median of the 2-D residual is 1.18 sigma)."""
+    ground_pixel_sigma_px: float = 1.0
+    """1-sigma of each point of a ground-homography pair (distorted pixels, Huber)."""
+    ground_max_pairs: int = 30
+    """Point pairs used per ground homography (its spread subset, thinned evenly)."""
+    ground_plane_z_m: float = 0.0
+    """Height of the ground the homographies see (the road plane), site frame."""
+    ground_relief_sigma_m: float = 0.02
+    """1-sigma of a ground landmark about that plane (texture relief, crown, ruts)."""
+    gps_robust_k: float = HUBER_GPS_K
+    """Huber threshold of every GPS factor, in sigmas."""
+    camera_gps_interval_s: float = 1.0
+    """At most one drone fix per this interval is used: a consumer receiver's
+    output at video rate is smooth, its errors correlated over seconds."""
+    camera_gps_bias_sigma_m: tuple[float, float, float] = (3.0, 3.0, 30.0)
+    """Prior 1-sigma (east, north, up) of the drone GPS's offset from the site
+    frame: metres horizontally; tens of metres in height, where the fix's z is
+    a barometric altitude with an unknown zero."""
+    camera_gps_bias_walk_m_sqrt_s: tuple[float, float, float] = (0.1, 0.1, 0.05)
+    """Random walk of that offset, m per sqrt(second) (GNSS errors wander over
+    minutes, barometers drift with the weather)."""
 
     def __post_init__(self):
         if self.robust_kernel not in ROBUST_KERNELS:
@@ -119,7 +142,8 @@ class SmootherOptions:
             "pixel_sigma_px", "full_quality_perimeter_px", "feature_tilt_sigma_rad", "feature_yaw_sigma_rad",
             "target_height_sigma_m", "target_tilt_sigma_rad", "camera_rotation_walk_rad_sqrt_s",
             "camera_translation_walk_m_sqrt_s", "motion_noise_scale", "outlier_sigma", "max_camera_rotation_std_rad",
-            "max_median_residual_sigma",
+            "max_median_residual_sigma", "ground_pixel_sigma_px", "ground_relief_sigma_m", "gps_robust_k",
+            "camera_gps_interval_s",
         )
         for name in positive:
             value = getattr(self, name)
@@ -133,9 +157,67 @@ class SmootherOptions:
             len(self.intrinsics_sigma) != 9 or not all(s > 0 for s in self.intrinsics_sigma)
         ):
             raise ValueError(f"intrinsics_sigma: expected 9 positive sigmas, got {self.intrinsics_sigma}")
+        if self.ground_max_pairs < 1:
+            raise ValueError(f"ground_max_pairs: expected >= 1, got {self.ground_max_pairs}")
+        if not math.isfinite(self.ground_plane_z_m):
+            raise ValueError(f"ground_plane_z_m: expected a finite height, got {self.ground_plane_z_m}")
+        for name in ("camera_gps_bias_sigma_m", "camera_gps_bias_walk_m_sqrt_s"):
+            value = getattr(self, name)
+            if len(value) != 3 or not all(v > 0 and math.isfinite(v) for v in value):
+                raise ValueError(f"{name}: expected 3 finite sigmas > 0 (east, north, up), got {value}")
         for kind, _ in self.motion_noise or ():
             if kind not in TARGET_KINDS:
                 raise ValueError(f"motion_noise: expected kinds among {', '.join(TARGET_KINDS)}, got {kind!r}")
+
+
+@dataclass(frozen=True)
+class GpsFixes:
+    """Position fixes of one antenna, joined to video frames (datasets.timejoin),
+    in the site frame (ENU, metres). Arrays are read-only.
+
+    A target's fixes: its rover's antenna, taken to sit at the marker centre.
+    The drone's: the camera centre (the lever arm from its receiver, a few
+    centimetres, is far below a consumer fix's metre), with z the altitude the
+    drone reports (barometric; its unknown zero is the z of the GPS bias)."""
+
+    frames: np.ndarray
+    """(N,) int, video frame of each fix, increasing."""
+    site_t: np.ndarray
+    """(N, 3) positions; a NaN z means no height (that axis is left free)."""
+    sigma_m: np.ndarray
+    """(N, 3) per-axis 1-sigma (east, north, up), metres."""
+
+    def __post_init__(self):
+        frames = np.array(self.frames, dtype=np.int64).reshape(-1)
+        site_t = np.array(self.site_t, dtype=np.float64).reshape(-1, 3)
+        sigma = np.array(self.sigma_m, dtype=np.float64).reshape(-1, 3)
+        if not len(frames) == len(site_t) == len(sigma):
+            raise ValueError(f"GPS fixes: expected as many frames, positions and sigmas, got "
+                             f"{len(frames)}, {len(site_t)} and {len(sigma)}")
+        if np.any(np.diff(frames) <= 0):
+            raise ValueError("GPS fixes: expected frames in increasing order, each once")
+        if not np.all(np.isfinite(site_t[:, :2])):
+            raise ValueError("GPS fixes: expected finite east and north (drop the frames without a fix)")
+        if not np.all(np.isfinite(sigma) & (sigma > 0)):
+            raise ValueError("GPS fixes: expected finite sigmas > 0")
+        for name, value in (("frames", frames), ("site_t", site_t), ("sigma_m", sigma)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_frames(cls, frames, site_t, sigma_h_m, sigma_v_m) -> "GpsFixes":
+        """From per-frame arrays as a join gives them (rows without east and north,
+        the frames the join masked out, are dropped); sigma_h_m is the 1-sigma of
+        each horizontal axis, sigma_v_m of the vertical (scalars or per row)."""
+        site_t = np.array(site_t, dtype=np.float64).reshape(-1, 3)
+        frames = np.array(frames, dtype=np.int64).reshape(-1)
+        h = np.broadcast_to(np.asarray(sigma_h_m, dtype=np.float64), (len(site_t),))
+        v = np.broadcast_to(np.asarray(sigma_v_m, dtype=np.float64), (len(site_t),))
+        keep = np.all(np.isfinite(site_t[:, :2]), axis=1) & np.isfinite(h)
+        return cls(frames[keep], site_t[keep], np.column_stack([h, h, v])[keep])
+
+    def __len__(self) -> int:
+        return len(self.frames)
 
 
 @dataclass(frozen=True)
@@ -272,6 +354,15 @@ class SmootherResult:
     """Refined Cal3DS2 vector (fx fy s cx cy k1 k2 p1 p2) when intrinsics were refined."""
     timings_s: tuple[tuple[str, float], ...] = ()
     """Wall time of each stage: build, optimise, covariance (seconds)."""
+    ground_pairs: int = 0
+    """Ground-homography point pairs in the graph (each a landmark seen twice)."""
+    ground_outlier_pairs: int = 0
+    """Pairs with a point left more than outlier_sigma sigmas from its projection."""
+    gps_fixes: int = 0
+    """GPS fixes in the graph, targets' and the drone's."""
+    camera_gps_bias_m: np.ndarray | None = None
+    """The drone GPS's offset from the site frame at its last fix used (east,
+    north, up, metres), when drone fixes were given."""
 
     @property
     def ok(self) -> bool:

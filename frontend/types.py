@@ -231,3 +231,58 @@ class Vehicle:
     """Marker centre from the vehicle origin, vehicle frame (x forward, y left)."""
     marker_yaw_deg: float = 0.0
     """Marker x axis (corner 0 to 1) from the vehicle's forward axis, counter-clockwise from above."""
+
+
+@dataclass(frozen=True)
+class HomographyObservation:
+    """The ground plane seen in two frames: the homography that carries frame a's
+    pixels of the ground to frame b's, and a well-spread subset of its inlier
+    point pairs (frontend.homography.ground_homography makes these).
+
+    Pixel conventions, both full resolution: `H_b_from_a` maps UNDISTORTED pixels
+    (the ideal pinhole camera with the same K; raw pixels when `undistorted` is
+    False, no camera model having been given); the point pairs are DISTORTED
+    pixels of the images as given, where the features were found (what a
+    projection through the lens model predicts)."""
+
+    frame_a: int
+    frame_b: int
+    H_b_from_a: np.ndarray
+    """3x3, normalised to H[2, 2] = 1: x_b ~ H x_a in homogeneous pixels."""
+    inliers_a_px: np.ndarray
+    """Nx2 distorted pixels in frame a of the subset of inlier pairs."""
+    inliers_b_px: np.ndarray
+    """Nx2 distorted pixels in frame b of the same pairs, row for row."""
+    inlier_ratio: float
+    """RANSAC inliers / tentative matches (after the ratio test), 0..1."""
+    inlier_count: int = 0
+    """Every RANSAC inlier (the point pairs are a capped subset of them)."""
+    match_count: int = 0
+    """Tentative matches (SIFT after the ratio test, or KLT tracks after the
+    forward-backward check)."""
+    transfer_rms_px: float = float("nan")
+    """RMS distance in frame b between the subset's points and their H transfers,
+    in the pixels H lives in."""
+    undistorted: bool = True
+    """H maps undistorted pixels (True) or raw pixels of the images (False)."""
+    method: str = "sift"
+    """sift or klt."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "H_b_from_a", _frozen_array(self.H_b_from_a, (3, 3), "H_b_from_a"))
+        a = _frozen_array(np.reshape(self.inliers_a_px, (-1, 2)), (None, 2), "inliers_a_px")
+        b = _frozen_array(np.reshape(self.inliers_b_px, (-1, 2)), (None, 2), "inliers_b_px")
+        if len(a) != len(b):
+            raise ValueError(f"inliers: expected as many points in b as in a, got {len(b)} and {len(a)}")
+        object.__setattr__(self, "inliers_a_px", a)
+        object.__setattr__(self, "inliers_b_px", b)
+        object.__setattr__(self, "frame_a", int(self.frame_a))
+        object.__setattr__(self, "frame_b", int(self.frame_b))
+        if self.frame_a == self.frame_b:
+            raise ValueError(f"frames: expected two different frames, got {self.frame_a} twice")
+        if not 0.0 <= self.inlier_ratio <= 1.0:
+            raise ValueError(f"inlier_ratio: expected 0..1, got {self.inlier_ratio}")
+
+    @property
+    def pairs(self) -> int:
+        return len(self.inliers_a_px)

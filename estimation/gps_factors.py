@@ -1,0 +1,145 @@
+"""GPS fixes as factors: a target's rover on its marker pose, the drone's on the camera.
+
+Target (an RTK rover on the machine, its antenna taken at the marker centre):
+``gtsam.GPSFactor(E(t, frame), site_t, Diagonal(sigma))``, Huber; the built-in
+factor's error is the pose's translation minus the fix. An RTK fix is
+centimetres and, its base being the site's survey reference, unbiased; each
+fix is an independent measurement (the contract's sigma per fix).
+
+Drone (its receiver and barometer, e.g. a DJI SRT): metre-level, and not
+white: a consumer receiver's error wanders over minutes, and the altitude it
+reports is barometric with an unknown zero. Treated as independent fixes at
+video rate, 300 fixes of 1.5 m would claim 9 cm; so each fix used (at most one
+per `camera_gps_interval_s`) is
+
+    site_t(fix) = t(X(frame)) + b_k + white noise (the fix's sigma)
+
+with b_k = B(k) a bias that random-walks between fixes
+(`camera_gps_bias_walk_m_sqrt_s`) under a prior of `camera_gps_bias_sigma_m`
+(tens of metres in z: that is the barometer's offset, so the altitude acts
+as a loose prior with a bias, precise about changes and not about its zero).
+Where markers fix the camera, the bias is learnt; where they do not, the
+camera is as good as the bias and the fix, metres, honestly. The factor is a
+gtsam.CustomFactor (no built-in one adds a world-frame offset to a pose's
+translation); at one fix per second its Python cost is a few microseconds
+per second of video per iteration.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+from typing import Collection, Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from estimation import keys, noise
+from estimation.types import GpsFixes, SmootherOptions
+
+
+@dataclass(frozen=True)
+class CameraFix:
+    """One drone fix the graph uses, with its bias index."""
+
+    bias_index: int
+    frame: int
+    stamp_ns: int
+    site_t: np.ndarray
+    sigma_m: np.ndarray
+
+
+def _fix_noise(sigma_m: np.ndarray, z_known: bool, options: SmootherOptions) -> gtsam.noiseModel.Base:
+    sigmas = np.array(sigma_m, dtype=float)
+    if not z_known:
+        sigmas[2] = noise.FREE_SIGMA
+    base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(options.gps_robust_k), base)
+
+
+def _measured(site_t: np.ndarray) -> tuple[np.ndarray, bool]:
+    z_known = bool(np.isfinite(site_t[2]))
+    return np.array([site_t[0], site_t[1], site_t[2] if z_known else 0.0]), z_known
+
+
+def target_gps_factors(target_index: int, fixes: GpsFixes, frames: Collection[int],
+                       options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
+    """One GPSFactor per fix on a frame of the target's span (`frames`)."""
+    graph = gtsam.NonlinearFactorGraph()
+    span = set(frames)
+    for frame, site_t, sigma in zip(fixes.frames, fixes.site_t, fixes.sigma_m):
+        if int(frame) not in span:
+            continue
+        measured, z_known = _measured(site_t)
+        graph.add(gtsam.GPSFactor(keys.target_pose_key(target_index, int(frame)), measured,
+                                  _fix_noise(sigma, z_known, options)))
+    return graph
+
+
+def camera_fixes_used(fixes: GpsFixes, camera_frames: Collection[int], stamps_ns: Mapping[int, int],
+                      interval_s: float) -> tuple[CameraFix, ...]:
+    """The drone fixes on frames with a camera, thinned to one per `interval_s`
+    (the first of each interval; half a frame's slack so that a 1 s interval of
+    a 30 fps join keeps every 30th frame)."""
+    cameras = set(camera_frames)
+    used: list[CameraFix] = []
+    last_ns = None
+    for frame, site_t, sigma in zip(fixes.frames, fixes.site_t, fixes.sigma_m):
+        frame = int(frame)
+        if frame not in cameras:
+            continue
+        stamp = int(stamps_ns[frame])
+        if last_ns is not None and stamp - last_ns < interval_s * 1e9 * 0.98:
+            continue
+        used.append(CameraFix(len(used), frame, stamp, np.array(site_t, float), np.array(sigma, float)))
+        last_ns = stamp
+    return tuple(used)
+
+
+def camera_gps_error(measured: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
+                     jacobians: list[np.ndarray] | None) -> np.ndarray:
+    """t(X) + b - fix, with X's Jacobian [0 R] for GTSAM's right perturbation
+    X Exp(xi) (rotation first) and the identity for b."""
+    camera_key, bias_key = this.keys()
+    pose = values.atPose3(camera_key)
+    bias = values.atPoint3(bias_key)
+    if jacobians is not None:
+        jacobians[0] = np.hstack([np.zeros((3, 3)), pose.rotation().matrix()])
+        jacobians[1] = np.eye(3)
+    return pose.translation() + bias - measured
+
+
+def camera_gps_factors(used: Sequence[CameraFix], options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
+    """The drone's fixes with their bias chain: a prior on the first bias, a random
+    walk between consecutive ones, and one fix factor each."""
+    graph = gtsam.NonlinearFactorGraph()
+    if not used:
+        return graph
+    graph.add(gtsam.PriorFactorPoint3(keys.camera_gps_bias_key(0), np.zeros(3),
+                                      gtsam.noiseModel.Diagonal.Sigmas(np.array(options.camera_gps_bias_sigma_m))))
+    walk = np.array(options.camera_gps_bias_walk_m_sqrt_s)
+    for before, after in zip(used, used[1:]):
+        root = math.sqrt(max((after.stamp_ns - before.stamp_ns) * 1e-9, 1e-6))
+        graph.add(gtsam.BetweenFactorPoint3(keys.camera_gps_bias_key(before.bias_index),
+                                            keys.camera_gps_bias_key(after.bias_index), np.zeros(3),
+                                            gtsam.noiseModel.Diagonal.Sigmas(walk * root)))
+    for fix in used:
+        measured, z_known = _measured(fix.site_t)
+        graph.add(gtsam.CustomFactor(_fix_noise(fix.sigma_m, z_known, options),
+                                     [keys.camera_key(fix.frame), keys.camera_gps_bias_key(fix.bias_index)],
+                                     partial(camera_gps_error, measured)))
+    return graph
+
+
+def initial_biases(used: Sequence[CameraFix], cameras: Mapping[int, gtsam.Pose3]) -> dict[int, np.ndarray]:
+    """A first guess of every bias: the median of fix minus camera guess over all
+    fixes (the factors are linear in the bias, so one LM step refines it)."""
+    if not used:
+        return {}
+    offsets = []
+    for fix in used:
+        offset = fix.site_t - cameras[fix.frame].translation()
+        offsets.append(np.where(np.isfinite(offset), offset, 0.0))
+    median = np.median(np.array(offsets), axis=0)
+    return {fix.bias_index: median for fix in used}
