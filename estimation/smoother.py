@@ -30,6 +30,12 @@ a frame, 2 cores shared): 300 frames 0.04 s per LM iteration, 10 iterations,
 Marginals 0.7 s; 3,000 frames 0.47 s per iteration (elimination 80 %,
 linearisation 20 %), 9 iterations, Marginals 12 s.
 
+Aids (optional, estimation.homography_factors and estimation.gps_factors):
+ground homographies add a landmark per point pair, three factors each; 300
+frames with 30 pairs between every consecutive pair cost 0.22 s per LM
+iteration instead of 0.06 s and build in 1.3 s instead of 0.4 s, so pair only
+the frames that need it (few feature markers). GPS factors cost next to nothing.
+
 Solve: Levenberg-Marquardt on the whole graph, one iteration at a time so the
 reason it stops can be told, then gtsam.Marginals for the covariances (fine
 for minutes of video; a chain-structured recovery would be faster).
