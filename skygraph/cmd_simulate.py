@@ -8,8 +8,8 @@ from pathlib import Path
 
 HELP = "render a simulated flight with exact ground truth"
 
-#: Scenarios that exist; parking joins when its scene does.
-SCENARIOS = ("paving",)
+#: Scenarios that exist; parking is written by skygraph.simulate_parking.
+SCENARIOS = ("paving", "parking")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,11 +22,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the drone's DJI telemetry (DIR/video.SRT), times from frame 0 at 2024-06-12 09:30:00.387 UTC. Prints "
         "seconds per frame, S_m (marker area / image area) and where the logs went."
     )
-    parser.add_argument("scenario", choices=SCENARIOS, help="paving: the paving paper's field test (a roller on an 8 m road)")
+    parser.add_argument("scenario", choices=SCENARIOS, help="paving: the paving paper's field test (a roller on an 8 m road); "
+                        "parking: the parking thesis's car park (a car with a roof marker parks; DIR/vehicle.yaml, "
+                        "truth in the map frame: truth/vehicle.csv, spots.csv, camera.csv, spot_visibility.csv)")
     parser.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="random seed (layout, survey noise, flight, sensor noise); default 0")
-    parser.add_argument("--frames", type=int, default=250, help="frames to render (default 250: 10 s at 25 fps)")
-    parser.add_argument("--altitude", type=float, default=20.0, metavar="M", help="camera height above the road, metres (default 20; the paper flew 13-27)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames to render (default: paving 250, 10 s at 25 fps; parking the whole manoeuvre)")
+    parser.add_argument("--altitude", type=float, default=None, metavar="M",
+                        help="camera height above the ground, metres (default: paving 20, the paper flew 13-27; parking 22)")
     parser.add_argument("--follow", action="store_true", help="follow the target instead of hovering over the marked section")
     parser.add_argument("--follow-mode", choices=("pid", "smooth"), default=None,
                         help="with --follow: pid (default), the parking thesis's decoupled PID follower on the target's "
@@ -70,6 +74,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --srt: 1-sigma of the drone's GNSS error per horizontal axis, metres (default 1.5)")
     parser.add_argument("--srt-altitude-bias", type=float, default=None, metavar="M",
                         help="with --srt: largest barometric altitude error, metres (default 2)")
+    parser.add_argument("--occupancy", type=float, default=0.6, metavar="F", help="parking: fraction of spots taken by parked cars (default 0.6)")
+    parser.add_argument("--wear", type=float, default=0.3, metavar="F",
+                        help="parking: paint wear, 0 fresh .. 1 (broken, faded, flecked lines; default 0.3)")
+    parser.add_argument("--spot-size", default=None, metavar="WxD", help="parking: spot width (line centres) x depth, metres (default 2.5x5)")
 
 
 def _origin(text: str | None) -> dict:
@@ -115,6 +123,15 @@ def run(args: argparse.Namespace) -> int:
     from skygraph.errors import ConfigError
     from skygraph.simulate import parse_calibration_error, parse_noise, paving_config, simulate_and_write
 
+    if args.scenario == "parking":
+        from skygraph.simulate_parking import run_parking
+
+        return run_parking(args)
+    for option, value, default in (("--occupancy", args.occupancy, 0.6), ("--wear", args.wear, 0.3), ("--spot-size", args.spot_size, None)):
+        if value != default:
+            raise ConfigError(option, "applies to the parking scenario only")
+    args.frames = 250 if args.frames is None else args.frames
+    args.altitude = 20.0 if args.altitude is None else args.altitude
     for option, value in (("--altitude", args.altitude), ("--fps", args.fps), ("--speed", args.speed)):
         if not math.isfinite(value):
             raise ConfigError(option, f"expected a finite number, got {value}")

@@ -1,0 +1,285 @@
+"""The parking flight: its truth in the map frame, its frames and `skygraph simulate parking`."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from datasets.parking import ParkingConfig, simulate_parking
+from datasets.parking_lot import segments_hit, solids_in
+from datasets.scene import invert
+from datasets.video import probe_video
+from skygraph.config import load_camera, load_vehicle
+from skygraph.outputs import CAMERA_COLUMNS, read_camera_csv, read_csv
+from skygraph.simulate_parking import write_parking_truth
+
+
+def _run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def _header(path: Path) -> list[str]:
+    return path.read_text().splitlines()[0].split(",")
+
+
+def _detect(image: np.ndarray) -> dict[int, np.ndarray]:
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250), params)
+    corners, ids, _ = detector.detectMarkers(image)
+    return {} if ids is None else {int(i): c.reshape(4, 2).astype(np.float64) for i, c in zip(ids.ravel(), corners)}
+
+
+def _project(camera_yaml_camera, map_T_cam: np.ndarray, points_map: np.ndarray) -> np.ndarray:
+    cam_T_map = invert(map_T_cam)
+    rvec, _ = cv2.Rodrigues(cam_T_map[:3, :3])
+    uv, _ = cv2.projectPoints(np.asarray(points_map, dtype=np.float64).reshape(-1, 3), rvec, cam_T_map[:3, 3],
+                              camera_yaml_camera.camera_matrix, camera_yaml_camera.dist_coeffs)
+    return uv.reshape(-1, 2)
+
+
+def _grey_at(grey: np.ndarray, uv: np.ndarray) -> float:
+    """Bilinear intensity of a 3x3 px patch centred on a sub-pixel position."""
+    patch = cv2.getRectSubPix(grey, (3, 3), (float(uv[0]), float(uv[1])))
+    return float(patch.mean())
+
+
+@pytest.fixture(scope="module")
+def hover():
+    """The default hover flight (22 m, the whole manoeuvre), rendered at 960 px."""
+    return simulate_parking(ParkingConfig(seed=3, width_px=960))
+
+
+@pytest.fixture(scope="module")
+def cli_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("parking") / "run"
+    result = _run_cli("parking", "--out", str(out), "--frames", "5", "--width", "960", "--seed", "5")
+    assert result.returncode == 0, result.stderr
+    return out, result
+
+
+def test_cli_writes_the_contract_files_with_their_columns(cli_dir):
+    out, result = cli_dir
+    assert "s per frame" in result.stdout
+    assert _header(out / "truth" / "vehicle.csv") == ["t", "frame", "x", "y", "yaw"]
+    assert _header(out / "truth" / "spots.csv")[:4] == ["spot_id", "corner", "x", "y"]
+    assert _header(out / "truth" / "camera.csv") == list(CAMERA_COLUMNS)
+    assert _header(out / "truth" / "spot_visibility.csv")[:4] == ["frame", "spot_id", "corner", "visible"]
+
+    vehicle = load_vehicle(out / "vehicle.yaml")
+    assert (vehicle.dictionary, vehicle.marker_id, vehicle.marker_size_m, vehicle.marker_height_m) == ("DICT_6X6_250", 7, 0.40, 1.45)
+    assert (vehicle.length_m, vehicle.width_m, vehicle.rear_overhang_m) == (4.70, 1.85, 0.95)
+    assert tuple(vehicle.marker_offset_m) == (1.30, 0.0) and vehicle.marker_yaw_deg == 0.0
+    camera = load_camera(out / "camera.yaml")
+    assert (camera.width_px, camera.height_px) == (960, 540)
+    fov = math.degrees(2 * math.atan(480 / camera.camera_matrix[0, 0]))
+    assert fov == pytest.approx(55.0, abs=0.1)
+    assert probe_video(out / "video.mp4").frame_count == 5
+
+    vehicle_rows = read_csv(out / "truth" / "vehicle.csv", ["t", "frame", "x", "y", "yaw"])
+    assert list(vehicle_rows["frame"]) == [0, 1, 2, 3, 4]
+    spots = read_csv(out / "truth" / "spots.csv", ["spot_id", "corner", "x", "y"])
+    ids = np.unique(spots["spot_id"])
+    assert len(ids) >= 8 and len(spots) == 4 * len(ids)
+    for spot_id in ids:
+        assert sorted(spots["corner"][spots["spot_id"] == spot_id]) == [0, 1, 2, 3]
+    seen = read_csv(out / "truth" / "spot_visibility.csv", ["frame", "spot_id", "corner", "visible", "in_view"])
+    assert len(seen) == 5 * len(spots)
+    assert np.all(seen["visible"] <= seen["in_view"])
+    assert 10 < seen["visible"][seen["frame"] == 0].sum() < 4 * len(ids)  # some corners out of view or hidden
+
+
+def test_map_frame_starts_at_the_vehicle_origin_with_x_forward_and_y_left(hover, tmp_path):
+    write_parking_truth(hover, tmp_path)
+    rows = read_csv(tmp_path / "truth" / "vehicle.csv", ["t", "frame", "x", "y", "yaw"])
+    assert (rows["x"][0], rows["y"][0], rows["yaw"][0]) == (0.0, 0.0, 0.0)
+    # Driving off along x; then the left turn into the spot ends heading +y, on the left.
+    moving = np.nonzero(np.hypot(rows["x"], rows["y"]) > 1.0)[0][0]
+    assert rows["x"][moving] > 0.99 and abs(rows["y"][moving]) < 0.01 and rows["yaw"][moving] == 0.0
+    assert rows["yaw"][-1] == pytest.approx(math.pi / 2 - hover.manoeuvre.heading_rad, abs=1e-6)
+    assert rows["x"][-1] > 3.0 and rows["y"][-1] > 4.0
+    # The car stands still at the start, before the turn and at the end.
+    step = np.hypot(np.diff(rows["x"]), np.diff(rows["y"]))
+    assert step[:40].max() == 0.0 and step[-40:].max() == 0.0
+    assert step.max() < 1.6 / 25  # slowly: never above 1.6 m/s
+    standstill = (np.r_[0, step] == 0) & (np.arange(len(step) + 1) > 50) & (rows["t"] < hover.manoeuvre.end_s - 1)
+    assert standstill.sum() >= 25  # at least a second's pause before turning in
+
+    # The camera hovers ~22 m up; spots lie in the same frame (the target spot ahead-left).
+    _, _, map_T_cam = read_camera_csv(tmp_path / "truth" / "camera.csv")
+    assert np.all(np.abs(map_T_cam[:, 2, 3] - 22.0) <= 1.0)
+    assert np.ptp(map_T_cam[:, 2, 3]) > 0.2  # the altitude wanders, within a metre
+    spots = read_csv(tmp_path / "truth" / "spots.csv", ["spot_id", "corner", "x", "y"])
+    target = spots["spot_id"] == hover.target_spot_id
+    assert np.all(spots["y"][target] > 3.0)
+
+
+@pytest.fixture(scope="module")
+def flight_1920(tmp_path_factory):
+    """A hover at the thesis's 22 m, 1920 px wide (the 0.40 m marker ~36 px across), truth written."""
+    flight = simulate_parking(ParkingConfig(seed=8, width_px=1920))
+    out = tmp_path_factory.mktemp("parking1920")
+    write_parking_truth(flight, out)
+    return flight, out
+
+
+@pytest.mark.parametrize("moment", ["start", "turning"])
+def test_roof_marker_is_detected_where_the_truth_files_put_it(flight_1920, moment):
+    """vehicle.csv pose + marker_offset + marker_height from vehicle.yaml, corner 0 -> 1
+    along the car's forward axis, seen through camera.csv: the detected corners."""
+    flight, tmp_path = flight_1920
+    frame = 0 if moment == "start" else int((flight.manoeuvre.turn_start_s + 4.0) * flight.config.fps)
+    vehicle = load_vehicle(tmp_path / "vehicle.yaml")
+    camera = load_camera(tmp_path / "camera.yaml")
+    _, _, map_T_cam = read_camera_csv(tmp_path / "truth" / "camera.csv")
+    rows = read_csv(tmp_path / "truth" / "vehicle.csv", ["t", "frame", "x", "y", "yaw"])
+    x, y, yaw = rows["x"][frame], rows["y"][frame], rows["yaw"][frame]
+    if moment == "turning":
+        assert 0.3 < yaw < 1.3
+
+    s = vehicle.marker_size_m / 2
+    marker = np.array([[-s, s], [s, s], [s, -s], [-s, -s]])  # OpenCV order, x from corner 0 to 1
+    a = math.radians(vehicle.marker_yaw_deg)
+    marker = marker @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]).T + vehicle.marker_offset_m
+    R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    corners = np.column_stack([marker @ R.T + (x, y), np.full(4, vehicle.marker_height_m)])
+    expected = _project(camera, map_T_cam[frame], corners)
+
+    found = _detect(flight.render_frame(frame))
+    assert vehicle.marker_id in found
+    assert np.abs(found[vehicle.marker_id] - expected).max() < 1.0
+    np.testing.assert_allclose(found[vehicle.marker_id].mean(axis=0), expected.mean(axis=0), atol=0.3)
+
+
+def test_spot_inner_corners_lie_on_the_inner_edges_of_the_lines(hover):
+    """Either side of each well-painted visible corner: asphalt 1.5 px into the spot,
+    paint 1.5 px across the separator's inner edge (and the back line's, at the back)."""
+    frame = 0
+    grey = cv2.cvtColor(hover.render_frame(frame), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    in_view, visible = hover.corner_visibility
+    camera = hover.reported_camera
+    gsd_m = (22.0 - 0.0) / camera.camera_matrix[0, 0]  # metres per pixel on the ground
+    step = 1.5 * gsd_m
+    corners = np.column_stack([hover.spot_corners_map.reshape(-1, 2), np.zeros(4 * len(hover.spot_ids))]).reshape(-1, 4, 3)
+    lot_T_map = invert(hover.map_T_lot)
+    solids = [s for car in hover.lot.cars for s in solids_in(car.lot_T_body, car.shape)]
+    solids += solids_in(hover.manoeuvre.lot_T_vehicle(0.0), hover.vehicle.shape)
+    checked = 0
+    for i, spot in enumerate(corners):
+        for c in range(4):
+            if not visible[frame, i, c] or hover.spot_paint[i, c] < 0.85:
+                continue
+            along_edge = spot[c ^ 1] - spot[c]  # 0<->1 and 2<->3: along the entrance or back
+            along_side = spot[3 - c] - spot[c]  # 0<->3 and 1<->2: along the separator
+            u_edge, u_side = along_edge / np.linalg.norm(along_edge), along_side / np.linalg.norm(along_side)
+            probes = [spot[c] + step * (u_edge + u_side), spot[c] + step * (-u_edge + 3 * u_side)]
+            if c >= 2:
+                probes.append(spot[c] + step * (3 * u_edge - u_side))
+            probes = np.array(probes)
+            patches = np.vstack([probes + step * d for d in (0 * u_edge, u_edge, -u_edge, u_side, -u_side)])
+            if segments_hit(hover.world_T_cam[frame][:3, 3], patches @ lot_T_map[:3, :3].T + lot_T_map[:3, 3], solids).any():
+                continue  # a car stands between the camera and the probed patches (not the corner)
+            values = [_grey_at(grey, uv) for uv in _project(camera, hover.map_T_cam[frame], probes)]
+            asphalt, paint = values[0], values[1:]
+            assert asphalt < 115, (i, c, values)
+            assert min(paint) > asphalt + 60, (i, c, values)
+            checked += 1
+    assert checked >= 12
+
+
+def test_lines_are_worn_and_parked_cars_hide_some_of_them(hover):
+    pieces = [p for line in hover.lot.lines for p in line.pieces]
+    assert any(p.fade < 0.75 for p in pieces) and any(p.fade > 0.9 for p in pieces)
+    assert sum(p.ragged_end for p in pieces) >= 5  # broken segments
+    assert np.any(hover.spot_paint == 0)  # corners worn through
+    assert np.any((hover.spot_paint > 0) & (hover.spot_paint < 0.75))  # and faded ones
+
+    # Rendered: a faded piece is dimmer than a fresh one, both in view and unhidden.
+    frame = 0
+    grey = cv2.cvtColor(hover.render_frame(frame), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    lot_T_cam = hover.world_T_cam[frame]  # the renderer's world is the lot frame
+    cam_T_lot = invert(lot_T_cam)
+    parked = [s for car in hover.lot.cars for s in solids_in(car.lot_T_body, car.shape)]
+    solids = parked + solids_in(hover.manoeuvre.lot_T_vehicle(0.0), hover.vehicle.shape)
+    fresh, faded = [], []
+    for line in hover.lot.lines:
+        for p in line.pieces:
+            if p.end_m - p.start_m < 0.4:
+                continue
+            xy = line.start_xy + line.direction * (p.start_m + p.end_m) / 2
+            point = np.array([[xy[0], xy[1], 0.0]])
+            uv = hover.camera.project(point, cam_T_lot)[0]
+            if not (5 < uv[0] < 955 and 5 < uv[1] < 535) or segments_hit(lot_T_cam[:3, 3], point, solids)[0]:
+                continue
+            if p.fade > 0.9:
+                fresh.append(_grey_at(grey, uv))
+            elif p.fade < 0.6:
+                faded.append(_grey_at(grey, uv))
+    assert fresh and faded
+    assert np.median(faded) < np.median(fresh) - 25
+
+    # Parked cars hide stretches of line (by standing on them or, seen obliquely, by
+    # their height) and some spot corners in view.
+    samples = np.vstack([line.start_xy + line.direction * s for line in hover.lot.lines
+                         for s in np.arange(0.0, line.length_m, 0.1)])
+    samples = np.column_stack([samples, np.zeros(len(samples))])
+    uv = hover.camera.project(samples, cam_T_lot)
+    in_image = (uv[:, 0] > 0) & (uv[:, 0] < 959) & (uv[:, 1] > 0) & (uv[:, 1] < 539)
+    hidden = segments_hit(lot_T_cam[:3, 3], samples, parked)
+    assert len(hover.lot.cars) >= 3 and (in_image & hidden).sum() >= 20
+    in_view, visible = hover.corner_visibility
+    assert np.any(in_view & ~visible)
+
+
+def test_follow_keeps_the_car_in_view():
+    flight = simulate_parking(ParkingConfig(seed=6, width_px=960, follow=True))
+    W, H = flight.camera.width_px, flight.camera.height_px
+    v = flight.vehicle
+    footprint = np.array([[v.length_m - v.rear_overhang_m, v.width_m / 2], [v.length_m - v.rear_overhang_m, -v.width_m / 2],
+                          [-v.rear_overhang_m, -v.width_m / 2], [-v.rear_overhang_m, v.width_m / 2]])
+    for frame in range(flight.frames):
+        cam_T_map = invert(flight.map_T_cam[frame])
+        T = flight.map_T_vehicle(frame)
+        roof = np.column_stack([footprint, np.full(4, v.marker_height_m), np.ones(4)]) @ T.T
+        points = np.vstack([flight.marker_corners_map(frame), roof[:, :3]])
+        uv = flight.camera.project(points, cam_T_map)
+        assert np.all((uv >= 0) & (uv <= (W - 1, H - 1))), frame
+    travel = np.ptp(flight.map_T_cam[:, :2, 3], axis=0)
+    assert travel[0] > 12  # it flies along the aisle with the car
+    # ... and turns with it into the spot (the image top stays along the marker's x axis).
+    image_up = -flight.map_T_cam[:, :2, 1]
+    turned = math.atan2(image_up[-1, 1], image_up[-1, 0]) - math.atan2(image_up[0, 1], image_up[0, 0])
+    assert turned == pytest.approx(flight.vehicle_xy_yaw[-1, 2], abs=math.radians(6))
+
+
+def test_same_seed_same_flight_and_width_changes_only_the_pixels():
+    a = simulate_parking(ParkingConfig(seed=11, width_px=640, frames=30))
+    b = simulate_parking(ParkingConfig(seed=11, width_px=640, frames=30))
+    wide = simulate_parking(ParkingConfig(seed=11, width_px=960, frames=30))
+    other = simulate_parking(ParkingConfig(seed=12, width_px=640, frames=30))
+    assert np.array_equal(a.map_T_cam, b.map_T_cam) and np.array_equal(a.vehicle_xy_yaw, b.vehicle_xy_yaw)
+    assert np.array_equal(a.spot_corners_map, b.spot_corners_map) and np.array_equal(a.spot_paint, b.spot_paint)
+    assert [c.lot_T_body.tolist() for c in a.lot.cars] == [c.lot_T_body.tolist() for c in b.lot.cars]
+    assert np.array_equal(a.render_frame(29), b.render_frame(29))
+    np.testing.assert_allclose(wide.map_T_cam, a.map_T_cam, atol=1e-12)
+    assert np.array_equal(wide.spot_paint, a.spot_paint) and len(wide.lot.cars) == len(a.lot.cars)
+    assert not np.allclose(other.map_T_cam, a.map_T_cam)
+    assert not np.array_equal(other.render_frame(29), a.render_frame(29))
+
+
+def test_cli_rejects_bad_and_foreign_options_with_one_line(tmp_path):
+    for args, option in ((("--target", "trolley"), "--target"), (("--spot-size", "2.5"), "--spot-size"),
+                         (("--wear", "2"), "--wear"), (("--altitude", "2"), "--altitude"),
+                         (("--follow-mode", "smooth", "--follow"), "--follow-mode")):
+        result = _run_cli("parking", "--out", str(tmp_path / "x"), "--frames", "1", "--width", "640", *args)
+        assert result.returncode == 2
+        assert result.stderr.strip().splitlines()[-1].startswith(f"skygraph: error: {option}:"), result.stderr
+    result = _run_cli("paving", "--out", str(tmp_path / "y"), "--frames", "1", "--width", "640", "--occupancy", "0.2")
+    assert result.returncode == 2 and "--occupancy: applies to the parking scenario only" in result.stderr
