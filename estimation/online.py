@@ -1,0 +1,663 @@
+"""Online smoother: the batch smoother's factor graph, solved incrementally, one
+update per frame, each frame reported as it was known right then (causal,
+filtered), not as the whole flight later revises it.
+
+    smoother = OnlineSmoother(site, camera, SmootherOptions())
+    for frame in frames:
+        for estimate in smoother.add(frame, world_T_cam=pnp.get(frame.frame)):
+            ...  # estimate.camera, estimate.targets: this frame, filtered
+    result = smoother.result()  # a SmootherResult, as estimation.smoother.smooth gives
+
+or, for a list of frames, `smooth_online(frames, site, camera, options, pnp)`.
+
+Graph: the batch smoother's (estimation.factors: corner projections,
+bearing-range rigid corners, survey and planar priors, WNOA target motion,
+camera random walk), assembled frame by frame. Solvers:
+
+- `lag_s` a number (default): gtsam.IncrementalFixedLagSmoother. Cameras and
+  target states older than the lag are marginalised, so a frame's cost stays
+  flat. The feature markers (and the calibration, when refined) are
+  re-stamped with the current time at every update and so never
+  marginalised: every frame keeps teaching them the survey's errors, the
+  marginalised frames' information staying on them as linear factors. The
+  newest camera and each track's newest state are re-stamped too, so a gap
+  in the detections longer than the lag still finds the state the next
+  factor links to.
+  Relinearisation is off in this mode: with it on, gtsam 4.3's fixed-lag
+  smoother failed after 30 to 150 frames of our flights (an indeterminate
+  system near a twist, a camera or a marker, at lags of 0.3 to 2 s); with
+  it off, none in 15,000 (scripts/bench_online.py). A variable is thus
+  linearised where it enters, so each one enters at its own optimum: the
+  camera resected on the markers already known (`_resect`), markers and
+  targets from its corner rays met with their planes. Marginalising linear
+  factors is exact, so the filtered estimates do not depend on the lag (the
+  same to 1e-11 m from 0.05 to 3 s); a longer lag only costs time.
+- `lag_s=None`: plain gtsam.ISAM2 over the whole history, relinearising; its
+  cost per frame grows with the flight (scripts/bench_online.py).
+
+Start: frames wait until one shows a feature marker (nothing ties a camera to
+the site before); that frame and the waiting ones are solved as a small batch
+(estimation.graph's initial guess and Levenberg-Marquardt) and enter the
+incremental solver together, their estimates reported at that moment.
+Afterwards new variables start from the PnP pose given for the frame, else
+from the last camera extrapolated at constant velocity, refined as above;
+targets out of view from the motion model's constant-twist prediction.
+
+Target tracks run on through frames without a sighting (the motion model
+bridges them, their std growing); `result()` ends each track at its last
+sighting, as the batch smoother does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Mapping, Sequence
+
+import gtsam
+import numpy as np
+
+from frontend.types import CameraModel, FrameDetections, Site
+from estimation import factors, graph as graphs, keys, noise
+from estimation.types import (
+    CONVERGED,
+    DEGENERATE,
+    FAILED,
+    NO_DATA,
+    CameraState,
+    FeatureState,
+    SmootherOptions,
+    SmootherResult,
+    TargetState,
+    TargetTrack,
+)
+
+DEFAULT_LAG_S = 0.1
+"""Seconds of history the fixed-lag solver keeps (3 frames at 30 fps): the
+estimates do not depend on it (see the module docstring), the cost does."""
+
+_RESECTION_STEPS = 4
+"""Gauss-Newton steps of a new camera on the known markers (from a PnP or
+extrapolated start, the second step already moves it by micrometres)."""
+
+@dataclass(frozen=True)
+class OnlineResult(SmootherResult):
+    """A SmootherResult whose states are the per-frame (filtered) estimates."""
+
+    frame_latency_s: tuple[tuple[int, float], ...] = ()
+    """(frame, seconds) of every add() call that updated the solver: wall time from
+    the detections in to that frame's estimates out."""
+    lag_s: float | None = None
+    """Fixed lag of the solver, seconds; None: iSAM2 over the whole history."""
+
+
+@dataclass(frozen=True)
+class OnlineEstimate:
+    """What one update knew about one frame."""
+
+    frame: int
+    stamp_ns: int
+    camera: CameraState | None
+    """None when the frame shows no marker of the site."""
+    targets: tuple[tuple[str, TargetState], ...]
+    """(target name, state) of every track alive at this frame."""
+
+
+@dataclass
+class _Track:
+    """One target's chain of states in the solver (mutable bookkeeping, not output)."""
+
+    index: int
+    head_frame: int
+    head_stamp_ns: int
+    head_pose: gtsam.Pose3
+    head_twist: np.ndarray
+    states: list[TargetState] = field(default_factory=list)
+
+
+class _Solver:
+    """iSAM2 with or without a fixed lag, behind one interface."""
+
+    def __init__(self, lag_s: float | None, relinearize: bool):
+        params = gtsam.ISAM2Params()  # relinearisation, when on, at gtsam's defaults (0.1, every 10th update)
+        params.enableRelinearization = relinearize
+        # Marginalised factors leave holes; refill them so the factor array stays bounded.
+        params.findUnusedFactorSlots = True
+        self.lag_s = lag_s
+        if lag_s is None:
+            self._isam = gtsam.ISAM2(params)
+            self._fixed_lag = None
+        else:
+            self._fixed_lag = gtsam.IncrementalFixedLagSmoother(lag_s, params)
+            self._isam = None
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps_s: Mapping[int, float]) -> None:
+        if self._fixed_lag is not None:
+            self._fixed_lag.update(graph, values, dict(stamps_s))
+        else:
+            self._isam.update(graph, values)
+
+    @property
+    def _backend(self):
+        return self._fixed_lag if self._fixed_lag is not None else self._isam
+
+    def pose(self, key: int) -> gtsam.Pose3:
+        return self._backend.calculateEstimatePose3(key)
+
+    def point(self, key: int) -> np.ndarray:
+        return self._backend.calculateEstimatePoint3(key)
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._backend.calculateEstimateVector(key)
+
+    def calibration(self, key: int) -> gtsam.Cal3DS2:
+        return self._backend.calculateEstimateCal3DS2(key)
+
+    def covariance(self, key: int) -> np.ndarray:
+        return self._backend.marginalCovariance(key)
+
+
+class OnlineSmoother:
+    """Feed frames in time order with `add`; read each frame's estimate as it comes
+    out, and the whole run with `result`."""
+
+    def __init__(self, site: Site, camera: CameraModel, options: SmootherOptions = SmootherOptions(),
+                 lag_s: float | None = DEFAULT_LAG_S):
+        if lag_s is not None and not (lag_s > 0 and math.isfinite(lag_s)):
+            raise ValueError(f"lag_s: expected a finite number of seconds > 0 (or None), got {lag_s}")
+        self.site, self.camera, self.options = site, camera, options
+        self._solver = _Solver(lag_s, relinearize=lag_s is None)
+        self._calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+        self._pending: list[tuple[FrameDetections, np.ndarray | None]] = []
+        self._started = False
+        self._last: tuple[int, int] | None = None  # (frame, stamp_ns) of the last frame added
+        self._persistent: set[int] = set()
+        self._features: set[int] = set()
+        self._feature_frames: dict[int, int] = {}
+        self._cameras: list[tuple[int, int, gtsam.Pose3]] = []  # the last two (frame, stamp_ns, pose)
+        self._tracks: dict[int, _Track] = {}
+        self._camera_states: list[CameraState] = []
+        self._residual_sigmas: list[float] = []
+        self._initial_error = 0.0
+        self._final_error = 0.0
+        self._unknown = 0
+        self._updates = 0
+        self._latencies: list[tuple[int, float]] = []
+        self._timings = {"bootstrap": 0.0, "update": 0.0, "covariance": 0.0}
+        self._failure: tuple[str, str] | None = None
+        self._degenerate: str | None = None
+        self._seen_any = False
+
+    # ----------------------------------------------------------------------------------
+    # Feeding frames
+
+    def add(self, frame: FrameDetections, world_T_cam: np.ndarray | None = None) -> tuple[OnlineEstimate, ...]:
+        """Take one frame (after every earlier one); return the estimates it releases:
+        usually this frame's; none while no feature marker has been seen yet (or
+        after a failed update); the waiting frames too when the first one is."""
+        started = time.perf_counter()
+        if self._last is not None:
+            if frame.frame <= self._last[0]:
+                raise ValueError(f"frames: expected increasing frame indices, got {frame.frame} after {self._last[0]}")
+            if frame.stamp_ns <= self._last[1]:
+                raise ValueError(
+                    f"stamp_ns: expected to increase with the frame index, got {frame.stamp_ns} at frame "
+                    f"{frame.frame} after {self._last[1]} at frame {self._last[0]}"
+                )
+        self._last = (frame.frame, frame.stamp_ns)
+        if self._failure is not None:
+            return ()
+        problem = graphs.index_problem([frame], self.site, self.camera, self.options)
+        self._unknown += problem.ignored_detections
+        self._seen_any |= bool(problem.observations)
+        try:
+            if not self._started:
+                if problem.observations or self._pending:
+                    self._pending.append((frame, world_T_cam))
+                if not problem.features_seen:
+                    return ()
+                estimates = self._bootstrap()
+            else:
+                estimates = self._step(frame, problem, world_T_cam)
+        except (RuntimeError, IndexError) as error:  # gtsam's exceptions, as pybind11 maps them
+            text = _first_line(error)
+            status = DEGENERATE if "ndetermin" in text else FAILED
+            self._failure = (status, f"incremental update failed at frame {frame.frame} ({text}); "
+                                     f"estimates up to the frame before are kept")
+            return ()
+        if estimates:
+            self._latencies.append((frame.frame, time.perf_counter() - started))
+        return estimates
+
+    def _bootstrap(self) -> tuple[OnlineEstimate, ...]:
+        """The waiting frames as one small batch problem: estimation.graph's guess,
+        LM, then into the incremental solver."""
+        started = time.perf_counter()
+        frames = [f for f, _ in self._pending]
+        given = {f.frame: T for f, T in self._pending if T is not None}
+        self._pending = []
+        problem = graphs.index_problem(frames, self.site, self.camera, self.options)
+        anchor = frames[-1]
+        # Tracks run on to the newest frame, as they will from here on.
+        all_frames = [f.frame for f in frames]
+        spans = {t: tuple(f for f in all_frames if f >= span[0]) for t, span in problem.target_frames.items()}
+        problem = replace(problem, target_frames=spans)
+        initial = graphs.initial_values(problem, given or None, self.options)
+        graph, projections = graphs.build_graph(problem, initial, self.options)
+        values = _levenberg_marquardt(graph, initial, self.options)
+
+        # Every variable enters now: older stamps would have the solver marginalise
+        # the first frames in the very update that adds them.
+        stamps_s = {key: anchor.stamp_ns * 1e-9 for key in values.keys()}
+        self._features.update(problem.features_seen)
+        self._persistent.update(keys.feature_key(m) for m in problem.features_seen)
+        self._persistent.update(keys.feature_corner_key(m, k) for m in problem.features_seen for k in range(keys.CORNERS))
+        if self.options.refine_intrinsics:
+            self._persistent.add(keys.calibration_key())
+        self._solver.update(graph, values, stamps_s)
+        self._updates += 1
+        self._started = True
+        self._timings["bootstrap"] += time.perf_counter() - started
+
+        by_frame: dict[int, list[tuple[graphs.Observation, int]]] = {}
+        for observation, first in projections:
+            by_frame.setdefault(observation.frame, []).append((observation, first))
+            if not observation.is_target:
+                self._feature_frames[observation.marker_index] = self._feature_frames.get(observation.marker_index, 0) + 1
+        for frame in problem.camera_frames:
+            pose = self._solver.pose(keys.camera_key(frame))
+            self._cameras = (self._cameras + [(frame, problem.stamps_ns[frame], pose)])[-2:]
+        for t, span in spans.items():
+            last = span[-1]
+            pose = self._solver.pose(keys.target_pose_key(t, last))
+            self._tracks[t] = _Track(t, last, problem.stamps_ns[last], pose,
+                                     self._solver.vector(keys.target_velocity_key(t, last)))
+
+        estimates = []
+        for frame in all_frames:
+            observed = by_frame.get(frame, [])
+            camera = None
+            if frame in problem.camera_frames:
+                camera = self._camera_state(frame, problem.stamps_ns[frame], graph, initial, observed)
+            targets = tuple(
+                (self.site.targets[t].name, self._target_state(t, frame, problem.stamps_ns[frame], problem.observations))
+                for t, span in spans.items() if frame in span
+            )
+            estimates.append(OnlineEstimate(frame, problem.stamps_ns[frame], camera, targets))
+        return tuple(estimates)
+
+    def _step(self, frame: FrameDetections, problem: graphs.Problem, world_T_cam) -> tuple[OnlineEstimate, ...]:
+        """One frame's variables and factors, one incremental update, its estimates read back."""
+        started = time.perf_counter()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        stamps_s: dict[int, float] = {}
+        now_s = frame.stamp_ns * 1e-9
+        observations = problem.observations
+        site, options = self.site, self.options
+
+        # 1. The camera: a random walk from the last one, starting from its resection
+        # on the markers already known (see `_resect`).
+        guess = None
+        camera_key = keys.camera_key(frame.frame)
+        corner_graphs = [
+            factors.corner_projections(camera_key, graphs.world_corner_keys(o), o.corners_px,
+                                       noise.corner_noise(o.sigma_px, options), self._calibration)
+            for o in observations
+        ]
+        if observations:
+            guess = factors.pose3_from_matrix(world_T_cam) if world_T_cam is not None else self._predict_camera(frame.stamp_ns)
+            known = [(o, g) for o, g in zip(observations, corner_graphs) if not o.is_target and o.marker_index in self._features]
+            guess = self._resect(guess, known)
+            values.insert(camera_key, guess)
+            stamps_s[camera_key] = now_s
+            head_frame, head_stamp, _ = self._cameras[-1]
+            graph.push_back(factors.camera_walk([head_frame, frame.frame], [head_stamp, frame.stamp_ns], options))
+
+        # 2. Feature markers seen for the first time: survey prior, rigid corners.
+        for o in observations:
+            if o.is_target:
+                continue
+            self._feature_frames[o.marker_index] = self._feature_frames.get(o.marker_index, 0) + 1
+            if o.marker_index in self._features:
+                continue
+            marker = site.feature_markers[o.marker_index]
+            corners = graphs.ray_plane(guess, o.ideal_xy, float(marker.site_t_marker[2]))
+            yaw = _yaw_from_corners(corners) if corners is not None else 0.0
+            pose = factors.planar_pose(marker.site_t_marker, yaw)
+            pose_key = keys.feature_key(o.marker_index)
+            corner_keys = [keys.feature_corner_key(o.marker_index, k) for k in range(keys.CORNERS)]
+            values.insert(pose_key, pose)
+            for key, local in zip(corner_keys, factors.marker_corners_local(site.marker_size_m)):
+                values.insert(key, pose.transformFrom(local))
+            graph.push_back(factors.feature_prior(o.marker_index, marker, yaw, options))
+            graph.push_back(factors.rigid_corners(pose_key, corner_keys, site.marker_size_m))
+            self._features.add(o.marker_index)
+            self._persistent.update([pose_key, *corner_keys])
+
+        # 3. Targets: a state per live track (new ones from their first sighting), linked by the motion model.
+        sighted = {o.marker_index: o for o in observations if o.is_target}
+        for t in sorted(set(self._tracks) | set(sighted)):
+            target = site.targets[t]
+            track = self._tracks.get(t)
+            pose_key, twist_key = keys.target_pose_key(t, frame.frame), keys.target_velocity_key(t, frame.frame)
+            o = sighted.get(t)
+            seen = self._target_from_rays(guess, o, target.marker_height_m) if o is not None else None
+            if track is None:
+                if seen is None:  # every ray missed the plane: start under the camera
+                    below = guess.translation().copy()
+                    below[2] = target.marker_height_m
+                    seen = factors.planar_pose(below, 0.0)
+                pose, twist = seen, np.zeros(6)
+                graph.push_back(factors.target_motion(t, target, [frame.frame], [frame.stamp_ns], options))
+            else:
+                dt_s = (frame.stamp_ns - track.head_stamp_ns) * 1e-9
+                predicted = track.head_pose.compose(gtsam.Pose3.Expmap(track.head_twist * dt_s))
+                pose, twist = (seen if seen is not None else predicted), track.head_twist
+                graph.add(gtsam.WnoaMotionFactorPose3(
+                    gtsam.StateData(keys.target_pose_key(t, track.head_frame), keys.target_velocity_key(t, track.head_frame),
+                                    track.head_stamp_ns * 1e-9),
+                    gtsam.StateData(pose_key, twist_key, now_s),
+                    noise.wnoa_psd(target, options)))
+            values.insert(pose_key, pose)
+            values.insert(twist_key, twist)
+            stamps_s[pose_key] = stamps_s[twist_key] = now_s
+            graph.push_back(factors.target_planar_priors(pose_key, target, factors.yaw_of(pose), options))
+            if o is not None:
+                corner_keys = [keys.target_corner_key(t, frame.frame, k) for k in range(keys.CORNERS)]
+                for key, local in zip(corner_keys, factors.marker_corners_local(target.marker_size_m)):
+                    values.insert(key, pose.transformFrom(local))
+                    stamps_s[key] = now_s
+                graph.push_back(factors.rigid_corners(pose_key, corner_keys, target.marker_size_m))
+            if track is None:
+                track = self._tracks[t] = _Track(t, frame.frame, frame.stamp_ns, pose, twist)
+
+        # 4. Corner projections.
+        projections = []
+        for o, corner_graph in zip(observations, corner_graphs):
+            projections.append((o, graph.size()))
+            graph.push_back(corner_graph)
+        if graph.size() == 0:
+            return ()
+
+        # The persistent keys and the chains' heads are never older than now (see the module docstring).
+        for key in self._persistent:
+            stamps_s[key] = now_s
+        if self._cameras:
+            stamps_s[keys.camera_key(self._cameras[-1][0])] = now_s
+        for track in self._tracks.values():
+            if track.head_frame != frame.frame:
+                stamps_s[keys.target_pose_key(track.index, track.head_frame)] = now_s
+                stamps_s[keys.target_velocity_key(track.index, track.head_frame)] = now_s
+
+        initial_values = self._projection_values(projections, values) if projections else None
+        self._solver.update(graph, values, stamps_s)
+        self._updates += 1
+        self._timings["update"] += time.perf_counter() - started
+
+        camera = None
+        if observations:
+            pose = self._solver.pose(keys.camera_key(frame.frame))
+            self._cameras = (self._cameras + [(frame.frame, frame.stamp_ns, pose)])[-2:]
+            camera = self._camera_state(frame.frame, frame.stamp_ns, graph, initial_values, projections)
+        targets = []
+        for t, track in sorted(self._tracks.items()):
+            track.head_frame, track.head_stamp_ns = frame.frame, frame.stamp_ns
+            track.head_pose = self._solver.pose(keys.target_pose_key(t, frame.frame))
+            track.head_twist = self._solver.vector(keys.target_velocity_key(t, frame.frame))
+            targets.append((site.targets[t].name, self._target_state(t, frame.frame, frame.stamp_ns, observations)))
+        return (OnlineEstimate(frame.frame, frame.stamp_ns, camera, tuple(targets)),)
+
+    # ----------------------------------------------------------------------------------
+    # Guesses
+
+    def _predict_camera(self, stamp_ns: int) -> gtsam.Pose3:
+        """The last camera moved on at the velocity of the last two."""
+        _, stamp1, pose1 = self._cameras[-1]
+        if len(self._cameras) < 2:
+            return pose1
+        _, stamp0, pose0 = self._cameras[0]
+        # Not further than two of the last steps: after a gap, the velocity is stale.
+        ratio = min((stamp_ns - stamp1) / (stamp1 - stamp0), 2.0)
+        return pose1.compose(gtsam.Pose3.Expmap(gtsam.Pose3.Logmap(pose0.between(pose1)) * ratio))
+
+    def _resect(self, guess: gtsam.Pose3, known) -> gtsam.Pose3:
+        """Gauss-Newton on the camera alone, the known markers' corners held at their
+        current estimates. With relinearisation off (see `_Solver`) a variable keeps
+        the point it entered at, and so do its projections' robust weights: starting
+        the camera at its own optimum keeps them the weights of its noise."""
+        if not known:
+            return guess
+        camera_key = keys.camera_key(known[0][0].frame)
+        values = gtsam.Values()
+        values.insert(camera_key, guess)
+        for o, _ in known:
+            for key in graphs.world_corner_keys(o):
+                values.insert(key, self._solver.point(key))
+        if self.options.refine_intrinsics:
+            values.insert(keys.calibration_key(), self._solver.calibration(keys.calibration_key()))
+        def error() -> float:
+            return sum(g.error(values) for _, g in known)
+
+        start_error = error()
+        pose = guess
+        for _ in range(_RESECTION_STEPS):
+            H, g = np.zeros((6, 6)), np.zeros(6)
+            for _, corner_graph in known:
+                for i in range(corner_graph.size()):
+                    A, b = corner_graph.at(i).linearize(values).jacobian()
+                    H += A[:, :6].T @ A[:, :6]
+                    g += A[:, :6].T @ b
+            try:
+                step = np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                return guess
+            pose = pose.retract(step)
+            values.update(camera_key, pose)
+            if np.max(np.abs(step)) < 1e-7:
+                break
+        # Gauss-Newton from a start far off (a long gap) may wander: keep the better pose.
+        return pose if error() <= start_error else guess
+
+    @staticmethod
+    def _target_from_rays(camera_pose, observation, height_m: float) -> gtsam.Pose3 | None:
+        corners = graphs.ray_plane(camera_pose, observation.ideal_xy, height_m)
+        if corners is None:
+            return None
+        centre = corners.mean(axis=0)
+        centre[2] = height_m
+        return factors.planar_pose(centre, _yaw_from_corners(corners))
+
+    # ----------------------------------------------------------------------------------
+    # Reading estimates back
+
+    def _projection_values(self, projections, new_values: gtsam.Values) -> gtsam.Values:
+        """Every variable the projections touch, at the guess (new) or the current estimate."""
+        values = gtsam.Values()
+        for o, _ in projections:
+            for key in [keys.camera_key(o.frame), *graphs.world_corner_keys(o)]:
+                if values.exists(key):
+                    continue
+                is_camera = key == keys.camera_key(o.frame)
+                if new_values.exists(key):
+                    values.insert(key, new_values.atPose3(key) if is_camera else new_values.atPoint3(key))
+                else:
+                    values.insert(key, self._solver.pose(key) if is_camera else self._solver.point(key))
+        if self.options.refine_intrinsics:
+            values.insert(keys.calibration_key(), self._solver.calibration(keys.calibration_key()))
+        return values
+
+    def _camera_state(self, frame: int, stamp_ns: int, graph, initial: gtsam.Values, projections) -> CameraState:
+        camera_key = keys.camera_key(frame)
+        estimate = self._projection_values(projections, gtsam.Values())
+        squared, features = [], 0
+        for o, first in projections:
+            features += not o.is_target
+            for i in range(first, first + keys.CORNERS):
+                factor = graph.at(i)
+                residual = _residual_px(factor, estimate)
+                squared.append(residual * residual)
+                self._residual_sigmas.append(residual / o.sigma_px)
+                self._final_error += factor.error(estimate)
+                if initial is not None:
+                    self._initial_error += factor.error(initial)
+        state = CameraState(frame, stamp_ns, estimate.atPose3(camera_key).matrix(), self._covariance(camera_key, frame),
+                            features, float(np.sqrt(np.mean(squared))) if squared else float("nan"))
+        self._camera_states.append(state)
+        return state
+
+    def _target_state(self, t: int, frame: int, stamp_ns: int, observations) -> TargetState:
+        key = keys.target_pose_key(t, frame)
+        pose = self._solver.pose(key)
+        cov6 = self._covariance(key, frame)
+        cov = None if cov6 is None else _translation_cov_world(pose, cov6)
+        observed = any(o.is_target and o.marker_index == t and o.frame == frame for o in observations)
+        state = TargetState(frame, stamp_ns, pose.translation(), factors.yaw_of(pose), cov, observed)
+        self._tracks[t].states.append(state)
+        return state
+
+    def _covariance(self, key: int, frame: int) -> np.ndarray | None:
+        if not self.options.compute_covariance:
+            return None
+        started = time.perf_counter()
+        try:
+            cov = self._solver.covariance(key)
+            if not np.all(np.isfinite(cov)):
+                raise RuntimeError("non-finite covariance")
+        except (RuntimeError, IndexError) as error:
+            if self._degenerate is None:
+                self._degenerate = (f"covariance recovery failed at frame {frame} ({_first_line(error)}): the geometry "
+                                    f"leaves a state free ({len(self._features)} feature markers seen)")
+            cov = None
+        self._timings["covariance"] += time.perf_counter() - started
+        return cov
+
+    # ----------------------------------------------------------------------------------
+    # The whole run
+
+    def result(self) -> OnlineResult:
+        """Everything reported so far, in the batch smoother's structure: a camera per
+        frame with a detection, each track from its first to its last sighting, the
+        feature markers as the last update knows them."""
+        latency = tuple(self._latencies)
+        lag = self._solver.lag_s
+        if not self._started:
+            reason = ("no feature marker seen in any frame: nothing ties the cameras to the site frame"
+                      if self._seen_any else "no frame shows a marker of the site")
+            return OnlineResult(NO_DATA, reason, 0, 0.0, 0.0, unknown_detections=self._unknown, lag_s=lag)
+        tracks = []
+        for t, track in sorted(self._tracks.items()):
+            states = list(track.states)
+            while states and not states[-1].observed:
+                states.pop()
+            tracks.append(TargetTrack(self.site.targets[t].name, self.site.targets[t].marker_id, tuple(states)))
+        features = []
+        # After a failed update the solver cannot be read any more: no feature states then.
+        for m in sorted(self._features) if self._failure is None else ():
+            key = keys.feature_key(m)
+            pose = self._solver.pose(key)
+            cov6 = self._covariance(key, self._last[0])
+            marker = self.site.feature_markers[m]
+            features.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose),
+                                         None if cov6 is None else _translation_cov_world(pose, cov6),
+                                         marker.site_t_marker, self._feature_frames.get(m, 0)))
+        status, reason = CONVERGED, (f"{len(self._camera_states)} cameras, {self._updates} incremental updates "
+                                     f"({'fixed lag %g s' % lag if lag is not None else 'full history'})")
+        if self._failure is not None:
+            status, reason = self._failure
+        elif self._degenerate is not None:
+            status, reason = DEGENERATE, self._degenerate
+        elif self.options.compute_covariance and self._camera_states:
+            weakest = max(self._camera_states, key=lambda c: float(np.max(c.rotation_std_rad)))
+            worst = float(np.max(weakest.rotation_std_rad))
+            if worst > self.options.max_camera_rotation_std_rad:
+                status, reason = DEGENERATE, (
+                    f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
+                    f"{self.options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
+                    f"({len(self._features)} feature markers seen) to fix the camera's attitude")
+        sigmas = np.array(self._residual_sigmas)
+        if status != FAILED and sigmas.size and float(np.median(sigmas)) > self.options.max_median_residual_sigma:
+            status, reason = FAILED, (
+                f"median corner residual {float(np.median(sigmas)):.3g} sigmas at the per-frame estimates: a wrong "
+                f"start or inconsistent data (the survey, the camera model or marker ids)")
+        intrinsics = None
+        if self.options.refine_intrinsics:
+            intrinsics = self._solver.calibration(keys.calibration_key()).vector()
+        return OnlineResult(
+            status=status,
+            reason=reason,
+            iterations=self._updates,
+            initial_error=self._initial_error,
+            final_error=self._final_error,
+            cameras=tuple(self._camera_states),
+            targets=tuple(tracks),
+            features=tuple(features),
+            outlier_corners=int(np.sum(sigmas > self.options.outlier_sigma)),
+            corners=int(sigmas.size),
+            unknown_detections=self._unknown,
+            intrinsics=intrinsics,
+            timings_s=tuple(self._timings.items()),
+            frame_latency_s=latency,
+            lag_s=lag,
+        )
+
+
+def smooth_online(
+    frames: Sequence[FrameDetections],
+    site: Site,
+    camera: CameraModel,
+    options: SmootherOptions = SmootherOptions(),
+    initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+    lag_s: float | None = DEFAULT_LAG_S,
+) -> OnlineResult:
+    """Run OnlineSmoother over frames in frame order; `initial_world_T_cam` (frame ->
+    4x4, e.g. PnP) seeds each frame's camera. The result's states are the per-frame
+    estimates; `initial_error`/`final_error` sum the corner projections' errors at
+    each frame's guess and at its estimate."""
+    smoother = OnlineSmoother(site, camera, options, lag_s)
+    given = initial_world_T_cam or {}
+    ordered = sorted(frames, key=lambda f: f.frame)
+    for a, b in zip(ordered, ordered[1:]):
+        if a.frame == b.frame:
+            raise ValueError(f"frames: expected each frame once, got frame {a.frame} twice")
+    for frame in ordered:
+        smoother.add(frame, given.get(frame.frame))
+    return smoother.result()
+
+
+# --------------------------------------------------------------------------------------
+# Helpers
+
+
+def _levenberg_marquardt(graph, initial, options: SmootherOptions) -> gtsam.Values:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(options.max_iterations)
+    params.setRelativeErrorTol(options.relative_error_tol)
+    params.setAbsoluteErrorTol(options.absolute_error_tol)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
+def _yaw_from_corners(world_corners: np.ndarray) -> float:
+    """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
+    x_axis = (world_corners[1] - world_corners[0]) + (world_corners[2] - world_corners[3])
+    return float(np.arctan2(x_axis[1], x_axis[0]))
+
+
+def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
+    R = pose.rotation().matrix()
+    return R @ cov6[3:, 3:] @ R.T
+
+
+def _residual_px(factor, values) -> float:
+    try:
+        return float(np.linalg.norm(factor.unwhitenedError(values)))
+    except RuntimeError:
+        return float("inf")
+
+
+def _first_line(error: Exception) -> str:
+    """gtsam's message up to its first full stop (its key names run over two lines)."""
+    text = " ".join(str(error).split())
+    if not text:
+        return type(error).__name__
+    return text.split(". ")[0].rstrip(".")
