@@ -17,6 +17,7 @@ from datasets.scene import invert
 from datasets.video import probe_video
 from skygraph.config import load_camera, load_vehicle
 from skygraph.outputs import CAMERA_COLUMNS, read_camera_csv, read_csv
+from skygraph.simulate import parse_noise
 from skygraph.simulate_parking import write_parking_truth
 
 
@@ -238,19 +239,29 @@ def test_lines_are_worn_and_parked_cars_hide_some_of_them(hover):
     assert np.any(in_view & ~visible)
 
 
-def test_follow_keeps_the_car_in_view():
-    flight = simulate_parking(ParkingConfig(seed=6, width_px=960, follow=True))
+def _car_in_view(flight) -> np.ndarray:
+    """F booleans: the roof marker and the car's outline at roof height all in the image."""
     W, H = flight.camera.width_px, flight.camera.height_px
     v = flight.vehicle
-    footprint = np.array([[v.length_m - v.rear_overhang_m, v.width_m / 2], [v.length_m - v.rear_overhang_m, -v.width_m / 2],
-                          [-v.rear_overhang_m, -v.width_m / 2], [-v.rear_overhang_m, v.width_m / 2]])
+    front, back, side = v.length_m - v.rear_overhang_m, -v.rear_overhang_m, v.width_m / 2
+    outline = np.array([[front, side], [front, -side], [back, -side], [back, side]])
+    out = np.empty(flight.frames, dtype=bool)
     for frame in range(flight.frames):
-        cam_T_map = invert(flight.map_T_cam[frame])
-        T = flight.map_T_vehicle(frame)
-        roof = np.column_stack([footprint, np.full(4, v.marker_height_m), np.ones(4)]) @ T.T
+        roof = np.column_stack([outline, np.full(4, v.marker_height_m), np.ones(4)]) @ flight.map_T_vehicle(frame).T
         points = np.vstack([flight.marker_corners_map(frame), roof[:, :3]])
-        uv = flight.camera.project(points, cam_T_map)
-        assert np.all((uv >= 0) & (uv <= (W - 1, H - 1))), frame
+        uv = flight.camera.project(points, invert(flight.map_T_cam[frame]))
+        out[frame] = np.all((uv >= 0) & (uv <= (W - 1, H - 1)))
+    return out
+
+
+def test_hover_keeps_the_whole_manoeuvre_in_view(hover):
+    assert _car_in_view(hover).all()
+    assert np.ptp(hover.map_T_cam[:, :2, 3], axis=0).max() < 0.5  # it holds position
+
+
+def test_follow_keeps_the_car_in_view():
+    flight = simulate_parking(ParkingConfig(seed=6, width_px=960, follow=True))
+    assert _car_in_view(flight).all()
     travel = np.ptp(flight.map_T_cam[:, :2, 3], axis=0)
     assert travel[0] > 12  # it flies along the aisle with the car
     # ... and turns with it into the spot (the image top stays along the marker's x axis).
@@ -283,3 +294,18 @@ def test_cli_rejects_bad_and_foreign_options_with_one_line(tmp_path):
         assert result.stderr.strip().splitlines()[-1].startswith(f"skygraph: error: {option}:"), result.stderr
     result = _run_cli("paving", "--out", str(tmp_path / "y"), "--frames", "1", "--width", "640", "--occupancy", "0.2")
     assert result.returncode == 2 and "--occupancy: applies to the parking scenario only" in result.stderr
+
+
+def test_noise_degrades_the_frame_and_distractor_markers_ride_on_parked_cars():
+    base = dict(seed=4, width_px=1920, frames=3)
+    clean = simulate_parking(ParkingConfig(**base))
+    harsh = simulate_parking(ParkingConfig(**base, degradations=parse_noise("harsh,distractors=6")))
+    a, b = clean.render_frame(2), harsh.render_frame(2)
+    assert np.abs(a.astype(float) - b.astype(float)).mean() > 3
+    assert len(harsh.stray_marker_ids) == min(6, len(harsh.lot.cars)) > 0
+    assert clean.vehicle.marker_id not in harsh.stray_marker_ids
+    found = set(_detect(b))
+    assert clean.vehicle.marker_id in found
+    assert found - {clean.vehicle.marker_id} <= set(harsh.stray_marker_ids)
+    assert found & set(harsh.stray_marker_ids)  # some stray roof markers are in view and readable
+    assert sum(s.name.startswith("debris") for s in harsh.scene.static) == 2  # litter on the lines
