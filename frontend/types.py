@@ -286,3 +286,37 @@ class HomographyObservation:
     @property
     def pairs(self) -> int:
         return len(self.inliers_a_px)
+
+
+@dataclass(frozen=True)
+class SpotObservation:
+    """The visible inner corners of one parking spot in one image.
+
+    A spot's inner corners are where the inner edges of its painted lines meet,
+    numbered 0..3 counter-clockwise seen from above, starting at the corner on
+    the spot's entrance (open) side to the right when entering. `spot_id` is the
+    tool's own tracking id, stable across frames; the map frame is not implied."""
+
+    spot_id: int
+    corner_index: tuple[int, ...]
+    """Which of the spot's corners 0..3 were seen (occluded or worn corners are absent)."""
+    corners_px: np.ndarray
+    """Kx2 pixels of the image as given (distorted), in the order of corner_index."""
+    sigma_px: float = 0.5
+    """1-sigma of each corner coordinate, pixels."""
+
+    def __post_init__(self):
+        k = len(self.corner_index)
+        if not 1 <= k <= 4 or len(set(self.corner_index)) != k or not set(self.corner_index) <= {0, 1, 2, 3}:
+            raise ValueError(f"corner_index: expected distinct corners 0..3, got {self.corner_index}")
+        object.__setattr__(self, "corner_index", tuple(int(i) for i in self.corner_index))
+        object.__setattr__(self, "corners_px", _frozen_array(self.corners_px, (k, 2), "corners_px"))
+
+
+@dataclass(frozen=True)
+class FrameSpots:
+    """Parking spots found in one video frame."""
+
+    frame: int
+    stamp_ns: int
+    spots: tuple[SpotObservation, ...] = ()
