@@ -292,10 +292,11 @@ class HomographyObservation:
 class SpotObservation:
     """The visible inner corners of one parking spot in one image.
 
-    A spot's inner corners are where the inner edges of its painted lines meet,
-    numbered 0..3 counter-clockwise seen from above, starting at the corner on
-    the spot's entrance (open) side to the right when entering. `spot_id` is the
-    tool's own tracking id, stable across frames; the map frame is not implied."""
+    A spot's inner corners are where the inner edges of its painted lines meet
+    (at the open entrance, where each separator's inner edge ends), numbered as
+    a driver entering the spot sees them: 0 entrance-left, 1 entrance-right,
+    2 back-right, 3 back-left (the simulator's truth uses the same order).
+    `spot_id` is the tool's own tracking id, stable across frames."""
 
     spot_id: int
     corner_index: tuple[int, ...]
