@@ -39,10 +39,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="marker detector: auto (default: the AprilTag library for AprilTag families, "
                              "else OpenCV), opencv or apriltag")
     parser.add_argument("--max-frames", metavar="N", type=int, help="stop after the first N frames")
+    aids = parser.add_argument_group(
+        "smoother aids", "used by --method smoother only (the other methods warn and ignore them)")
+    aids.add_argument("--gps", metavar="TARGET=FILE", action="append",
+                      help="a target's GNSS rover log, NMEA or CSV (repeatable, one per target): its antenna taken "
+                           "at the marker centre, converted to the site frame through site.yaml's origin; each fix "
+                           "goes to the frame nearest in time (within half a frame period), moved to that frame's "
+                           "time along the log's velocity")
+    aids.add_argument("--telemetry", metavar="FILE.SRT", type=Path,
+                      help="the drone's DJI SRT file: its GNSS position and abs_alt per frame as loose camera fixes "
+                           "(0.5 m white noise on a learnt, wandering offset; needs site.yaml's origin)")
+    aids.add_argument("--video-start", metavar="UTC-ISO",
+                      help="UTC of the first video frame (ISO 8601, e.g. 2024-06-12T09:30:00.387Z), to put UTC GPS "
+                           "logs on video time; default: from the SRT's clock when --telemetry is given")
+    aids.add_argument("--srt-utc-offset", metavar="HOURS", type=float, default=0.0,
+                      help="the SRT clock's offset from UTC, hours (local = UTC + HOURS): real DJI files hold the "
+                           "drone's local time, e.g. 2 for Central European Summer Time; default 0 (a UTC clock, "
+                           "as skygraph simulate writes)")
+    aids.add_argument("--homography", choices=["klt", "sift", "off"], default="klt",
+                      help="ground homographies for frames with fewer than 4 feature markers (and the frames either "
+                           "side), each to the last keyframe, with the equipment masked out: klt (default; small motion, "
+                           "10-30 ms a pair at 640 px), sift (copes with larger motion; 0.1 s a pair at 640 px, "
+                           "~0.3 s from 960 px up) or off")
     parser.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory (created if missing)")
     from skygraph.mcap_log import add_log_arguments
 
     add_log_arguments(parser)
+    parser.add_argument("--no-report", action="store_true",
+                        help="do not write report.html (the paving QC files, qc.json and <target>_passes.csv / "
+                             "_speed.csv, are written anyway)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,18 +105,27 @@ def run(args: argparse.Namespace) -> int:
     log_settings = log_settings_from_args(args)
     detector = _detector(args, site)
     options = TrackOptions(method=args.method, plane_z0=args.plane_z0, solve=SolveOptions(rts=args.rts))
-    sources = {"video": str(args.video), "camera": str(args.camera), "site": str(args.site)}
+    gps_logs, drone = _load_aids(args, site)
+    pairing = None
+    if args.method == "smoother" and args.homography != "off":
+        from skygraph.aids import GroundPairing, PairingConfig, homography_config
+
+        pairing = GroundPairing(site, camera, PairingConfig(homography_config(args.homography)))
+    sources = {"video": str(args.video), "camera": str(args.camera), "site": str(args.site),
+               **{f"gps:{log.name}": log.source for log in gps_logs},
+               **({"telemetry": str(args.telemetry)} if args.telemetry else {})}
     total = video.frame_count if args.max_frames is None else min(args.max_frames, video.frame_count or args.max_frames)
     args.out.mkdir(parents=True, exist_ok=True)
 
     log_interrupted = False
     with ImageSpool(camera, log_settings, video.fps, directory=args.out) as spool:
         run = track_frames(iter_frames(args.video, stop=args.max_frames), detector, camera, site, options,
-                           video.fps, total, spool)
+                           video.fps, total, spool, pairing)
         if spool.failed:
             warn(f"JPEG encoding failed for {spool.failed} frames: run.mcap has no image of them")
+        aids, aid_record = _join_aids(run, gps_logs, drone, args)
         try:
-            solution, solve_time = solve_run(run, camera, site, options)
+            solution, solve_time = solve_run(run, camera, site, options, aids)
         except ValueError as exc:
             raise InputError(args.video, str(exc)) from None
         if solution.fallback_reason:
@@ -109,14 +143,86 @@ def run(args: argparse.Namespace) -> int:
             log_interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
         log_time = log_clock.read()
     timings = {"pass1": run.timing, "solve": solve_time, "log": log_time}
-    record = summary(run, solution, site, options, timings, sources)
+    record = summary(run, solution, site, options, timings, sources, aid_record)
     if log_interrupted:
         record["log_interrupted"] = True
     write_summary(args.out, record)
+    _write_qc_and_report(args, site)
     _report(run, solution, site, timings)
     if run.partial or log_interrupted:
         raise KeyboardInterrupt  # everything is written: the CLI's one line and exit status 130
     return 0
+
+
+def _load_aids(args: argparse.Namespace, site):
+    """The GPS logs and the drone's telemetry, read and checked before the video is:
+    ([skygraph.aids.FixLog per target], DroneLog or None); [] and None for a method
+    that does not use them (with a warning)."""
+    from skygraph.aids import load_drone_log, load_target_log, log_offset_ns, parse_gps_options, parse_video_start
+    from skygraph.errors import InputError, warn
+
+    named = parse_gps_options(args.gps, site)
+    if args.video_start is not None:
+        parse_video_start(args.video_start)  # a malformed time fails now, not after pass 1
+    if args.method != "smoother":
+        given = [f"--gps {name}" for name, _ in named] + (["--telemetry"] if args.telemetry else [])
+        if given:
+            warn(f"--method {args.method} does not use GPS: {', '.join(given)} ignored (use --method smoother)")
+        if args.homography == "sift":
+            warn(f"--method {args.method} computes no ground homographies: --homography {args.homography} ignored")
+        return [], None
+    if not -14 <= args.srt_utc_offset <= 14:
+        raise InputError("--srt-utc-offset", f"expected hours between -14 and 14, got {args.srt_utc_offset:g}")
+    logs = [load_target_log(name, path, site, args.site) for name, path in named]
+    drone = None if args.telemetry is None else load_drone_log(args.telemetry, site, args.site, args.srt_utc_offset)
+    start = _video_start_ns(args, drone)
+    for log in logs:
+        log_offset_ns(log, start)  # a UTC log without a known video start fails before pass 1
+    return logs, drone
+
+
+def _video_start_ns(args: argparse.Namespace, drone) -> int | None:
+    from skygraph.aids import parse_video_start
+
+    if args.video_start is not None:
+        return parse_video_start(args.video_start)
+    return None if drone is None else drone.video_start_ns
+
+
+def _join_aids(run, gps_logs, drone, args: argparse.Namespace):
+    """(SmootherAids, their record for summary.json) on the frames pass 1 read."""
+    from skygraph.aids import join_fixes, log_offset_ns
+    from skygraph.errors import warn
+    from skygraph.solve import SmootherAids
+
+    frames = [e.frame for e in run.estimates]
+    stamps = [e.stamp_ns for e in run.estimates]
+    start = _video_start_ns(args, drone)
+    record: dict = {}
+    target_gps = {}
+    for log in gps_logs:
+        fixes, report = join_fixes(log, frames, stamps, run.frame_rate_hz, log_offset_ns(log, start))
+        target_gps[log.name] = fixes
+        record.setdefault("gps", {})[log.name] = {"file": log.source, "time_reference": log.time_reference,
+                                                  **report.as_dict()}
+        if report.fixes and not report.joined:
+            span = report.log_span_s
+            warn(f"{log.source}: none of its {report.fixes} fixes falls within the {len(frames)} frames read "
+                 f"(the log runs from {span[0]:.1f} s to {span[1]:.1f} s of video time): check --video-start "
+                 f"or --srt-utc-offset")
+    camera_gps = None
+    if drone is not None:
+        camera_gps, report = join_fixes(drone.fixes, frames, stamps, run.frame_rate_hz)
+        record["telemetry"] = {"file": drone.fixes.source, "white_sigma_m": list(drone.fixes.sigma_m[0]),
+                               **report.as_dict()}
+        if not report.joined:
+            warn(f"{drone.fixes.source}: no entry falls on a frame read: the drone's GPS is not used")
+            camera_gps = None
+    if start is not None and (gps_logs or drone is not None):
+        record["video_start_utc_ns"] = int(start)
+    if gps_logs or drone is not None:
+        record["gps_join"] = "nearest frame within half a frame period, each fix once, moved to the frame time"
+    return SmootherAids(target_gps=target_gps, camera_gps=camera_gps), record
 
 
 def _detector(args: argparse.Namespace, site):
@@ -148,3 +254,17 @@ def _report(run, solution, site, timings) -> None:
     parts += [f"{target.name} {rate(solution.frames_with_target(k))}" for k, target in enumerate(site.targets)]
     stages = ", ".join(f"{name} {t.wall_s:.1f} s" for name, t in timings.items())
     print(f"tracked {run.frames_read} frames with {solution.label} ({stages}): " + ", ".join(parts), file=sys.stderr)
+
+
+def _write_qc_and_report(args: argparse.Namespace, site) -> None:
+    """DIR/qc.json and the paving QC CSVs, then DIR/report.html unless --no-report; both
+    read back only the files the run has written (skygraph.paving_qc, skygraph.report)."""
+    import sys
+
+    from skygraph.paving_qc import write_qc
+
+    write_qc(args.out, site)
+    if not args.no_report:
+        from skygraph.report import write_report
+
+        print(f"report: {write_report(args.out, site)}", file=sys.stderr)

@@ -8,8 +8,10 @@ per-frame PnP estimate. `solve` turns them into the method's estimates:
   PnP marker centres (`SolveOptions.rts` adds its RTS smoother); the camera stays
   PnP's;
 - smoother: estimation.smoother's batch factor graph on every marker corner,
-  its cameras seeded with the PnP poses; a solve that does not end CONVERGED
-  or MAX_ITERATIONS falls back to pnp, and the solution says why.
+  its cameras seeded with the PnP poses, with its optional aids (SmootherAids:
+  ground homographies, target and drone GPS fixes); a solve that does not end
+  CONVERGED or MAX_ITERATIONS falls back to pnp, and the solution says why.
+  The other methods take no aids.
 
 Everything downstream (CSV/TUM files, summary.json, run.mcap) reads only the
 TrackSolution, so no output depends on which method made it.
@@ -25,9 +27,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from estimation.kalman import FilterOptions, filter_track, pnp_measurement_std, rts_smooth
-from estimation.types import SmootherOptions
+from estimation.types import GpsFixes, SmootherOptions
 from frontend.pnp import FrameEstimate
-from frontend.types import CameraModel, FrameDetections, Site, Target
+from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site, Target
 
 METHODS = ("pnp", "filter", "smoother")
 
@@ -58,6 +60,27 @@ class SolveOptions:
     def __post_init__(self):
         if not (math.isfinite(self.marker_height_sigma_m) and self.marker_height_sigma_m > 0):
             raise ValueError(f"marker_height_sigma_m: expected > 0 m, got {self.marker_height_sigma_m}")
+
+
+@dataclass(frozen=True)
+class SmootherAids:
+    """What the smoother may use besides the markers (estimation.smoother.smooth)."""
+
+    homographies: tuple[HomographyObservation, ...] = ()
+    """Ground homographies between frames read (frontend.homography)."""
+    target_gps: Mapping[str, GpsFixes] = field(default_factory=dict)
+    """Target name -> its rover's fixes, joined to frames (site frame)."""
+    camera_gps: GpsFixes | None = None
+    """The drone's fixes, joined to frames (site frame; z barometric)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "homographies", tuple(self.homographies))
+        object.__setattr__(self, "target_gps", MappingProxyType(dict(self.target_gps)))
+
+    @property
+    def given(self) -> bool:
+        """Any aid at all."""
+        return bool(self.homographies or self.target_gps or self.camera_gps is not None)
 
 
 @dataclass(frozen=True)
@@ -180,11 +203,13 @@ def solve(
     camera: CameraModel,
     site: Site,
     options: SolveOptions = SolveOptions(),
+    aids: SmootherAids = SmootherAids(),
 ) -> TrackSolution:
     """The estimates of `method` for every frame read. `detections` and
-    `pnp_estimates` are pass 1's, one each per frame, in video order. Raises
-    ValueError on an unknown method or inconsistent input (e.g. frame times that
-    do not increase)."""
+    `pnp_estimates` are pass 1's, one each per frame, in video order; `aids` are
+    the smoother's (pnp and filter leave them unused). Raises ValueError on an
+    unknown method or inconsistent input (e.g. frame times that do not increase,
+    aids on frames not read or for targets the site lacks)."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     _check(detections, pnp_estimates)
@@ -192,7 +217,7 @@ def solve(
         return pnp_solution(pnp_estimates, site)
     if method == "filter":
         return _filter_solution(pnp_estimates, camera, site, options)
-    return _smoother_solution(detections, pnp_estimates, camera, site, options)
+    return _smoother_solution(detections, pnp_estimates, camera, site, options, aids)
 
 
 # ---------------------------------------------------------------------------
@@ -288,12 +313,14 @@ def _filter_solution(estimates: Sequence[FrameEstimate], camera: CameraModel, si
 
 
 def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
-                       camera: CameraModel, site: Site, options: SolveOptions) -> TrackSolution:
+                       camera: CameraModel, site: Site, options: SolveOptions,
+                       aids: SmootherAids = SmootherAids()) -> TrackSolution:
     # gtsam is imported only when the smoother runs: pnp and filter runs do without it.
     from estimation.smoother import smooth
 
     initial = {e.frame: e.camera.world_T_cam for e in estimates if e.camera.ok}
-    result = smooth(detections, site, camera, options.smoother, initial)
+    result = smooth(detections, site, camera, options.smoother, initial, homographies=aids.homographies,
+                    target_gps=dict(aids.target_gps) or None, camera_gps=aids.camera_gps)
     details = {
         "status": result.status, "reason": result.reason, "iterations": result.iterations,
         "initial_error": _finite_or_none(result.initial_error), "final_error": _finite_or_none(result.final_error),
@@ -301,6 +328,13 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
         "unknown_detections": result.unknown_detections,
         "timings_s": {name: round(seconds, 3) for name, seconds in result.timings_s},
     }
+    if aids.given:
+        details.update(
+            homographies=len(aids.homographies), ground_pairs=result.ground_pairs,
+            ground_outlier_pairs=result.ground_outlier_pairs, gps_fixes=result.gps_fixes,
+            camera_gps_bias_m=(None if result.camera_gps_bias_m is None
+                               else [round(float(v), 3) for v in result.camera_gps_bias_m]),
+        )
     if not result.ok:
         # DEGENERATE estimates come back "not to be trusted", FAILED and NO_DATA with none:
         # the per-frame method, with its own acceptance checks, is the honest answer then.

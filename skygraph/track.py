@@ -2,11 +2,14 @@
 
 1. `track_frames` streams the video once: markers, the per-frame PnP estimate
    (the pnp method's answer, the filter's measurement, the smoother's initial
-   guess), and the log's downscaled JPEGs into an ImageSpool on disk. It keeps
-   every FrameDetections and FrameEstimate (a few kB a frame), never a frame.
+   guess), the log's downscaled JPEGs into an ImageSpool on disk, and, for the
+   smoother, the ground homographies of the frames with few feature markers
+   (skygraph.aids.GroundPairing). It keeps every FrameDetections and
+   FrameEstimate (a few kB a frame), never a frame (the pairing keeps two).
    Ctrl-C ends it early with what it has (`TrackRun.partial`).
-2. `solve_run` runs the method (skygraph.solve) on what pass 1 kept; a partial
-   run or a Ctrl-C during a slow solve falls back to pnp, and says so.
+2. `solve_run` runs the method (skygraph.solve) on what pass 1 kept, with the
+   smoother's aids (homographies, GPS fixes); a partial run or a Ctrl-C during
+   a slow solve falls back to pnp, and says so.
 3. `write_outputs` (CSV, TUM) and `log_run` (run.mcap, in log-time order) read
    only the TrackSolution; `summary` adds the counts and times of each stage.
 """
@@ -24,9 +27,11 @@ import numpy as np
 
 from estimation.metrics import update_rate_hz
 from frontend.pnp import FrameEstimate, PnPConfig, estimate_frame
-from frontend.types import CameraModel, FrameDetections, Site
+from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from skygraph.outputs import write_camera_csv, write_json, write_target_csv, write_tum
-from skygraph.solve import METHODS, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve
+from skygraph.solve import (
+    METHODS, SmootherAids, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve,
+)
 
 #: Methods whose solve is quick enough to run on what an interrupted pass 1 read.
 QUICK_METHODS = ("pnp", "filter")
@@ -48,6 +53,16 @@ class ImageStore(Protocol):
     def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool: ...
 
     def jpeg(self, frame: int) -> bytes | None: ...
+
+
+class Pairing(Protocol):
+    """What pass 1 offers each frame for ground homographies (skygraph.aids.GroundPairing)."""
+
+    observations: list[HomographyObservation]
+
+    def offer(self, detections: FrameDetections, image: np.ndarray) -> float: ...
+
+    def counts(self) -> dict: ...
 
 
 class FrameLog(Protocol):
@@ -113,6 +128,10 @@ class TrackRun:
     timing: Timing
     partial: bool = False
     """True when Ctrl-C ended pass 1 before the end of the video."""
+    homographies: tuple[HomographyObservation, ...] = ()
+    """Ground homographies between frames read (when pass 1 was given a pairing)."""
+    homography_counts: dict | None = None
+    """The pairing's counts (skygraph.aids.GroundPairing.counts), None without one."""
 
     @property
     def frames_read(self) -> int:
@@ -142,9 +161,11 @@ def track_frames(
     frame_rate_hz: float,
     total_frames: int | None = None,
     images: ImageStore | None = None,
+    pairing: Pairing | None = None,
 ) -> TrackRun:
     """Pass 1 over `frames`: detections and per-frame PnP for each, and the frame offered
-    to `images`. Ctrl-C stops it: the run so far comes back with partial=True."""
+    to `images` and to `pairing`. Ctrl-C stops it: the run so far comes back with
+    partial=True."""
     from tqdm import tqdm
 
     known_ids = site.known_ids()
@@ -165,6 +186,8 @@ def track_frames(
             stages = (("detect", detected - started), ("estimate", estimated - detected))
             if images is not None and images.offer(video_frame.frame, video_frame.stamp_ns, video_frame.image):
                 stages += (("jpeg", time.perf_counter() - estimated),)
+            if pairing is not None:
+                stages += (("homography", pairing.offer(found, video_frame.image)),)
             rows.append((found, estimate, stages))
             cameras += estimate.camera.ok
             progress.update(1)
@@ -177,23 +200,35 @@ def track_frames(
         close = getattr(frames, "close", None)
         if close is not None:
             close()  # releases the video decoder now, not whenever the generator is collected
+    homographies: tuple[HomographyObservation, ...] = ()
+    if pairing is not None and rows:
+        # A Ctrl-C inside offer() may leave a pair to a frame that was never recorded.
+        last = rows[-1][0].frame
+        homographies = tuple(h for h in pairing.observations if h.frame_b <= last)
     return TrackRun(tuple(r[0] for r in rows), tuple(r[1] for r in rows), tuple(r[2] for r in rows), frame_rate_hz,
-                    clock.read(), partial)
+                    clock.read(), partial, homographies, None if pairing is None else pairing.counts())
 
 
-def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOptions) -> tuple[TrackSolution, Timing]:
+def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOptions,
+              aids: SmootherAids | None = None) -> tuple[TrackSolution, Timing]:
     """The method's solution of what pass 1 read, and how long it took. A partial run
     is solved only by a quick method (pnp, filter); a slow one (the smoother) gives way
-    to pnp then, as it does when Ctrl-C stops it. Raises ValueError on inconsistent
-    input (see skygraph.solve.solve); KeyboardInterrupt only from the pnp fallback itself."""
+    to pnp then, as it does when Ctrl-C stops it. The smoother gets `aids` (GPS
+    fixes) and the run's homographies. Raises ValueError on inconsistent input (see
+    skygraph.solve.solve); KeyboardInterrupt only from the pnp fallback itself."""
     clock = Stopwatch()
     if run.partial and options.method not in QUICK_METHODS:
         solution = pnp_solution(run.estimates, site, options.method,
                                 f"interrupted after {run.frames_read} frames: the {options.method} is not run on a "
                                 f"partial flight; these are the per-frame pnp estimates")
         return solution, clock.read()
+    aids = SmootherAids() if aids is None else aids
+    if run.homographies:
+        from dataclasses import replace
+
+        aids = replace(aids, homographies=aids.homographies + run.homographies)
     try:
-        solution = solve(options.method, run.detections, run.estimates, camera, site, options.solve)
+        solution = solve(options.method, run.detections, run.estimates, camera, site, options.solve, aids)
     except KeyboardInterrupt:
         solution = pnp_solution(run.estimates, site, options.method,
                                 f"interrupted during the {options.method} solve; these are the per-frame pnp estimates")
@@ -222,10 +257,11 @@ def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: Image
 
 
 def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOptions,
-            timings: dict[str, Timing], sources: dict[str, str] | None = None) -> dict:
+            timings: dict[str, Timing], sources: dict[str, str] | None = None, aids: dict | None = None) -> dict:
     """summary.json: the method's counts and Equation 5 update rates (Hz) from the frames
-    with an estimate, why the others have none, what pass 1 measured, and the wall
-    and CPU time of each stage (`timings`: stage name -> Timing)."""
+    with an estimate, why the others have none, what pass 1 measured, the aids
+    (`aids`: GPS joins as the caller reports them; the homography counts of pass 1),
+    and the wall and CPU time of each stage (`timings`: stage name -> Timing)."""
     missing: dict[str, Counter] = {"camera": Counter(), **{t.name: Counter() for t in site.targets}}
     for measured, solved in zip(run.estimates, solution.frames):
         if solved.camera is None:
@@ -243,6 +279,9 @@ def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOp
     rms = [c.reprojection_rms_px for c in camera_ok]
     wall = sum(t.wall_s for t in timings.values())
     cpu = sum(t.cpu_s for t in timings.values())
+    aid_record = dict(aids or {})
+    if run.homography_counts is not None:
+        aid_record["homographies"] = run.homography_counts
     return {
         "method": options.method,
         **({"rts": options.solve.rts} if options.method == "filter" else {}),
@@ -263,6 +302,7 @@ def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOp
             "frames_with_estimate": {t.name: sum(e.targets[k].ok for e in run.estimates)
                                      for k, t in enumerate(site.targets)},
         },
+        **({"aids": aid_record} if aid_record else {}),
         **({"solver": dict(solution.details)} if solution.details else {}),
         "reprojection_rms_px_median": float(np.median(rms)) if rms else None,
         "feature_markers_used_mean": float(np.mean([c.markers_used for c in camera_ok])) if camera_ok else None,
