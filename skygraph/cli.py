@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "evaluate": "compare estimates with ground truth",
     "replay": "print an MCAP log's topics and export its CSVs",
     "demo": "simulate, track, evaluate and report on a built-in flight",
+    "report": "write the HTML report of track output directories",
 }
 
 

@@ -1,8 +1,9 @@
 """`skygraph demo`: the main job end to end on a built-in simulated flight.
 
 Simulate a paving flight, track it with every method built so far, evaluate
-each against the truth, and print the comparison. Each step is the same
-subcommand a user would run, so the demo exercises the real CLI paths.
+each against the truth, print the comparison and write one report of them all
+(DIR/report.html). Each step is the same subcommand a user would run, so the
+demo exercises the real CLI paths.
 """
 
 from __future__ import annotations
@@ -58,10 +59,11 @@ def run(args: argparse.Namespace) -> int:
     for name, extra, what in METHODS:
         estimate = out / name
         _step(f"track: {what}", ["track", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"),
-                                 "--site", str(flight / "site.yaml"), *extra, "--out", str(estimate)])
+                                 "--site", str(flight / "site.yaml"), *extra, "--no-report", "--out", str(estimate)])
         _step(f"evaluate {name}", ["evaluate", "--estimate", str(estimate), "--truth", str(flight)])
         rows.append((name, what, json.loads((estimate / "metrics.json").read_text())))
     _print_comparison(rows)
+    _write_report(out, flight)
     print(f"\nEverything is in {out}/", file=sys.stderr)
     return 0
 
@@ -78,3 +80,16 @@ def _print_comparison(rows) -> None:
             h = m["horizontal"]
             coverage = "n/a" if m["coverage"] is None else f"{100 * m['coverage']:.1f}%"
             print(f"{name:<10} {target:<10} {coverage:>8} {_cm(h['p50'])} {_cm(h['p95'])} {_cm(h['rms'])}  {what}")
+
+
+def _write_report(out: Path, flight: Path) -> None:
+    """One report of every method, against the flight's truth, at DIR/report.html."""
+    from skygraph.config import load_site
+    from skygraph.report import write_comparison
+
+    print("\n== report: every method against the truth", flush=True)
+    started = time.perf_counter()
+    path = write_comparison(out / "report.html", load_site(flight / "site.yaml"),
+                            {name: out / name for name, _, _ in METHODS}, flight,
+                            title="skygraph demo: every method on a simulated paving flight")
+    print(f"   {path} ({time.perf_counter() - started:.1f} s)", flush=True)

@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from skygraph.mcap_log import add_log_arguments
 
     add_log_arguments(parser)
+    parser.add_argument("--no-report", action="store_true",
+                        help="do not write report.html (the paving QC files, qc.json and <target>_passes.csv / "
+                             "_speed.csv, are written anyway)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
     if log_interrupted:
         record["log_interrupted"] = True
     write_summary(args.out, record)
+    _write_qc_and_report(args, site)
     _report(run, solution, site, timings)
     if run.partial or log_interrupted:
         raise KeyboardInterrupt  # everything is written: the CLI's one line and exit status 130
@@ -250,3 +254,17 @@ def _report(run, solution, site, timings) -> None:
     parts += [f"{target.name} {rate(solution.frames_with_target(k))}" for k, target in enumerate(site.targets)]
     stages = ", ".join(f"{name} {t.wall_s:.1f} s" for name, t in timings.items())
     print(f"tracked {run.frames_read} frames with {solution.label} ({stages}): " + ", ".join(parts), file=sys.stderr)
+
+
+def _write_qc_and_report(args: argparse.Namespace, site) -> None:
+    """DIR/qc.json and the paving QC CSVs, then DIR/report.html unless --no-report; both
+    read back only the files the run has written (skygraph.paving_qc, skygraph.report)."""
+    import sys
+
+    from skygraph.paving_qc import write_qc
+
+    write_qc(args.out, site)
+    if not args.no_report:
+        from skygraph.report import write_report
+
+        print(f"report: {write_report(args.out, site)}", file=sys.stderr)
