@@ -5,8 +5,8 @@
 reads everything from files in the output directories (skygraph.report_data),
 so it does not depend on how the estimates were made, and writes
 DIR/report.html: one page, figures embedded as PNG, no script, no external
-file. Its sections are skygraph.report_sections.SECTIONS, each shown only when
-it has something to show (accuracy needs a truth; paving QC needs targets).
+file. Its sections are SECTIONS, each shown only when it has something to show
+(accuracy needs a truth; paving QC needs targets).
 """
 
 from __future__ import annotations
@@ -20,8 +20,15 @@ from skygraph.errors import InputError, SkygraphError
 from skygraph.outputs import atomic_write_text
 from skygraph.report_data import ReportData, RunData, load_run, load_truth, truth_dir_from_metrics
 from skygraph.report_html import Section, esc, page_html
+from skygraph.report_paving import paving_qc_section
+from skygraph.report_sections import accuracy_section, overview_section, site_map_section
 
 REPORT_FILE = "report.html"
+
+#: The sections in page order: each builder shows its product or returns None. Parking adds its own.
+SECTIONS: tuple[Callable[[ReportData], Section | None], ...] = (
+    overview_section, site_map_section, accuracy_section, paving_qc_section,
+)
 
 
 def write_report(out_dir: str | Path, site: Site, truth_dir: str | Path | None = None,
@@ -79,7 +86,6 @@ def render_report(data: ReportData, sections: Sequence[Callable[[ReportData], Se
     import matplotlib
 
     from skygraph import __version__
-    from skygraph.report_sections import SECTIONS
 
     built = []
     with matplotlib.rc_context({"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -104,6 +105,32 @@ def note_html(text: str, kind: str = "note") -> str:
 
 def swatch(colour: str) -> Raw:
     return Raw(f'<span class="swatch" style="background:{esc(colour)}"></span>')
+
+
+# ---------------------------------------------------------------------------
+# numbers in cells and tiles
+
+
+def fmt(value, digits: int = 1, unit: str = "") -> str:
+    """A number to `digits` decimals with its unit; an en dash when unknown."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{value:.{digits}f}{unit}"
+
+
+def cm(value_m) -> str:
+    """Metres as centimetres, one decimal."""
+    return fmt(None if value_m is None else 100 * value_m, 1)
+
+
+def pct(share) -> str:
+    """A share (0..1) as a percentage, one decimal."""
+    return fmt(None if share is None else 100 * share, 1)
+
+
+def run_cell(index: int, run) -> Raw:
+    """A run's colour swatch and label (run: skygraph.report_data.RunData)."""
+    return Raw(swatch(run_colour(index)).text + esc(run.label))
 
 
 _CSS = """

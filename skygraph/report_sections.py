@@ -1,40 +1,22 @@
-"""The report's sections, one builder per product: ReportData -> Section, or None when it has nothing to show.
+"""The report's sections common to every product: overview, site map, accuracy against a truth.
 
-SECTIONS lists them in page order; a new product (parking) adds its builder
-there. Builders read only ReportData (what the output directories hold) and
-make their figures with skygraph.report_html.
+A section builder takes the ReportData (what the output directories hold) and
+returns a Section, or None when it has nothing to show; skygraph.report.SECTIONS
+puts them in page order, with each product's own (skygraph.report_paving).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable
 
 import numpy as np
 
 from estimation.metrics import P_1SIGMA, P_2SIGMA, PERCENTILES, join_by_frame
-from skygraph.report_data import QcView, ReportData, RunData
+from skygraph.report_data import ReportData, RunData
 from skygraph.report_html import (
-    TRUTH_COLOUR, Raw, Section, esc, figure_html, new_figure, note_html, run_colour, swatch, table_html, tiles_html,
+    TRUTH_COLOUR, Raw, Section, cm, esc, figure_html, fmt, new_figure, note_html, pct, run_cell, run_colour,
+    table_html, tiles_html,
 )
-
-
-def _fmt(value, digits: int = 1, unit: str = "") -> str:
-    if value is None or (isinstance(value, float) and not math.isfinite(value)):
-        return "–"
-    return f"{value:.{digits}f}{unit}"
-
-
-def _cm(value_m) -> str:
-    return _fmt(None if value_m is None else 100 * value_m, 1)
-
-
-def _pct(share) -> str:
-    return _fmt(None if share is None else 100 * share, 1)
-
-
-def _run_cell(index: int, run: RunData) -> Raw:
-    return Raw(swatch(run_colour(index)).text + esc(run.label))
 
 
 # ---------------------------------------------------------------------------
@@ -81,18 +63,18 @@ def _overview_tiles(data: ReportData, run: RunData) -> list[tuple[str, str, str]
     for name, hz in rates.items():
         n = s.get("frames_with_camera") if name == "camera" else (s.get("frames_with_estimate") or {}).get(name)
         share = f"{n}/{frames} frames" if n is not None and frames else ""
-        tiles.append((f"{name} update rate", _fmt(hz, 1, " Hz"), f"{run.label}: {share}"))
+        tiles.append((f"{name} update rate", fmt(hz, 1, " Hz"), f"{run.label}: {share}"))
     evaluation = data.evaluations.get(run.label)
     if evaluation is not None and not isinstance(evaluation, str):
         for name, m in evaluation.targets.items():
             if m.horizontal.n:
-                tiles.append((f"{name} error, 95 %", f"{_cm(m.horizontal.p95)} cm",
-                              f"horizontal, {run.label}; median {_cm(m.horizontal.p50)} cm"))
+                tiles.append((f"{name} error, 95 %", f"{cm(m.horizontal.p95)} cm",
+                              f"horizontal, {run.label}; median {cm(m.horizontal.p50)} cm"))
             else:
                 tiles.append((f"{name} error, 95 %", "–", f"{run.label}: no estimate to compare"))
     if s.get("wall_time_s") is not None:
         fps = s.get("frames_per_second_processed")
-        tiles.append(("processing time", _fmt(s["wall_time_s"], 1, " s"),
+        tiles.append(("processing time", fmt(s["wall_time_s"], 1, " s"),
                       f"{run.label}: {fps:g} frames/s" if fps else run.label))
     return tiles
 
@@ -106,7 +88,7 @@ def _runs_table(data: ReportData) -> str:
         rates = s.get("update_rate_hz") or {}
 
         def counted(n, hz):
-            return "–" if n is None else f"{n} ({_fmt(hz, 1)} Hz)"
+            return "–" if n is None else f"{n} ({fmt(hz, 1)} Hz)"
 
         method = s.get("method", "–") + (" + RTS" if s.get("rts") else "") + (" z=0" if s.get("plane_z0") else "")
         solver = s.get("solver") or {}
@@ -114,12 +96,12 @@ def _runs_table(data: ReportData) -> str:
         timings = s.get("timings") or {}
         stages = ", ".join(f"{k} {v.get('wall_s', 0):.1f}" for k, v in timings.items() if isinstance(v, dict))
         rows.append((
-            _run_cell(i, run), method, s.get("frames_read", "–"),
+            run_cell(i, run), method, s.get("frames_read", "–"),
             counted(s.get("frames_with_camera"), rates.get("camera")),
             *(counted((s.get("frames_with_estimate") or {}).get(n), rates.get(n)) for n in names),
-            _fmt(s.get("reprojection_rms_px_median"), 2), _fmt(s.get("feature_markers_used_mean"), 1),
+            fmt(s.get("reprojection_rms_px_median"), 2), fmt(s.get("feature_markers_used_mean"), 1),
             status or "–",
-            Raw(f"{_fmt(s.get('wall_time_s'), 1)}<br><small>{esc(stages)}</small>") if stages else "–",
+            Raw(f"{fmt(s.get('wall_time_s'), 1)}<br><small>{esc(stages)}</small>") if stages else "–",
         ))
     return table_html(header, rows, numeric_from=2,
                       caption="Frames with an estimate and the update rate (the paving paper's Equation 5: "
@@ -157,7 +139,7 @@ def _missing_rows(data: ReportData) -> list:
         for item, reasons in (run.summary.get("missing") or {}).items():
             for reason, count in list(reasons.items())[:3]:
                 shared.setdefault((item, reason, count), []).append(i)
-    return [(Raw("<br>".join(_run_cell(i, data.runs[i]).text for i in runs)), item, reason, count)
+    return [(Raw("<br>".join(run_cell(i, data.runs[i]).text for i in runs)), item, reason, count)
             for (item, reason, count), runs in shared.items()]
 
 
@@ -308,13 +290,13 @@ def _feature_table(data: ReportData) -> str:
     header += [f"{run.label} − surveyed cm" for run, _ in estimated]
     rows = []
     for m in site.feature_markers:
-        row = [m.marker_id, *(f"{v:.3f}" for v in m.site_t_marker), _cm(m.sigma_m)]
+        row = [m.marker_id, *(f"{v:.3f}" for v in m.site_t_marker), cm(m.sigma_m)]
         if true_by_id:
             true = true_by_id.get(m.marker_id)
-            row.append(_cm(float(np.hypot(*(true.site_t_marker[:2] - m.site_t_marker[:2])))) if true else "–")
+            row.append(cm(float(np.hypot(*(true.site_t_marker[:2] - m.site_t_marker[:2])))) if true else "–")
         for _, positions in estimated:
             xy = positions.get(m.marker_id)
-            row.append(_cm(float(np.hypot(*(np.array(xy) - m.site_t_marker[:2])))) if xy else "–")
+            row.append(cm(float(np.hypot(*(np.array(xy) - m.site_t_marker[:2])))) if xy else "–")
         rows.append(row)
     return table_html(header, rows, caption="Feature markers (horizontal offsets in centimetres).")
 
@@ -377,9 +359,9 @@ def _metrics_table(data: ReportData) -> str:
             continue
         for name, m in evaluation.targets.items():
             h, c = m.horizontal, m.calibration
-            rows.append((_run_cell(i, run), name, m.n_estimated, _pct(m.coverage), _cm(h.p50), _cm(h.p75),
-                         _cm(h.p95), _cm(h.rms), _cm(h.max), _cm(m.vertical.rms), _pct(c.axis_within_1sigma),
-                         _pct(c.axis_within_2sigma)))
+            rows.append((run_cell(i, run), name, m.n_estimated, pct(m.coverage), cm(h.p50), cm(h.p75),
+                         cm(h.p95), cm(h.rms), cm(h.max), cm(m.vertical.rms), pct(c.axis_within_1sigma),
+                         pct(c.axis_within_2sigma)))
     if not rows:
         return ""
     return table_html(
@@ -398,8 +380,8 @@ def _camera_table(data: ReportData) -> str:
         if evaluation is None or isinstance(evaluation, str) or evaluation.camera is None:
             continue
         cam = evaluation.camera
-        rows.append((_run_cell(i, run), cam.n_estimated, _pct(cam.coverage), _cm(cam.position_3d.p50),
-                     _cm(cam.position_3d.p95), _fmt(cam.rotation_deg.p50, 3), _fmt(cam.rotation_deg.p95, 3)))
+        rows.append((run_cell(i, run), cam.n_estimated, pct(cam.coverage), cm(cam.position_3d.p50),
+                     cm(cam.position_3d.p95), fmt(cam.rotation_deg.p50, 3), fmt(cam.rotation_deg.p95, 3)))
     if not rows:
         return ""
     return table_html(("run", "frames", "coverage %", "position p50 cm", "position p95 cm", "rotation p50 °",
@@ -487,243 +469,3 @@ def _calibration_figure(name: str, calibrated) -> str:
                        f"ideal {100 * P_1SIGMA:.1f} % and {100 * P_2SIGMA:.1f} % (dashed); right: errors divided by "
                        f"their σ against a standard normal (wider than it: σ too small; narrower: too cautious). "
                        f"Values beyond ±6 are drawn at ±6.")
-
-
-# ---------------------------------------------------------------------------
-# paving QC
-
-
-def _compass(heading_deg) -> str:
-    if heading_deg is None:
-        return "–"
-    bearing = (90.0 - heading_deg) % 360
-    return ("N", "NE", "E", "SE", "S", "SW", "W", "NW")[int((bearing + 22.5) // 45) % 8]
-
-
-def qc_run_index(data: ReportData) -> int:
-    """The run whose QC is shown in detail: the most accurate against the truth (lowest
-    mean p95 over the targets) when there is one, else the first run."""
-    best, best_p95 = 0, math.inf
-    for i, run in enumerate(data.runs):
-        evaluation = data.evaluations.get(run.label)
-        if evaluation is None or isinstance(evaluation, str) or not evaluation.targets:
-            continue
-        p95 = [m.horizontal.p95 for m in evaluation.targets.values()]
-        value = float(np.mean(p95)) if all(math.isfinite(v) for v in p95) else math.inf
-        if value < best_p95:
-            best, best_p95 = i, value
-    return best
-
-
-def paving_qc_section(data: ReportData) -> Section | None:
-    index = qc_run_index(data)
-    run = data.runs[index]
-    if not run.qc:
-        return None
-    truth_qc = data.truth.qc if data.truth is not None else {}
-    parts = []
-    if len(data.runs) > 1:
-        why = " (the most accurate run against the truth)" if index != 0 or data.truth is not None else ""
-        parts.append(f"<p>Quality-control products from the <b>{esc(run.label)}</b> estimates{esc(why)}; "
-                     f"the other runs are compared at the end of each target.</p>")
-    settings = run.qc_settings or {}
-    stops = settings.get("stops") or {}
-    passes = settings.get("passes") or {}
-    for target in data.site.targets:
-        view = run.qc.get(target.name)
-        if view is None:
-            continue
-        parts.append(f"<h3>{esc(target.name)} ({esc(target.kind)})</h3>")
-        if view.record.get("note"):
-            parts.append(note_html(view.record["note"]))
-            continue
-        parts.append(tiles_html(_qc_tiles(view)))
-        if view.pass_map is not None:
-            parts.append(_pass_map_block(data, target.name, view, truth_qc.get(target.name), passes))
-        if len(view.speed_t_s):
-            parts.append(_speed_figure(target.name, view, truth_qc.get(target.name), stops, run_colour(index)))
-            parts.append(_stops_table(view))
-        if len(data.runs) > 1 or truth_qc.get(target.name) is not None:
-            parts.append(_qc_comparison(data, target.name))
-    return Section("paving-qc", "Paving QC", "".join(parts))
-
-
-def _qc_tiles(view: QcView) -> list[tuple[str, str, str]]:
-    r = view.record
-    speed = r.get("speed") or {}
-    stops = r.get("stops") or []
-    tiles = [
-        ("distance travelled", _fmt(r.get("distance_m"), 1, " m"),
-         f"{_fmt(r.get('start_t'), 1)}–{_fmt(r.get('end_t'), 1)} s"),
-        ("working speed", _fmt(speed.get("median_moving_m_per_min"), 1, " m/min"),
-         f"median while moving; max {_fmt(speed.get('max_m_per_min'), 1)}"),
-        ("stops", str(len(stops)), f"{_fmt(r.get('stopped_s'), 1)} s standing in all"),
-    ]
-    p = r.get("passes")
-    if p:
-        by_count = p.get("area_by_count_m2") or {}
-        two_plus = sum(v for k, v in by_count.items() if int(k) >= 2)
-        tiles += [
-            ("passes", str(p.get("count", "–")),
-             f"{p.get('working_width_m')} m working width"
-             + (" (assumed)" if p.get("working_width_source") == "default" else "")),
-            ("area covered", _fmt(p.get("covered_area_m2"), 1, " m²"),
-             f"{_fmt(two_plus, 1)} m² twice or more; most {p.get('max_count', '–')}×"),
-        ]
-    return tiles
-
-
-def _pass_colours(max_count: int):
-    from matplotlib.colors import BoundaryNorm, ListedColormap
-    import matplotlib as mpl
-
-    top = max(max_count, 1)
-    # Light for one pass, dark for many; a cell never rolled stays the page's white.
-    colours = [mpl.colormaps["viridis_r"](0.08 + 0.84 * k / max(top - 1, 1)) for k in range(top)]
-    return ListedColormap(colours), BoundaryNorm(np.arange(0.5, top + 1.5), top)
-
-
-def _pass_map_block(data: ReportData, name: str, view: QcView, truth: QcView | None, settings: dict) -> str:
-    p = view.record.get("passes") or {}
-    maps = [(view.pass_map, "estimate")]
-    if truth is not None and truth.pass_map is not None and truth.pass_map.counts.size:
-        maps.append((truth.pass_map, "truth"))
-    top = max(int(m.counts.max()) if m.counts.size else 0 for m, _ in maps)
-    cmap, norm = _pass_colours(top)
-    extents = [(m.x0_m, m.x0_m + m.shape[1] * m.cell_m, m.y0_m, m.y0_m + m.shape[0] * m.cell_m)
-               for m, _ in maps if m.counts.size]
-    if not extents:
-        return note_html(f"{name}: no pass: the machine did not move")
-    x0, x1 = min(e[0] for e in extents) - 1, max(e[1] for e in extents) + 1
-    y0, y1 = min(e[2] for e in extents) - 1, max(e[3] for e in extents) + 1
-    panel_w = 10.0 / len(maps) if (x1 - x0) < 2.2 * (y1 - y0) else 10.0
-    side_by_side = panel_w < 10.0
-    rows, cols = (1, len(maps)) if side_by_side else (len(maps), 1)
-    height = float(np.clip(panel_w * (y1 - y0) / (x1 - x0), 2.2, 4.5)) * rows + 0.8
-    fig, axes = new_figure(10.0, height, rows, cols)
-    image = None
-    for ax, (m, title) in zip(axes.ravel(), maps):
-        if m.counts.size:
-            image = ax.imshow(np.ma.masked_equal(m.counts, 0), origin="lower", cmap=cmap, norm=norm,
-                              extent=(m.x0_m, m.x0_m + m.shape[1] * m.cell_m, m.y0_m, m.y0_m + m.shape[0] * m.cell_m),
-                              interpolation="nearest", zorder=2)
-        for marker in data.site.feature_markers:
-            x, y = marker.site_t_marker[:2]
-            if x0 <= x <= x1 and y0 <= y <= y1:
-                ax.plot(x, y, marker="s", color="#333333", markersize=4)
-        ax.set_xlim(x0, x1)
-        ax.set_ylim(y0, y1)
-        ax.set_aspect("equal")
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-    if image is not None:
-        bar = fig.colorbar(image, ax=axes.ravel().tolist(), ticks=np.arange(1, top + 1), shrink=0.9)
-        bar.set_label("passes")
-    source = p.get("working_width_source")
-    width_note = (f"working width {p.get('working_width_m')} m from site.yaml" if source == "site.yaml" else
-                  f"working width {p.get('working_width_m')} m assumed (site.yaml gives none for {name})")
-    cell = p.get("cell_m", settings.get("cell_m"))
-    caption = (f"{esc(name)}: distinct passes of the drum over each {cell} m cell ({esc(width_note)}). A pass is one "
-               f"traversal; going back over the same strip is a second pass; standing still adds none. Cells are "
-               f"counted when the drum's axis sweeps over their centre; the drums' reach ahead of and behind the "
-               f"marker is not added, so pass ends are a little short. Grid in <code>{esc(p.get('file', ''))}</code>.")
-    parts = [figure_html(fig, f"{name} pass-count map", caption), _area_by_count(view, truth, name)]
-    return "".join(parts)
-
-
-def _area_by_count(view: QcView, truth: QcView | None, name: str) -> str:
-    estimate = {int(k): v for k, v in ((view.record.get("passes") or {}).get("area_by_count_m2") or {}).items()}
-    truth_counts = {}
-    if truth is not None and truth.record.get("passes"):
-        truth_counts = {int(k): v for k, v in truth.record["passes"]["area_by_count_m2"].items()}
-    counts = sorted(set(estimate) | set(truth_counts))
-    if not counts:
-        return ""
-    total = sum(estimate.values()) or 1.0
-    header = ["passes", "area m²", "share %"] + (["truth m²"] if truth_counts else [])
-    rows = [(f"{k}×", _fmt(estimate.get(k, 0.0), 2), _pct(estimate.get(k, 0.0) / total),
-             *([_fmt(truth_counts.get(k, 0.0), 2)] if truth_counts else [])) for k in counts]
-    return table_html(header, rows, caption=f"{esc(name)}: area rolled, by number of passes.")
-
-
-def _speed_figure(name: str, view: QcView, truth: QcView | None, stop_settings: dict, colour: str) -> str:
-    fig, axes = new_figure(10.0, 3.2)
-    ax = axes[0, 0]
-    for k, stop in enumerate(view.record.get("stops") or [], start=1):
-        ax.axvspan(stop["start_t"], stop["end_t"], color="#f2c14e", alpha=0.35, linewidth=0)
-        ax.text((stop["start_t"] + stop["end_t"]) / 2, 0, f"stop {k}", ha="center", va="bottom", fontsize=7)
-    if truth is not None and len(truth.speed_t_s):
-        ax.plot(truth.speed_t_s, truth.speed_m_per_min, color=TRUTH_COLOUR, linestyle="--", linewidth=0.9,
-                label="truth")
-    ax.plot(view.speed_t_s, view.speed_m_per_min, color=colour, linewidth=1.4, label="estimate")
-    threshold = 60 * stop_settings.get("stop_speed_mps", float("nan"))
-    if math.isfinite(threshold):
-        ax.axhline(threshold, color="#b35900", linestyle=":", linewidth=0.9, label=f"stop below {threshold:g} m/min")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("speed (m/min)")
-    ax.set_ylim(bottom=0)
-    ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncols=3, frameon=False)
-    window = stop_settings.get("speed_window_s")
-    minimum = stop_settings.get("min_stop_s")
-    return figure_html(fig, f"{name} speed profile",
-                       f"{esc(name)}: speed smoothed over {window} s windows, in metres per minute; shaded: stops "
-                       f"(below the threshold for at least {minimum} s). Series in "
-                       f"<code>{esc((view.record.get('speed') or {}).get('file', ''))}</code>.")
-
-
-def _stops_table(view: QcView) -> str:
-    stops = view.record.get("stops") or []
-    if not stops:
-        return note_html("No stops.")
-    rows = []
-    for k, s in enumerate(stops, start=1):
-        notes = ", ".join(n for n, flag in (("already stopped at the start", s.get("open_start")),
-                                           ("still stopped at the end", s.get("open_end"))) if flag)
-        rows.append((k, f"{s['start_t']:.2f} (frame {s['start_frame']})", f"{s['end_t']:.2f} (frame {s['end_frame']})",
-                     _fmt(s["duration_s"], 1), _fmt(s["x"], 2), _fmt(s["y"], 2), notes or ""))
-    return table_html(("stop", "start s", "end s", "duration s", "east m", "north m", "note"), rows,
-                      caption="Stops, with the mean position while standing.")
-
-
-def _qc_comparison(data: ReportData, name: str) -> str:
-    from estimation.qc import compare_pass_maps
-
-    truth = data.truth.qc.get(name) if data.truth is not None else None
-    rows = []
-    entries = [(i, run, run.qc.get(name)) for i, run in enumerate(data.runs)]
-    if truth is not None:
-        entries.append((None, None, truth))
-    for i, run, view in entries:
-        if view is None or view.record.get("note"):
-            continue
-        r = view.record
-        p = r.get("passes") or {}
-        agreement = "–"
-        if truth is not None and view is not truth and view.pass_map is not None and truth.pass_map is not None:
-            try:
-                agreement = _pct(compare_pass_maps(view.pass_map, truth.pass_map).exact)
-            except ValueError:
-                pass
-        label = Raw("<b>truth</b>") if run is None else _run_cell(i, run)
-        by_count = p.get("area_by_count_m2") or {}
-        two_plus = sum(v for k, v in by_count.items() if int(k) >= 2) if p else None
-        rows.append((label, p.get("count", "–"), _fmt(p.get("covered_area_m2"), 1), _fmt(two_plus, 1),
-                     len(r.get("stops") or []), _fmt(r.get("stopped_s"), 1),
-                     _fmt((r.get("speed") or {}).get("median_moving_m_per_min"), 1),
-                     *((agreement,) if truth is not None else ())))
-    header = ["run", "passes", "area m²", "2× or more m²", "stops", "standing s", "working speed m/min"]
-    if truth is not None:
-        header.append("cells as true %")
-    caption = f"{esc(name)}: QC products of every run"
-    if truth is not None:
-        caption += ("; cells as true: the share of cells (rolled in either map) with the true pass count. A cell "
-                    "whose centre lies within a few centimetres of a swath edge flips with an error that small, so "
-                    "compare the areas too")
-    return table_html(header, rows, caption=caption + ".")
-
-
-#: Page order. Parking adds its builder here.
-SECTIONS: tuple[Callable[[ReportData], Section | None], ...] = (
-    overview_section, site_map_section, accuracy_section, paving_qc_section,
-)

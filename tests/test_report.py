@@ -74,6 +74,7 @@ def test_report_command_adds_the_truth_and_the_compared_runs(flight, tmp_path):
     assert "50 / 75 / 95 %" in html or "50, 75 and 95 %" in html
     assert "roller1 uncertainty calibration" in html  # the filter states a 1-sigma, pnp does not
     assert "smoothed" in html and "cells as true %" in html
+    assert re.search(r"Quality-control products from the <b>(pnp|smoothed)</b> estimates \(the most accurate", html)
     assert not (flight["pnp"] / "metrics.json").exists()  # the report evaluates in memory, writes nothing else
 
 
