@@ -4,9 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 
-# open3d needs libusb at import; ffmpeg writes H.264 (OpenCV writes only mp4v).
+# open3d needs libusb at import; ffmpeg writes H.264 (OpenCV writes only mp4v);
+# chromium renders report.html in the report tests.
 need=()
-for pkg in libusb-1.0-0 ffmpeg; do
+for pkg in libusb-1.0-0 ffmpeg chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
