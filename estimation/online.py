@@ -31,7 +31,9 @@ camera random walk), assembled frame by frame. Solvers:
   camera resected on the markers already known (`_resect`), markers and
   targets from its corner rays met with their planes. Marginalising linear
   factors is exact, so the filtered estimates do not depend on the lag (the
-  same to 1e-11 m from 0.05 to 3 s); a longer lag only costs time.
+  same to 1e-11 m at lags of 0.1 and 1 s); a longer lag only costs time: median
+  CPU per frame, covariances included, 6, 12 and 26 ms at lags of 0.1, 0.5
+  and 1 s (scripts/bench_online.py).
 - `lag_s=None`: plain gtsam.ISAM2 over the whole history, relinearising; its
   cost per frame grows with the flight (scripts/bench_online.py).
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,7 @@ def run(frames, site, truth, lag_s) -> dict:
     process CPU time (less disturbed by other jobs on a shared machine)."""
     smoother = OnlineSmoother(site, CAMERA, SmootherOptions(pixel_sigma_px=PIXEL_SIGMA_PX), lag_s)
     cpu_s = []
+    load_before = os.getloadavg()[0]
     wall0, cpu0 = time.perf_counter(), time.process_time()
     for frame in tqdm(frames, desc=f"lag {lag_s}", unit="frame", file=sys.stderr, disable=None, leave=False):
         started = time.process_time()
@@ -123,6 +125,8 @@ def run(frames, site, truth, lag_s) -> dict:
         "cpu_per_frame_ms": _summary_ms(cpu_updated),
         "meets_targets": bool(latency["p95"] <= TARGETS_P95_M * 1e3 and latency["last_over_first"] <= GROWTH_LIMIT),
         "wall_s": wall, "cpu_s": cpu, "stage_s": dict(result.timings_s),
+        # The machine is shared: a load above its 2 cores stretches wall times, not CPU times.
+        "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
         "error_m": {"camera_p95": float(np.percentile(cam, 95)), "target_observed_p95": float(np.percentile(target, 95)),
                     "target_bridged_p95": float(np.percentile(bridged, 95)) if bridged.size else None,
                     "feature_rms": float(np.sqrt(np.mean(features**2))), "survey_rms": float(np.sqrt(np.mean(survey**2)))},
