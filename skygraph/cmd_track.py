@@ -29,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rts", action="store_true",
                         help="with --method filter: add the Rauch-Tung-Striebel backward pass (each estimate then "
                              "uses the later frames too)")
+    parser.add_argument("--online", action="store_true",
+                        help="with --method smoother: run the graph incrementally (fixed-lag iSAM2), one update "
+                             "per frame, and report each frame's causal estimate, as an online user would have "
+                             "had it (GPS, telemetry and homography aids are batch-only for now)")
     parser.add_argument("--plane-z0", action="store_true",
                         help="with --method pnp: intersect target rays with the ground plane z = 0 instead of the "
                              "marker's height, as the paving paper did (biased for raised markers)")
@@ -86,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
     if args.rts and args.method != "filter":
         raise InputError("--rts", f"expected --method filter (the RTS pass smooths the filter), "
                                   f"got --method {args.method}")
+    if args.online and args.method != "smoother":
+        raise InputError("--online", f"expected --method smoother (the filter is online already), "
+                                     f"got --method {args.method}")
     if args.plane_z0 and args.method != "pnp":
         raise InputError("--plane-z0", f"expected --method pnp (the paper's z = 0 plane would bias the "
                                        f"{args.method}'s measurements), got --method {args.method}")
@@ -104,10 +111,13 @@ def run(args: argparse.Namespace) -> int:
         )
     log_settings = log_settings_from_args(args)
     detector = _detector(args, site)
-    options = TrackOptions(method=args.method, plane_z0=args.plane_z0, solve=SolveOptions(rts=args.rts))
+    options = TrackOptions(method=args.method, plane_z0=args.plane_z0, solve=SolveOptions(rts=args.rts, online=args.online))
     gps_logs, drone = _load_aids(args, site)
     pairing = None
-    if args.method == "smoother" and args.homography != "off":
+    if args.online and (args.gps or args.telemetry):
+        warn("--online: GPS and telemetry are not used by the incremental smoother yet; ignored")
+        gps_logs, drone = [], None
+    if args.method == "smoother" and args.homography != "off" and not args.online:
         from skygraph.aids import GroundPairing, PairingConfig, homography_config
 
         pairing = GroundPairing(site, camera, PairingConfig(homography_config(args.homography)))

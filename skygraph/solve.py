@@ -48,6 +48,9 @@ class SolveOptions:
 
     rts: bool = False
     """filter: add the Rauch-Tung-Striebel backward pass (uses later frames too)."""
+    online: bool = False
+    """smoother: the same graph through a fixed-lag incremental solver, one update per
+    frame; each frame reports its causal estimate (what an online user had then)."""
     marker_height_sigma_m: float = 0.01
     """filter: 1-sigma of a target's z. PnP puts the marker centre on the plane at
     its marker_height from site.yaml, so z has no per-frame noise; what is
@@ -316,11 +319,16 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
                        camera: CameraModel, site: Site, options: SolveOptions,
                        aids: SmootherAids = SmootherAids()) -> TrackSolution:
     # gtsam is imported only when the smoother runs: pnp and filter runs do without it.
+    from estimation.online import smooth_online
     from estimation.smoother import smooth
 
     initial = {e.frame: e.camera.world_T_cam for e in estimates if e.camera.ok}
-    result = smooth(detections, site, camera, options.smoother, initial, homographies=aids.homographies,
-                    target_gps=dict(aids.target_gps) or None, camera_gps=aids.camera_gps)
+    if options.online:
+        result = smooth_online(detections, site, camera, options.smoother, initial)
+    else:
+        result = smooth(detections, site, camera, options.smoother, initial, homographies=aids.homographies,
+                        target_gps=dict(aids.target_gps) or None, camera_gps=aids.camera_gps)
+    label = "smoother_online" if options.online else "smoother"
     details = {
         "status": result.status, "reason": result.reason, "iterations": result.iterations,
         "initial_error": _finite_or_none(result.initial_error), "final_error": _finite_or_none(result.final_error),
@@ -328,7 +336,12 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
         "unknown_detections": result.unknown_detections,
         "timings_s": {name: round(seconds, 3) for name, seconds in result.timings_s},
     }
-    if aids.given:
+    latency_s = [seconds for _, seconds in getattr(result, "frame_latency_s", ())]
+    if latency_s:
+        details["online_latency_ms"] = {"p50": round(1e3 * float(np.percentile(latency_s, 50)), 2),
+                                        "p95": round(1e3 * float(np.percentile(latency_s, 95)), 2),
+                                        "max": round(1e3 * float(np.max(latency_s)), 2)}
+    if aids.given and not options.online:
         details.update(
             homographies=len(aids.homographies), ground_pairs=result.ground_pairs,
             ground_outlier_pairs=result.ground_outlier_pairs, gps_fixes=result.gps_fixes,
@@ -354,7 +367,7 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
             targets[row_of[state.frame]][k] = SolvedTarget(state.site_t_target, state.std_m,
                                                            "observed" if state.observed else "bridged")
     frames = tuple(SolvedFrame(e.frame, e.stamp_ns, cameras[i], tuple(targets[i])) for i, e in enumerate(estimates))
-    return TrackSolution("smoother", "smoother", "smoother", frames, tuple(t.name for t in site.targets),
+    return TrackSolution("smoother", "smoother", label, frames, tuple(t.name for t in site.targets),
                          details=details)
 
 

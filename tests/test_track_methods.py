@@ -35,6 +35,7 @@ METHOD_ARGS = {
     "filter": ["--method", "filter"],
     "filter_rts": ["--method", "filter", "--rts"],
     "smoother": ["--method", "smoother"],
+    "smoother_online": ["--method", "smoother", "--online"],
 }
 OUTPUTS = ("camera.csv", "roller1.csv", "roller1.tum")
 GAP = range(12, 16)  # frames whose roller detections a test removes (0.16 s at 25 fps; PnP has frame 7 no camera)
@@ -136,6 +137,25 @@ def test_smoother_estimates_every_frame_with_a_sigma(flight, tracked):
     assert _rms(errors) < 0.06
     summary = json.loads((tracked("smoother") / "summary.json").read_text())
     assert summary["estimates_from"] == "smoother" and summary["solver"]["status"] == "converged"
+
+
+def test_online_smoother_reports_causal_estimates_with_a_sigma_and_its_latency(flight, tracked):
+    out = tracked("smoother_online")
+    errors = _errors_xy(flight, out)
+    estimate = read_csv(out / "roller1.csv", ["frame", "std_x", "std_y"])
+    assert estimate["frame"].astype(int).tolist() == list(range(FRAMES))
+    stds = np.column_stack([estimate["std_x"], estimate["std_y"]])
+    assert np.all(np.isfinite(stds)) and np.all(stds > 0)
+    assert np.all(np.abs(errors) < 4 * stds)
+    # Causal estimates use only the past: no better than the batch smoother's, and not far off.
+    assert _rms(errors) < 1.5 * _rms(_errors_xy(flight, tracked("smoother"))) + 0.01
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["solver"]["online_latency_ms"]["p95"] > 0
+
+
+def test_online_needs_the_smoother(flight, tmp_path, capsys):
+    assert _track(flight, tmp_path / "x", "--method", "filter", "--online") == 2
+    assert "--online: expected --method smoother" in capsys.readouterr().err
 
 
 def test_summary_counts_the_methods_estimates_and_times_each_stage(tracked):
