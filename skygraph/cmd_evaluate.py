@@ -12,18 +12,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Compare a track output directory with simulated ground truth: every target CSV present in both, "
         "and camera.csv. Prints a table (errors in cm, horizontal percentiles 50/75/95 as in the paving paper) "
-        "and writes ESTIMATE_DIR/metrics.json."
+        "and writes ESTIMATE_DIR/metrics.json. A parking truth (truth/vehicle.csv and truth/spots.csv) takes "
+        "a park output directory instead and prints the parking thesis's Table 3.1 (MAE, MAE + 1 sigma, RMS, "
+        "ARE over 0-2, 2-10 and 0-10 m of true distance) beside the thesis's figures, corner recall and "
+        "precision, map and vehicle errors."
     )
-    parser.add_argument("--estimate", metavar="DIR", type=Path, required=True, help="output directory of skygraph track")
+    parser.add_argument("--estimate", metavar="DIR", type=Path, required=True,
+                        help="output directory of skygraph track (or skygraph park)")
     parser.add_argument("--truth", metavar="DIR", type=Path, required=True,
                         help="output directory of skygraph simulate (containing truth/), or its truth/ directory")
+    parser.add_argument("--corner-tolerance", metavar="M", type=float, default=0.10,
+                        help="parking: an estimated spot corner within M metres of a truth corner (after aligning "
+                             "the maps) is a match (default 0.10)")
 
 
 def run(args: argparse.Namespace) -> int:
     from skygraph.evaluate import evaluate_dirs, format_table
     from skygraph.outputs import write_json
 
-    evaluation = evaluate_dirs(args.estimate, args.truth)
+    evaluation = evaluate_dirs(args.estimate, args.truth, corner_tolerance_m=args.corner_tolerance)
     print(format_table(evaluation))
     write_json(args.estimate / "metrics.json", evaluation.to_dict())
     return 0

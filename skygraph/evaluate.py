@@ -1,7 +1,11 @@
-"""Comparing a `track` output directory with the ground truth of `simulate`.
+"""Comparing a `track` or `park` output directory with the ground truth of `simulate`.
 
-Reads every target CSV present in both directories, and camera.csv, through
-`skygraph.outputs`; computes `estimation.metrics`; formats the table that
+Paving: reads every target CSV present in both directories, and camera.csv,
+through `skygraph.outputs`; computes `estimation.metrics`. Parking (a truth
+directory with vehicle.csv and spots.csv): reads spots.csv, distances.csv,
+vehicle.csv (and camera.csv) of the estimate, the truth's spots.csv,
+vehicle.csv and spot_visibility.csv; computes `estimation.parking_metrics`,
+the parking thesis's Table 3.1 and more. Either way, formats the table that
 `skygraph evaluate` prints and the dictionary it writes as metrics.json.
 
 Truth target files may carry an optional 0/1 column `visible` (the target is
@@ -17,10 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from estimation.metrics import CameraMetrics, TargetMetrics, evaluate_camera, evaluate_target
+from estimation.parking_metrics import (
+    DEFAULT_TOLERANCE_M, THESIS_TABLE_3_1, DistanceTable, ParkingMetrics, SpotTable, VehicleTable, VisibilityTable,
+    evaluate_parking,
+)
 from skygraph.errors import InputError, warn
-from skygraph.outputs import read_camera_csv, read_target_csv
+from skygraph.outputs import Table, read_camera_csv, read_csv, read_target_csv
 
 CAMERA_FILE = "camera.csv"
+#: A truth directory holding both is a parking scenario's.
+PARKING_TRUTH_FILES = ("vehicle.csv", "spots.csv")
+PARKING_ESTIMATE_FILES = ("spots.csv", "distances.csv")
+VISIBILITY_FILE = "spot_visibility.csv"
 #: Truth columns that say whether the target is in view, in order of preference.
 VISIBILITY_COLUMNS = ("visible", "in_view")
 
@@ -77,11 +89,20 @@ def _frames(table) -> np.ndarray:
     return frames.astype(np.int64)
 
 
-def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path) -> Evaluation:
+def is_parking_truth(truth_root: Path) -> bool:
+    return all((truth_root / name).is_file() for name in PARKING_TRUTH_FILES)
+
+
+def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
+                  corner_tolerance_m: float = DEFAULT_TOLERANCE_M) -> "Evaluation | ParkingEvaluation":
+    """Paving or parking, as the truth directory says (`is_parking_truth`);
+    corner_tolerance_m matters to parking only."""
     estimate_dir = Path(estimate_dir)
     if not estimate_dir.is_dir():
         raise InputError(estimate_dir, "no such directory" if not estimate_dir.exists() else "not a directory")
     truth_root = resolve_truth_dir(truth_dir)
+    if is_parking_truth(truth_root):
+        return evaluate_parking_dirs(estimate_dir, truth_root, corner_tolerance_m)
 
     estimates, truths = _target_files(estimate_dir), _target_files(truth_root)
     common = [name for name in estimates if name in truths]
@@ -138,8 +159,10 @@ def _pct(value: float) -> str:
     return "-" if not math.isfinite(value) else f"{100 * value:.1f}"
 
 
-def format_table(evaluation: Evaluation) -> str:
+def format_table(evaluation: "Evaluation | ParkingEvaluation") -> str:
     """The aligned text table `skygraph evaluate` prints."""
+    if isinstance(evaluation, ParkingEvaluation):
+        return format_parking_table(evaluation)
     lines = [f"estimate {evaluation.estimate_dir}  vs  truth {evaluation.truth_dir}", ""]
     if evaluation.targets:
         header = ("target", "n", "cover%", "p50", "p75", "p95", "rms", "max", "3D-rms", "1sig%", "2sig%")
@@ -173,3 +196,152 @@ def _aligned(rows: list[tuple[str, ...]]) -> list[str]:
         "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
         for row in rows
     ]
+
+
+# ---------------------------------------------------------------------------
+# parking
+
+
+@dataclass(frozen=True)
+class ParkingEvaluation:
+    estimate_dir: Path
+    truth_dir: Path
+    metrics: ParkingMetrics
+    camera: CameraMetrics | None
+    """None when either side has no camera.csv."""
+
+    def to_dict(self) -> dict:
+        return {
+            "scenario": "parking",
+            "estimate": str(self.estimate_dir),
+            "truth": str(self.truth_dir),
+            **self.metrics.to_dict(),
+            "camera": None if self.camera is None else self.camera.to_dict(),
+        }
+
+
+def _integers(table: Table, column: str, lo: int = 0, hi: int | None = None) -> np.ndarray:
+    values = table[column]
+    bad = ~np.isfinite(values) | (values != np.round(values)) | (values < lo)
+    if hi is not None:
+        bad |= values > hi
+    if np.any(bad):
+        expected = f"integers {lo}..{hi}" if hi is not None else f"integers >= {lo}"
+        row = int(np.flatnonzero(bad)[0])
+        raise InputError(table.path, f"column {column}: expected {expected}, got {values[row]} on line {row + 2}")
+    return values.astype(np.int64)
+
+
+def _finite(table: Table, *columns: str) -> None:
+    for column in columns:
+        bad = ~np.isfinite(table[column])
+        if np.any(bad):
+            raise InputError(table.path, f"column {column}: expected a number on every line, "
+                             f"got an empty cell on line {int(np.flatnonzero(bad)[0]) + 2}")
+
+
+def _read_spots(path: Path) -> SpotTable:
+    table = read_csv(path, ("spot_id", "corner", "x", "y"))
+    _finite(table, "x", "y")
+    try:
+        return SpotTable(_integers(table, "spot_id"), _integers(table, "corner", 0, 3),
+                         np.column_stack([table["x"], table["y"]]))
+    except ValueError as exc:
+        raise InputError(path, str(exc)) from None
+
+
+def _read_vehicle(path: Path) -> VehicleTable:
+    table = read_csv(path, ("t", "frame", "x", "y", "yaw"))
+    _finite(table, "x", "y", "yaw")
+    try:
+        return VehicleTable(_integers(table, "frame"), np.column_stack([table["x"], table["y"]]), table["yaw"])
+    except ValueError as exc:
+        raise InputError(path, str(exc)) from None
+
+
+def _read_distances(path: Path) -> DistanceTable:
+    table = read_csv(path, ("t", "frame", "spot_id", "corner", "distance", "std"))
+    _finite(table, "distance")
+    return DistanceTable(_integers(table, "frame"), _integers(table, "spot_id"), _integers(table, "corner", 0, 3),
+                         table["distance"], table["std"])
+
+
+def _read_visibility(path: Path) -> VisibilityTable:
+    table = read_csv(path, ("frame", "spot_id", "corner", "visible"))
+    if np.any(~np.isin(table["visible"], (0.0, 1.0))):
+        raise InputError(path, "column visible: expected 0 or 1 in every row")
+    return VisibilityTable(_integers(table, "frame"), _integers(table, "spot_id"), _integers(table, "corner", 0, 3),
+                           table["visible"].astype(bool))
+
+
+def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
+                          corner_tolerance_m: float = DEFAULT_TOLERANCE_M) -> ParkingEvaluation:
+    """A `park` output directory against a parking truth directory."""
+    missing = [name for name in PARKING_ESTIMATE_FILES if not (estimate_dir / name).is_file()]
+    if missing:
+        raise InputError(estimate_dir, f"{truth_root} is a parking truth, but the estimate has no "
+                         f"{' or '.join(missing)} (expected the output directory of skygraph park)")
+    if not (corner_tolerance_m > 0 and math.isfinite(corner_tolerance_m)):
+        raise InputError("--corner-tolerance", f"expected a distance > 0 metres, got {corner_tolerance_m}")
+    visibility = None
+    if (truth_root / VISIBILITY_FILE).is_file():
+        visibility = _read_visibility(truth_root / VISIBILITY_FILE)
+    else:
+        warn(f"{truth_root / VISIBILITY_FILE}: missing; recall counts every truth corner as visible in every frame")
+    estimate_vehicle = _read_vehicle(estimate_dir / "vehicle.csv") if (estimate_dir / "vehicle.csv").is_file() else None
+    metrics = evaluate_parking(
+        _read_spots(estimate_dir / "spots.csv"), _read_distances(estimate_dir / "distances.csv"),
+        _read_spots(truth_root / "spots.csv"), _read_vehicle(truth_root / "vehicle.csv"),
+        truth_visibility=visibility, estimate_vehicle=estimate_vehicle, tolerance_m=corner_tolerance_m,
+    )
+    if metrics.rows_evaluated == 0:
+        warn(f"{estimate_dir / 'distances.csv'}: no distance row matched a truth corner and frame "
+             f"({metrics.rows_unmatched} rows); no distance figures")
+    camera = None
+    if (estimate_dir / CAMERA_FILE).is_file() and (truth_root / CAMERA_FILE).is_file():
+        est_t, est_frames, est_pose = read_camera_csv(estimate_dir / CAMERA_FILE)
+        truth_t, truth_frames, truth_pose = read_camera_csv(truth_root / CAMERA_FILE)
+        try:
+            camera = evaluate_camera(est_frames, est_pose, truth_frames, truth_pose, truth_t)
+        except ValueError as exc:
+            raise InputError(f"{estimate_dir / CAMERA_FILE} vs {truth_root / CAMERA_FILE}", str(exc)) from None
+    return ParkingEvaluation(estimate_dir, truth_root, metrics, camera)
+
+
+def format_parking_table(evaluation: ParkingEvaluation) -> str:
+    m = evaluation.metrics
+    lines = [f"estimate {evaluation.estimate_dir}  vs  truth {evaluation.truth_dir}", ""]
+    rows = [("distance", "n", "MAE", "MAE+1sd", "RMS", "ARE%", "mean", "max", "1sig%", "2sig%")]
+    for b in m.table:
+        rows.append((f"{b.lo_m:g}-{b.hi_m:g} m", str(b.n), _cm(b.mae_m), _cm(b.mae_plus_1sigma_m), _cm(b.rms_m),
+                     "-" if not math.isfinite(b.are_pct) else f"{b.are_pct:.2f}", _cm(b.mean_signed_m),
+                     _cm(b.max_abs_m), _pct(b.within_1sigma), _pct(b.within_2sigma)))
+    t = THESIS_TABLE_3_1
+    rows.append((f"thesis {t['lo_m']:g}-{t['hi_m']:g} m", "-", _cm(t["mae_m"]), _cm(t["mae_plus_1sigma_m"]),
+                 _cm(t["rms_m"]), f"{t['are_pct']:.2f}", "-", "-", "-", "-"))
+    lines += _aligned(rows)
+    lines.append("distances from the vehicle origin to spot corners, binned by the true distance; errors in cm "
+                 "(MAE+1sd: MAE plus the standard deviation of |e|; ARE: mean |e| / true distance); "
+                 "1sig%/2sig%: errors within the stated 1/2 sigma (68.3/95.4 when honest); "
+                 "thesis: the parking thesis's Table 3.1")
+    lines.append("")
+    mp, d = m.map, m.detection
+    lines.append(f"corners: {mp.n_matched} of {mp.n_estimated} mapped within {100 * m.tolerance_m:g} cm of a truth corner "
+                 f"(precision {_pct(mp.precision)} %), {mp.n_recalled} of {mp.n_truth} truth corners seen mapped "
+                 f"(recall {_pct(mp.recall)} %); per frame: recall {_pct(d.recall)} %, precision {_pct(d.precision)} % "
+                 f"over {d.frames_with_rows} of {d.frames_truth} frames")
+    lines.append(f"map error in the map frame: rms {_cm(mp.error.rms)}, p95 {_cm(mp.error.p95)}, max {_cm(mp.error.max)} cm; "
+                 f"after a rigid 2-D alignment (yaw {mp.alignment_yaw_deg:.2f} deg, shift {_cm(mp.alignment_shift_m)} cm): "
+                 f"rms {_cm(mp.aligned_error.rms)}, max {_cm(mp.aligned_error.max)} cm")
+    if m.vehicle is not None and m.vehicle.n:
+        v = m.vehicle
+        lines.append(f"vehicle origin: {v.n} frames, error rms {_cm(v.position.rms)}, p95 {_cm(v.position.p95)}, "
+                     f"max {_cm(v.position.max)} cm; yaw rms {v.yaw_deg.rms:.2f} deg")
+    if m.rows_unmatched:
+        lines.append(f"{m.rows_unmatched} of {m.rows_unmatched + m.rows_evaluated} distance rows left out "
+                     "(corner matched no truth corner, or frame without truth)")
+    if evaluation.camera is not None:
+        cam = evaluation.camera
+        lines.append(f"camera: {cam.n_estimated} frames, centre error rms {_cm(cam.position_3d.rms)} cm, "
+                     f"rotation p95 {cam.rotation_deg.p95:.3f} deg")
+    return "\n".join(lines)
