@@ -1,0 +1,902 @@
+"""Parking spots in one pre-processed frame: their inner corners, sub-pixel.
+
+    found = detect_spots(ground, SpotDetectorConfig())   # ground: frontend.preprocess.Preprocessed
+    for spot in found.spots: spot.corner_index, spot.corners_px   # working pixels
+
+The thesis's chain, with its contour stage replaced where worn paint breaks it:
+
+1. Line segments: OpenCV's FastLineDetector on the enhanced image. Each
+   segment is an edge of paint; the side the paint is on is read from the
+   smooth image (and too faint an edge is dropped).
+2. The lot's orientation: the dominant segment direction modulo 90 degrees;
+   segments along it or across it are kept, the rest (car bodies, grain) go.
+3. Collinear segments are joined into edge lines across gaps: broken or faded
+   paint up to `max_gap_m`, any gap mostly hidden by the masked car.
+4. Painted lines: pairs of antiparallel edge lines a line's width apart with
+   paint between them (stripes), checked against the thresholded image.
+5. The rectangle filter in metres (the scale from the roof marker): a
+   separator is a stripe that ends on a perpendicular back line's inner edge,
+   or whose free end lies one spot depth from it; a spot lies between
+   separators one spot width apart along a back line, or beside a lone
+   separator where the back line runs on (its other side out of view, worn or
+   hidden). The thesis found closed quadrilaterals by contours and polygon
+   approximation of the thresholded image; a spot's open entrance and every
+   break in worn paint split those contours, so here the rectangle is built
+   from the joined lines and tested by its size in metres the same way.
+6. Inner corners: a back corner where a separator's inner edge meets the back
+   line's inner edge, an entrance corner where the separator's inner edge
+   ends. Edges are refined to sub-pixel by fitting a line to the gradient
+   peaks across the edge (parabola on the steepest sample), the separator's
+   end by the steepest intensity drop along it. A corner is reported only
+   where its lines are seen up to it: a corner at the image border, under the
+   car or past a worn end is left out, and the spot keeps its other corners.
+
+Corner numbering (frontend.types.SpotObservation): 0 entrance-left,
+1 entrance-right, 2 back-right, 3 back-left, as a driver entering the spot
+sees them. The working image is a nadir view whose (u, v) pixels show the
+ground mirrored (v runs down), so the driver's left of an image direction
+(du, dv) is (dv, -du).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from frontend.preprocess import Preprocessed
+
+
+@dataclass(frozen=True)
+class SpotGeometry:
+    """The lot's painted layout, metres."""
+
+    width_m: float = 2.5
+    """Separator centre line to separator centre line."""
+    depth_m: float = 5.0
+    """The separators' free (entrance) ends to the back line's centre line."""
+    line_width_m: float = 0.11
+    """Nominal paint width (each line's own width is measured)."""
+
+    def __post_init__(self):
+        if not (1.5 <= self.width_m <= 6.0 and 3.0 <= self.depth_m <= 10.0):
+            raise ValueError(f"spot size: expected 1.5..6 x 3..10 metres, got {self.width_m} x {self.depth_m}")
+        if not 0.03 <= self.line_width_m <= 0.4:
+            raise ValueError(f"line_width_m: expected 0.03..0.4 metres, got {self.line_width_m}")
+
+    @property
+    def inner_width_m(self) -> float:
+        """Between the inner edges of a spot's two separators."""
+        return self.width_m - self.line_width_m
+
+    @property
+    def inner_depth_m(self) -> float:
+        """From the entrance to the back line's inner edge."""
+        return self.depth_m - self.line_width_m / 2
+
+
+@dataclass(frozen=True)
+class SpotDetectorConfig:
+    geometry: SpotGeometry = field(default_factory=SpotGeometry)
+    min_segment_m: float = 0.25
+    """FastLineDetector segments shorter than this on the ground are dropped."""
+    canny_thresholds: tuple[float, float] = (40.0, 80.0)
+    """FastLineDetector's Canny hysteresis thresholds (on the enhanced image)."""
+    min_contrast: float = 12.0
+    """Paint at least this many gray levels (smooth image) above the asphalt beside it."""
+    angle_tolerance_deg: float = 3.0
+    """Segments this far off the lot's two directions are not lines of the lot."""
+    join_offset_m: float = 0.04
+    """Collinear segments: endpoints within this of the joined line (at least 1.5 px)."""
+    max_gap_m: float = 1.0
+    """Longest break in a line's paint that is joined over (larger when the car hides it)."""
+    line_width_range_m: tuple[float, float] = (0.05, 0.25)
+    """A painted line's width, from its two edges."""
+    min_paint_fraction: float = 0.3
+    """Share of a line's centre line the threshold must call paint."""
+    size_tolerance_m: float = 0.35
+    """The rectangle filter: spot width and depth within this of the nominal size."""
+    entrance_tolerance_m: float = 0.2
+    """A separator's free end is an entrance corner when it lies within this of
+    one spot depth from the back line (a worn end falls short of it)."""
+    entrance_consistency_m: float = 0.05
+    """With three or more entrances on a back line, one farther than this from their
+    median depth is a worn end, not a corner."""
+    end_search_m: float = 1.5
+    """A separator that ends up to this short of its entrance is followed along
+    its line for faint paint (an undetected last piece)."""
+    junction_gap_m: float = 0.5
+    """A separator seen up to this short of the back line still meets it (a worn
+    or faint last piece of paint): its back corners are where the edges meet."""
+    refine: bool = True
+    """Sub-pixel edge fits (else the joined FastLineDetector lines)."""
+
+    def __post_init__(self):
+        lo, hi = self.line_width_range_m
+        checks = (
+            ("min_segment_m", self.min_segment_m > 0, "> 0"),
+            ("min_contrast", self.min_contrast >= 0, ">= 0"),
+            ("angle_tolerance_deg", 0 < self.angle_tolerance_deg < 20, "0..20 degrees"),
+            ("join_offset_m", self.join_offset_m > 0, "> 0"),
+            ("max_gap_m", self.max_gap_m >= 0, ">= 0"),
+            ("line_width_range_m", 0 < lo < hi, "0 < min < max"),
+            ("min_paint_fraction", 0 <= self.min_paint_fraction <= 1, "0..1"),
+            ("size_tolerance_m", self.size_tolerance_m > 0, "> 0"),
+            ("entrance_tolerance_m", self.entrance_tolerance_m > 0, "> 0"),
+            ("junction_gap_m", self.junction_gap_m >= 0, ">= 0"),
+            ("end_search_m", self.end_search_m >= 0, ">= 0"),
+            ("entrance_consistency_m", self.entrance_consistency_m > 0, "> 0"),
+        )
+        for name, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"{name}: expected {expected}, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, eq=False)
+class DetectedSpot:
+    """One spot's visible inner corners in one frame (no id yet), working pixels."""
+
+    corner_index: tuple[int, ...]
+    """Corners 0..3 seen, in the order of corners_px."""
+    corners_px: np.ndarray
+    """Kx2 working pixels (undistorted)."""
+    outline_px: np.ndarray
+    """4x2: all four corners, those not seen completed from the nominal size (for tracking)."""
+    separators: int
+    """2 when both separators were found, 1 for a spot beside a lone separator."""
+
+    @property
+    def centre_px(self) -> np.ndarray:
+        return self.outline_px.mean(axis=0)
+
+
+@dataclass(frozen=True, eq=False)
+class SpotDetections:
+    """What one frame gave, with the counts of each stage (for diagnostics)."""
+
+    spots: tuple[DetectedSpot, ...]
+    segments: int
+    edge_lines: int
+    stripes: int
+    separators: int
+    lot_angle_deg: float | None
+    """The lot's direction in the image (mod 90 degrees), None when no line was found."""
+    stripe_lines_px: tuple[np.ndarray, ...] = ()
+    """Each painted line's centre segment (2x2 working pixels), for annotation."""
+
+
+# ---------------------------------------------------------------------------
+# small geometry
+
+
+@dataclass(eq=False)
+class _Edge:
+    """A straight edge of paint: points p + t d, outward normal o (paint on the -o side)."""
+
+    p: np.ndarray
+    d: np.ndarray
+    o: np.ndarray
+    t0: float
+    t1: float
+    support_px: float
+    contrast: float
+    family: int
+    refined: bool = False
+
+    def at(self, t: float) -> np.ndarray:
+        return self.p + t * self.d
+
+    def t_of(self, x: np.ndarray) -> float:
+        return float((np.asarray(x) - self.p) @ self.d)
+
+    def offset(self, x: np.ndarray) -> float:
+        """Signed distance of x from the edge, positive on the asphalt side."""
+        return float((np.asarray(x) - self.p) @ self.o)
+
+
+@dataclass(eq=False)
+class _Stripe:
+    a: _Edge
+    b: _Edge
+    centre_p: np.ndarray
+    d: np.ndarray
+    t0: float
+    t1: float
+    width_px: float
+    family: int
+
+    def at(self, t: float) -> np.ndarray:
+        return self.centre_p + t * self.d
+
+    def t_of(self, x) -> float:
+        return float((np.asarray(x) - self.centre_p) @ self.d)
+
+    def ends(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.at(self.t0), self.at(self.t1)
+
+
+@dataclass(eq=False)
+class _Attachment:
+    separator: _Stripe
+    back: _Stripe
+    inner: _Edge
+    """The back line's edge facing the spots."""
+    position: float
+    """Where the separator's centre line meets the inner edge, along the back line's direction."""
+    back_reached: bool
+    entrance_t: float | None
+    """The free end along the separator's direction, when it lies one spot depth out."""
+    toward_back: np.ndarray
+    """Unit image direction from the entrance to the back line."""
+
+
+def _intersect(p1, d1, p2, d2) -> np.ndarray | None:
+    A = np.column_stack([d1, -d2])
+    if abs(np.linalg.det(A)) < 1e-9:
+        return None
+    s, _ = np.linalg.solve(A, np.asarray(p2) - np.asarray(p1))
+    return np.asarray(p1) + s * np.asarray(d1)
+
+
+def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a gray image at Nx2 (u, v) points (OpenCV pixel centres)."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
+    n = len(pts)
+    if not n:
+        return np.zeros(0)
+    # remap wants maps under 32767 rows and columns: lay the points out in rows of 1024.
+    cols = min(n, 1024)
+    rows = -(-n // cols)
+    grid = np.zeros((rows * cols, 2), np.float32)
+    grid[:n] = pts
+    grid = grid.reshape(rows, cols, 2)
+    out = cv2.remap(image, grid[:, :, 0].copy(), grid[:, :, 1].copy(), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n].astype(np.float64)
+
+
+def _usable_at(ground: Preprocessed, points: np.ndarray) -> np.ndarray:
+    h, w = ground.usable.shape
+    pts = np.round(np.asarray(points, dtype=np.float64).reshape(-1, 2)).astype(int)
+    inside = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
+    result = np.zeros(len(pts), dtype=bool)
+    result[inside] = ground.usable[pts[inside, 1], pts[inside, 0]] > 0
+    return result
+
+
+# ---------------------------------------------------------------------------
+# the stages
+
+
+def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetectorConfig()) -> SpotDetections:
+    """Every spot whose corners can be seen in a pre-processed working image (see the module docstring)."""
+    px = 1.0 / ground.gsd_m  # working pixels per metre
+    segments = _segments(ground, config, px)
+    edges, angle = _oriented_edges(ground, segments, config, px)
+    lines = _join(ground, edges, config, px)
+    stripes = _consistent_width(_stripes(ground, lines, config, px))
+    attachments = _attach(ground, stripes, config, px)
+    widths = [st.width_px for st in stripes if st.b.support_px > 0]
+    line_px = float(np.median(widths)) if widths else config.geometry.line_width_m * px
+    spots = _spots(ground, attachments, config, px, line_px)
+    return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments),
+                          None if angle is None else math.degrees(angle),
+                          tuple(np.array(s.ends()) for s in stripes))
+
+
+def _segments(ground: Preprocessed, config: SpotDetectorConfig, px: float) -> np.ndarray:
+    length = max(8, int(round(config.min_segment_m * px)))
+    low, high = config.canny_thresholds
+    detector = cv2.ximgproc.createFastLineDetector(length, 1.414, float(low), float(high), 3, False)
+    found = detector.detect(ground.enhanced)
+    if found is None:
+        return np.zeros((0, 4))
+    segments = found.reshape(-1, 4).astype(np.float64)
+    middle = (segments[:, :2] + segments[:, 2:]) / 2
+    return segments[_usable_at(ground, middle)]
+
+
+def _oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetectorConfig, px: float):
+    """Edges with paint on one side, in the lot's two directions; and that direction (rad, mod pi/2)."""
+    if not len(segments):
+        return [], None
+    p1, p2 = segments[:, :2], segments[:, 2:]
+    vec = p2 - p1
+    length = np.linalg.norm(vec, axis=1)
+    d = vec / length[:, None]
+    n = np.column_stack([-d[:, 1], d[:, 0]])
+    off = float(np.clip(0.35 * config.geometry.line_width_m * px, 1.2, 4.0))
+    fractions = np.array([0.25, 0.5, 0.75])
+    along = p1[:, None, :] + fractions[None, :, None] * vec[:, None, :]
+    plus = _sample(ground.smooth, (along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    minus = _sample(ground.smooth, (along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    contrast = np.abs(plus - minus)
+    keep = contrast >= config.min_contrast
+    if not keep.any():
+        return [], None
+    # Paint on the brighter side: the outward normal points to the darker one.
+    o = np.where((plus > minus)[:, None], -n, n)
+
+    phi = np.mod(np.arctan2(d[:, 1], d[:, 0]), math.pi / 2)
+    weights = np.where(keep, length * contrast, 0.0)
+    bins = 90
+    histogram = np.bincount(np.floor(phi / (math.pi / 2) * bins).astype(int) % bins, weights=weights, minlength=bins)
+    smoothed = histogram + np.roll(histogram, 1) + np.roll(histogram, -1)
+    peak = (np.argmax(smoothed) + 0.5) * (math.pi / 2) / bins
+    # Circular mean about the peak of the nearby directions (period pi/2).
+    delta = np.mod(phi - peak + math.pi / 4, math.pi / 2) - math.pi / 4
+    near = keep & (np.abs(delta) < math.radians(3.0))
+    angle = float(peak + np.average(delta[near], weights=weights[near])) if near.any() else float(peak)
+
+    tol = math.radians(config.angle_tolerance_deg)
+    direction = np.mod(np.arctan2(d[:, 1], d[:, 0]) - angle, math.pi)  # 0 or pi: family 0; pi/2: family 1
+    off0 = np.minimum(direction, math.pi - direction)
+    off1 = np.abs(direction - math.pi / 2)
+    edges = []
+    for k in np.flatnonzero(keep):
+        family = 0 if off0[k] < tol else 1 if off1[k] < tol else -1
+        if family < 0:
+            continue
+        edges.append(_Edge(p1[k].copy(), d[k].copy(), o[k].copy(), 0.0, float(length[k]), float(length[k]),
+                           float(contrast[k]), family))
+    return edges, angle
+
+
+def _join(ground: Preprocessed, edges: list[_Edge], config: SpotDetectorConfig, px: float) -> list[_Edge]:
+    """Collinear edges of one side of paint joined into lines, split where the paint breaks for too long."""
+    tol = max(1.5, config.join_offset_m * px)
+    max_gap = config.max_gap_m * px
+    lines: list[_Edge] = []
+    for family in (0, 1):
+        members = [e for e in edges if e.family == family]
+        if not members:
+            continue
+        ends = np.array([[e.at(e.t0), e.at(e.t1)] for e in members])  # N x 2 x 2
+        normals = np.array([e.o for e in members])
+        lengths = np.array([e.support_px for e in members])
+        free = np.ones(len(members), dtype=bool)
+        for seed in np.argsort(-lengths):
+            if not free[seed]:
+                continue
+            p, d, o = ends[seed, 0].copy(), members[seed].d.copy(), members[seed].o.copy()
+            group = np.array([seed])
+            for _ in range(3):
+                dist = np.abs((ends - p[None, None, :]) @ o)  # N x 2
+                same_side = normals @ o > 0.9
+                chosen = np.flatnonzero(free & same_side & (dist.max(axis=1) < tol))
+                if seed not in chosen:
+                    chosen = np.append(chosen, seed)
+                group = chosen
+                points = ends[group].reshape(-1, 2)
+                weight = np.repeat(lengths[group], 2)
+                centre = np.average(points, axis=0, weights=weight)
+                cov = np.cov((points - centre).T, aweights=weight)
+                direction = np.linalg.eigh(cov)[1][:, -1]
+                if direction @ d < 0:
+                    direction = -direction
+                p, d = centre, direction
+                o = np.array([-d[1], d[0]])
+                if o @ members[seed].o < 0:
+                    o = -o
+            free[group] = False
+            t = (ends[group] - p[None, None, :]) @ d  # G x 2
+            lo, hi = t.min(axis=1), t.max(axis=1)
+            order = np.argsort(lo)
+            run_lo, run_hi, run_support, run_contrast = lo[order[0]], hi[order[0]], 0.0, []
+            for k in order:
+                if lo[k] - run_hi > max_gap and not _gap_hidden(ground, p, d, run_hi, lo[k]):
+                    lines.append(_Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
+                                       float(np.mean(run_contrast)), family))
+                    run_lo, run_support, run_contrast = lo[k], 0.0, []
+                run_hi = max(run_hi, hi[k])
+                run_support += float(lengths[group[k]])
+                run_contrast.append(members[group[k]].contrast)
+            lines.append(_Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
+                               float(np.mean(run_contrast)), family))
+    return [line for line in lines if line.t1 - line.t0 >= config.min_segment_m * px]
+
+
+def _gap_hidden(ground: Preprocessed, p, d, t_from: float, t_to: float) -> bool:
+    """Whether most of a gap along a line lies where the image shows nothing (the car, the border)."""
+    steps = max(2, int(t_to - t_from))
+    t = np.linspace(t_from, t_to, steps)
+    points = p[None, :] + t[:, None] * d[None, :]
+    return float(np.mean(~_usable_at(ground, points))) >= 0.5
+
+
+def _stripes(ground: Preprocessed, lines: list[_Edge], config: SpotDetectorConfig, px: float) -> list[_Stripe]:
+    lo_w, hi_w = (w * px for w in config.line_width_range_m)
+    lo_w = max(lo_w, 1.0)
+    candidates = []
+    for i, a in enumerate(lines):
+        for j in range(i + 1, len(lines)):
+            b = lines[j]
+            if a.family != b.family or a.o @ b.o > -0.95:
+                continue
+            # Paint between: each lies on the other's paint side.
+            width = -a.offset(b.at((b.t0 + b.t1) / 2))
+            width_b = -b.offset(a.at((a.t0 + a.t1) / 2))
+            if not (lo_w <= width <= hi_w and lo_w <= width_b <= hi_w):
+                continue
+            b0, b1 = sorted((a.t_of(b.at(b.t0)), a.t_of(b.at(b.t1))))
+            overlap = min(a.t1, b1) - max(a.t0, b0)
+            shorter = min(a.t1 - a.t0, b1 - b0)
+            if overlap < 0.5 * shorter:
+                continue
+            candidates.append((overlap, i, j, 0.5 * (width + width_b)))
+    taken: set[int] = set()
+    stripes = []
+    for overlap, i, j, width in sorted(candidates, reverse=True):
+        if i in taken or j in taken:
+            continue
+        a, b = lines[i], lines[j]
+        d = a.d if a.d @ b.d > 0 else -a.d
+        centre = (a.at((a.t0 + a.t1) / 2) + b.at((b.t0 + b.t1) / 2)) / 2
+        ts = [((e.at(t) - centre) @ d) for e in (a, b) for t in (e.t0, e.t1)]
+        stripe = _Stripe(a, b, centre, d, float(min(ts)), float(max(ts)), float(width), a.family)
+        if _paint_fraction(ground, stripe) < config.min_paint_fraction:
+            continue
+        taken.update((i, j))
+        stripes.append(stripe)
+    # A line with one edge against the masked car: its other edge assumed a nominal width away.
+    nominal = config.geometry.line_width_m * px
+    for i, a in enumerate(lines):
+        if i in taken or not _partner_hidden(ground, a, nominal):
+            continue
+        b = _Edge(a.p - nominal * a.o, a.d.copy(), -a.o, a.t0, a.t1, 0.0, a.contrast, a.family)
+        stripe = _Stripe(a, b, a.p - 0.5 * nominal * a.o, a.d.copy(), a.t0, a.t1, float(nominal), a.family)
+        probe = _Stripe(a, b, a.p - min(0.3 * nominal, 1.5) * a.o, a.d, a.t0, a.t1, float(nominal), a.family)
+        if _paint_fraction(ground, probe) >= config.min_paint_fraction:
+            stripes.append(stripe)
+    return stripes
+
+
+def _consistent_width(stripes: list[_Stripe]) -> list[_Stripe]:
+    """The lot's lines share one width: a stripe much wider than the frame's median
+    (a car's trim, a window frame, the kerb) is not one of them. Narrower ones stay:
+    a parked car's body may cover part of a line's width."""
+    measured = [s.width_px for s in stripes if s.b.support_px > 0]
+    if len(measured) < 3:
+        return stripes
+    typical = float(np.median(measured))
+    return [s for s in stripes if s.width_px <= typical + max(1.0, 0.3 * typical)]
+
+
+def _partner_hidden(ground: Preprocessed, edge: _Edge, nominal_px: float) -> bool:
+    """Whether most of the line's far side (a nominal width into the paint) is masked."""
+    t = np.linspace(edge.t0, edge.t1, max(2, int(edge.t1 - edge.t0)))
+    far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + 2.0) * edge.o[None, :]
+    return float(np.mean(~_usable_at(ground, far))) >= 0.5
+
+
+def _paint_fraction(ground: Preprocessed, stripe: _Stripe) -> float:
+    steps = max(2, int(stripe.t1 - stripe.t0))
+    t = np.linspace(stripe.t0, stripe.t1, steps)
+    points = np.round(stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]).astype(int)
+    h, w = ground.binary.shape
+    inside = (points[:, 0] >= 0) & (points[:, 0] < w) & (points[:, 1] >= 0) & (points[:, 1] < h)
+    if not inside.any():
+        return 0.0
+    values = ground.binary[points[inside, 1], points[inside, 0]] > 0
+    usable = ground.usable[points[inside, 1], points[inside, 0]] > 0
+    return float(values[usable].mean()) if usable.any() else 0.0
+
+
+def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorConfig, px: float) -> list[_Attachment]:
+    """Separators: stripes that meet a perpendicular back line's inner edge, or end one
+    spot depth from it; at most one per spot width along a back line, and only on
+    back lines that carry two of them (or one seen from end to end)."""
+    g = config.geometry
+    depth = g.inner_depth_m * px
+    entrance_tol = config.entrance_tolerance_m * px
+    junction_gap = config.junction_gap_m * px + 1.0
+    reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
+    search = config.end_search_m * px
+    found = []
+    for s in stripes:
+        best = None
+        middle = s.at((s.t0 + s.t1) / 2)
+        for b in stripes:
+            if b.family == s.family:
+                continue
+            # The back line's edge facing the separator's body.
+            inner = b.a if b.a.offset(middle) > 0 else b.b
+            if inner.offset(middle) <= 0:
+                continue
+            cross = _intersect(s.centre_p, s.d, inner.p, inner.d)
+            if cross is None:
+                continue
+            position = b.t_of(cross)
+            if not (b.t0 - reach_tol <= position <= b.t1 + reach_tol):
+                continue
+            ends = [s.at(s.t0), s.at(s.t1)]
+            offsets = [inner.offset(e) for e in ends]
+            near, far = (0, 1) if offsets[0] < offsets[1] else (1, 0)
+            d_near, d_far = offsets[near], offsets[far]
+            if d_near < -junction_gap - s.width_px or d_far > depth + entrance_tol:
+                continue
+            back_reached = d_near <= junction_gap and bool(_usable_at(ground, cross[None, :])[0])
+            entrance_t = None
+            if d_far >= depth - search:
+                # Faint or broken paint may carry the line on to where its end belongs.
+                sign = 1.0 if far == 1 else -1.0
+                t_far = s.t1 if far == 1 else s.t0
+                t_found = _line_end(ground, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
+                                    config.max_gap_m * px)
+                if abs(inner.offset(s.at(t_found)) - depth) <= entrance_tol:
+                    entrance_t = t_found
+            if not (back_reached or entrance_t is not None):
+                continue
+            if best is None or abs(d_near) < best[0]:
+                best = (abs(d_near), _Attachment(s, b, inner, float(position), bool(back_reached), entrance_t,
+                                                 -inner.o))
+        if best is not None:
+            found.append(best[1])
+    return _suppress(ground, found, g.width_m * px, max(1.5, config.entrance_consistency_m * px))
+
+
+def _entrance_depth(ground: Preprocessed, a: _Attachment) -> float:
+    """The separator's free end, refined along one of its edges, from the back line's inner edge."""
+    stripe = a.separator
+    sign = 1.0 if stripe.d @ (-a.toward_back) > 0 else -1.0
+    edge = stripe.a
+    t_end = _refine_end(ground, edge, edge.t_of(stripe.at(a.entrance_t)), edge.d @ stripe.d * sign, stripe.width_px)
+    return a.inner.offset(edge.at(t_end))
+
+
+def _quality(a: _Attachment) -> float:
+    return 2.0 * a.back_reached + 2.0 * (a.entrance_t is not None) + (a.separator.t1 - a.separator.t0) * 1e-4
+
+
+def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: float,
+              consistency_px: float) -> list[_Attachment]:
+    """Per back line, the best separator of any that stand closer than half a spot
+    width (a car's edge beside a line); back lines with a single separator only
+    when it is seen from its entrance to the back line."""
+    kept = []
+    by_back: dict[int, list[_Attachment]] = {}
+    for a in attachments:
+        by_back.setdefault(id(a.back), []).append(a)
+    for group in by_back.values():
+        chosen: list[_Attachment] = []
+        for a in sorted(group, key=_quality, reverse=True):
+            if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
+                chosen.append(a)
+        # A row's entrances lie on one line (the aisle's edge); an end short of it is
+        # worn paint, not a corner.
+        with_entrance = [a for a in chosen if a.entrance_t is not None]
+        if len(with_entrance) >= 3:
+            depths = np.array([_entrance_depth(ground, a) for a in with_entrance])
+            typical = float(np.median(depths))
+            for a, depth in zip(with_entrance, depths):
+                if abs(depth - typical) > consistency_px:
+                    a.entrance_t = None
+        if len(chosen) == 1 and not (chosen[0].back_reached and chosen[0].entrance_t is not None):
+            continue
+        kept += chosen
+    return kept
+
+
+def _spots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDetectorConfig,
+           px: float, line_px: float) -> list[DetectedSpot]:
+    g = config.geometry
+    width = g.width_m * px
+    tol = config.size_tolerance_m * px
+    refined = _EdgeFits(ground, line_px)
+    ground_only = (ground.usable > 0) & (ground.binary == 0)
+    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+    spots = []
+    by_back: dict[int, list[_Attachment]] = {}
+    for a in attachments:
+        by_back.setdefault(id(a.back), []).append(a)
+    for group in by_back.values():
+        group.sort(key=lambda a: a.position)
+        back = group[0].back
+        positions = np.array([a.position for a in group])
+        made: set[tuple[int, int]] = set()
+        for k, a in enumerate(group):
+            for side in (-1, 1):
+                target = a.position + side * width
+                neighbours = np.flatnonzero(np.abs(positions - target) <= tol)
+                if neighbours.size:
+                    j = int(neighbours[np.argmin(np.abs(positions[neighbours] - target))])
+                    key = (min(k, j), max(k, j))
+                    if key in made:
+                        continue
+                    made.add(key)
+                    members = [(a, side), (group[j], -side)]
+                else:
+                    # A lone separator: a spot beside it only where the back line runs on along it.
+                    if _lot_ends(ground, back, a, side, px, asphalt):
+                        continue
+                    members = [(a, side)]
+                spot = _assemble(ground, members, back.d, config, px, refined)
+                if spot is not None:
+                    spots.append(spot)
+    return spots
+
+
+def _lot_ends(ground: Preprocessed, back: _Stripe, a: _Attachment, side: int, px: float, asphalt: float) -> bool:
+    """Whether the back line visibly stops at this separator on `side` (the end of a
+    row: no spot beyond): it ends flush with the separator and plain asphalt (gray
+    level `asphalt`) lies where it would run on. A back line that runs on past it,
+    or whose end is not seen (out of view, masked, under a parked car), leaves room
+    for a spot."""
+    outer = a.position + side * 0.5 * a.separator.width_px
+    b_end = back.t1 if side > 0 else back.t0
+    beyond = side * (b_end - outer)
+    if beyond >= 0.3 * px or beyond < -max(2.0, back.width_px):
+        return False
+    t = b_end + side * np.arange(max(3.0, 0.1 * px), 0.6 * px, 1.0)
+    after = back.centre_p[None, :] + t[:, None] * back.d[None, :]
+    if not _usable_at(ground, after).all() or not np.isfinite(asphalt):
+        return False
+    values = _sample(ground.smooth, after)
+    return abs(float(np.median(values)) - asphalt) <= 15.0 and float(np.std(values)) <= 15.0
+
+
+def _facing_edge(stripe: _Stripe, toward: np.ndarray) -> _Edge:
+    return stripe.a if stripe.a.o @ toward > 0 else stripe.b
+
+
+def _assemble(ground: Preprocessed, members, back_d: np.ndarray, config: SpotDetectorConfig, px: float,
+              refined: "_EdgeFits") -> DetectedSpot | None:
+    """One spot's corners from its separators (each with the side of it the spot lies on)."""
+    g = config.geometry
+    first = members[0][0]
+    toward_back = first.toward_back
+    left = np.array([toward_back[1], -toward_back[0]])  # the driver's left (see the module docstring)
+    corners: dict[int, np.ndarray] = {}
+    for attachment, side in members:
+        spot_side = side * back_d
+        coarse = _facing_edge(attachment.separator, spot_side)
+        is_right = spot_side @ left > 0  # the spot is left of this separator: it is the spot's right side
+        entrance_index, back_index = (1, 2) if is_right else (0, 3)
+        if attachment.back_reached:
+            corner = _back_corner(ground, coarse, attachment, config, px, refined)
+            if corner is not None and _usable_at(ground, (corner + 0.5 * g.line_width_m * px * toward_back)[None])[0]:
+                corners[back_index] = corner
+        if attachment.entrance_t is not None:
+            end = _entrance(ground, coarse, attachment, config, px, refined)
+            if end is not None:
+                corners[entrance_index] = end
+    if not corners:
+        return None
+    index = tuple(sorted(corners))
+    observed = np.array([corners[i] for i in index])
+    outline = _complete(corners, toward_back, left, g, px)
+    return DetectedSpot(index, observed, outline, len(members))
+
+
+def _back_corner(ground: Preprocessed, edge: _Edge, attachment: _Attachment, config: SpotDetectorConfig,
+                 px: float, fits: "_EdgeFits") -> np.ndarray | None:
+    """Where the separator's inner edge meets the back line's inner edge, both fitted
+    to sub-pixel (an edge under a parked car's body from its line's other edge, one
+    line width over); None where neither edge of a line is seen."""
+    inner = attachment.inner
+    corner = _intersect(edge.p, edge.d, inner.p, inner.d)
+    if corner is None or not config.refine:
+        return corner
+    margin = max(2.0, 1.5 * fits.line_px)
+    away = -attachment.toward_back  # along the separator, out of the spot
+    fitted = fits.fit_or_parallel(attachment.separator, edge, [(corner + margin * away, away)])
+    # The back line's inner edge either side of this separator (no edge where it meets).
+    keep_off = 0.5 * attachment.separator.width_px + margin
+    along = attachment.back.d
+    fitted_inner = fits.fit_or_parallel(attachment.back, inner, [(corner - keep_off * along, -along),
+                                                                 (corner + keep_off * along, along)])
+    if fitted is None or fitted_inner is None:
+        return None
+    return _intersect(fitted.p, fitted.d, fitted_inner.p, fitted_inner.d)
+
+
+def _complete(corners: dict[int, np.ndarray], toward_back, left, g: SpotGeometry, px: float) -> np.ndarray:
+    """All four corners: the seen ones, the others from the nominal inner size."""
+    half = 0.5 * g.inner_width_m * px
+    depth = g.inner_depth_m * px
+    offsets = {0: half * left, 1: -half * left, 2: -half * left + depth * toward_back,
+               3: half * left + depth * toward_back}
+    entrance_centre = np.mean([corners[i] - offsets[i] for i in corners], axis=0)
+    return np.array([corners.get(i, entrance_centre + offsets[i]) for i in range(4)])
+
+
+class _EdgeFits:
+    """Sub-pixel fits of edges, each computed once per frame; `line_px` is the lot's
+    line width in working pixels (the median of the frame's painted lines)."""
+
+    def __init__(self, ground: Preprocessed, line_px: float):
+        self.ground, self.line_px = ground, line_px
+        self._cache: dict = {}
+
+    def fit(self, edge: _Edge, spans) -> _Edge | None:
+        key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
+        if key not in self._cache:
+            self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans)
+        return self._cache[key]
+
+    @staticmethod
+    def partner(stripe: _Stripe, edge: _Edge) -> _Edge:
+        return stripe.b if edge is stripe.a else stripe.a
+
+    def fit_or_parallel(self, stripe: _Stripe, edge: _Edge, rays, parallel: bool = True) -> _Edge | None:
+        """`edge` of `stripe` fitted along `rays` ((start point, unit image direction)
+        pairs: from the point on, that way); where that fails and `parallel`, its
+        partner edge fitted along the same rays and moved one line width over
+        (support_px < 0 marks it)."""
+        fitted = self.fit(edge, _spans_of(edge, rays))
+        if fitted is not None or not parallel:
+            return fitted
+        other = self.partner(stripe, edge)
+        if other.support_px <= 0:
+            return None
+        fitted = self.fit(other, _spans_of(other, rays))
+        if fitted is None:
+            return None
+        o = -fitted.o
+        return _Edge(fitted.p + self.line_px * o, fitted.d, o, fitted.t0, fitted.t1, -1.0, fitted.contrast,
+                     fitted.family, True)
+
+
+def _spans_of(edge: _Edge, rays) -> list[tuple[float, float]]:
+    spans = []
+    for start, toward in rays:
+        t0 = edge.t_of(start)
+        spans.append(tuple(sorted((t0, t0 + (1e6 if edge.d @ toward > 0 else -1e6)))))
+    return spans
+
+
+def _entrance(ground: Preprocessed, edge: _Edge, attachment: _Attachment, config: SpotDetectorConfig,
+              px: float, fits: _EdgeFits) -> np.ndarray | None:
+    """The separator's inner edge at its free end, refined along the edge; None when
+    the end is where the view stops (border, car) rather than where the paint does."""
+    g = config.geometry
+    away = -attachment.toward_back  # along the separator, out of the spot
+    stripe = attachment.separator
+    end = stripe.at(attachment.entrance_t)
+    end = edge.at(edge.t_of(end))
+    if not _usable_at(ground, (end + away * max(3.0, 0.15 * px))[None, :])[0]:
+        return None
+    if config.refine:
+        margin = max(2.0, 1.5 * fits.line_px)
+        rays = [(end - margin * away, -away)]
+        fitted = fits.fit_or_parallel(stripe, edge, rays)
+        if fitted is None:
+            return None
+        # The end is found along the edge that was seen: this one, or its line's other edge.
+        seen_fit = fitted if fitted.support_px >= 0 else fits.fit_or_parallel(
+            stripe, fits.partner(stripe, edge), rays, parallel=False)
+        if seen_fit is None:
+            return None
+        sign = 1.0 if seen_fit.d @ away > 0 else -1.0
+        t_end = _refine_end(ground, seen_fit, seen_fit.t_of(end), sign, stripe.width_px)
+        end = fitted.at(fitted.t_of(seen_fit.at(t_end)))
+    if abs(attachment.inner.offset(end) - g.inner_depth_m * px) > config.entrance_tolerance_m * px:
+        return None
+    return end
+
+
+def _line_end(ground: Preprocessed, stripe: _Stripe, t_from: float, sign: float, t_limit: float,
+              max_gap_px: float) -> float:
+    """How far paint carries a line on from `t_from` towards `t_limit` (along `sign`):
+    runs of paint (at least a third of the way from the asphalt to the line's own
+    paint level) chained over gaps up to `max_gap_px`."""
+    width = stripe.width_px
+    known = max(4.0, 3.0 * width)
+    span = abs(t_limit - t_from)
+    steps = np.arange(-known, span + 1e-9, 0.5)
+    t = t_from + sign * steps
+    lateral = np.array([-0.2, 0.0, 0.2]) * width
+    normal = np.array([-stripe.d[1], stripe.d[0]])
+    base = stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]
+    points = base[None, :, :] + lateral[:, None, None] * normal[None, None, :]
+    profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    usable = _usable_at(ground, base)
+    paint = np.percentile(profile[steps <= -1.0], 80)
+    # Asphalt beside the line, a few widths off it.
+    aside = _sample(ground.smooth, (base + 3.0 * max(width, 2.0) * normal[None, :]))
+    asphalt = np.median(aside)
+    if paint - asphalt < 6.0:
+        return t_from
+    painted = (profile >= asphalt + (paint - asphalt) / 3.0) & usable
+    end, gap = 0.0, 0.0
+    for step, is_paint in zip(steps[steps > 0], painted[steps > 0]):
+        if is_paint:
+            end, gap = step, 0.0
+        else:
+            gap += 0.5
+            if gap > max_gap_px:
+                break
+    return float(t_from + sign * end)
+
+
+def _refine_edge(ground: Preprocessed, edge: _Edge, line_px: float, spans) -> _Edge | None:
+    """The edge as a line through the sub-pixel gradient peaks across it, sampled
+    along the edge in the `spans` ((t_from, t_to) pairs) only. A sample counts
+    where the paint is a whole line wide (`line_px`, to the opposite edge): where a
+    parked car's body lies over part of the line, the edge seen is the car's.
+    None with fewer than five samples (the edge is hidden)."""
+    clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
+    t = np.concatenate([np.arange(a, b, 1.0) for a, b in clipped if b - a >= 1.0] or [np.zeros(0)])
+    if len(t) < 5:
+        return None
+    reach = max(2.0, min(0.45 * line_px, 6.0))
+    k = np.arange(-(line_px + reach), reach + 1e-9, 0.5)
+    base = edge.p[None, :] + t[:, None] * edge.d[None, :]
+    points = base[:, None, :] + k[None, :, None] * edge.o[None, None, :]
+    profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(t), len(k))
+    usable = _usable_at(ground, base)
+    gradient = np.gradient(profile, 0.5, axis=1)  # along o: falling at this edge, rising at the far one
+    near = k >= -reach
+    steepest = np.argmin(np.where(near[None, :], gradient, np.inf), axis=1)
+    interior = (steepest > np.argmax(near)) & (steepest < len(k) - 1) & usable
+    drop = -gradient[np.arange(len(t)), steepest]
+    interior &= drop >= 0.25 * max(edge.contrast, 1.0) / max(line_px, 1.0) + 0.5
+    far = k <= -(line_px - reach)
+    far_edge = np.argmax(np.where(far[None, :], gradient, -np.inf), axis=1)
+    width = k[steepest] - k[far_edge]
+    far_seen = _usable_at(ground, base - line_px * edge.o[None, :])
+    interior &= (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
+    if interior.sum() < 5:
+        return None
+    rows = np.flatnonzero(interior)
+    i = steepest[rows]
+    g0, g1, g2 = gradient[rows, i - 1], gradient[rows, i], gradient[rows, i + 1]
+    denom = g0 - 2 * g1 + g2
+    shift = np.where(np.abs(denom) > 1e-9, 0.5 * (g0 - g2) / np.where(np.abs(denom) > 1e-9, denom, 1.0), 0.0)
+    offset = k[i] + 0.5 * np.clip(shift, -1.0, 1.0)
+    samples = base[rows] + offset[:, None] * edge.o[None, :]
+    p, d, _ = _robust_line(samples, np.ones(len(samples), dtype=bool), edge.d)
+    o = np.array([-d[1], d[0]])
+    if o @ edge.o < 0:
+        o = -o
+    ts = [(edge.at(x) - p) @ d for x in (edge.t0, edge.t1)]
+    return _Edge(p, d, o, float(min(ts)), float(max(ts)), edge.support_px, edge.contrast, edge.family, True)
+
+
+def _robust_line(samples: np.ndarray, start: np.ndarray, direction: np.ndarray):
+    """(point, unit direction, residual sigma) of a total-least-squares line through
+    the samples flagged in `start`, refitted without those 3 sigma off (MAD)."""
+    keep = start.copy()
+    p, d, spread = samples[keep].mean(axis=0), direction, 0.0
+    for _ in range(3):
+        p = samples[keep].mean(axis=0)
+        _, _, vt = np.linalg.svd(samples[keep] - p, full_matrices=False)
+        d = vt[0] if vt[0] @ direction > 0 else -vt[0]
+        o = np.array([-d[1], d[0]])
+        residual = (samples - p) @ o
+        spread = 1.4826 * float(np.median(np.abs(residual[keep])))
+        new_keep = start & (np.abs(residual) <= max(0.35, 3.0 * spread))
+        if new_keep.sum() < 5 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    return p, d, spread
+
+
+def _refine_end(ground: Preprocessed, edge: _Edge, t_end: float, sign: float, width_px: float) -> float:
+    """Sub-pixel position of a painted line's end along its edge: where the
+    intensity just inside the paint last falls through the level halfway between
+    paint and asphalt for good (a fleck or a seam inside the paint dips and recovers)."""
+    inside_px = max(4.0, 3.0 * width_px)
+    outside_px = max(6.0, 4.0 * width_px)
+    step = 0.25
+    steps = np.arange(-inside_px, outside_px + 1e-9, step)
+    lateral = np.array([0.2, 0.3, 0.4]) * width_px
+    t = t_end + sign * steps
+    base = edge.p[None, :] + t[:, None] * edge.d[None, :]
+    points = base[None, :, :] - lateral[:, None, None] * edge.o[None, None, :]
+    profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    settle = max(1.5, 0.3 * width_px)
+    paint = np.percentile(profile[steps <= -settle], 80)
+    asphalt = np.median(profile[steps >= 0.6 * outside_px])
+    if paint - asphalt < 6.0:
+        return t_end
+    level = 0.5 * (paint + asphalt)
+    above = profile >= level
+    hold = int(round(settle / step))
+    for i in range(len(steps) - 2, -1, -1):
+        if above[i] and not above[i + 1] and not above[i + 1:i + 1 + hold].any():
+            frac = (profile[i] - level) / max(profile[i] - profile[i + 1], 1e-9)
+            return float(t_end + sign * (steps[i] + step * frac))
+    return t_end
