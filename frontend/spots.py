@@ -104,6 +104,8 @@ class SpotDetectorConfig:
     entrance_consistency_m: float = 0.05
     """With three or more entrances on a back line, one farther than this from their
     median depth is a worn end, not a corner."""
+    min_separator_m: float = 0.4
+    """A separator is seen over at least this length (a car's trim is shorter)."""
     end_search_m: float = 1.5
     """A separator that ends up to this short of its entrance is followed along
     its line for faint paint (an undetected last piece)."""
@@ -127,6 +129,7 @@ class SpotDetectorConfig:
             ("entrance_tolerance_m", self.entrance_tolerance_m > 0, "> 0"),
             ("junction_gap_m", self.junction_gap_m >= 0, ">= 0"),
             ("end_search_m", self.end_search_m >= 0, ">= 0"),
+            ("min_separator_m", self.min_separator_m >= 0, ">= 0"),
             ("entrance_consistency_m", self.entrance_consistency_m > 0, "> 0"),
         )
         for name, ok, expected in checks:
@@ -495,7 +498,10 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
     reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
     search = config.end_search_m * px
     found = []
+    min_separator = config.min_separator_m * px
     for s in stripes:
+        if s.t1 - s.t0 < min_separator:
+            continue
         best = None
         middle = s.at((s.t0 + s.t1) / 2)
         for b in stripes:
@@ -575,6 +581,8 @@ def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: fl
                     a.entrance_t = None
         if len(chosen) == 1 and not (chosen[0].back_reached and chosen[0].entrance_t is not None):
             continue
+        if not any(a.back_reached for a in chosen):
+            continue  # no separator meets it: a kerb, or a car's edge, not a back line
         kept += chosen
     return kept
 
@@ -708,12 +716,14 @@ class _EdgeFits:
 
     def __init__(self, ground: Preprocessed, line_px: float):
         self.ground, self.line_px = ground, line_px
+        ground_only = (ground.usable > 0) & (ground.binary == 0)
+        self.asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
         self._cache: dict = {}
 
     def fit(self, edge: _Edge, spans) -> _Edge | None:
         key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
         if key not in self._cache:
-            self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans)
+            self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans, self.asphalt)
         return self._cache[key]
 
     @staticmethod
@@ -811,12 +821,14 @@ def _line_end(ground: Preprocessed, stripe: _Stripe, t_from: float, sign: float,
     return float(t_from + sign * end)
 
 
-def _refine_edge(ground: Preprocessed, edge: _Edge, line_px: float, spans) -> _Edge | None:
+def _refine_edge(ground: Preprocessed, edge: _Edge, line_px: float, spans, asphalt: float) -> _Edge | None:
     """The edge as a line through the sub-pixel gradient peaks across it, sampled
     along the edge in the `spans` ((t_from, t_to) pairs) only. A sample counts
-    where the paint is a whole line wide (`line_px`, to the opposite edge): where a
-    parked car's body lies over part of the line, the edge seen is the car's.
-    None with fewer than five samples (the edge is hidden)."""
+    where the paint meets asphalt (gray level `asphalt`) or is a whole line wide
+    (`line_px`, to the opposite edge; a car may stand beside it): where a parked
+    car's body lies over part of the line, the edge seen is the car's, with the
+    car beyond it and less than a line's width of paint. None with fewer than
+    five samples (the edge is hidden)."""
     clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
     t = np.concatenate([np.arange(a, b, 1.0) for a, b in clipped if b - a >= 1.0] or [np.zeros(0)])
     if len(t) < 5:
@@ -837,7 +849,12 @@ def _refine_edge(ground: Preprocessed, edge: _Edge, line_px: float, spans) -> _E
     far_edge = np.argmax(np.where(far[None, :], gradient, -np.inf), axis=1)
     width = k[steepest] - k[far_edge]
     far_seen = _usable_at(ground, base - line_px * edge.o[None, :])
-    interior &= (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
+    whole = (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
+    if np.isfinite(asphalt):
+        outer = profile[:, -1]
+        paint = np.median(profile[:, np.argmin(np.abs(k + 0.5 * line_px))])
+        whole |= np.abs(outer - asphalt) <= max(0.25 * (paint - asphalt), 15.0)
+    interior &= whole
     if interior.sum() < 5:
         return None
     rows = np.flatnonzero(interior)

@@ -253,6 +253,14 @@ def cam_T_vehicle(cam_T_marker: np.ndarray, vehicle: Vehicle) -> np.ndarray:
     return np.asarray(cam_T_marker, dtype=np.float64) @ np.linalg.inv(vehicle_T_marker(vehicle))
 
 
+def car_box_corners(vehicle: Vehicle) -> np.ndarray:
+    """8x3 corners of the car's bounding box, vehicle frame: bumper to bumper, side
+    to side, ground (the first four) to roof (the marker's height)."""
+    rear, front = -vehicle.rear_overhang_m, vehicle.length_m - vehicle.rear_overhang_m
+    half = vehicle.width_m / 2
+    return np.array([[x, y, z] for z in (0.0, vehicle.marker_height_m) for x in (rear, front) for y in (-half, half)])
+
+
 BELT_HEIGHT_RATIO = 0.62
 """Top of a car's lower body (bonnet, boot, window sills) over its roof height."""
 CABIN_WIDTH_RATIO = 0.85

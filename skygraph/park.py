@@ -1,0 +1,592 @@
+"""The `park` pipeline: video -> roof marker, spots, ids and the scale method per frame (pass 1)
+-> solve -> contract files and run.mcap.
+
+1. `park_frames` streams the video once. Per frame: the roof marker
+   (frontend.markers, corners refined on the border edges), the scale method's
+   view of the frame (frontend.vehicle_pose.scale_frame: height from the
+   perimeter law, pixels per metre on the ground, the vehicle origin in the
+   image), the thesis's pre-processing with the car masked, spot corners
+   (frontend.spots), ids (frontend.spot_tracking) and, for the homography
+   tracker, the ground homography to a keyframe (frontend.homography, SIFT, the
+   car masked). The car is then placed in the map: the first frame with the
+   marker defines it; later, a rigid fit of the corners it sees (in its own
+   frame, the scale method) to the same corners already mapped, else the ground
+   homography chained from the keyframe. The frame's corners go into the map
+   (frontend.spot_tracking.SpotMap, means over the frames). It keeps a
+   `FrameRecord` a frame (a few kB), never an image; Ctrl-C ends it early with
+   what it has.
+2. `solve_park`: `scale` is what pass 1 measured. `smoother` hands the
+   per-frame observations (FrameSpots, FrameDetections) to
+   estimation.parking.smooth_parking; a failed solve, an interrupted run or a
+   Ctrl-C during the solve falls back to scale, and says so.
+3. `write_outputs` (spots.csv, vehicle.csv, distances.csv), `summary` and
+   skygraph.park_log (run.mcap) read only the records and the ParkSolution.
+
+Distances of the scale method, per frame: for each corner seen, the thesis's
+measurement in the image (pixels from the vehicle origin to the corner,
+divided by the ground's pixels per metre: no perspective, no tilt); for each
+corner mapped before but not seen now, the distance in the map from the car's
+pose there. `std` is empty: the thesis's MAE-based figures (Table 3.1) are
+errors over a flight, not a per-measurement sigma. `seen` (1 or 0) says which.
+
+Undistortion: as in the thesis's pre-processing, the whole frame is undistorted
+before spots are looked for (frontend.preprocess.WorkingView); the roof marker's
+perimeter is taken from its undistorted corners. The scale method's error
+sources stay: one scale for the whole (assumed nadir) view, the camera height
+from a marker under 20 pixels wide at 960 px, and the spots' nominal geometry
+nowhere used for the distances.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from typing import Iterable, Protocol
+
+import numpy as np
+
+from frontend.homography import (
+    HomographyConfig, HomographyFailure, equipment_mask, ground_features, ground_homography,
+)
+from frontend.preprocess import PreprocessConfig, WorkingView, preprocess
+from frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid, to_plane
+from frontend.spots import SpotDetectorConfig, SpotGeometry, detect_spots
+from frontend.types import CameraModel, FrameDetections, FrameSpots, MarkerDetection, SpotObservation, Vehicle
+from frontend.vehicle_pose import (
+    PerimeterLaw, ScaleFrame, car_box_corners, marker_perimeter_px, refine_marker_corners, scale_car_outline_px,
+    scale_frame,
+)
+from skygraph.outputs import write_csv, write_json
+
+METHODS = ("scale", "smoother")
+SPOT_COLUMNS = ("spot_id", "corner", "x", "y", "frames_seen")
+VEHICLE_COLUMNS = ("t", "frame", "x", "y", "yaw")
+DISTANCE_COLUMNS = ("t", "frame", "spot_id", "corner", "distance", "std", "seen")
+
+# How the car was placed in the map in a frame.
+PLACED_FIRST = "first"
+"""The frame that defines the map (the first with the roof marker)."""
+PLACED_MAP = "map"
+"""Rigid fit of the corners seen to the same corners already mapped."""
+PLACED_HOMOGRAPHY = "homography"
+"""The ground homography chained from the keyframe."""
+NOT_PLACED = "none"
+
+
+class Detector(Protocol):
+    def detect(self, image: np.ndarray, frame: int, stamp_ns: int, known_ids) -> FrameDetections: ...
+
+
+class Frame(Protocol):
+    frame: int
+    stamp_ns: int
+    image: np.ndarray
+
+
+class ImageStore(Protocol):
+    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool: ...
+
+    def jpeg(self, frame: int) -> bytes | None: ...
+
+
+@dataclass(frozen=True)
+class ParkOptions:
+    method: str = "scale"
+    """scale (the thesis's pixel-per-centimetre method) or smoother (estimation.parking)."""
+    geometry: SpotGeometry = field(default_factory=SpotGeometry)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    detector: SpotDetectorConfig | None = None
+    """None: the defaults with `geometry`."""
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    homography: HomographyConfig = field(default_factory=lambda: HomographyConfig(method="sift"))
+    working_width_px: int = 1920
+    """Spots are found on frames downscaled to this width (never upscaled)."""
+    law: PerimeterLaw | None = None
+    """Equation 3.1 for this camera; None: the ideal pinhole's (4 * marker size * focal length, b = 1)."""
+    refine_marker: bool = True
+    """Refine the roof marker's corners on its border edges (frontend.vehicle_pose)."""
+    corner_sigma_px: float = 0.5
+    """1-sigma stated with each spot corner (SpotObservation.sigma_px), pixels of the video."""
+    keyframe_min_inliers: int = 120
+    """A new homography keyframe when the current one shares fewer SIFT inliers with the frame."""
+    localise_outlier_m: float = 0.15
+    """Corners off by more than this in the car's rigid fit to the map are left out of it."""
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.working_width_px < 64:
+            raise ValueError(f"working_width_px: expected at least 64, got {self.working_width_px}")
+        if not self.corner_sigma_px > 0:
+            raise ValueError(f"corner_sigma_px: expected > 0, got {self.corner_sigma_px}")
+        if self.keyframe_min_inliers < 4:
+            raise ValueError(f"keyframe_min_inliers: expected at least 4, got {self.keyframe_min_inliers}")
+
+    @property
+    def spot_detector(self) -> SpotDetectorConfig:
+        return self.detector if self.detector is not None else SpotDetectorConfig(geometry=self.geometry)
+
+
+@dataclass(frozen=True)
+class Timing:
+    wall_s: float
+    cpu_s: float
+
+    def as_dict(self) -> dict:
+        return {"wall_s": round(self.wall_s, 3), "cpu_s": round(self.cpu_s, 3)}
+
+
+class Stopwatch:
+    def __init__(self):
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+
+    def read(self) -> Timing:
+        return Timing(time.perf_counter() - self._wall, time.process_time() - self._cpu)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameRecord:
+    """What pass 1 keeps of one frame."""
+
+    frame: int
+    stamp_ns: int
+    markers: FrameDetections
+    """The roof marker (refined corners, pixels of the video) and ids rejected."""
+    spots: FrameSpots
+    """Spot corners with their ids, pixels of the video (what the smoother reads)."""
+    scale: ScaleFrame | None
+    """The scale method's view (working pixels), None without the roof marker."""
+    placed: str
+    """How the car was placed: PLACED_FIRST, PLACED_MAP, PLACED_HOMOGRAPHY or NOT_PLACED."""
+    vehicle_xy_yaw: tuple[float, float, float] | None
+    """The vehicle origin (m) and heading (rad) in the map frame, scale method."""
+    corners_map: dict[tuple[int, int], tuple[float, float]]
+    """(spot id, corner) -> map x, y of each corner seen here, metres."""
+    distances: tuple[tuple[int, int, float, bool], ...]
+    """(spot id, corner, metres, seen here) for every corner seen or mapped, scale method."""
+    car_outline_px: tuple[np.ndarray, ...]
+    """The car's silhouettes, pixels of the video (for the log)."""
+    origin_px: np.ndarray | None
+    """The vehicle origin on the ground, pixels of the video (for the log)."""
+    fit_rms_m: float = float("nan")
+    """RMS residual of the car's rigid fit to the map (PLACED_MAP)."""
+    homography: str = ""
+    """ok, failed: why, or '' when none was computed."""
+    map_so_far: tuple[tuple[int, int, float, float], ...] = ()
+    """The map after this frame, (spot id, corner, x, y), on frames whose image is logged."""
+    timings_s: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class ParkRun:
+    records: tuple[FrameRecord, ...]
+    frame_rate_hz: float
+    timing: Timing
+    map_spots: tuple[tuple[int, int, float, float, int], ...]
+    """The scale method's final map: (spot id, corner, x, y, frames seen)."""
+    partial: bool = False
+    skipped_before_marker: int = 0
+    """Frames read before the roof marker was first seen (the map frame starts at it)."""
+    homography_failures: int = 0
+    keyframes: int = 0
+
+    @property
+    def frames_read(self) -> int:
+        return len(self.records) + self.skipped_before_marker
+
+
+# ---------------------------------------------------------------------------
+# pass 1
+
+
+class _Keyframe:
+    """The homography tracker's reference frame: its image, features and map transform."""
+
+    def __init__(self, frame: int, image: np.ndarray, mask: np.ndarray, features, map_from_working: np.ndarray):
+        self.frame, self.image, self.mask, self.features = frame, image, mask, features
+        self.map_from_working = map_from_working
+
+
+def car_mask_radius_marker_sizes(vehicle: Vehicle) -> float:
+    """The disc about the roof marker that covers the whole car (frontend.homography.equipment_mask),
+    in marker sizes: the farthest bumper corner from the marker centre, and half a metre."""
+    corners = car_box_corners(vehicle)[:4, :2]
+    reach = float(np.max(np.linalg.norm(corners - np.asarray(vehicle.marker_offset_m), axis=1)))
+    return (reach + 0.5) / vehicle.marker_size_m
+
+
+def park_frames(frames: Iterable[Frame], detector: Detector, camera: CameraModel, vehicle: Vehicle,
+                options: ParkOptions, frame_rate_hz: float, total_frames: int | None = None,
+                images: ImageStore | None = None) -> ParkRun:
+    """Pass 1 (see the module docstring). Ctrl-C stops it: the run so far comes back with partial=True."""
+    from tqdm import tqdm
+
+    state = _PassState(camera, vehicle, options)
+    records: list[FrameRecord] = []
+    clock = Stopwatch()
+    partial = False
+    progress = tqdm(total=total_frames or None, unit="frame", desc="park", file=sys.stderr, disable=None,
+                    dynamic_ncols=True)
+    try:
+        for video_frame in frames:
+            logged = images is not None and images.offer(video_frame.frame, video_frame.stamp_ns, video_frame.image)
+            record = state.frame(video_frame, detector, logged)
+            if record is not None:
+                records.append(record)
+            progress.update(1)
+            if len(records) % 25 == 0:
+                progress.set_postfix(spots=len(state.map), placed=f"{state.placed}/{len(records)}", refresh=False)
+    except KeyboardInterrupt:
+        partial = True
+    finally:
+        progress.close()
+        close = getattr(frames, "close", None)
+        if close is not None:
+            close()
+    return ParkRun(tuple(records), frame_rate_hz, clock.read(), state.map_rows(), partial, state.skipped,
+                   state.homography_failures, state.keyframes)
+
+
+class _PassState:
+    """Pass 1's memory between frames: the tracker, the map, the keyframe, the last car."""
+
+    def __init__(self, camera: CameraModel, vehicle: Vehicle, options: ParkOptions):
+        self.camera, self.vehicle, self.options = camera, vehicle, options
+        self.view = WorkingView(camera, options.working_width_px)
+        self.law = options.law or PerimeterLaw.pinhole(camera, vehicle.marker_size_m)
+        self.detector_config = options.spot_detector
+        self.tracker = SpotTracker(options.tracker)
+        self.map = SpotMap()
+        self.key: _Keyframe | None = None
+        self.previous_map_from_working: np.ndarray | None = None
+        self.previous_outline: list[np.ndarray] = []
+        self.gsd_m: float | None = None
+        self.skipped = 0
+        self.placed = 0
+        self.homography_failures = 0
+        self.keyframes = 0
+        self.started = False
+        # Working pixels of the view from undistorted pixels of the video (same K): p_w = W p.
+        self._working_from_ideal = self.view.camera.camera_matrix @ np.linalg.inv(camera.camera_matrix)
+        self._mask_radius = car_mask_radius_marker_sizes(vehicle)
+
+    def map_rows(self) -> tuple[tuple[int, int, float, float, int], ...]:
+        return tuple((s.spot_id, c, float(p[0]), float(p[1]), s.observations[c])
+                     for s in self.map.spots() for c, p in s.corners_m.items())
+
+    def frame(self, video_frame: Frame, detector: Detector, logged: bool) -> FrameRecord | None:
+        stages: list[tuple[str, float]] = []
+        tick = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal tick
+            now = time.perf_counter()
+            stages.append((name, now - tick))
+            tick = now
+
+        image, frame, stamp_ns = video_frame.image, int(video_frame.frame), int(video_frame.stamp_ns)
+        vehicle, options = self.vehicle, self.options
+        found = detector.detect(image, frame, stamp_ns, (vehicle.marker_id,))
+        marker = found.by_id().get(vehicle.marker_id)
+        if marker is not None and options.refine_marker:
+            marker = MarkerDetection(marker.marker_id, refine_marker_corners(image, marker.corners_px),
+                                     marker.area_ratio)
+            found = replace(found, markers=(marker,))
+        lap("marker")
+        if marker is None and not self.started:
+            self.skipped += 1
+            return None
+        self.started = True
+
+        scale = None
+        if marker is not None:
+            scale = scale_frame(self.view.to_working(marker.corners_px), marker_perimeter_px(marker, self.camera),
+                                self.law, vehicle, self.view.camera, self.view.working_per_input_px())
+            self.gsd_m = scale.gsd_m
+            outline = scale_car_outline_px(scale, vehicle)
+            self.previous_outline = outline
+        else:
+            outline = self.previous_outline  # the car moves little in a frame; better than no mask
+        work = self.view.undistort(image)
+        ground = preprocess(work, self.gsd_m, options.preprocess, self.view.valid, outline)
+        detections = detect_spots(ground, self.detector_config).spots
+        lap("spots")
+
+        # The ground homography to the keyframe: where the map is, seen from this frame.
+        predicted, homography_status, inliers = None, "", None
+        if options.tracker.method == "homography" and self.key is not None:
+            mask = equipment_mask(image.shape, found.markers, (vehicle.marker_id,), self._mask_radius)
+            result = ground_homography(self.key.image, image, self.key.mask, mask, options.homography,
+                                       frame_a=self.key.frame, frame_b=frame, camera=self.camera,
+                                       features_a=self.key.features)
+            if isinstance(result, HomographyFailure):
+                homography_status = f"failed: {result.reason}"
+                self.homography_failures += 1
+            else:
+                homography_status = "ok"
+                inliers = result.inlier_count
+                W = self._working_from_ideal
+                key_from_frame = W @ np.linalg.inv(result.H_b_from_a) @ np.linalg.inv(W)
+                predicted = self.key.map_from_working @ key_from_frame
+        lap("homography")
+
+        # The car in the map (the scale method), and this frame's ground in the map.
+        placed, vehicle_pose, fit_rms = NOT_PLACED, None, float("nan")
+        map_from_working = None
+        if scale is not None:
+            vehicle_from_working = scale.vehicle_from_image
+            if self.key is None and len(self.map) == 0 and self.previous_map_from_working is None:
+                placed, map_T_vehicle = PLACED_FIRST, np.eye(3)
+            else:
+                guess = predicted if predicted is not None else self.previous_map_from_working
+                map_T_vehicle, fit_rms = self._localise(detections, scale, guess)
+                if map_T_vehicle is not None:
+                    placed = PLACED_MAP
+                elif guess is not None:
+                    placed = PLACED_HOMOGRAPHY if predicted is not None else NOT_PLACED
+                    map_T_vehicle = _vehicle_through(guess, scale) if placed == PLACED_HOMOGRAPHY else None
+            if map_T_vehicle is not None:
+                map_from_working = map_T_vehicle @ vehicle_from_working
+                vehicle_pose = (float(map_T_vehicle[0, 2]), float(map_T_vehicle[1, 2]),
+                                float(math.atan2(map_T_vehicle[1, 0], map_T_vehicle[0, 0])))
+                self.placed += 1
+        if map_from_working is None:
+            map_from_working = predicted
+
+        # Ids: centre distance in the map (homography) or between frames in the image (centre).
+        if options.tracker.method == "homography":
+            plane = map_from_working if map_from_working is not None else self.previous_map_from_working
+        else:
+            gsd = self.gsd_m
+            plane = np.array([[gsd, 0.0, 0.0], [0.0, -gsd, 0.0], [0.0, 0.0, 1.0]])
+        ids = self.tracker.update(frame, detections, plane) if plane is not None else []
+        lap("track")
+
+        corners_map: dict[tuple[int, int], tuple[float, float]] = {}
+        observations = []
+        seen_keys = set()
+        for spot_id, detection in zip(ids, detections):
+            observations.append(SpotObservation(spot_id, detection.corner_index,
+                                                self.view.to_input(detection.corners_px), options.corner_sigma_px))
+            seen_keys.update((spot_id, c) for c in detection.corner_index)
+            if map_from_working is not None:
+                mapped = to_plane(map_from_working, detection.corners_px)
+                self.map.add(spot_id, detection.corner_index, mapped)
+                corners_map.update({(spot_id, c): (float(p[0]), float(p[1])) for c, p in zip(detection.corner_index, mapped)})
+
+        distances: list[tuple[int, int, float, bool]] = []
+        if scale is not None and vehicle_pose is not None:
+            for spot_id, detection in zip(ids, detections):
+                in_vehicle = scale.to_vehicle(detection.corners_px)
+                for c, p in zip(detection.corner_index, in_vehicle):
+                    distances.append((spot_id, c, float(np.hypot(*p)), True))
+            origin = np.array(vehicle_pose[:2])
+            for mapped in self.map.spots():
+                for c, p in mapped.corners_m.items():
+                    if (mapped.spot_id, c) not in seen_keys:
+                        distances.append((mapped.spot_id, c, float(np.linalg.norm(p - origin)), False))
+            distances.sort(key=lambda row: (row[0], row[1]))
+
+        if options.tracker.method == "homography" and map_from_working is not None and (
+                self.key is None or inliers is None or inliers < options.keyframe_min_inliers):
+            mask = equipment_mask(image.shape, found.markers, (vehicle.marker_id,), self._mask_radius)
+            self.key = _Keyframe(frame, image.copy(), mask, ground_features(image, mask, options.homography),
+                                 map_from_working)
+            self.keyframes += 1
+        if map_from_working is not None:
+            self.previous_map_from_working = map_from_working
+        lap("map")
+
+        origin_px = None if scale is None else self.view.to_input(scale.origin_px[None, :])[0]
+        snapshot = ()
+        if logged:
+            snapshot = tuple((s.spot_id, c, float(p[0]), float(p[1])) for s in self.map.spots()
+                             for c, p in s.corners_m.items())
+        return FrameRecord(
+            frame=frame, stamp_ns=stamp_ns, markers=found, spots=FrameSpots(frame, stamp_ns, tuple(observations)),
+            scale=scale, placed=placed, vehicle_xy_yaw=vehicle_pose, corners_map=corners_map,
+            distances=tuple(distances), car_outline_px=tuple(self.view.to_input(o) for o in outline),
+            origin_px=origin_px, fit_rms_m=fit_rms, homography=homography_status, map_so_far=snapshot,
+            timings_s=tuple(stages),
+        )
+
+    def _localise(self, detections, scale: ScaleFrame, guess: np.ndarray | None):
+        """map_T_vehicle (3x3) from the corners seen that the map already holds, matched
+        by position (through `guess`, the frame's predicted map transform) or, without
+        one, not at all; (None, nan) with fewer than three such corners."""
+        if guess is None:
+            return None, float("nan")
+        src, dst = [], []
+        tol = self.options.tracker.gate_m
+        known = [(s.spot_id, c, p) for s in self.map.spots() for c, p in s.corners_m.items()]
+        if not known:
+            return None, float("nan")
+        known_points = np.array([p for _, _, p in known])
+        known_corner = np.array([c for _, c, _ in known])
+        for detection in detections:
+            predicted = to_plane(guess, detection.corners_px)
+            in_vehicle = scale.to_vehicle(detection.corners_px)
+            for c, p_map, p_vehicle in zip(detection.corner_index, predicted, in_vehicle):
+                distance = np.linalg.norm(known_points - p_map, axis=1)
+                distance[known_corner != c] = np.inf
+                k = int(np.argmin(distance))
+                if distance[k] <= 0.5 * tol:
+                    src.append(p_vehicle)
+                    dst.append(known_points[k])
+        fit = fit_rigid(src, dst, self.options.localise_outlier_m)
+        if fit is None:
+            return None, float("nan")
+        return fit.matrix, fit.rms_m
+
+
+def _vehicle_through(map_from_working: np.ndarray, scale: ScaleFrame) -> np.ndarray:
+    """map_T_vehicle (3x3) of the vehicle origin and heading seen in the image, carried
+    into the map by a ground transform."""
+    origin = to_plane(map_from_working, scale.origin_px[None, :])[0]
+    step = np.array([math.cos(scale.heading_rad), -math.sin(scale.heading_rad)]) * scale.px_per_m
+    ahead = to_plane(map_from_working, (scale.origin_px + step)[None, :])[0]
+    yaw = math.atan2(ahead[1] - origin[1], ahead[0] - origin[0])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, origin[0]], [s, c, origin[1]], [0.0, 0.0, 1.0]])
+
+
+# ---------------------------------------------------------------------------
+# solve
+
+
+@dataclass(frozen=True, eq=False)
+class ParkSolution:
+    """What the outputs and the log show: the car, the map and the distances of one method."""
+
+    requested: str
+    label: str
+    """The method whose numbers these are (scale after a fallback)."""
+    vehicle: tuple[tuple[int, int, float, float, float], ...]
+    """(frame, stamp_ns, x, y, yaw) for each frame with the car placed."""
+    spots: tuple[tuple[int, int, float, float, int], ...]
+    """(spot id, corner, x, y, frames seen), by id then corner."""
+    distances: tuple[tuple[int, int, int, int, float, float, int], ...]
+    """(frame, stamp_ns, spot id, corner, metres, 1-sigma m or NaN, seen 1/0)."""
+    fallback_reason: str = ""
+    details: dict = field(default_factory=dict)
+
+
+def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "") -> ParkSolution:
+    vehicle = tuple((r.frame, r.stamp_ns, *r.vehicle_xy_yaw) for r in run.records if r.vehicle_xy_yaw is not None)
+    spots = tuple(sorted(run.map_spots))
+    distances = tuple((r.frame, r.stamp_ns, s, c, d, float("nan"), int(seen))
+                      for r in run.records for s, c, d, seen in r.distances)
+    return ParkSolution(requested, "scale", vehicle, spots, distances, reason)
+
+
+def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle, options: ParkOptions) -> tuple[ParkSolution, Timing]:
+    """The method's solution of what pass 1 read (see the module docstring)."""
+    clock = Stopwatch()
+    if options.method == "scale":
+        return scale_solution(run), clock.read()
+    if run.partial:
+        return scale_solution(run, options.method, f"interrupted after {run.frames_read} frames: the smoother is not "
+                              "run on a partial flight; these are the scale method's"), clock.read()
+    from estimation.parking import ParkingOptions, smooth_parking
+
+    try:
+        result = smooth_parking([r.spots for r in run.records], [r.markers for r in run.records], camera, vehicle,
+                                ParkingOptions())
+    except KeyboardInterrupt:
+        return scale_solution(run, options.method, "interrupted during the smoother's solve; these are the scale "
+                              "method's"), clock.read()
+    if not result.ok:
+        return scale_solution(run, options.method, f"smoother {result.status}: {result.reason}; these are the scale "
+                              "method's"), clock.read()
+    seen = {(r.frame, o.spot_id, c) for r in run.records for o in r.spots.spots for c in o.corner_index}
+    d = result.distances
+    distances = tuple((int(f), int(t), int(s), int(c), float(m), float(sd), int((int(f), int(s), int(c)) in seen))
+                      for f, t, s, c, m, sd in zip(d.frame, d.stamp_ns, d.spot_id, d.corner, d.distance_m, d.std_m))
+    vehicle_rows = tuple((v.frame, v.stamp_ns, v.x_m, v.y_m, v.yaw_rad) for v in result.vehicle)
+    spots = tuple((c.spot_id, c.corner, float(c.map_xy[0]), float(c.map_xy[1]), c.frames_seen) for c in result.corners)
+    details = {"status": result.status, "reason": result.reason, "iterations": result.iterations,
+               "initial_error": result.initial_error, "final_error": result.final_error,
+               "corner_observations": result.corner_observations, "marker_observations": result.marker_observations,
+               "outlier_corners": result.outlier_corners, "duplicate_spots": result.duplicate_spots,
+               "timings_s": dict(result.timings_s)}
+    return ParkSolution(options.method, "smoother", vehicle_rows, spots, distances, "", details), clock.read()
+
+
+# ---------------------------------------------------------------------------
+# outputs
+
+
+def write_outputs(out_dir, solution: ParkSolution) -> None:
+    """DIR/spots.csv, vehicle.csv and distances.csv of the contract (map frame, metres, radians)."""
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "spots.csv", SPOT_COLUMNS, solution.spots)
+    write_csv(out / "vehicle.csv", VEHICLE_COLUMNS, ((t * 1e-9, f, x, y, yaw) for f, t, x, y, yaw in solution.vehicle))
+    write_csv(out / "distances.csv", DISTANCE_COLUMNS,
+              ((t * 1e-9, f, s, c, d, sd, seen) for f, t, s, c, d, sd, seen in solution.distances))
+
+
+def summary(run: ParkRun, solution: ParkSolution, options: ParkOptions, timings: dict[str, Timing],
+            sources: dict[str, str] | None = None, law: PerimeterLaw | None = None) -> dict:
+    """summary.json: frames, spots, corners per frame, how the car was placed, timings."""
+    records = run.records
+    corners = np.array([sum(len(o.corner_index) for o in r.spots.spots) for r in records]) if records else np.zeros(0)
+    spots = np.array([len(r.spots.spots) for r in records]) if records else np.zeros(0)
+    placed: dict[str, int] = {}
+    for r in records:
+        placed[r.placed] = placed.get(r.placed, 0) + 1
+    stages: dict[str, float] = {}
+    for r in records:
+        for name, seconds in r.timings_s:
+            stages[name] = stages.get(name, 0.0) + seconds
+    fits = [r.fit_rms_m for r in records if math.isfinite(r.fit_rms_m)]
+    heights = [r.scale.height_m for r in records if r.scale is not None]
+    wall = sum(t.wall_s for t in timings.values())
+
+    def stats(values: np.ndarray) -> dict:
+        if not len(values):
+            return {"mean": None, "min": None, "max": None}
+        return {"mean": round(float(np.mean(values)), 2), "min": int(np.min(values)), "max": int(np.max(values))}
+
+    return {
+        "method": options.method,
+        "estimates_from": solution.label,
+        **({"fallback": solution.fallback_reason} if solution.fallback_reason else {}),
+        "partial": run.partial,
+        **({"sources": sources} if sources else {}),
+        "frames_read": run.frames_read,
+        "frames_before_marker": run.skipped_before_marker,
+        "frame_rate_hz": run.frame_rate_hz,
+        "frames_with_marker": sum(r.scale is not None for r in records),
+        "frames_with_vehicle": len(solution.vehicle),
+        "vehicle_placed": placed,
+        "spots_found": len({s for s, *_ in solution.spots}),
+        "corners_mapped": len(solution.spots),
+        "spots_per_frame": stats(spots),
+        "corners_per_frame": stats(corners),
+        "distance_rows": len(solution.distances),
+        "tracker": options.tracker.method,
+        "homography": ({"keyframes": run.keyframes, "failures": run.homography_failures}
+                       if options.tracker.method == "homography" else None),
+        "map_fit_rms_m_median": round(float(np.median(fits)), 4) if fits else None,
+        "camera_height_above_marker_m": ({"mean": round(float(np.mean(heights)), 3),
+                                          "min": round(float(np.min(heights)), 3),
+                                          "max": round(float(np.max(heights)), 3)} if heights else None),
+        "perimeter_law": None if law is None else {"a": law.a, "b": law.b, "r2": law.r2, "source": law.source},
+        "spot_size_m": [options.geometry.width_m, options.geometry.depth_m],
+        **({"solver": solution.details} if solution.details else {}),
+        "stage_seconds": {name: round(seconds, 3) for name, seconds in stages.items()},
+        "timings": {name: t.as_dict() for name, t in timings.items()},
+        "wall_time_s": round(wall, 3),
+        "frames_per_second_processed": round(run.frames_read / wall, 2) if wall > 0 else None,
+    }
+
+
+def write_summary(out_dir, data: dict) -> None:
+    from pathlib import Path
+
+    write_json(Path(out_dir) / "summary.json", data)
