@@ -29,16 +29,23 @@ from typing import Any, Collection, Mapping
 import cv2
 import numpy as np
 
+from frontend.corners import refine_markers_on_edges
 from frontend.dictionaries import apriltag_family, load_dictionary
-from frontend.types import FrameDetections, MarkerDetection
+from frontend.types import CameraModel, FrameDetections, MarkerDetection
+
+#: Our own cornerRefinementMethod, beside OpenCV's four (0-3): OpenCV finds the
+#: markers unrefined, frontend.corners fits the sides' edges.
+CORNER_REFINE_EDGES = 100
 
 REFINE_METHODS: dict[str, int] = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
+    # SUBPIX pulls corners 0.1-0.5 px towards the marker centre (see frontend.corners).
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     # CONTOUR fits lines to the contour pixels, which lie inside the black
     # border: corners come out ~0.8 px towards the marker centre.
     "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
     "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+    "edges": CORNER_REFINE_EDGES,
 }
 
 BACKENDS = ("auto", "opencv", "apriltag")
@@ -114,7 +121,8 @@ def _refine_method(value: Any) -> int:
         return by_name[value]
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and int(value) in REFINE_METHODS.values():
         return int(value)
-    raise ValueError(f"cornerRefinementMethod: expected 0-3 or one of {', '.join(REFINE_METHODS)}, got {value!r}")
+    numbers = ", ".join(str(v) for v in REFINE_METHODS.values())
+    raise ValueError(f"cornerRefinementMethod: expected one of {', '.join(REFINE_METHODS)} (or {numbers}), got {value!r}")
 
 
 def _kind_name(kind: type) -> str:
@@ -146,9 +154,14 @@ class DetectorConfig:
 
 
 class MarkerDetector:
-    """Finds markers of one dictionary; construct once, call per frame."""
+    """Finds markers of one dictionary; construct once, call per frame.
 
-    def __init__(self, config: DetectorConfig):
+    `camera`: the calibration of the images, if known. Edge refinement then
+    fits the sides as straight lines in the undistorted image (exact for large
+    markers near the image corners, where distortion bends the sides);
+    the corners reported stay in pixels of the image as given."""
+
+    def __init__(self, config: DetectorConfig, camera: CameraModel | None = None):
         self.config = config
         self.dictionary = load_dictionary(config.dictionary, config.base_dir)
         family = apriltag_family(config.dictionary)
@@ -163,7 +176,7 @@ class MarkerDetector:
             self.ignored_overrides = tuple(sorted(set(config.overrides) - _APRILTAG_HONOURS))
         else:
             self.backend = "opencv"
-            self._impl = _OpenCVBackend(self.dictionary, config.parameters)
+            self._impl = _OpenCVBackend(self.dictionary, config.parameters, camera)
             self.ignored_overrides = ()
 
     def decode(self, image: np.ndarray) -> tuple[MarkerDetection, ...]:
@@ -201,10 +214,21 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 
 class _OpenCVBackend:
-    def __init__(self, dictionary: cv2.aruco.Dictionary, parameters: Mapping[str, Any]):
+    def __init__(self, dictionary: cv2.aruco.Dictionary, parameters: Mapping[str, Any], camera: CameraModel | None = None):
         params = cv2.aruco.DetectorParameters()
         for name, value in parameters.items():
             setattr(params, name, value)
+        # Edge refinement starts from OpenCV's unrefined corners (good to a
+        # cell, all it needs); corners whose sides do not fit (occluded, cut by
+        # the image border) get cornerSubPix as OpenCV would run it.
+        self._edges = params.cornerRefinementMethod == CORNER_REFINE_EDGES
+        if self._edges:
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+        self._cells_across = dictionary.markerSize + 2 * params.markerBorderBits
+        self._camera = camera
+        self._subpix = (params.relativeCornerRefinmentWinSize, params.cornerRefinementWinSize,
+                        (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, params.cornerRefinementMaxIterations,
+                         params.cornerRefinementMinAccuracy))
         # CORNER_REFINE_APRILTAG reports corners in AprilTag's convention (pixel
         # centres at +0.5), the other methods in OpenCV's.
         self._shift_px = 0.5 if params.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_APRILTAG else 0.0
@@ -220,7 +244,23 @@ class _OpenCVBackend:
         corners, ids, _rejected = self._detector.detectMarkers(gray)
         if ids is None:
             return []
-        return [(int(i), c.reshape(4, 2).astype(np.float64) - self._shift_px) for i, c in zip(ids.ravel(), corners)]
+        found = [c.reshape(4, 2).astype(np.float64) - self._shift_px for c in corners]
+        if self._edges:
+            refined = refine_markers_on_edges(gray, found, self._cells_across, self._camera)
+            found = [r.corners_px if r.refined.all() else self._corner_subpix(gray, c, r) for c, r in zip(found, refined)]
+        return [(int(i), c) for i, c in zip(ids.ravel(), found)]
+
+    def _corner_subpix(self, gray: np.ndarray, start: np.ndarray, refined) -> np.ndarray:
+        """The corners edge refinement left alone, through cornerSubPix as OpenCV
+        runs it: a window of relativeCornerRefinmentWinSize module widths of
+        the unrefined marker, at most cornerRefinementWinSize."""
+        relative, largest, criteria = self._subpix
+        corners = refined.corners_px.copy()
+        module = float(np.mean(np.linalg.norm(start - np.roll(start, -1, axis=0), axis=1))) / self._cells_across
+        window = int(min(max(1, round(relative * module)), largest))
+        alone = np.ascontiguousarray(corners[~refined.refined], dtype=np.float32).reshape(-1, 1, 2)
+        corners[~refined.refined] = cv2.cornerSubPix(gray, alone, (window, window), (-1, -1), criteria).reshape(-1, 2)
+        return corners
 
 
 class _PupilBackend:

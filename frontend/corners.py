@@ -1,0 +1,564 @@
+"""Marker corners from the four sides' edges, not from the corners' neighbourhoods.
+
+cv2.cornerSubPix looks at a window around each corner. On a marker that
+window also holds the black border's inner edges and, on small markers, a good
+part of the bits, whose gradients pull the corner towards the marker's centre:
+on rendered flights 0.45 px inwards on 12 px markers, 0.18 on 17 px, 0.05-0.1
+on 25-70 px, more with blur; the markers look 1.5-5 % too small under 20 px,
+and a rigid-size marker model then reads every marker as farther away than
+it is (the smoother's camera 1.2 % too high on 17 px markers).
+
+Here, as the AprilTag library's refine_edges does, each side is located along
+its middle (the 15 % next to each corner left out, where the other side's edge
+is) and the corners are where neighbouring side lines meet. A side's line is
+fitted to the pixels themselves within 1.5 cells (at most 3 px, more for
+strong blur) of it, not to interpolated profiles (whose smoothing depends on
+where the side crosses the pixel grid), by a model of what each pixel sees:
+
+- the black border from the edge to one cell in, the white quiet zone to one
+  cell out, and beyond them the bit next to the border and the ground next to
+  the quiet zone;
+- blurred by a Gaussian (lens, motion over the exposure) and averaged over the
+  pixel's footprint across the side (a box: a Gaussian alone misreads the
+  linear ramp of a pixel straddling a sharp edge and moves a side lying along
+  the pixel grid by up to 0.05 px).
+
+A symmetric blur leaves a lone edge where it is, whatever its width; the
+neighbouring edges matter on small markers, where a cell is 1.5 px and a
+neighbour's blur reaches the edge: leaving them out moves the edge by up to a
+tenth of a pixel, always the same way (white bits and a darker ground). The
+black and white levels belong to the marker (one print, one light), the line
+and the blur to a side, the bit and ground levels to each 1 px strip across
+it (bits change along the side); the border cell's width across a side follows
+from where the two sides across from each other lie. All of a marker's
+unknowns are solved together (Levenberg-Marquardt, the strips' levels
+eliminated first), after a rough line per side (where each strip is as dark
+inside as light outside) has centred the bands. Strips that fit much worse
+than the rest of their side (an occluder, a scratch) are dropped.
+
+Lens distortion curves the sides: given the camera, pixel positions are
+undistorted before the lines are fitted and the corners distorted back (on the
+simulator's lens at 960 px, 70 px markers: corner RMS 0.048 -> 0.004 px);
+without it the lines are fitted in the image as given, which is exact for the
+small markers the bias matters most for.
+
+A side that does not fit (too few strips left, its band cut by the image
+border, too little contrast, a quiet zone narrower than the model, a start
+more than 1.5 cells off) leaves the input corners at its two ends, flagged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from frontend.types import CameraModel
+
+#: Fraction of a side next to each corner left out.
+CORNER_MARGIN = 0.15
+#: Pixels up to 1.5 cells each side of the edge are fitted (the neighbouring
+#: edges and half a cell beyond them), but no farther than this many pixels.
+MAX_HALF_BAND_PX = 3.0
+#: Strips across a side are about this wide, and at most this many (on longer
+#: sides a strip this wide every few).
+STRIP_PX = 1.0
+MAX_STRIPS = 24
+#: Levenberg-Marquardt iterations at most; strips that fit badly are dropped
+#: before iterations REWEIGHT_AT (twice: once the worst are gone, those they
+#: hid stand out).
+ITERATIONS = 7
+REWEIGHT_AT = (3, 5)
+#: A side fits when it keeps this fraction of its strips, with an RMS residual
+#: within this fraction of its contrast (plus 3 levels for noise), a contrast
+#: of at least MIN_CONTRAST levels and a blur narrower than its band.
+MIN_STRIP_FRACTION = 0.5
+MAX_RESIDUAL_OF_CONTRAST = 0.25
+MIN_CONTRAST = 8.0
+#: How far a refined corner may move from the input one, in cells: further
+#: means the input was not this marker's corner or the lines are not its sides.
+MAX_SHIFT_CELLS = 1.5
+_SQRT_2_OVER_PI = float(np.sqrt(2.0 / np.pi))
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+
+
+@dataclass(frozen=True)
+class EdgeCorners:
+    """Corners of one marker refined on its edges."""
+
+    corners_px: np.ndarray
+    """4x2 corners, same order and pixel convention as the input (OpenCV's)."""
+    refined: np.ndarray
+    """4 booleans: corner k is where its two side lines meet (False: the input
+    corner kept, because one of its sides did not fit)."""
+    blur_px: np.ndarray
+    """4 blur scales fitted per side (Gaussian sigma, pixels, beyond the pixel's own area); nan where not fitted."""
+    residual: np.ndarray
+    """4 RMS model residuals per side, 8-bit levels; nan where not fitted."""
+
+
+def refine_corners_on_edges(gray: np.ndarray, corners_px: np.ndarray, cells_across: int,
+                            camera: CameraModel | None = None) -> EdgeCorners:
+    """Corners of one dark-bordered square marker on a light quiet zone, from its
+    edges; see refine_markers_on_edges."""
+    return refine_markers_on_edges(gray, [corners_px], cells_across, camera)[0]
+
+
+def refine_markers_on_edges(gray: np.ndarray, corners_px: Sequence[np.ndarray] | np.ndarray, cells_across: int,
+                            camera: CameraModel | None = None) -> tuple[EdgeCorners, ...]:
+    """Corners of dark-bordered square markers on light quiet zones, from their edges.
+
+    `gray`: the 8-bit (or float) single-channel image the corners were found in;
+    `corners_px`: per marker 4x2 starting corners in OpenCV's order and pixel
+    convention, good to about a cell; `cells_across`: marker cells across the
+    black border's outer edge (bits + 2 border cells, e.g. 8 for 6x6 ArUco);
+    `camera`: when given, sides are fitted as straight lines in the
+    undistorted image. All markers of an image are fitted together (the cost
+    is mostly per call, not per marker).
+    """
+    image = np.asarray(gray)
+    if image.ndim != 2:
+        raise ValueError(f"gray: expected a single-channel image, got shape {image.shape}")
+    if len(corners_px) == 0:
+        return ()
+    start = np.asarray(corners_px, dtype=np.float64)
+    if start.ndim != 3 or start.shape[1:] != (4, 2) or not np.all(np.isfinite(start)):
+        raise ValueError(f"corners_px: expected 4x2 finite pixels per marker, got shape {start.shape}")
+    if int(cells_across) != cells_across or cells_across < 3:
+        raise ValueError(f"cells_across: expected an integer of at least 3 (bits plus two border cells), got {cells_across}")
+    cells_across = int(cells_across)
+    count = len(start)
+    distorted = camera is not None and bool(np.any(camera.dist_coeffs))
+    lenses = [_Lens(camera, c) if distorted else None for c in start]
+    # Centre the bands on rough lines first: a band off-centre by the start's
+    # error (OpenCV's unrefined corners lie 0.5-1 px inside) sees too little of
+    # the ground beyond the quiet zone to model it, and biases the fit inwards.
+    lines, ok, rough_blur, _ = _fit_sides(image, start, cells_across, lenses, rough=True)
+    centred = np.array([_meet(lines[k], ok[k], start[k], lenses[k]) for k in range(count)])
+    lines, fitted, blur, residual = _fit_sides(image, centred, cells_across, lenses, blur_guess=rough_blur)
+    corners = np.array([_meet(lines[k], fitted[k], centred[k], lenses[k]) for k in range(count)])
+
+    results = []
+    for k in range(count):
+        cell_px = _perimeter(start[k]) / (4 * cells_across)
+        refined = fitted[k] & np.roll(fitted[k], 1)  # corner k joins side k-1 (into it) and side k (out of it)
+        refined &= np.linalg.norm(corners[k] - start[k], axis=1) <= MAX_SHIFT_CELLS * cell_px
+        results.append(EdgeCorners(np.where(refined[:, None], corners[k], start[k]), refined,
+                                   np.where(fitted[k], blur[k], np.nan), np.where(fitted[k], residual[k], np.nan)))
+    return tuple(results)
+
+
+def _perimeter(c: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+class _Lens:
+    """Undistortion near one marker as a cubic polynomial in the pixel position,
+    fitted to exactly undistorted points on a 5x5 grid over the marker (the
+    distortion is smooth: within 1e-4 px there on the simulator's lens), and
+    exact distortion back."""
+
+    def __init__(self, camera: CameraModel, corners: np.ndarray):
+        self.K = np.asarray(camera.camera_matrix)
+        self.dist = np.asarray(camera.dist_coeffs)
+        lo, hi = corners.min(axis=0) - 8.0, corners.max(axis=0) + 8.0
+        self.centre, self.half_size = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 5), np.linspace(lo[1], hi[1], 5))
+        grid = np.column_stack([gx.ravel(), gy.ravel()])
+        ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), self.K, self.dist, P=self.K, criteria=_UNDISTORT_CRITERIA)
+        self.coefficients, *_ = np.linalg.lstsq(self._basis(grid), ideal.reshape(-1, 2) - grid, rcond=None)
+        # How much undistortion stretches the pixel grid here (root of the Jacobian's determinant).
+        c, step = self.centre, 0.5
+        dx = (self.undistort(c[None] + [step, 0.0]) - self.undistort(c[None] - [step, 0.0]))[0] / (2 * step)
+        dy = (self.undistort(c[None] + [0.0, step]) - self.undistort(c[None] - [0.0, step]))[0] / (2 * step)
+        self.stretch = float(np.sqrt(abs(dx[0] * dy[1] - dx[1] * dy[0])))
+
+    def _basis(self, points: np.ndarray) -> np.ndarray:
+        x, y = ((points - self.centre) / self.half_size).T
+        return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y, x**3, x * x * y, x * y * y, y**3])
+
+    def undistort(self, points_px: np.ndarray) -> np.ndarray:
+        return points_px + self._basis(points_px) @ self.coefficients
+
+    def distort(self, ideal_px: np.ndarray) -> np.ndarray:
+        rays = np.linalg.solve(self.K, np.column_stack([ideal_px, np.ones(len(ideal_px))]).T).T
+        uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.K, self.dist)
+        return uv.reshape(-1, 2)
+
+
+@dataclass
+class _Bands:
+    """The pixels near the four sides of one marker (4 x P, padded; `mask` says
+    which are real), in each side's frame: t along it from its middle, u
+    across it (outwards), in undistorted pixels when a lens is given."""
+
+    t: np.ndarray
+    u: np.ndarray
+    values: np.ndarray
+    strip: np.ndarray
+    """Which strip across the side each pixel is in (0 at the side's start)."""
+    mask: np.ndarray
+    normal: np.ndarray
+    """4 x 2 outward unit normals, and unit directions along the sides."""
+    along: np.ndarray
+    middle: np.ndarray
+    cell: np.ndarray
+    """4 widths of the border cell across each side."""
+    half: np.ndarray
+    """4 half-widths of the bands."""
+    width: np.ndarray
+    """4 pixel footprints across the sides (the extent along the nearer grid axis)."""
+    complete: np.ndarray
+    """4 booleans: False when the image border cuts the band."""
+
+
+def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: _Lens | None,
+           blur: np.ndarray | None = None) -> _Bands | None:
+    """The four sides' bands of one marker, or None if it is too small or off
+    the image. `blur`: a first guess of each side's blur, pixels, which widens
+    the band to see the edge's whole rise (motion blur)."""
+    h, w = image.shape
+    quad = corners if lens is None else lens.undistort(corners)
+    b = quad[[1, 2, 3, 0]]
+    length = np.linalg.norm(b - quad, axis=1)
+    if np.any(length < 4.0):
+        return None
+    along = (b - quad) / length[:, None]
+    middle = (quad + b) / 2
+    normal = np.column_stack([along[:, 1], -along[:, 0]])
+    normal *= np.sign(np.sum(normal * (middle - quad.mean(axis=0)), axis=1))[:, None]  # outwards
+    # The border cell across side k is a cell of the two sides meeting it.
+    cell = (length[[3, 0, 1, 2]] + length[[1, 2, 3, 0]]) / (2 * cells_across)
+    half = np.minimum(1.5 * cell, MAX_HALF_BAND_PX)
+    if blur is not None:
+        # Wide enough for the edge's rise (3 sigma), but not across the
+        # neighbouring edges when the band stopped short of them.
+        half = np.maximum(half, np.minimum(3.0 * np.nan_to_num(blur, nan=0.0), cell))
+    stretch = 1.0 if lens is None else lens.stretch
+    margin = float(half.max()) / min(stretch, 1.0) + 2.0
+    x0, y0 = np.floor(corners.min(axis=0) - margin).astype(int)
+    x1, y1 = np.ceil(corners.max(axis=0) + margin).astype(int)
+    if x1 < 0 or y1 < 0 or x0 > w - 1 or y0 > h - 1:
+        return None
+    gx, gy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
+    gx, gy = gx.ravel(), gy.ravel()
+    inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+    pixels = np.column_stack([gx, gy]).astype(np.float64)
+    if lens is not None:
+        pixels = lens.undistort(pixels)
+    t = along @ pixels.T - np.sum(along * middle, axis=1)[:, None]  # 4 x N
+    u = normal @ pixels.T - np.sum(normal * middle, axis=1)[:, None]
+    reach = ((0.5 - CORNER_MARGIN) * length)[:, None]
+    strips = np.clip(np.ceil(2 * reach / STRIP_PX), 3, MAX_STRIPS)
+    position = (t + reach) / (2 * reach) * strips
+    strip = np.clip(np.floor(position), 0, strips - 1)
+    # Long sides: a strip of pixels every few, not all of them (as exact, cheaper).
+    band = (np.abs(t) <= reach) & (np.abs(u) <= half[:, None]) & (np.abs(position - strip - 0.5) * (2 * reach / strips) <= STRIP_PX / 2)
+    keep = band & inside
+    complete = keep.sum(axis=1) >= 0.95 * band.sum(axis=1)
+    # Pack each side's pixels to the front of its row.
+    P = max(int(keep.sum(axis=1).max()), 1)
+    order = np.argsort(~keep, axis=1, kind="stable")[:, :P]
+    values = image[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)].astype(np.float64)
+    return _Bands(np.take_along_axis(t, order, axis=1), np.take_along_axis(u, order, axis=1), values[order],
+                  np.take_along_axis(strip, order, axis=1).astype(int), np.take_along_axis(keep, order, axis=1),
+                  normal, along, middle, cell, half, np.max(np.abs(along), axis=1) * stretch, complete)
+
+
+def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list, rough: bool = False,
+               blur_guess: np.ndarray | None = None):
+    """Lines (n.p = d, undistorted pixels where a lens is given) of the sides of
+    m markers (m x 4 x 3), whether each fitted, its blur and its RMS residual.
+    `rough`: only the model fit's starting lines and blurs (_initial_line,
+    _initial_blur); `blur_guess` (m x 4): such blurs, to size the bands."""
+    m = len(corners)
+    lines = np.zeros((m, 4, 3))
+    ok = np.zeros((m, 4), dtype=bool)
+    blur = np.full((m, 4), np.nan)
+    rms = np.full((m, 4), np.nan)
+    found = [(k, b) for k in range(m)
+             if (b := _bands(image, corners[k], cells_across, lenses[k],
+                             None if blur_guess is None else blur_guess[k])) is not None]
+    if not found:
+        return lines, ok, blur, rms
+    # Pack all markers' sides into rows of equal length (4 consecutive rows a marker).
+    P = max(b.t.shape[1] for _, b in found)
+
+    def stack(name, fill=0):
+        return np.concatenate([np.pad(getattr(b, name), ((0, 0), (0, P - b.t.shape[1])), constant_values=fill)
+                               for _, b in found])
+
+    t, u, y, strip, mask = stack("t"), stack("u"), stack("values"), stack("strip"), stack("mask", False)
+    cell, half, width = (np.concatenate([getattr(b, name) for _, b in found]) for name in ("cell", "half", "width"))
+    strips = int(strip.max()) + 1
+    S = len(t)
+    if rough:
+        ink, paper = _marker_levels(y, mask, u)
+        offset, angle = _initial_line(t, u, y, mask, strip, strips, ink, paper, np.minimum(cell, half))
+        sigma = _initial_blur(u, y, mask, ink, paper, np.minimum(cell, half), width)
+        fits, residual = np.ones(S, dtype=bool), np.full(S, np.nan)
+    else:
+        (offset, angle), fits, sigma, residual = _fit_band(t, u, y, mask, strip, strips, cell, half, width, cells_across)
+    enough = mask.sum(axis=1) >= 8
+    for row, (k, b) in enumerate(found):
+        rows = slice(4 * row, 4 * row + 4)
+        # Back from (offset, rotation) about each side's middle to n.p = d.
+        c, s = np.cos(angle[rows])[:, None], np.sin(angle[rows])[:, None]
+        rotated = b.normal * c - b.along * s
+        lines[k] = np.column_stack([rotated, np.sum(rotated * b.middle, axis=1) + offset[rows]])
+        ok[k] = fits[rows] & b.complete & enough[rows]
+        blur[k], rms[k] = sigma[rows], residual[rows]
+    return lines, ok, blur, rms
+
+
+def _normal(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The standard normal CDF (to 2e-4, tanh form: a third of erf's cost) and
+    its derivative, the density (to 1e-3)."""
+    a = z * z
+    T = np.tanh(_SQRT_2_OVER_PI * z * (1.0 + 0.044715 * a))
+    return 0.5 * (1.0 + T), (0.5 * _SQRT_2_OVER_PI) * (1.0 - T * T) * (1.0 + 0.134145 * a)
+
+
+def _edge_spread(x: np.ndarray, sigma: np.ndarray, width: np.ndarray):
+    """What a pixel centred x from a unit step sees: the step blurred by a
+    Gaussian (sigma) and averaged over a box `width` wide across it. The value
+    and its derivatives by x and by sigma."""
+    lo, hi = (x - width / 2) / sigma, (x + width / 2) / sigma
+    P_lo, p_lo = _normal(lo)
+    P_hi, p_hi = _normal(hi)
+    # sigma * (G(hi) - G(lo)) / width with G(z) = z Phi(z) + phi(z), the antiderivative of Phi.
+    value = sigma * (hi * P_hi + p_hi - lo * P_lo - p_lo) / width
+    return value, (P_hi - P_lo) / width, (p_hi - p_lo) / width
+
+
+def _model(local: np.ndarray, levels: np.ndarray, t, u, strip, width):
+    """Model values of the band pixels (S x P) and their derivatives: by the
+    side's own unknowns (S x P x 6: offset, rotation, ink, paper, blur, cell)
+    and by their strip's bit and ground levels (S x P x 2). `width`: the
+    pixel's footprint across the side."""
+    offset, angle = local[:, 0:1], local[:, 1:2]
+    ink, paper, sigma, c = local[:, 2:3], local[:, 3:4], local[:, 4:5], local[:, 5:6]
+    bit = np.take_along_axis(levels[..., 0], strip, axis=1)
+    ground = np.take_along_axis(levels[..., 1], strip, axis=1)
+    cos, sin = np.cos(angle), np.sin(angle)
+    x = u * cos - t * sin - offset  # signed distance to the rotated, shifted line
+    E1, e1, s1 = _edge_spread(x + c, sigma, width)
+    E2, e2, s2 = _edge_spread(x, sigma, width)
+    E3, e3, s3 = _edge_spread(x - c, sigma, width)
+    inner, step, outer = ink - bit, paper - ink, ground - paper
+    value = bit + inner * E1 + step * E2 + outer * E3
+    slope = inner * e1 + step * e2 + outer * e3  # d value / d x
+    J_local = np.stack([-slope, slope * (-u * sin - t * cos), E1 - E2, E2 - E3,
+                        inner * s1 + step * s2 + outer * s3, inner * e1 - outer * e3], axis=-1)
+    J_levels = np.stack([1.0 - E1, E3], axis=-1)
+    return value, J_local, J_levels
+
+
+def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndarray, width: np.ndarray,
+              cells_across: int):
+    """Levenberg-Marquardt fit of the side model to the band pixels (S x P) of
+    S / 4 markers' sides (4 consecutive rows a marker), grouped in strips
+    (`strip`: 0..strips-1), each with its own bit and ground levels. The black
+    and white levels belong to a marker (one print under one light), the line
+    and the blur to a side; the border cell's width across side k follows from
+    where sides k and k+2 lie (`cell`: its width at the start). Returns per side
+    the line's (offset, rotation), whether it fitted, the blur and the RMS residual."""
+    S = len(t)
+    M = S // 4
+    wd = width[:, None]
+    ink, paper = _marker_levels(y, mask, u)
+    reach = np.minimum(cell, half)
+    offset, angle = _initial_line(t, u, y, mask, strip, strips, ink, paper, reach)
+    sigma = _initial_blur(u, y, mask, ink, paper, reach, width)
+    # Unknowns of a marker: ink, paper, then offset, rotation and blur of each side.
+    theta = np.zeros((M, _MARKER))
+    theta[:, 0], theta[:, 1] = ink[::4], paper[::4]
+    sides = theta[:, 2:].reshape(M, 4, 3)
+    sides[..., 0] = np.clip(offset, -0.9 * cell, 0.9 * cell).reshape(M, 4)
+    sides[..., 1], sides[..., 2] = angle.reshape(M, 4), sigma.reshape(M, 4)
+    T = _side_map(cells_across)
+    base = np.zeros((S, _LOCAL))
+    base[:, 5] = cell - np.einsum("kj,mj->mk", T[:, 5], theta).reshape(S)  # the start's cell at the start's offsets
+    levels = np.stack([np.repeat(ink[:, None], strips, axis=1), np.repeat(paper[:, None], strips, axis=1)], axis=-1)
+    # One bincount gathers every strip's sums: 12 local-level terms, 3 level-level, 2 gradient.
+    slots = (np.arange(S)[:, None] * strips + strip)[..., None] * 17 + np.arange(17)
+    weight = mask.astype(np.float64)
+    damping = np.full(M, 1e-3)
+
+    Tt = T.transpose(0, 2, 1)
+
+    def local(theta):
+        return base + (T @ theta.T).transpose(2, 0, 1).reshape(S, _LOCAL)
+
+    def evaluate(theta, levels, weight):
+        value, Jx, Jl = _model(local(theta), levels, t, u, strip, wd)
+        r = (y - value) * mask
+        return np.sum(weight * r * r, axis=1).reshape(M, 4).sum(axis=1), r, Jx, Jl
+
+    cost, r, Jx, Jl = evaluate(theta, levels, weight)
+    for iteration in range(ITERATIONS):
+        if iteration in REWEIGHT_AT:
+            weight = _strip_weights(r, mask, strip, strips)
+            cost, r, Jx, Jl = evaluate(theta, levels, weight)
+        wJx, wJl = Jx * weight[..., None], Jl * weight[..., None]
+        H_xx = np.matmul(wJx.transpose(0, 2, 1), Jx)
+        g_x = np.matmul(wJx.transpose(0, 2, 1), r[..., None])[..., 0]
+        terms = np.concatenate([(wJx[..., :, None] * Jl[..., None, :]).reshape(S, -1, 2 * _LOCAL),
+                                wJl * Jl, wJl[..., :1] * Jl[..., 1:], wJl * r[..., None]], axis=-1)
+        sums = np.bincount(slots.ravel(), weights=terms.ravel(), minlength=S * strips * 17).reshape(S, strips, 17)
+        H_xl = sums[..., :12].reshape(S, strips, _LOCAL, 2)
+        g_l = sums[..., 15:17]
+        # Levels a strip does not see (a neighbour beyond the band) have no
+        # curvature and no gradient: the small absolute term (the level columns
+        # are coverage fractions) keeps them in place.
+        lm = damping.repeat(4)[:, None]
+        l00, l11, l01 = sums[..., 12] * (1 + lm) + 1e-6, sums[..., 13] * (1 + lm) + 1e-6, sums[..., 14]
+        det = l00 * l11 - l01 * l01
+        inv = np.stack([np.stack([l11, -l01], -1), np.stack([-l01, l00], -1)], -2) / det[..., None, None]
+        # The strips' levels eliminated first (Schur complement), then one
+        # 14 x 14 system per marker.
+        H_xl_inv = H_xl @ inv
+        reduced = (H_xx - np.sum(H_xl_inv @ H_xl.transpose(0, 1, 3, 2), axis=1)).reshape(M, 4, _LOCAL, _LOCAL)
+        rhs = (g_x - np.sum(H_xl_inv @ g_l[..., None], axis=1)[..., 0]).reshape(M, 4, _LOCAL)
+        A = np.sum(Tt @ reduced @ T, axis=1)
+        b = np.sum(Tt @ rhs[..., None], axis=1)[..., 0]
+        diag = np.einsum("mii->mi", A)
+        A += (damping[:, None] * diag + 1e-9 * np.maximum(diag.max(axis=1, keepdims=True), 1.0))[..., None] * np.eye(_MARKER)
+        step = np.linalg.solve(A, b[..., None])[..., 0]
+        moves = step[:, 2:].reshape(M, 4, 3)
+        moves[..., 0] = np.clip(moves[..., 0], -0.5, 0.5)
+        moves[..., 1] = np.clip(moves[..., 1], -0.05, 0.05)
+        moves[..., 2] = np.clip(moves[..., 2], -0.3, 0.3)
+        d_local = (T @ step.T).transpose(2, 0, 1).reshape(S, _LOCAL)
+        d_levels = (inv @ (g_l[..., None] - H_xl.transpose(0, 1, 3, 2) @ d_local[:, None, :, None]))[..., 0]
+        trial = theta + step
+        trial[:, 4::3] = np.clip(trial[:, 4::3], 0.05, 4.0)
+        trial_levels = np.clip(levels + d_levels, -64.0, 320.0)
+        new_cost, new_r, new_Jx, new_Jl = evaluate(trial, trial_levels, weight)
+        better = new_cost < cost
+        each = better.repeat(4)
+        theta = np.where(better[:, None], trial, theta)
+        levels = np.where(each[:, None, None], trial_levels, levels)
+        cost = np.where(better, new_cost, cost)
+        r = np.where(each[:, None], new_r, r)
+        Jx = np.where(each[:, None, None], new_Jx, Jx)
+        Jl = np.where(each[:, None, None], new_Jl, Jl)
+        damping = np.where(better, np.maximum(damping / 4, 1e-7), damping * 8)
+        # Settled: no accepted step moved a line by more than a thousandth of a pixel.
+        if iteration > REWEIGHT_AT[-1] and not np.any(better & (np.abs(moves[..., 0]).max(axis=1) > 1e-3)):
+            break
+
+    fitted = local(theta)
+    used = weight > 0
+    residual = np.sqrt(np.sum(used * r * r, axis=1) / np.maximum(used.sum(axis=1), 1))
+    contrast = fitted[:, 3] - fitted[:, 2]
+    side_strip = np.arange(S)[:, None] * strips + strip
+    strips_used = np.count_nonzero(np.bincount(side_strip[used], minlength=S * strips).reshape(S, strips), axis=1)
+    strips_seen = np.count_nonzero(np.bincount(side_strip[mask], minlength=S * strips).reshape(S, strips), axis=1)
+    ok = (contrast > MIN_CONTRAST) & (np.abs(fitted[:, 0]) < 0.9 * cell) & (fitted[:, 4] < half)
+    ok &= strips_used >= np.maximum(3, MIN_STRIP_FRACTION * strips_seen)
+    ok &= residual < MAX_RESIDUAL_OF_CONTRAST * contrast + 3.0
+    return (fitted[:, 0], fitted[:, 1]), ok, fitted[:, 4], residual
+
+
+#: Unknowns of a side's model, and of a marker (shared by its four sides).
+_LOCAL, _MARKER = 6, 14
+
+
+def _side_map(cells_across: int) -> np.ndarray:
+    """4 x 6 x 14: side k's own unknowns (offset, rotation, ink, paper, blur, its
+    border cell's width) from its marker's 14 (ink, paper, then offset,
+    rotation and blur of each side). The cell across side k is a cell of sides
+    k-1 and k+1, which grow by as much as sides k and k+2 move out."""
+    T = np.zeros((4, _LOCAL, _MARKER))
+    for k in range(4):
+        T[k, 0, 2 + 3 * k] = T[k, 1, 3 + 3 * k] = T[k, 4, 4 + 3 * k] = 1.0
+        T[k, 2, 0] = T[k, 3, 1] = 1.0
+        T[k, 5, 2 + 3 * k] = T[k, 5, 2 + 3 * ((k + 2) % 4)] = 1.0 / cells_across
+    return T
+
+
+def _marker_levels(y: np.ndarray, mask: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First black and white of each marker, repeated for its four sides: the
+    10th percentile of its bands' inner halves and the 90th of their outer ones."""
+    M = len(y) // 4
+
+    def percentile(select, q):
+        values = np.sort(np.where(select, y, np.inf).reshape(M, -1), axis=1)
+        count = select.reshape(M, -1).sum(axis=1)
+        index = np.round(q * np.maximum(count - 1, 0)).astype(int)
+        picked = np.take_along_axis(values, index[:, None], axis=1)[:, 0]
+        return np.where(count > 0, picked, 0.0).repeat(4)
+
+    return percentile(mask & (u < 0), 0.1), percentile(mask & (u > 0), 0.9)
+
+
+def _initial_line(t, u, y, mask, strip, strips: int, ink, paper, reach):
+    """A first (offset, rotation) per side: in each strip the edge sits where the
+    band within `reach` of the side is as dark inside as it is light outside
+    (exact for a lone step; neighbours' blur moves it a little), and a straight
+    line through the strips' edges, by least squares."""
+    S = len(t)
+    light = np.clip((y - ink[:, None]) / np.maximum(paper - ink, 1.0)[:, None], 0.0, 1.0)
+    near = mask & (np.abs(u) <= reach[:, None])
+    index = (np.arange(S)[:, None] * strips + strip)[near]
+    count = np.bincount(index, minlength=S * strips).reshape(S, strips)
+    dark = np.bincount(index, weights=(1.0 - light)[near], minlength=S * strips).reshape(S, strips)
+    along = np.bincount(index, weights=t[near], minlength=S * strips).reshape(S, strips)
+    seen = count > 0
+    n = np.maximum(count, 1)
+    edge = reach[:, None] * (2.0 * dark / n - 1.0)
+    where = along / n
+    w = seen.astype(np.float64)
+    total = np.maximum(w.sum(axis=1), 1.0)
+    t_mean = np.sum(w * where, axis=1) / total
+    e_mean = np.sum(w * edge, axis=1) / total
+    dt = where - t_mean[:, None]
+    slope = np.sum(w * dt * (edge - e_mean[:, None]), axis=1) / np.maximum(np.sum(w * dt * dt, axis=1), 1e-9)
+    # The model's edge lies at u = offset + angle * t for small angles (see _model).
+    return e_mean - slope * t_mean, np.clip(np.arctan(slope), -0.2, 0.2)
+
+
+def _initial_blur(u, y, mask, ink, paper, reach, width):
+    """A first blur per side from how much of the band is neither black nor white:
+    a Gaussian edge rises from 10 % to 90 % over 2.56 sigma (the pixel's box
+    taken out)."""
+    light = (y - ink[:, None]) / np.maximum(paper - ink, 1.0)[:, None]
+    near = mask & (np.abs(u) <= reach[:, None])
+    between = near & (light > 0.1) & (light < 0.9)
+    rise = 2.0 * reach * between.sum(axis=1) / np.maximum(near.sum(axis=1), 1)
+    total = rise / 2.56
+    return np.sqrt(np.clip(total * total - width * width / 12.0, 0.05**2, 16.0))
+
+
+def _strip_weights(r: np.ndarray, mask: np.ndarray, strip: np.ndarray, strips: int) -> np.ndarray:
+    """1 for pixels of strips that fit like most of their side's strips, else 0:
+    an occluder, a scratch or a neighbouring object spoils whole strips."""
+    S = len(r)
+    index = (np.arange(S)[:, None] * strips + strip)[mask]
+    sums = np.bincount(index, weights=(r * r)[mask], minlength=S * strips).reshape(S, strips)
+    counts = np.bincount(index, minlength=S * strips).reshape(S, strips)
+    seen = counts > 0
+    strip_rms = np.sqrt(sums / np.maximum(counts, 1))
+    # The median over the strips a side has (unseen ones sorted to the end).
+    ordered = np.sort(np.where(seen, strip_rms, np.inf), axis=1)
+    middle = np.clip((seen.sum(axis=1) - 1) // 2, 0, strips - 1)
+    typical = np.take_along_axis(ordered, middle[:, None], axis=1)
+    good = seen & (strip_rms <= 3.0 * typical + 2.0)
+    return (mask & np.take_along_axis(good, strip, axis=1)).astype(np.float64)
+
+
+def _meet(lines: np.ndarray, fitted: np.ndarray, corners: np.ndarray, lens: _Lens | None) -> np.ndarray:
+    """Corner k where side k-1 and side k meet; the input corner where either is missing."""
+    previous = np.roll(lines, 1, axis=0)
+    det = previous[:, 0] * lines[:, 1] - previous[:, 1] * lines[:, 0]
+    ok = fitted & np.roll(fitted, 1) & (np.abs(det) > 1e-6)
+    safe = np.where(ok, det, 1.0)
+    x = (previous[:, 2] * lines[:, 1] - previous[:, 1] * lines[:, 2]) / safe
+    y = (previous[:, 0] * lines[:, 2] - previous[:, 2] * lines[:, 0]) / safe
+    meet = np.column_stack([x, y])
+    if lens is not None:
+        meet = lens.distort(meet)
+    return np.where(ok[:, None], meet, corners)
