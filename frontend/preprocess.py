@@ -211,7 +211,10 @@ def preprocess(image: np.ndarray, gsd_m: float, config: PreprocessConfig = Prepr
         raise ValueError(f"gsd_m: expected a positive ground sampling distance, got {gsd_m}")
     gray = _gray(image)
     height, width = gray.shape
-    usable = np.full((height, width), 255, np.uint8) if valid is None else (np.asarray(valid) > 0).astype(np.uint8) * 255
+    if valid is None:
+        usable = np.full((height, width), 255, np.uint8)
+    else:
+        usable = (np.asarray(valid) > 0).astype(np.uint8) * 255
     if usable.shape != gray.shape:
         raise ValueError(f"valid: expected the image's size {gray.shape[::-1]}, got {usable.shape[::-1]}")
     excluded = polygon_mask(gray.shape, exclude, config.exclude_margin_m / gsd_m)

@@ -15,8 +15,10 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
 4. Painted lines: pairs of antiparallel edge lines a line's width apart with
    paint between them (stripes), checked against the thresholded image.
 5. The rectangle filter in metres (the scale from the roof marker): a
-   separator is a stripe that ends on a perpendicular back line's inner edge,
-   or whose free end lies one spot depth from it; a spot lies between
+   separator is a stripe that ends on a perpendicular back line's inner edge
+   (within `junction_gap_m`: a faint last piece), or whose free end lies one
+   spot depth from it; one per half spot width along a back line, and a back
+   line must have a separator that reaches it (a kerb has none); a spot lies between
    separators one spot width apart along a back line, or beside a lone
    separator where the back line runs on (its other side out of view, worn or
    hidden). The thesis found closed quadrilaterals by contours and polygon
@@ -26,10 +28,16 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
 6. Inner corners: a back corner where a separator's inner edge meets the back
    line's inner edge, an entrance corner where the separator's inner edge
    ends. Edges are refined to sub-pixel by fitting a line to the gradient
-   peaks across the edge (parabola on the steepest sample), the separator's
-   end by the steepest intensity drop along it. A corner is reported only
-   where its lines are seen up to it: a corner at the image border, under the
-   car or past a worn end is left out, and the spot keeps its other corners.
+   peaks across the edge (parabola on the steepest sample), counting only
+   samples where paint meets asphalt or the paint is a whole line wide (a
+   parked car's body over part of a line shows the car's edge there); an edge
+   hidden that way is taken as its line's other edge one line width over (the
+   lot's line width: the median of the frame's lines). The separator's end is
+   where the intensity inside the paint falls through the halfway level for
+   good; a row's entrances lie on one line, so an end short of the others is
+   worn paint, not a corner. A corner is reported only where its lines are
+   seen up to it: a corner at the image border, under the car or past a worn
+   end is left out, and the spot keeps its other corners.
 
 Corner numbering (frontend.types.SpotObservation): 0 entrance-left,
 1 entrance-right, 2 back-right, 3 back-left, as a driver entering the spot
@@ -540,7 +548,55 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
                                                  -inner.o))
         if best is not None:
             found.append(best[1])
-    return _suppress(ground, found, g.width_m * px, max(1.5, config.entrance_consistency_m * px))
+    return _suppress(ground, _merge_back_lines(found, px), g.width_m * px,
+                     max(1.5, config.entrance_consistency_m * px))
+
+
+def _merge_back_lines(attachments: list[_Attachment], px: float) -> list[_Attachment]:
+    """One back line per row: stripes of it found apart (a parked car over it splits
+    its edges for longer than a gap is joined) are one line if their inner edges
+    are; each attachment's position is then measured along that line."""
+    backs: list[_Stripe] = []
+    for a in attachments:
+        if all(a.back is not b for b in backs):
+            backs.append(a.back)
+    inner_of = {id(a.back): a.inner for a in attachments}
+    group = list(range(len(backs)))
+    tol = max(2.0, 0.05 * px)
+    for i, bi in enumerate(backs):
+        for j in range(i + 1, len(backs)):
+            ei, ej = inner_of[id(bi)], inner_of[id(backs[j])]
+            if abs(ei.d @ ej.d) < math.cos(math.radians(2.0)) or ei.o @ ej.o < 0:
+                continue
+            if max(abs(ei.offset(ej.at(ej.t0))), abs(ei.offset(ej.at(ej.t1)))) <= tol:
+                root_i, root_j = _root(group, i), _root(group, j)
+                group[max(root_i, root_j)] = min(root_i, root_j)
+    merged: dict[int, _Stripe] = {}
+    for i, b in enumerate(backs):
+        root = _root(group, i)
+        if root == i:
+            members = [backs[k] for k in range(len(backs)) if _root(group, k) == root]
+            if len(members) == 1:
+                merged[root] = b
+                continue
+            ts = [(m.at(t) - b.centre_p) @ b.d for m in members for t in (m.t0, m.t1)]
+            merged[root] = _Stripe(b.a, b.b, b.centre_p, b.d, float(min(ts)), float(max(ts)), b.width_px, b.family)
+    out = []
+    for a in attachments:
+        back = merged[_root(group, backs.index(a.back))]
+        if back is a.back:
+            out.append(a)
+            continue
+        junction = a.back.at(a.position)
+        out.append(_Attachment(a.separator, back, a.inner, float((junction - back.centre_p) @ back.d), a.back_reached,
+                               a.entrance_t, a.toward_back))
+    return out
+
+
+def _root(group: list[int], i: int) -> int:
+    while group[i] != i:
+        i = group[i]
+    return i
 
 
 def _entrance_depth(ground: Preprocessed, a: _Attachment) -> float:
@@ -623,7 +679,27 @@ def _spots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
                 spot = _assemble(ground, members, back.d, config, px, refined)
                 if spot is not None:
                     spots.append(spot)
-    return spots
+    return _merge_halves(spots, 0.3 * width)
+
+
+def _merge_halves(spots: list[DetectedSpot], tolerance_px: float) -> list[DetectedSpot]:
+    """Halves of one spot found apart (each beside its own separator) as one spot:
+    their completed outlines coincide and their corners differ."""
+    merged: list[DetectedSpot] = []
+    for spot in spots:
+        for k, other in enumerate(merged):
+            if (set(spot.corner_index) & set(other.corner_index)
+                    or np.linalg.norm(spot.centre_px - other.centre_px) > tolerance_px):
+                continue
+            corners = dict(zip(other.corner_index, other.corners_px))
+            corners.update(zip(spot.corner_index, spot.corners_px))
+            index = tuple(sorted(corners))
+            outline = np.array([corners.get(i, (spot.outline_px[i] + other.outline_px[i]) / 2) for i in range(4)])
+            merged[k] = DetectedSpot(index, np.array([corners[i] for i in index]), outline, 2)
+            break
+        else:
+            merged.append(spot)
+    return merged
 
 
 def _lot_ends(ground: Preprocessed, back: _Stripe, a: _Attachment, side: int, px: float, asphalt: float) -> bool:

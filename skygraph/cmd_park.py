@@ -79,7 +79,8 @@ def parse_perimeter_law(text: str | None, camera, vehicle):
         law = PerimeterLaw(float(data["a"]), float(data["b"]), data.get("r2"), str(path))
     except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
         detail = f"missing {exc}" if isinstance(exc, KeyError) else str(exc).splitlines()[0]
-        raise ConfigError(path, f"expected JSON with numbers a and b (scripts/fit_perimeter_law.py), {detail}") from None
+        raise ConfigError(path, f"expected JSON with numbers a and b (scripts/fit_perimeter_law.py), "
+                                f"{detail}") from None
     return law
 
 
@@ -110,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
                                        f"{video.width_px}x{video.height_px} ({args.video}); calibrate at the video's "
                                        "resolution")
     log_settings = log_settings_from_args(args)
-    detector = _detector(args, vehicle)
+    detector = _detector(args, vehicle, camera)
     from frontend.spots import SpotGeometry
     from frontend.spot_tracking import TrackerConfig
 
@@ -179,14 +180,15 @@ def _options_record(options, law) -> dict:
             "preprocess": asdict(options.preprocess)}
 
 
-def _detector(args: argparse.Namespace, vehicle):
+def _detector(args: argparse.Namespace, vehicle, camera):
     from frontend.markers import DetectorConfig, MarkerDetector
     from skygraph.detector_config import load_detector_config
     from skygraph.errors import ConfigError, warn
 
     overrides = {} if args.params is None else load_detector_config(args.params)
     try:
-        detector = MarkerDetector(DetectorConfig(vehicle.dictionary, overrides, args.backend, args.vehicle.parent))
+        detector = MarkerDetector(DetectorConfig(vehicle.dictionary, overrides, args.backend, args.vehicle.parent),
+                                  camera)
     except ValueError as exc:
         raise ConfigError(args.params or args.vehicle, str(exc)) from None
     if detector.ignored_overrides:

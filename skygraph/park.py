@@ -2,7 +2,8 @@
 -> solve -> contract files and run.mcap.
 
 1. `park_frames` streams the video once. Per frame: the roof marker
-   (frontend.markers, corners refined on the border edges), the scale method's
+   (frontend.markers; its corners from the sides' edges, which a 17 px marker
+   needs: OpenCV's subpix leaves its perimeter 2-6 % short), the scale method's
    view of the frame (frontend.vehicle_pose.scale_frame: height from the
    perimeter law, pixels per metre on the ground, the vehicle origin in the
    image), the thesis's pre-processing with the car masked, spot corners
@@ -42,7 +43,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Iterable, Protocol
 
 import numpy as np
@@ -53,10 +54,9 @@ from frontend.homography import (
 from frontend.preprocess import PreprocessConfig, WorkingView, preprocess
 from frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid, to_plane
 from frontend.spots import SpotDetectorConfig, SpotGeometry, detect_spots
-from frontend.types import CameraModel, FrameDetections, FrameSpots, MarkerDetection, SpotObservation, Vehicle
+from frontend.types import CameraModel, FrameDetections, FrameSpots, SpotObservation, Vehicle
 from frontend.vehicle_pose import (
-    PerimeterLaw, ScaleFrame, car_box_corners, marker_perimeter_px, refine_marker_corners, scale_car_outline_px,
-    scale_frame,
+    PerimeterLaw, ScaleFrame, car_box_corners, marker_perimeter_px, scale_car_outline_px, scale_frame,
 )
 from skygraph.outputs import write_csv, write_json
 
@@ -105,8 +105,6 @@ class ParkOptions:
     """Spots are found on frames downscaled to this width (never upscaled)."""
     law: PerimeterLaw | None = None
     """Equation 3.1 for this camera; None: the ideal pinhole's (4 * marker size * focal length, b = 1)."""
-    refine_marker: bool = True
-    """Refine the roof marker's corners on its border edges (frontend.vehicle_pose)."""
     corner_sigma_px: float = 0.5
     """1-sigma stated with each spot corner (SpotObservation.sigma_px), pixels of the video."""
     keyframe_min_inliers: int = 120
@@ -153,7 +151,7 @@ class FrameRecord:
     frame: int
     stamp_ns: int
     markers: FrameDetections
-    """The roof marker (refined corners, pixels of the video) and ids rejected."""
+    """The roof marker (pixels of the video) and ids rejected."""
     spots: FrameSpots
     """Spot corners with their ids, pixels of the video (what the smoother reads)."""
     scale: ScaleFrame | None
@@ -290,10 +288,6 @@ class _PassState:
         vehicle, options = self.vehicle, self.options
         found = detector.detect(image, frame, stamp_ns, (vehicle.marker_id,))
         marker = found.by_id().get(vehicle.marker_id)
-        if marker is not None and options.refine_marker:
-            marker = MarkerDetection(marker.marker_id, refine_marker_corners(image, marker.corners_px),
-                                     marker.area_ratio)
-            found = replace(found, markers=(marker,))
         lap("marker")
         if marker is None and not self.started:
             self.skipped += 1
@@ -374,7 +368,8 @@ class _PassState:
             if map_from_working is not None:
                 mapped = to_plane(map_from_working, detection.corners_px)
                 self.map.add(spot_id, detection.corner_index, mapped)
-                corners_map.update({(spot_id, c): (float(p[0]), float(p[1])) for c, p in zip(detection.corner_index, mapped)})
+                for c, p in zip(detection.corner_index, mapped):
+                    corners_map[(spot_id, c)] = (float(p[0]), float(p[1]))
 
         distances: list[tuple[int, int, float, bool]] = []
         if scale is not None and vehicle_pose is not None:
@@ -481,7 +476,8 @@ def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "") -> 
     return ParkSolution(requested, "scale", vehicle, spots, distances, reason)
 
 
-def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle, options: ParkOptions) -> tuple[ParkSolution, Timing]:
+def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
+               options: ParkOptions) -> tuple[ParkSolution, Timing]:
     """The method's solution of what pass 1 read (see the module docstring)."""
     clock = Stopwatch()
     if options.method == "scale":
