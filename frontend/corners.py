@@ -190,10 +190,13 @@ class _Lens:
 
 @dataclass
 class _Bands:
-    """The pixels near the four sides of one marker (4 x P, padded; `mask` says
-    which are real), in each side's frame: t along it from its middle, u
-    across it (outwards), in undistorted pixels when a lens is given."""
+    """The pixels near the four sides of each of m markers, packed in rows (4
+    consecutive rows a marker, S = 4 m; padded to P, `mask` says which pixels
+    are real), in each side's frame: t along it from its middle, u across it
+    (outwards), in undistorted pixels when a lens is given."""
 
+    markers: np.ndarray
+    """Which of the input markers the rows belong to (the others were too small or off the image)."""
     t: np.ndarray
     u: np.ndarray
     values: np.ndarray
@@ -201,70 +204,93 @@ class _Bands:
     """Which strip across the side each pixel is in (0 at the side's start)."""
     mask: np.ndarray
     normal: np.ndarray
-    """4 x 2 outward unit normals, and unit directions along the sides."""
+    """S x 2 outward unit normals, and unit directions along the sides."""
     along: np.ndarray
     middle: np.ndarray
     cell: np.ndarray
-    """4 widths of the border cell across each side."""
+    """S widths of the border cell across each side."""
     half: np.ndarray
-    """4 half-widths of the bands."""
+    """S half-widths of the bands."""
     width: np.ndarray
-    """4 pixel footprints across the sides (the extent along the nearer grid axis)."""
+    """S pixel footprints across the sides (the extent along the nearer grid axis)."""
     complete: np.ndarray
-    """4 booleans: False when the image border cuts the band."""
+    """S booleans: False when the image border cuts the band."""
 
 
-def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: _Lens | None,
-           blur: np.ndarray | None = None) -> _Bands | None:
-    """The four sides' bands of one marker, or None if it is too small or off
-    the image. `blur`: a first guess of each side's blur, pixels, which widens
-    the band to see the edge's whole rise (motion blur)."""
+def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list,
+           blur_guess: np.ndarray | None = None) -> _Bands | None:
+    """The four sides' bands of m markers (corners m x 4 x 2), or None if all
+    are too small or off the image. `blur_guess` (m x 4): a first guess of each
+    side's blur, pixels, which widens a band to see the edge's whole rise."""
     h, w = image.shape
-    quad = corners if lens is None else lens.undistort(corners)
-    b = quad[[1, 2, 3, 0]]
-    length = np.linalg.norm(b - quad, axis=1)
-    if np.any(length < 4.0):
-        return None
-    along = (b - quad) / length[:, None]
-    middle = (quad + b) / 2
-    normal = np.column_stack([along[:, 1], -along[:, 0]])
-    normal *= np.sign(np.sum(normal * (middle - quad.mean(axis=0)), axis=1))[:, None]  # outwards
+    quads = np.array([c if lens is None else lens.undistort(c) for c, lens in zip(corners, lenses)])
+    ends = quads[:, [1, 2, 3, 0]]
+    length = np.linalg.norm(ends - quads, axis=2)  # m x 4
+    along = (ends - quads) / np.maximum(length, 1e-9)[..., None]
+    middle = (quads + ends) / 2
+    normal = np.stack([along[..., 1], -along[..., 0]], axis=-1)
+    normal *= np.sign(np.sum(normal * (middle - quads.mean(axis=1, keepdims=True)), axis=2))[..., None]  # outwards
     # The border cell across side k is a cell of the two sides meeting it.
-    cell = (length[[3, 0, 1, 2]] + length[[1, 2, 3, 0]]) / (2 * cells_across)
+    cell = (length[:, [3, 0, 1, 2]] + length[:, [1, 2, 3, 0]]) / (2 * cells_across)
     half = np.minimum(1.5 * cell, MAX_HALF_BAND_PX)
-    if blur is not None:
+    if blur_guess is not None:
         # Wide enough for the edge's rise (3 sigma), but not across the
         # neighbouring edges when the band stopped short of them.
-        half = np.maximum(half, np.minimum(3.0 * np.nan_to_num(blur, nan=0.0), cell))
-    stretch = 1.0 if lens is None else lens.stretch
-    margin = float(half.max()) / min(stretch, 1.0) + 2.0
-    x0, y0 = np.floor(corners.min(axis=0) - margin).astype(int)
-    x1, y1 = np.ceil(corners.max(axis=0) + margin).astype(int)
-    if x1 < 0 or y1 < 0 or x0 > w - 1 or y0 > h - 1:
+        half = np.maximum(half, np.minimum(3.0 * np.nan_to_num(blur_guess, nan=0.0), cell))
+    stretch = np.array([1.0 if lens is None else lens.stretch for lens in lenses])
+    margin = half.max(axis=1) / np.minimum(stretch, 1.0) + 2.0
+    lo = np.floor(corners.min(axis=1) - margin[:, None]).astype(int)
+    hi = np.ceil(corners.max(axis=1) + margin[:, None]).astype(int)
+    live = np.flatnonzero(np.all(length >= 4.0, axis=1) & np.all(hi >= 0, axis=1)
+                          & (lo[:, 0] <= w - 1) & (lo[:, 1] <= h - 1))
+    if live.size == 0:
         return None
-    gx, gy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
-    gx, gy = gx.ravel(), gy.ravel()
-    inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+    # Every marker's box of pixels, end to end (owner: the marker's place in `live`).
+    grids = [np.meshgrid(np.arange(lo[k, 0], hi[k, 0] + 1), np.arange(lo[k, 1], hi[k, 1] + 1)) for k in live]
+    gx = np.concatenate([g[0].ravel() for g in grids])
+    gy = np.concatenate([g[1].ravel() for g in grids])
+    owner = np.repeat(np.arange(live.size), [g[0].size for g in grids])
     pixels = np.column_stack([gx, gy]).astype(np.float64)
-    if lens is not None:
-        pixels = lens.undistort(pixels)
-    t = along @ pixels.T - np.sum(along * middle, axis=1)[:, None]  # 4 x N
-    u = normal @ pixels.T - np.sum(normal * middle, axis=1)[:, None]
-    reach = ((0.5 - CORNER_MARGIN) * length)[:, None]
+    for j, k in enumerate(live):
+        if lenses[k] is not None:
+            mine = owner == j
+            pixels[mine] = lenses[k].undistort(pixels[mine])
+    inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
+    values = image[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)].astype(np.float64)
+    # Each pixel in the frame of each of its marker's four sides: 4 x N.
+    rel = pixels[None] - middle[live][owner].transpose(1, 0, 2)
+    t = np.sum(rel * along[live][owner].transpose(1, 0, 2), axis=2)
+    u = np.sum(rel * normal[live][owner].transpose(1, 0, 2), axis=2)
+    reach = ((0.5 - CORNER_MARGIN) * length[live][owner]).T
     strips = np.clip(np.ceil(2 * reach / STRIP_PX), 3, MAX_STRIPS)
     position = (t + reach) / (2 * reach) * strips
     strip = np.clip(np.floor(position), 0, strips - 1)
     # Long sides: a strip of pixels every few, not all of them (as exact, cheaper).
-    band = (np.abs(t) <= reach) & (np.abs(u) <= half[:, None]) & (np.abs(position - strip - 0.5) * (2 * reach / strips) <= STRIP_PX / 2)
+    band = (np.abs(t) <= reach) & (np.abs(u) <= half[live][owner].T) & \
+        (np.abs(position - strip - 0.5) * (2 * reach / strips) <= STRIP_PX / 2)
     keep = band & inside
-    complete = keep.sum(axis=1) >= 0.95 * band.sum(axis=1)
-    # Pack each side's pixels to the front of its row.
-    P = max(int(keep.sum(axis=1).max()), 1)
-    order = np.argsort(~keep, axis=1, kind="stable")[:, :P]
-    values = image[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)].astype(np.float64)
-    return _Bands(np.take_along_axis(t, order, axis=1), np.take_along_axis(u, order, axis=1), values[order],
-                  np.take_along_axis(strip, order, axis=1).astype(int), np.take_along_axis(keep, order, axis=1),
-                  normal, along, middle, cell, half, np.max(np.abs(along), axis=1) * stretch, complete)
+    # Pack: row = 4 * (marker's place) + side; a pixel's column = its rank in its row.
+    side, index = np.nonzero(keep)
+    row = 4 * owner[index] + side
+    S = 4 * live.size
+    counts = np.bincount(row, minlength=S)
+    order = np.argsort(row, kind="stable")
+    row, side, index = row[order], side[order], index[order]
+    column = np.arange(row.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    P = max(int(counts.max()), 1)
+
+    def packed(source, fill=0.0, dtype=np.float64):
+        out = np.full((S, P), fill, dtype=dtype)
+        out[row, column] = source
+        return out
+
+    band_side, band_index = np.nonzero(band)
+    complete = counts >= 0.95 * np.bincount(4 * owner[band_index] + band_side, minlength=S)
+    flat = lambda a: a[live].reshape(S, *a.shape[2:])  # noqa: E731
+    return _Bands(live, packed(t[side, index]), packed(u[side, index]), packed(values[index]),
+                  packed(strip[side, index], 0, int), packed(True, False, bool), flat(normal), flat(along),
+                  flat(middle), flat(cell), flat(half), np.max(np.abs(flat(along)), axis=1) * stretch[live].repeat(4),
+                  complete)
 
 
 def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list, rough: bool = False,
@@ -278,38 +304,25 @@ def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses
     ok = np.zeros((m, 4), dtype=bool)
     blur = np.full((m, 4), np.nan)
     rms = np.full((m, 4), np.nan)
-    found = [(k, b) for k in range(m)
-             if (b := _bands(image, corners[k], cells_across, lenses[k],
-                             None if blur_guess is None else blur_guess[k])) is not None]
-    if not found:
+    b = _bands(image, corners, cells_across, lenses, blur_guess)
+    if b is None:
         return lines, ok, blur, rms
-    # Pack all markers' sides into rows of equal length (4 consecutive rows a marker).
-    P = max(b.t.shape[1] for _, b in found)
-
-    def stack(name, fill=0):
-        return np.concatenate([np.pad(getattr(b, name), ((0, 0), (0, P - b.t.shape[1])), constant_values=fill)
-                               for _, b in found])
-
-    t, u, y, strip, mask = stack("t"), stack("u"), stack("values"), stack("strip"), stack("mask", False)
-    cell, half, width = (np.concatenate([getattr(b, name) for _, b in found]) for name in ("cell", "half", "width"))
+    t, u, y, strip, mask = b.t, b.u, b.values, b.strip, b.mask
     strips = int(strip.max()) + 1
     S = len(t)
     if rough:
         ink, paper = _marker_levels(y, mask, u)
-        offset, angle = _initial_line(t, u, y, mask, strip, strips, ink, paper, np.minimum(cell, half))
-        sigma = _initial_blur(u, y, mask, ink, paper, np.minimum(cell, half), width)
+        offset, angle = _initial_line(t, u, y, mask, strip, strips, ink, paper, np.minimum(b.cell, b.half))
+        sigma = _initial_blur(u, y, mask, ink, paper, np.minimum(b.cell, b.half), b.width)
         fits, residual = np.ones(S, dtype=bool), np.full(S, np.nan)
     else:
-        (offset, angle), fits, sigma, residual = _fit_band(t, u, y, mask, strip, strips, cell, half, width, cells_across)
-    enough = mask.sum(axis=1) >= 8
-    for row, (k, b) in enumerate(found):
-        rows = slice(4 * row, 4 * row + 4)
-        # Back from (offset, rotation) about each side's middle to n.p = d.
-        c, s = np.cos(angle[rows])[:, None], np.sin(angle[rows])[:, None]
-        rotated = b.normal * c - b.along * s
-        lines[k] = np.column_stack([rotated, np.sum(rotated * b.middle, axis=1) + offset[rows]])
-        ok[k] = fits[rows] & b.complete & enough[rows]
-        blur[k], rms[k] = sigma[rows], residual[rows]
+        (offset, angle), fits, sigma, residual = _fit_band(t, u, y, mask, strip, strips, b.cell, b.half, b.width,
+                                                           cells_across)
+    # Back from (offset, rotation) about each side's middle to n.p = d.
+    rotated = b.normal * np.cos(angle)[:, None] - b.along * np.sin(angle)[:, None]
+    lines[b.markers] = np.column_stack([rotated, np.sum(rotated * b.middle, axis=1) + offset]).reshape(-1, 4, 3)
+    ok[b.markers] = (fits & b.complete & (mask.sum(axis=1) >= 8)).reshape(-1, 4)
+    blur[b.markers], rms[b.markers] = sigma.reshape(-1, 4), residual.reshape(-1, 4)
     return lines, ok, blur, rms
 
 
