@@ -6,7 +6,9 @@ bottom-right, bottom-left) and OpenCV's pixel convention (integer coordinates
 at pixel centres), in pixels of the image as given, whichever backend found
 them:
 
-- `opencv`: cv2.aruco.ArucoDetector, tuned by DetectorParameters names.
+- `opencv`: cv2.aruco.ArucoDetector, tuned by DetectorParameters names, its
+  corners by default from the sides' edges (frontend.corners: unbiased where
+  cornerSubPix pulls them 0.1-0.5 px inwards).
 - `apriltag`: the AprilTag 3 C library through pupil-apriltags, the default for
   the AprilTag families it has (16h5, 25h9, 36h11). On the apriltag library's
   own regression photos it finds all 47 reference tags, corners within 0.31 px
@@ -59,16 +61,21 @@ PARAMETER_TYPES: dict[str, type] = {
     if not name.startswith("_") and isinstance(getattr(_DEFAULTS, name), (bool, int, float))
 }
 
-#: Where we depart from OpenCV's defaults. SUBPIX moves corners onto the
-#: intensity saddle (synthetic renders, 45-160 px markers: corner RMS 0.8 ->
-#: 0.2 px). OpenCV caps its window at 0.3 module widths, which on markers under
-#: ~40 px leaves a window too small to move (RMS 0.69 vs 0.76 unrefined); 0.75
-#: module widths gives 0.28-0.31 px there and the lowest board-fit residual on
-#: the five real ChArUco photos (0.64-0.76 px vs 0.79-0.96 px at 0.3). Its
-#: cost: small tags packed on the apriltag photos' cubes, median corner error
-#: 1.01 -> 0.80 px but the worst 3.3 -> 4.7 px, as windows reach the next edge.
+#: Where we depart from OpenCV's defaults. Corners from the sides' edges
+#: (frontend.corners): on rendered 12-70 px markers, clean or with noise, blur,
+#: motion blur and JPEG, the corners' mean inward offset is within 0.01 px
+#: (0.02 under 1.2 px of lens blur) and their RMS 0.01-0.06 px, where SUBPIX
+#: leaves them 0.05-0.7 px inwards (RMS 0.2-0.9 px); on the five real ChArUco
+#: photos the board-fit residual is 0.40-0.59 px (SUBPIX 0.64-0.76 px); the
+#: smoother on a 960 px paving flight: camera 1.6 cm off instead of 22 cm.
+#: For SUBPIX, when asked for: OpenCV caps its window at 0.3 module widths,
+#: which on markers under ~40 px leaves a window too small to move; 0.75 module
+#: widths gives the lowest board-fit residual on those photos (0.64-0.76 px
+#: vs 0.79-0.96 px at 0.3), at a cost on small tags packed on the apriltag
+#: photos' cubes: median corner error 1.01 -> 0.80 px but the worst
+#: 3.3 -> 4.7 px, as windows reach the next edge.
 DEFAULT_OVERRIDES: Mapping[str, Any] = MappingProxyType({
-    "cornerRefinementMethod": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "cornerRefinementMethod": CORNER_REFINE_EDGES,
     "relativeCornerRefinmentWinSize": 0.75,
 })
 

@@ -19,7 +19,7 @@ from datasets.scene import (
     rot_y, rot_z,
 )
 from frontend.corners import refine_corners_on_edges, refine_markers_on_edges
-from frontend.markers import CORNER_REFINE_EDGES, DetectorConfig, MarkerDetector
+from frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector
 from frontend.types import CameraModel, diagonal_intersection
 
 DICTIONARY = "DICT_6X6_250"
@@ -282,7 +282,8 @@ def test_edge_corners_fit_real_charuco_boards_better_than_subpix(realdata):
     assert edges.mean() < 0.8 * subpix.mean()
 
 
-def test_edges_can_be_named_as_opencv_names_its_methods():
+def test_edges_is_the_opencv_backends_default_and_can_be_named():
+    assert DEFAULT_OVERRIDES["cornerRefinementMethod"] == CORNER_REFINE_EDGES
     for name in ("edges", "CORNER_REFINE_EDGES", CORNER_REFINE_EDGES):
         assert DetectorConfig(DICTIONARY, {"cornerRefinementMethod": name}).overrides["cornerRefinementMethod"] == CORNER_REFINE_EDGES
 
