@@ -179,6 +179,28 @@ def pnp_measurement_std(
     return np.broadcast_arrays(white, bias)
 
 
+def white_noise_from_track(frames, positions_xy, min_triples: int = 8) -> float | None:
+    """Robust 1-sigma (m) of the white part of a measured track, per axis, or None
+    when there are fewer than `min_triples` runs of three consecutive frames.
+
+    From second differences p[k+1] - 2 p[k] + p[k-1] of consecutive frames: white
+    noise of sigma gives them a sigma of sqrt(6) sigma, while a constant bias (the
+    survey's) cancels and smooth motion adds only acceleration x dt^2 (about a
+    millimetre for a roller at 25 fps). The per-frame PnP's reprojection RMS cannot
+    tell these apart: it is dominated by the survey misfit, which is no white noise.
+    """
+    f = np.asarray(frames, dtype=np.int64)
+    p = np.asarray(positions_xy, dtype=np.float64).reshape(-1, 2)
+    if len(f) < 3:
+        return None
+    consecutive = (f[1:-1] - f[:-2] == 1) & (f[2:] - f[1:-1] == 1)
+    d2 = (p[2:] - 2 * p[1:-1] + p[:-2])[consecutive]
+    d2 = d2[np.all(np.isfinite(d2), axis=1)]
+    if len(d2) < min_triples:
+        return None
+    return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))
+
+
 def _readonly(value, dtype=np.float64) -> np.ndarray:
     array = np.array(value, dtype=dtype)
     array.setflags(write=False)

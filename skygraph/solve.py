@@ -26,7 +26,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from estimation.kalman import FilterOptions, filter_track, pnp_measurement_std, rts_smooth
+from estimation.kalman import FilterOptions, filter_track, pnp_measurement_std, rts_smooth, white_noise_from_track
 from estimation.types import GpsFixes, SmootherOptions
 from frontend.pnp import FrameEstimate
 from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site, Target
@@ -272,6 +272,12 @@ def _filter_target(index: int, target: Target, estimates: Sequence[FrameEstimate
         survey = np.array([math.sqrt(np.mean([sigma_by_id[m] ** 2 for m in c.marker_ids])) for c in cams])
         white, bias = pnp_measurement_std(rms, gsd, used, survey, options.filter)
         measured[ok] = [estimates[i].targets[index].site_t_target for i in ok]
+        # The RMS-based white sigma carries the survey misfit (a bias, reported
+        # separately); where the track is long enough, its own frame-to-frame
+        # scatter says what the white noise really is.
+        empirical = white_noise_from_track(frames[ok], measured[ok][:, :2])
+        if empirical is not None:
+            white = np.full(len(ok), max(options.filter.measurement_floor_m, empirical))
         measurement_std[ok] = np.column_stack([white, white, np.full(len(ok), options.marker_height_sigma_m)])
         bias_std[ok] = bias
 

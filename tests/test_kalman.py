@@ -319,3 +319,16 @@ def test_bad_kind_and_options_raise_value_error():
             FilterOptions(**bad)
     with pytest.raises(ValueError):
         rts_smooth(rts_smooth(filter_track(*_valid(), FilterOptions(), "roller")))
+
+
+def test_white_noise_is_read_from_the_tracks_own_scatter_not_its_bias():
+    from estimation.kalman import white_noise_from_track
+
+    rng = np.random.default_rng(7)
+    frames = np.arange(500)
+    t = frames / 25.0
+    path = np.column_stack([2.0 * np.sin(0.2 * t), 1.5 * t])  # smooth motion, about 2 m/s
+    measured = path + np.array([0.04, -0.03]) + rng.normal(0, 0.003, (500, 2))  # 4 cm bias, 3 mm white
+    assert white_noise_from_track(frames, measured) == pytest.approx(0.003, rel=0.15)
+    # Gaps break the runs of consecutive frames; too few left gives no answer.
+    assert white_noise_from_track(frames[::2], measured[::2]) is None

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from frontend.markers import DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector, normalise_overrides
+from frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector, normalise_overrides
 
 DATA = Path(__file__).parent / "data" / "markers"
 GOLD = yaml.safe_load((DATA / "aruco_opencv_tutorial.yaml").read_text())
@@ -332,7 +332,8 @@ def test_parameters_are_normalised_and_layered_over_our_defaults():
                          "useAruco3Detection": True, "adaptiveThreshConstant": 9.0}
     config = DetectorConfig("DICT_6X6_250", {"adaptiveThreshWinSizeMin": 5})
     assert config.parameters == {**DEFAULT_OVERRIDES, "adaptiveThreshWinSizeMin": 5}
-    assert config.parameters["cornerRefinementMethod"] == cv2.aruco.CORNER_REFINE_SUBPIX
+    # Our default: corners fitted on the sides' edges (unbiased; cornerSubPix pulls them inward).
+    assert config.parameters["cornerRefinementMethod"] == CORNER_REFINE_EDGES
 
 
 def test_values_opencv_would_reject_while_detecting_fail_at_construction():
