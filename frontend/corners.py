@@ -238,44 +238,52 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: li
         # neighbouring edges when the band stopped short of them.
         half = np.maximum(half, np.minimum(3.0 * np.nan_to_num(blur_guess, nan=0.0), cell))
     stretch = np.array([1.0 if lens is None else lens.stretch for lens in lenses])
-    margin = half.max(axis=1) / np.minimum(stretch, 1.0) + 2.0
-    lo = np.floor(corners.min(axis=1) - margin[:, None]).astype(int)
-    hi = np.ceil(corners.max(axis=1) + margin[:, None]).astype(int)
-    live = np.flatnonzero(np.all(length >= 4.0, axis=1) & np.all(hi >= 0, axis=1)
-                          & (lo[:, 0] <= w - 1) & (lo[:, 1] <= h - 1))
+    live = np.flatnonzero(np.all(length >= 4.0, axis=1))
     if live.size == 0:
         return None
-    # Every marker's box of pixels, end to end (owner: the marker's place in `live`).
-    grids = [np.meshgrid(np.arange(lo[k, 0], hi[k, 0] + 1), np.arange(lo[k, 1], hi[k, 1] + 1)) for k in live]
-    gx = np.concatenate([g[0].ravel() for g in grids])
-    gy = np.concatenate([g[1].ravel() for g in grids])
-    owner = np.repeat(np.arange(live.size), [g[0].size for g in grids])
+    S = 4 * live.size
+    flat = lambda a: a[live].reshape(S, *a.shape[2:])  # noqa: E731
+    along_s, normal_s, middle_s, cell_s, half_s = flat(along), flat(normal), flat(middle), flat(cell), flat(half)
+    reach_s = (0.5 - CORNER_MARGIN) * flat(length)
+    marker_s = live.repeat(4)
+    # Each band's box in the image as given: its corners from the distorted
+    # side, widened by the band (and a pixel more, for the lens's bend).
+    a = corners[live].reshape(S, 2)
+    b = corners[live][:, [1, 2, 3, 0]].reshape(S, 2)
+    d = b - a
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
+    across = (half_s / np.minimum(stretch[marker_s], 1.0) + 1.0)[:, None] * n
+    box = np.stack([a + CORNER_MARGIN * d + across, a + CORNER_MARGIN * d - across,
+                    b - CORNER_MARGIN * d + across, b - CORNER_MARGIN * d - across], axis=1)
+    lo, hi = np.floor(box.min(axis=1)).astype(int), np.ceil(box.max(axis=1)).astype(int)
+    # A band the image border cuts is not fitted.
+    complete = np.all(lo >= 0, axis=1) & (hi[:, 0] <= w - 1) & (hi[:, 1] <= h - 1)
+    lo, hi = np.clip(lo, 0, [w - 1, h - 1]), np.clip(hi, 0, [w - 1, h - 1])
+    nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+    # Every box's pixels, end to end (owner: the side's row).
+    size = nx * ny
+    owner = np.repeat(np.arange(S), size)
+    local = np.arange(owner.size) - np.repeat(np.cumsum(size) - size, size)
+    gx = lo[owner, 0] + local % nx[owner]
+    gy = lo[owner, 1] + local // nx[owner]
+    values = image[gy, gx].astype(np.float64)
     pixels = np.column_stack([gx, gy]).astype(np.float64)
     for j, k in enumerate(live):
         if lenses[k] is not None:
-            mine = owner == j
+            mine = (owner >= 4 * j) & (owner < 4 * j + 4)
             pixels[mine] = lenses[k].undistort(pixels[mine])
-    inside = (gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)
-    values = image[np.clip(gy, 0, h - 1), np.clip(gx, 0, w - 1)].astype(np.float64)
-    # Each pixel in the frame of each of its marker's four sides: 4 x N.
-    rel = pixels[None] - middle[live][owner].transpose(1, 0, 2)
-    t = np.sum(rel * along[live][owner].transpose(1, 0, 2), axis=2)
-    u = np.sum(rel * normal[live][owner].transpose(1, 0, 2), axis=2)
-    reach = ((0.5 - CORNER_MARGIN) * length[live][owner]).T
+    rel = pixels - middle_s[owner]
+    t = np.sum(rel * along_s[owner], axis=1)
+    u = np.sum(rel * normal_s[owner], axis=1)
+    reach = reach_s[owner]
     strips = np.clip(np.ceil(2 * reach / STRIP_PX), 3, MAX_STRIPS)
     position = (t + reach) / (2 * reach) * strips
     strip = np.clip(np.floor(position), 0, strips - 1)
     # Long sides: a strip of pixels every few, not all of them (as exact, cheaper).
-    band = (np.abs(t) <= reach) & (np.abs(u) <= half[live][owner].T) & \
+    keep = (np.abs(t) <= reach) & (np.abs(u) <= half_s[owner]) & \
         (np.abs(position - strip - 0.5) * (2 * reach / strips) <= STRIP_PX / 2)
-    keep = band & inside
-    # Pack: row = 4 * (marker's place) + side; a pixel's column = its rank in its row.
-    side, index = np.nonzero(keep)
-    row = 4 * owner[index] + side
-    S = 4 * live.size
+    row = owner[keep]
     counts = np.bincount(row, minlength=S)
-    order = np.argsort(row, kind="stable")
-    row, side, index = row[order], side[order], index[order]
     column = np.arange(row.size) - np.repeat(np.cumsum(counts) - counts, counts)
     P = max(int(counts.max()), 1)
 
@@ -284,13 +292,9 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: li
         out[row, column] = source
         return out
 
-    band_side, band_index = np.nonzero(band)
-    complete = counts >= 0.95 * np.bincount(4 * owner[band_index] + band_side, minlength=S)
-    flat = lambda a: a[live].reshape(S, *a.shape[2:])  # noqa: E731
-    return _Bands(live, packed(t[side, index]), packed(u[side, index]), packed(values[index]),
-                  packed(strip[side, index], 0, int), packed(True, False, bool), flat(normal), flat(along),
-                  flat(middle), flat(cell), flat(half), np.max(np.abs(flat(along)), axis=1) * stretch[live].repeat(4),
-                  complete)
+    return _Bands(live, packed(t[keep]), packed(u[keep]), packed(values[keep]), packed(strip[keep], 0, int),
+                  packed(True, False, bool), normal_s, along_s, middle_s, cell_s, half_s,
+                  np.max(np.abs(along_s), axis=1) * stretch[marker_s], complete)
 
 
 def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list, rough: bool = False,
