@@ -5,8 +5,8 @@ better; occluded and cut-off sides fall back."""
 
 from __future__ import annotations
 
+import json
 import math
-import sys
 
 import cv2
 import numpy as np
@@ -290,7 +290,6 @@ def test_edges_is_the_opencv_backends_default_and_can_be_named():
 
 def test_detect_command_takes_refine_edges(renderer, rng, tmp_path):
     from skygraph.cli import main
-    import json
 
     image, truth = _flight_frame(renderer, rng, 25)
     path = tmp_path / "frame.png"
