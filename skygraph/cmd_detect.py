@@ -42,7 +42,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", type=Path, metavar="FILE.jsonl", help="write JSON lines here (default: stdout)")
     parser.add_argument("--site", type=Path, metavar="site.yaml", help="reject ids that are not markers of this site")
     parser.add_argument("--refine", choices=tuple(REFINE_METHODS),
-                        help="corner refinement (OpenCV backend; default subpix; contour biases corners ~0.8 px inward)")
+                        help="corner refinement (OpenCV backend; default edges: sides fitted, unbiased; subpix pulls corners 0.05-0.7 px inward, contour ~0.8 px)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="auto: the AprilTag library for DICT_APRILTAG_16h5/25h9/36h11, OpenCV otherwise")
 

@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
             f"{video.width_px}x{video.height_px} ({args.video}); calibrate at the video's resolution",
         )
     log_settings = log_settings_from_args(args)
-    detector = _detector(args, site)
+    detector = _detector(args, site, camera)
     options = TrackOptions(method=args.method, plane_z0=args.plane_z0, solve=SolveOptions(rts=args.rts, online=args.online))
     gps_logs, drone = _load_aids(args, site)
     pairing = None
@@ -235,7 +235,7 @@ def _join_aids(run, gps_logs, drone, args: argparse.Namespace):
     return SmootherAids(target_gps=target_gps, camera_gps=camera_gps), record
 
 
-def _detector(args: argparse.Namespace, site):
+def _detector(args: argparse.Namespace, site, camera):
     # Imported here: the detector backends are heavy, and `--help` should stay fast.
     from frontend.markers import DetectorConfig, MarkerDetector
     from skygraph.detector_config import load_detector_config
@@ -243,7 +243,8 @@ def _detector(args: argparse.Namespace, site):
 
     overrides = {} if args.params is None else load_detector_config(args.params)
     try:
-        detector = MarkerDetector(DetectorConfig(site.dictionary, overrides, args.backend, args.site.parent))
+        # The camera lets the edge refinement straighten marker sides that the lens curves.
+        detector = MarkerDetector(DetectorConfig(site.dictionary, overrides, args.backend, args.site.parent), camera)
     except ValueError as exc:
         raise ConfigError(args.params or args.site, str(exc)) from None
     if detector.ignored_overrides:
