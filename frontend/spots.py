@@ -539,7 +539,10 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
                 t_far = s.t1 if far == 1 else s.t0
                 t_found = _line_end(ground, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
                                     config.max_gap_m * px)
-                if abs(inner.offset(s.at(t_found)) - depth) <= entrance_tol:
+                end = s.at(t_found)
+                beyond = end + max(3.0, 0.15 * px) * sign * s.d
+                # An end where the view stops (image border, the car) is no entrance.
+                if abs(inner.offset(end) - depth) <= entrance_tol and _usable_at(ground, beyond[None, :])[0]:
                     entrance_t = t_found
             if not (back_reached or entrance_t is not None):
                 continue
@@ -549,7 +552,7 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
         if best is not None:
             found.append(best[1])
     return _suppress(ground, _merge_back_lines(found, px), g.width_m * px,
-                     max(1.5, config.entrance_consistency_m * px))
+                     max(1.5, config.entrance_consistency_m * px), config.size_tolerance_m * px)
 
 
 def _merge_back_lines(attachments: list[_Attachment], px: float) -> list[_Attachment]:
@@ -599,6 +602,23 @@ def _root(group: list[int], i: int) -> int:
     return i
 
 
+def _on_lattice(chosen: list[_Attachment], width_px: float, tolerance_px: float) -> list[_Attachment]:
+    """A row's separators stand whole spot widths apart: with three or more, those
+    off the lattice that most of them share (a car's edge where the line itself is
+    hidden) are dropped."""
+    if len(chosen) < 3:
+        return chosen
+    positions = np.array([a.position for a in chosen])
+    best = None
+    for reference in positions:
+        steps = (positions - reference) / width_px
+        residual = np.abs(steps - np.round(steps)) * width_px
+        inliers = residual <= tolerance_px
+        if best is None or inliers.sum() > best.sum():
+            best = inliers
+    return [a for a, keep in zip(chosen, best) if keep]
+
+
 def _entrance_depth(ground: Preprocessed, a: _Attachment) -> float:
     """The separator's free end, refined along one of its edges, from the back line's inner edge."""
     stripe = a.separator
@@ -613,19 +633,27 @@ def _quality(a: _Attachment) -> float:
 
 
 def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: float,
-              consistency_px: float) -> list[_Attachment]:
-    """Per back line, the best separator of any that stand closer than half a spot
-    width (a car's edge beside a line); back lines with a single separator only
-    when it is seen from its entrance to the back line."""
+              consistency_px: float, lattice_px: float) -> list[_Attachment]:
+    """Separators of the lot's one direction; per back line, the best of any that stand
+    closer than half a spot width (a car's edge beside a line), those on the row's
+    lattice of spot widths; back lines with a single separator only when it is seen
+    from its entrance to the back line."""
     kept = []
+    # Every separator runs one way, every back line across it: the way most
+    # separators run wins (a back line's piece cut off by the border or a car can
+    # pass for a separator ending on one).
+    votes = np.bincount([a.separator.family for a in attachments], minlength=2)
+    family = int(np.argmax(votes))
     by_back: dict[int, list[_Attachment]] = {}
     for a in attachments:
-        by_back.setdefault(id(a.back), []).append(a)
+        if a.separator.family == family:
+            by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
         chosen: list[_Attachment] = []
         for a in sorted(group, key=_quality, reverse=True):
             if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
                 chosen.append(a)
+        chosen = _on_lattice(chosen, width_px, lattice_px)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
         # worn paint, not a corner.
         with_entrance = [a for a in chosen if a.entrance_t is not None]

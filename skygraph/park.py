@@ -105,8 +105,10 @@ class ParkOptions:
     """Spots are found on frames downscaled to this width (never upscaled)."""
     law: PerimeterLaw | None = None
     """Equation 3.1 for this camera; None: the ideal pinhole's (4 * marker size * focal length, b = 1)."""
-    corner_sigma_px: float = 0.5
-    """1-sigma stated with each spot corner (SpotObservation.sigma_px), pixels of the video."""
+    corner_sigma_px: float = 0.25
+    """1-sigma stated with each spot corner coordinate (SpotObservation.sigma_px), pixels of
+    the video. Measured on the simulator's 960 px hover: 0.11 px per axis RMS, 0.27 px
+    p95 (distance); twice the RMS for the heavier tails (corners by parked cars)."""
     keyframe_min_inliers: int = 120
     """A new homography keyframe when the current one shares fewer SIFT inliers with the frame."""
     localise_outlier_m: float = 0.15
@@ -275,6 +277,7 @@ class _PassState:
                      for s in self.map.spots() for c, p in s.corners_m.items())
 
     def frame(self, video_frame: Frame, detector: Detector, logged: bool) -> FrameRecord | None:
+        """One frame through the steps of the module docstring; None before the roof marker first shows."""
         stages: list[tuple[str, float]] = []
         tick = time.perf_counter()
 
@@ -285,127 +288,140 @@ class _PassState:
             tick = now
 
         image, frame, stamp_ns = video_frame.image, int(video_frame.frame), int(video_frame.stamp_ns)
-        vehicle, options = self.vehicle, self.options
-        found = detector.detect(image, frame, stamp_ns, (vehicle.marker_id,))
-        marker = found.by_id().get(vehicle.marker_id)
+        found = detector.detect(image, frame, stamp_ns, (self.vehicle.marker_id,))
+        marker = found.by_id().get(self.vehicle.marker_id)
         lap("marker")
         if marker is None and not self.started:
             self.skipped += 1
             return None
         self.started = True
 
-        scale = None
-        if marker is not None:
-            scale = scale_frame(self.view.to_working(marker.corners_px), marker_perimeter_px(marker, self.camera),
-                                self.law, vehicle, self.view.camera, self.view.working_per_input_px())
-            self.gsd_m = scale.gsd_m
-            outline = scale_car_outline_px(scale, vehicle)
-            self.previous_outline = outline
-        else:
-            outline = self.previous_outline  # the car moves little in a frame; better than no mask
-        work = self.view.undistort(image)
-        ground = preprocess(work, self.gsd_m, options.preprocess, self.view.valid, outline)
+        scale, outline = self._scale(marker)
+        ground = preprocess(self.view.undistort(image), self.gsd_m, self.options.preprocess, self.view.valid, outline)
         detections = detect_spots(ground, self.detector_config).spots
         lap("spots")
-
-        # The ground homography to the keyframe: where the map is, seen from this frame.
-        predicted, homography_status, inliers = None, "", None
-        if options.tracker.method == "homography" and self.key is not None:
-            mask = equipment_mask(image.shape, found.markers, (vehicle.marker_id,), self._mask_radius)
-            result = ground_homography(self.key.image, image, self.key.mask, mask, options.homography,
-                                       frame_a=self.key.frame, frame_b=frame, camera=self.camera,
-                                       features_a=self.key.features)
-            if isinstance(result, HomographyFailure):
-                homography_status = f"failed: {result.reason}"
-                self.homography_failures += 1
-            else:
-                homography_status = "ok"
-                inliers = result.inlier_count
-                W = self._working_from_ideal
-                key_from_frame = W @ np.linalg.inv(result.H_b_from_a) @ np.linalg.inv(W)
-                predicted = self.key.map_from_working @ key_from_frame
+        predicted, homography_status, inliers = self._predict(image, frame, found)
         lap("homography")
-
-        # The car in the map (the scale method), and this frame's ground in the map.
-        placed, vehicle_pose, fit_rms = NOT_PLACED, None, float("nan")
-        map_from_working = None
-        if scale is not None:
-            vehicle_from_working = scale.vehicle_from_image
-            if self.key is None and len(self.map) == 0 and self.previous_map_from_working is None:
-                placed, map_T_vehicle = PLACED_FIRST, np.eye(3)
-            else:
-                guess = predicted if predicted is not None else self.previous_map_from_working
-                map_T_vehicle, fit_rms = self._localise(detections, scale, guess)
-                if map_T_vehicle is not None:
-                    placed = PLACED_MAP
-                elif guess is not None:
-                    placed = PLACED_HOMOGRAPHY if predicted is not None else NOT_PLACED
-                    map_T_vehicle = _vehicle_through(guess, scale) if placed == PLACED_HOMOGRAPHY else None
-            if map_T_vehicle is not None:
-                map_from_working = map_T_vehicle @ vehicle_from_working
-                vehicle_pose = (float(map_T_vehicle[0, 2]), float(map_T_vehicle[1, 2]),
-                                float(math.atan2(map_T_vehicle[1, 0], map_T_vehicle[0, 0])))
-                self.placed += 1
-        if map_from_working is None:
-            map_from_working = predicted
-
-        # Ids: centre distance in the map (homography) or between frames in the image (centre).
-        if options.tracker.method == "homography":
-            plane = map_from_working if map_from_working is not None else self.previous_map_from_working
-        else:
-            gsd = self.gsd_m
-            plane = np.array([[gsd, 0.0, 0.0], [0.0, -gsd, 0.0], [0.0, 0.0, 1.0]])
-        ids = self.tracker.update(frame, detections, plane) if plane is not None else []
+        placed, map_T_vehicle, fit_rms = self._place(detections, scale, predicted)
+        map_from_working = predicted if map_T_vehicle is None else map_T_vehicle @ scale.vehicle_from_image
+        ids = self._ids(frame, detections, map_from_working)
         lap("track")
-
-        corners_map: dict[tuple[int, int], tuple[float, float]] = {}
-        observations = []
-        seen_keys = set()
-        for spot_id, detection in zip(ids, detections):
-            observations.append(SpotObservation(spot_id, detection.corner_index,
-                                                self.view.to_input(detection.corners_px), options.corner_sigma_px))
-            seen_keys.update((spot_id, c) for c in detection.corner_index)
-            if map_from_working is not None:
-                mapped = to_plane(map_from_working, detection.corners_px)
-                self.map.add(spot_id, detection.corner_index, mapped)
-                for c, p in zip(detection.corner_index, mapped):
-                    corners_map[(spot_id, c)] = (float(p[0]), float(p[1]))
-
-        distances: list[tuple[int, int, float, bool]] = []
-        if scale is not None and vehicle_pose is not None:
-            for spot_id, detection in zip(ids, detections):
-                in_vehicle = scale.to_vehicle(detection.corners_px)
-                for c, p in zip(detection.corner_index, in_vehicle):
-                    distances.append((spot_id, c, float(np.hypot(*p)), True))
-            origin = np.array(vehicle_pose[:2])
-            for mapped in self.map.spots():
-                for c, p in mapped.corners_m.items():
-                    if (mapped.spot_id, c) not in seen_keys:
-                        distances.append((mapped.spot_id, c, float(np.linalg.norm(p - origin)), False))
-            distances.sort(key=lambda row: (row[0], row[1]))
-
-        if options.tracker.method == "homography" and map_from_working is not None and (
-                self.key is None or inliers is None or inliers < options.keyframe_min_inliers):
-            mask = equipment_mask(image.shape, found.markers, (vehicle.marker_id,), self._mask_radius)
-            self.key = _Keyframe(frame, image.copy(), mask, ground_features(image, mask, options.homography),
-                                 map_from_working)
-            self.keyframes += 1
-        if map_from_working is not None:
-            self.previous_map_from_working = map_from_working
+        observations, corners_map = self._observe(ids, detections, map_from_working)
+        vehicle_pose = None
+        distances: tuple = ()
+        if map_T_vehicle is not None:
+            vehicle_pose = (float(map_T_vehicle[0, 2]), float(map_T_vehicle[1, 2]),
+                            float(math.atan2(map_T_vehicle[1, 0], map_T_vehicle[0, 0])))
+            distances = self._distances(ids, detections, scale, vehicle_pose)
+            self.placed += 1
+        self._keep_keyframe(image, frame, found, inliers, map_from_working)
         lap("map")
 
-        origin_px = None if scale is None else self.view.to_input(scale.origin_px[None, :])[0]
         snapshot = ()
         if logged:
             snapshot = tuple((s.spot_id, c, float(p[0]), float(p[1])) for s in self.map.spots()
                              for c, p in s.corners_m.items())
         return FrameRecord(
             frame=frame, stamp_ns=stamp_ns, markers=found, spots=FrameSpots(frame, stamp_ns, tuple(observations)),
-            scale=scale, placed=placed, vehicle_xy_yaw=vehicle_pose, corners_map=corners_map,
-            distances=tuple(distances), car_outline_px=tuple(self.view.to_input(o) for o in outline),
-            origin_px=origin_px, fit_rms_m=fit_rms, homography=homography_status, map_so_far=snapshot,
-            timings_s=tuple(stages),
+            scale=scale, placed=placed, vehicle_xy_yaw=vehicle_pose, corners_map=corners_map, distances=distances,
+            car_outline_px=tuple(self.view.to_input(o) for o in outline),
+            origin_px=None if scale is None else self.view.to_input(scale.origin_px[None, :])[0],
+            fit_rms_m=fit_rms, homography=homography_status, map_so_far=snapshot, timings_s=tuple(stages),
         )
+
+    def _scale(self, marker) -> tuple[ScaleFrame | None, list[np.ndarray]]:
+        """The scale method's view of the frame and the car's silhouettes to mask (the last
+        frame's without the marker: the car moves little in a frame, and no mask is worse)."""
+        if marker is None:
+            return None, self.previous_outline
+        scale = scale_frame(self.view.to_working(marker.corners_px), marker_perimeter_px(marker, self.camera),
+                            self.law, self.vehicle, self.view.camera, self.view.working_per_input_px())
+        self.gsd_m = scale.gsd_m
+        self.previous_outline = scale_car_outline_px(scale, self.vehicle)
+        return scale, self.previous_outline
+
+    def _predict(self, image: np.ndarray, frame: int, found: FrameDetections):
+        """(map_from_working predicted through the ground homography to the keyframe, its
+        status, its inlier count); (None, ...) without a keyframe or when it fails."""
+        if self.options.tracker.method != "homography" or self.key is None:
+            return None, "", None
+        mask = equipment_mask(image.shape, found.markers, (self.vehicle.marker_id,), self._mask_radius)
+        result = ground_homography(self.key.image, image, self.key.mask, mask, self.options.homography,
+                                   frame_a=self.key.frame, frame_b=frame, camera=self.camera,
+                                   features_a=self.key.features)
+        if isinstance(result, HomographyFailure):
+            self.homography_failures += 1
+            return None, f"failed: {result.reason}", None
+        W = self._working_from_ideal
+        key_from_frame = W @ np.linalg.inv(result.H_b_from_a) @ np.linalg.inv(W)
+        return self.key.map_from_working @ key_from_frame, "ok", result.inlier_count
+
+    def _place(self, detections, scale: ScaleFrame | None, predicted: np.ndarray | None):
+        """(how, map_T_vehicle 3x3 or None, the fit's rms m) of the car in this frame."""
+        if scale is None:
+            return NOT_PLACED, None, float("nan")
+        if self.previous_map_from_working is None and len(self.map) == 0:
+            return PLACED_FIRST, np.eye(3), float("nan")
+        guess = predicted if predicted is not None else self.previous_map_from_working
+        map_T_vehicle, fit_rms = self._localise(detections, scale, guess)
+        if map_T_vehicle is not None:
+            return PLACED_MAP, map_T_vehicle, fit_rms
+        if predicted is not None:
+            return PLACED_HOMOGRAPHY, _vehicle_through(predicted, scale), float("nan")
+        return NOT_PLACED, None, float("nan")
+
+    def _ids(self, frame: int, detections, map_from_working: np.ndarray | None) -> list[int]:
+        """Ids by centre distance: in the map (homography) or in the image between frames (centre)."""
+        if self.options.tracker.method == "homography":
+            plane = map_from_working if map_from_working is not None else self.previous_map_from_working
+        else:
+            # Working pixels to metres, v flipped: a right-handed top view like the map's.
+            plane = np.diag([self.gsd_m, -self.gsd_m, 1.0])
+        return self.tracker.update(frame, detections, plane) if plane is not None else []
+
+    def _observe(self, ids, detections, map_from_working: np.ndarray | None):
+        """The frame's SpotObservations (pixels of the video) and, with a map transform,
+        its corners added to the map: (observations, {(id, corner): map x, y})."""
+        observations, corners_map = [], {}
+        for spot_id, detection in zip(ids, detections):
+            observations.append(SpotObservation(spot_id, detection.corner_index,
+                                                self.view.to_input(detection.corners_px),
+                                                self.options.corner_sigma_px))
+            if map_from_working is not None:
+                mapped = to_plane(map_from_working, detection.corners_px)
+                self.map.add(spot_id, detection.corner_index, mapped)
+                for c, p in zip(detection.corner_index, mapped):
+                    corners_map[(spot_id, c)] = (float(p[0]), float(p[1]))
+        return observations, corners_map
+
+    def _distances(self, ids, detections, scale: ScaleFrame, vehicle_pose) -> tuple:
+        """(spot id, corner, m, seen) for every corner seen (measured in the image, the
+        thesis's way) and every other corner mapped (from the car's pose in the map)."""
+        rows, seen = [], set()
+        for spot_id, detection in zip(ids, detections):
+            for c, p in zip(detection.corner_index, scale.to_vehicle(detection.corners_px)):
+                rows.append((spot_id, c, float(np.hypot(*p)), True))
+                seen.add((spot_id, c))
+        origin = np.array(vehicle_pose[:2])
+        for mapped in self.map.spots():
+            for c, p in mapped.corners_m.items():
+                if (mapped.spot_id, c) not in seen:
+                    rows.append((mapped.spot_id, c, float(np.linalg.norm(p - origin)), False))
+        return tuple(sorted(rows, key=lambda row: (row[0], row[1])))
+
+    def _keep_keyframe(self, image, frame: int, found: FrameDetections, inliers: int | None,
+                       map_from_working: np.ndarray | None) -> None:
+        """The frame becomes the homography keyframe when the old one shares too little ground with it."""
+        if map_from_working is None:
+            return
+        self.previous_map_from_working = map_from_working
+        if self.options.tracker.method != "homography":
+            return
+        if self.key is None or inliers is None or inliers < self.options.keyframe_min_inliers:
+            mask = equipment_mask(image.shape, found.markers, (self.vehicle.marker_id,), self._mask_radius)
+            self.key = _Keyframe(frame, image.copy(), mask, ground_features(image, mask, self.options.homography),
+                                 map_from_working)
+            self.keyframes += 1
 
     def _localise(self, detections, scale: ScaleFrame, guess: np.ndarray | None):
         """map_T_vehicle (3x3) from the corners seen that the map already holds, matched

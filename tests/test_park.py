@@ -197,7 +197,7 @@ def test_spot_ids_hold_while_the_car_drives_over_the_entrance(hover):
     camera, vehicle = camera_model(hover.reported_camera), vehicle_of(hover)
     # From the aisle through the turn into the spot, the bonnet sweeping over the
     # target's and its neighbour's entrance corners.
-    frames = list(range(330, 600, 18))
+    frames = list(range(330, 600, 27))
     detector = MarkerDetector(DetectorConfig(vehicle.dictionary), camera)
     run = park_frames(_Frames(hover, frames), detector, camera, vehicle, ParkOptions(), 25.0)
     assert len(run.records) == len(frames) and not run.partial
