@@ -16,9 +16,9 @@ Two ways to the car:
   relief displacement of a point mh above the ground seen from h + mh), then
   back along the marker offset to the vehicle origin.
 - `marker_pose`, solvePnP IPPE_SQUARE on the four undistorted corners: the
-  marker's full pose in the camera (tilt included); `cam_T_vehicle` and
-  `car_outline_px` from it give the car's projected box, which the spot
-  detector masks out.
+  marker's full pose in the camera (tilt included), and `cam_T_vehicle` the
+  car's. The pipeline uses the scale method's view (a nadir camera); this is
+  the pose for an oblique one.
 
 Image directions: a nadir camera (z down) sees the ground mirrored in its
 (u, v) pixels (v runs down, the ground's y axis up the image), so ground
@@ -284,21 +284,6 @@ def car_solids(vehicle: Vehicle) -> list[np.ndarray]:
     cabin = (rear + CABIN_LENGTH_RATIOS[0] * length, rear + CABIN_LENGTH_RATIOS[1] * length)
     return [box(rear, rear + length, half, 0.0, belt),
             box(*cabin, CABIN_WIDTH_RATIO * half, belt, vehicle.marker_height_m)]
-
-
-def car_outline_px(cam_T_veh: np.ndarray, camera: CameraModel, vehicle: Vehicle) -> list[np.ndarray]:
-    """Convex silhouettes (Nx2 pixels of `camera`'s image, its distortion applied)
-    of the car's solids (`car_solids`) from its 3D pose; [] if any is behind the camera."""
-    T = np.asarray(cam_T_veh, dtype=np.float64)
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
-    outlines = []
-    for corners in car_solids(vehicle):
-        if np.any(corners @ T[:3, :3].T[:, 2] + T[2, 3] <= 1e-3):
-            return []
-        uv, _ = cv2.projectPoints(corners, rvec, T[:3, 3], np.asarray(camera.camera_matrix),
-                                  np.asarray(camera.dist_coeffs))
-        outlines.append(cv2.convexHull(uv.reshape(-1, 2).astype(np.float32)).reshape(-1, 2).astype(np.float64))
-    return outlines
 
 
 def scale_car_outline_px(frame: ScaleFrame, vehicle: Vehicle) -> list[np.ndarray]:

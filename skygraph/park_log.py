@@ -225,6 +225,16 @@ class ParkLog:
 # message builders
 
 
+def outline_order(corners) -> list[int]:
+    """The corners seen, in their cyclic order (0 1 2 3) starting after a missing
+    one, so a strip through them runs along the spot's lines, never across it."""
+    present = sorted(set(int(c) for c in corners))
+    if len(present) in (0, 4):
+        return present
+    start = next(c for c in range(4) if c in present and (c - 1) % 4 not in present)
+    return [c % 4 for c in range(start, start + 4) if c % 4 in present]
+
+
 def spot_scene(t_ns: int, map_rows) -> SceneUpdate:
     """Each spot as a line loop through its mapped inner corners (a strip when one is
     missing) on the ground, with its id; entity ids `spot/<id>`."""
@@ -238,7 +248,7 @@ def spot_scene(t_ns: int, map_rows) -> SceneUpdate:
         entity = update.entities.add(frame_id=SITE_FRAME, id=f"spot/{spot_id}", frame_locked=True)
         _stamp(entity.timestamp, t_ns)
         entity.lifetime.SetInParent()
-        order = [c for c in range(4) if c in corners]
+        order = outline_order(corners)
         kind = LinePrimitive.LINE_LOOP if len(order) == 4 else LinePrimitive.LINE_STRIP
         line = entity.lines.add(type=kind, thickness=3.0, scale_invariant=True)
         line.pose.CopyFrom(_pose((0.0, 0.0, 0.0), identity))
@@ -295,10 +305,12 @@ def image_annotations(t_ns: int, record: FrameRecord, scale: tuple[float, float]
     for observation in record.spots.spots:
         corners = to_log(observation.corners_px)
         if len(corners) > 1:
-            outline = message.points.add(type=PointsAnnotation.LINE_STRIP, thickness=1.5)
+            kind = PointsAnnotation.LINE_LOOP if len(corners) == 4 else PointsAnnotation.LINE_STRIP
+            outline = message.points.add(type=kind, thickness=1.5)
             _stamp(outline.timestamp, t_ns)
             outline.outline_color.CopyFrom(_color(*SPOT_COLOR, 0.8))
-            for u, v in corners:
+            where = {c: p for c, p in zip(observation.corner_index, corners)}
+            for u, v in (where[c] for c in outline_order(observation.corner_index)):
                 point = outline.points.add()
                 point.x, point.y = float(u), float(v)
         dots = message.points.add(type=PointsAnnotation.POINTS, thickness=6.0)

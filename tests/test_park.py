@@ -231,3 +231,15 @@ def test_an_interrupted_run_keeps_its_frames_and_the_smoother_gives_way(hover):
     solution, _ = solve_park(run, camera, vehicle, ParkOptions(method="smoother"))
     assert solution.label == "scale" and "interrupted after 3 frames" in solution.fallback_reason
     assert len(solution.vehicle) == 3 and len(solution.spots) > 20
+
+
+def test_spot_outlines_in_the_log_run_along_the_lines_of_partly_seen_spots():
+    from skygraph.park_log import outline_order, spot_scene
+
+    assert outline_order((0, 1, 2, 3)) == [0, 1, 2, 3]
+    assert outline_order((0, 2, 3)) == [2, 3, 0]  # corner 1 missing: 2-3-0, not across the spot
+    assert outline_order((0, 3)) == [3, 0]
+    scene = spot_scene(0, [(5, 0, 0.0, 0.0), (5, 2, 2.4, 4.9), (5, 3, 0.0, 4.9), (9, 1, 7.0, 0.0)])
+    loop = {e.id: e for e in scene.entities}
+    assert [(p.x, p.y) for p in loop["spot/5"].lines[0].points] == [(2.4, 4.9), (0.0, 4.9), (0.0, 0.0)]
+    assert len(loop["spot/9"].lines[0].points) == 4  # a lone corner shows as a small cross
