@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterable, Protocol
 
 import numpy as np
@@ -111,6 +111,9 @@ class ParkOptions:
     p95 (distance); twice the RMS for the heavier tails (corners by parked cars)."""
     keyframe_min_inliers: int = 120
     """A new homography keyframe when the current one shares fewer SIFT inliers with the frame."""
+    min_frames_seen: int = 3
+    """Spots seen in fewer frames are left out of the outputs and the smoother (in runs of
+    at least twice as many frames)."""
     localise_outlier_m: float = 0.15
     """Corners off by more than this in the car's rigid fit to the map are left out of it."""
 
@@ -121,6 +124,8 @@ class ParkOptions:
             raise ValueError(f"working_width_px: expected at least 64, got {self.working_width_px}")
         if not self.corner_sigma_px > 0:
             raise ValueError(f"corner_sigma_px: expected > 0, got {self.corner_sigma_px}")
+        if self.min_frames_seen < 1:
+            raise ValueError(f"min_frames_seen: expected at least 1, got {self.min_frames_seen}")
         if self.keyframe_min_inliers < 4:
             raise ValueError(f"keyframe_min_inliers: expected at least 4, got {self.keyframe_min_inliers}")
 
@@ -484,11 +489,24 @@ class ParkSolution:
     details: dict = field(default_factory=dict)
 
 
-def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "") -> ParkSolution:
+def confirmed_spots(run: ParkRun, min_frames: int) -> set[int]:
+    """Spot ids seen in at least `min_frames` frames (all of them in a run of fewer than
+    twice that many frames): a spot seen once or twice is a passing false detection."""
+    frames: dict[int, int] = {}
+    for r in run.records:
+        for o in r.spots.spots:
+            frames[o.spot_id] = frames.get(o.spot_id, 0) + 1
+    if len(run.records) < 2 * min_frames:
+        return set(frames)
+    return {s for s, n in frames.items() if n >= min_frames}
+
+
+def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "", min_frames: int = 3) -> ParkSolution:
+    keep = confirmed_spots(run, min_frames)
     vehicle = tuple((r.frame, r.stamp_ns, *r.vehicle_xy_yaw) for r in run.records if r.vehicle_xy_yaw is not None)
-    spots = tuple(sorted(run.map_spots))
+    spots = tuple(row for row in sorted(run.map_spots) if row[0] in keep)
     distances = tuple((r.frame, r.stamp_ns, s, c, d, float("nan"), int(seen))
-                      for r in run.records for s, c, d, seen in r.distances)
+                      for r in run.records for s, c, d, seen in r.distances if s in keep)
     return ParkSolution(requested, "scale", vehicle, spots, distances, reason)
 
 
@@ -496,22 +514,25 @@ def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
                options: ParkOptions) -> tuple[ParkSolution, Timing]:
     """The method's solution of what pass 1 read (see the module docstring)."""
     clock = Stopwatch()
+
+    def scale(reason: str = "") -> tuple[ParkSolution, Timing]:
+        return scale_solution(run, options.method, reason, options.min_frames_seen), clock.read()
+
     if options.method == "scale":
-        return scale_solution(run), clock.read()
+        return scale()
     if run.partial:
-        return scale_solution(run, options.method, f"interrupted after {run.frames_read} frames: the smoother is not "
-                              "run on a partial flight; these are the scale method's"), clock.read()
+        return scale(f"interrupted after {run.frames_read} frames: the smoother is not run on a partial flight; "
+                     "these are the scale method's")
     from estimation.parking import ParkingOptions, smooth_parking
 
+    keep = confirmed_spots(run, options.min_frames_seen)
+    spots = [replace(r.spots, spots=tuple(o for o in r.spots.spots if o.spot_id in keep)) for r in run.records]
     try:
-        result = smooth_parking([r.spots for r in run.records], [r.markers for r in run.records], camera, vehicle,
-                                ParkingOptions())
+        result = smooth_parking(spots, [r.markers for r in run.records], camera, vehicle, ParkingOptions())
     except KeyboardInterrupt:
-        return scale_solution(run, options.method, "interrupted during the smoother's solve; these are the scale "
-                              "method's"), clock.read()
+        return scale("interrupted during the smoother's solve; these are the scale method's")
     if not result.ok:
-        return scale_solution(run, options.method, f"smoother {result.status}: {result.reason}; these are the scale "
-                              "method's"), clock.read()
+        return scale(f"smoother {result.status}: {result.reason}; these are the scale method's")
     seen = {(r.frame, o.spot_id, c) for r in run.records for o in r.spots.spots for c in o.corner_index}
     d = result.distances
     distances = tuple((int(f), int(t), int(s), int(c), float(m), float(sd), int((int(f), int(s), int(c)) in seen))
