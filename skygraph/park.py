@@ -105,10 +105,11 @@ class ParkOptions:
     """Spots are found on frames downscaled to this width (never upscaled)."""
     law: PerimeterLaw | None = None
     """Equation 3.1 for this camera; None: the ideal pinhole's (4 * marker size * focal length, b = 1)."""
-    corner_sigma_px: float = 0.25
+    corner_sigma_px: float = 0.15
     """1-sigma stated with each spot corner coordinate (SpotObservation.sigma_px), pixels of
     the video. Measured on the simulator's 960 px hover: 0.11 px per axis RMS, 0.27 px
-    p95 (distance); twice the RMS for the heavier tails (corners by parked cars)."""
+    p95 (distance); a little over the RMS for the heavier tails (corners by parked cars,
+    which the smoother's Huber kernel takes care of)."""
     keyframe_min_inliers: int = 120
     """A new homography keyframe when the current one shares fewer SIFT inliers with the frame."""
     min_frames_seen: int = 3
