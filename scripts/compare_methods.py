@@ -42,6 +42,7 @@ import argparse
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -125,9 +126,17 @@ def case_seed(base_seed: int, mode: str, altitude_m: float) -> int:
     return base_seed + 10 * int(round(altitude_m)) + MODES.index(mode)
 
 
-def track_argv(flight: Path, out: Path, method: Method) -> list[str]:
+def track_argv(flight: Path, out: Path, method: Method, params: Path | None = None) -> list[str]:
+    """`skygraph track` of one method; `params`: a detector.yaml for every method alike."""
+    extra = [] if params is None else ["--params", str(params)]
     return ["track", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--site",
-            str(flight / "site.yaml"), *method.track_args, "--no-report", "--log-image-rate", "0", "--out", str(out)]
+            str(flight / "site.yaml"), *method.track_args, *extra, "--no-report", "--log-image-rate", "0",
+            "--out", str(out)]
+
+
+def track_dir_name(method: Method, params: Path | None) -> str:
+    """Runs with a detector file sit beside the default ones, on the same flights."""
+    return method.name if params is None else f"{method.name}@{params.stem}"
 
 
 # ---------------------------------------------------------------------------
@@ -393,7 +402,7 @@ class CaseResult:
 
 
 def run_case(case: Case, methods: tuple[Method, ...], settings: Settings, scratch: Path, reuse_flight: bool,
-             reuse_tracks: bool, progress) -> CaseResult:
+             reuse_tracks: bool, progress, params: Path | None = None) -> CaseResult:
     """Simulate the case's flight, track it with every method, read each run back; with
     `reuse_flight` / `reuse_tracks` steps whose recorded command lines match are not run again."""
     result = CaseResult(case)
@@ -413,9 +422,9 @@ def run_case(case: Case, methods: tuple[Method, ...], settings: Settings, scratc
         return result
     truth_files = {p.stem: p for p in sorted((flight / "truth").glob("*.csv")) if p.name != "camera.csv"}
     for method in methods:
-        out = case_dir / method.name
+        out = case_dir / track_dir_name(method, params)
         # A track run is only as current as its flight: a flight made again invalidates it.
-        step, reused = run_step(track_argv(flight, out, method), out, logs / f"{case.name}_{method.name}.log",
+        step, reused = run_step(track_argv(flight, out, method, params), out, logs / f"{case.name}_{out.name}.log",
                                 reuse_tracks and result.record["simulate_reused"])
         progress(f"{case.name}: {method.name} {'reused' if reused else f'{step.wall_s:.0f} s'}")
         if step.returncode != 0:
@@ -426,7 +435,8 @@ def run_case(case: Case, methods: tuple[Method, ...], settings: Settings, scratc
                 if (out / f"{name}.csv").is_file()}
         result.runs[method.name] = runs
         result.record["methods"][method.name] = method_record(out, flight, step, runs)
-    smoother_dir = case_dir / "smoother" if "smoother" in result.runs else None
+    smoother = next(m for m in METHODS if m.name == "smoother")
+    smoother_dir = case_dir / track_dir_name(smoother, params) if smoother.name in result.runs else None
     result.record["feature_markers"] = feature_marker_record(flight, smoother_dir)
     return result
 
@@ -811,6 +821,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="where flights and track outputs go (default results/_scratch/compare_methods, git-ignored)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "compare_methods.json",
                         help="the JSON result; the PNGs go beside it as <stem>_*.png")
+    parser.add_argument("--params", type=Path, metavar="detector.yaml",
+                        help="skygraph track --params for every method (e.g. cornerRefinementMethod: edges); "
+                             "its runs go beside the default ones, on the same flights")
     parser.add_argument("--jobs", type=int, default=1, choices=(1, 2), help="cases run at once (default 1)")
     parser.add_argument("--resume", action="store_true",
                         help="reuse every step whose recorded command line matches (blind to code changes)")
@@ -829,6 +842,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.modes = args.modes or list(MODES)
     args.frames = args.frames or 250
     args.width = args.width or 1920
+    if args.params is not None:
+        if not args.params.is_file():
+            parser.error(f"--params: no such file {args.params}")
+        args.params = args.params.resolve()  # the track processes run from the repository root
     if args.frames < 2:
         parser.error(f"--frames: expected at least 2, got {args.frames}")
     if any(not a > 0 for a in args.altitudes):
@@ -853,6 +870,8 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     args = parse_args(argv)
+    if argv is None:
+        signal.signal(signal.SIGTERM, _interrupt)  # a killed run takes its running skygraph process with it
     started, started_utc = time.perf_counter(), datetime.now(timezone.utc)
     online = online_available()
     methods = choose_methods(args.methods, online)
@@ -870,7 +889,8 @@ def main(argv: list[str] | None = None) -> int:
             tqdm.write(text, file=sys.stderr)
 
     def one(case: Case) -> CaseResult:
-        return run_case(case, methods, settings, scratch, args.resume or args.reuse_flights, args.resume, progress)
+        return run_case(case, methods, settings, scratch, args.resume or args.reuse_flights, args.resume, progress,
+                        args.params)
 
     with bar:
         if args.jobs == 1:
@@ -911,7 +931,9 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"frames": settings.frames, "width_px": settings.width_px, "noise": settings.noise,
                      "calibration_error": settings.calibration_error, "survey_sigma_m": settings.survey_sigma_m,
                      "altitudes_m": args.altitudes, "modes": args.modes, "base_seed": args.seed,
-                     "track_extra_args": ["--no-report", "--log-image-rate", "0"]},
+                     "track_extra_args": ["--no-report", "--log-image-rate", "0"],
+                     "detector_params": None if args.params is None else {
+                         "file": str(args.params), "text": args.params.read_text(encoding="utf-8")}},
         "methods": {m.name: {"track_args": list(m.track_args), "what": m.what} for m in methods},
         "online_available": online,
         "targets": targets,
@@ -932,6 +954,10 @@ def main(argv: list[str] | None = None) -> int:
     for failure in failures:
         print(f"compare_methods: failed: {failure}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _steps_wall_s(results: list[CaseResult]) -> float:

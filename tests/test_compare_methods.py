@@ -194,3 +194,12 @@ def test_like_for_like_numbers_use_only_the_frames_pnp_estimated():
     on_pnp = pooled["smoother"]["horizontal_cm_on_pnp_frames"]
     assert on_pnp["n"] == 5 and on_pnp["p95"] == pytest.approx(100 * np.percentile(frames[:5] * 0.01, 95))
     assert (pooled["pnp"]["coverage"], pooled["smoother"]["coverage"]) == (0.5, 1.0)
+
+
+def test_detector_params_reach_track_and_keep_their_runs_apart(tmp_path):
+    params = tmp_path / "subpix.yaml"
+    smoother = next(m for m in cm.METHODS if m.name == "smoother")
+    argv = cm.track_argv(tmp_path / "flight", tmp_path / "out", smoother, params)
+    assert argv[argv.index("--params") + 1] == str(params)
+    assert "--params" not in cm.track_argv(tmp_path / "flight", tmp_path / "out", smoother)
+    assert (cm.track_dir_name(smoother, None), cm.track_dir_name(smoother, params)) == ("smoother", "smoother@subpix")
