@@ -64,6 +64,13 @@ variables start from the PnP pose given for the frame, else from the last
 camera extrapolated at constant velocity, refined as above;
 targets out of view from the motion model's constant-twist prediction.
 
+Misreads: before a frame's factors enter the solver, the detection that the
+past explains worst is left out if it lies beyond `gate_sigma` sigmas
+(`_misread`: a mapped marker against the camera resected on the frame's
+markers, a new one against its survey, a target against its track's
+prediction), and the frame is stepped again without it, up to GATE_ROUNDS
+times; `rejected_detections` counts them, as the batch smoother's gate does.
+
 Target tracks run on through frames without a sighting (the motion model
 bridges them, their std growing); `result()` ends each track at its last
 sighting, as the batch smoother does.
@@ -94,10 +101,15 @@ from estimation.types import (
     TargetState,
     TargetTrack,
 )
+from estimation.smoother import GATE_ROUNDS
 
 DEFAULT_LAG_S = 0.1
 """Seconds of history the fixed-lag solver keeps (3 frames at 30 fps): the
 estimates do not depend on it (see the module docstring), the cost does."""
+
+_GATE_HISTORY = 2000
+"""Corner residuals (the latest) whose median scales the gate (estimation.smoother's
+uses the whole flight's)."""
 
 _RESECTION_STEPS = 4
 """Gauss-Newton steps of a new camera on the known markers (from a PnP or
@@ -204,6 +216,7 @@ class OnlineSmoother:
         self._tracks: dict[int, _Track] = {}
         self._camera_states: list[CameraState] = []
         self._residual_sigmas: list[float] = []
+        self._rejected: list[tuple[int, int]] = []  # (frame, marker id) the gate left out
         self._initial_error = 0.0
         self._final_error = 0.0
         self._unknown = 0
@@ -337,8 +350,11 @@ class OnlineSmoother:
         return tuple(estimates)
 
     def _step(self, frame: FrameDetections, problem: graphs.Problem, world_T_cam,
-              homographies: Sequence[HomographyObservation] = ()) -> tuple[OnlineEstimate, ...]:
-        """One frame's variables and factors, one incremental update, its estimates read back."""
+              homographies: Sequence[HomographyObservation] = (),
+              gate_rounds: int = GATE_ROUNDS) -> tuple[OnlineEstimate, ...]:
+        """One frame's variables and factors, one incremental update, its estimates read back.
+        A detection the gate finds inconsistent (`_misread`) is left out and the frame
+        stepped again without it, up to `gate_rounds` times."""
         started = time.perf_counter()
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         stamps_s: dict[int, float] = {}
@@ -391,6 +407,16 @@ class OnlineSmoother:
             constraints = [g for _, g in known] + ground_graphs
             guess = min((self._resect(camera_key, start, constraints, fixed) for start in starts),
                         key=lambda pose: _error_at(constraints, fixed, camera_key, pose))
+            if gate_rounds > 0 and options.gate_sigma is not None:
+                # Nothing has entered the solver yet: a misread is left out before it can.
+                misread = self._misread(frame.stamp_ns, observations, corner_graphs, fixed, camera_key, guess)
+                if misread is not None:
+                    marker_id = (site.targets[misread.marker_index].marker_id if misread.is_target
+                                 else site.feature_markers[misread.marker_index].marker_id)
+                    self._rejected.append((frame.frame, marker_id))
+                    kept = replace(frame, markers=tuple(m for m in frame.markers if m.marker_id != marker_id))
+                    return self._step(kept, graphs.index_problem([kept], site, self.camera, options), world_T_cam,
+                                      homographies, gate_rounds - 1)
             values.insert(camera_key, guess)
             stamps_s[camera_key] = now_s
             for p, landmarks, at in ground_linear:
@@ -511,6 +537,74 @@ class OnlineSmoother:
             track.head_twist = self._solver.vector(keys.target_velocity_key(t, frame.frame))
             targets.append((site.targets[t].name, self._target_state(t, frame.frame, frame.stamp_ns, observations)))
         return (OnlineEstimate(frame.frame, frame.stamp_ns, camera, tuple(targets)),)
+
+    # ----------------------------------------------------------------------------------
+    # The consistency gate
+
+    def _misread(self, stamp_ns: int, observations, corner_graphs, fixed: gtsam.Values, camera_key: int,
+                 guess: gtsam.Pose3) -> graphs.Observation | None:
+        """The detection of this frame that what is known so far explains worst, if it lies
+        beyond `gate_sigma` sigmas; None when every one is inside. The batch smoother's gate
+        (estimation.smoother) judges a detection by the whole flight; this one can only use
+        the past, so each kind is judged by what it already has:
+        - a feature marker already mapped: its corners' RMS reprojection at the camera resected
+          on the frame's markers, in sigmas, against the gate times the run's median (a camera
+          model off everywhere gates nothing); only with three or more such markers, as with
+          two a misread and a true marker explain each other equally well;
+        - a feature marker seen for the first time: its rays' hit on its plane against its
+          survey position, in survey sigmas;
+        - a target with a track: its rays' hit against the motion model's prediction, in
+          sigmas of the prediction (the last state's, the twist's times dt, the process
+          noise's) and of the detection's own pixel noise on the ground."""
+        gate = self.options.gate_sigma
+        worst, worst_ratio = None, 1.0
+        known = [(o, g) for o, g in zip(observations, corner_graphs)
+                 if not o.is_target and o.marker_index in self._features]
+        if len(known) >= 3:
+            values = gtsam.Values(fixed)
+            values.insert(camera_key, guess)
+            history = self._residual_sigmas[-_GATE_HISTORY:]
+            scale = max(1.0, float(np.median(history))) if history else 1.0
+            for o, g in known:
+                residuals = np.array([_residual_px(g.at(i), values) for i in range(g.size())])
+                ratio = math.sqrt(float(np.mean(residuals ** 2))) / o.sigma_px / (gate * scale)
+                if ratio > worst_ratio:
+                    worst, worst_ratio = o, ratio
+        ground_px_m = max(guess.translation()[2], 1e-3) / self.camera.fx  # metres per pixel, roughly
+        for o in observations:
+            if o.is_target:
+                ratio = self._target_miss_sigmas(o, stamp_ns, guess, ground_px_m) / gate
+            elif o.marker_index not in self._features:
+                marker = self.site.feature_markers[o.marker_index]
+                corners = graphs.ray_plane(guess, o.ideal_xy, float(marker.site_t_marker[2]))
+                if corners is None:
+                    continue
+                miss_m = float(np.linalg.norm(corners.mean(axis=0)[:2] - marker.site_t_marker[:2]))
+                ratio = miss_m / math.hypot(marker.sigma_m, o.sigma_px * ground_px_m) / gate
+            else:
+                continue
+            if ratio > worst_ratio:
+                worst, worst_ratio = o, ratio
+        return worst
+
+    def _target_miss_sigmas(self, o, stamp_ns: int, guess: gtsam.Pose3, ground_px_m: float) -> float:
+        """How far, in sigmas, the target's sighting lands from its track's prediction (0: no track)."""
+        track = self._tracks.get(o.marker_index)
+        if track is None or not track.states or track.states[-1].cov_site_t_target is None:
+            return 0.0
+        target = self.site.targets[o.marker_index]
+        seen = self._target_from_rays(guess, o, target.marker_height_m)
+        if seen is None:
+            return 0.0
+        dt_s = (stamp_ns - track.head_stamp_ns) * 1e-9
+        predicted = track.head_pose.compose(gtsam.Pose3.Expmap(track.head_twist * dt_s))
+        miss_m = float(np.linalg.norm(seen.translation()[:2] - predicted.translation()[:2]))
+        head_var = float(np.max(np.linalg.eigvalsh(track.states[-1].cov_site_t_target[:2, :2])))
+        twist_cov = self._covariance(keys.target_velocity_key(o.marker_index, track.head_frame), track.head_frame)
+        twist_var = 0.0 if twist_cov is None else float(np.max(np.diag(twist_cov)[3:5]))
+        accel_psd = float(noise.wnoa_psd(target, self.options)[3])
+        variance = head_var + twist_var * dt_s ** 2 + accel_psd * dt_s ** 3 / 3 + (o.sigma_px * ground_px_m) ** 2
+        return miss_m / math.sqrt(variance)
 
     # ----------------------------------------------------------------------------------
     # Guesses
@@ -751,6 +845,7 @@ class OnlineSmoother:
             outlier_corners=int(np.sum(sigmas > self.options.outlier_sigma)),
             corners=int(sigmas.size),
             unknown_detections=self._unknown,
+            rejected_detections=tuple(self._rejected),
             intrinsics=intrinsics,
             timings_s=tuple(self._timings.items()),
             ground_pairs=self._ground_pairs,

@@ -83,9 +83,9 @@ def _targets_xy(solution) -> np.ndarray:
     return np.array([f.targets[0].site_t_target[:2] for f in solution.frames])
 
 
-def _solve(pass1, detections, gate_sigma):
+def _solve(pass1, detections, gate_sigma, online=False):
     camera, site, run = pass1
-    options = SolveOptions(smoother=SmootherOptions(gate_sigma=gate_sigma))
+    options = SolveOptions(smoother=SmootherOptions(gate_sigma=gate_sigma), online=online)
     return solve("smoother", detections, run.estimates, camera, site, options)
 
 
@@ -113,6 +113,24 @@ def test_misreads_do_not_move_the_estimates_beyond_the_noise(pass1):
     # Left out, a misread costs only its frame's information: well inside 1 sigma.
     assert np.all(moved_gated < 0.2 * std_xy)
     # The kernel alone lets the distractor drag the roller (the gate is what helps).
+    assert moved_robust.max() > 3 * moved_gated.max()
+
+
+def test_the_online_gate_rejects_each_misread_as_it_comes_and_nothing_else(pass1):
+    """Online, a frame is judged by the past alone (the markers mapped so far, the
+    survey, the target's prediction), and before its factors enter the solver."""
+    camera, site, run = pass1
+    clean = _solve(pass1, run.detections, 10.0, online=True)
+    assert clean.details["rejected_detections"] == 0
+    corrupted, injected = _corrupted(run.detections, site)
+    gated = _solve(pass1, corrupted, 10.0, online=True)
+    assert {(r["frame"], r["marker_id"]) for r in gated.details["rejected"]} == injected
+    robust_only = _solve(pass1, corrupted, None, online=True)
+    std_xy = np.array([f.targets[0].std_m[:2] for f in clean.frames])
+    moved_gated = np.abs(_targets_xy(gated) - _targets_xy(clean))
+    moved_robust = np.abs(_targets_xy(robust_only) - _targets_xy(clean))
+    # A sighting left out is bridged by the motion model: the roller stays where it was.
+    assert np.all(moved_gated < 0.2 * std_xy)
     assert moved_robust.max() > 3 * moved_gated.max()
 
 
