@@ -131,14 +131,14 @@ def refine_markers_on_edges(gray: np.ndarray, corners_px: Sequence[np.ndarray] |
     cells_across = int(cells_across)
     count = len(start)
     distorted = camera is not None and bool(np.any(camera.dist_coeffs))
-    lenses = [_Lens(camera, c) if distorted else None for c in start]
+    lens = _Lenses(camera, start) if distorted else None
     # Centre the bands on rough lines first: a band off-centre by the start's
     # error (OpenCV's unrefined corners lie 0.5-1 px inside) sees too little of
     # the ground beyond the quiet zone to model it, and biases the fit inwards.
-    lines, ok, rough_blur, _ = _fit_sides(image, start, cells_across, lenses, rough=True)
-    centred = np.array([_meet(lines[k], ok[k], start[k], lenses[k]) for k in range(count)])
-    lines, fitted, blur, residual = _fit_sides(image, centred, cells_across, lenses, blur_guess=rough_blur)
-    corners = np.array([_meet(lines[k], fitted[k], centred[k], lenses[k]) for k in range(count)])
+    lines, ok, rough_blur, _ = _fit_sides(image, start, cells_across, lens, rough=True)
+    centred = _meet(lines, ok, start, lens)
+    lines, fitted, blur, residual = _fit_sides(image, centred, cells_across, lens, blur_guess=rough_blur)
+    corners = _meet(lines, fitted, centred, lens)
 
     results = []
     for k in range(count):
@@ -154,33 +154,51 @@ def _perimeter(c: np.ndarray) -> float:
     return float(np.sum(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
 
 
-class _Lens:
-    """Undistortion near one marker as a cubic polynomial in the pixel position,
-    fitted to exactly undistorted points on a 5x5 grid over the marker (the
-    distortion is smooth: within 1e-4 px there on the simulator's lens), and
-    exact distortion back."""
+class _Lenses:
+    """Undistortion near each of m markers as a cubic polynomial in the pixel
+    position, fitted to exactly undistorted points on a 5x5 grid over the
+    marker (the distortion is smooth: within 1e-4 px there on the simulator's
+    lens), and exact distortion back. One OpenCV call for all markers: per
+    marker, the calls' own overhead was most of the refinement's lens cost."""
 
     def __init__(self, camera: CameraModel, corners: np.ndarray):
-        self.K = np.asarray(camera.camera_matrix)
-        self.dist = np.asarray(camera.dist_coeffs)
-        lo, hi = corners.min(axis=0) - 8.0, corners.max(axis=0) + 8.0
+        self.K = np.asarray(camera.camera_matrix, dtype=np.float64)
+        self.dist = np.asarray(camera.dist_coeffs, dtype=np.float64)
+        m = len(corners)
+        lo, hi = corners.min(axis=1) - 8.0, corners.max(axis=1) + 8.0
         self.centre, self.half_size = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
-        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 5), np.linspace(lo[1], hi[1], 5))
-        grid = np.column_stack([gx.ravel(), gy.ravel()])
-        ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), self.K, self.dist, P=self.K, criteria=_UNDISTORT_CRITERIA)
-        self.coefficients, *_ = np.linalg.lstsq(self._basis(grid), ideal.reshape(-1, 2) - grid, rcond=None)
-        # How much undistortion stretches the pixel grid here (root of the Jacobian's determinant).
-        c, step = self.centre, 0.5
-        dx = (self.undistort(c[None] + [step, 0.0]) - self.undistort(c[None] - [step, 0.0]))[0] / (2 * step)
-        dy = (self.undistort(c[None] + [0.0, step]) - self.undistort(c[None] - [0.0, step]))[0] / (2 * step)
-        self.stretch = float(np.sqrt(abs(dx[0] * dy[1] - dx[1] * dy[0])))
+        steps = np.linspace(0.0, 1.0, 5)
+        gx = lo[:, None, 0] + (hi - lo)[:, None, 0] * np.tile(steps, 5)[None]
+        gy = lo[:, None, 1] + (hi - lo)[:, None, 1] * np.repeat(steps, 5)[None]
+        grid = np.stack([gx, gy], axis=-1)  # m x 25 x 2
+        ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), self.K, self.dist, P=self.K,
+                                    criteria=_UNDISTORT_CRITERIA).reshape(m, 25, 2)
+        owner = np.repeat(np.arange(m), 25)
+        basis = self._basis(grid.reshape(-1, 2), owner).reshape(m, 25, 10)
+        self.coefficients = np.stack([np.linalg.lstsq(basis[k], ideal[k] - grid[k], rcond=None)[0] for k in range(m)])
+        # How much undistortion stretches the pixel grid about each marker (root
+        # of the Jacobian's determinant).
+        step = 0.5
+        probes = self.centre[:, None] + np.array([[step, 0.0], [-step, 0.0], [0.0, step], [0.0, -step]])
+        moved = self.undistort(probes.reshape(-1, 2), np.repeat(np.arange(m), 4)).reshape(m, 4, 2)
+        dx, dy = (moved[:, 0] - moved[:, 1]) / (2 * step), (moved[:, 2] - moved[:, 3]) / (2 * step)
+        self.stretch = np.sqrt(np.abs(dx[:, 0] * dy[:, 1] - dx[:, 1] * dy[:, 0]))
 
-    def _basis(self, points: np.ndarray) -> np.ndarray:
-        x, y = ((points - self.centre) / self.half_size).T
-        return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y, x**3, x * x * y, x * y * y, y**3])
+    def _basis(self, points: np.ndarray, owner: np.ndarray) -> np.ndarray:
+        x, y = ((points - self.centre[owner]) / self.half_size[owner]).T
+        xx, xy, yy = x * x, x * y, y * y
+        return np.column_stack([np.ones_like(x), x, y, xx, xy, yy, xx * x, xx * y, x * yy, yy * y])
 
-    def undistort(self, points_px: np.ndarray) -> np.ndarray:
-        return points_px + self._basis(points_px) @ self.coefficients
+    def undistort(self, points_px: np.ndarray, owner: np.ndarray) -> np.ndarray:
+        """Undistorted positions of N points, each near marker owner[i] (owner
+        sorted: one matrix product per marker's run of points)."""
+        basis = self._basis(points_px, owner)
+        moved = np.empty_like(points_px)
+        bounds = np.searchsorted(owner, np.arange(len(self.coefficients) + 1))
+        for k in np.flatnonzero(np.diff(bounds)):
+            run = slice(bounds[k], bounds[k + 1])
+            moved[run] = basis[run] @ self.coefficients[k]
+        return points_px + moved
 
     def distort(self, ideal_px: np.ndarray) -> np.ndarray:
         rays = np.linalg.solve(self.K, np.column_stack([ideal_px, np.ones(len(ideal_px))]).T).T
@@ -217,13 +235,14 @@ class _Bands:
     """S booleans: False when the image border cuts the band."""
 
 
-def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list,
+def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: "_Lenses | None",
            blur_guess: np.ndarray | None = None) -> _Bands | None:
     """The four sides' bands of m markers (corners m x 4 x 2), or None if all
     are too small or off the image. `blur_guess` (m x 4): a first guess of each
     side's blur, pixels, which widens a band to see the edge's whole rise."""
     h, w = image.shape
-    quads = np.array([c if lens is None else lens.undistort(c) for c, lens in zip(corners, lenses)])
+    m = len(corners)
+    quads = corners if lens is None else lens.undistort(corners.reshape(-1, 2), np.arange(m).repeat(4)).reshape(m, 4, 2)
     ends = quads[:, [1, 2, 3, 0]]
     length = np.linalg.norm(ends - quads, axis=2)  # m x 4
     along = (ends - quads) / np.maximum(length, 1e-9)[..., None]
@@ -237,7 +256,7 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: li
         # Wide enough for the edge's rise (3 sigma), but not across the
         # neighbouring edges when the band stopped short of them.
         half = np.maximum(half, np.minimum(3.0 * np.nan_to_num(blur_guess, nan=0.0), cell))
-    stretch = np.array([1.0 if lens is None else lens.stretch for lens in lenses])
+    stretch = np.ones(m) if lens is None else lens.stretch
     live = np.flatnonzero(np.all(length >= 4.0, axis=1))
     if live.size == 0:
         return None
@@ -251,30 +270,24 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: li
     a = corners[live].reshape(S, 2)
     b = corners[live][:, [1, 2, 3, 0]].reshape(S, 2)
     d = b - a
-    n = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)[:, None]
-    across = (half_s / np.minimum(stretch[marker_s], 1.0) + 1.0)[:, None] * n
+    d_length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1) / d_length[:, None]
+    across_px = half_s / np.minimum(stretch[marker_s], 1.0) + 1.0
+    across = across_px[:, None] * n
     box = np.stack([a + CORNER_MARGIN * d + across, a + CORNER_MARGIN * d - across,
                     b - CORNER_MARGIN * d + across, b - CORNER_MARGIN * d - across], axis=1)
     lo, hi = np.floor(box.min(axis=1)).astype(int), np.ceil(box.max(axis=1)).astype(int)
     # A band the image border cuts is not fitted.
     complete = np.all(lo >= 0, axis=1) & (hi[:, 0] <= w - 1) & (hi[:, 1] <= h - 1)
     lo, hi = np.clip(lo, 0, [w - 1, h - 1]), np.clip(hi, 0, [w - 1, h - 1])
-    nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
-    # Every box's pixels, end to end (owner: the side's row).
-    size = nx * ny
-    owner = np.repeat(np.arange(S), size)
-    local = np.arange(owner.size) - np.repeat(np.cumsum(size) - size, size)
-    gx = lo[owner, 0] + local % nx[owner]
-    gy = lo[owner, 1] + local // nx[owner]
+    gx, gy, owner = _band_pixels(a, d / d_length[:, None], n, d_length, across_px, lo, hi)
     values = image[gy, gx].astype(np.float64)
     pixels = np.column_stack([gx, gy]).astype(np.float64)
-    for j, k in enumerate(live):
-        if lenses[k] is not None:
-            mine = (owner >= 4 * j) & (owner < 4 * j + 4)
-            pixels[mine] = lenses[k].undistort(pixels[mine])
-    rel = pixels - middle_s[owner]
-    t = np.sum(rel * along_s[owner], axis=1)
-    u = np.sum(rel * normal_s[owner], axis=1)
+    if lens is not None:
+        pixels = lens.undistort(pixels, marker_s[owner])
+    rel_x, rel_y = pixels[:, 0] - middle_s[owner, 0], pixels[:, 1] - middle_s[owner, 1]
+    t = rel_x * along_s[owner, 0] + rel_y * along_s[owner, 1]
+    u = rel_x * normal_s[owner, 0] + rel_y * normal_s[owner, 1]
     reach = reach_s[owner]
     strips = np.clip(np.ceil(2 * reach / STRIP_PX), 3, MAX_STRIPS)
     position = (t + reach) / (2 * reach) * strips
@@ -297,7 +310,45 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: li
                   np.max(np.abs(along_s), axis=1) * stretch[marker_s], complete)
 
 
-def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses: list, rough: bool = False,
+#: Pixels are taken from each band's box only within this many pixels of the
+#: band's own (rotated) rectangle in the image as given: a side at 45 degrees
+#: fills a fifth of its box, and the lens moves the band's pixels by far less.
+_BAND_SLACK_PX = 2.0
+
+
+def _band_pixels(a: np.ndarray, direction: np.ndarray, n: np.ndarray, length_px: np.ndarray, across_px: np.ndarray,
+                 lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Columns, rows and owning band of the pixels of S bands' boxes (lo..hi,
+    inclusive) that lie within _BAND_SLACK_PX of the rectangle from
+    CORNER_MARGIN to 1 - CORNER_MARGIN along the side from `a` (unit
+    `direction`, `length_px` long) and `across_px` either side of it (unit
+    normal `n`); band by band, row by row, columns ascending (the boxes' order)."""
+    rows = hi[:, 1] - lo[:, 1] + 1
+    band = np.repeat(np.arange(len(a)), rows)
+    y = (lo[band, 1] + np.arange(band.size) - np.repeat(np.cumsum(rows) - rows, rows)).astype(np.float64)
+    x_lo = lo[band, 0].astype(np.float64)
+    x_hi = hi[band, 0].astype(np.float64)
+    # Along the side and across it, a pixel's coordinate is c0 + c1 * x on row y.
+    slabs = ((direction, CORNER_MARGIN * length_px - _BAND_SLACK_PX, (1 - CORNER_MARGIN) * length_px + _BAND_SLACK_PX),
+             (n, -across_px - _BAND_SLACK_PX, across_px + _BAND_SLACK_PX))
+    for axis, low, high in slabs:
+        c1 = axis[band, 0]
+        c0 = (y - a[band, 1]) * axis[band, 1] - a[band, 0] * c1
+        low, high = low[band], high[band]
+        flat = np.abs(c1) < 1e-9
+        safe = np.where(flat, 1.0, c1)
+        e1, e2 = (low - c0) / safe, (high - c0) / safe
+        inside = (c0 >= low) & (c0 <= high)
+        x_lo = np.maximum(x_lo, np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(e1, e2)))
+        x_hi = np.minimum(x_hi, np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(e1, e2)))
+    start = np.ceil(x_lo)
+    count = np.maximum(np.floor(x_hi) - start + 1, 0).astype(int)
+    run = np.repeat(np.arange(band.size), count)
+    gx = (start[run] + np.arange(run.size) - np.repeat(np.cumsum(count) - count, count)).astype(int)
+    return gx, y[run].astype(int), band[run]
+
+
+def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: "_Lenses | None", rough: bool = False,
                blur_guess: np.ndarray | None = None):
     """Lines (n.p = d, undistorted pixels where a lens is given) of the sides of
     m markers (m x 4 x 3), whether each fitted, its blur and its RMS residual.
@@ -308,7 +359,7 @@ def _fit_sides(image: np.ndarray, corners: np.ndarray, cells_across: int, lenses
     ok = np.zeros((m, 4), dtype=bool)
     blur = np.full((m, 4), np.nan)
     rms = np.full((m, 4), np.nan)
-    b = _bands(image, corners, cells_across, lenses, blur_guess)
+    b = _bands(image, corners, cells_across, lens, blur_guess)
     if b is None:
         return lines, ok, blur, rms
     t, u, y, strip, mask = b.t, b.u, b.values, b.strip, b.mask
@@ -338,38 +389,38 @@ def _normal(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return 0.5 * (1.0 + T), (0.5 * _SQRT_2_OVER_PI) * (1.0 - T * T) * (1.0 + 0.134145 * a)
 
 
-def _edge_spread(x: np.ndarray, sigma: np.ndarray, width: np.ndarray):
-    """What a pixel centred x from a unit step sees: the step blurred by a
-    Gaussian (sigma) and averaged over a box `width` wide across it. The value
-    and its derivatives by x and by sigma."""
-    lo, hi = (x - width / 2) / sigma, (x + width / 2) / sigma
-    P_lo, p_lo = _normal(lo)
-    P_hi, p_hi = _normal(hi)
-    # sigma * (G(hi) - G(lo)) / width with G(z) = z Phi(z) + phi(z), the antiderivative of Phi.
-    value = sigma * (hi * P_hi + p_hi - lo * P_lo - p_lo) / width
-    return value, (P_hi - P_lo) / width, (p_hi - p_lo) / width
-
-
 def _model(local: np.ndarray, levels: np.ndarray, t, u, strip, width):
     """Model values of the band pixels (S x P) and their derivatives: by the
     side's own unknowns (S x P x 6: offset, rotation, ink, paper, blur, cell)
     and by their strip's bit and ground levels (S x P x 2). `width`: the
-    pixel's footprint across the side."""
+    pixel's footprint across the side.
+
+    A pixel centred x from a unit step sees the step blurred by a Gaussian
+    (sigma) and averaged over a box `width` wide across it: sigma (G(hi) -
+    G(lo)) / width, with G(z) = z Phi(z) + phi(z) the antiderivative of Phi
+    and lo, hi = (x -+ width / 2) / sigma. A pixel sees three steps, at
+    x + cell, x and x - cell: their six ends go through the CDF as one array."""
     offset, angle = local[:, 0:1], local[:, 1:2]
     ink, paper, sigma, c = local[:, 2:3], local[:, 3:4], local[:, 4:5], local[:, 5:6]
     bit = np.take_along_axis(levels[..., 0], strip, axis=1)
     ground = np.take_along_axis(levels[..., 1], strip, axis=1)
     cos, sin = np.cos(angle), np.sin(angle)
     x = u * cos - t * sin - offset  # signed distance to the rotated, shifted line
-    E1, e1, s1 = _edge_spread(x + c, sigma, width)
-    E2, e2, s2 = _edge_spread(x, sigma, width)
-    E3, e3, s3 = _edge_spread(x - c, sigma, width)
-    inner, step, outer = ink - bit, paper - ink, ground - paper
-    value = bit + inner * E1 + step * E2 + outer * E3
-    slope = inner * e1 + step * e2 + outer * e3  # d value / d x
-    J_local = np.stack([-slope, slope * (-u * sin - t * cos), E1 - E2, E2 - E3,
-                        inner * s1 + step * s2 + outer * s3, inner * e1 - outer * e3], axis=-1)
-    J_levels = np.stack([1.0 - E1, E3], axis=-1)
+    half_width = width / 2
+    ends = np.stack([c + half_width, c - half_width, half_width, -half_width, half_width - c, -half_width - c], axis=1)
+    z = (x[:, None, :] + ends) / sigma[:, None]  # S x 6 x P: (hi, lo) of each step
+    Phi, phi = _normal(z)
+    G = z * Phi + phi
+    E = (G[:, 0::2] - G[:, 1::2]) * (sigma / width)[:, None]  # S x 3 x P
+    e = (Phi[:, 0::2] - Phi[:, 1::2]) / width[:, None]  # dE / dx
+    s = (phi[:, 0::2] - phi[:, 1::2]) / width[:, None]  # dE / dsigma
+    weights = np.stack([ink - bit, np.broadcast_to(paper - ink, bit.shape), ground - paper], axis=1)
+    value = bit + np.sum(weights * E, axis=1)
+    we = weights * e
+    slope = np.sum(we, axis=1)  # d value / d x
+    J_local = np.stack([-slope, slope * (-u * sin - t * cos), E[:, 0] - E[:, 1], E[:, 1] - E[:, 2],
+                        np.sum(weights * s, axis=1), we[:, 0] - we[:, 2]], axis=-1)
+    J_levels = np.stack([1.0 - E[:, 0], E[:, 2]], axis=-1)
     return value, J_local, J_levels
 
 
@@ -417,8 +468,9 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
     cost, r, Jx, Jl = evaluate(theta, levels, weight)
     for iteration in range(ITERATIONS):
         if iteration in REWEIGHT_AT:
+            # The model is where it was: only the cost changes with the weights.
             weight = _strip_weights(r, mask, strip, strips)
-            cost, r, Jx, Jl = evaluate(theta, levels, weight)
+            cost = np.sum(weight * r * r, axis=1).reshape(M, 4).sum(axis=1)
         wJx, wJl = Jx * weight[..., None], Jl * weight[..., None]
         H_xx = np.matmul(wJx.transpose(0, 2, 1), Jx)
         g_x = np.matmul(wJx.transpose(0, 2, 1), r[..., None])[..., 0]
@@ -567,15 +619,16 @@ def _strip_weights(r: np.ndarray, mask: np.ndarray, strip: np.ndarray, strips: i
     return (mask & np.take_along_axis(good, strip, axis=1)).astype(np.float64)
 
 
-def _meet(lines: np.ndarray, fitted: np.ndarray, corners: np.ndarray, lens: _Lens | None) -> np.ndarray:
-    """Corner k where side k-1 and side k meet; the input corner where either is missing."""
-    previous = np.roll(lines, 1, axis=0)
-    det = previous[:, 0] * lines[:, 1] - previous[:, 1] * lines[:, 0]
-    ok = fitted & np.roll(fitted, 1) & (np.abs(det) > 1e-6)
+def _meet(lines: np.ndarray, fitted: np.ndarray, corners: np.ndarray, lens: _Lenses | None) -> np.ndarray:
+    """Corner k of each marker where its sides k-1 and k meet (lines m x 4 x 3);
+    the input corner where either is missing."""
+    previous = np.roll(lines, 1, axis=1)
+    det = previous[..., 0] * lines[..., 1] - previous[..., 1] * lines[..., 0]
+    ok = fitted & np.roll(fitted, 1, axis=1) & (np.abs(det) > 1e-6)
     safe = np.where(ok, det, 1.0)
-    x = (previous[:, 2] * lines[:, 1] - previous[:, 1] * lines[:, 2]) / safe
-    y = (previous[:, 0] * lines[:, 2] - previous[:, 2] * lines[:, 0]) / safe
-    meet = np.column_stack([x, y])
+    x = (previous[..., 2] * lines[..., 1] - previous[..., 1] * lines[..., 2]) / safe
+    y = (previous[..., 0] * lines[..., 2] - previous[..., 2] * lines[..., 0]) / safe
+    meet = np.stack([x, y], axis=-1)
     if lens is not None:
-        meet = lens.distort(meet)
-    return np.where(ok[:, None], meet, corners)
+        meet = lens.distort(meet.reshape(-1, 2)).reshape(meet.shape)
+    return np.where(ok[..., None], meet, corners)
