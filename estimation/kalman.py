@@ -1,44 +1,47 @@
-"""The `filter` method: a constant-velocity Kalman filter on per-frame target positions, and its RTS smoother.
+"""The `filter` method: a Kalman filter on per-frame PnP target positions that
+carries the feature markers' survey errors as states, and its RTS smoother.
 
-Input: one target's per-frame PnP positions (site frame ENU, metres; the marker
-centre on its known height plane), one row per frame read, NaN where the
-target had no estimate. The filter runs on x, y only:
+Why the survey errors are states. Every frame's PnP solves its camera from the
+surveyed positions of the feature markers in view, each a few centimetres off,
+so the target position it gives is, to first order,
 
-- state [x, y, vx, vy] (m, m/s), white noise on acceleration (continuous PSD q,
-  m^2/s^3, `filterpy.common.Q_continuous_white_noise`) from the kind's motion
-  limits in `KIND_MOTION`;
+    z_k = p_k + J_k d + w_k
+
+with p_k the true marker centre (x, y), d the survey errors of all markers
+(surveyed minus true, x, y, z each), J_k (2 x 3M) that frame's sensitivity of
+the target position to them (nonzero only for the markers PnP used;
+frontend.pnp_sensitivity finds it) and w_k white pixel noise. Filtering z_k as
+p_k + white noise takes an offset that stays while the marker set stays, and
+jumps when it changes, for noise: the reported sigma is then far too small and
+the jumps drag the track. Here d is part of the state:
+
+- state [x, y, vx, vy, d_1x, d_1y, d_1z, ..., d_Mx, d_My, d_Mz] (m, m/s, m);
+  d has the prior N(0, sigma_i^2) per axis from site.yaml and no process noise
+  (a survey does not drift); x, y, vx, vy a constant-velocity model with white
+  noise on acceleration (continuous PSD q, m^2/s^3,
+  `filterpy.common.Q_continuous_white_noise`) from the kind's motion limits in
+  `KIND_MOTION`;
+- H_k = [I 0 J_k], set per frame in filterpy's KalmanFilter: the covariance of
+  x, y carries the survey's part (J P_dd J'), which no number of frames through
+  the same markers averages away; where the marker set changes, the jump in z
+  tells the filter about the difference of the survey errors of the two sets,
+  d becomes correlated and partly learnt, and the frames through different sets
+  combine consistently. Where the set never changes (a hovering drone), d is
+  not observable and the filter is PnP smoothed, with an honest sigma;
 - it predicts on every frame from the first to the last measurement, so a frame
   whose marker was briefly lost still gets an estimate, with a covariance that
   grows through the gap; after `max_coast_s` without an accepted update the
   track reports no estimate (LOST) and the next measurement starts a new
-  segment;
+  segment of the motion state (d, and what was learnt of it, carries on);
 - a measurement whose innovation NIS exceeds the chi-square gate (2 dof) is
   rejected and counted; the estimate at that frame is the prediction; after
   `max_rejections_in_row` rejections in a row the filter, not the data, is
-  taken to be wrong, and the next measurement restarts the track;
+  taken to be wrong, and the next measurement restarts the motion state;
 - z is the marker height plane, known: it is carried from the last accepted
   measurement, with that measurement's z std, not filtered.
 
-Measurement noise has two parts with different statistics (`pnp_measurement_std`):
-
-- white, per frame: pixel noise through the camera pose and the target's ray,
-  about reprojection RMS (px) x ground sampling distance (m/px), with a floor;
-  this is the filter's R;
-- bias, per flight: the feature markers' survey error. Every frame's PnP pose
-  inherits the same marker errors, so the target positions share an offset of
-  about sigma_survey / sqrt(markers used) that no amount of filtering averages
-  away. It is therefore *not* put into R (which would shrink it by sqrt(frames)
-  and report a std far too small); instead its variance is added to the
-  reported horizontal covariance after filtering and after smoothing. A
-  constant offset in every measurement passes through this filter exactly
-  (the CV model tracks a position offset with zero error), so the addition is
-  the right total. Gating uses the white part only: the bias is common to the
-  prediction and the measurement and cancels in the innovation, except for
-  the small jumps when the set of markers in view changes (a marker leaving a
-  set of N moves the mean by sigma_survey / sqrt(N (N-1)), under 1 cm for
-  N = 6 and 5 cm survey sigma).
-
-Covariances are in the site frame, metres^2, ordered x, y, z.
+Without survey terms (`SurveyTerms`) the filter is the plain constant-velocity
+filter on x, y. Covariances are in the site frame, metres^2, ordered x, y, z.
 """
 
 from __future__ import annotations
@@ -52,7 +55,9 @@ from filterpy.kalman import KalmanFilter
 
 from frontend.types import TARGET_KINDS
 
-# Per-frame status values of a FilterResult.
+MOTION_DIM = 4
+"""x, y, vx, vy: the state's first entries; the survey errors follow, 3 per marker."""
+
 UPDATED = "updated"
 """A measurement was accepted (or started the segment)."""
 PREDICTED = "predicted"
@@ -149,34 +154,19 @@ class FilterOptions:
         return -2.0 * math.log1p(-self.gate_probability)
 
 
-def pnp_measurement_std(
-    reprojection_rms_px,
-    gsd_m_per_px,
-    markers_used,
-    survey_sigma_m,
-    options: FilterOptions = FilterOptions(),
-) -> tuple[np.ndarray, np.ndarray]:
-    """(white_std_m, bias_std_m) per frame of per-frame PnP target positions.
-
-    reprojection_rms_px: the frame's PnP RMS (undistorted px); gsd_m_per_px: the
-    ground sampling distance at the target, (camera height above the marker
-    plane) / fx; markers_used: feature markers in the solve; survey_sigma_m:
-    their survey 1-sigma per axis (the RMS over the markers used). Arrays
-    broadcast. NaN RMS or GSD gives the fallback white sigma.
-    white = max(floor, scale x rms x gsd); bias = survey_sigma / sqrt(markers used).
-    """
+def pnp_white_std(reprojection_rms_px, gsd_m_per_px, options: FilterOptions = FilterOptions()) -> np.ndarray:
+    """White horizontal 1-sigma (m, per axis) of per-frame PnP target positions,
+    from the frame's PnP RMS (undistorted px) and the ground sampling distance at
+    the target, (camera height above the marker plane) / fx (m/px); arrays
+    broadcast: max(floor, scale x rms x gsd), the fallback where either is NaN.
+    An upper estimate: the RMS also carries the survey misfit, which is no white
+    noise (`white_noise_from_track` reads the real scatter where it can)."""
     rms = np.asarray(reprojection_rms_px, dtype=np.float64)
     gsd = np.asarray(gsd_m_per_px, dtype=np.float64)
-    count = np.asarray(markers_used, dtype=np.float64)
-    survey = np.asarray(survey_sigma_m, dtype=np.float64)
     if np.any(rms < 0) or np.any(gsd <= 0):
         raise ValueError("reprojection RMS and GSD: expected >= 0 px and > 0 m/px")
-    if np.any(~(count >= 1)) or np.any(~(survey >= 0)):
-        raise ValueError("markers_used and survey_sigma_m: expected >= 1 and >= 0")
     scaled = options.rms_sigma_scale * rms * gsd
-    white = np.where(np.isfinite(scaled), np.maximum(options.measurement_floor_m, scaled), options.fallback_sigma_m)
-    bias = survey / np.sqrt(count)
-    return np.broadcast_arrays(white, bias)
+    return np.where(np.isfinite(scaled), np.maximum(options.measurement_floor_m, scaled), options.fallback_sigma_m)
 
 
 def white_noise_from_track(frames, positions_xy, min_triples: int = 8) -> float | None:
@@ -199,6 +189,43 @@ def white_noise_from_track(frames, positions_xy, min_triples: int = 8) -> float 
     if len(d2) < min_triples:
         return None
     return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))
+
+
+@dataclass(frozen=True)
+class SurveyTerms:
+    """The feature markers' survey errors as one target's per-frame PnP positions see
+    them: the prior of each marker's error and each frame's sensitivity to them."""
+
+    marker_ids: tuple[int, ...]
+    """The markers whose survey errors are states, in state order (3 entries each: x, y, z)."""
+    sigma_m: np.ndarray
+    """(M,) survey 1-sigma per axis of each marker, metres (site.yaml's sigma)."""
+    jacobian: np.ndarray
+    """(n, 2, 3M): per frame read, d(measured x, y) / d(surveyed x, y, z of each
+    marker), columns marker-major as the state; zero for markers that frame's PnP did
+    not use; ignored on frames without a measurement."""
+
+    def __post_init__(self):
+        ids = tuple(int(i) for i in self.marker_ids)
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"marker_ids: expected distinct ids, got {ids}")
+        sigma = np.array(self.sigma_m, dtype=np.float64).reshape(-1)
+        if sigma.shape != (len(ids),) or not np.all(np.isfinite(sigma)) or not np.all(sigma > 0):
+            raise ValueError(f"sigma_m: expected {len(ids)} positive metres, got {sigma.tolist()}")
+        jacobian = np.array(self.jacobian, dtype=np.float64)
+        if jacobian.ndim != 3 or jacobian.shape[1:] != (2, 3 * len(ids)):
+            raise ValueError(f"jacobian: expected (frames, 2, {3 * len(ids)}), got {jacobian.shape}")
+        if not np.all(np.isfinite(jacobian)):
+            raise ValueError("jacobian: expected finite numbers")
+        for name, value in (("marker_ids", ids), ("sigma_m", sigma), ("jacobian", jacobian)):
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def prior_cov(self) -> np.ndarray:
+        """(3M, 3M) diagonal prior covariance of the survey errors, m^2."""
+        return np.diag(np.repeat(self.sigma_m**2, 3))
 
 
 def _readonly(value, dtype=np.float64) -> np.ndarray:
@@ -224,24 +251,25 @@ class FilterResult:
     site_t_target: np.ndarray
     """(n, 3) marker centre, site frame, metres (z NaN when only x, y were given)."""
     cov_site_t_target: np.ndarray
-    """(n, 3, 3) its covariance, m^2: the filter's (white) covariance plus the survey bias variance on x, y."""
+    """(n, 3, 3) its covariance, m^2, survey errors included."""
     velocity_mps: np.ndarray
     """(n, 2) horizontal velocity, site frame."""
     nis: np.ndarray
     """(n,) innovation NIS y' S^-1 y of the frame's measurement (NaN where there was none)."""
     state: np.ndarray
-    """(n, 4) [x, y, vx, vy] of the filter (or smoother), without bias."""
+    """(n, 4 + 3M) [x, y, vx, vy, survey errors] of the filter (or smoother)."""
     state_cov: np.ndarray
-    """(n, 4, 4) its covariance (white noise only)."""
+    """(n, 4 + 3M, 4 + 3M) its covariance."""
     transition: np.ndarray
-    """(n, 4, 4) F that predicted row k from row k-1 (identity at a segment start)."""
+    """(n, 4, 4) the motion block of F that predicted row k from row k-1 (identity
+    at a segment start; the survey block is always the identity)."""
     process_cov: np.ndarray
-    """(n, 4, 4) Q added by that prediction."""
-    bias_var_m2: np.ndarray
-    """(n,) survey bias variance per horizontal axis carried by the row."""
+    """(n, 4, 4) the motion block of Q added by that prediction (the survey block is zero)."""
     z_var_m2: np.ndarray
     """(n,) variance of z, from the last accepted measurement."""
     gate_nis: float
+    survey_marker_ids: tuple[int, ...] = ()
+    """The markers whose survey errors are in the state, in state order."""
     smoothed: bool = False
     """True for the output of rts_smooth."""
 
@@ -254,6 +282,17 @@ class FilterResult:
     def std_m(self) -> np.ndarray:
         """(n, 3) 1-sigma per axis, metres."""
         return np.sqrt(np.diagonal(self.cov_site_t_target, axis1=1, axis2=2))
+
+    @property
+    def survey_error_m(self) -> np.ndarray:
+        """(n, M, 3) estimated survey error (surveyed minus true) of each marker, metres."""
+        return self.state[:, MOTION_DIM:].reshape(len(self.status), -1, 3)
+
+    @property
+    def survey_std_m(self) -> np.ndarray:
+        """(n, M, 3) its 1-sigma per axis, metres."""
+        diagonal = np.diagonal(self.state_cov, axis1=1, axis2=2)[:, MOTION_DIM:]
+        return np.sqrt(diagonal).reshape(len(self.status), -1, 3)
 
     def count(self, status: str) -> int:
         return sum(s == status for s in self.status)
@@ -278,7 +317,14 @@ def _process_cov(dt_s: float, psd: float) -> np.ndarray:
     return Q_continuous_white_noise(dim=2, dt=dt_s, spectral_density=psd, block_size=2, order_by_dim=False)
 
 
-def _check_inputs(t_s, frames, measurements, measurement_std, bias_std_m):
+def _augmented(motion_block: np.ndarray, dim: int, survey_block: float) -> np.ndarray:
+    """A dim x dim matrix: the 4 x 4 motion block, and survey_block x I on the survey errors."""
+    full = survey_block * np.eye(dim)
+    full[:MOTION_DIM, :MOTION_DIM] = motion_block
+    return full
+
+
+def _check_inputs(t_s, frames, measurements, measurement_std):
     t = np.asarray(t_s, dtype=np.float64)
     frame = np.asarray(frames)
     z = np.asarray(measurements, dtype=np.float64)
@@ -307,11 +353,24 @@ def _check_inputs(t_s, frames, measurements, measurement_std, bias_std_m):
         raise ValueError("measurement_std: expected a z column (std_x, std_y, std_z) for x, y, z measurements")
     if not np.all(std[has] > 0) or not np.all(np.isfinite(std[has])):
         raise ValueError("measurement_std: expected finite, positive std wherever there is a measurement")
+    return t, frame.astype(np.int64), z, std, has
 
-    bias = np.zeros(n) if bias_std_m is None else np.broadcast_to(np.asarray(bias_std_m, dtype=np.float64), (n,))
-    if not np.all(bias[has] >= 0) or not np.all(np.isfinite(bias[has])):
-        raise ValueError("bias_std_m: expected finite, non-negative std wherever there is a measurement")
-    return t, frame.astype(np.int64), z, std, bias, has
+
+def _start_motion(kf: KalmanFilter, z_xy: np.ndarray, R: np.ndarray, J: np.ndarray,
+                  velocity: np.ndarray, velocity_var: np.ndarray) -> None:
+    """Put a new motion state at a measurement, keeping what is known of the survey:
+    a flat prior on x, y updated with z = p + J d + w gives p = z - J d_hat, with
+    covariance R + J P_dd J' and cross-covariance -J P_dd; the survey block itself
+    learns nothing from it."""
+    P_dd = kf.P[MOTION_DIM:, MOTION_DIM:]
+    kf.x[:2] = z_xy - J @ kf.x[MOTION_DIM:]
+    kf.x[2:MOTION_DIM] = velocity
+    kf.P[:MOTION_DIM, :] = 0.0
+    kf.P[:, :MOTION_DIM] = 0.0
+    kf.P[:2, :2] = R + J @ P_dd @ J.T
+    kf.P[2:MOTION_DIM, 2:MOTION_DIM] = np.diag(velocity_var)
+    kf.P[:2, MOTION_DIM:] = -J @ P_dd
+    kf.P[MOTION_DIM:, :2] = kf.P[:2, MOTION_DIM:].T
 
 
 def filter_track(
@@ -322,8 +381,7 @@ def filter_track(
     options: FilterOptions = FilterOptions(),
     kind: str = "other",
     *,
-    bias_std_m=None,
-    bias_jump_std_m=None,
+    survey: SurveyTerms | None = None,
 ) -> FilterResult:
     """Kalman-filter one target's per-frame positions.
 
@@ -331,20 +389,17 @@ def filter_track(
     measurements_xy_or_xyz: (n, 2) or (n, 3) site-frame positions, metres; an
     all-NaN row where the frame has none. measurement_std: (n,) horizontal
     1-sigma, or (n, 2) per x, y, or (n, 3) per x, y, z (needed with z): the white
-    part (see pnp_measurement_std). bias_std_m: (n,) or scalar survey bias
-    1-sigma per horizontal axis, added to the reported covariance only.
-    bias_jump_std_m: (n,) or scalar, per horizontal axis, how far that bias may
-    have moved since the previous measurement (the set of markers in view
-    changed): process noise on the position at that step, so the gate does not
-    take a new marker coming into view for an outlier, and the position follows
-    the jump without kicking the velocity. None: no jumps.
+    part (pixel noise; see white_noise_from_track). survey: the survey errors the
+    measurements carry, their prior and each frame's sensitivity to them; None
+    models none.
     Raises ValueError on malformed input; a target never measured gives 0 rows.
     """
-    t, frame, z, std, bias, has = _check_inputs(t_s, frames, measurements_xy_or_xyz, measurement_std, bias_std_m)
-    jump = np.zeros(len(t)) if bias_jump_std_m is None else np.broadcast_to(
-        np.nan_to_num(np.asarray(bias_jump_std_m, dtype=np.float64)), (len(t),))
-    if not np.all(jump >= 0):
-        raise ValueError("bias_jump_std_m: expected non-negative std")
+    t, frame, z, std, has = _check_inputs(t_s, frames, measurements_xy_or_xyz, measurement_std)
+    if survey is not None and survey.jacobian.shape[0] != len(t):
+        raise ValueError(f"survey: expected a jacobian per frame read ({len(t)}), got {survey.jacobian.shape[0]}")
+    n_survey = 0 if survey is None else 3 * len(survey.marker_ids)
+    dim = MOTION_DIM + n_survey
+    jacobian = np.zeros((len(t), 2, 0)) if survey is None else survey.jacobian
     motion = options.motion_for(kind)
     with_z = z.shape[1] == 3
     rows = np.flatnonzero(has)
@@ -353,44 +408,46 @@ def filter_track(
 
     status: list[str] = []
     segment = np.full(m, -1, dtype=np.int64)
-    state = np.full((m, 4), np.nan)
-    state_cov = np.full((m, 4, 4), np.nan)
+    state = np.full((m, dim), np.nan)
+    state_cov = np.full((m, dim, dim), np.nan)
     transition = np.tile(np.eye(4), (m, 1, 1))
     process_cov = np.zeros((m, 4, 4))
     nis = np.full(m, np.nan)
     z_out = np.full(m, np.nan)
     z_var = np.full(m, np.nan)
-    bias_var = np.full(m, np.nan)
 
-    kf: KalmanFilter | None = None
+    kf = KalmanFilter(dim_x=dim, dim_z=2)
+    kf.x = np.zeros(dim)
+    kf.P = np.zeros((dim, dim))
+    if survey is not None:
+        kf.P[MOTION_DIM:, MOTION_DIM:] = survey.prior_cov
+    tracking = False
     last_update_t = -math.inf
     rejections_in_row = 0
     seg = -1
-    held_z = held_z_var = held_bias_var = math.nan
-    owed_jump_var = 0.0
+    held_z = held_z_var = math.nan
 
     for row, i in enumerate(span):
         R = np.diag(std[i, :2] ** 2)
-        if kf is not None and t[i] - last_update_t > options.max_coast_s:
-            kf = None
+        H = np.hstack([np.eye(2), np.zeros((2, 2)), jacobian[i]])
+        if tracking and t[i] - last_update_t > options.max_coast_s:
+            tracking = False
         # A new segment starts at the measurement with the velocity unknown up to the
         # kind's top speed ...
         velocity, velocity_var = np.zeros(2), np.full(2, motion.max_speed_mps**2)
-        if kf is not None and has[i] and rejections_in_row == options.max_rejections_in_row:
+        if tracking and has[i] and rejections_in_row == options.max_rejections_in_row:
             # ... or, when the filter rather than the data is off, with the velocity it
             # had, trusted no more than the top speed allows.
-            velocity = kf.x[2:].copy()
-            velocity_var = np.maximum(np.diag(kf.P)[2:] + motion.accel_psd_m2_s3 * (t[i] - t[i - 1]), velocity_var)
-            kf = None
-        if kf is None:
+            velocity = kf.x[2:MOTION_DIM].copy()
+            velocity_var = np.maximum(np.diag(kf.P)[2:MOTION_DIM] + motion.accel_psd_m2_s3 * (t[i] - t[i - 1]),
+                                      velocity_var)
+            tracking = False
+        if not tracking:
             if not has[i]:
                 status.append(LOST)
                 continue
-            kf = KalmanFilter(dim_x=4, dim_z=2)
-            owed_jump_var = 0.0  # a new segment starts at the measurement, offset and all
-            kf.H = np.hstack([np.eye(2), np.zeros((2, 2))])
-            kf.x = np.array([z[i, 0], z[i, 1], *velocity])
-            kf.P = np.diag([std[i, 0] ** 2, std[i, 1] ** 2, *velocity_var])
+            _start_motion(kf, z[i, :2], R, jacobian[i], velocity, velocity_var)
+            tracking = True
             seg += 1
             last_update_t = t[i]
             rejections_in_row = 0
@@ -399,19 +456,14 @@ def filter_track(
             dt = t[i] - t[i - 1]
             transition[row] = _transition(dt)
             process_cov[row] = _process_cov(dt, motion.accel_psd_m2_s3)
-            # A step not yet taken in (its measurement gated out) stays owed to the next one.
-            owed_jump_var = max(owed_jump_var, jump[i] ** 2) if has[i] else owed_jump_var
-            if has[i] and owed_jump_var > 0:
-                process_cov[row][:2, :2] += owed_jump_var * np.eye(2)
-            kf.predict(F=transition[row], Q=process_cov[row])
+            kf.predict(F=_augmented(transition[row], dim, 1.0), Q=_augmented(process_cov[row], dim, 0.0))
             code = PREDICTED
             if has[i]:
-                innovation = z[i, :2] - kf.H @ kf.x
-                S = kf.H @ kf.P @ kf.H.T + R
+                innovation = z[i, :2] - H @ kf.x
+                S = H @ kf.P @ H.T + R
                 nis[row] = float(innovation @ np.linalg.solve(S, innovation))
                 if nis[row] <= options.gate_nis:
-                    kf.update(z[i, :2], R=R)
-                    owed_jump_var = 0.0
+                    kf.update(z[i, :2], R=R, H=H)
                     last_update_t = t[i]
                     rejections_in_row = 0
                     code = UPDATED
@@ -421,53 +473,62 @@ def filter_track(
         if code == UPDATED:
             held_z = z[i, 2] if with_z else math.nan
             held_z_var = std[i, 2] ** 2 if with_z else math.nan
-            held_bias_var = bias[i] ** 2
         status.append(code)
         segment[row] = seg
         state[row] = kf.x
         state_cov[row] = kf.P
-        z_out[row], z_var[row], bias_var[row] = held_z, held_z_var, held_bias_var
+        z_out[row], z_var[row] = held_z, held_z_var
 
+    ids = () if survey is None else survey.marker_ids
     return _result(kind, frame[list(span)], t[list(span)], tuple(status), segment, state, state_cov,
-                   transition, process_cov, nis, z_out, z_var, bias_var, options.gate_nis, smoothed=False)
+                   transition, process_cov, nis, z_out, z_var, options.gate_nis, ids, smoothed=False)
 
 
-def _result(kind, frame, t, status, segment, state, state_cov, transition, process_cov, nis, z, z_var, bias_var,
-            gate_nis, smoothed) -> FilterResult:
+def _result(kind, frame, t, status, segment, state, state_cov, transition, process_cov, nis, z, z_var,
+            gate_nis, survey_ids, smoothed) -> FilterResult:
     m = len(status)
     position = np.column_stack([state[:, :2], z]) if m else np.zeros((0, 3))
     cov = np.zeros((m, 3, 3))
-    cov[:, :2, :2] = state_cov[:, :2, :2] + bias_var[:, None, None] * np.eye(2)
+    cov[:, :2, :2] = state_cov[:, :2, :2]
     cov[:, 2, 2] = z_var
     cov[segment < 0] = np.nan
     return FilterResult(
         kind=kind, frame=_readonly(frame, np.int64), t_s=_readonly(t), status=status,
         segment=_readonly(segment, np.int64), site_t_target=_readonly(position), cov_site_t_target=_readonly(cov),
-        velocity_mps=_readonly(state[:, 2:] if m else np.zeros((0, 2))), nis=_readonly(nis),
+        velocity_mps=_readonly(state[:, 2:MOTION_DIM] if m else np.zeros((0, 2))), nis=_readonly(nis),
         state=_readonly(state), state_cov=_readonly(state_cov), transition=_readonly(transition),
-        process_cov=_readonly(process_cov), bias_var_m2=_readonly(bias_var), z_var_m2=_readonly(z_var),
-        gate_nis=gate_nis, smoothed=smoothed,
+        process_cov=_readonly(process_cov), z_var_m2=_readonly(z_var), gate_nis=gate_nis,
+        survey_marker_ids=tuple(survey_ids), smoothed=smoothed,
     )
 
 
 def rts_smooth(result: FilterResult) -> FilterResult:
-    """The filter+RTS variant: filterpy's Rauch-Tung-Striebel pass over each
-    segment's stored means, covariances, F and Q. Statuses, NIS (the filter's
-    innovations), z and the survey bias are kept; x, y, velocity and their
-    covariances become the smoothed ones."""
+    """The filter+RTS variant: a Rauch-Tung-Striebel pass over each segment's stored
+    means and covariances, on the whole state (survey errors too, so a frame early
+    in the segment gains what later marker sets taught about them). Statuses, NIS
+    (the filter's innovations) and z are kept; the rest becomes the smoothed one.
+
+    The same recursion as filterpy's `KalmanFilter.rts_smoother`, written out so the
+    full F and Q are built one step at a time from their 4 x 4 motion blocks and
+    the smoothed covariances overwrite the filtered ones (filterpy keeps four
+    (n, dim, dim) arrays: hundreds of MB on a long flight over many markers).
+    Each segment is smoothed on its own: the survey errors link segments, and
+    the later segments' word on them is left out of the earlier ones (a wider,
+    not a narrower, sigma)."""
     if result.smoothed:
         raise ValueError("rts_smooth: expected a filter result, got an already smoothed one")
     state = np.array(result.state)
-    state_cov = np.array(result.state_cov)
-    smoother = KalmanFilter(dim_x=4, dim_z=2)
+    cov = np.array(result.state_cov)
+    dim = state.shape[1]
     for seg in np.unique(result.segment[result.segment >= 0]):
         rows = np.flatnonzero(result.segment == seg)
-        if len(rows) < 2:
-            continue
-        xs, ps, _, _ = smoother.rts_smoother(
-            state[rows], state_cov[rows], Fs=list(result.transition[rows]), Qs=list(result.process_cov[rows])
-        )
-        state[rows], state_cov[rows] = xs, ps
-    return _result(result.kind, result.frame, result.t_s, result.status, result.segment, state, state_cov,
+        for k in rows[-2::-1]:
+            F = _augmented(result.transition[k + 1], dim, 1.0)
+            P_pred = F @ cov[k] @ F.T + _augmented(result.process_cov[k + 1], dim, 0.0)
+            gain = np.linalg.solve(P_pred, F @ cov[k]).T  # P_k F' P_pred^-1, P_pred symmetric
+            state[k] += gain @ (state[k + 1] - F @ state[k])
+            cov[k] += gain @ (cov[k + 1] - P_pred) @ gain.T
+            cov[k] = 0.5 * (cov[k] + cov[k].T)
+    return _result(result.kind, result.frame, result.t_s, result.status, result.segment, state, cov,
                    result.transition, result.process_cov, result.nis, result.site_t_target[:, 2],
-                   result.z_var_m2, result.bias_var_m2, result.gate_nis, smoothed=True)
+                   result.z_var_m2, result.gate_nis, result.survey_marker_ids, smoothed=True)

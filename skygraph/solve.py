@@ -5,8 +5,9 @@ per-frame PnP estimate. `solve` turns them into the method's estimates:
 
 - pnp: the per-frame estimates as they are; no uncertainty is stated;
 - filter: per target, estimation.kalman's constant-velocity Kalman filter on the
-  PnP marker centres (`SolveOptions.rts` adds its RTS smoother); the camera stays
-  PnP's;
+  PnP marker centres, with the feature markers' survey errors as states (each
+  frame's sensitivity to them from frontend.pnp_sensitivity; `SolveOptions.rts`
+  adds its RTS smoother); the camera stays PnP's;
 - smoother: estimation.smoother's batch factor graph on every marker corner,
   its cameras seeded with the PnP poses, with its optional aids (SmootherAids:
   ground homographies, target and drone GPS fixes); a solve that does not end
@@ -26,10 +27,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from estimation.kalman import FilterOptions, filter_track, pnp_measurement_std, rts_smooth, white_noise_from_track
+from estimation.kalman import FilterOptions, SurveyTerms, filter_track, pnp_white_std, rts_smooth, white_noise_from_track
 from estimation.types import FeatureState, GpsFixes, SmootherOptions
 from frontend.pnp import FrameEstimate
+from frontend.pnp_sensitivity import TargetSurveySensitivity, target_survey_sensitivity
 from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site, Target
+from skygraph.errors import warn
 
 METHODS = ("pnp", "filter", "smoother")
 
@@ -224,7 +227,7 @@ def solve(
     if method == "pnp":
         return pnp_solution(pnp_estimates, site)
     if method == "filter":
-        return _filter_solution(pnp_estimates, camera, site, options)
+        return _filter_solution(detections, pnp_estimates, camera, site, options)
     return _smoother_solution(detections, pnp_estimates, camera, site, options, aids)
 
 
@@ -253,8 +256,9 @@ def pnp_solution(estimates: Sequence[FrameEstimate], site: Site, requested: str 
 # filter
 
 
-def _filter_target(index: int, target: Target, estimates: Sequence[FrameEstimate], camera: CameraModel,
-                   site: Site, options: SolveOptions) -> tuple[list, list[str], dict]:
+def _filter_target(index: int, target: Target, detections: Sequence[FrameDetections],
+                   estimates: Sequence[FrameEstimate], camera: CameraModel, site: Site,
+                   options: SolveOptions) -> tuple[list, list[str], dict]:
     """Per frame read: the target's SolvedTarget or None, and the filter's status where
     there is none; and the filter's counts."""
     n = len(estimates)
@@ -262,37 +266,46 @@ def _filter_target(index: int, target: Target, estimates: Sequence[FrameEstimate
     frames = np.array([e.frame for e in estimates], dtype=np.int64)
     measured = np.full((n, 3), np.nan)
     measurement_std = np.full((n, 3), np.nan)
-    bias_std = np.full(n, np.nan)
-    bias_jump_std = np.zeros(n)
-    sigma_by_id = {m.marker_id: m.sigma_m for m in site.feature_markers}
 
-    ok = [i for i, e in enumerate(estimates) if e.targets[index].ok]
+    sensitivity: dict[int, TargetSurveySensitivity] = {}
+    failed = 0
+    for i, e in enumerate(estimates):
+        if e.targets[index].ok:
+            try:
+                sensitivity[i] = target_survey_sensitivity(detections[i], e.camera, e.targets[index], camera, site,
+                                                           target)
+            except ValueError:
+                failed += 1
+    if failed:
+        # Without its sensitivity a frame's survey error would enter as white noise.
+        warn(f"--method filter: {target.name}: PnP did not re-solve with the survey moved, {failed} times; "
+             f"those frames are left out")
+    ok = sorted(sensitivity)
+    marker_ids = tuple(sorted({m for s in sensitivity.values() for m in s.marker_ids}))
+    column = {m: 3 * k for k, m in enumerate(marker_ids)}
+    jacobian = np.zeros((n, 2, 3 * len(marker_ids)))
+    for i, s in sensitivity.items():
+        for k, m in enumerate(s.marker_ids):
+            jacobian[i, :, column[m]:column[m] + 3] = s.jacobian[:2, 3 * k:3 * k + 3]
     if ok:
         cams = [estimates[i].camera for i in ok]
-        rms = np.array([c.reprojection_rms_px for c in cams])
-        # Ground sampling distance at the target: its distance below the camera
-        # over the focal length (a nadir view; the filter's floor covers the rest).
-        height = np.array([c.world_T_cam[2, 3] - estimates[i].targets[index].plane_z_m for c, i in zip(cams, ok)])
-        gsd = np.where(height > 0, height / camera.fx, np.nan)
-        used = np.array([c.markers_used for c in cams])
-        survey = np.array([math.sqrt(np.mean([sigma_by_id[m] ** 2 for m in c.marker_ids])) for c in cams])
-        white, bias = pnp_measurement_std(rms, gsd, used, survey, options.filter)
-        jump = np.zeros(len(ok))
-        for k in range(1, len(ok)):
-            jump[k] = _survey_mean_shift_std(cams[k - 1].marker_ids, cams[k].marker_ids, sigma_by_id)
-        bias_jump_std[ok] = jump
         measured[ok] = [estimates[i].targets[index].site_t_target for i in ok]
-        # The RMS-based white sigma carries the survey misfit (a bias, reported
-        # separately); where the track is long enough, its own frame-to-frame
-        # scatter says what the white noise really is.
+        # The frame-to-frame scatter of the track is the white noise; the PnP RMS
+        # also carries the survey misfit, which the survey states now model.
         empirical = white_noise_from_track(frames[ok], measured[ok][:, :2])
         if empirical is not None:
             white = np.full(len(ok), max(options.filter.measurement_floor_m, empirical))
+        else:
+            # Ground sampling distance at the target: its distance below the camera
+            # over the focal length (a nadir view; the filter's floor covers the rest).
+            height = np.array([c.world_T_cam[2, 3] - estimates[i].targets[index].plane_z_m for c, i in zip(cams, ok)])
+            gsd = np.where(height > 0, height / camera.fx, np.nan)
+            white = pnp_white_std([c.reprojection_rms_px for c in cams], gsd, options.filter)
         measurement_std[ok] = np.column_stack([white, white, np.full(len(ok), options.marker_height_sigma_m)])
-        bias_std[ok] = bias
 
-    result = filter_track(t_s, frames, measured, measurement_std, options.filter, target.kind, bias_std_m=bias_std,
-                          bias_jump_std_m=bias_jump_std)
+    sigma_by_id = {m.marker_id: m.sigma_m for m in site.feature_markers}
+    survey = SurveyTerms(marker_ids, [sigma_by_id[m] for m in marker_ids], jacobian)
+    result = filter_track(t_s, frames, measured, measurement_std, options.filter, target.kind, survey=survey)
     if options.rts:
         result = rts_smooth(result)
     solved: list[SolvedTarget | None] = [None] * n
@@ -303,26 +316,15 @@ def _filter_target(index: int, target: Target, estimates: Sequence[FrameEstimate
             solved[i] = SolvedTarget(result.site_t_target[row], result.std_m[row], result.status[row])
         else:
             status[i] = result.status[row]
-    return solved, status, {**result.counts, "measurements": len(ok)}
+    return solved, status, {**result.counts, "measurements": len(ok), "survey_markers": len(marker_ids)}
 
 
-def _survey_mean_shift_std(before, after, sigma_by_id) -> float:
-    """1-sigma per axis of how far the mean survey error moves when PnP's marker set
-    changes from `before` to `after`: Var(mean_A - mean_B) of independent errors."""
-    a, b = set(before), set(after)
-    if a == b:
-        return 0.0
-    var = (sum(sigma_by_id[m] ** 2 for m in a) / len(a) ** 2 + sum(sigma_by_id[m] ** 2 for m in b) / len(b) ** 2
-           - 2 * sum(sigma_by_id[m] ** 2 for m in a & b) / (len(a) * len(b)))
-    return math.sqrt(max(var, 0.0))
-
-
-def _filter_solution(estimates: Sequence[FrameEstimate], camera: CameraModel, site: Site,
-                     options: SolveOptions) -> TrackSolution:
+def _filter_solution(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
+                     camera: CameraModel, site: Site, options: SolveOptions) -> TrackSolution:
     solved, status, counts = [], [], {}
     for index, target in enumerate(site.targets):
-        target_solved, target_status, counts[target.name] = _filter_target(index, target, estimates, camera, site,
-                                                                           options)
+        target_solved, target_status, counts[target.name] = _filter_target(index, target, detections, estimates,
+                                                                           camera, site, options)
         solved.append(target_solved)
         status.append(target_status)
     frames = tuple(

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from filterpy.kalman import KalmanFilter
 
 from estimation.kalman import (
     LOST,
@@ -20,8 +21,9 @@ from estimation.kalman import (
     UPDATED,
     FilterOptions,
     KindMotion,
+    SurveyTerms,
     filter_track,
-    pnp_measurement_std,
+    pnp_white_std,
     rts_smooth,
 )
 
@@ -221,41 +223,6 @@ def test_track_restarts_after_consecutive_rejections_instead_of_drifting(roller,
     assert rms(filtered.site_t_target[later, :2] - (truth[later] + [0.5, 0.0])) < 0.03
 
 
-def test_survey_bias_passes_through_and_is_reported_not_averaged_away(roller):
-    t, truth, measured = roller
-    bias_m, offset = 0.02, np.array([0.03, -0.02])
-    plain = run(t, measured)
-    biased = run(t, measured + offset, bias_std_m=bias_m)
-    # a common offset in every measurement moves every estimate by exactly that offset ...
-    np.testing.assert_allclose(biased.site_t_target[:, :2] - plain.site_t_target[:, :2],
-                               np.broadcast_to(offset, (len(t), 2)), atol=1e-9)
-    np.testing.assert_allclose(biased.nis, plain.nis, atol=1e-9)
-    # ... so its variance is added in full to the reported covariance, at every frame
-    np.testing.assert_allclose(biased.cov_site_t_target[:, :2, :2] - plain.cov_site_t_target[:, :2, :2],
-                               np.broadcast_to(bias_m**2 * np.eye(2), (len(t), 2, 2)), atol=1e-15)
-    assert np.all(rts_smooth(biased).std_m[:, :2] > bias_m)
-
-
-def test_a_bias_step_when_the_marker_set_changes_is_followed_not_gated_out(rng):
-    """Every 50 frames PnP's set of markers changes and the survey offset it carries
-    steps by ~5 cm (many white sigmas of 5 mm): told of those steps, the filter
-    follows them instead of rejecting the measurements and coasting away."""
-    t, truth = back_and_forth(600)
-    step = np.repeat(rng.normal(0, 0.05, (12, 2)), 50, axis=0)
-    measured = truth + step + rng.normal(0, 0.005, truth.shape)
-    jumps = np.zeros(len(t))
-    jumps[50::50] = 0.05 * math.sqrt(2)  # two independent offsets' difference
-    args = (t, np.arange(len(t)), measured, np.full(len(t), 0.005), FilterOptions(), "roller")
-    blind = filter_track(*args)
-    told = filter_track(*args, bias_jump_std_m=jumps)
-    # A step beyond the 99 % gate may cost its first frame; the next takes it in.
-    assert told.counts[REJECTED] <= 2 and blind.counts[REJECTED] >= 20
-    # against the measurements' own biased positions: what a filter can at best follow
-    lag_told = rms(told.site_t_target[:, :2] - (truth + step)[told.frame])
-    lag_blind = rms(blind.site_t_target[:, :2] - (truth + step)[blind.frame])
-    assert lag_told < 0.5 * lag_blind
-
-
 def test_z_is_carried_through_from_the_marker_plane(roller):
     t, truth, measured = roller
     xyz = np.column_stack([measured, np.where(np.isnan(measured[:, 0]), np.nan, 0.85)])
@@ -281,13 +248,12 @@ def test_rows_span_first_to_last_measurement_and_no_measurement_gives_no_rows():
     assert result.status == (UPDATED, PREDICTED, PREDICTED, UPDATED)
 
 
-def test_pnp_measurement_std_scales_with_rms_and_gsd_and_splits_off_the_survey_bias():
+def test_pnp_white_std_scales_with_rms_and_gsd_with_a_floor_and_a_fallback():
     options = FilterOptions(measurement_floor_m=0.003, rms_sigma_scale=1.0, fallback_sigma_m=0.03)
-    white, bias = pnp_measurement_std([2.0, 0.1, np.nan], 0.01, [4, 4, 9], 0.05, options)
+    white = pnp_white_std([2.0, 0.1, np.nan], 0.01, options)
     np.testing.assert_allclose(white, [0.02, 0.003, 0.03])  # 2 px x 1 cm/px; the floor; unknown RMS
-    np.testing.assert_allclose(bias, [0.025, 0.025, 0.05 / 3])
     with pytest.raises(ValueError):
-        pnp_measurement_std(1.0, 0.01, 0, 0.05)
+        pnp_white_std(1.0, 0.0)
 
 
 def test_kind_sets_the_process_noise():
@@ -352,3 +318,164 @@ def test_white_noise_is_read_from_the_tracks_own_scatter_not_its_bias():
     assert white_noise_from_track(frames, measured) == pytest.approx(0.003, rel=0.15)
     # Gaps break the runs of consecutive frames; too few left gives no answer.
     assert white_noise_from_track(frames[::2], measured[::2]) is None
+
+
+# ---------------------------------------------------------------------------
+# survey errors as states
+
+
+def survey_terms(sigma_m, jacobian_xy):
+    """SurveyTerms for markers 0..M-1, from per-frame (n, 2, 2M) x/y sensitivities
+    (the markers' z columns left at zero)."""
+    n, _, cols = jacobian_xy.shape
+    jacobian = np.zeros((n, 2, 3 * (cols // 2)))
+    for k in range(cols // 2):
+        jacobian[:, :, 3 * k:3 * k + 2] = jacobian_xy[:, :, 2 * k:2 * k + 2]
+    return SurveyTerms(tuple(range(cols // 2)), np.broadcast_to(sigma_m, (cols // 2,)), jacobian)
+
+
+def through(markers_per_frame, n_markers):
+    """(n, 2, 2M) x/y sensitivities of a position measured as the mean of the given
+    markers' survey errors (what PnP on the markers' centres does near the nadir)."""
+    jacobian = np.zeros((len(markers_per_frame), 2, 2 * n_markers))
+    for row, used in enumerate(markers_per_frame):
+        for k in used:
+            jacobian[row, :, 2 * k:2 * k + 2] = np.eye(2) / len(used)
+    return jacobian
+
+
+def test_sigma_through_one_marker_is_pixel_noise_and_marker_sigma_in_quadrature(rng):
+    """A parked paver seen through one marker: one frame states sqrt(white^2 + sigma^2);
+    the frames after it average the white part down, never the marker's."""
+    n, white_m, sigma_m = 1000, 0.01, 0.05
+    t = np.arange(n) / RATE_HZ
+    offset = rng.normal(0, sigma_m, 2)
+    measured = np.array([3.0, 4.0]) + offset + rng.normal(0, white_m, (n, 2))
+    survey = survey_terms(sigma_m, through([[0]] * n, 1))
+    result = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "paver", survey=survey)
+    assert result.std_m[0, :2] == pytest.approx([math.hypot(white_m, sigma_m)] * 2, rel=1e-9)
+    # The marker's error and the paver's position are one sum: the filter cannot
+    # split it, and says so by leaving the survey's sigma where it was ...
+    np.testing.assert_allclose(result.survey_std_m[-1, 0, :2], sigma_m, rtol=1e-6)
+    # ... so it is the plain filter on the sum, with the marker's variance added in full.
+    plain = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "paver")
+    np.testing.assert_allclose(result.site_t_target[:, :2], plain.site_t_target[:, :2], atol=1e-9)
+    np.testing.assert_allclose(result.std_m[:, :2] ** 2, plain.std_m[:, :2] ** 2 + sigma_m**2, rtol=1e-9)
+    assert np.all(plain.std_m[-1, :2] < 0.7 * white_m)  # the paver's motion model limits the averaging
+
+
+def test_a_change_of_marker_learns_the_difference_of_their_survey_errors():
+    """Through marker A, then through marker B (survey errors known to the test): at
+    the switch the filter learns delta_B - delta_A, its target estimate moves to the
+    average of the two, and the RTS pass carries that back to the frames through A."""
+    n, white_m, sigma_m = 200, 0.003, 0.05
+    delta = np.array([[0.04, 0.0], [-0.04, 0.02]])  # A, B: surveyed minus true, metres
+    t, truth = back_and_forth(n, speed_mps=0.8)  # a paver laying, on a straight leg at the switch
+    used = [[0]] * 100 + [[1]] * 100
+    jacobian = through(used, 2)
+    noise = np.random.default_rng(5).normal(0, white_m, (n, 2))
+    measured = truth + np.einsum("nij,j->ni", jacobian, delta.ravel()) + noise
+    survey = survey_terms(sigma_m, jacobian)
+    result = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "paver", survey=survey)
+    smoothed = rts_smooth(result)
+
+    assert result.counts[REJECTED] <= 2  # the 9 cm jump is a survey difference the filter expects
+    # Learnt at the switch, as well as the motion model predicts across it (~4 mm).
+    learnt = result.survey_error_m[-1, 1, :2] - result.survey_error_m[-1, 0, :2]
+    P = result.state_cov[-1]
+    learnt_std = np.sqrt([P[7, 7] + P[4, 4] - 2 * P[4, 7], P[8, 8] + P[5, 5] - 2 * P[5, 8]])
+    assert np.all(learnt_std < 0.01)
+    assert np.all(np.abs(learnt - (delta[1] - delta[0])) < 3 * learnt_std)
+    # With equal priors the best split is the average: the error is the mean offset.
+    mean_offset = delta.mean(axis=0)
+    np.testing.assert_allclose(result.site_t_target[-1, :2] - truth[-1], mean_offset, atol=0.006)
+    np.testing.assert_allclose(smoothed.site_t_target[:100, :2] - truth[:100], np.broadcast_to(mean_offset, (100, 2)),
+                               atol=0.008)
+    # ... and its sigma, sigma / sqrt(2) once the difference is known, says so.
+    assert result.std_m[-1, 0] == pytest.approx(sigma_m / math.sqrt(2), rel=0.05)
+    assert np.all(result.std_m[:100, 0] > 0.9 * sigma_m)
+
+
+def test_a_changing_marker_set_beats_pnp_and_the_stated_sigma_is_honest(rng):
+    """A roller seen through a window of 4 of 12 markers that slides on every 40
+    frames: PnP's error is the mean survey error of the window, the filter's is smaller
+    and its 1-sigma holds about 68 % of the errors, over 20 drawn surveys."""
+    n, markers, white_m, sigma_m = 480, 12, 0.004, 0.05
+    t, truth = back_and_forth(n)
+    used = [list(range(k // 40, k // 40 + 4)) for k in range(n)]
+    used = [[m % markers for m in window] for window in used]
+    jacobian = through(used, markers)
+    survey = survey_terms(sigma_m, jacobian)
+    pnp_errors, filter_errors, rts_errors, within, rts_within = [], [], [], [], []
+    for _ in range(20):
+        delta = rng.normal(0, sigma_m, 2 * markers)
+        error = np.einsum("nij,j->ni", jacobian, delta) + rng.normal(0, white_m, (n, 2))
+        result = filter_track(t, np.arange(n), truth + error, np.full(n, white_m), FilterOptions(), "roller",
+                              survey=survey)
+        smoothed = rts_smooth(result)
+        pnp_errors.append(error)
+        filter_errors.append(result.site_t_target[:, :2] - truth)
+        rts_errors.append(smoothed.site_t_target[:, :2] - truth)
+        within.append(np.abs(filter_errors[-1]) <= result.std_m[:, :2])
+        rts_within.append(np.abs(rts_errors[-1]) <= smoothed.std_m[:, :2])
+    pnp_rms, filter_rms, rts_rms = (rms(np.concatenate(e)) for e in (pnp_errors, filter_errors, rts_errors))
+    assert filter_rms < 0.9 * pnp_rms and rts_rms < 0.7 * pnp_rms  # measured: 3.6, 2.8, 2.2 cm (RMS)
+    # measured: 0.68 filter, 0.66 RTS
+    assert 0.60 < np.mean(within) < 0.76 and 0.60 < np.mean(rts_within) < 0.76
+
+
+def test_a_metre_outlier_is_gated_out_with_survey_states_too(rng):
+    n = 200
+    t, truth = back_and_forth(n)
+    jacobian = through([[0, 1, 2, 3]] * n, 4)
+    survey = survey_terms(0.05, jacobian)
+    measured = truth + rng.normal(0, 0.005, (n, 2))
+    measured[120] += [1.0, 0.0]
+    result = filter_track(t, np.arange(n), measured, np.full(n, 0.005), FilterOptions(), "roller", survey=survey)
+    assert result.status[120] == REJECTED and result.counts[REJECTED] <= 3
+    assert np.hypot(*(result.site_t_target[120, :2] - truth[120])) < 0.05
+
+
+def test_the_rts_pass_is_filterpys_rts_smoother_on_the_whole_state(rng):
+    n = 120
+    t, truth = back_and_forth(n)
+    jacobian = through([[0, 1]] * 60 + [[1, 2]] * 60, 3)
+    survey = survey_terms(0.05, jacobian)
+    measured = truth + rng.normal(0, 0.01, (n, 2))
+    result = filter_track(t, np.arange(n), measured, np.full(n, 0.01), FilterOptions(), "roller", survey=survey)
+    dim = result.state.shape[1]
+    Fs, Qs = np.tile(np.eye(dim), (n, 1, 1)), np.zeros((n, dim, dim))
+    Fs[:, :4, :4], Qs[:, :4, :4] = result.transition, result.process_cov
+    xs, ps, _, _ = KalmanFilter(dim_x=dim, dim_z=2).rts_smoother(np.array(result.state), np.array(result.state_cov),
+                                                                  Fs=list(Fs), Qs=list(Qs))
+    smoothed = rts_smooth(result)
+    np.testing.assert_allclose(smoothed.state, xs, atol=1e-9)
+    np.testing.assert_allclose(smoothed.state_cov, ps, atol=1e-12)
+
+
+def test_a_new_segment_keeps_what_was_learnt_of_the_survey():
+    n, white_m = 200, 0.003
+    t, truth = back_and_forth(n)
+    jacobian = through([[0]] * 60 + [[1]] * 40 + [[0]] * 100, 2)
+    delta = np.array([0.04, 0.0, -0.04, 0.02])
+    measured = truth + np.einsum("nij,j->ni", jacobian, delta) + np.random.default_rng(2).normal(0, white_m, (n, 2))
+    measured[100:140] = np.nan  # 1.6 s unseen: the motion state is lost
+    result = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "roller",
+                          survey=survey_terms(0.05, jacobian))
+    assert result.counts["segments"] == 2 and result.segment[140] == 1
+    # back through marker A: still corrected by half the difference learnt through B
+    np.testing.assert_allclose(result.site_t_target[140, :2] - truth[140], [0.0, 0.01], atol=0.008)
+
+
+@pytest.mark.parametrize("bad", [
+    dict(marker_ids=(1, 1)),
+    dict(sigma_m=[0.05, 0.0]),
+    dict(jacobian=np.zeros((5, 2, 3))),
+    dict(jacobian=np.full((5, 2, 6), np.nan)),
+])
+def test_malformed_survey_terms_raise_value_error(bad):
+    good = dict(marker_ids=(1, 2), sigma_m=[0.05, 0.05], jacobian=np.zeros((5, 2, 6)))
+    with pytest.raises(ValueError):
+        SurveyTerms(**{**good, **bad})
+    with pytest.raises(ValueError, match="a jacobian per frame read"):
+        filter_track(*_valid(4), FilterOptions(), "roller", survey=SurveyTerms(**good))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,7 +10,6 @@ import numpy as np
 import pytest
 
 from frontend.types import FeatureMarker, Site, Target
-from skygraph.solve import _survey_mean_shift_std
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "survey_draws.py"
 
@@ -46,15 +44,3 @@ def test_draws_scatter_each_marker_by_its_own_sigma(sd):
     errors = np.array([[m.site_t_marker - t.site_t_marker for m, t in
                         zip(sd.drawn_site(true, rng).feature_markers, true.feature_markers)] for _ in range(400)])
     assert errors.reshape(-1, 3).std(axis=0) == pytest.approx([0.05] * 3, rel=0.08)
-
-
-def test_the_filters_bias_step_is_the_exact_shift_of_the_mean_survey_error():
-    rng = np.random.default_rng(4)
-    sigma = {i: 0.05 for i in range(8)}
-    before, after = (0, 1, 2, 3), (2, 3, 4, 5, 6)
-    draws = rng.normal(0, 0.05, (20000, 8))
-    shift = draws[:, list(before)].mean(axis=1) - draws[:, list(after)].mean(axis=1)
-    assert _survey_mean_shift_std(before, after, sigma) == pytest.approx(shift.std(), rel=0.03)
-    assert _survey_mean_shift_std(before, before, sigma) == 0.0
-    # one marker of four leaving: sigma / sqrt(N (N - 1))
-    assert _survey_mean_shift_std((0, 1, 2, 3), (0, 1, 2), sigma) == pytest.approx(0.05 / math.sqrt(12))
