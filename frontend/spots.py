@@ -117,9 +117,14 @@ class SpotDetectorConfig:
     end_search_m: float = 1.5
     """A separator that ends up to this short of its entrance is followed along
     its line for faint paint (an undetected last piece)."""
-    junction_gap_m: float = 0.5
+    entrance_bridge_m: float = 1.0
+    """A separator whose paint stops up to this short of its row's entrance line (the
+    line through the other separators' ends) still has its entrance corners, where its
+    inner edges cross that line (paint worn through at the end)."""
+    junction_gap_m: float = 1.0
     """A separator seen up to this short of the back line still meets it (a worn
-    or faint last piece of paint): its back corners are where the edges meet."""
+    or faint last piece of paint, up to 0.4 m broken and the piece before it faded
+    below the line detector's contrast): its back corners are where the edges meet."""
     refine: bool = True
     """Sub-pixel edge fits (else the joined FastLineDetector lines)."""
 
@@ -137,6 +142,7 @@ class SpotDetectorConfig:
             ("entrance_tolerance_m", self.entrance_tolerance_m > 0, "> 0"),
             ("junction_gap_m", self.junction_gap_m >= 0, ">= 0"),
             ("end_search_m", self.end_search_m >= 0, ">= 0"),
+            ("entrance_bridge_m", self.entrance_bridge_m >= 0, ">= 0"),
             ("min_separator_m", self.min_separator_m >= 0, ">= 0"),
             ("entrance_consistency_m", self.entrance_consistency_m > 0, "> 0"),
         )
@@ -241,6 +247,9 @@ class _Attachment:
     """The free end along the separator's direction, when it lies one spot depth out."""
     toward_back: np.ndarray
     """Unit image direction from the entrance to the back line."""
+    entrance_line: tuple[np.ndarray, np.ndarray] | None = None
+    """(point, unit direction): the row's entrance line, where this separator's own end
+    is worn short of it (the corner is where its inner edge crosses that line)."""
 
 
 def _intersect(p1, d1, p2, d2) -> np.ndarray | None:
@@ -552,7 +561,8 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
         if best is not None:
             found.append(best[1])
     return _suppress(ground, _merge_back_lines(found, px), g.width_m * px,
-                     max(1.5, config.entrance_consistency_m * px), config.size_tolerance_m * px)
+                     max(1.5, config.entrance_consistency_m * px), config.size_tolerance_m * px,
+                     config.entrance_bridge_m * px)
 
 
 def _merge_back_lines(attachments: list[_Attachment], px: float) -> list[_Attachment]:
@@ -619,13 +629,94 @@ def _on_lattice(chosen: list[_Attachment], width_px: float, tolerance_px: float)
     return [a for a, keep in zip(chosen, best) if keep]
 
 
-def _entrance_depth(ground: Preprocessed, a: _Attachment) -> float:
-    """The separator's free end, refined along one of its edges, from the back line's inner edge."""
+def _entrance_point(ground: Preprocessed, a: _Attachment) -> np.ndarray:
+    """The separator's free end on its centre line, refined along one of its edges."""
     stripe = a.separator
     sign = 1.0 if stripe.d @ (-a.toward_back) > 0 else -1.0
     edge = stripe.a
     t_end = _refine_end(ground, edge, edge.t_of(stripe.at(a.entrance_t)), edge.d @ stripe.d * sign, stripe.width_px)
-    return a.inner.offset(edge.at(t_end))
+    return stripe.at(stripe.t_of(edge.at(t_end)))
+
+
+def _entrance_line(ground: Preprocessed, chosen: list[_Attachment], consistency_px: float):
+    """A row's entrances lie on one straight line in the image (the aisle's edge; not
+    at one depth from the back line: the view's perspective changes the spot depth in
+    pixels along a row). With three or more, the line most ends lie on, and ends
+    farther than `consistency_px` off it lose their entrance (worn paint, not a corner);
+    the line (point, unit direction) through two or more ends, else None."""
+    with_entrance = [a for a in chosen if a.entrance_t is not None]
+    if len(with_entrance) < 2:
+        return None
+    ends = np.array([_entrance_point(ground, a) for a in with_entrance])
+    toward = with_entrance[0].toward_back
+    across = np.array([-toward[1], toward[0]])
+    inliers = np.ones(len(ends), dtype=bool)
+    if len(ends) >= 3:
+        best = None
+        for i in range(len(ends)):
+            for j in range(i + 1, len(ends)):
+                d = ends[j] - ends[i]
+                d = d / np.linalg.norm(d)
+                o = np.array([-d[1], d[0]])
+                if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+                    continue
+                o = o if o @ toward > 0 else -o
+                signed = (ends - ends[i]) @ o  # > 0: short of the line, towards the back
+                residual = np.abs(signed)
+                inlier = residual <= consistency_px
+                # Wear only shortens a line: a line with ends beyond it is the wrong one.
+                score = (int(np.sum(inlier)), -int(np.sum(~inlier & (signed < 0))),
+                         -float(np.sum(np.minimum(residual, consistency_px))))
+                if best is None or score > best[0]:
+                    best = (score, inlier)
+        if best is None:
+            return None
+        inliers = best[1]
+    else:
+        # Two ends a row apart differ in depth by a pixel or so of perspective; more, and
+        # the shorter is worn (wear only ever shortens a line).
+        depths = np.array([a.inner.offset(e) for a, e in zip(with_entrance, ends)])
+        if abs(depths[0] - depths[1]) > consistency_px:
+            inliers = depths > depths.min()
+    for a, keep in zip(with_entrance, inliers):
+        if not keep:
+            a.entrance_t = None
+    if inliers.sum() < 2:
+        return None
+    p, d, _ = _robust_line(ends, inliers, across) if inliers.sum() >= 5 else _line_through(ends[inliers], across)
+    # The aisle's edge runs across the separators.
+    if abs(float(d @ with_entrance[0].toward_back)) > math.sin(math.radians(5.0)):
+        return None
+    return p, d
+
+
+def _line_through(points: np.ndarray, direction: np.ndarray):
+    p = points.mean(axis=0)
+    _, _, vt = np.linalg.svd(points - p, full_matrices=False)
+    d = vt[0] if vt[0] @ direction > 0 else -vt[0]
+    return p, d, 0.0
+
+
+def _bridge_entrances(ground: Preprocessed, chosen: list[_Attachment], line, reach_px: float) -> None:
+    """Separators whose paint stops short of the row's entrance line (worn through at
+    the end, up to `reach_px`): their entrance is where the line crosses them, when
+    that point is in view."""
+    p, d = line
+    for a in chosen:
+        if a.entrance_t is not None:
+            continue
+        stripe = a.separator
+        cross = _intersect(stripe.centre_p, stripe.d, p, d)
+        if cross is None:
+            continue
+        ends = [stripe.at(stripe.t0), stripe.at(stripe.t1)]
+        far = min(ends, key=lambda e: float((e - cross) @ a.toward_back))  # the end nearer the entrance
+        short = float((far - cross) @ a.toward_back)
+        if not (-2.0 <= short <= reach_px):
+            continue
+        beyond = cross - max(3.0, 0.5 * stripe.width_px) * a.toward_back
+        if _usable_at(ground, np.array([cross, beyond])).all():
+            a.entrance_line = line
 
 
 def _quality(a: _Attachment) -> float:
@@ -633,7 +724,7 @@ def _quality(a: _Attachment) -> float:
 
 
 def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: float,
-              consistency_px: float, lattice_px: float) -> list[_Attachment]:
+              consistency_px: float, lattice_px: float, bridge_px: float) -> list[_Attachment]:
     """Separators of the lot's one direction; per back line, the best of any that stand
     closer than half a spot width (a car's edge beside a line), those on the row's
     lattice of spot widths; back lines with a single separator only when it is seen
@@ -655,14 +746,10 @@ def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: fl
                 chosen.append(a)
         chosen = _on_lattice(chosen, width_px, lattice_px)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
-        # worn paint, not a corner.
-        with_entrance = [a for a in chosen if a.entrance_t is not None]
-        if len(with_entrance) >= 3:
-            depths = np.array([_entrance_depth(ground, a) for a in with_entrance])
-            typical = float(np.median(depths))
-            for a, depth in zip(with_entrance, depths):
-                if abs(depth - typical) > consistency_px:
-                    a.entrance_t = None
+        # worn paint, not a corner, and the corner is where the line crosses the separator.
+        line = _entrance_line(ground, chosen, consistency_px)
+        if line is not None:
+            _bridge_entrances(ground, chosen, line, bridge_px)
         if len(chosen) == 1 and not (chosen[0].back_reached and chosen[0].entrance_t is not None):
             continue
         if not any(a.back_reached for a in chosen):
@@ -770,10 +857,13 @@ def _assemble(ground: Preprocessed, members, back_d: np.ndarray, config: SpotDet
             corner = _back_corner(ground, coarse, attachment, config, px, refined)
             if corner is not None and _usable_at(ground, (corner + 0.5 * g.line_width_m * px * toward_back)[None])[0]:
                 corners[back_index] = corner
+        end = None
         if attachment.entrance_t is not None:
             end = _entrance(ground, coarse, attachment, config, px, refined)
-            if end is not None:
-                corners[entrance_index] = end
+        elif attachment.entrance_line is not None:
+            end = _bridged_entrance(coarse, attachment, config, refined)
+        if end is not None:
+            corners[entrance_index] = end
     if not corners:
         return None
     index = tuple(sorted(corners))
@@ -889,6 +979,20 @@ def _entrance(ground: Preprocessed, edge: _Edge, attachment: _Attachment, config
     if abs(attachment.inner.offset(end) - g.inner_depth_m * px) > config.entrance_tolerance_m * px:
         return None
     return end
+
+
+def _bridged_entrance(edge: _Edge, attachment: _Attachment, config: SpotDetectorConfig,
+                      fits: "_EdgeFits") -> np.ndarray | None:
+    """Where the separator's inner edge, fitted where its paint is seen, crosses the
+    row's entrance line."""
+    away = -attachment.toward_back
+    start = attachment.separator.at(attachment.separator.t0 if attachment.separator.d @ away > 0
+                                    else attachment.separator.t1)
+    fitted = fits.fit_or_parallel(attachment.separator, edge, [(start, away)]) if config.refine else edge
+    if fitted is None:
+        return None
+    p, d = attachment.entrance_line
+    return _intersect(fitted.p, fitted.d, p, d)
 
 
 def _line_end(ground: Preprocessed, stripe: _Stripe, t_from: float, sign: float, t_limit: float,
