@@ -391,9 +391,9 @@ def _normal(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _model(local: np.ndarray, levels: np.ndarray, t, u, strip, width):
     """Model values of the band pixels (S x P) and their derivatives: by the
-    side's own unknowns (S x P x 6: offset, rotation, ink, paper, blur, cell)
-    and by their strip's bit and ground levels (S x P x 2). `width`: the
-    pixel's footprint across the side.
+    side's own unknowns (S x 6 x P: offset, rotation, ink, paper, blur, cell)
+    and by their strip's bit and ground levels (S x 2 x P; `levels` S x 2 x
+    strips). `width`: the pixel's footprint across the side.
 
     A pixel centred x from a unit step sees the step blurred by a Gaussian
     (sigma) and averaged over a box `width` wide across it: sigma (G(hi) -
@@ -402,8 +402,8 @@ def _model(local: np.ndarray, levels: np.ndarray, t, u, strip, width):
     x + cell, x and x - cell: their six ends go through the CDF as one array."""
     offset, angle = local[:, 0:1], local[:, 1:2]
     ink, paper, sigma, c = local[:, 2:3], local[:, 3:4], local[:, 4:5], local[:, 5:6]
-    bit = np.take_along_axis(levels[..., 0], strip, axis=1)
-    ground = np.take_along_axis(levels[..., 1], strip, axis=1)
+    bit = np.take_along_axis(levels[:, 0], strip, axis=1)
+    ground = np.take_along_axis(levels[:, 1], strip, axis=1)
     cos, sin = np.cos(angle), np.sin(angle)
     x = u * cos - t * sin - offset  # signed distance to the rotated, shifted line
     half_width = width / 2
@@ -419,8 +419,8 @@ def _model(local: np.ndarray, levels: np.ndarray, t, u, strip, width):
     we = weights * e
     slope = np.sum(we, axis=1)  # d value / d x
     J_local = np.stack([-slope, slope * (-u * sin - t * cos), E[:, 0] - E[:, 1], E[:, 1] - E[:, 2],
-                        np.sum(weights * s, axis=1), we[:, 0] - we[:, 2]], axis=-1)
-    J_levels = np.stack([1.0 - E[:, 0], E[:, 2]], axis=-1)
+                        np.sum(weights * s, axis=1), we[:, 0] - we[:, 2]], axis=1)
+    J_levels = np.stack([1.0 - E[:, 0], E[:, 2]], axis=1)
     return value, J_local, J_levels
 
 
@@ -447,50 +447,58 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
     sides[..., 0] = np.clip(offset, -0.9 * cell, 0.9 * cell).reshape(M, 4)
     sides[..., 1], sides[..., 2] = angle.reshape(M, 4), sigma.reshape(M, 4)
     T = _side_map(cells_across)
+    Tt = T.transpose(0, 2, 1)
     base = np.zeros((S, _LOCAL))
     base[:, 5] = cell - np.einsum("kj,mj->mk", T[:, 5], theta).reshape(S)  # the start's cell at the start's offsets
-    levels = np.stack([np.repeat(ink[:, None], strips, axis=1), np.repeat(paper[:, None], strips, axis=1)], axis=-1)
-    # One bincount gathers every strip's sums: 12 local-level terms, 3 level-level, 2 gradient.
-    slots = (np.arange(S)[:, None] * strips + strip)[..., None] * 17 + np.arange(17)
-    weight = mask.astype(np.float64)
+    levels = np.stack([np.repeat(ink[:, None], strips, axis=1), np.repeat(paper[:, None], strips, axis=1)], axis=1)
+    # Which strip each pixel is in, as a matrix: one product per side sums every
+    # strip's terms (the padding pixels are in no strip).
+    in_strip = np.zeros((S, strip.shape[1], strips), dtype=_PIXEL)
+    side, pixel = np.nonzero(mask)
+    in_strip[side, pixel, strip[side, pixel]] = 1.0
+    weight = mask.astype(_PIXEL)
     damping = np.full(M, 1e-3)
-
-    Tt = T.transpose(0, 2, 1)
+    t32, u32, y32, wd32 = t.astype(_PIXEL), u.astype(_PIXEL), y.astype(_PIXEL), wd.astype(_PIXEL)
 
     def local(theta):
         return base + (T @ theta.T).transpose(2, 0, 1).reshape(S, _LOCAL)
 
     def evaluate(theta, levels, weight):
-        value, Jx, Jl = _model(local(theta), levels, t, u, strip, wd)
-        r = (y - value) * mask
-        return np.sum(weight * r * r, axis=1).reshape(M, 4).sum(axis=1), r, Jx, Jl
+        value, Jx, Jl = _model(local(theta).astype(_PIXEL), levels.astype(_PIXEL), t32, u32, strip, wd32)
+        r = (y32 - value) * mask
+        return _cost(weight, r, M), r, Jx, Jl
 
     cost, r, Jx, Jl = evaluate(theta, levels, weight)
     for iteration in range(ITERATIONS):
         if iteration in REWEIGHT_AT:
             # The model is where it was: only the cost changes with the weights.
             weight = _strip_weights(r, mask, strip, strips)
-            cost = np.sum(weight * r * r, axis=1).reshape(M, 4).sum(axis=1)
-        wJx, wJl = Jx * weight[..., None], Jl * weight[..., None]
-        H_xx = np.matmul(wJx.transpose(0, 2, 1), Jx)
-        g_x = np.matmul(wJx.transpose(0, 2, 1), r[..., None])[..., 0]
-        terms = np.concatenate([(wJx[..., :, None] * Jl[..., None, :]).reshape(S, -1, 2 * _LOCAL),
-                                wJl * Jl, wJl[..., :1] * Jl[..., 1:], wJl * r[..., None]], axis=-1)
-        sums = np.bincount(slots.ravel(), weights=terms.ravel(), minlength=S * strips * 17).reshape(S, strips, 17)
-        H_xl = sums[..., :12].reshape(S, strips, _LOCAL, 2)
-        g_l = sums[..., 15:17]
+            cost = _cost(weight, r, M)
+        wJx, wJl = Jx * weight[:, None], Jl * weight[:, None]
+        H_xx = (wJx @ Jx.transpose(0, 2, 1)).astype(np.float64)
+        g_x = (wJx @ r[..., None])[..., 0].astype(np.float64)
+        # Per strip (S x 17 x strips): the side's unknowns against the bit
+        # level (6) and the ground level (6); the levels' own 2 x 2 (3) and
+        # gradient (2).
+        terms = np.concatenate([wJx * Jl[:, :1], wJx * Jl[:, 1:], wJl * Jl, wJl[:, :1] * Jl[:, 1:],
+                                wJl * r[:, None]], axis=1)
+        sums = (terms @ in_strip).astype(np.float64)
+        a, c = sums[:, 0:6], sums[:, 6:12]
+        g_l = sums[:, 15:17]
         # Levels a strip does not see (a neighbour beyond the band) have no
         # curvature and no gradient: the small absolute term (the level columns
         # are coverage fractions) keeps them in place.
         lm = damping.repeat(4)[:, None]
-        l00, l11, l01 = sums[..., 12] * (1 + lm) + 1e-6, sums[..., 13] * (1 + lm) + 1e-6, sums[..., 14]
+        l00, l11, l01 = sums[:, 12] * (1 + lm) + 1e-6, sums[:, 13] * (1 + lm) + 1e-6, sums[:, 14]
         det = l00 * l11 - l01 * l01
-        inv = np.stack([np.stack([l11, -l01], -1), np.stack([-l01, l00], -1)], -2) / det[..., None, None]
-        # The strips' levels eliminated first (Schur complement), then one
-        # 14 x 14 system per marker.
-        H_xl_inv = H_xl @ inv
-        reduced = (H_xx - np.sum(H_xl_inv @ H_xl.transpose(0, 1, 3, 2), axis=1)).reshape(M, 4, _LOCAL, _LOCAL)
-        rhs = (g_x - np.sum(H_xl_inv @ g_l[..., None], axis=1)[..., 0]).reshape(M, 4, _LOCAL)
+        i00, i11, i01 = (l11 / det)[:, None], (l00 / det)[:, None], (-l01 / det)[:, None]
+        # The strips' levels eliminated first (Schur complement: the 2 x 2
+        # inverses written out, the sums over strips one product per side),
+        # then one 14 x 14 system per marker.
+        H_xl_inv = np.concatenate([a * i00 + c * i01, a * i01 + c * i11], axis=2)  # S x 6 x 2 strips
+        H_lx = np.concatenate([a, c], axis=2).transpose(0, 2, 1)  # S x 2 strips x 6
+        reduced = (H_xx - H_xl_inv @ H_lx).reshape(M, 4, _LOCAL, _LOCAL)
+        rhs = (g_x - (H_xl_inv @ g_l.reshape(S, 2 * strips, 1))[..., 0]).reshape(M, 4, _LOCAL)
         A = np.sum(Tt @ reduced @ T, axis=1)
         b = np.sum(Tt @ rhs[..., None], axis=1)[..., 0]
         diag = np.einsum("mii->mi", A)
@@ -501,7 +509,9 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
         moves[..., 1] = np.clip(moves[..., 1], -0.05, 0.05)
         moves[..., 2] = np.clip(moves[..., 2], -0.3, 0.3)
         d_local = (T @ step.T).transpose(2, 0, 1).reshape(S, _LOCAL)
-        d_levels = (inv @ (g_l[..., None] - H_xl.transpose(0, 1, 3, 2) @ d_local[:, None, :, None]))[..., 0]
+        rest = g_l - (H_lx @ d_local[..., None]).reshape(S, 2, strips)
+        d_levels = np.stack([i00[:, 0] * rest[:, 0] + i01[:, 0] * rest[:, 1],
+                             i01[:, 0] * rest[:, 0] + i11[:, 0] * rest[:, 1]], axis=1)
         trial = theta + step
         trial[:, 4::3] = np.clip(trial[:, 4::3], 0.05, 4.0)
         trial_levels = np.clip(levels + d_levels, -64.0, 320.0)
@@ -534,6 +544,15 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
 
 #: Unknowns of a side's model, and of a marker (shared by its four sides).
 _LOCAL, _MARKER = 6, 14
+#: The model and its derivatives per pixel are computed in single precision
+#: (half the time of double; its tanh CDF is good to 2e-4 anyway), their sums
+#: and the steps in double: corners move by under 1e-4 px.
+_PIXEL = np.float32
+
+
+def _cost(weight: np.ndarray, r: np.ndarray, markers: int) -> np.ndarray:
+    """Weighted sum of squared residuals per marker, in double precision."""
+    return np.sum(weight * r * r, axis=1, dtype=np.float64).reshape(markers, 4).sum(axis=1)
 
 
 def _side_map(cells_across: int) -> np.ndarray:
