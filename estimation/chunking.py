@@ -76,7 +76,10 @@ solve adds 79 MiB per 1000 frames).
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
 import time
+import traceback
 from dataclasses import dataclass, replace
 from typing import Mapping, Sequence
 
@@ -180,10 +183,15 @@ def smooth_chunked(
     homographies: Sequence[HomographyObservation] = (),
     target_gps: Mapping[str, GpsFixes] | None = None,
     camera_gps: GpsFixes | None = None,
+    parallel: bool | None = None,
 ) -> SmootherResult:
     """estimation.smoother.smooth's answer, chunk by chunk (see the module docstring);
     `options.chunk_frames` must be set. Errors are summed over the chunks (overlaps
-    counted in both), iterations too; the status is the worst chunk's."""
+    counted in both), iterations too; the status is the worst chunk's.
+
+    `parallel`: each chunk's report (covariances, states) in a forked child process
+    while the next chunk is solved (see `_Reports`); None: when the machine has a
+    second core and fork. The answer is the same either way, to the bit."""
     if options.chunk_frames is None:
         raise ValueError("chunk_frames: expected a chunk length for a chunked solve, got None")
     ordered = sorted(frames, key=lambda f: f.frame)
@@ -201,6 +209,8 @@ def smooth_chunked(
 
     carry: _Carry | None = None
     results: list[tuple[Chunk, _ChunkResult]] = []
+    worker = _Reports(_parallel_reports(parallel) and len(plan) > 1)
+    hand_over_s: dict[Chunk, float] = {}
     for chunk in plan:
         part = ordered[chunk.first:chunk.end]
         inside = {f.frame for f in part}
@@ -208,13 +218,26 @@ def smooth_chunked(
         if carry is not None:
             given.update(carry.cameras)
         handover = ordered[chunk.handover].frame if chunk.handover < len(ordered) else None
-        solved, handed_on = _solve_chunk(
-            part, site, camera, options, given, handover, carry, spans,
+        solved = _solve_chunk(
+            part, site, camera, options, given, carry, spans,
             homographies=[h for h in homographies if h.frame_a in inside and h.frame_b in inside],
             target_gps=target_gps, camera_gps=camera_gps)
-        # A chunk that could not be solved hands on what the chunks before it knew.
-        carry = handed_on if handed_on is not None else carry
-        results.append((chunk, solved))
+        if isinstance(solved, _ChunkResult):
+            # A chunk that could not be solved hands on what the chunks before it knew.
+            results.extend(worker.collect())
+            results.append((chunk, solved))
+            continue
+        # The report (covariances, states) needs only this chunk's optimum: it runs
+        # beside the next chunk's solve, which needs only the hand-over below.
+        results.extend(worker.collect())
+        worker.submit(chunk, solved, options, handover, last=handover is None)
+        if handover is not None:
+            started = time.perf_counter()
+            carry = _carry_forward(solved, handover, carry)
+            hand_over_s[chunk] = time.perf_counter() - started
+    results.extend(worker.collect())
+    results = [(c, replace(r, timings_s={**r.timings_s, "hand_over": hand_over_s[c]}) if c in hand_over_s else r)
+               for c, r in results]
     return _combine(ordered, site, plan, results, unknown)
 
 
@@ -259,9 +282,9 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, homo
     initial = graphs.initial_values(problem, given, options)
     if carry is not None:
         _seed(initial, carry, problem)
-    graph, projections = graphs.build_graph(problem, initial, options)
+    carried_twists = carry.prior_keys if carry is not None else frozenset()
+    graph, projections = graphs.build_graph(problem, initial, options, carried_twists)
     if carry is not None and carry.prior is not None:
-        graph, projections = _without_repeated_priors(graph, projections, carry.prior_keys)
         # A marker carried but not seen here keeps its pose, corner ties and survey prior.
         for m in _carried_markers(carry) - set(problem.features_seen):
             pose_key = keys.feature_key(m)
@@ -311,44 +334,47 @@ def _seed(initial: gtsam.Values, carry: _Carry, problem) -> None:
         initial.insert(carry.linearization.extract(missing))
 
 
-def _without_repeated_priors(graph, projections, carried: frozenset[int]):
-    """The graph without a first-twist prior on a target the carried marginal covers
-    at this chunk's first frame: the motion model runs on from the previous chunk."""
-    first_projection = projections[0][1] if projections else graph.size()
-    kept = gtsam.NonlinearFactorGraph()
-    dropped = 0
-    for i in range(graph.size()):
-        factor = graph.at(i)
-        if i < first_projection and factor is not None and factor.size() == 1:
-            key = int(factor.keys()[0])
-            if key in carried and chr(gtsam.Symbol(key).chr()).lower() == "v":
-                dropped += 1
-                continue
-        kept.push_back(factor)
-    return kept, [(o, first - dropped) for o, first in projections]
+@dataclass(frozen=True)
+class _Solved:
+    """One chunk's problem, graph and optimum: what its report needs."""
+
+    problem: object
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    projections: list
+    elimination: gtsam.Ordering
+    residuals_px: np.ndarray
+    status: str
+    reason: str
+    iterations: int
+    initial_error: float
+    rejected: tuple[tuple[int, int], ...]
+    span: str
+    timings_s: dict[str, float]
 
 
-def _solve_chunk(part, site, camera, options: SmootherOptions, given, handover: int | None, carry: _Carry | None,
-                 spans, *, homographies, target_gps, camera_gps) -> tuple[_ChunkResult, _Carry | None]:
-    """smoother.smooth's steps on one chunk (build, optimise, gate, covariances,
-    states), the states reported up to `handover` (None: to the end), and the carry
-    for the next chunk."""
+def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Carry | None,
+                 spans, *, homographies, target_gps, camera_gps) -> _Solved | _ChunkResult:
+    """smoother.smooth's steps on one chunk up to its optimum (build, optimise,
+    gate); a _ChunkResult without states when it cannot be solved."""
     started = time.perf_counter()
     build = (site, camera, options)
     aids = dict(homographies=homographies, target_gps=target_gps, camera_gps=camera_gps)
     problem, initial, graph, projections = _build(part, *build, given, carry, spans, **aids)
     span = f"frames {part[0].frame}-{part[-1].frame}"
     if graph is None:
-        return _empty(f"{span}: no feature marker seen"), None
+        return _empty(f"{span}: no feature marker seen")
     built = time.perf_counter()
     initial_error = graph.error(initial)
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
     elimination = ordering.flight_ordering(problem, initial)
     status, reason, values, iterations = smoother._optimise(graph, initial, options, elimination)
     rejected: tuple[tuple[int, int], ...] = ()
+    residuals_px = None
     for _ in range(smoother.GATE_ROUNDS if options.gate_sigma is not None else 0):
         if values is None:
             break
-        residuals_px = smoother._corner_residuals_px(graph, values, projections)
+        residuals_px = smoother._corner_residuals_px(values, projections, calibration)
         worst = smoother._inconsistent_detections(problem, projections, residuals_px, options)
         if not worst:
             break
@@ -359,31 +385,42 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, handover: 
                   if values.exists(keys.camera_key(f))}
         problem, initial, graph, projections = _build(part, *build, solved, carry, spans, **aids)
         if graph is None:
-            return _empty(f"{span}: no feature marker left after gating"), None
-        status, reason, values, more = smoother._optimise(graph, initial, options,
-                                                          ordering.flight_ordering(problem, initial))
+            return _empty(f"{span}: no feature marker left after gating")
+        elimination = ordering.flight_ordering(problem, initial)
+        status, reason, values, more = smoother._optimise(graph, initial, options, elimination)
         iterations += more
-    optimised = time.perf_counter()
+        residuals_px = None
     if values is None:
-        return _empty(f"{span}: {reason}", status, iterations), None
+        return _empty(f"{span}: {reason}", status, iterations)
+    if residuals_px is None:  # the gate's, when it found nothing to leave out (the same graph and values)
+        residuals_px = smoother._corner_residuals_px(values, projections, calibration)
+    optimised = time.perf_counter()
+    return _Solved(problem, graph, values, projections, elimination, residuals_px, status, reason, iterations,
+                   initial_error, rejected, span, {"build": built - started, "optimise": optimised - built})
 
+
+def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | None) -> _ChunkResult:
+    """A solved chunk's states up to `handover` (None: to the end), with their
+    covariances (estimation.covariance on the chunk's graph), residuals and checks."""
+    started = time.perf_counter()
+    problem, graph, values, projections = solved.problem, solved.graph, solved.values, solved.projections
+    status, reason, residuals_px = solved.status, solved.reason, solved.residuals_px
     report_end = math.inf if handover is None else handover
     carried_features = [int(k) for k in values.keys() if chr(gtsam.Symbol(int(k)).chr()) == "l"]
     marginals = None
     if options.compute_covariance:
-        wanted = [keys.camera_key(f) for f in problem.camera_frames]
-        wanted += [keys.target_pose_key(t, f) for t, fs in problem.target_frames.items() for f in fs]
+        wanted = [keys.camera_key(f) for f in problem.camera_frames if f < report_end]
+        wanted += [keys.target_pose_key(t, f) for t, fs in problem.target_frames.items() for f in fs if f < report_end]
         wanted += carried_features
         try:
-            elimination = ordering.flight_ordering(problem, values)
-            marginals = covariance.marginal_covariances(graph, values, wanted, elimination)
+            marginals = covariance.marginal_covariances(graph, values, wanted, solved.elimination)
         except RuntimeError as error:
             status = DEGENERATE
             reason = (f"covariance recovery failed ({smoother._first_line(error)}): the geometry leaves a state "
                       f"free ({len(problem.features_seen)} feature markers seen)")
-    residuals_px = smoother._corner_residuals_px(graph, values, projections)
-    cameras = tuple(c for c in smoother._camera_states(problem, values, marginals, projections, residuals_px)
-                    if c.frame < report_end)
+    reported_rows = np.array([o.frame < report_end for o, _ in projections], dtype=bool)
+    cameras = tuple(c for c in smoother._camera_states(problem, values, marginals, projections, residuals_px,
+                                                       before=report_end))
     if marginals is not None and status != DEGENERATE and cameras:
         weakest = max(cameras, key=lambda c: float(np.max(c.rotation_std_rad)))
         worst = float(np.max(weakest.rotation_std_rad))
@@ -392,46 +429,103 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, handover: 
             reason = (f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
                       f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
                       f"({len(problem.features_seen)} feature markers seen) to fix the camera's attitude")
-    reported = [(o, r) for (o, _), r in zip(projections, residuals_px) if o.frame < report_end]
-    sigmas = np.array([x / o.sigma_px for o, rs in reported for x in rs])
-    all_sigmas = np.array([x / o.sigma_px for (o, _), rs in zip(projections, residuals_px) for x in rs])
+    sigma_px = np.array([o.sigma_px for o, _ in projections])
+    all_sigmas = (residuals_px / sigma_px[:, None]).ravel() if len(projections) else np.zeros(0)
+    sigmas = (residuals_px[reported_rows] / sigma_px[reported_rows, None]).ravel() if len(projections) else all_sigmas
     median_sigmas = float(np.median(all_sigmas))
     if median_sigmas > options.max_median_residual_sigma:
         status = FAILED
-        reason = (f"median corner residual {median_sigmas:.3g} sigmas after {iterations} iterations: a wrong local "
-                  f"minimum or inconsistent data (the survey, the camera model or marker ids)")
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+        reason = (f"median corner residual {median_sigmas:.3g} sigmas after {solved.iterations} iterations: a wrong "
+                  f"local minimum or inconsistent data (the survey, the camera model or marker ids)")
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(problem.camera)
     pairs = [p for p in problem.ground if p.frame_a < report_end]
     ground_outliers = sum(
         int(np.sum(np.any(ground.pair_residuals_px(p, values, options, calibration)
                           > options.outlier_sigma * options.ground_pixel_sigma_px, axis=1))) for p in pairs)
     targets = {}
-    for t, track in zip(problem.target_frames, smoother._target_tracks(problem, values, marginals)):
-        states = tuple(s for s in track.states if s.frame < report_end)
-        if states:
-            targets[t] = states
+    for t, track in zip(problem.target_frames, smoother._target_tracks(problem, values, marginals, before=report_end)):
+        if track.states:
+            targets[t] = track.states
     sightings: dict[int, int] = {}
-    for o, _ in reported:
-        if not o.is_target:
+    for (o, _), reported in zip(projections, reported_rows):
+        if reported and not o.is_target:
             sightings[o.marker_index] = sightings.get(o.marker_index, 0) + 1
     features = _features(problem, values, marginals, carried_features)
-    carried_prior = graph.size() - 1 if carry is not None and carry.prior is not None else None
-    next_carry = None if handover is None else _carry_forward(graph, values, problem, handover, carried_prior)
-    finished = time.perf_counter()
     gps_fixes = sum(int(np.sum(f.frames < report_end)) for f in problem.target_fixes.values())
     gps_fixes += sum(1 for fix in problem.camera_fixes if fix.frame < report_end)
-    result = _ChunkResult(
-        status=status, reason=f"{span}: {reason}", iterations=iterations, initial_error=initial_error,
-        final_error=graph.error(values), cameras=cameras, targets=targets, features=features,
-        feature_sightings=sightings, outlier_corners=int(np.sum(sigmas > options.outlier_sigma)),
-        corners=4 * len(reported), rejected=tuple(r for r in rejected if r[0] < report_end),
+    finished = time.perf_counter()
+    return _ChunkResult(
+        status=status, reason=f"{solved.span}: {reason}", iterations=solved.iterations,
+        initial_error=solved.initial_error, final_error=graph.error(values), cameras=cameras, targets=targets,
+        features=features, feature_sightings=sightings, outlier_corners=int(np.sum(sigmas > options.outlier_sigma)),
+        corners=4 * int(np.sum(reported_rows)), rejected=tuple(r for r in solved.rejected if r[0] < report_end),
         intrinsics=values.atCal3DS2(keys.calibration_key()).vector() if options.refine_intrinsics else None,
-        timings_s={"build": built - started, "optimise": optimised - built, "covariance": finished - optimised},
+        timings_s={**solved.timings_s, "covariance": finished - started},
         ground_pairs=sum(len(p.pixels_a) for p in pairs), ground_outlier_pairs=ground_outliers, gps_fixes=gps_fixes,
         camera_gps_bias_m=(values.atPoint3(keys.camera_gps_bias_key(problem.camera_fixes[-1].bias_index))
                            if problem.camera_fixes else None),
     )
-    return result, next_carry
+
+
+def _parallel_reports(parallel: bool | None) -> bool:
+    if parallel is not None:
+        return parallel
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return cores > 1 and "fork" in multiprocessing.get_all_start_methods()
+
+
+class _Reports:
+    """Chunk reports, each in a forked child while the parent solves the next chunk,
+    or inline. GTSAM's Python calls hold the GIL (measured: a Python thread stalls
+    while eliminate runs), so a thread would not run beside the solve; a forked
+    child shares the chunk's graph and optimum copy-on-write, with nothing to
+    serialise but the report coming back (numpy arrays in frozen dataclasses).
+    At most one child at a time (two cores: the solve and one report), so memory
+    holds at most two chunks' graphs. The last chunk's report runs inline: nothing
+    is left to overlap it with."""
+
+    def __init__(self, forked: bool):
+        self._forked = forked
+        self._pending: list = []
+
+    def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None, last: bool):
+        if not self._forked or last:
+            self._pending.append((chunk, _report_chunk(solved, options, handover), None))
+            return
+        context = multiprocessing.get_context("fork")
+        receiver, sender = context.Pipe(duplex=False)
+
+        def report() -> None:
+            try:
+                sender.send(("ok", _report_chunk(solved, options, handover)))
+            except BaseException:  # noqa: BLE001 - the parent re-raises it with the traceback
+                sender.send(("error", traceback.format_exc()))
+
+        child = context.Process(target=report, daemon=True)
+        child.start()
+        sender.close()
+        self._pending.append((chunk, (child, receiver, solved, options, handover), True))
+
+    def collect(self) -> list[tuple[Chunk, _ChunkResult]]:
+        """Every report submitted so far, waiting for a child still at work."""
+        done = []
+        for chunk, item, forked in self._pending:
+            if not forked:
+                done.append((chunk, item))
+                continue
+            child, receiver, solved, options, handover = item
+            try:
+                kind, value = receiver.recv()
+            except EOFError:  # the child died without a word (killed): report here instead
+                kind, value = "ok", _report_chunk(solved, options, handover)
+            finally:
+                receiver.close()
+                child.join()
+            if kind == "error":
+                raise RuntimeError(f"the report of chunk {chunk} failed in its worker process:\n{value}")
+            done.append((chunk, value))
+        self._pending = []
+        return done
 
 
 def _empty(reason: str, status: str = NO_DATA, iterations: int = 0) -> _ChunkResult:
@@ -456,10 +550,12 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
 # The hand-over
 
 
-def _carry_forward(graph, values: gtsam.Values, problem, handover: int, carried_prior: int | None) -> _Carry:
+def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Carry:
     """The marginal of the factors before `handover` on the flight-wide variables and
     the states at the hand-over (see the module docstring), and the seeds of the
-    next chunk's overlap."""
+    next chunk's overlap. `carried_in`: the carry this chunk started from (its
+    prior, the graph's last factor, is part of the past)."""
+    graph, values, problem = solved.graph, solved.values, solved.problem
     later_cameras = [f for f in problem.camera_frames if f >= handover]
     shared = set()
     if later_cameras:
@@ -468,11 +564,26 @@ def _carry_forward(graph, values: gtsam.Values, problem, handover: int, carried_
         if handover in frames:
             shared.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
     frame_of = _frame_lookup(problem)
+    carried_prior = graph.size() - 1 if carried_in is not None and carried_in.prior is not None else None
     before = gtsam.NonlinearFactorGraph()
-    for i in range(graph.size()):
-        factor = graph.at(i)
-        if factor is not None and (i == carried_prior or _before_handover(factor.keys(), frame_of, handover, shared)):
-            before.push_back(factor)
+    # Corner projections (most of the graph) are told apart by their frame alone: on
+    # X(frame) and corners of that frame or flight-wide ones, so in the past exactly
+    # when the frame is before the hand-over (what _before_handover finds for them).
+    projections = solved.projections
+    first_projection = projections[0][1] if projections else graph.size()
+    after_projections = projections[-1][1] + keys.CORNERS if projections else graph.size()
+    def past(indices) -> None:
+        for i in indices:
+            factor = graph.at(i)
+            if factor is not None and (i == carried_prior or _before_handover(factor.keys(), frame_of, handover, shared)):
+                before.push_back(factor)
+
+    past(range(first_projection))
+    for observation, first in projections:
+        if observation.frame < handover:
+            for i in range(first, first + keys.CORNERS):
+                before.push_back(graph.at(i))
+    past(range(after_projections, graph.size()))
 
     seeds = gtsam.Values()
     cameras = {}
@@ -495,7 +606,7 @@ def _carry_forward(graph, values: gtsam.Values, problem, handover: int, carried_
     kept = {k for k in involved if k in shared or (frame_of(k) is None and chr(gtsam.Symbol(k).chr()).lower() in "ck")}
     try:
         linear = before.linearize(values)
-        full = ordering.flight_ordering(problem, values)
+        full = solved.elimination
         eliminated = [k for k in (full.at(i) for i in range(full.size())) if k in involved and k not in kept]
         _, remaining = linear.eliminatePartialMultifrontal(gtsam.Ordering(eliminated))
         marginal = gtsam.HessianFactor(remaining)

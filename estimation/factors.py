@@ -93,6 +93,23 @@ def cal3ds2(camera: CameraModel) -> gtsam.Cal3DS2:
     return gtsam.Cal3DS2(camera.fx, camera.fy, float(K[0, 1]), camera.cx, camera.cy, k1, k2, p1, p2)
 
 
+def project_cal3ds2(calibration: gtsam.Cal3DS2, cam_t_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nx2 pixels of Nx3 points in the OpenCV camera frame through gtsam.Cal3DS2's
+    model (Cal3DS2_Base::uncalibrate: k1 k2 radial, p1 p2 tangential, skew), and
+    which points lie in front of the camera (z > 0, where PinholeCamera projects;
+    the pixels of the others are not meaningful)."""
+    fx, fy, skew, u0, v0, k1, k2, p1, p2 = calibration.vector()
+    z = cam_t_points[:, 2]
+    ahead = z > 0
+    safe_z = np.where(ahead, z, 1.0)
+    x, y = cam_t_points[:, 0] / safe_z, cam_t_points[:, 1] / safe_z
+    rr = x * x + y * y
+    g = 1.0 + k1 * rr + k2 * rr * rr
+    xd = g * x + 2.0 * p1 * x * y + p2 * (rr + 2.0 * x * x)
+    yd = g * y + 2.0 * p2 * x * y + p1 * (rr + 2.0 * y * y)
+    return np.stack([fx * xd + skew * yd + u0, fy * yd + v0], axis=1), ahead
+
+
 def distort_normalised(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """OpenCV's distortion (k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4) of Nx2 points on
     the normalised image plane z = 1."""
@@ -189,6 +206,32 @@ def corner_projections(
     return graph
 
 
+def observation_projections(
+    camera_keys: Sequence[int],
+    world_corner_keys: Sequence[Sequence[int]],
+    corners_px: Sequence[np.ndarray],
+    sigmas_px: Sequence[float],
+    options: SmootherOptions,
+    calibration: gtsam.Cal3DS2 | None,
+) -> gtsam.NonlinearFactorGraph:
+    """`corner_projections` of many detections, in order (4 factors each): one
+    noise model per distinct sigma shared by its detections (models are
+    immutable), one graph for the family."""
+    graph = gtsam.NonlinearFactorGraph()
+    models: dict[float, gtsam.noiseModel.Base] = {}
+    calibration_key = keys.calibration_key()
+    for camera_key, world_keys, uvs, sigma in zip(camera_keys, world_corner_keys, corners_px, sigmas_px):
+        model = models.get(sigma)
+        if model is None:
+            model = models[sigma] = noise.corner_noise(sigma, options)
+        for world_key, uv in zip(world_keys, uvs):
+            if calibration is None:
+                graph.add(gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, world_key, calibration_key))
+            else:
+                graph.add(gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, world_key, calibration))
+    return graph
+
+
 def feature_prior(marker_index: int, marker: FeatureMarker, yaw_rad: float, options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
     """Survey prior on a feature marker: its centre to sigma_m (site axes), lying
     flat; yaw_rad only centres the (free) yaw axis so that the rotation error stays
@@ -210,16 +253,16 @@ def target_planar_priors(pose_key: int, target: Target, yaw_rad: float, options:
 
 
 def target_motion(
-    target_index: int, target: Target, frames: Sequence[int], stamps_ns: Sequence[int], options: SmootherOptions
+    target_index: int, target: Target, frames: Sequence[int], stamps_ns: Sequence[int], options: SmootherOptions,
+    first_twist_prior: bool = True,
 ) -> gtsam.NonlinearFactorGraph:
     """White noise on acceleration (constant body twist) between consecutive
-    states of one target, plus a weak prior on its first twist."""
+    states of one target, plus a weak prior on its first twist (left out when
+    something else already knows it: a chunk's carried marginal)."""
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(
-        gtsam.PriorFactorVector(
-            keys.target_velocity_key(target_index, frames[0]), np.zeros(6), noise.initial_velocity_noise(target, options)
-        )
-    )
+    if first_twist_prior:
+        graph.add(gtsam.PriorFactorVector(
+            keys.target_velocity_key(target_index, frames[0]), np.zeros(6), noise.initial_velocity_noise(target, options)))
     psd = noise.wnoa_psd(target, options)
     for (f0, s0), (f1, s1) in zip(zip(frames, stamps_ns), zip(frames[1:], stamps_ns[1:])):
         state0 = gtsam.StateData(keys.target_pose_key(target_index, f0), keys.target_velocity_key(target_index, f0), s0 * 1e-9)

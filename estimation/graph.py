@@ -19,6 +19,7 @@ Steps, as `estimation.smoother.smooth` runs them:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -27,7 +28,7 @@ import gtsam
 import numpy as np
 
 from frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
-from estimation import factors, keys, noise
+from estimation import factors, keys
 from estimation import gps_factors as gps
 from estimation import homography_factors as ground
 from estimation.types import GpsFixes, SmootherOptions
@@ -174,26 +175,44 @@ def _observations(matched, camera: CameraModel, options: SmootherOptions) -> lis
     corners = np.concatenate([d.corners_px for _, _, _, d in matched])
     remapped = factors.cal3ds2_pixels(camera, corners).reshape(-1, 4, 2)
     ideal = factors.undistort_normalised(camera, corners).reshape(-1, 4, 2)
+    sigmas = corner_sigmas_px(corners.reshape(-1, 4, 2), options)
     return [
-        Observation(frame, index, is_target, remapped[i], ideal[i], noise.corner_sigma_px(detection, options))
-        for i, (frame, index, is_target, detection) in enumerate(matched)
+        Observation(frame, index, is_target, remapped[i], ideal[i], float(sigmas[i]))
+        for i, (frame, index, is_target, _) in enumerate(matched)
     ]
+
+
+def corner_sigmas_px(corners_px: np.ndarray, options: SmootherOptions) -> np.ndarray:
+    """noise.corner_sigma_px of n detections (n x 4 x 2 corners) at once (tests pin
+    them equal): a property and a function call per detection were a fifth of a
+    flight's build."""
+    perimeter = np.sum(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=1), axis=2), axis=1)
+    return options.pixel_sigma_px * np.maximum(1.0, options.full_quality_perimeter_px / np.maximum(perimeter, 1.0))
 
 
 def world_corner_keys(observation: Observation) -> list[int]:
     if observation.is_target:
         return [keys.target_corner_key(observation.marker_index, observation.frame, k) for k in range(keys.CORNERS)]
-    return [keys.feature_corner_key(observation.marker_index, k) for k in range(keys.CORNERS)]
+    return list(_feature_corner_keys(observation.marker_index))
+
+
+@functools.lru_cache(maxsize=None)
+def _feature_corner_keys(marker_index: int) -> tuple[int, ...]:
+    # The same four keys for every sighting of a marker: asked for once per corner factor.
+    return tuple(keys.feature_corner_key(marker_index, k) for k in range(keys.CORNERS))
 
 
 # --------------------------------------------------------------------------------------
 # The graph
 
 
-def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOptions) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[Observation, int]]]:
+def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOptions,
+                known_twists: frozenset[int] = frozenset(),
+                ) -> tuple[gtsam.NonlinearFactorGraph, list[tuple[Observation, int]]]:
     """The whole flight's graph, and (observation, index of its first projection
     factor) for reading residuals back. `initial` supplies the yaw about which
-    the planar priors are centred."""
+    the planar priors are centred. A target whose first twist key is in
+    `known_twists` gets no first-twist prior (a chunk carries it in)."""
     site, camera = problem.site, problem.camera
     calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
     graph = gtsam.NonlinearFactorGraph()
@@ -217,7 +236,8 @@ def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOption
         for frame in observed:
             corner_keys = [keys.target_corner_key(t, frame, k) for k in range(keys.CORNERS)]
             graph.push_back(factors.rigid_corners(keys.target_pose_key(t, frame), corner_keys, target.marker_size_m))
-        graph.push_back(factors.target_motion(t, target, frames, [problem.stamps_ns[f] for f in frames], options))
+        graph.push_back(factors.target_motion(t, target, frames, [problem.stamps_ns[f] for f in frames], options,
+                                              keys.target_velocity_key(t, frames[0]) not in known_twists))
 
     # Cameras: a random walk bridges frames with few markers.
     graph.push_back(factors.camera_walk(problem.camera_frames, [problem.stamps_ns[f] for f in problem.camera_frames], options))
@@ -232,15 +252,13 @@ def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOption
     graph.push_back(gps.camera_gps_factors(problem.camera_fixes, options))
 
     # Corner projections last, so their factor indices are easy to find again.
-    projections = []
-    for observation in problem.observations:
-        projections.append((observation, graph.size()))
-        model = noise.corner_noise(observation.sigma_px, options)
-        graph.push_back(
-            factors.corner_projections(
-                keys.camera_key(observation.frame), world_corner_keys(observation), observation.corners_px, model, calibration
-            )
-        )
+    first = graph.size()
+    projections = [(observation, first + keys.CORNERS * i) for i, observation in enumerate(problem.observations)]
+    graph.push_back(factors.observation_projections(
+        [keys.camera_key(o.frame) for o in problem.observations],
+        [world_corner_keys(o) for o in problem.observations],
+        [o.corners_px for o in problem.observations],
+        [o.sigma_px for o in problem.observations], options, calibration))
     return graph, projections
 
 
@@ -253,42 +271,70 @@ def homography_dlt(plane_xy: np.ndarray, image_xy: np.ndarray) -> np.ndarray | N
     Hartley's conditioning); None when the points are (nearly) collinear."""
     if len(plane_xy) < 4:
         return None
+    H, ok = homography_dlt_batch(np.asarray(plane_xy, dtype=float)[None], np.asarray(image_xy, dtype=float)[None])
+    return H[0] if ok[0] else None
+
+
+def homography_dlt_batch(plane_xy: np.ndarray, image_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`homography_dlt` of n problems of N >= 4 correspondences each (n x N x 2
+    arrays) in one batched SVD, a Python call per frame being most of a flight's
+    initialisation: (n x 3 x 3 H, n flags, False where the points are collinear)."""
 
     def conditioner(points):
-        centre = points.mean(axis=0)
-        scale = math.sqrt(2) / max(np.mean(np.linalg.norm(points - centre, axis=1)), 1e-12)
-        return np.array([[scale, 0, -scale * centre[0]], [0, scale, -scale * centre[1]], [0, 0, 1]])
+        centre = points.mean(axis=1)
+        spread = np.mean(np.linalg.norm(points - centre[:, None], axis=2), axis=1)
+        scale = math.sqrt(2) / np.maximum(spread, 1e-12)
+        T = np.zeros((len(points), 3, 3))
+        T[:, 0, 0] = T[:, 1, 1] = scale
+        T[:, :2, 2] = -scale[:, None] * centre
+        T[:, 2, 2] = 1.0
+        return T, scale[:, None, None] * (points - centre[:, None])
 
-    Ta, Tb = conditioner(plane_xy), conditioner(image_xy)
-    a = (Ta @ np.c_[plane_xy, np.ones(len(plane_xy))].T).T
-    b = (Tb @ np.c_[image_xy, np.ones(len(image_xy))].T).T
-    rows = []
-    for (x, y, _), (u, v, _) in zip(a, b):
-        rows.append([-x, -y, -1, 0, 0, 0, u * x, u * y, u])
-        rows.append([0, 0, 0, -x, -y, -1, v * x, v * y, v])
-    _, s, vt = np.linalg.svd(np.array(rows))
+    n, count = plane_xy.shape[:2]
+    Ta, a = conditioner(plane_xy)
+    Tb, b = conditioner(image_xy)
+    rows = np.zeros((n, count, 2, 9))
+    x, y, u, v = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
+    rows[:, :, 0, 0], rows[:, :, 0, 1], rows[:, :, 0, 2] = -x, -y, -1.0
+    rows[:, :, 1, 3], rows[:, :, 1, 4], rows[:, :, 1, 5] = -x, -y, -1.0
+    rows[:, :, 0, 6], rows[:, :, 0, 7], rows[:, :, 0, 8] = u * x, u * y, u
+    rows[:, :, 1, 6], rows[:, :, 1, 7], rows[:, :, 1, 8] = v * x, v * y, v
+    # Four points give 8 rows: only the full V holds the null vector.
+    _, s, vt = np.linalg.svd(rows.reshape(n, 2 * count, 9), full_matrices=2 * count < 9)
     # A rank below 8 (collinear points) leaves a family of solutions.
-    if s[7] < 1e-9 * s[0]:
-        return None
-    H = np.linalg.inv(Tb) @ vt[-1].reshape(3, 3) @ Ta
-    return H / np.linalg.norm(H[:, :2]) * math.sqrt(2)
+    ok = s[:, 7] >= 1e-9 * s[:, 0]
+    H = np.linalg.inv(Tb) @ vt[:, -1].reshape(n, 3, 3) @ Ta
+    H *= math.sqrt(2) / np.linalg.norm(H[:, :, :2], axis=(1, 2))[:, None, None]
+    return H, ok
 
 
 def camera_from_homography(H: np.ndarray, plane_z_m: float) -> gtsam.Pose3 | None:
     """world_T_cam from H mapping site (x, y) on the plane z = plane_z_m to the
     normalised image plane: H ~ [r1 r2 t] of cam_T_plane."""
-    scale = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
-    r1, r2, t = scale * H[:, 0], scale * H[:, 1], scale * H[:, 2]
-    if t[2] < 0:  # the plane must lie in front of the camera
-        r1, r2, t = -r1, -r2, -t
-    u, _, vt = np.linalg.svd(np.c_[r1, r2, np.cross(r1, r2)])
-    R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    cam_T_plane = gtsam.Pose3(gtsam.Rot3(R), t)
-    plane_T_world = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, -plane_z_m]))
-    world_T_cam = cam_T_plane.compose(plane_T_world).inverse()
-    if not np.all(np.isfinite(world_T_cam.matrix())):
-        return None
-    return world_T_cam
+    world_T_cam, ok = cameras_from_homographies(np.asarray(H, dtype=float)[None], plane_z_m)
+    return gtsam.Pose3(world_T_cam[0]) if ok[0] else None
+
+
+def cameras_from_homographies(H: np.ndarray, plane_z_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`camera_from_homography` of n homographies at once: (n x 4 x 4 world_T_cam,
+    n flags, False where the pose is not finite)."""
+    scale = 2.0 / (np.linalg.norm(H[:, :, 0], axis=1) + np.linalg.norm(H[:, :, 1], axis=1))
+    M = scale[:, None, None] * H
+    # The plane must lie in front of the camera.
+    M[M[:, 2, 2] < 0] *= -1.0
+    r1, r2, t = M[:, :, 0], M[:, :, 1], M[:, :, 2]
+    u, _, vt = np.linalg.svd(np.stack([r1, r2, np.cross(r1, r2)], axis=2))
+    flip = np.ones((len(H), 3))
+    flip[:, 2] = np.linalg.det(u @ vt)
+    cam_R_plane = (u * flip[:, None, :]) @ vt
+    # cam_T_world = cam_T_plane * plane_T_world, plane_T_world lowering by plane_z_m.
+    cam_t_world = t - plane_z_m * cam_R_plane[:, :, 2]
+    world_T_cam = np.zeros((len(H), 4, 4))
+    world_T_cam[:, :3, :3] = np.transpose(cam_R_plane, (0, 2, 1))
+    world_T_cam[:, :3, 3] = -np.einsum("nji,nj->ni", cam_R_plane, cam_t_world)
+    world_T_cam[:, 3, 3] = 1.0
+    ok = np.all(np.isfinite(world_T_cam.reshape(len(H), -1)), axis=1)
+    return world_T_cam, ok
 
 
 def ray_plane(world_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) -> np.ndarray | None:
@@ -343,34 +389,30 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
     cameras = dict(fixed)
     # Centres only bootstrap the marker yaws: a spread of frames is enough.
     with_four = [f for f, seen in by_frame.items() if len(seen) >= 4 and f not in cameras]
+    jobs = []
     for frame in with_four[:: max(1, len(with_four) // _YAW_SAMPLES)]:
         seen = by_frame[frame]
         plane = np.array([site.feature_markers[o.marker_index].site_t_marker[:2] for o in seen])
-        image = np.array([_centre(o.ideal_xy) for o in seen])
-        pose = _homography_camera(plane, image, plane_z)
-        if pose is not None:
-            cameras[frame] = pose
+        jobs.append((frame, plane, np.array([_centre(o.ideal_xy) for o in seen])))
+    cameras.update(_homography_cameras(jobs, plane_z))
     yaws = _feature_yaws(problem, by_frame, cameras)
     if not yaws and problem.features_seen:
         yaws = _bootstrap_yaws(problem, by_frame, plane_z)
     local = factors.marker_corners_local(site.marker_size_m)
     placed: dict[int, frozenset] = {}
     while True:
+        corners_xy = {m: np.array([factors.planar_pose(site.feature_markers[m].site_t_marker, yaw).transformFrom(c)[:2]
+                                   for c in local]) for m, yaw in yaws.items()}
+        jobs = []
         for frame, seen in by_frame.items():
             known = [o for o in seen if o.marker_index in yaws]
             used = frozenset(o.marker_index for o in known)
             if frame in fixed or not known or placed.get(frame) == used:
                 continue
             placed[frame] = used
-            plane, image = [], []
-            for o in known:
-                marker = site.feature_markers[o.marker_index]
-                pose = factors.planar_pose(marker.site_t_marker, yaws[o.marker_index])
-                plane.extend(pose.transformFrom(c)[:2] for c in local)
-                image.extend(o.ideal_xy)
-            pose = _homography_camera(np.array(plane), np.array(image), plane_z)
-            if pose is not None:
-                cameras[frame] = pose
+            jobs.append((frame, np.concatenate([corners_xy[o.marker_index] for o in known]),
+                         np.concatenate([o.ideal_xy for o in known])))
+        cameras.update(_homography_cameras(jobs, plane_z))
         before = set(yaws)
         yaws.update(_feature_yaws(problem, by_frame, cameras))
         if set(yaws) == before:
@@ -380,6 +422,23 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
     for m in problem.features_seen:
         yaws.setdefault(m, 0.0)
     return cameras, yaws
+
+
+def _homography_cameras(jobs, plane_z: float) -> dict[int, gtsam.Pose3]:
+    """frame -> world_T_cam for each (frame, plane_xy, image_xy) whose homography
+    gives a pose; frames with as many points are solved in one batch."""
+    by_count: dict[int, list] = {}
+    for job in jobs:
+        if len(job[1]) >= 4:
+            by_count.setdefault(len(job[1]), []).append(job)
+    cameras = {}
+    for group in by_count.values():
+        H, ok = homography_dlt_batch(np.stack([p for _, p, _ in group]), np.stack([i for _, _, i in group]))
+        world_T_cam, finite = cameras_from_homographies(H, plane_z)
+        for (frame, _, _), good, T in zip(group, ok & finite, world_T_cam):
+            if good:
+                cameras[frame] = gtsam.Pose3(T)
+    return cameras
 
 
 def _homography_camera(plane_xy: np.ndarray, image_xy: np.ndarray, plane_z: float) -> gtsam.Pose3 | None:

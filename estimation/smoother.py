@@ -88,6 +88,7 @@ def smooth(
     homographies: Sequence[HomographyObservation] = (),
     target_gps: Mapping[str, GpsFixes] | None = None,
     camera_gps: GpsFixes | None = None,
+    parallel: bool | None = None,
 ) -> SmootherResult:
     """Smooth a flight. `initial_world_T_cam` (frame -> 4x4, e.g. the PnP result)
     seeds the cameras it covers; the rest start from a homography of the feature
@@ -100,12 +101,15 @@ def smooth(
     learnt bias: estimation.gps_factors).
 
     A flight of more than `options.chunk_frames` frames is solved in overlapping
-    chunks (estimation.chunking: memory bounded by the chunk, not the flight)."""
+    chunks (estimation.chunking: memory bounded by the chunk, not the flight), with
+    each chunk's covariances and states recovered in a forked child beside the next
+    chunk's solve when `parallel` (None: when there is a second core); the answer
+    is the same either way."""
     if options.chunk_frames is not None and len(frames) > options.chunk_frames:
         from estimation.chunking import smooth_chunked  # it builds on this module's steps
 
         return smooth_chunked(frames, site, camera, options, initial_world_T_cam, homographies=homographies,
-                              target_gps=target_gps, camera_gps=camera_gps)
+                              target_gps=target_gps, camera_gps=camera_gps, parallel=parallel)
     started = time.perf_counter()
     problem = graphs.index_problem(frames, site, camera, options, homographies=homographies,
                                    target_gps=target_gps, camera_gps=camera_gps)
@@ -121,13 +125,14 @@ def smooth(
     built = time.perf_counter()
 
     initial_error = graph.error(initial)
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
     status, reason, values, iterations = _optimise(graph, initial, options, ordering.flight_ordering(problem, initial))
     rejected: tuple[tuple[int, int], ...] = ()
     residuals_px = None
     for _ in range(GATE_ROUNDS if options.gate_sigma is not None else 0):
         if values is None:
             break
-        residuals_px = _corner_residuals_px(graph, values, projections)
+        residuals_px = _corner_residuals_px(values, projections, calibration)
         worst = _inconsistent_detections(problem, projections, residuals_px, options)
         if not worst:
             break
@@ -161,7 +166,7 @@ def smooth(
             reason = (f"covariance recovery failed ({_first_line(error)}): the geometry leaves a state free "
                       f"({len(problem.features_seen)} feature markers seen)")
     if residuals_px is None:  # the gate's, when it found nothing to leave out (the same graph and values)
-        residuals_px = _corner_residuals_px(graph, values, projections)
+        residuals_px = _corner_residuals_px(values, projections, calibration)
     cameras = _camera_states(problem, values, marginals, projections, residuals_px)
     if marginals is not None and status != DEGENERATE:
         weakest = max(cameras, key=lambda c: float(np.max(c.rotation_std_rad)))
@@ -173,11 +178,10 @@ def smooth(
                 f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
                 f"({len(problem.features_seen)} feature markers seen) to fix the camera's attitude"
             )
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
     ground_residuals = [ground.pair_residuals_px(p, values, options, calibration) for p in problem.ground]
     ground_outliers = sum(int(np.sum(np.any(r > options.outlier_sigma * options.ground_pixel_sigma_px, axis=1)))
                           for r in ground_residuals)
-    sigmas = np.array([r / o.sigma_px for (o, _), rs in zip(projections, residuals_px) for r in rs])
+    sigmas = (residuals_px / np.array([o.sigma_px for o, _ in projections])[:, None]).ravel()
     outliers = int(np.sum(sigmas > options.outlier_sigma))
     median_sigmas = float(np.median(sigmas))
     if median_sigmas > options.max_median_residual_sigma:
@@ -210,10 +214,35 @@ def smooth(
     )
 
 
-def _corner_residuals_px(graph, values, projections) -> list[list[float]]:
-    """Per projected observation, its four corners' reprojection errors, pixels."""
-    return [[_residual_px(graph.at(i), values) for i in range(first, first + keys.CORNERS)]
-            for _, first in projections]
+def _corner_residuals_px(values: gtsam.Values, projections, calibration: gtsam.Cal3DS2 | None) -> np.ndarray:
+    """Per projected observation (rows, in `projections`' order), its four corners'
+    reprojection errors in pixels: what each projection factor's unwhitenedError
+    gives (tests/test_smoother.py pins it to 1e-9 px), computed for all corners at
+    once in numpy (a Python call per factor cost 2.5 s on 15,000 frames). Infinite
+    where the corner falls behind the camera (GTSAM's factors return a constant
+    there, which would hide it). `calibration` as build_graph takes it: None when
+    the intrinsics are the variable K(0) of `values`."""
+    if not projections:
+        return np.zeros((0, keys.CORNERS))
+    observations = [o for o, _ in projections]
+    frames = sorted({o.frame for o in observations})
+    row = {f: i for i, f in enumerate(frames)}
+    world_T_cam = np.array([values.atPose3(keys.camera_key(f)).matrix() for f in frames])
+    points: dict[int, np.ndarray] = {}
+    world_keys = [k for o in observations for k in graphs.world_corner_keys(o)]
+    for key in world_keys:
+        if key not in points:
+            points[key] = values.atPoint3(key)
+    world = np.array([points[k] for k in world_keys])
+    camera = np.repeat(np.array([row[o.frame] for o in observations]), keys.CORNERS)
+    rotation, centre = world_T_cam[camera, :3, :3], world_T_cam[camera, :3, 3]
+    in_camera = np.einsum("nji,nj->ni", rotation, world - centre)
+    K = calibration if calibration is not None else values.atCal3DS2(keys.calibration_key())
+    predicted, ahead = factors.project_cal3ds2(K, in_camera)
+    measured = np.concatenate([o.corners_px for o in observations])
+    errors = np.linalg.norm(predicted - measured, axis=1)
+    errors[~ahead] = np.inf
+    return errors.reshape(-1, keys.CORNERS)
 
 
 def _inconsistent_detections(problem, projections, residuals_px, options: SmootherOptions
@@ -298,15 +327,17 @@ def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
     return R @ cov6[3:, 3:] @ R.T
 
 
-def _camera_states(problem, values, marginals, projections, residuals_px) -> tuple[CameraState, ...]:
+def _camera_states(problem, values, marginals, projections, residuals_px,
+                   before: float = math.inf) -> tuple[CameraState, ...]:
+    """The cameras of frames before `before` (a chunk's hand-over; all by default)."""
     squared: dict[int, list[float]] = {}
     features_in_frame: dict[int, int] = {}
     for (observation, _), residuals in zip(projections, residuals_px):
-        squared.setdefault(observation.frame, []).extend(r * r for r in residuals)
+        squared.setdefault(observation.frame, []).extend(residuals * residuals)
         if not observation.is_target:
             features_in_frame[observation.frame] = features_in_frame.get(observation.frame, 0) + 1
     states = []
-    for frame in problem.camera_frames:
+    for frame in (f for f in problem.camera_frames if f < before):
         key = keys.camera_key(frame)
         pose = values.atPose3(key)
         states.append(
@@ -322,13 +353,15 @@ def _camera_states(problem, values, marginals, projections, residuals_px) -> tup
     return tuple(states)
 
 
-def _target_tracks(problem, values, marginals) -> tuple[TargetTrack, ...]:
+def _target_tracks(problem, values, marginals, before: float = math.inf) -> tuple[TargetTrack, ...]:
+    """Every target's track over its frames before `before` (all by default; a track
+    may then be empty)."""
     tracks = []
     for t, frames in problem.target_frames.items():
         target = problem.site.targets[t]
         observed = {o.frame for o in problem.observations if o.is_target and o.marker_index == t}
         states = []
-        for frame in frames:
+        for frame in (f for f in frames if f < before):
             key = keys.target_pose_key(t, frame)
             pose = values.atPose3(key)
             cov = _translation_cov_world(pose, marginals[key]) if marginals is not None else None
@@ -348,12 +381,3 @@ def _feature_states(problem, values, marginals) -> tuple[FeatureState, ...]:
         states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
                                    marker.site_t_marker, problem.frames_seen(m, False)))
     return tuple(states)
-
-
-def _residual_px(factor, values) -> float:
-    """A corner's reprojection error, pixels; infinite when the corner falls behind
-    the camera (gtsam raises a cheirality error for it)."""
-    try:
-        return float(np.linalg.norm(factor.unwhitenedError(values)))
-    except RuntimeError:
-        return float("inf")
