@@ -9,12 +9,15 @@ errors, so the target position it gives is, to first order,
 
 with J the 3 x 3M sensitivity of the target position to the M used markers'
 surveyed x, y, z. A filter that knows J can carry the survey errors as states
-(estimation.kalman). J is found here by finite differences of the very same
-solve: each surveyed coordinate is moved by `step_m` and the camera re-solved
-(OpenCV's iterative PnP started from the frame's own pose), and the target's
-ray re-intersected with its plane. The pose and the target move linearly at
-the centimetre scale of survey errors (the pose is 10-30 m away), so one-sided
-differences are exact to well under a millimetre per metre of error.
+(estimation.kalman). J is found by central differences of the same solve:
+each surveyed coordinate is moved by +-`step_m`, the camera re-solved from the
+frame's own pose on the same undistorted marker centres, and the target's ray
+re-intersected with its plane. The re-solve is OpenCV's virtual-visual-servoing
+refinement with a full Gauss-Newton step (VVSlambda 1), which lands within
+1e-10 rad of the optimum in one call; OpenCV's LM refinement stops a few
+micro-radians short, a per-cent of a centimetre step. A Gauss-Newton closed
+form, -(A'A)^-1 A'B, is no substitute either: it leaves out the curvature of
+the residuals (3 px on a pose seen from 20 m: 7 % of J on a synthetic frame).
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ from frontend.pnp import (
 )
 from frontend.types import CameraModel, FrameDetections, Site, Target
 
+_CONVERGED = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 20, 1e-12)
+
 
 @dataclass(frozen=True)
 class TargetSurveySensitivity:
@@ -45,9 +50,9 @@ class TargetSurveySensitivity:
     jacobian: np.ndarray
     """(3, 3 x len(marker_ids)): the target's site x, y, z (rows) per metre of each
     used marker's surveyed x, y, z (columns marker-major: m0.x, m0.y, m0.z, m1.x, ...);
-    dimensionless."""
+    dimensionless. Row z is zero: the target stays on its plane."""
     step_m: float
-    """The finite-difference step, metres."""
+    """The central-difference step, metres."""
 
     def __post_init__(self):
         jacobian = np.array(self.jacobian, dtype=np.float64)
@@ -76,7 +81,7 @@ def target_survey_sensitivity(
     """The sensitivity J of `target_estimate` (frontend.pnp.estimate_target on
     `camera_estimate`, both of this frame) to the surveyed positions of the feature
     markers the camera was solved from. Raises ValueError when the estimates are not
-    ok, belong to another frame, or a perturbed solve fails."""
+    ok or belong to another frame."""
     if not (camera_estimate.ok and target_estimate.ok):
         raise ValueError(f"frame {detections.frame}: expected a camera and a target estimate, got "
                          f"{camera_estimate.status} and {target_estimate.status}")
@@ -89,27 +94,29 @@ def target_survey_sensitivity(
     seen = detections.by_id()
     ids = camera_estimate.marker_ids
     object_points = np.array([features[i].site_t_marker for i in ids])
-    image_points = np.array([ideal_centre_px(camera, seen[i].corners_px) for i in ids]).reshape(-1, 1, 2)
     K = np.asarray(camera.camera_matrix)
     cam_ray = np.linalg.solve(K, [*ideal_centre_px(camera, seen[target.marker_id].corners_px), 1.0])
-    rvec0, tvec0 = rvec_tvec_from_world_T_cam(camera_estimate.world_T_cam)
+    image_points = np.array([ideal_centre_px(camera, seen[i].corners_px) for i in ids]).reshape(-1, 1, 2)
+    rvec0, tvec0 = (v.reshape(3, 1) for v in rvec_tvec_from_world_T_cam(camera_estimate.world_T_cam))
 
     def target_for(points: np.ndarray) -> np.ndarray:
-        ok, rvec, tvec = cv2.solvePnP(points.reshape(-1, 1, 3), image_points, K, np.zeros(5),
-                                      rvec=rvec0.reshape(3, 1).copy(), tvec=tvec0.reshape(3, 1).copy(),
-                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-        if not ok:
-            raise ValueError(f"frame {detections.frame}: PnP did not converge with the survey moved by {step_m} m")
+        try:
+            rvec, tvec = cv2.solvePnPRefineVVS(points.reshape(-1, 1, 3), image_points, K, np.zeros(5), rvec0.copy(),
+                                               tvec0.copy(), criteria=_CONVERGED, VVSlambda=1.0)
+        except cv2.error as exc:
+            raise ValueError(f"frame {detections.frame}: PnP failed with the survey moved by {step_m} m "
+                             f"(OpenCV error {exc.err})") from None
         return _target_on_plane(world_T_cam_from_rvec_tvec(rvec, tvec), cam_ray, target_estimate.plane_z_m)
 
-    # The reference is re-solved the same way, so solver tolerance cancels in the difference.
-    reference = target_for(object_points)
+    # Central differences: a one-sided step of 1 cm is off by 0.1 % of J on a
+    # tilted view (the curvature), as much as everything else together.
     columns = []
     for k in range(len(ids)):
         for axis in range(3):
-            moved = object_points.copy()
-            moved[k, axis] += step_m
-            columns.append((target_for(moved) - reference) / step_m)
+            ahead, behind = object_points.copy(), object_points.copy()
+            ahead[k, axis] += step_m
+            behind[k, axis] -= step_m
+            columns.append((target_for(ahead) - target_for(behind)) / (2 * step_m))
     jacobian = np.column_stack(columns)
     if not np.all(np.isfinite(jacobian)):
         raise ValueError(f"frame {detections.frame}: the target's ray misses its plane once the survey moves")
