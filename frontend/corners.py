@@ -453,7 +453,7 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
     levels = np.stack([np.repeat(ink[:, None], strips, axis=1), np.repeat(paper[:, None], strips, axis=1)], axis=1)
     # Which strip each pixel is in, as a matrix: one product per side sums every
     # strip's terms (the padding pixels are in no strip).
-    in_strip = np.zeros((S, strip.shape[1], strips), dtype=_PIXEL)
+    in_strip = np.zeros((S, strip.shape[1], strips))
     side, pixel = np.nonzero(mask)
     in_strip[side, pixel, strip[side, pixel]] = 1.0
     weight = mask.astype(_PIXEL)
@@ -475,14 +475,17 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
             weight = _strip_weights(r, mask, strip, strips)
             cost = _cost(weight, r, M)
         wJx, wJl = Jx * weight[:, None], Jl * weight[:, None]
-        H_xx = (wJx @ Jx.transpose(0, 2, 1)).astype(np.float64)
-        g_x = (wJx @ r[..., None])[..., 0].astype(np.float64)
+        # Products per pixel in single precision, their sums in double: a
+        # marker's fit does not depend on the others it is batched with.
+        Jx64, wJx64 = Jx.astype(np.float64), wJx.astype(np.float64)
+        H_xx = wJx64 @ Jx64.transpose(0, 2, 1)
+        g_x = (wJx64 @ r[..., None].astype(np.float64))[..., 0]
         # Per strip (S x 17 x strips): the side's unknowns against the bit
         # level (6) and the ground level (6); the levels' own 2 x 2 (3) and
         # gradient (2).
         terms = np.concatenate([wJx * Jl[:, :1], wJx * Jl[:, 1:], wJl * Jl, wJl[:, :1] * Jl[:, 1:],
                                 wJl * r[:, None]], axis=1)
-        sums = (terms @ in_strip).astype(np.float64)
+        sums = terms.astype(np.float64) @ in_strip
         a, c = sums[:, 0:6], sums[:, 6:12]
         g_l = sums[:, 15:17]
         # Levels a strip does not see (a neighbour beyond the band) have no
@@ -531,7 +534,7 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
 
     fitted = local(theta)
     used = weight > 0
-    residual = np.sqrt(np.sum(used * r * r, axis=1) / np.maximum(used.sum(axis=1), 1))
+    residual = np.sqrt(np.sum(used * r * r, axis=1, dtype=np.float64) / np.maximum(used.sum(axis=1), 1))
     contrast = fitted[:, 3] - fitted[:, 2]
     side_strip = np.arange(S)[:, None] * strips + strip
     strips_used = np.count_nonzero(np.bincount(side_strip[used], minlength=S * strips).reshape(S, strips), axis=1)

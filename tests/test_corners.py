@@ -148,7 +148,7 @@ def test_markers_refined_together_match_markers_refined_one_by_one(renderer, rng
     for marker, batch in zip(found, together):
         alone = refine_corners_on_edges(gray, marker.corners_px, CELLS)
         assert np.array_equal(alone.refined, batch.refined)
-        assert np.abs(alone.corners_px - batch.corners_px).max() < 2e-3
+        assert np.abs(alone.corners_px - batch.corners_px).max() < 1e-6
         assert batch.refined.all() and np.all(batch.blur_px < 0.6) and np.all(batch.residual < 10)
 
 
