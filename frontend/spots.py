@@ -298,10 +298,11 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     lines = _join(ground, edges, config, px)
     stripes = _consistent_width(_stripes(ground, lines, config, px))
     attachments = _attach(ground, stripes, config, px)
+    free = _free_separators(ground, stripes, attachments, config, px)
     widths = [st.width_px for st in stripes if st.b.support_px > 0]
     line_px = float(np.median(widths)) if widths else config.geometry.line_width_m * px
-    spots = _spots(ground, attachments, config, px, line_px)
-    return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments),
+    spots = _spots(ground, attachments, free, config, px, line_px)
+    return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
                           None if angle is None else math.degrees(angle),
                           tuple(np.array(s.ends()) for s in stripes))
 
@@ -565,6 +566,113 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
                      config.entrance_bridge_m * px)
 
 
+def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: list[_Attachment],
+                     config: SpotDetectorConfig, px: float) -> list[tuple[_Attachment, tuple[int, ...]]]:
+    """Separators whose back line is not seen (out of view, under a parked car): a
+    stripe of the separators' direction with a free end (paint stopping on asphalt in
+    view) on the line of another separator's entrance, a whole number of spot widths
+    along it. Each comes with the sides (+1, -1 along the row) that have a spot: a
+    neighbour one width over, or that place out of view (room for a spot)."""
+    if not attachments:
+        return []  # which way the separators run is known only from a back line
+    g = config.geometry
+    family = attachments[0].separator.family
+    used = {id(a.separator) for a in attachments}
+    width = g.width_m * px
+    lattice = config.size_tolerance_m * px
+    min_separator = max(config.min_separator_m, 2.0 * config.min_segment_m) * px
+    out_px = max(3.0, 0.15 * px)
+    ground_only = (ground.usable > 0) & (ground.binary == 0)
+    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+    candidates: list[_Attachment] = []
+    for s in stripes:
+        if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
+            continue
+        for t_end, sign in ((s.t1, 1.0), (s.t0, -1.0)):
+            # Faint paint carries the line on a little (no further: an end that wanders
+            # over asphalt could land on any row's line).
+            t_found = _line_end(ground, s, t_end, sign, t_end + sign * 0.3 * px, 0.1 * px)
+            end = s.at(t_found)
+            if not _usable_at(ground, (end + out_px * sign * s.d)[None, :])[0]:
+                continue  # the view stops there, not the paint
+            if not _on_asphalt(ground, s, end, sign, asphalt, px):
+                continue  # a light line on a car's body (its windscreen's edge, a trim)
+            toward_back = -sign * s.d
+            candidates.append(_Attachment(s, None, None, 0.0, False, float(t_found), toward_back))
+    if not candidates:
+        return []
+    known = [a for a in attachments if a.entrance_t is not None]
+    ends = {id(a): _entrance_point(ground, a) for a in candidates + known}
+    consistency = max(1.5, config.entrance_consistency_m * px)
+    accepted = []
+    for a in candidates:
+        toward = a.toward_back
+        across = np.array([-toward[1], toward[0]])
+        here = ends[id(a)]
+        partners = []  # (spot widths along the row, end point)
+        for b in candidates + known:
+            if b is a or b.separator is a.separator or b.toward_back @ toward < math.cos(math.radians(5.0)):
+                continue
+            along = float((ends[id(b)] - here) @ across)
+            k = round(along / width)
+            if k != 0 and abs(along - k * width) <= lattice:
+                partners.append((k, ends[id(b)]))
+        if not _on_entrance_line(here, toward, partners, consistency):
+            continue
+        steps = [k for k, _ in partners]
+        sides = []
+        for side in (-1, 1):
+            neighbour = here + side * width * across + 0.5 * g.depth_m * px * toward
+            if side in steps or not _usable_at(ground, (here + side * width * across)[None, :])[0] \
+                    or not _usable_at(ground, neighbour[None, :])[0]:
+                sides.append(side)
+        if sides:
+            accepted.append((a, tuple(sides)))
+    return accepted
+
+
+def _on_entrance_line(end: np.ndarray, toward: np.ndarray, partners, consistency_px: float) -> bool:
+    """Whether a separator's free end lies on the row's entrance line: within
+    `consistency_px` of the line through two other separators' ends (perspective
+    keeps it straight in the image), or, beside a single neighbour one spot width over,
+    at its depth (a pixel of perspective allowed)."""
+    for i, (k_i, p_i) in enumerate(partners):
+        for k_j, p_j in partners[i + 1:]:
+            if k_i == k_j:
+                continue
+            d = (p_j - p_i) / np.linalg.norm(p_j - p_i)
+            if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+                continue
+            if abs(float((end - p_i) @ np.array([-d[1], d[0]]))) <= consistency_px:
+                return True
+    return any(abs(k) == 1 and abs(float((p - end) @ toward)) <= consistency_px + 1.0 for k, p in partners)
+
+
+def _on_asphalt(ground: Preprocessed, stripe: _Stripe, end: np.ndarray, sign: float, asphalt: float,
+                px: float, tolerance: float = 20.0) -> bool:
+    """Whether a line ending at `end` (running on along sign * stripe.d) is paint on
+    asphalt: the ground (gray level `asphalt`) lies beyond its end, into the aisle, and
+    along at least one of its sides; a light line on a parked car's body has the car
+    round it."""
+    if not np.isfinite(asphalt):
+        return False
+    t = np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+    beyond = end[None, :] + sign * t[:, None] * stripe.d[None, :]
+    usable = _usable_at(ground, beyond)
+    if usable.sum() < 0.5 * len(t) or abs(float(np.median(_sample(ground.smooth, beyond[usable]))) - asphalt) > tolerance:
+        return False
+    normal = np.array([-stripe.d[1], stripe.d[0]])
+    along = np.linspace(stripe.t0, stripe.t1, max(5, int((stripe.t1 - stripe.t0) / 2.0)))
+    base = stripe.centre_p[None, :] + along[:, None] * stripe.d[None, :]
+    off = 0.5 * stripe.width_px + max(3.0, 0.15 * px)
+    sides = [base + side * off * normal[None, :] for side in (-1.0, 1.0)]
+    usable = [_usable_at(ground, points) for points in sides]
+    if min(u.mean() for u in usable) < 0.5:
+        return False  # along the border of the view: no telling what it is
+    return any(np.mean(np.abs(_sample(ground.smooth, points[u]) - asphalt) <= tolerance) >= 0.5
+               for points, u in zip(sides, usable))
+
+
 def _merge_back_lines(attachments: list[_Attachment], px: float) -> list[_Attachment]:
     """One back line per row: stripes of it found apart (a parked car over it splits
     its edges for longer than a gap is joined) are one line if their inner edges
@@ -758,8 +866,8 @@ def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: fl
     return kept
 
 
-def _spots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDetectorConfig,
-           px: float, line_px: float) -> list[DetectedSpot]:
+def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Attachment],
+           config: SpotDetectorConfig, px: float, line_px: float) -> list[DetectedSpot]:
     g = config.geometry
     width = g.width_m * px
     tol = config.size_tolerance_m * px
@@ -794,6 +902,12 @@ def _spots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
                 spot = _assemble(ground, members, back.d, config, px, refined)
                 if spot is not None:
                     spots.append(spot)
+    for a, sides in free:
+        across = np.array([-a.toward_back[1], a.toward_back[0]])
+        for side in sides:
+            spot = _assemble(ground, [(a, side)], across, config, px, refined)
+            if spot is not None:
+                spots.append(spot)
     return _merge_halves(spots, 0.3 * width)
 
 
@@ -976,7 +1090,8 @@ def _entrance(ground: Preprocessed, edge: _Edge, attachment: _Attachment, config
         sign = 1.0 if seen_fit.d @ away > 0 else -1.0
         t_end = _refine_end(ground, seen_fit, seen_fit.t_of(end), sign, stripe.width_px)
         end = fitted.at(fitted.t_of(seen_fit.at(t_end)))
-    if abs(attachment.inner.offset(end) - g.inner_depth_m * px) > config.entrance_tolerance_m * px:
+    if attachment.inner is not None and \
+            abs(attachment.inner.offset(end) - g.inner_depth_m * px) > config.entrance_tolerance_m * px:
         return None
     return end
 
