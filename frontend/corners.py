@@ -280,14 +280,30 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: "_Le
     # A band the image border cuts is not fitted.
     complete = np.all(lo >= 0, axis=1) & (hi[:, 0] <= w - 1) & (hi[:, 1] <= h - 1)
     lo, hi = np.clip(lo, 0, [w - 1, h - 1]), np.clip(hi, 0, [w - 1, h - 1])
-    gx, gy, owner = _band_pixels(a, d / d_length[:, None], n, d_length, across_px, lo, hi)
+    direction = d / d_length[:, None]
+    centre = a + 0.5 * d  # the side's middle in the image as given
+
+    def side_frame(x, y, side):
+        """(t, u) of image pixels (x, y) in the frames of the sides `side`."""
+        pixels = np.column_stack([x, y]).astype(np.float64)
+        if lens is not None:
+            pixels = lens.undistort(pixels, marker_s[side])
+        rel_x, rel_y = pixels[:, 0] - middle_s[side, 0], pixels[:, 1] - middle_s[side, 1]
+        return (rel_x * along_s[side, 0] + rel_y * along_s[side, 1],
+                rel_x * normal_s[side, 0] + rel_y * normal_s[side, 1])
+
+    # (t, u) as linear functions of the image pixel near each side (exact without
+    # a lens) and a bound on their error: the box's pixels outside the band (most
+    # of a slanted side's box) are ruled out row by row before the exact frame.
+    if lens is None:
+        zero = np.zeros((S, 1))
+        t_linear, u_linear = np.hstack([zero, along_s]), np.hstack([zero, normal_s])
+        error = np.full(S, 1e-6)
+    else:
+        t_linear, u_linear, error = _linear_side_frames(side_frame, centre, direction, n, d_length, across_px)
+    gx, gy, owner = _band_pixels(centre, ((t_linear, reach_s + error), (u_linear, half_s + error)), lo, hi)
     values = image[gy, gx].astype(np.float64)
-    pixels = np.column_stack([gx, gy]).astype(np.float64)
-    if lens is not None:
-        pixels = lens.undistort(pixels, marker_s[owner])
-    rel_x, rel_y = pixels[:, 0] - middle_s[owner, 0], pixels[:, 1] - middle_s[owner, 1]
-    t = rel_x * along_s[owner, 0] + rel_y * along_s[owner, 1]
-    u = rel_x * normal_s[owner, 0] + rel_y * normal_s[owner, 1]
+    t, u = side_frame(gx, gy, owner)
     reach = reach_s[owner]
     strips = np.clip(np.ceil(2 * reach / STRIP_PX), 3, MAX_STRIPS)
     position = (t + reach) / (2 * reach) * strips
@@ -310,35 +326,57 @@ def _bands(image: np.ndarray, corners: np.ndarray, cells_across: int, lens: "_Le
                   np.max(np.abs(along_s), axis=1) * stretch[marker_s], complete)
 
 
-#: Pixels are taken from each band's box only within this many pixels of the
-#: band's own (rotated) rectangle in the image as given: a side at 45 degrees
-#: fills a fifth of its box, and the lens moves the band's pixels by far less.
+def _linear_side_frames(side_frame, centre: np.ndarray, direction: np.ndarray, n: np.ndarray, length_px: np.ndarray,
+                        across_px: np.ndarray):
+    """Per side, (t, u) as linear functions of the image pixel about the side's
+    middle in the image, `centre` (each S x 3: value there, d/dx, d/dy, by
+    central differences of `side_frame`), and a bound on their error over the
+    band's rectangle in the image (`across_px` either side, widened by
+    _BAND_SLACK_PX): twice the largest at its corners, edge middles and ends,
+    plus 0.01 px (the lens is smooth, the error quadratic)."""
+    S = len(centre)
+    probes = centre[:, None] + np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    along = (np.array([CORNER_MARGIN, 0.5, 1 - CORNER_MARGIN])[None] - 0.5) * length_px[:, None]
+    along += np.array([-1.0, 0.0, 1.0])[None] * _BAND_SLACK_PX
+    across = np.array([-1.0, 0.0, 1.0])[None] * (across_px + _BAND_SLACK_PX)[:, None]
+    offsets = along[:, :, None, None] * direction[:, None, None] + across[:, None, :, None] * n[:, None, None]
+    checks = centre[:, None] + offsets.reshape(S, 9, 2)
+    points = np.concatenate([probes, checks], axis=1)  # S x 14 x 2
+    side = np.repeat(np.arange(S), points.shape[1])
+    t, u = (v.reshape(S, -1) for v in side_frame(points[..., 0].ravel(), points[..., 1].ravel(), side))
+    linear = [np.stack([w[:, 0], (w[:, 1] - w[:, 2]) / 2, (w[:, 3] - w[:, 4]) / 2], axis=1) for w in (t, u)]
+    rel = checks - centre[:, None]
+    error = np.zeros(S)
+    for w, f in zip((t, u), linear):
+        guess = f[:, :1] + f[:, 1:2] * rel[..., 0] + f[:, 2:3] * rel[..., 1]
+        error = np.maximum(error, np.abs(guess - w[:, 5:]).max(axis=1))
+    return linear[0], linear[1], 2.0 * error + 0.01
+
+
+#: The lens's error bound is measured over the band's rectangle in the image
+#: widened by this many pixels (the band in the undistorted image lies within it).
 _BAND_SLACK_PX = 2.0
 
 
-def _band_pixels(a: np.ndarray, direction: np.ndarray, n: np.ndarray, length_px: np.ndarray, across_px: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _band_pixels(centre: np.ndarray, slabs, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Columns, rows and owning band of the pixels of S bands' boxes (lo..hi,
-    inclusive) that lie within _BAND_SLACK_PX of the rectangle from
-    CORNER_MARGIN to 1 - CORNER_MARGIN along the side from `a` (unit
-    `direction`, `length_px` long) and `across_px` either side of it (unit
-    normal `n`); band by band, row by row, columns ascending (the boxes' order)."""
+    inclusive) inside every slab: (f, bound), f S x 3 a linear function of
+    the pixel (value at `centre`, d/dx, d/dy) whose magnitude is at most
+    `bound` (S); band by band, row by row, columns ascending (the boxes' order)."""
     rows = hi[:, 1] - lo[:, 1] + 1
-    band = np.repeat(np.arange(len(a)), rows)
+    band = np.repeat(np.arange(len(centre)), rows)
     y = (lo[band, 1] + np.arange(band.size) - np.repeat(np.cumsum(rows) - rows, rows)).astype(np.float64)
     x_lo = lo[band, 0].astype(np.float64)
     x_hi = hi[band, 0].astype(np.float64)
-    # Along the side and across it, a pixel's coordinate is c0 + c1 * x on row y.
-    slabs = ((direction, CORNER_MARGIN * length_px - _BAND_SLACK_PX, (1 - CORNER_MARGIN) * length_px + _BAND_SLACK_PX),
-             (n, -across_px - _BAND_SLACK_PX, across_px + _BAND_SLACK_PX))
-    for axis, low, high in slabs:
-        c1 = axis[band, 0]
-        c0 = (y - a[band, 1]) * axis[band, 1] - a[band, 0] * c1
-        low, high = low[band], high[band]
+    for f, bound in slabs:
+        # On row y, f is c0 + c1 * x.
+        c1 = f[band, 1]
+        c0 = f[band, 0] + f[band, 2] * (y - centre[band, 1]) - c1 * centre[band, 0]
+        high = bound[band]
         flat = np.abs(c1) < 1e-9
         safe = np.where(flat, 1.0, c1)
-        e1, e2 = (low - c0) / safe, (high - c0) / safe
-        inside = (c0 >= low) & (c0 <= high)
+        e1, e2 = (-high - c0) / safe, (high - c0) / safe
+        inside = np.abs(c0) <= high
         x_lo = np.maximum(x_lo, np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(e1, e2)))
         x_hi = np.minimum(x_hi, np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(e1, e2)))
     start = np.ceil(x_lo)

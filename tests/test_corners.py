@@ -140,6 +140,32 @@ def test_the_camera_takes_the_lens_bend_out_of_large_markers(renderer, camera_mo
     assert _rms(plain["distance"]) > 2 * _rms(lens["distance"])
 
 
+@pytest.mark.parametrize("with_lens", [False, True])
+def test_band_pixels_ruled_out_row_by_row_are_only_those_the_exact_test_rejects(renderer, camera_model, rng,
+                                                                                monkeypatch, with_lens):
+    # 70 px markers at 960 px, through the lens (its linear stand-in's error bound
+    # matters most there) and without: the corners from every pixel of each band's
+    # box, as the fit took them before, are the same.
+    import frontend.corners as corners
+
+    image, _ = _flight_frame(renderer, rng, 70)
+    found = _detector("none").detect(image).markers
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    camera = camera_model if with_lens else None
+    quick = refine_markers_on_edges(gray, [m.corners_px for m in found], CELLS, camera)
+
+    def whole_boxes(centre, slabs, lo, hi):
+        no_slabs = [(np.zeros_like(f), np.ones(len(centre))) for f, _ in slabs]
+        return band_pixels(centre, no_slabs, lo, hi)
+
+    band_pixels = corners._band_pixels
+    monkeypatch.setattr(corners, "_band_pixels", whole_boxes)
+    slow = refine_markers_on_edges(gray, [m.corners_px for m in found], CELLS, camera)
+    assert len(found) >= 8
+    for a, b in zip(quick, slow):
+        assert np.array_equal(a.refined, b.refined) and np.array_equal(a.corners_px, b.corners_px)
+
+
 def test_markers_refined_together_match_markers_refined_one_by_one(renderer, rng):
     image, truth = _flight_frame(renderer, rng, 17)
     found = _detector("none").detect(image).markers
