@@ -207,34 +207,48 @@ def smooth_chunked(
     spans = _target_spans(ordered, site, target_gps)
     plan = plan_chunks(len(ordered), options.chunk_frames, options.chunk_overlap_frames)
 
-    carry: _Carry | None = None
-    results: list[tuple[Chunk, _ChunkResult]] = []
-    worker = _Reports(_parallel_reports(parallel) and len(plan) > 1)
-    hand_over_s: dict[Chunk, float] = {}
-    for chunk in plan:
+    def inputs(chunk: Chunk, carry: _Carry | None):
         part = ordered[chunk.first:chunk.end]
         inside = {f.frame for f in part}
         given = {f: T for f, T in (initial_world_T_cam or {}).items() if f in inside}
         if carry is not None:
             given.update(carry.cameras)
+        aids = dict(homographies=[h for h in homographies if h.frame_a in inside and h.frame_b in inside],
+                    target_gps=target_gps, camera_gps=camera_gps)
+        return part, given, aids
+
+    carry: _Carry | None = None
+    results: list[tuple[Chunk, _ChunkResult]] = []
+    worker = _Reports(_parallel_reports(parallel) and len(plan) > 1)
+    hand_over_s: dict[Chunk, float] = {}
+    prebuilt = None
+    for index, chunk in enumerate(plan):
+        part, given, aids = inputs(chunk, carry)
         handover = ordered[chunk.handover].frame if chunk.handover < len(ordered) else None
-        solved = _solve_chunk(
-            part, site, camera, options, given, carry, spans,
-            homographies=[h for h in homographies if h.frame_a in inside and h.frame_b in inside],
-            target_gps=target_gps, camera_gps=camera_gps)
+        solved = _solve_chunk(part, site, camera, options, given, carry, spans, prebuilt=prebuilt, **aids)
+        prebuilt = None
+        results.extend(worker.collect())
         if isinstance(solved, _ChunkResult):
             # A chunk that could not be solved hands on what the chunks before it knew.
-            results.extend(worker.collect())
             results.append((chunk, solved))
             continue
-        # The report (covariances, states) needs only this chunk's optimum: it runs
-        # beside the next chunk's solve, which needs only the hand-over below.
-        results.extend(worker.collect())
-        worker.submit(chunk, solved, options, handover, last=handover is None)
-        if handover is not None:
-            started = time.perf_counter()
-            carry = _carry_forward(solved, handover, carry)
-            hand_over_s[chunk] = time.perf_counter() - started
+        # The hand-over's marginal and the report (covariances, states) need only this
+        # chunk's optimum: they run beside the next chunk's build and solve.
+        worker.submit(chunk, solved, options, handover, carry)
+        if handover is None:
+            continue
+        started = time.perf_counter()
+        expected = _expected_carry(solved, handover, carry)
+        built_at = time.perf_counter()
+        next_part, next_given, next_aids = inputs(plan[index + 1], expected)
+        built = _build(next_part, site, camera, options, next_given, expected, spans, **next_aids)
+        build_s = time.perf_counter() - built_at
+        carry = _with_marginal(expected, worker.marginal(), solved.values)
+        if built[2] is not None and carry.prior is not None and carry.prior_keys == expected.prior_keys:
+            built[2].push_back(carry.prior)
+            prebuilt = (built, build_s)
+        # else: the past was singular or otherwise shaped; the next chunk is built again from the carry.
+        hand_over_s[chunk] = time.perf_counter() - started - build_s
     results.extend(worker.collect())
     results = [(c, replace(r, timings_s={**r.timings_s, "hand_over": hand_over_s[c]}) if c in hand_over_s else r)
                for c, r in results]
@@ -279,12 +293,16 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, homo
     problem = replace(problem, target_frames=target_frames)
     if not problem.camera_frames or not problem.features_seen:
         return problem, None, None, None
-    initial = graphs.initial_values(problem, given, options)
+    # The markers where the chunk before put them (not the 5 cm survey): the new
+    # frames' cameras start within pixel noise of their optimum.
+    known = None if carry is None else {gtsam.Symbol(int(k)).index(): carry.seeds.atPose3(int(k))
+                                        for k in carry.seeds.keys() if chr(gtsam.Symbol(int(k)).chr()) == "l"}
+    initial = graphs.initial_values(problem, given, options, known)
     if carry is not None:
         _seed(initial, carry, problem)
     carried_twists = carry.prior_keys if carry is not None else frozenset()
     graph, projections = graphs.build_graph(problem, initial, options, carried_twists)
-    if carry is not None and carry.prior is not None:
+    if carry is not None:
         # A marker carried but not seen here keeps its pose, corner ties and survey prior.
         for m in _carried_markers(carry) - set(problem.features_seen):
             pose_key = keys.feature_key(m)
@@ -292,7 +310,8 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, homo
             graph.push_back(factors.feature_prior(m, site.feature_markers[m], factors.yaw_of(initial.atPose3(pose_key)),
                                                   options))
             graph.push_back(factors.rigid_corners(pose_key, corner_keys, site.marker_size_m))
-        graph.push_back(carry.prior)
+        if carry.prior is not None:  # last: the hand-over finds it there (an expected carry adds it when known)
+            graph.push_back(carry.prior)
     return problem, initial, graph, projections
 
 
@@ -354,13 +373,18 @@ class _Solved:
 
 
 def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Carry | None,
-                 spans, *, homographies, target_gps, camera_gps) -> _Solved | _ChunkResult:
+                 spans, *, homographies, target_gps, camera_gps, prebuilt=None) -> _Solved | _ChunkResult:
     """smoother.smooth's steps on one chunk up to its optimum (build, optimise,
-    gate); a _ChunkResult without states when it cannot be solved."""
+    gate); a _ChunkResult without states when it cannot be solved. `prebuilt`:
+    (what _build returns for these inputs, the seconds it took), built already."""
     started = time.perf_counter()
     build = (site, camera, options)
     aids = dict(homographies=homographies, target_gps=target_gps, camera_gps=camera_gps)
-    problem, initial, graph, projections = _build(part, *build, given, carry, spans, **aids)
+    if prebuilt is not None:
+        (problem, initial, graph, projections), build_s = prebuilt
+        started -= build_s
+    else:
+        problem, initial, graph, projections = _build(part, *build, given, carry, spans, **aids)
     span = f"frames {part[0].frame}-{part[-1].frame}"
     if graph is None:
         return _empty(f"{span}: no feature marker seen")
@@ -475,57 +499,76 @@ def _parallel_reports(parallel: bool | None) -> bool:
 
 
 class _Reports:
-    """Chunk reports, each in a forked child while the parent solves the next chunk,
-    or inline. GTSAM's Python calls hold the GIL (measured: a Python thread stalls
-    while eliminate runs), so a thread would not run beside the solve; a forked
-    child shares the chunk's graph and optimum copy-on-write, with nothing to
-    serialise but the report coming back (numpy arrays in frozen dataclasses).
-    At most one child at a time (two cores: the solve and one report), so memory
-    holds at most two chunks' graphs. The last chunk's report runs inline: nothing
-    is left to overlap it with."""
+    """Each solved chunk's hand-over marginal and report, in a forked child while the
+    parent builds and solves the next chunk, or inline. GTSAM's Python calls hold the
+    GIL (measured: a Python thread stalls while eliminate runs), so a thread would
+    not run beside the solve; a forked child shares the chunk's graph and optimum
+    copy-on-write, with nothing to serialise but what comes back (numpy arrays in
+    frozen dataclasses): the marginal first, which the next chunk's solve waits
+    for, then the report. At most one child at a time (two cores: the solve and
+    one child), so memory holds at most two chunks' graphs. The last chunk runs
+    inline: nothing is left to overlap it with. Either way the same functions run
+    on the same graph and values: the same numbers, to the bit."""
 
     def __init__(self, forked: bool):
         self._forked = forked
         self._pending: list = []
 
-    def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None, last: bool):
-        if not self._forked or last:
-            self._pending.append((chunk, _report_chunk(solved, options, handover), None))
+    def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None,
+               carried_in: _Carry | None) -> None:
+        job = (solved, options, handover, carried_in)
+        if not self._forked or handover is None:
+            self._pending.append((chunk, job, None))
             return
         context = multiprocessing.get_context("fork")
         receiver, sender = context.Pipe(duplex=False)
 
-        def report() -> None:
+        def work() -> None:
             try:
-                sender.send(("ok", _report_chunk(solved, options, handover)))
+                sender.send(("marginal", _past_marginal(solved, handover, carried_in)))
+                sender.send(("report", _report_chunk(solved, options, handover)))
             except BaseException:  # noqa: BLE001 - the parent re-raises it with the traceback
                 sender.send(("error", traceback.format_exc()))
 
-        child = context.Process(target=report, daemon=True)
+        child = context.Process(target=work, daemon=True)
         child.start()
         sender.close()
-        self._pending.append((chunk, (child, receiver, solved, options, handover), True))
+        self._pending.append((chunk, job, (child, receiver)))
+
+    def marginal(self) -> _Marginal | None:
+        """The hand-over marginal of the chunk submitted last."""
+        chunk, (solved, _, handover, carried_in), forked = self._pending[-1]
+        if forked is not None:
+            received, marginal = self._receive(chunk, forked[1])
+            if received:
+                return marginal
+        return _past_marginal(solved, handover, carried_in)
 
     def collect(self) -> list[tuple[Chunk, _ChunkResult]]:
         """Every report submitted so far, waiting for a child still at work."""
         done = []
-        for chunk, item, forked in self._pending:
-            if not forked:
-                done.append((chunk, item))
-                continue
-            child, receiver, solved, options, handover = item
-            try:
-                kind, value = receiver.recv()
-            except EOFError:  # the child died without a word (killed): report here instead
-                kind, value = "ok", _report_chunk(solved, options, handover)
-            finally:
+        for chunk, (solved, options, handover, _), forked in self._pending:
+            received, result = False, None
+            if forked is not None:
+                child, receiver = forked
+                received, result = self._receive(chunk, receiver)
                 receiver.close()
                 child.join()
-            if kind == "error":
-                raise RuntimeError(f"the report of chunk {chunk} failed in its worker process:\n{value}")
-            done.append((chunk, value))
+            done.append((chunk, result if received else _report_chunk(solved, options, handover)))
         self._pending = []
         return done
+
+    @staticmethod
+    def _receive(chunk: Chunk, receiver) -> tuple[bool, object]:
+        """(True, the child's next message), or (False, None) when it died without a
+        word (killed): the parent then does that work itself."""
+        try:
+            kind, value = receiver.recv()
+        except (EOFError, OSError):
+            return False, None
+        if kind == "error":
+            raise RuntimeError(f"the worker process of chunk {chunk} failed:\n{value}")
+        return True, value
 
 
 def _empty(reason: str, status: str = NO_DATA, iterations: int = 0) -> _ChunkResult:
@@ -550,12 +593,19 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
 # The hand-over
 
 
-def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Carry:
-    """The marginal of the factors before `handover` on the flight-wide variables and
-    the states at the hand-over (see the module docstring), and the seeds of the
-    next chunk's overlap. `carried_in`: the carry this chunk started from (its
-    prior, the graph's last factor, is part of the past)."""
-    graph, values, problem = solved.graph, solved.values, solved.problem
+@dataclass(frozen=True)
+class _Marginal:
+    """A Gaussian on the tangent spaces of `order`'s variables about a solution, as a
+    square root: information R^T R, linear term R^T d (numpy: it crosses processes)."""
+
+    order: tuple[int, ...]
+    R: np.ndarray
+    d: np.ndarray
+
+
+def _shared_keys(problem, handover: int) -> set[int]:
+    """The states at the hand-over the next chunk shares: its first camera and each
+    target's pose and twist at `handover`."""
     later_cameras = [f for f in problem.camera_frames if f >= handover]
     shared = set()
     if later_cameras:
@@ -563,6 +613,16 @@ def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) ->
     for t, frames in problem.target_frames.items():
         if handover in frames:
             shared.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
+    return shared
+
+
+def _past_marginal(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Marginal | None:
+    """The marginal of the factors before `handover` on the flight-wide variables and
+    the states at the hand-over (see the module docstring); None when the past is
+    singular or tells nothing. `carried_in`: the carry this chunk started from (its
+    prior, the graph's last factor, is part of the past)."""
+    graph, values, problem = solved.graph, solved.values, solved.problem
+    shared = _shared_keys(problem, handover)
     frame_of = _frame_lookup(problem)
     carried_prior = graph.size() - 1 if carried_in is not None and carried_in.prior is not None else None
     before = gtsam.NonlinearFactorGraph()
@@ -572,6 +632,7 @@ def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) ->
     projections = solved.projections
     first_projection = projections[0][1] if projections else graph.size()
     after_projections = projections[-1][1] + keys.CORNERS if projections else graph.size()
+
     def past(indices) -> None:
         for i in indices:
             factor = graph.at(i)
@@ -585,6 +646,29 @@ def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) ->
                 before.push_back(graph.at(i))
     past(range(after_projections, graph.size()))
 
+    involved = {int(k) for k in before.keyVector()}
+    kept = {k for k in involved if k in shared or (frame_of(k) is None and chr(gtsam.Symbol(k).chr()).lower() in "ck")}
+    try:
+        linear = before.linearize(values)
+        full = solved.elimination
+        eliminated = [k for k in (full.at(i) for i in range(full.size())) if k in involved and k not in kept]
+        _, remaining = linear.eliminatePartialMultifrontal(gtsam.Ordering(eliminated))
+        return _square_root(gtsam.HessianFactor(remaining))
+    except RuntimeError:
+        # A singular past (nothing fixes some state): start the next chunk afresh,
+        # its own priors in place; the past's information is lost, not invented.
+        return None
+
+
+def _expected_carry(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Carry:
+    """Everything the next chunk takes from this one except the marginal itself: the
+    seeds of its overlap, its cameras there, and the keys the marginal will hold
+    when it can be computed (the shared states a factor of the past reaches, the
+    corners of every feature marker seen before the hand-over or carried in, the
+    calibration when refined), so that the next chunk can be built while the
+    marginal is computed; `_with_marginal` checks the keys."""
+    values, problem = solved.values, solved.problem
+    frame_of = _frame_lookup(problem)
     seeds = gtsam.Values()
     cameras = {}
     for key in values.keys():
@@ -600,24 +684,50 @@ def _carry_forward(solved: _Solved, handover: int, carried_in: _Carry | None) ->
                 seeds.insert(key, values.atPose3(key))
             elif name == "v":
                 seeds.insert(key, values.atVector(key))
+    expected = set()
+    if any(f < handover for f in problem.camera_frames):  # the camera walk reaches the first camera after
+        expected.update(k for k in _shared_keys(problem, handover) if chr(gtsam.Symbol(k).chr()) == "x")
+    for t, frames in problem.target_frames.items():
+        if handover in frames and frames[0] < handover:  # the motion model runs into h
+            expected.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
+    past_projections = [o for o, _ in solved.projections if o.frame < handover]
+    for m in {o.marker_index for o in past_projections if not o.is_target}:
+        expected.update(keys.feature_corner_key(m, k) for k in range(keys.CORNERS))
+    if carried_in is not None:
+        expected.update(k for k in carried_in.prior_keys if chr(gtsam.Symbol(k).chr()).lower() in "ck")
+    if values.exists(keys.calibration_key()) and (past_projections or keys.calibration_key() in expected):
+        expected.add(keys.calibration_key())
+    expected_keys = frozenset(expected)
+    return _Carry(None, expected_keys, values.extract(sorted(expected_keys)), seeds, cameras)
 
-    prior, prior_keys, linearization = None, frozenset(), gtsam.Values()
-    involved = {int(k) for k in before.keyVector()}
-    kept = {k for k in involved if k in shared or (frame_of(k) is None and chr(gtsam.Symbol(k).chr()).lower() in "ck")}
-    try:
-        linear = before.linearize(values)
-        full = solved.elimination
-        eliminated = [k for k in (full.at(i) for i in range(full.size())) if k in involved and k not in kept]
-        _, remaining = linear.eliminatePartialMultifrontal(gtsam.Ordering(eliminated))
-        marginal = gtsam.HessianFactor(remaining)
-        linearization = values.extract([int(k) for k in marginal.keys()])
-        prior = marginal_prior(marginal, linearization)
-        prior_keys = frozenset(int(k) for k in marginal.keys()) if prior is not None else frozenset()
-    except RuntimeError:
-        # A singular past (nothing fixes some state): start the next chunk afresh,
-        # its own priors in place; the past's information is lost, not invented.
-        prior, prior_keys, linearization = None, frozenset(), gtsam.Values()
-    return _Carry(prior, prior_keys, linearization, seeds, cameras)
+
+def _with_marginal(expected: _Carry, marginal: _Marginal | None, values: gtsam.Values) -> _Carry:
+    """The carry with its marginal as a prior (None: a singular past, nothing carried);
+    its keys are the marginal's, which the caller compares with the expected ones."""
+    if marginal is None:
+        return replace(expected, prior=None, prior_keys=frozenset(), linearization=gtsam.Values())
+    prior_keys = frozenset(marginal.order)
+    linearization = expected.linearization if prior_keys == expected.prior_keys else values.extract(list(marginal.order))
+    return replace(expected, prior=_prior_from_root(marginal, linearization), prior_keys=prior_keys,
+                   linearization=linearization)
+
+
+def _square_root(marginal: gtsam.HessianFactor) -> _Marginal | None:
+    """The marginal's information and linear term as a square root (None when empty)."""
+    order = tuple(int(k) for k in marginal.keys())
+    if not order:
+        return None
+    augmented = marginal.augmentedInformation()
+    n = augmented.shape[0] - 1
+    information, linear = augmented[:n, :n], augmented[:n, n]
+    # Eigen, not Cholesky: without the survey priors (every chunk has its own) the
+    # past's marginal leaves the site's datum free, a singular information matrix.
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (information + information.T))
+    keep = eigenvalues > 1e-12 * max(float(eigenvalues[-1]), 1e-300)
+    if not np.any(keep):
+        return None
+    root = np.sqrt(eigenvalues[keep])
+    return _Marginal(order, root[:, None] * vectors[:, keep].T, (vectors[:, keep].T @ linear) / root)
 
 
 def marginal_prior(marginal: gtsam.HessianFactor, linearization: gtsam.Values) -> gtsam.CustomFactor | None:
@@ -631,21 +741,14 @@ def marginal_prior(marginal: gtsam.HessianFactor, linearization: gtsam.Values) -
     35-40), 0-5 % with the Jacobian. The markers now travel as world points (see
     the module docstring); the camera's and targets' poses at the hand-over keep
     the Jacobian. None when the marginal is empty."""
-    order = [int(k) for k in marginal.keys()]
-    if not order:
-        return None
-    augmented = marginal.augmentedInformation()
-    n = augmented.shape[0] - 1
-    information, linear = augmented[:n, :n], augmented[:n, n]
-    # Eigen, not Cholesky: without the survey priors (every chunk has its own) the
-    # past's marginal leaves the site's datum free, a singular information matrix.
-    eigenvalues, vectors = np.linalg.eigh(0.5 * (information + information.T))
-    keep = eigenvalues > 1e-12 * max(float(eigenvalues[-1]), 1e-300)
-    if not np.any(keep):
-        return None
-    root = np.sqrt(eigenvalues[keep])
-    R = root[:, None] * vectors[:, keep].T
-    d = (vectors[:, keep].T @ linear) / root
+    root = _square_root(marginal)
+    return None if root is None else _prior_from_root(root, linearization)
+
+
+def _prior_from_root(root: _Marginal, linearization: gtsam.Values) -> gtsam.CustomFactor:
+    """marginal_prior's factor from the marginal's square root."""
+    order, R, d = list(root.order), root.R, root.d
+    n = R.shape[1]
     dims = linearization.dims()
     columns, start = [], 0
     for key in order:
@@ -677,7 +780,7 @@ def marginal_prior(marginal: gtsam.HessianFactor, linearization: gtsam.Values) -
                 jacobians[i] = R[:, cols] if H is None else R[:, cols] @ H
         return R @ delta - d
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(int(np.sum(keep))), order, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), order, error)
 
 
 def _frame_lookup(problem):

@@ -29,6 +29,7 @@ which is 1 + O(k3 r^6), well below a percent in the image.
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import gtsam
@@ -177,14 +178,21 @@ def cal3ds2_pixels(camera: CameraModel, points_px) -> np.ndarray:
 def rigid_corners(marker_pose_key: int, world_corner_keys: Sequence[int], size_m: float) -> gtsam.NonlinearFactorGraph:
     """Tie a marker's four world corners to its pose: world_T_marker^-1 W_k = c_k."""
     graph = gtsam.NonlinearFactorGraph()
-    for world_key, corner in zip(world_corner_keys, marker_corners_local(size_m)):
-        distance = float(np.linalg.norm(corner))
-        graph.add(
-            gtsam.BearingRangeFactor3D(
-                marker_pose_key, world_key, gtsam.Unit3(corner), distance, noise.rigid_corner_noise(distance)
-            )
-        )
+    for world_key, (bearing, distance, model) in zip(world_corner_keys, _rigid_ties(float(size_m))):
+        graph.add(gtsam.BearingRangeFactor3D(marker_pose_key, world_key, bearing, distance, model))
     return graph
+
+
+@functools.lru_cache(maxsize=16)
+def _rigid_ties(size_m: float) -> tuple:
+    """(bearing, range m, noise) of each corner of a marker of that size: the same
+    for every marker and frame, made once (GTSAM's measurements and models are
+    immutable, so factors may share them)."""
+    ties = []
+    for corner in marker_corners_local(size_m):
+        distance = float(np.linalg.norm(corner))
+        ties.append((gtsam.Unit3(corner), distance, noise.rigid_corner_noise(distance)))
+    return tuple(ties)
 
 
 def corner_projections(
@@ -274,12 +282,14 @@ def target_motion(
 def camera_walk(frames: Sequence[int], stamps_ns: Sequence[int], options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
     """Random walk between consecutive camera poses, sized by the time between them."""
     graph = gtsam.NonlinearFactorGraph()
+    identity = gtsam.Pose3()
+    # A steady frame rate repeats the same interval: one model per interval.
+    models: dict[int, gtsam.noiseModel.Base] = {}
     for (f0, s0), (f1, s1) in zip(zip(frames, stamps_ns), zip(frames[1:], stamps_ns[1:])):
-        graph.add(
-            gtsam.BetweenFactorPose3(
-                keys.camera_key(f0), keys.camera_key(f1), gtsam.Pose3(), noise.camera_walk_noise((s1 - s0) * 1e-9, options)
-            )
-        )
+        model = models.get(s1 - s0)
+        if model is None:
+            model = models[s1 - s0] = noise.camera_walk_noise((s1 - s0) * 1e-9, options)
+        graph.add(gtsam.BetweenFactorPose3(keys.camera_key(f0), keys.camera_key(f1), identity, model))
     return graph
 
 

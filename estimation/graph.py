@@ -365,8 +365,11 @@ _YAW_SAMPLES = 30
 
 
 def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
-                    ground_plane_z_m: float = 0.0) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
+                    ground_plane_z_m: float = 0.0, known_markers: Mapping[int, gtsam.Pose3] | None = None,
+                    ) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
     """A world_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
+    `known_markers` (feature marker index -> world_T_marker, e.g. the previous
+    chunk's solution) place those markers' corners instead of the survey and yaws.
 
     The caller's poses are kept. Other frames: a homography from the centres of
     >= 4 feature markers (or, when no frame has four, from one marker's corners
@@ -399,10 +402,13 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
     if not yaws and problem.features_seen:
         yaws = _bootstrap_yaws(problem, by_frame, plane_z)
     local = factors.marker_corners_local(site.marker_size_m)
+    known_poses = {m: pose for m, pose in (known_markers or {}).items() if m in problem.features_seen}
+    known_yaws = {m: factors.yaw_of(pose) for m, pose in known_poses.items()}
+    yaws.update(known_yaws)
     placed: dict[int, frozenset] = {}
     while True:
-        corners_xy = {m: np.array([factors.planar_pose(site.feature_markers[m].site_t_marker, yaw).transformFrom(c)[:2]
-                                   for c in local]) for m, yaw in yaws.items()}
+        corners_xy = {m: np.array([known_poses.get(m, factors.planar_pose(site.feature_markers[m].site_t_marker, yaw))
+                                   .transformFrom(c)[:2] for c in local]) for m, yaw in yaws.items()}
         jobs = []
         for frame, seen in by_frame.items():
             known = [o for o in seen if o.marker_index in yaws]
@@ -415,6 +421,7 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
         cameras.update(_homography_cameras(jobs, plane_z))
         before = set(yaws)
         yaws.update(_feature_yaws(problem, by_frame, cameras))
+        yaws.update(known_yaws)
         if set(yaws) == before:
             break
     _carry_along_homographies(problem, cameras, ground_plane_z_m)
@@ -558,11 +565,13 @@ def _fill_from_nearest(frames: Sequence[int], poses: dict, stamps_ns: Mapping[in
             poses[frame] = poses[known[int(np.argmin(np.abs(known_stamps - stamps_ns[frame])))]]
 
 
-def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, options: SmootherOptions) -> gtsam.Values:
-    """A guess for every variable of `build_graph` (given: world_T_cam per frame, e.g. PnP)."""
+def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, options: SmootherOptions,
+                   known_markers: Mapping[int, gtsam.Pose3] | None = None) -> gtsam.Values:
+    """A guess for every variable of `build_graph` (given: world_T_cam per frame, e.g. PnP;
+    known_markers: feature marker index -> world_T_marker, as initial_cameras takes it)."""
     site, camera = problem.site, problem.camera
     values = gtsam.Values()
-    cameras, yaws = initial_cameras(problem, given, options.ground_plane_z_m)
+    cameras, yaws = initial_cameras(problem, given, options.ground_plane_z_m, known_markers)
     if not cameras and problem.camera_frames:
         # Nothing to anchor a guess to: a camera high above the first marker, looking down.
         centre = site.feature_markers[problem.features_seen[0]].site_t_marker if problem.features_seen else np.zeros(3)

@@ -253,8 +253,8 @@ def _inconsistent_detections(problem, projections, residuals_px, options: Smooth
     model that is off everywhere gates nothing). A misread id, a marker seen where it
     is not, or a swapped pair lands tens of sigmas off once the rest of the flight
     has placed the markers."""
-    rms = np.array([math.sqrt(np.mean(np.square(residuals))) / observation.sigma_px
-                    for (observation, _), residuals in zip(projections, residuals_px)])
+    sigma_px = np.array([observation.sigma_px for observation, _ in projections])
+    rms = np.sqrt(np.mean(np.square(residuals_px), axis=1)) / sigma_px if len(projections) else np.zeros(0)
     if len(rms) == 0:
         return ()
     finite = rms[np.isfinite(rms)]

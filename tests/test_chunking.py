@@ -219,3 +219,47 @@ def test_chunk_without_feature_markers_makes_the_flight_degenerate_and_hands_on_
     features = {f.marker_id: f for f in result.features}
     assert set(features) == {m.marker_id for m in flight.site.feature_markers}
     assert np.linalg.norm(features[12].site_t_marker - flight.true_markers[12][:3, 3]) < 3 * np.max(features[12].std_m)
+
+
+def test_reports_in_forked_children_equal_the_inline_ones_to_the_bit(surveyed_flight):
+    """The hand-over marginals and the chunk reports run in forked children beside the
+    next chunk's solve, or inline: the same functions on the same graphs."""
+    forked = smooth(surveyed_flight.frames, surveyed_flight.site, CAMERA, CHUNKED, parallel=True)
+    inline = smooth(surveyed_flight.frames, surveyed_flight.site, CAMERA, CHUNKED, parallel=False)
+    assert forked.status == inline.status == CONVERGED and forked.reason == inline.reason
+    assert forked.iterations == inline.iterations and forked.final_error == inline.final_error
+    for a, b in zip(forked.cameras, inline.cameras, strict=True):
+        assert a.frame == b.frame and a.reprojection_rms_px == b.reprojection_rms_px
+        np.testing.assert_array_equal(a.world_T_cam, b.world_T_cam)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+    for a, b in zip(forked.target("roller1").states, inline.target("roller1").states, strict=True):
+        np.testing.assert_array_equal(a.site_t_target, b.site_t_target)
+        np.testing.assert_array_equal(a.cov_site_t_target, b.cov_site_t_target)
+    for a, b in zip(forked.features, inline.features, strict=True):
+        np.testing.assert_array_equal(a.cov_site_t_marker, b.cov_site_t_marker)
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveyed_flight, refine):
+    """The next chunk is built while the hand-over marginal is computed, for the keys
+    _expected_carry predicts; a wrong prediction would cost a second build. Checked
+    on each hand-over of a flight, the calibration refined or not, and with the
+    roller unseen across the second hand-over."""
+    from estimation import chunking
+
+    options = replace(CHUNKED, refine_intrinsics=refine)
+    frames = _without_target(surveyed_flight.frames, 45, 60)
+    plan = plan_chunks(len(frames), options.chunk_frames, options.chunk_overlap_frames)
+    spans = chunking._target_spans(frames, surveyed_flight.site, None)
+    carry = None
+    for chunk in plan[:-1]:
+        part = list(frames[chunk.first:chunk.end])
+        given = dict(carry.cameras) if carry is not None else {}
+        solved = chunking._solve_chunk(part, surveyed_flight.site, CAMERA, options, given, carry, spans,
+                                       homographies=[], target_gps=None, camera_gps=None)
+        handover = frames[chunk.handover].frame
+        expected = chunking._expected_carry(solved, handover, carry)
+        marginal = chunking._past_marginal(solved, handover, carry)
+        assert frozenset(marginal.order) == expected.prior_keys
+        carry = chunking._with_marginal(expected, marginal, solved.values)
+        assert carry.prior is not None and carry.linearization is expected.linearization

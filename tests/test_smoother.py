@@ -403,3 +403,80 @@ def test_iteration_limit_is_reported_as_such(rng):
     assert result.status == MAX_ITERATIONS and result.iterations == 1
     assert "max_iterations=1" in result.reason
     assert result.ok and result.final_error < result.initial_error
+
+
+def _built_flight(rng, n_frames, **options):
+    from estimation import graph as graphs
+
+    flight = make_flight(rng, n_frames, pixel_sigma=0.3)
+    opts = SmootherOptions(pixel_sigma_px=0.3, **options)
+    problem = graphs.index_problem(flight.frames, flight.site, CAMERA, opts)
+    initial = graphs.initial_values(problem, None, opts)
+    graph, projections = graphs.build_graph(problem, initial, opts)
+    return flight, problem, initial, graph, projections
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine):
+    """smoother._corner_residuals_px projects every corner in numpy; each must be the
+    norm of its GTSAM factor's unwhitenedError (fixed Cal3DS2, and K(0) refined), at
+    a perturbed point so that the residuals are pixels, not noise."""
+    from estimation.smoother import _corner_residuals_px
+
+    _, problem, initial, graph, projections = _built_flight(rng, 12, refine_intrinsics=refine)
+    values = gtsam.Values(initial)
+    for frame in problem.camera_frames:
+        key = keys.camera_key(frame)
+        values.update(key, values.atPose3(key).retract(rng.normal(0, [0.01] * 3 + [0.2] * 3)))
+    calibration = None if refine else factors.cal3ds2(CAMERA)
+    ours = _corner_residuals_px(values, projections, calibration)
+    reference = np.array([[np.linalg.norm(graph.at(i).unwhitenedError(values)) for i in range(first, first + 4)]
+                          for _, first in projections])
+    assert ours.shape == (len(projections), 4) and np.median(reference) > 1.0
+    np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-9)
+
+
+def test_corner_behind_the_camera_has_an_infinite_residual(rng):
+    from estimation.smoother import _corner_residuals_px
+
+    _, problem, initial, _, projections = _built_flight(rng, 3)
+    values = gtsam.Values(initial)
+    flipped = problem.camera_frames[1]
+    pose = values.atPose3(keys.camera_key(flipped))
+    # Turned about its x axis by pi: every marker now lies behind it.
+    values.update(keys.camera_key(flipped), pose.compose(gtsam.Pose3(gtsam.Rot3.Rx(np.pi), np.zeros(3))))
+    residuals = _corner_residuals_px(values, projections, factors.cal3ds2(CAMERA))
+    behind = np.array([o.frame == flipped for o, _ in projections])
+    assert np.all(np.isinf(residuals[behind])) and np.all(np.isfinite(residuals[~behind]))
+
+
+def test_batched_homographies_equal_one_at_a_time_and_recover_the_camera(rng):
+    from estimation import graph as graphs
+
+    cases, truths = [], []
+    for count in (4, 4, 7, 24):
+        world_T_cam = factors.pose3_from_matrix(look_at(np.r_[rng.normal(0, 2, 2), 20.0], np.r_[rng.normal(0, 2, 2), 0.3]))
+        plane = rng.uniform(-8, 8, (count, 2))
+        in_camera = np.array([world_T_cam.transformTo(np.r_[xy, 0.3]) for xy in plane])
+        cases.append((plane, in_camera[:, :2] / in_camera[:, 2:]))
+        truths.append(world_T_cam.matrix())
+    for (plane, image), truth in zip(cases, truths):
+        H = graphs.homography_dlt(plane, image)
+        np.testing.assert_allclose(graphs.camera_from_homography(H, 0.3).matrix(), truth, atol=1e-8)
+    H, ok = graphs.homography_dlt_batch(np.stack([p for p, _ in cases[:2]]), np.stack([i for _, i in cases[:2]]))
+    poses, finite = graphs.cameras_from_homographies(H, 0.3)
+    assert np.all(ok) and np.all(finite)
+    np.testing.assert_allclose(poses, np.stack(truths[:2]), atol=1e-8)
+    collinear = np.c_[np.arange(5.0), np.arange(5.0)]
+    assert graphs.homography_dlt(collinear, collinear * 0.01) is None
+
+
+def test_vectorised_corner_sigmas_equal_the_per_detection_rule(rng):
+    from estimation import graph as graphs
+
+    options = SmootherOptions(pixel_sigma_px=0.3)
+    corners = np.array([rng.uniform(0, 40) + rng.uniform(0, 120, (4, 2)) for _ in range(50)])
+    ours = graphs.corner_sigmas_px(corners, options)
+    reference = [corner_sigma_px(MarkerDetection(1, c), options) for c in corners]
+    np.testing.assert_allclose(ours, reference, rtol=1e-12)
+    assert np.min(ours) >= 0.3 and np.max(ours) > 0.3
