@@ -188,6 +188,15 @@ class RoiDetector:
         # that a marker on the limit is not lost to the downscale (the full-resolution pass applies it).
         self._coarse_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._coarse_params.minMarkerPerimeterRate = params.minMarkerPerimeterRate / 2
+        # One adaptive threshold instead of OpenCV's several (3, 13 and 23 px by default):
+        # the middle window, about three cells of a marker at the coarse scale, shows the
+        # outlines the full-resolution pass then decodes with all of them. A 1920 px search
+        # costs 40 % as much; on the bench's 500-frame 4K flight the same markers are found
+        # (one more, in one frame).
+        windows = range(params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax + 1,
+                        max(1, params.adaptiveThreshWinSizeStep))
+        middle = windows[len(windows) // 2] if len(windows) else params.adaptiveThreshWinSizeMin
+        self._coarse_params.adaptiveThreshWinSizeMin = self._coarse_params.adaptiveThreshWinSizeMax = middle
         self._tracks: dict[int, list[_Sighting]] = {}
         self._last_search: int | None = None
         self._frames = self._searches = self._on_missing = self._regions = 0
@@ -209,9 +218,9 @@ class RoiDetector:
     def detect(self, image: np.ndarray, frame: int = 0, stamp_ns: int = 0,
                known_ids: Collection[int] | None = None,
                map_fn: Callable = map) -> FrameDetections:
-        gray = _gray(image)
         if self.full_frame.backend != "opencv":
-            return self.full_frame.detect(gray, frame, stamp_ns, known_ids)
+            return self.full_frame.detect(_gray(image), frame, stamp_ns, known_ids)
+        gray = _GrayPixels(image)
         height, width = gray.shape
         self._frames += 1
         self._pixels_total += float(width * height)
@@ -219,7 +228,7 @@ class RoiDetector:
         regions = [r for r, _, _ in expected]
         searched = False
         if self._last_search is None or frame - self._last_search >= self.roi.search_interval_frames:
-            regions += self._coarse_regions(gray)
+            regions += self._coarse_regions(gray.whole())
             searched = True
         found = self._search(gray, merge_regions(regions), map_fn)
         seen_ids = {marker_id for marker_id, _ in found}
@@ -227,7 +236,7 @@ class RoiDetector:
         if missing and not searched:
             self._on_missing += 1
             done = merge_regions(regions)
-            fresh = [r for r in merge_regions(self._coarse_regions(gray)) if not any(r == d for d in done)]
+            fresh = [r for r in merge_regions(self._coarse_regions(gray.whole())) if not any(r == d for d in done)]
             # A fresh box overlapping a searched one could decode a marker twice: keep the first copy.
             extra = self._search(gray, merge_regions(fresh), map_fn)
             found += [(i, c) for i, c in extra if not _same_marker(i, c, found)]
@@ -290,7 +299,7 @@ class RoiDetector:
                 regions.append(region)
         return regions
 
-    def _search(self, gray: np.ndarray, regions: list[Region], map_fn: Callable) -> list[tuple[int, np.ndarray]]:
+    def _search(self, gray: "_GrayPixels", regions: list[Region], map_fn: Callable) -> list[tuple[int, np.ndarray]]:
         self._regions += len(regions)
         self._pixels_searched += float(sum(r.area_px for r in regions))
         min_perimeter_px = self._min_perimeter_rate * max(gray.shape)
@@ -299,8 +308,8 @@ class RoiDetector:
             found += [(i, c) for i, c in part if _perimeter_px(c) >= min_perimeter_px]
         return found
 
-    def _decode(self, gray: np.ndarray, region: Region, min_perimeter_px: float) -> list[tuple[int, np.ndarray]]:
-        crop = gray[region.y0:region.y1, region.x0:region.x1]
+    def _decode(self, gray: "_GrayPixels", region: Region, min_perimeter_px: float) -> list[tuple[int, np.ndarray]]:
+        crop = gray.crop(region)
         # The whole image's perimeter limit in pixels, as a rate of the crop: without it a
         # crop decodes every small square of the ground texture (a crop's rate limit is
         # 20x smaller in pixels), and most of the region's time goes on them.
@@ -317,16 +326,11 @@ class RoiDetector:
         return [(int(i), c.reshape(4, 2).astype(np.float64) - self._shift_px + offset)
                 for i, c in zip(ids.ravel(), corners)]
 
-    def _refine(self, gray: np.ndarray, corners: list[np.ndarray], map_fn: Callable) -> list[np.ndarray]:
+    def _refine(self, pixels: "_GrayPixels", corners: list[np.ndarray], map_fn: Callable) -> list[np.ndarray]:
         if not self._edges or not corners:
             return corners
-        # Each marker's fit is its own (the same corners however they are grouped, to the
-        # bit), and numpy releases the GIL in the big array steps: two halves through
-        # map_fn take about half the wall time of one call, at the same CPU.
-        half = (len(corners) + 1) // 2
-        groups = [corners[:half], corners[half:]] if len(corners) > 1 else [corners]
-        refined = [r for part in map_fn(lambda g: refine_markers_on_edges(gray, g, self._cells_across, self._camera),
-                                        groups) for r in part]
+        gray = pixels.around(corners)
+        refined = refine_markers_on_edges(gray, corners, self._cells_across, self._camera)
         return [r.corners_px if r.refined.all() else self._corner_subpix(gray, c, r) for c, r in zip(corners, refined)]
 
     def _corner_subpix(self, gray: np.ndarray, start: np.ndarray, refined) -> np.ndarray:
@@ -378,6 +382,58 @@ def _perimeter_px(corners: np.ndarray) -> float:
 def _area_px(corners: np.ndarray) -> float:
     x, y = corners[:, 0], corners[:, 1]
     return float(0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+class _GrayPixels:
+    """The grey levels of one frame, converted from BGR only where they are read.
+
+    Between whole-frame searches a frame's regions cover 1-5 % of it: converting only
+    them (and the neighbourhoods of the markers found, for the edge refinement) saves
+    the 4K frame's colour conversion, 4-7 ms of CPU, on four frames of five. A pixel's
+    grey level is the same whichever box it is converted in."""
+
+    def __init__(self, image: np.ndarray):
+        self._source = np.asarray(image)
+        if self._source.dtype != np.uint8:
+            raise ValueError(f"image: expected 8-bit pixels (uint8), got {self._source.dtype}")
+        if self._source.ndim == 3 and self._source.shape[2] == 1:
+            self._source = self._source[:, :, 0]
+        if not (self._source.ndim == 2 or (self._source.ndim == 3 and self._source.shape[2] in (3, 4))):
+            raise ValueError(f"image: expected height x width (gray) or height x width x 3 (BGR), got shape "
+                             f"{self._source.shape}")
+        self.shape = self._source.shape[:2]
+        self._whole = self._source if self._source.ndim == 2 else None
+        self._canvas: np.ndarray | None = None
+
+    def whole(self) -> np.ndarray:
+        """The whole frame's grey levels."""
+        if self._whole is None:
+            self._whole = _gray(self._source)
+        return self._whole
+
+    def crop(self, region: Region) -> np.ndarray:
+        """The grey levels of `region`, also kept for around(); regions given to concurrent
+        calls must not overlap."""
+        if self._whole is not None:
+            return self._whole[region.y0:region.y1, region.x0:region.x1]
+        grey = _gray(self._source[region.y0:region.y1, region.x0:region.x1])
+        if self._canvas is None:
+            self._canvas = np.empty(self.shape, np.uint8)
+        self._canvas[region.y0:region.y1, region.x0:region.x1] = grey
+        return grey
+
+    def around(self, corners: list[np.ndarray]) -> np.ndarray:
+        """A frame-sized image whose grey levels are right near each of the markers
+        (4x2 corners): within a quarter side and 8 px of its corners, beyond the reach
+        of any edge band or corner window (elsewhere undefined)."""
+        if self._whole is not None:
+            return self._whole
+        height, width = self.shape
+        for quad in corners:
+            region = region_around(quad, _side_px(quad) / 4 + 8, width, height)
+            if region is not None:
+                self.crop(region)
+        return self._canvas if self._canvas is not None else self.whole()
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
