@@ -489,11 +489,13 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
     base = np.zeros((S, _LOCAL))
     base[:, 5] = cell - np.einsum("kj,mj->mk", T[:, 5], theta).reshape(S)  # the start's cell at the start's offsets
     levels = np.stack([np.repeat(ink[:, None], strips, axis=1), np.repeat(paper[:, None], strips, axis=1)], axis=1)
-    # Which strip each pixel is in, as a matrix: one product per side sums every
-    # strip's terms (the padding pixels are in no strip).
-    in_strip = np.zeros((S, strip.shape[1], strips))
-    side, pixel = np.nonzero(mask)
-    in_strip[side, pixel, strip[side, pixel]] = 1.0
+    # One bincount sums every strip's terms (in double precision, in pixel order:
+    # the padding's terms are zeros).
+    slots = ((np.arange(S)[:, None, None] * 17 + np.arange(17)[None, :, None]) * strips + strip[:, None, :]).ravel()
+
+    def strip_sums(terms):
+        return np.bincount(slots, weights=terms.ravel(), minlength=S * 17 * strips).reshape(S, 17, strips)
+
     weight = mask.astype(_PIXEL)
     damping = np.full(M, 1e-3)
     t32, u32, y32, wd32 = t.astype(_PIXEL), u.astype(_PIXEL), y.astype(_PIXEL), wd.astype(_PIXEL)
@@ -523,7 +525,7 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
         # gradient (2).
         terms = np.concatenate([wJx * Jl[:, :1], wJx * Jl[:, 1:], wJl * Jl, wJl[:, :1] * Jl[:, 1:],
                                 wJl * r[:, None]], axis=1)
-        sums = terms.astype(np.float64) @ in_strip
+        sums = strip_sums(terms)
         a, c = sums[:, 0:6], sums[:, 6:12]
         g_l = sums[:, 15:17]
         # Levels a strip does not see (a neighbour beyond the band) have no

@@ -6,8 +6,9 @@ a paving flight cover well under 1 % of the picture. `RoiDetector` keeps each
 marker's recent track in the image and, per frame:
 
 1. predicts every tracked marker's corners (constant image velocity from its
-   last two sightings) and searches a box round the prediction, padded by a
-   fraction of the marker's side and by its frame-to-frame motion;
+   last two sightings, as decoded: a pixel's accuracy is all a prediction
+   needs) and searches a box round the prediction, padded by a fraction of the
+   marker's side and by its frame-to-frame motion;
 2. searches the whole frame at a reduced scale (`coarse_width_px`) on a
    schedule (every `search_interval_frames`) and whenever a marker predicted
    wholly inside the picture is not found where expected (a new marker
@@ -19,11 +20,16 @@ marker's recent track in the image and, per frame:
    minMarkerPerimeterRate of the whole image), and refines all corners of the
    frame together on the edges of the full image (frontend.corners, with the
    camera as MarkerDetector does), so the corners are the full-frame ones.
+   Grey levels are converted from BGR only in the boxes searched (and the whole
+   frame for a whole-frame search).
 
-Boxes are searched through an injected `map_fn` (the builtin `map` by
-default; a thread pool's `map` in skygraph.frame_pipeline uses both cores:
-OpenCV releases the GIL). The detector is stateful (the tracks) and must see
-the frames of one video in order; it holds no image between calls.
+`detect()` is `finish(search())`: steps 1-3 up to the refinement, then the
+refinement, which may run on a frame while later frames are searched
+(skygraph.frame_pipeline does). Boxes are searched through an injected
+`map_fn` (the builtin `map` by default; a thread pool's `map` in
+skygraph.frame_pipeline uses both cores: OpenCV releases the GIL). The
+detector is stateful (the tracks) and must search the frames of one video in
+order; it holds no image between calls.
 
 The apriltag backend (pupil-apriltags) is searched full-frame on every frame:
 its corners need no refinement, but its region support is not written yet.
@@ -95,6 +101,21 @@ class Region:
 
     def union(self, other: "Region") -> "Region":
         return Region(min(self.x0, other.x0), min(self.y0, other.y0), max(self.x1, other.x1), max(self.y1, other.y1))
+
+
+@dataclass(frozen=True, eq=False)
+class RoiSearch:
+    """One frame's markers as RoiDetector.search found them, before RoiDetector.finish."""
+
+    frame: int
+    stamp_ns: int
+    found: tuple[tuple[int, np.ndarray], ...]
+    """(id, 4x2 unrefined corners, pixels) per marker decoded, repeats included."""
+    known_ids: frozenset[int] | None
+    pixels: "_GrayPixels | None"
+    """The frame's grey levels (None when `detections` is set)."""
+    detections: FrameDetections | None = None
+    """The answer already (the apriltag backend's full-frame detection)."""
 
 
 @dataclass(frozen=True)
@@ -218,8 +239,18 @@ class RoiDetector:
     def detect(self, image: np.ndarray, frame: int = 0, stamp_ns: int = 0,
                known_ids: Collection[int] | None = None,
                map_fn: Callable = map) -> FrameDetections:
+        return self.finish(self.search(image, frame, stamp_ns, known_ids, map_fn))
+
+    def search(self, image: np.ndarray, frame: int = 0, stamp_ns: int = 0,
+               known_ids: Collection[int] | None = None, map_fn: Callable = map) -> "RoiSearch":
+        """Steps 1-3 of detect() but the corner refinement: the frame's markers as
+        decoded, tracked from these corners (good to a pixel, all a prediction needs).
+        Frames of one video in order; finish() may run on a frame while search() runs
+        on the next ones, in another thread."""
+        known = None if known_ids is None else frozenset(int(i) for i in known_ids)
         if self.full_frame.backend != "opencv":
-            return self.full_frame.detect(_gray(image), frame, stamp_ns, known_ids)
+            return RoiSearch(int(frame), int(stamp_ns), (), known, None,
+                             self.full_frame.detect(_gray(image), frame, stamp_ns, known_ids))
         gray = _GrayPixels(image)
         height, width = gray.shape
         self._frames += 1
@@ -243,15 +274,24 @@ class RoiDetector:
             searched = True
         if searched:
             self._last_search = frame
-        corners = self._refine(gray, [c for _, c in found], map_fn)
-        decoded = [MarkerDetection(i, c, _area_px(c) / float(width * height)) for (i, _), c in zip(found, corners)]
-        self._update(frame, decoded)
+        self._update(frame, found)
+        return RoiSearch(int(frame), int(stamp_ns), tuple(found), known, gray)
+
+    def finish(self, search: "RoiSearch") -> FrameDetections:
+        """The frame's FrameDetections: corners refined, repeated and unknown ids
+        rejected. Reads only the configuration: safe beside search() of later frames."""
+        if search.detections is not None:
+            return search.detections
+        height, width = search.pixels.shape
+        corners = self._refine(search.pixels, [c for _, c in search.found])
+        decoded = [MarkerDetection(i, c, _area_px(c) / float(width * height))
+                   for (i, _), c in zip(search.found, corners)]
         counts = Counter(m.marker_id for m in decoded)
-        known = None if known_ids is None else frozenset(int(i) for i in known_ids)
+        known = search.known_ids
         accepted = [m for m in decoded if counts[m.marker_id] == 1 and (known is None or m.marker_id in known)]
         rejected = sorted({m.marker_id for m in decoded} - {m.marker_id for m in accepted})
         accepted.sort(key=lambda m: m.marker_id)
-        return FrameDetections(int(frame), int(stamp_ns), tuple(accepted), tuple(rejected))
+        return FrameDetections(search.frame, search.stamp_ns, tuple(accepted), tuple(rejected))
 
     # -- steps -------------------------------------------------------------
 
@@ -326,7 +366,7 @@ class RoiDetector:
         return [(int(i), c.reshape(4, 2).astype(np.float64) - self._shift_px + offset)
                 for i, c in zip(ids.ravel(), corners)]
 
-    def _refine(self, pixels: "_GrayPixels", corners: list[np.ndarray], map_fn: Callable) -> list[np.ndarray]:
+    def _refine(self, pixels: "_GrayPixels", corners: list[np.ndarray]) -> list[np.ndarray]:
         if not self._edges or not corners:
             return corners
         gray = pixels.around(corners)
@@ -344,10 +384,10 @@ class RoiDetector:
         corners[~refined.refined] = cv2.cornerSubPix(gray, alone, (window, window), (-1, -1), criteria).reshape(-1, 2)
         return corners
 
-    def _update(self, frame: int, decoded: list[MarkerDetection]) -> None:
+    def _update(self, frame: int, found: list[tuple[int, np.ndarray]]) -> None:
         by_id: dict[int, list[np.ndarray]] = {}
-        for m in decoded:
-            by_id.setdefault(m.marker_id, []).append(np.array(m.corners_px))
+        for marker_id, corners in found:
+            by_id.setdefault(marker_id, []).append(np.array(corners))
         # A track not re-found stays a few frames (max_track_gap_frames): a marker that
         # flickers (blur, a compression artefact) is searched where it was, not lost
         # until the next whole-frame search.
@@ -404,6 +444,7 @@ class _GrayPixels:
         self.shape = self._source.shape[:2]
         self._whole = self._source if self._source.ndim == 2 else None
         self._canvas: np.ndarray | None = None
+        self._converted: list[Region] = []
 
     def whole(self) -> np.ndarray:
         """The whole frame's grey levels."""
@@ -420,6 +461,7 @@ class _GrayPixels:
         if self._canvas is None:
             self._canvas = np.empty(self.shape, np.uint8)
         self._canvas[region.y0:region.y1, region.x0:region.x1] = grey
+        self._converted.append(region)
         return grey
 
     def around(self, corners: list[np.ndarray]) -> np.ndarray:
@@ -431,9 +473,14 @@ class _GrayPixels:
         height, width = self.shape
         for quad in corners:
             region = region_around(quad, _side_px(quad) / 4 + 8, width, height)
-            if region is not None:
+            # Nearly always inside the region it was found in, converted already.
+            if region is not None and not any(_inside(region, done) for done in self._converted):
                 self.crop(region)
         return self._canvas if self._canvas is not None else self.whole()
+
+
+def _inside(region: Region, other: Region) -> bool:
+    return other.x0 <= region.x0 and other.y0 <= region.y0 and region.x1 <= other.x1 and region.y1 <= other.y1
 
 
 def _gray(image: np.ndarray) -> np.ndarray:

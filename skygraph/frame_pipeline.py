@@ -4,20 +4,24 @@
         for item in frames:          # PipelineFrame: frame, stamp_ns, image, detections, detect_s
             ...
 
-Three stages run at once, joined by short bounded queues (a 4K BGR frame is
-25 MB; `queue_frames` frames wait at most between stages):
+Stages run at once, joined by short bounded queues (a 4K BGR frame is 25 MB;
+`queue_frames` frames wait at most between stages):
 
 1. decoding, in its own thread (OpenCV's decoder releases the GIL);
-2. detection, in its own thread: frames in video order through the detector
-   (frontend.roi_detection.RoiDetector is stateful), its regions searched by
-   a pool of `workers` threads (OpenCV releases the GIL in detectMarkers);
-3. the caller's loop (PnP, the log's JPEGs, homographies), in the caller's
+2. the search, in its own thread: frames in video order through the detector
+   (frontend.roi_detection.RoiDetector is stateful), its regions searched by a
+   pool of `workers` threads (OpenCV releases the GIL in detectMarkers);
+3. for a detector that splits its work (RoiDetector.search, then .finish: the
+   edge refinement of the corners, numpy, mostly holding the GIL), the finish
+   in a thread of its own, so that one frame's refinement runs while the next
+   frames are decoded and searched in OpenCV, which needs no GIL;
+4. the caller's loop (PnP, the log's JPEGs, homographies), in the caller's
    thread, overlapping the next frames' decoding and detection.
 
 An error in a stage (an unreadable video: datasets.errors.DataFileError)
 is raised in the caller's loop, in order, after the frames before it.
 `close()` (or leaving the `with` block, or a Ctrl-C in the caller's loop)
-stops both threads and closes the frame source: nothing keeps decoding.
+stops every thread and closes the frame source: nothing keeps decoding.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Collection, Iterable, Iterator, Protocol
+from typing import Callable, Collection, Iterable, Iterator, Protocol
 
 import numpy as np
 
@@ -54,6 +58,15 @@ class PipelineFrame:
     """Wall seconds the detector spent on this frame (its regions in parallel)."""
 
 
+@dataclass(frozen=True, eq=False)
+class _Searched:
+    """A frame between the search and the finish."""
+
+    source: SourceFrame
+    result: object
+    search_s: float
+
+
 _END = object()
 
 
@@ -65,7 +78,9 @@ class _Failure:
 class FramePipeline:
     """Frames of `frames` with `detector.detect(image, frame, stamp_ns, known_ids[, map_fn])`
     already run, in video order. A detector with a `map_fn` parameter (RoiDetector)
-    gets the worker pool's map; others (MarkerDetector) are called as they are."""
+    gets the worker pool's map; one with `search` and `finish` (RoiDetector) has them
+    run in two threads, `finish(search(image, frame, stamp_ns, known_ids, map_fn))`;
+    others (MarkerDetector) are called as they are."""
 
     def __init__(self, frames: Iterable[SourceFrame], detector, known_ids: Collection[int] | None = None,
                  workers: int = 2, queue_frames: int = 3):
@@ -78,13 +93,25 @@ class FramePipeline:
         self._known_ids = None if known_ids is None else frozenset(known_ids)
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="skygraph-roi") if workers > 1 else None
         self._takes_map = "map_fn" in inspect.signature(detector.detect).parameters
+        self._split = callable(getattr(detector, "search", None)) and callable(getattr(detector, "finish", None))
         self._decoded: queue.Queue = queue.Queue(maxsize=queue_frames)
         self._detected: queue.Queue = queue.Queue(maxsize=queue_frames)
+        self._queues = [self._decoded, self._detected]
         self._stop = threading.Event()
         self.decode_s = 0.0
         """Wall seconds the decoding thread spent in the frame source (not waiting to hand frames on)."""
-        self._threads = [threading.Thread(target=self._decode, name="skygraph-decode", daemon=True),
-                         threading.Thread(target=self._detect, name="skygraph-detect", daemon=True)]
+        self._threads = [threading.Thread(target=self._decode, name="skygraph-decode", daemon=True)]
+        if self._split:
+            searched: queue.Queue = queue.Queue(maxsize=queue_frames)
+            self._queues.insert(1, searched)
+            self._threads += [
+                threading.Thread(target=self._stage, args=(self._decoded, searched, self._search),
+                                 name="skygraph-search", daemon=True),
+                threading.Thread(target=self._stage, args=(searched, self._detected, self._finish),
+                                 name="skygraph-finish", daemon=True)]
+        else:
+            self._threads.append(threading.Thread(target=self._stage, args=(self._decoded, self._detected, self._detect),
+                                                  name="skygraph-detect", daemon=True))
         self._started = False
         self._closed = False
 
@@ -117,7 +144,7 @@ class FramePipeline:
         for stage in self._threads:
             while stage.is_alive():
                 # A stage blocked on a full queue wakes up when the queue is drained.
-                for q in (self._decoded, self._detected):
+                for q in self._queues:
                     try:
                         while True:
                             q.get_nowait()
@@ -168,24 +195,39 @@ class FramePipeline:
             if close is not None:
                 close()  # the decoder is released in the thread that used it
 
-    def _detect(self) -> None:
+    def _stage(self, inbox: queue.Queue, outbox: queue.Queue, work: Callable) -> None:
+        """Items of `inbox` through `work`, in order, into `outbox`; the end and
+        failures passed on as they come."""
         try:
             while not self._stop.is_set():
                 try:
-                    frame = self._decoded.get(timeout=0.1)
+                    item = inbox.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                if frame is _END or isinstance(frame, _Failure):
-                    self._put(self._detected, frame)
+                if item is _END or isinstance(item, _Failure):
+                    self._put(outbox, item)
                     return
-                started = time.perf_counter()
-                if self._takes_map and self._pool is not None:
-                    found = self._detector.detect(frame.image, frame.frame, frame.stamp_ns, self._known_ids,
-                                                  map_fn=self._pool.map)
-                else:
-                    found = self._detector.detect(frame.image, frame.frame, frame.stamp_ns, self._known_ids)
-                item = PipelineFrame(frame.frame, frame.stamp_ns, frame.image, found, time.perf_counter() - started)
-                if not self._put(self._detected, item):
+                if not self._put(outbox, work(item)):
                     return
         except BaseException as exc:
-            self._put(self._detected, _Failure(exc))
+            self._put(outbox, _Failure(exc))
+
+    def _map(self) -> dict:
+        return {"map_fn": self._pool.map} if self._takes_map and self._pool is not None else {}
+
+    def _detect(self, frame: SourceFrame) -> PipelineFrame:
+        started = time.perf_counter()
+        found = self._detector.detect(frame.image, frame.frame, frame.stamp_ns, self._known_ids, **self._map())
+        return PipelineFrame(frame.frame, frame.stamp_ns, frame.image, found, time.perf_counter() - started)
+
+    def _search(self, frame: SourceFrame) -> _Searched:
+        started = time.perf_counter()
+        result = self._detector.search(frame.image, frame.frame, frame.stamp_ns, self._known_ids, **self._map())
+        return _Searched(frame, result, time.perf_counter() - started)
+
+    def _finish(self, searched: _Searched) -> PipelineFrame:
+        started = time.perf_counter()
+        found = self._detector.finish(searched.result)
+        frame = searched.source
+        return PipelineFrame(frame.frame, frame.stamp_ns, frame.image, found,
+                             searched.search_s + time.perf_counter() - started)

@@ -82,6 +82,40 @@ def test_frames_arrive_in_order_with_the_detectors_answers_from_other_threads():
     assert not _skygraph_threads()
 
 
+class _Recording(RoiDetector):
+    """Which thread searched and which finished each frame, and how many frames
+    were searched when each was finished."""
+
+    def __init__(self):
+        super().__init__(DetectorConfig("DICT_6X6_250"))
+        self.calls: list[tuple[str, int, str, int]] = []
+        self.searched = 0
+
+    def search(self, image, frame=0, stamp_ns=0, known_ids=None, map_fn=map):
+        result = super().search(image, frame, stamp_ns, known_ids, map_fn)
+        self.searched += 1
+        self.calls.append(("search", frame, threading.current_thread().name, self.searched))
+        return result
+
+    def finish(self, search):
+        time.sleep(0.01)  # a slow refinement: the search runs ahead
+        self.calls.append(("finish", search.frame, threading.current_thread().name, self.searched))
+        return super().finish(search)
+
+
+def test_a_frames_refinement_runs_in_its_own_thread_while_later_frames_are_searched():
+    detector = _Recording()
+    with FramePipeline(_Source(8), detector, known_ids={1, 2, 3}) as frames:
+        items = list(frames)
+    assert [item.frame for item in items] == list(range(8))
+    assert all([m.marker_id for m in item.detections.markers] == [1, 2, 3] for item in items)
+    threads = {(stage, name) for stage, _, name, _ in detector.calls}
+    assert threads == {("search", "skygraph-search"), ("finish", "skygraph-finish")}
+    finished = [(frame, searched) for stage, frame, _, searched in detector.calls if stage == "finish"]
+    assert [frame for frame, _ in finished] == list(range(8))
+    assert any(searched > frame + 1 for frame, searched in finished)
+
+
 def test_a_detector_without_a_pool_parameter_is_called_as_it_is():
     with FramePipeline(_Source(3), MarkerDetector(DetectorConfig("DICT_6X6_250")), workers=2) as frames:
         assert [len(item.detections.markers) for item in frames] == [3, 3, 3]

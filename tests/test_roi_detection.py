@@ -121,6 +121,35 @@ def test_unknown_ids_are_rejected_and_tracked_markers_need_no_whole_frame_search
     assert counts.coarse_searches == 1 and counts.searched_fraction < 0.25
 
 
+def test_frames_finished_after_later_frames_were_searched_get_detects_answers():
+    # skygraph.frame_pipeline refines a frame while the next ones are searched.
+    frames = [_frame({3: (100 + 7 * k, 100 + 2 * k), 4: (600, 300 - 5 * k), 8: (900, 500)}) for k in range(6)]
+    whole = RoiDetector(DetectorConfig(DICT), roi=RoiConfig(search_interval_frames=4))
+    expected = [whole.detect(image, k, 40 * k, known_ids={3, 4}) for k, image in enumerate(frames)]
+    split = RoiDetector(DetectorConfig(DICT), roi=RoiConfig(search_interval_frames=4))
+    searched = [split.search(image, k, 40 * k, known_ids={3, 4}) for k, image in enumerate(frames)]
+    for want, got in zip(expected, map(split.finish, searched)):
+        assert (got.frame, got.stamp_ns, got.rejected_ids) == (want.frame, want.stamp_ns, want.rejected_ids) == \
+            (got.frame, got.stamp_ns, (8,))
+        assert [m.marker_id for m in got.markers] == [m.marker_id for m in want.markers] == [3, 4]
+        for a, b in zip(got.markers, want.markers):
+            assert np.array_equal(a.corners_px, b.corners_px)
+
+
+def test_a_bgr_frame_gets_the_corners_of_its_grey_version():
+    # Grey levels converted only in the boxes searched are the whole frame's.
+    from_bgr, from_grey = (RoiDetector(DetectorConfig(DICT), roi=RoiConfig(search_interval_frames=10))
+                           for _ in range(2))
+    for k in range(4):
+        bgr = cv2.cvtColor(_frame({3: (100 + 5 * k, 100), 4: (600, 300 + 4 * k)}), cv2.COLOR_GRAY2BGR)
+        bgr[:, :, 0] = np.clip(bgr[:, :, 0].astype(int) + 9, 0, 255)  # not a grey picture: its conversion matters
+        a = from_bgr.detect(bgr, k).by_id()
+        b = from_grey.detect(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), k).by_id()
+        assert sorted(a) == sorted(b) == [3, 4]
+        assert all(np.array_equal(a[i].corners_px, b[i].corners_px) for i in a)
+    assert from_bgr.counts().coarse_searches == 1  # frames 1-3: only their regions converted
+
+
 def test_overlapping_regions_merge_until_none_overlap():
     merged = merge_regions([Region(0, 0, 10, 10), Region(20, 0, 30, 10), Region(5, 5, 25, 8), Region(50, 50, 60, 60)])
     assert sorted((r.x0, r.y0, r.x1, r.y1) for r in merged) == [(0, 0, 30, 10), (50, 50, 60, 60)]
