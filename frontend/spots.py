@@ -515,6 +515,8 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
     junction_gap = config.junction_gap_m * px + 1.0
     reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
     search = config.end_search_m * px
+    ground_only = (ground.usable > 0) & (ground.binary == 0)
+    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
     found = []
     min_separator = config.min_separator_m * px
     for s in stripes:
@@ -539,13 +541,31 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
             offsets = [inner.offset(e) for e in ends]
             near, far = (0, 1) if offsets[0] < offsets[1] else (1, 0)
             d_near, d_far = offsets[near], offsets[far]
-            if d_near < -junction_gap - s.width_px or d_far > depth + entrance_tol:
+            if d_near < -junction_gap - s.width_px:
                 continue
+            sign = 1.0 if far == 1 else -1.0
+            overlong = None
+            if d_far > depth + entrance_tol:
+                # Joined on past the entrance (a stain's or a shadow's edge in line with the
+                # paint's): it is a separator if its paint ends where the entrance belongs.
+                t_near = s.t0 if near == 0 else s.t1
+                t_inside = t_near + sign * (depth - 0.5 * px - d_near)
+                t_found = _line_end(ground, s, t_inside, sign, t_inside + sign * (0.5 * px + entrance_tol + 2.0),
+                                    config.max_gap_m * px)
+                if abs(inner.offset(s.at(t_found)) - depth) > entrance_tol:
+                    continue
+                # Nothing light past that end (a parked car's body along the line is).
+                t_past = t_found + sign * np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+                past = s.centre_p[None, :] + t_past[:, None] * s.d[None, :]
+                if not np.isfinite(asphalt) or float(np.median(_sample(ground.smooth, past))) > asphalt + 15.0:
+                    continue
+                overlong = t_found
             back_reached = d_near <= junction_gap and bool(_usable_at(ground, cross[None, :])[0])
             entrance_t = None
-            if d_far >= depth - search:
+            if overlong is not None:
+                entrance_t = overlong
+            elif d_far >= depth - search:
                 # Faint or broken paint may carry the line on to where its end belongs.
-                sign = 1.0 if far == 1 else -1.0
                 t_far = s.t1 if far == 1 else s.t0
                 t_found = _line_end(ground, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
                                     config.max_gap_m * px)
@@ -588,6 +608,9 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
     for s in stripes:
         if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
             continue
+        if any(_beside(s, a.separator, 0.5 * width) for a in attachments):
+            continue  # a car's edge along a separator found with its back line
+        free_ends = []
         for t_end, sign in ((s.t1, 1.0), (s.t0, -1.0)):
             # Faint paint carries the line on a little (no further: an end that wanders
             # over asphalt could land on any row's line).
@@ -598,7 +621,8 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
             if not _on_asphalt(ground, s, end, sign, asphalt, px):
                 continue  # a light line on a car's body (its windscreen's edge, a trim)
             toward_back = -sign * s.d
-            candidates.append(_Attachment(s, None, None, 0.0, False, float(t_found), toward_back))
+            free_ends.append(_Attachment(s, None, None, 0.0, False, float(t_found), toward_back))
+        candidates += free_ends
     if not candidates:
         return []
     known = [a for a in attachments if a.entrance_t is not None]
@@ -629,6 +653,16 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
         if sides:
             accepted.append((a, tuple(sides)))
     return accepted
+
+
+def _beside(a: _Stripe, b: _Stripe, distance_px: float) -> bool:
+    """Whether two stripes of one direction run side by side closer than `distance_px`."""
+    mid = a.at(0.5 * (a.t0 + a.t1))
+    normal = np.array([-b.d[1], b.d[0]])
+    if abs(float((mid - b.centre_p) @ normal)) >= distance_px:
+        return False
+    lo, hi = sorted((b.t_of(a.at(a.t0)), b.t_of(a.at(a.t1))))
+    return min(hi, b.t1) - max(lo, b.t0) > 0
 
 
 def _on_entrance_line(end: np.ndarray, toward: np.ndarray, partners, consistency_px: float) -> bool:
@@ -720,21 +754,39 @@ def _root(group: list[int], i: int) -> int:
     return i
 
 
-def _on_lattice(chosen: list[_Attachment], width_px: float, tolerance_px: float) -> list[_Attachment]:
-    """A row's separators stand whole spot widths apart: with three or more, those
-    off the lattice that most of them share (a car's edge where the line itself is
-    hidden) are dropped."""
-    if len(chosen) < 3:
+def _on_lattice(group: list[_Attachment], width_px: float, tolerance_px: float) -> list[_Attachment]:
+    """A row's separators stand whole spot widths apart: of the candidates on one back
+    line, the best per place on the lattice most of them share (a car's edge beside a
+    line, where the line itself is seen too, loses to the line: it is off the lattice,
+    or farther from its place), those off it dropped; any that stand closer than half a
+    spot width otherwise the best of them."""
+    ranked = sorted(group, key=_quality, reverse=True)
+    if len(group) < 3:
+        chosen: list[_Attachment] = []
+        for a in ranked:
+            if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
+                chosen.append(a)
         return chosen
-    positions = np.array([a.position for a in chosen])
+    positions = np.array([a.position for a in group])
     best = None
     for reference in positions:
-        steps = (positions - reference) / width_px
-        residual = np.abs(steps - np.round(steps)) * width_px
+        steps = np.round((positions - reference) / width_px)
+        residual = np.abs(positions - reference - steps * width_px)
         inliers = residual <= tolerance_px
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    return [a for a, keep in zip(chosen, best) if keep]
+        score = (len(set(steps[inliers].tolist())), int(inliers.sum()), -float(residual[inliers].sum()))
+        if best is None or score > best[0]:
+            best = (score, reference, inliers)
+    _, reference, inliers = best
+    steps = np.round((positions - reference) / width_px)
+    phase = reference + float(np.median(positions[inliers] - reference - steps[inliers] * width_px))
+    residual = np.abs(positions - phase - steps * width_px)
+    slots: dict[int, int] = {}
+    for i in np.flatnonzero(inliers):
+        k = int(steps[i])
+        j = slots.get(k)
+        if j is None or (_quality(group[i]) // 1, -residual[i]) > (_quality(group[j]) // 1, -residual[j]):
+            slots[k] = i
+    return [group[i] for i in sorted(slots.values())]
 
 
 def _entrance_point(ground: Preprocessed, a: _Attachment) -> np.ndarray:
@@ -848,11 +900,7 @@ def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: fl
         if a.separator.family == family:
             by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
-        chosen: list[_Attachment] = []
-        for a in sorted(group, key=_quality, reverse=True):
-            if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
-                chosen.append(a)
-        chosen = _on_lattice(chosen, width_px, lattice_px)
+        chosen = _on_lattice(group, width_px, lattice_px)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
         # worn paint, not a corner, and the corner is where the line crosses the separator.
         line = _entrance_line(ground, chosen, consistency_px)
