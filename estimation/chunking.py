@@ -189,9 +189,10 @@ def smooth_chunked(
     `options.chunk_frames` must be set. Errors are summed over the chunks (overlaps
     counted in both), iterations too; the status is the worst chunk's.
 
-    `parallel`: each chunk's report (covariances, states) in a forked child process
-    while the next chunk is solved (see `_Reports`); None: when the machine has a
-    second core and fork. The answer is the same either way, to the bit."""
+    `parallel`: each chunk's hand-over marginal and report (covariances, states) in
+    a forked child process while the next chunk is built and solved (see
+    `_Reports`); None: when the machine has a second core and fork. The answer is
+    the same either way, to the bit."""
     if options.chunk_frames is None:
         raise ValueError("chunk_frames: expected a chunk length for a chunked solve, got None")
     ordered = sorted(frames, key=lambda f: f.frame)
@@ -252,7 +253,11 @@ def smooth_chunked(
     results.extend(worker.collect())
     results = [(c, replace(r, timings_s={**r.timings_s, "hand_over": hand_over_s[c]}) if c in hand_over_s else r)
                for c, r in results]
-    return _combine(ordered, site, plan, results, unknown)
+    combined = _combine(ordered, site, plan, results, unknown)
+    if worker.forked:
+        # Stages in children overlap the parent's: their sum is no longer the wall time.
+        combined = replace(combined, timings_s=combined.timings_s + (("waiting_for_worker", worker.waited_s),))
+    return combined
 
 
 def _target_spans(ordered, site: Site, target_gps) -> dict[int, tuple[int, int]]:
@@ -511,13 +516,15 @@ class _Reports:
     on the same graph and values: the same numbers, to the bit."""
 
     def __init__(self, forked: bool):
-        self._forked = forked
+        self.forked = forked
         self._pending: list = []
+        self.waited_s = 0.0
+        """Wall seconds the parent spent blocked on a child."""
 
     def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None,
                carried_in: _Carry | None) -> None:
         job = (solved, options, handover, carried_in)
-        if not self._forked or handover is None:
+        if not self.forked or handover is None:
             self._pending.append((chunk, job, None))
             return
         context = multiprocessing.get_context("fork")
@@ -558,14 +565,16 @@ class _Reports:
         self._pending = []
         return done
 
-    @staticmethod
-    def _receive(chunk: Chunk, receiver) -> tuple[bool, object]:
+    def _receive(self, chunk: Chunk, receiver) -> tuple[bool, object]:
         """(True, the child's next message), or (False, None) when it died without a
         word (killed): the parent then does that work itself."""
+        started = time.perf_counter()
         try:
             kind, value = receiver.recv()
         except (EOFError, OSError):
             return False, None
+        finally:
+            self.waited_s += time.perf_counter() - started
         if kind == "error":
             raise RuntimeError(f"the worker process of chunk {chunk} failed:\n{value}")
         return True, value

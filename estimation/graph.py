@@ -617,11 +617,17 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
     GPS fixes in frames without a sighting, interpolated in between."""
     target = problem.site.targets[t]
     sightings: dict[int, tuple[np.ndarray, float]] = {}
-    for o in problem.observations:
-        if o.is_target and o.marker_index == t:
-            corners = ray_plane(cameras[o.frame], o.ideal_xy, target.marker_height_m)
-            if corners is not None:
-                sightings[o.frame] = (corners.mean(axis=0), _yaw_from_corners(corners))
+    seen_by = [o for o in problem.observations if o.is_target and o.marker_index == t]
+    if seen_by:
+        world_T_cam = np.array([cameras[o.frame].matrix() for o in seen_by])
+        corners, hit = _rays_on_plane(world_T_cam, np.array([o.ideal_xy for o in seen_by]), target.marker_height_m)
+        # _yaw_from_corners of every sighting at once.
+        x_axis = (corners[:, 1] - corners[:, 0]) + (corners[:, 2] - corners[:, 3])
+        yaw = np.arctan2(x_axis[:, 1], x_axis[:, 0])
+        centre = corners.mean(axis=1)
+        for o, ok, c, y in zip(seen_by, hit, centre, yaw):
+            if ok:
+                sightings[o.frame] = (c, float(y))
     positions = {f: p for f, (p, _) in sightings.items()}
     fixes = problem.target_fixes.get(t)
     if fixes is not None:
@@ -641,14 +647,23 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
     seen = sorted(sightings)
     seen_stamps = np.array([problem.stamps_ns[f] for f in seen], dtype=float)
     yaws = np.unwrap([sightings[f][1] for f in seen]) if seen else np.zeros(0)
-    poses = {}
-    for frame in frames:
-        stamp = float(problem.stamps_ns[frame])
-        position = np.array([np.interp(stamp, placed_stamps, xyz[:, i]) for i in range(3)])
-        position[2] = target.marker_height_m
-        yaw = float(np.interp(stamp, seen_stamps, yaws)) if seen else 0.0
-        poses[frame] = factors.planar_pose(position, yaw)
-    return poses
+    stamps = np.array([problem.stamps_ns[f] for f in frames], dtype=float)
+    position = np.stack([np.interp(stamps, placed_stamps, xyz[:, i]) for i in range(3)], axis=1)
+    position[:, 2] = target.marker_height_m
+    yaw = np.interp(stamps, seen_stamps, yaws) if seen else np.zeros(len(frames))
+    return {frame: factors.planar_pose(p, float(y)) for frame, p, y in zip(frames, position, yaw)}
+
+
+def _rays_on_plane(world_T_cam: np.ndarray, ideal_xy: np.ndarray, plane_z_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`ray_plane` of n cameras (n x 4 x 4 world_T_cam) and their n x k ideal points
+    at once: (n x k x 3 points, n flags, False where a ray of that camera misses)."""
+    directions = np.einsum("nij,nkj->nki", world_T_cam[:, :3, :3],
+                           np.concatenate([ideal_xy, np.ones(ideal_xy.shape[:2] + (1,))], axis=2))
+    origin = world_T_cam[:, None, :3, 3]
+    parallel = np.abs(directions[..., 2]) < 1e-9
+    s = (plane_z_m - origin[..., 2]) / np.where(parallel, 1.0, directions[..., 2])
+    hit = ~np.any(parallel | (s <= 0), axis=1)
+    return origin + s[..., None] * directions, hit
 
 
 def _finite_difference_twists(frames: Sequence[int], poses, stamps_ns) -> dict[int, np.ndarray]:

@@ -21,10 +21,12 @@
    elimination, one LM iteration, the largest clique); the covariance
    recursion (estimation.covariance) against gtsam.Marginals queried for the
    same keys, its speedup and the relative error of every std. The longest
-   flight also runs smooth() end to end.
+   flight also runs smooth() end to end (chunked, estimation.chunking), with
+   its chunk workers forked beside the solve and again inline, and is
+   compared with the whole-flight solve: estimates apart in sigmas, std ratios.
 
-The machine is shared: CPU seconds are reported beside every wall time, with
-the load average before and after.
+The machine is shared: CPU seconds (this process's and its forked children's)
+are reported beside every wall time, with the load average before and after.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import sys
 import time
 from pathlib import Path
@@ -173,12 +176,24 @@ def bench_factors(observations: int = 2000, repeats: int = 5) -> dict:
     return out
 
 
-def _clock() -> tuple[float, float]:
-    return time.perf_counter(), time.process_time()
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's finished children (the chunked solve's forked workers)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
-def _since(started: tuple[float, float]) -> dict:
-    return {"wall_s": time.perf_counter() - started[0], "cpu_s": time.process_time() - started[1]}
+def _clock() -> tuple[float, float, float]:
+    return time.perf_counter(), time.process_time(), _children_cpu_s()
+
+
+def _since(started: tuple[float, float, float]) -> dict:
+    """Wall and CPU seconds since `started`, the CPU of this process and of its children."""
+    children = _children_cpu_s() - started[2]
+    own = time.process_time() - started[1]
+    report = {"wall_s": time.perf_counter() - started[0], "cpu_s": own + children}
+    if children > 0:
+        report.update(cpu_parent_s=own, cpu_children_s=children)
+    return report
 
 
 def _max_clique_dim(tree) -> int:
@@ -212,8 +227,10 @@ def _accuracy(result, flight) -> dict:
     return report
 
 
-def bench_scaling(n_frames: int, marginals: bool, orderings: bool) -> dict:
-    """The smoother's stages on one flight, each timed (wall and CPU)."""
+def bench_scaling(n_frames: int, marginals: bool, orderings: bool, keep_states: bool = False) -> dict:
+    """The smoother's stages on one flight, each timed (wall and CPU); with
+    `keep_states`, the whole-flight solve's states and stds under "_states" (for
+    the chunked end-to-end run to be compared with; not written out)."""
     flight = _flight(n_frames)
     options = SmootherOptions(pixel_sigma_px=0.3)
     started = _clock()
@@ -249,6 +266,8 @@ def bench_scaling(n_frames: int, marginals: bool, orderings: bool) -> dict:
 
     if orderings:
         report["orderings"] = bench_orderings(problem, graph, initial, values)
+    if keep_states:
+        report["_states"] = _whole_states(problem, values, ours)
     per_frame = {name: 1e3 * stage["cpu_s"] / n_frames for name, stage in stages.items()}
     per_frame["optimise_per_iteration"] = per_frame["optimise"] / max(stages["optimise"]["iterations"], 1)
     for name, timing in report.get("orderings", {}).items():
@@ -298,13 +317,55 @@ def bench_orderings(problem, graph, initial, values, repeats: int = 2) -> dict:
     return report
 
 
-def bench_end_to_end(n_frames: int) -> dict:
-    """smooth() with per-frame std, as the CLI runs it."""
+def _whole_states(problem, values, covariances) -> dict:
+    """Site positions and their stds (m) of every camera and of the first target,
+    from the whole-flight solve, by frame."""
+    def position_std(key):
+        pose = values.atPose3(key)
+        return pose.translation(), np.sqrt(np.diag(smoother._translation_cov_world(pose, covariances[key])))
+
+    cameras = {f: position_std(keys.camera_key(f)) for f in problem.camera_frames}
+    t = min(problem.target_frames) if problem.target_frames else None
+    targets = {f: position_std(keys.target_pose_key(t, f)) for f in problem.target_frames.get(t, ())}
+    return {"cameras": cameras, "targets": targets}
+
+
+def _against_whole(result, whole: dict) -> dict:
+    """The chunked solve against the whole-flight one: estimates apart in the whole
+    flight's sigmas, and std ratios (chunked / whole), for cameras and the target."""
+    report = {}
+    chunked = {"cameras": {c.frame: (c.site_t_cam, np.sqrt(np.diag(c.cov_site_t_cam))) for c in result.cameras},
+               "targets": {s.frame: (s.site_t_target, s.std_m) for s in result.targets[0].states}
+               if result.targets else {}}
+    for kind in ("cameras", "targets"):
+        frames = sorted(set(chunked[kind]) & set(whole[kind]))
+        if not frames:
+            continue
+        apart = np.array([np.abs(chunked[kind][f][0] - whole[kind][f][0]) / whole[kind][f][1] for f in frames])
+        ratio = np.array([chunked[kind][f][1] / whole[kind][f][1] for f in frames])
+        report[kind] = {"frames": len(frames), "max_sigmas_apart": float(apart.max()),
+                        "median_sigmas_apart": float(np.median(apart)), "p99_sigmas_apart": float(np.percentile(apart, 99)),
+                        "std_ratio_min": float(ratio.min()), "std_ratio_median": float(np.median(ratio)),
+                        "std_ratio_max": float(ratio.max())}
+    return report
+
+
+def bench_end_to_end(n_frames: int, whole: dict | None, parallel: bool | None = None) -> dict:
+    """smooth() with per-frame std, as the CLI runs it (chunked; `parallel` as
+    smooth() takes it: None, a forked worker when there is a second core); against
+    the whole-flight solve's states when given."""
     flight = _flight(n_frames)
+    load = os.getloadavg()
     started = _clock()
-    result = smoother.smooth(flight.frames, flight.site, CAMERA, SmootherOptions(pixel_sigma_px=0.3))
-    return {"frames": n_frames, "status": result.status, "reason": result.reason, "iterations": result.iterations,
-            **_since(started), "timings_wall_s": dict(result.timings_s), **_accuracy(result, flight)}
+    result = smoother.smooth(flight.frames, flight.site, CAMERA, SmootherOptions(pixel_sigma_px=0.3),
+                             parallel=parallel)
+    report = {"frames": n_frames, "parallel": parallel, "status": result.status, "reason": result.reason,
+              "iterations": result.iterations, **_since(started), "load_average_before": load,
+              "load_average_after": os.getloadavg(), "timings_wall_s": dict(result.timings_s),
+              **_accuracy(result, flight)}
+    if whole is not None:
+        report["against_whole_flight"] = _against_whole(result, whole)
+    return report
 
 
 def _ratios(flights: list[dict]) -> dict:
@@ -327,6 +388,8 @@ def main(argv=None) -> int:
     parser.add_argument("--orderings-up-to", type=int, default=15000,
                         help="compare elimination orderings on flights up to this many frames")
     parser.add_argument("--no-end-to-end", action="store_true", help="skip smooth() on the longest flight")
+    parser.add_argument("--no-inline", action="store_true",
+                        help="skip the end-to-end run again with the chunk workers inline (one core)")
     parser.add_argument("--skip-factors", action="store_true", help="skip the per-corner factor comparison")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench_smoother.json")
     args = parser.parse_args(argv)
@@ -336,16 +399,22 @@ def main(argv=None) -> int:
         report["factor_linearise"] = bench_factors()
         print(json.dumps(report["factor_linearise"], indent=1), file=sys.stderr)
     report["flights"] = []
+    whole = None
     for n in frames:
-        flight = bench_scaling(n, marginals=n <= args.marginals_up_to, orderings=n <= args.orderings_up_to)
+        flight = bench_scaling(n, marginals=n <= args.marginals_up_to, orderings=n <= args.orderings_up_to,
+                               keep_states=n == frames[-1] and not args.no_end_to_end)
+        whole = flight.pop("_states", None)
         print(json.dumps(flight, indent=1), file=sys.stderr)
         report["flights"].append(flight)
     if len(frames) > 1:
         report["per_frame_cpu_ratios"] = _ratios(report["flights"])
         print(json.dumps(report["per_frame_cpu_ratios"], indent=1), file=sys.stderr)
     if not args.no_end_to_end:
-        report["end_to_end"] = bench_end_to_end(frames[-1])
+        report["end_to_end"] = bench_end_to_end(frames[-1], whole)
         print(json.dumps(report["end_to_end"], indent=1), file=sys.stderr)
+        if not args.no_inline:
+            report["end_to_end_inline"] = bench_end_to_end(frames[-1], None, parallel=False)
+            print(json.dumps(report["end_to_end_inline"], indent=1), file=sys.stderr)
     report["load_average_after"] = os.getloadavg()
     report["gtsam_rigid_sigma_m"] = noise.RIGID_SIGMA_M
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -480,3 +480,19 @@ def test_vectorised_corner_sigmas_equal_the_per_detection_rule(rng):
     reference = [corner_sigma_px(MarkerDetection(1, c), options) for c in corners]
     np.testing.assert_allclose(ours, reference, rtol=1e-12)
     assert np.min(ours) >= 0.3 and np.max(ours) > 0.3
+
+
+def test_batched_rays_meet_the_plane_where_one_at_a_time_do(rng):
+    from estimation import graph as graphs
+
+    poses = [factors.pose3_from_matrix(look_at(np.r_[rng.normal(0, 3, 2), 20.0], np.r_[rng.normal(0, 3, 2), 1.1]))
+             for _ in range(5)]
+    ideal = rng.normal(0, 0.2, (5, 4, 2))
+    ideal[3, 2] = [0.0, -50.0]  # a ray nearly along the image plane: it meets z = 1.1 behind the camera
+    points, hit = graphs._rays_on_plane(np.array([p.matrix() for p in poses]), ideal, 1.1)
+    for pose, xy, p, ok in zip(poses, ideal, points, hit):
+        reference = graphs.ray_plane(pose, xy, 1.1)
+        assert ok == (reference is not None)
+        if ok:
+            np.testing.assert_allclose(p, reference, atol=1e-9)
+    assert not hit[3] and np.sum(hit) == 4
