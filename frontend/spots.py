@@ -546,6 +546,8 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
             sign = 1.0 if far == 1 else -1.0
             overlong = None
             if d_far > depth + entrance_tol:
+                if d_near > junction_gap:
+                    continue  # not from the back line to the entrance: another row's line
                 # Joined on past the entrance (a stain's or a shadow's edge in line with the
                 # paint's): it is a separator if its paint ends where the entrance belongs.
                 t_near = s.t0 if near == 0 else s.t1
