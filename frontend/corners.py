@@ -68,9 +68,12 @@ STRIP_PX = 1.0
 MAX_STRIPS = 24
 #: Levenberg-Marquardt iterations at most; strips that fit badly are dropped
 #: before iterations REWEIGHT_AT (twice: once the worst are gone, those they
-#: hid stand out).
+#: hid stand out). After the last reweighting a marker whose step moved no
+#: line by more than SETTLED_PX is done (on 4K flights nearly all are after one
+#: step: the last iteration moved corners by under 3e-5 px).
 ITERATIONS = 7
-REWEIGHT_AT = (3, 5)
+REWEIGHT_AT = (2, 4)
+SETTLED_PX = 1e-3
 #: A side fits when it keeps this fraction of its strips, with an RMS residual
 #: within this fraction of its contrast (plus 3 levels for noise), a contrast
 #: of at least MIN_CONTRAST levels and a blur narrower than its band.
@@ -498,6 +501,7 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
 
     weight = mask.astype(_PIXEL)
     damping = np.full(M, 1e-3)
+    active = np.ones(M, dtype=bool)
     t32, u32, y32, wd32 = t.astype(_PIXEL), u.astype(_PIXEL), y.astype(_PIXEL), wd.astype(_PIXEL)
 
     def local(theta):
@@ -559,7 +563,7 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
         trial[:, 4::3] = np.clip(trial[:, 4::3], 0.05, 4.0)
         trial_levels = np.clip(levels + d_levels, -64.0, 320.0)
         new_cost, new_r, new_Jx, new_Jl = evaluate(trial, trial_levels, weight)
-        better = new_cost < cost
+        better = (new_cost < cost) & active
         each = better.repeat(4)
         theta = np.where(better[:, None], trial, theta)
         levels = np.where(each[:, None, None], trial_levels, levels)
@@ -568,9 +572,13 @@ def _fit_band(t, u, y, mask, strip, strips: int, cell: np.ndarray, half: np.ndar
         Jx = np.where(each[:, None, None], new_Jx, Jx)
         Jl = np.where(each[:, None, None], new_Jl, Jl)
         damping = np.where(better, np.maximum(damping / 4, 1e-7), damping * 8)
-        # Settled: no accepted step moved a line by more than a thousandth of a pixel.
-        if iteration > REWEIGHT_AT[-1] and not np.any(better & (np.abs(moves[..., 0]).max(axis=1) > 1e-3)):
-            break
+        # A marker is settled (and left as it is) when no accepted step moved a
+        # line by more than SETTLED_PX; each on its own, so that a marker's corners
+        # do not depend on the markers fitted with it.
+        if iteration > REWEIGHT_AT[-1]:
+            active &= better & (np.abs(moves[..., 0]).max(axis=1) > SETTLED_PX)
+            if not active.any():
+                break
 
     fitted = local(theta)
     used = weight > 0
