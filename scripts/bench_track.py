@@ -200,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parallel", action="store_true",
                         help="start every run at once (on a loaded machine: the CPU figures hold, the wall "
                              "ratios do not)")
+    parser.add_argument("--repeat", type=int, default=1, metavar="N",
+                        help="run decode-only and track N times each, alternately, after the others (on a shared "
+                             "machine the load changes within minutes: the ratio is the median of the N pairs)")
     parser.add_argument("--width", type=int, default=SIMULATE["width"], help="simulated image width (quick runs: 1920)")
     parser.add_argument("--frames", type=int, default=SIMULATE["frames"], help="simulated frames")
     args = parser.parse_args(argv)
@@ -245,11 +248,16 @@ def main(argv: list[str] | None = None) -> int:
         for k, (name, command) in enumerate(commands.items()):
             print(f"{k + 1}/{len(commands)} {name}", file=sys.stderr)
             runs[name] = timed(command)
+    pairs = [(runs["decode_only"], runs["track"])]
+    for k in range(1, args.repeat):
+        print(f"repeat {k + 1}/{args.repeat}: decode_only, track", file=sys.stderr)
+        pairs.append((timed(commands["decode_only"]), timed([*commands["track"][:-1], str(scratch / "track_repeat")])))
     frames = int(runs["decode_only"]["stdout"].strip())
-    for run in runs.values():
+    for run in [*runs.values(), *(r for pair in pairs[1:] for r in pair)]:
         run["frames"] = frames
         run["frames_per_s"] = round(frames / run["wall_s"], 3)
         run["frames_per_cpu_s"] = round(frames / run["cpu_s"], 3)
+        run["cpu_ms_per_frame"] = round(run["cpu_s"] / frames * 1e3, 1)
         run.pop("stdout")
         run.pop("stderr")
 
@@ -270,8 +278,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, s in scores.items():
         runs[name]["accuracy"] = s
     track, decode, paper = runs["track"], runs["decode_only"], runs["paper"]
+    pair_ratios = [round(t["frames_per_s"] / d["frames_per_s"], 3) for d, t in pairs]
     ratios = {
-        "track_over_decode_fps": round(track["frames_per_s"] / decode["frames_per_s"], 3),
+        "track_over_decode_fps": float(np.median(pair_ratios)),
+        "track_over_decode_fps_per_cpu_s": round(track["frames_per_cpu_s"] / decode["frames_per_cpu_s"], 3),
         "track_over_paper_fps": round(track["frames_per_s"] / paper["frames_per_s"], 3),
         "track_over_paper_fps_per_cpu_s": round(track["frames_per_cpu_s"] / paper["frames_per_cpu_s"], 3),
         "recall_track_minus_paper": round(scores["track"]["recall"] - scores["paper"]["recall"], 5),
@@ -304,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
             comparisons["track_vs_full_frame"]["max_corner_difference_px"] <= 0.01)
     timings = {name: json.loads((scratch / name / "summary.json").read_text()).get("timings")
                for name in runs if name.startswith("track")}
+    if len(pairs) > 1:
+        record["repeats"] = {"track_over_decode_fps": pair_ratios,
+                             "runs": [{"decode_only": d, "track": t} for d, t in pairs[1:]]}
     record.update(runs=runs, comparisons=comparisons, ratios=ratios, targets=targets,
                   cpu_ms_per_frame_beyond_decode=detect_cpu, track_timings=timings, parallel=args.parallel,
                   git_head=_git_head())
