@@ -486,9 +486,11 @@ def _consistent_width(stripes: list[_Stripe]) -> list[_Stripe]:
 
 
 def _partner_hidden(ground: Preprocessed, edge: _Edge, nominal_px: float) -> bool:
-    """Whether most of the line's far side (a nominal width into the paint) is masked."""
+    """Whether most of the line's far side (a nominal width into the paint) is masked,
+    or so close to the border of the view that no edge can be found there (the
+    line detector's gradients need a few pixels of picture beyond an edge)."""
     t = np.linspace(edge.t0, edge.t1, max(2, int(edge.t1 - edge.t0)))
-    far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + 2.0) * edge.o[None, :]
+    far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + 3.0) * edge.o[None, :]
     return float(np.mean(~_usable_at(ground, far))) >= 0.5
 
 
@@ -648,9 +650,10 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
         steps = [k for k, _ in partners]
         sides = []
         for side in (-1, 1):
-            neighbour = here + side * width * across + 0.5 * g.depth_m * px * toward
-            if side in steps or not _usable_at(ground, (here + side * width * across)[None, :])[0] \
-                    or not _usable_at(ground, neighbour[None, :])[0]:
+            # Where the neighbour's entrance would be: seen, and no separator found there, is
+            # the end of the row.
+            neighbour = here + side * width * across + np.array([[0.0], [0.3 * px]]) * toward[None, :]
+            if side in steps or not _usable_at(ground, neighbour).all():
                 sides.append(side)
         if sides:
             accepted.append((a, tuple(sides)))
@@ -990,14 +993,17 @@ def _lot_ends(ground: Preprocessed, back: _Stripe, a: _Attachment, side: int, px
     outer = a.position + side * 0.5 * a.separator.width_px
     b_end = back.t1 if side > 0 else back.t0
     beyond = side * (b_end - outer)
-    if beyond >= 0.3 * px or beyond < -max(2.0, back.width_px):
+    # The line detector often stops a few pixels short of a line's square end.
+    if beyond >= 0.3 * px or beyond < -max(2.0, back.width_px + 0.15 * px):
         return False
-    t = b_end + side * np.arange(max(3.0, 0.1 * px), 0.6 * px, 1.0)
+    start = b_end if beyond >= 0 else outer
+    t = start + side * np.arange(max(3.0, 0.1 * px), 0.6 * px, 1.0)
     after = back.centre_p[None, :] + t[:, None] * back.d[None, :]
     if not _usable_at(ground, after).all() or not np.isfinite(asphalt):
         return False
     values = _sample(ground.smooth, after)
-    return abs(float(np.median(values)) - asphalt) <= 15.0 and float(np.std(values)) <= 15.0
+    # Asphalt's grain, not paint (even faded paint stands well clear of it).
+    return abs(float(np.median(values)) - asphalt) <= 15.0 and float(np.percentile(values, 90)) <= asphalt + 30.0
 
 
 def _facing_edge(stripe: _Stripe, toward: np.ndarray) -> _Edge:
