@@ -66,11 +66,27 @@ failure) reports no states and makes the flight DEGENERATE; the next chunk
 starts from the marginal the chunk before it left, without a motion-model or
 camera-walk link across the gap.
 
+Time: the chunks are solved one after another (each needs the marginal of the
+one before), but a chunk's hand-over marginal and its report (covariances of
+the reported keys only, residuals, states) need nothing from the next chunk:
+with a second core they run in a forked child (`_Reports`) while the parent
+builds the next chunk (for the keys the marginal will hold, `_expected_carry`,
+checked when it arrives) and optimises it. GTSAM's Python calls hold the GIL,
+so threads would not overlap. On 15,000 frames (6 chunks, 36 LM iterations;
+scripts/bench_smoother.py, a 2-core machine shared at load 4-7) the parent's
+critical path is 24-29 CPU s, about 15 of them in LM iterations, and it waits
+0.2-1.5 s for the child (9-13 CPU s, copy-on-write faults included); inline on
+one core the same solve costs 30-34 CPU s (41 before this pipeline and the
+build's vectorisation). The results are the same to the bit either way
+(tests/test_chunking.py).
+
 Memory: one chunk's graph, Values and Bayes tree at a time, plus the states
 reported so far (numpy arrays in frozen dataclasses, about 1.8 kB a frame) and
 the detections the caller holds (scripts/bench_memory.py: on 20,000 frames the
 solve adds 262 MiB in chunks of up to 2,763 frames, where the whole-flight
-solve adds 79 MiB per 1000 frames).
+solve adds 79 MiB per 1000 frames). With the forked child, two chunks' graphs
+at a time: the child's copy-on-write view of the chunk it reports and the
+parent's next one.
 """
 
 from __future__ import annotations
@@ -78,6 +94,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
+import signal
 import time
 import traceback
 from dataclasses import dataclass, replace
@@ -531,10 +548,12 @@ class _Reports:
         receiver, sender = context.Pipe(duplex=False)
 
         def work() -> None:
+            # Ctrl-C is the parent's to handle: it stops the solve, and the daemon child with it.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
                 sender.send(("marginal", _past_marginal(solved, handover, carried_in)))
                 sender.send(("report", _report_chunk(solved, options, handover)))
-            except BaseException:  # noqa: BLE001 - the parent re-raises it with the traceback
+            except Exception:  # noqa: BLE001 - the parent re-raises it with the traceback
                 sender.send(("error", traceback.format_exc()))
 
         child = context.Process(target=work, daemon=True)

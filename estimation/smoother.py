@@ -41,7 +41,9 @@ estimation.ordering's nested dissection over time (cost per frame flat in the
 flight's length, where COLAMD's grows), one iteration at a time so the reason
 it stops can be told; then every reported covariance, exactly, from one
 recursion down the Bayes tree (estimation.covariance), about 10x cheaper than
-gtsam.Marginals queried per key (scripts/bench_smoother.py).
+gtsam.Marginals queried per key (scripts/bench_smoother.py). Corner residuals
+(gate, outlier counts, per-frame RMS) are projected in numpy from the solution,
+equal to the factors' own errors (tests/test_smoother.py).
 """
 
 from __future__ import annotations

@@ -263,3 +263,27 @@ def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveye
         assert frozenset(marginal.order) == expected.prior_keys
         carry = chunking._with_marginal(expected, marginal, solved.values)
         assert carry.prior is not None and carry.linearization is expected.linearization
+
+
+def test_a_worker_killed_midway_leaves_its_work_to_the_parent(surveyed_flight, monkeypatch):
+    """A forked worker that dies without a word (killed, out of memory) after sending
+    the hand-over marginal: the parent reports that chunk itself, the same answer."""
+    import os
+
+    from estimation import chunking
+
+    parent = os.getpid()
+    report = chunking._report_chunk
+
+    def dying_in_children(*args, **kwargs):
+        if os.getpid() != parent:
+            os._exit(9)
+        return report(*args, **kwargs)
+
+    monkeypatch.setattr(chunking, "_report_chunk", dying_in_children)
+    survived = smooth(surveyed_flight.frames, surveyed_flight.site, CAMERA, CHUNKED, parallel=True)
+    monkeypatch.setattr(chunking, "_report_chunk", report)
+    inline = smooth(surveyed_flight.frames, surveyed_flight.site, CAMERA, CHUNKED, parallel=False)
+    assert survived.status == inline.status == CONVERGED
+    for a, b in zip(survived.cameras, inline.cameras, strict=True):
+        np.testing.assert_array_equal(a.covariance, b.covariance)
