@@ -86,7 +86,8 @@ the detections the caller holds (scripts/bench_memory.py: on 20,000 frames the
 solve adds 262 MiB in chunks of up to 2,763 frames, where the whole-flight
 solve adds 79 MiB per 1000 frames). With the forked child, two chunks' graphs
 at a time: the child's copy-on-write view of the chunk it reports and the
-parent's next one.
+parent's next one (the parent keeps the first too, to report it itself should
+the child die); inline, one at a time as before.
 """
 
 from __future__ import annotations
@@ -257,11 +258,13 @@ def smooth_chunked(
             continue
         started = time.perf_counter()
         expected = _expected_carry(solved, handover, carry)
+        values = solved.values
+        del solved  # inline, this chunk's graph goes before the next one's is built
         built_at = time.perf_counter()
         next_part, next_given, next_aids = inputs(plan[index + 1], expected)
         built = _build(next_part, site, camera, options, next_given, expected, spans, **next_aids)
         build_s = time.perf_counter() - built_at
-        carry = _with_marginal(expected, worker.marginal(), solved.values)
+        carry = _with_marginal(expected, worker.marginal(), values)
         if built[2] is not None and carry.prior is not None and carry.prior_keys == expected.prior_keys:
             built[2].push_back(carry.prior)
             prebuilt = (built, build_s)
@@ -540,9 +543,10 @@ class _Reports:
 
     def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None,
                carried_in: _Carry | None) -> None:
-        job = (solved, options, handover, carried_in)
         if not self.forked or handover is None:
-            self._pending.append((chunk, job, None))
+            # At once: the chunk's graph can go before the next chunk's is built.
+            marginal = _past_marginal(solved, handover, carried_in) if handover is not None else None
+            self._pending.append((chunk, None, None, marginal, _report_chunk(solved, options, handover)))
             return
         context = multiprocessing.get_context("fork")
         receiver, sender = context.Pipe(duplex=False)
@@ -559,28 +563,34 @@ class _Reports:
         child = context.Process(target=work, daemon=True)
         child.start()
         sender.close()
-        self._pending.append((chunk, job, (child, receiver)))
+        # The parent keeps the chunk (a second graph in memory) to do the work itself
+        # should the child die.
+        self._pending.append((chunk, (solved, options, handover, carried_in), (child, receiver), None, None))
 
     def marginal(self) -> _Marginal | None:
         """The hand-over marginal of the chunk submitted last."""
-        chunk, (solved, _, handover, carried_in), forked = self._pending[-1]
-        if forked is not None:
-            received, marginal = self._receive(chunk, forked[1])
-            if received:
-                return marginal
+        chunk, job, forked, marginal, _ = self._pending[-1]
+        if forked is None:
+            return marginal
+        received, marginal = self._receive(chunk, forked[1])
+        if received:
+            return marginal
+        solved, _, handover, carried_in = job
         return _past_marginal(solved, handover, carried_in)
 
     def collect(self) -> list[tuple[Chunk, _ChunkResult]]:
         """Every report submitted so far, waiting for a child still at work."""
         done = []
-        for chunk, (solved, options, handover, _), forked in self._pending:
-            received, result = False, None
+        for chunk, job, forked, _, report in self._pending:
             if forked is not None:
                 child, receiver = forked
-                received, result = self._receive(chunk, receiver)
+                received, report = self._receive(chunk, receiver)
                 receiver.close()
                 child.join()
-            done.append((chunk, result if received else _report_chunk(solved, options, handover)))
+                if not received:
+                    solved, options, handover, _ = job
+                    report = _report_chunk(solved, options, handover)
+            done.append((chunk, report))
         self._pending = []
         return done
 
