@@ -26,8 +26,16 @@ the jumps drag the track. Here d is part of the state:
   the same markers averages away; where the marker set changes, the jump in z
   tells the filter about the difference of the survey errors of the two sets,
   d becomes correlated and partly learnt, and the frames through different sets
-  combine consistently. Where the set never changes (a hovering drone), d is
-  not observable and the filter is PnP smoothed, with an honest sigma;
+  combine consistently. Where the set never changes (a hovering drone), the
+  positions alone cannot tell d from p;
+- optionally (FilterOptions.model_intrinsics, misfit_sigma_px; off by default)
+  the calibration's error as states too, and PnP's misfit (SurveyMisfit: the
+  2M - 6 marker-centre residuals no camera pose absorbs) as a measurement of d
+  and of it, taken only as often as the view changes (skygraph.solve). Both
+  are what the first-order model says; what it leaves out is the model's own
+  error, J evaluated at the survey and not at the truth (2-5 % of J d), which
+  varies along a track and is then read as information: the sigma came out
+  optimistic, so they stay off until that error is modelled;
 - it predicts on every frame from the first to the last measurement, so a frame
   whose marker was briefly lost still gets an estimate, with a covariance that
   grows through the gap; after `max_coast_s` without an accepted update the
@@ -53,7 +61,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from frontend.types import TARGET_KINDS
+from frontend.types import TARGET_KINDS, CameraModel
 
 MOTION_DIM = 4
 """x, y, vx, vy: the state's first entries; the survey errors follow, 3 per marker."""
@@ -127,12 +135,31 @@ class FilterOptions:
     probability 1e-10 at a 99 % gate; a lagging one (a manoeuvre harder than the
     kind's acceleration sigma) otherwise rejects the very measurements that would
     pull it back, until max_coast_s. None disables."""
+    model_intrinsics: bool = False
+    """Carry the calibration's error (fx, fy, cx, cy, k1, k2) as states, with
+    `intrinsics_prior_std`: it biases every frame's target alike (1 cm from a 0.3 %
+    focal error on the simulated flights, which these states explain to 0.5 mm), and
+    shows in PnP's misfit. Off by default: with it (and misfits) the stated sigma
+    came out optimistic on scripts/survey_draws.py's flights, 2-sigma holding 80-90 %
+    (filter) and 58-86 % (RTS), the linear model's error along a track being read as
+    information (see the module docstring)."""
+    misfit_sigma_px: float | None = None
+    """1-sigma per residual direction of what PnP's misfit shows besides the survey
+    errors, pixels: mostly the calibration's error, a fraction of a pixel to a pixel,
+    fixed while the markers stay where they are in the image (which is why misfits
+    are taken only every `misfit_spacing_px`); None (the default, for the reason
+    under `model_intrinsics`) leaves misfits out."""
+    misfit_spacing_px: float = 100.0
+    """A frame's misfit is used when its marker set differs from the last one used or
+    the markers have moved this far in the image since (pixels): about the scale over
+    which a calibration's error changes across the image."""
 
     def __post_init__(self):
         for kind, motion in self.motion:
             if kind not in TARGET_KINDS or not isinstance(motion, KindMotion):
                 raise ValueError(f"motion: expected (kind in {TARGET_KINDS}, KindMotion) pairs, got {(kind, motion)}")
-        for name in ("measurement_floor_m", "rms_sigma_scale", "fallback_sigma_m", "max_coast_s"):
+        for name in ("measurement_floor_m", "rms_sigma_scale", "fallback_sigma_m", "max_coast_s", "misfit_spacing_px",
+                     *(("misfit_sigma_px",) if self.misfit_sigma_px is not None else ())):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: expected a positive number, got {value}")
@@ -192,18 +219,50 @@ def white_noise_from_track(frames, positions_xy, min_triples: int = 8) -> float 
 
 
 @dataclass(frozen=True)
+class SurveyMisfit:
+    """One frame's PnP misfit: the marker-centre residuals no camera pose absorbs, a
+    measurement of the survey errors (surveyed minus true) through `jacobian`."""
+
+    misfit_px: np.ndarray
+    """(k,) residuals in an orthonormal basis of the directions the pose leaves, pixels."""
+    jacobian: np.ndarray
+    """(k, 3M + K) pixels per unit of each error state (SurveyTerms order)."""
+    sigma_px: float
+    """1-sigma of each entry's non-survey part, pixels."""
+
+    def __post_init__(self):
+        misfit = np.array(self.misfit_px, dtype=np.float64).reshape(-1)
+        jacobian = np.array(self.jacobian, dtype=np.float64)
+        if jacobian.ndim != 2 or jacobian.shape[0] != len(misfit) or not np.all(np.isfinite(jacobian)):
+            raise ValueError(f"jacobian: expected finite ({len(misfit)}, 3M), got {jacobian.shape}")
+        if not np.all(np.isfinite(misfit)) or not (math.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ValueError(f"misfit: expected finite pixels and sigma_px > 0, got sigma_px {self.sigma_px}")
+        for name, value in (("misfit_px", misfit), ("jacobian", jacobian)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+
+@dataclass(frozen=True)
 class SurveyTerms:
-    """The feature markers' survey errors as one target's per-frame PnP positions see
-    them: the prior of each marker's error and each frame's sensitivity to them."""
+    """The static errors one target's per-frame PnP positions carry: the feature
+    markers' survey errors (3 states per marker: x, y, z, metres) and, optionally,
+    the calibration's (one state per entry of `intrinsics_sigma`, in the units of
+    frontend.pnp_sensitivity.INTRINSICS); their priors, and each frame's
+    sensitivity to them."""
 
     marker_ids: tuple[int, ...]
-    """The markers whose survey errors are states, in state order (3 entries each: x, y, z)."""
+    """The markers whose survey errors are states, in state order."""
     sigma_m: np.ndarray
     """(M,) survey 1-sigma per axis of each marker, metres (site.yaml's sigma)."""
     jacobian: np.ndarray
-    """(n, 2, 3M): per frame read, d(measured x, y) / d(surveyed x, y, z of each
-    marker), columns marker-major as the state; zero for markers that frame's PnP did
-    not use; ignored on frames without a measurement."""
+    """(n, 2, 3M + K): per frame read, d(measured x, y) / d(each error state):
+    surveyed x, y, z of each marker (marker-major), then the K intrinsics; zero for
+    markers that frame's PnP did not use; ignored on frames without a measurement."""
+    misfits: tuple[SurveyMisfit | None, ...] = ()
+    """Per frame read, that frame's PnP misfit or None; empty: none at all. Used on
+    frames whose position measurement is accepted."""
+    intrinsics_sigma: tuple[float, ...] = ()
+    """(K,) prior 1-sigma of each calibration error state; empty: calibration taken as exact."""
 
     def __post_init__(self):
         ids = tuple(int(i) for i in self.marker_ids)
@@ -212,20 +271,41 @@ class SurveyTerms:
         sigma = np.array(self.sigma_m, dtype=np.float64).reshape(-1)
         if sigma.shape != (len(ids),) or not np.all(np.isfinite(sigma)) or not np.all(sigma > 0):
             raise ValueError(f"sigma_m: expected {len(ids)} positive metres, got {sigma.tolist()}")
+        intrinsics = tuple(float(v) for v in self.intrinsics_sigma)
+        if not all(math.isfinite(v) and v > 0 for v in intrinsics):
+            raise ValueError(f"intrinsics_sigma: expected positive sigmas, got {intrinsics}")
+        columns = 3 * len(ids) + len(intrinsics)
         jacobian = np.array(self.jacobian, dtype=np.float64)
-        if jacobian.ndim != 3 or jacobian.shape[1:] != (2, 3 * len(ids)):
-            raise ValueError(f"jacobian: expected (frames, 2, {3 * len(ids)}), got {jacobian.shape}")
+        if jacobian.ndim != 3 or jacobian.shape[1:] != (2, columns):
+            raise ValueError(f"jacobian: expected (frames, 2, {columns}), got {jacobian.shape}")
         if not np.all(np.isfinite(jacobian)):
             raise ValueError("jacobian: expected finite numbers")
-        for name, value in (("marker_ids", ids), ("sigma_m", sigma), ("jacobian", jacobian)):
+        misfits = tuple(self.misfits)
+        if misfits and len(misfits) != len(jacobian):
+            raise ValueError(f"misfits: expected one per frame read ({len(jacobian)}), got {len(misfits)}")
+        if any(m is not None and m.jacobian.shape[1] != columns for m in misfits):
+            raise ValueError(f"misfits: expected jacobians with {columns} columns")
+        jacobian.setflags(write=False)
+        for name, value in (("marker_ids", ids), ("sigma_m", sigma), ("jacobian", jacobian), ("misfits", misfits),
+                            ("intrinsics_sigma", intrinsics)):
             if isinstance(value, np.ndarray):
                 value.setflags(write=False)
             object.__setattr__(self, name, value)
 
     @property
     def prior_cov(self) -> np.ndarray:
-        """(3M, 3M) diagonal prior covariance of the survey errors, m^2."""
-        return np.diag(np.repeat(self.sigma_m**2, 3))
+        """Diagonal prior covariance of the error states (m^2, then the intrinsics' units squared)."""
+        return np.diag(np.concatenate([np.repeat(self.sigma_m**2, 3), np.square(self.intrinsics_sigma)]))
+
+    def misfit(self, row: int) -> SurveyMisfit | None:
+        return self.misfits[row] if self.misfits else None
+
+
+def intrinsics_prior_std(camera: CameraModel) -> tuple[float, ...]:
+    """Prior 1-sigma of the calibration's error in frontend.pnp_sensitivity.INTRINSICS
+    order (fx, fy, cx, cy px; k1, k2): 1 % of f, 1 % of the width for the principal
+    point, 0.02 for k1 and k2, as the smoother's intrinsics prior (estimation.noise)."""
+    return (0.01 * camera.fx, 0.01 * camera.fy, 0.01 * camera.width_px, 0.01 * camera.width_px, 0.02, 0.02)
 
 
 def _readonly(value, dtype=np.float64) -> np.ndarray:
@@ -257,9 +337,9 @@ class FilterResult:
     nis: np.ndarray
     """(n,) innovation NIS y' S^-1 y of the frame's measurement (NaN where there was none)."""
     state: np.ndarray
-    """(n, 4 + 3M) [x, y, vx, vy, survey errors] of the filter (or smoother)."""
+    """(n, 4 + 3M + K) [x, y, vx, vy, survey errors, calibration errors] of the filter (or smoother)."""
     state_cov: np.ndarray
-    """(n, 4 + 3M, 4 + 3M) its covariance."""
+    """(n, 4 + 3M + K, 4 + 3M + K) its covariance."""
     transition: np.ndarray
     """(n, 4, 4) the motion block of F that predicted row k from row k-1 (identity
     at a segment start; the survey block is always the identity)."""
@@ -270,6 +350,8 @@ class FilterResult:
     gate_nis: float
     survey_marker_ids: tuple[int, ...] = ()
     """The markers whose survey errors are in the state, in state order."""
+    misfits_used: int = 0
+    """PnP misfits taken in (SurveyTerms.misfits)."""
     smoothed: bool = False
     """True for the output of rts_smooth."""
 
@@ -286,13 +368,20 @@ class FilterResult:
     @property
     def survey_error_m(self) -> np.ndarray:
         """(n, M, 3) estimated survey error (surveyed minus true) of each marker, metres."""
-        return self.state[:, MOTION_DIM:].reshape(len(self.status), -1, 3)
+        end = MOTION_DIM + 3 * len(self.survey_marker_ids)
+        return self.state[:, MOTION_DIM:end].reshape(len(self.status), -1, 3)
 
     @property
     def survey_std_m(self) -> np.ndarray:
         """(n, M, 3) its 1-sigma per axis, metres."""
-        diagonal = np.diagonal(self.state_cov, axis1=1, axis2=2)[:, MOTION_DIM:]
+        end = MOTION_DIM + 3 * len(self.survey_marker_ids)
+        diagonal = np.diagonal(self.state_cov, axis1=1, axis2=2)[:, MOTION_DIM:end]
         return np.sqrt(diagonal).reshape(len(self.status), -1, 3)
+
+    @property
+    def intrinsics_error(self) -> np.ndarray:
+        """(n, K) estimated calibration error (camera.yaml minus true) per intrinsics state."""
+        return self.state[:, MOTION_DIM + 3 * len(self.survey_marker_ids):]
 
     def count(self, status: str) -> int:
         return sum(s == status for s in self.status)
@@ -302,7 +391,7 @@ class FilterResult:
         return {
             UPDATED: self.count(UPDATED), PREDICTED: self.count(PREDICTED),
             REJECTED: self.count(REJECTED), LOST: self.count(LOST),
-            "segments": int(self.segment.max()) + 1 if len(self.segment) else 0,
+            "segments": int(self.segment.max()) + 1 if len(self.segment) else 0, "misfits": self.misfits_used,
         }
 
 
@@ -397,7 +486,7 @@ def filter_track(
     t, frame, z, std, has = _check_inputs(t_s, frames, measurements_xy_or_xyz, measurement_std)
     if survey is not None and survey.jacobian.shape[0] != len(t):
         raise ValueError(f"survey: expected a jacobian per frame read ({len(t)}), got {survey.jacobian.shape[0]}")
-    n_survey = 0 if survey is None else 3 * len(survey.marker_ids)
+    n_survey = 0 if survey is None else survey.jacobian.shape[2]
     dim = MOTION_DIM + n_survey
     jacobian = np.zeros((len(t), 2, 0)) if survey is None else survey.jacobian
     motion = options.motion_for(kind)
@@ -426,6 +515,7 @@ def filter_track(
     rejections_in_row = 0
     seg = -1
     held_z = held_z_var = math.nan
+    misfits_used = 0
 
     for row, i in enumerate(span):
         R = np.diag(std[i, :2] ** 2)
@@ -470,6 +560,12 @@ def filter_track(
                 else:
                     rejections_in_row += 1
                     code = REJECTED
+        misfit = None if survey is None or code != UPDATED else survey.misfit(i)
+        if misfit is not None:
+            # Independent of the position's noise: a second, sequential update.
+            kf.update(misfit.misfit_px, R=misfit.sigma_px**2 * np.eye(len(misfit.misfit_px)),
+                      H=np.hstack([np.zeros((len(misfit.misfit_px), MOTION_DIM)), misfit.jacobian]))
+            misfits_used += 1
         if code == UPDATED:
             held_z = z[i, 2] if with_z else math.nan
             held_z_var = std[i, 2] ** 2 if with_z else math.nan
@@ -481,11 +577,11 @@ def filter_track(
 
     ids = () if survey is None else survey.marker_ids
     return _result(kind, frame[list(span)], t[list(span)], tuple(status), segment, state, state_cov,
-                   transition, process_cov, nis, z_out, z_var, options.gate_nis, ids, smoothed=False)
+                   transition, process_cov, nis, z_out, z_var, options.gate_nis, ids, misfits_used, smoothed=False)
 
 
 def _result(kind, frame, t, status, segment, state, state_cov, transition, process_cov, nis, z, z_var,
-            gate_nis, survey_ids, smoothed) -> FilterResult:
+            gate_nis, survey_ids, misfits_used, smoothed) -> FilterResult:
     m = len(status)
     position = np.column_stack([state[:, :2], z]) if m else np.zeros((0, 3))
     cov = np.zeros((m, 3, 3))
@@ -498,7 +594,7 @@ def _result(kind, frame, t, status, segment, state, state_cov, transition, proce
         velocity_mps=_readonly(state[:, 2:MOTION_DIM] if m else np.zeros((0, 2))), nis=_readonly(nis),
         state=_readonly(state), state_cov=_readonly(state_cov), transition=_readonly(transition),
         process_cov=_readonly(process_cov), z_var_m2=_readonly(z_var), gate_nis=gate_nis,
-        survey_marker_ids=tuple(survey_ids), smoothed=smoothed,
+        survey_marker_ids=tuple(survey_ids), misfits_used=misfits_used, smoothed=smoothed,
     )
 
 
@@ -531,4 +627,4 @@ def rts_smooth(result: FilterResult) -> FilterResult:
             cov[k] = 0.5 * (cov[k] + cov[k].T)
     return _result(result.kind, result.frame, result.t_s, result.status, result.segment, state, cov,
                    result.transition, result.process_cov, result.nis, result.site_t_target[:, 2],
-                   result.z_var_m2, result.gate_nis, result.survey_marker_ids, smoothed=True)
+                   result.z_var_m2, result.gate_nis, result.survey_marker_ids, result.misfits_used, smoothed=True)

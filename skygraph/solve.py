@@ -27,10 +27,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from estimation.kalman import FilterOptions, SurveyTerms, filter_track, pnp_white_std, rts_smooth, white_noise_from_track
+from estimation.kalman import (FilterOptions, SurveyMisfit, SurveyTerms, filter_track, intrinsics_prior_std, pnp_white_std,
+                               rts_smooth, white_noise_from_track)
 from estimation.types import FeatureState, GpsFixes, SmootherOptions
-from frontend.pnp import FrameEstimate
-from frontend.pnp_sensitivity import TargetSurveySensitivity, target_survey_sensitivity
+from frontend.pnp import FrameEstimate, ideal_centre_px
+from frontend.pnp_sensitivity import (PoseSurveySensitivity, TargetSurveySensitivity, pose_survey_sensitivity,
+                                      target_survey_sensitivity)
 from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site, Target
 from skygraph.errors import warn
 
@@ -268,13 +270,16 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
     measurement_std = np.full((n, 3), np.nan)
 
     sensitivity: dict[int, TargetSurveySensitivity] = {}
+    poses: dict[int, PoseSurveySensitivity] = {}
     failed = 0
     for i, e in enumerate(estimates):
         if e.targets[index].ok:
             try:
-                sensitivity[i] = target_survey_sensitivity(detections[i], e.camera, e.targets[index], camera, site,
-                                                           target)
+                poses[i] = pose_survey_sensitivity(detections[i], e.camera, camera, site,
+                                                   intrinsics=options.filter.model_intrinsics)
+                sensitivity[i] = target_survey_sensitivity(detections[i], poses[i], e.targets[index], camera, target)
             except ValueError:
+                poses.pop(i, None)
                 failed += 1
     if failed:
         # Without its sensitivity a frame's survey error would enter as white noise.
@@ -283,10 +288,12 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
     ok = sorted(sensitivity)
     marker_ids = tuple(sorted({m for s in sensitivity.values() for m in s.marker_ids}))
     column = {m: 3 * k for k, m in enumerate(marker_ids)}
-    jacobian = np.zeros((n, 2, 3 * len(marker_ids)))
+    # The calibration's error moves every frame's target and misfit too (about a
+    # centimetre and half a pixel for a 0.3 % focal error): states after the survey's.
+    intrinsics = intrinsics_prior_std(camera) if options.filter.model_intrinsics else ()
+    jacobian = np.zeros((n, 2, 3 * len(marker_ids) + len(intrinsics)))
     for i, s in sensitivity.items():
-        for k, m in enumerate(s.marker_ids):
-            jacobian[i, :, column[m]:column[m] + 3] = s.jacobian[:2, 3 * k:3 * k + 3]
+        jacobian[i] = _state_columns(s.jacobian[:2], s.d_target_d_intrinsics[:2], s.marker_ids, column, intrinsics)
     if ok:
         cams = [estimates[i].camera for i in ok]
         measured[ok] = [estimates[i].targets[index].site_t_target for i in ok]
@@ -304,7 +311,8 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
         measurement_std[ok] = np.column_stack([white, white, np.full(len(ok), options.marker_height_sigma_m)])
 
     sigma_by_id = {m.marker_id: m.sigma_m for m in site.feature_markers}
-    survey = SurveyTerms(marker_ids, [sigma_by_id[m] for m in marker_ids], jacobian)
+    misfits = _spaced_misfits(n, poses, detections, camera, column, intrinsics, options.filter)
+    survey = SurveyTerms(marker_ids, [sigma_by_id[m] for m in marker_ids], jacobian, misfits, intrinsics)
     result = filter_track(t_s, frames, measured, measurement_std, options.filter, target.kind, survey=survey)
     if options.rts:
         result = rts_smooth(result)
@@ -317,6 +325,43 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
         else:
             status[i] = result.status[row]
     return solved, status, {**result.counts, "measurements": len(ok), "survey_markers": len(marker_ids)}
+
+
+def _state_columns(d_survey: np.ndarray, d_intrinsics: np.ndarray, marker_ids: Sequence[int],
+                   column: Mapping[int, int], intrinsics: Sequence[float]) -> np.ndarray:
+    """A frame's sensitivities (to its own markers' x, y, z, and to the intrinsics)
+    spread over the filter's error states: every marker's 3, then the intrinsics."""
+    out = np.zeros((len(d_survey), 3 * len(column) + len(intrinsics)))
+    for k, m in enumerate(marker_ids):
+        out[:, column[m]:column[m] + 3] = d_survey[:, 3 * k:3 * k + 3]
+    if len(intrinsics):
+        out[:, 3 * len(column):] = d_intrinsics
+    return out
+
+
+def _spaced_misfits(n: int, poses: Mapping[int, PoseSurveySensitivity], detections: Sequence[FrameDetections],
+                    camera: CameraModel, column: Mapping[int, int], intrinsics: Sequence[float],
+                    options: FilterOptions) -> tuple:
+    """Per frame read, the PnP misfit the filter is to take in, or None: the first
+    frame of each marker set, and again once its markers have moved
+    `misfit_spacing_px` in the image. The misfit's non-survey part (the calibration's
+    error) stays while the view stays: taken on every frame of a hover, it would be
+    counted as 25 independent measurements a second of one error."""
+    if options.misfit_sigma_px is None:
+        return ()
+    misfits: list[SurveyMisfit | None] = [None] * n
+    last_ids, last_px = None, None
+    for i in sorted(poses):
+        pose = poses[i]
+        by_id = detections[i].by_id()
+        px = np.array([ideal_centre_px(camera, by_id[m].corners_px) for m in pose.marker_ids])
+        if pose.marker_ids == last_ids and np.max(np.hypot(*(px - last_px).T)) < options.misfit_spacing_px:
+            continue
+        last_ids, last_px = pose.marker_ids, px
+        jacobian = _state_columns(pose.d_misfit_d_survey, pose.d_misfit_d_intrinsics, pose.marker_ids, column,
+                                  intrinsics)
+        misfits[i] = SurveyMisfit(pose.misfit_px, jacobian, options.misfit_sigma_px)
+    return tuple(misfits)
 
 
 def _filter_solution(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
