@@ -520,7 +520,9 @@ def _parallel_reports(parallel: bool | None) -> bool:
     if parallel is not None:
         return parallel
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return cores > 1 and "fork" in multiprocessing.get_all_start_methods()
+    # A daemonic process may not have children: a Dask worker's, by Dask's default.
+    return (cores > 1 and "fork" in multiprocessing.get_all_start_methods()
+            and not multiprocessing.current_process().daemon)
 
 
 class _Reports:

@@ -287,3 +287,21 @@ def test_a_worker_killed_midway_leaves_its_work_to_the_parent(surveyed_flight, m
     assert survived.status == inline.status == CONVERGED
     for a, b in zip(survived.cameras, inline.cameras, strict=True):
         np.testing.assert_array_equal(a.covariance, b.covariance)
+
+
+def _fork_allowed(queue) -> None:
+    from estimation.chunking import _parallel_reports
+
+    queue.put(_parallel_reports(None))
+
+
+def test_a_daemonic_process_reports_inline_as_it_may_not_fork():
+    """Dask runs tasks in daemonic worker processes, which may not start children."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=_fork_allowed, args=(queue,), daemon=True)
+    child.start()
+    assert queue.get(timeout=60) is False
+    child.join()
