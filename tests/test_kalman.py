@@ -21,6 +21,7 @@ from estimation.kalman import (
     UPDATED,
     FilterOptions,
     KindMotion,
+    SurveyMisfit,
     SurveyTerms,
     filter_track,
     pnp_white_std,
@@ -240,7 +241,8 @@ def test_rows_span_first_to_last_measurement_and_no_measurement_gives_no_rows():
     t = np.arange(10) / RATE_HZ
     measured = np.full((10, 2), np.nan)
     empty = filter_track(t, np.arange(10), measured, np.full(10, NOISE_M), FilterOptions(), "paver")
-    assert len(empty.frame) == 0 and empty.counts == {UPDATED: 0, PREDICTED: 0, REJECTED: 0, LOST: 0, "segments": 0}
+    assert len(empty.frame) == 0 and empty.counts == {UPDATED: 0, PREDICTED: 0, REJECTED: 0, LOST: 0, "segments": 0,
+                                                     "misfits": 0}
     assert len(rts_smooth(empty).frame) == 0
     measured[[3, 6]] = [[1.0, 2.0], [1.1, 2.0]]
     result = filter_track(t, np.arange(10) + 100, measured, np.full(10, NOISE_M), FilterOptions(), "paver")
@@ -479,3 +481,38 @@ def test_malformed_survey_terms_raise_value_error(bad):
         SurveyTerms(**{**good, **bad})
     with pytest.raises(ValueError, match="a jacobian per frame read"):
         filter_track(*_valid(4), FilterOptions(), "roller", survey=SurveyTerms(**good))
+
+
+def test_a_misfit_teaches_the_survey_layout_a_hover_cannot(rng):
+    """A hover through 4 markers weighted unequally: positions alone cannot split the
+    survey errors, a misfit (pixels of the layout's differences, 0.1 px) can, all but
+    their mean; the target's error shrinks to that mean's share, its sigma with it."""
+    n, white_m, sigma_m = 250, 0.003, 0.05
+    t, truth = back_and_forth(n, speed_mps=0.5)
+    weights = np.array([0.4, 0.3, 0.2, 0.1])
+    jacobian_xy = np.zeros((n, 2, 8))
+    for k, w in enumerate(weights):
+        jacobian_xy[:, :, 2 * k:2 * k + 2] = w * np.eye(2)
+    base = survey_terms(sigma_m, jacobian_xy)
+    # misfit rows: differences between markers' x and y, 50 px per metre (zero-sum: no rigid part)
+    layout = np.zeros((6, 12))
+    for row, (a, b) in enumerate([(0, 1), (1, 2), (2, 3)]):
+        for axis in range(2):
+            layout[2 * row + axis, 3 * a + axis], layout[2 * row + axis, 3 * b + axis] = 50.0, -50.0
+    errors, errors_with, within_with = [], [], []
+    for _ in range(20):
+        delta = rng.normal(0, sigma_m, 12)
+        measured = truth + np.einsum("nij,j->ni", base.jacobian, delta) + rng.normal(0, white_m, (n, 2))
+        misfits = [None] * n
+        misfits[0] = SurveyMisfit(layout @ delta + rng.normal(0, 0.1, 6), layout, 0.1)
+        with_misfit = SurveyTerms(base.marker_ids, base.sigma_m, base.jacobian, tuple(misfits))
+        plain = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "paver", survey=base)
+        learnt = filter_track(t, np.arange(n), measured, np.full(n, white_m), FilterOptions(), "paver",
+                              survey=with_misfit)
+        assert learnt.counts["misfits"] == 1
+        errors.append(plain.site_t_target[:, :2] - truth)
+        errors_with.append(learnt.site_t_target[:, :2] - truth)
+        within_with.append(np.abs(errors_with[-1]) <= learnt.std_m[:, :2])
+    # measured: 4.5 cm RMS without, 3.7 cm with (the mean's share alone: 3.5 cm); 1-sigma holds 0.69
+    assert rms(np.concatenate(errors_with)) < 0.9 * rms(np.concatenate(errors))
+    assert 0.55 < np.mean(within_with) < 0.8

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from frontend.pnp import estimate_frame, rvec_tvec_from_world_T_cam
-from frontend.pnp_sensitivity import target_survey_sensitivity
+from frontend.pnp_sensitivity import INTRINSICS, pose_survey_sensitivity, target_survey_sensitivity
 from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 
 K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]])
@@ -52,6 +52,11 @@ def scene(rng):
     return frame(positions), true, surveyed
 
 
+def sensitivity(detections, estimate, site):
+    pose = pose_survey_sensitivity(detections, estimate.camera, CAMERA, site)
+    return target_survey_sensitivity(detections, pose, estimate.targets[0], CAMERA, ROLLER)
+
+
 def moved(site: Site, shift: dict[int, np.ndarray]) -> Site:
     return replace(site, feature_markers=tuple(replace(m, site_t_marker=m.site_t_marker + shift.get(m.marker_id, 0.0))
                                                for m in site.feature_markers))
@@ -60,7 +65,7 @@ def moved(site: Site, shift: dict[int, np.ndarray]) -> Site:
 def test_the_sensitivity_predicts_where_pnp_puts_the_target_when_the_survey_moves(scene, rng):
     detections, _, surveyed = scene
     estimate = estimate_frame(detections, CAMERA, surveyed)
-    J = target_survey_sensitivity(detections, estimate.camera, estimate.targets[0], CAMERA, surveyed, ROLLER)
+    J = sensitivity(detections, estimate, surveyed)
     assert J.marker_ids == tuple(range(len(FEATURE_XY))) and J.jacobian.shape == (3, 3 * len(FEATURE_XY))
     for _ in range(5):
         shift = {i: rng.normal(0, 0.03, 3) for i in J.marker_ids}
@@ -80,7 +85,7 @@ def test_a_survey_shifted_as_a_whole_shifts_the_target_by_the_same(scene):
     so the target by exactly that: each axis' columns sum to that axis."""
     detections, _, surveyed = scene
     estimate = estimate_frame(detections, CAMERA, surveyed)
-    J = target_survey_sensitivity(detections, estimate.camera, estimate.targets[0], CAMERA, surveyed, ROLLER).jacobian
+    J = sensitivity(detections, estimate, surveyed).jacobian
     by_axis = J.reshape(3, -1, 3).sum(axis=1)  # target axis x surveyed axis
     np.testing.assert_allclose(by_axis[:2, :2], np.eye(2), atol=1e-4)
 
@@ -91,7 +96,7 @@ def test_the_survey_errors_through_the_sensitivity_are_the_pnp_error(scene):
     detections, true, surveyed = scene
     truth = np.array([2.0, 1.0, ROLLER.marker_height_m])
     estimate = estimate_frame(detections, CAMERA, surveyed)
-    J = target_survey_sensitivity(detections, estimate.camera, estimate.targets[0], CAMERA, surveyed, ROLLER)
+    J = sensitivity(detections, estimate, surveyed)
     delta = np.concatenate([surveyed.feature_by_id()[i].site_t_marker - true.feature_by_id()[i].site_t_marker
                             for i in J.marker_ids])
     error = estimate.targets[0].site_t_target - truth
@@ -104,8 +109,46 @@ def test_no_camera_or_another_frame_raises_value_error(scene):
     estimate = estimate_frame(detections, CAMERA, surveyed)
     few = FrameDetections(0, 0, detections.markers[:3] + detections.markers[-1:])
     blind = estimate_frame(few, CAMERA, surveyed)
-    with pytest.raises(ValueError, match="expected a camera and a target estimate"):
-        target_survey_sensitivity(few, blind.camera, blind.targets[0], CAMERA, surveyed, ROLLER)
+    with pytest.raises(ValueError, match="expected a camera estimate"):
+        pose_survey_sensitivity(few, blind.camera, CAMERA, surveyed)
     later = FrameDetections(1, 40_000_000, detections.markers)
     with pytest.raises(ValueError, match="expected frame 1"):
-        target_survey_sensitivity(later, estimate.camera, estimate.targets[0], CAMERA, surveyed, ROLLER)
+        pose_survey_sensitivity(later, estimate.camera, CAMERA, surveyed)
+    pose = pose_survey_sensitivity(detections, estimate.camera, CAMERA, surveyed)
+    with pytest.raises(ValueError, match="expected frame 1"):
+        target_survey_sensitivity(later, pose, estimate.targets[0], CAMERA, ROLLER)
+
+
+def test_the_intrinsics_sensitivity_predicts_where_pnp_puts_the_target_under_another_calibration(scene):
+    """camera.yaml 0.3 % long in f, 2 px off in cx, 0.006 off in k1 (the simulator's
+    'mild' error): the target moves by about a centimetre, as J predicts."""
+    detections, _, surveyed = scene
+    estimate = estimate_frame(detections, CAMERA, surveyed)
+    pose = pose_survey_sensitivity(detections, estimate.camera, CAMERA, surveyed, intrinsics=True)
+    J = target_survey_sensitivity(detections, pose, estimate.targets[0], CAMERA, ROLLER)
+    assert J.d_target_d_intrinsics.shape == (3, len(INTRINSICS)) and pose.d_misfit_d_intrinsics.shape[1] == 6
+    error = np.array([0.003 * CAMERA.fx, 0.003 * CAMERA.fy, 2.0, 0.0, 0.006, 0.0])
+    K = np.array(CAMERA.camera_matrix)
+    K[0, 0], K[1, 1], K[0, 2] = K[0, 0] + error[0], K[1, 1] + error[1], K[0, 2] + error[2]
+    wrong = replace(CAMERA, camera_matrix=K, dist_coeffs=np.array(CAMERA.dist_coeffs) + [error[4], 0, 0, 0, 0])
+    again = estimate_frame(detections, wrong, surveyed).targets[0].site_t_target
+    move = again - estimate.targets[0].site_t_target
+    assert np.linalg.norm(move[:2]) > 0.003
+    np.testing.assert_allclose(move[:2], (J.d_target_d_intrinsics @ error)[:2], atol=0.05 * np.linalg.norm(move[:2]))
+    # without intrinsics the sensitivities say nothing about them
+    plain = pose_survey_sensitivity(detections, estimate.camera, CAMERA, surveyed)
+    assert plain.intrinsics_solves == () and plain.d_residual_d_intrinsics.shape == (2 * len(FEATURE_XY), 0)
+
+
+def test_the_misfit_is_the_survey_error_the_pose_cannot_absorb(scene):
+    """Exact pixels: PnP's misfit is the survey's, through d_misfit_d_survey, and a
+    rigid shift of the whole survey leaves it unchanged."""
+    detections, true, surveyed = scene
+    estimate = estimate_frame(detections, CAMERA, surveyed)
+    pose = pose_survey_sensitivity(detections, estimate.camera, CAMERA, surveyed)
+    delta = np.concatenate([surveyed.feature_by_id()[i].site_t_marker - true.feature_by_id()[i].site_t_marker
+                            for i in pose.marker_ids])
+    assert np.linalg.norm(pose.misfit_px) > 1.0  # pixels
+    np.testing.assert_allclose(pose.misfit_px, pose.d_misfit_d_survey @ delta, atol=0.1 * np.linalg.norm(pose.misfit_px))
+    rigid = np.tile([0.02, -0.01, 0.0], len(pose.marker_ids))
+    assert np.linalg.norm(pose.d_misfit_d_survey @ rigid) < 1e-3

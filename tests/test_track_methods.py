@@ -4,7 +4,8 @@ pass over the video, one solve step, and the same outputs and run.mcap from each
 The flight (640 px wide, 12 m up: at 20 m the roller's marker is too small to decode at
 this width) has 5 cm survey noise on the feature markers, so every method's error is
 dominated by one offset common to all frames (about sigma / sqrt(markers in view), 3 cm
-here) that no filtering can remove; what filtering can reduce is the scatter about it.
+here) that filtering on the frames' own positions cannot remove (the filter's survey states
+learn only what changes of the marker set show); what filtering does reduce is the jitter.
 """
 
 from __future__ import annotations
@@ -97,9 +98,10 @@ def _rms(errors: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
 
 
-def _scatter(errors: np.ndarray) -> float:
-    """RMS about the mean error: what is left once the survey offset common to all frames is taken out."""
-    return _rms(errors - errors.mean(axis=0))
+def _jitter(errors: np.ndarray) -> float:
+    """RMS of the error's change from one row to the next: the white part. (The
+    filter's offset is no longer PnP's: it moves as the survey states learn.)"""
+    return _rms(np.diff(errors, axis=0))
 
 
 def test_filter_states_its_sigma_and_is_as_accurate_as_pnp(flight, tracked):
@@ -114,13 +116,13 @@ def test_filter_states_its_sigma_and_is_as_accurate_as_pnp(flight, tracked):
     assert np.all(np.abs(filtered) < 3 * std[:, :2])
     assert len(filtered) >= len(pnp)  # the frame without a camera is bridged
     assert _rms(filtered) < _rms(pnp) + 0.005
-    assert _scatter(filtered) <= _scatter(pnp)
+    assert _jitter(filtered) < _jitter(pnp)
 
 
 def test_rts_smooths_the_filter(flight, tracked):
     filtered, smoothed = _errors_xy(flight, tracked("filter")), _errors_xy(flight, tracked("filter_rts"))
     assert len(smoothed) == len(filtered)
-    assert _scatter(smoothed) <= _scatter(filtered)
+    assert _jitter(smoothed) <= _jitter(filtered)
     assert _rms(smoothed) < _rms(filtered) + 0.002  # the common offset is the same for both
     std = read_csv(tracked("filter_rts") / "roller1.csv", ["std_x"])["std_x"]
     assert np.all(np.isfinite(std)) and np.all(std > 0)
