@@ -25,6 +25,10 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
    approximation of the thresholded image; a spot's open entrance and every
    break in worn paint split those contours, so here the rectangle is built
    from the joined lines and tested by its size in metres the same way.
+   A row whose back line is out of view (or under parked cars) still shows its
+   separators' free ends: a stripe of the separators' direction whose end lies
+   on asphalt, on the line through two other separators' ends (or beside one a
+   spot width over), gives its entrance corners without a back line.
 6. Inner corners: a back corner where a separator's inner edge meets the back
    line's inner edge, an entrance corner where the separator's inner edge
    ends. Edges are refined to sub-pixel by fitting a line to the gradient
@@ -34,8 +38,10 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
    hidden that way is taken as its line's other edge one line width over (the
    lot's line width: the median of the frame's lines). The separator's end is
    where the intensity inside the paint falls through the halfway level for
-   good; a row's entrances lie on one line, so an end short of the others is
-   worn paint, not a corner. A corner is reported only where its lines are
+   good; a row's entrances lie on one line (straight in the image, not at one
+   pixel depth from the back line: perspective), so an end short of it is worn
+   paint, and that separator's entrance corners are where its inner edges cross
+   the line (worn-through paint bridged). A corner is reported only where its lines are
    seen up to it: a corner at the image border, under the car or past a worn
    end is left out, and the spot keeps its other corners.
 
