@@ -200,9 +200,15 @@ def judge_run(estimate: Path, truth: Path, tolerance_m: float = 0.10) -> tuple[R
     for f, t in zip(frames[seen], truth_row[seen]):
         if t >= 0:
             found.setdefault(int(f), set()).add(int(t))
+    # Any row, seen now or carried by the map: what the user gets a distance for.
+    reported: dict[int, set[int]] = {}
+    for f, t in zip(frames, truth_row):
+        if t >= 0:
+            reported.setdefault(int(f), set()).add(int(t))
     processed = set(int(f) for f in v["frame"]) & set(int(f) for f in frames)
     truth_visible = sum(len(visible.get(f, ())) for f in processed)
     recalled = sum(len(visible.get(f, set()) & found.get(f, set())) for f in processed)
+    reported_visible = sum(len(visible.get(f, set()) & reported.get(f, set())) for f in processed)
     # The same without corners whose paint is worn through (truth paint 0): nothing in
     # the image marks them.
     t_spots = read_csv(truth / "spots.csv", ("spot_id", "corner", "x", "y", "paint"))
@@ -216,6 +222,8 @@ def judge_run(estimate: Path, truth: Path, tolerance_m: float = 0.10) -> tuple[R
         **table_record(rows),
         "recall": recalled / truth_visible if truth_visible else None,
         "recall_counts": [int(recalled), int(truth_visible)],
+        "recall_reported": reported_visible / truth_visible if truth_visible else None,
+        "recall_reported_counts": [int(reported_visible), int(truth_visible)],
         "recall_painted": painted_recalled / painted_visible if painted_visible else None,
         "recall_painted_counts": [int(painted_recalled), int(painted_visible)],
         "precision": float(np.mean(truth_row[seen] >= 0)) if np.any(seen) else None,
@@ -325,10 +333,13 @@ def issue_targets(pooled: dict) -> dict:
                                               are_pct=s_bin["are_pct"]),
         "corner_recall_ge_95pct": judged(recall is not None and recall >= 0.95, recall=recall,
                                          recall_painted=pooled["smoother"].get("recall_painted"),
+                                         recall_reported_smoother=pooled["smoother"].get("recall_reported"),
                                          note="per frame, seen rows only, of the corners the truth marks in view "
                                               "and not hidden by a car; the lower of the two methods' (the same "
                                               "pass 1); recall_painted leaves out corners whose paint is worn "
-                                              "through"),
+                                              "through; recall_reported_smoother counts the smoother's rows "
+                                              "carried by the map too (a distance the user gets, not a detection), "
+                                              "not used for the target"),
         "smoother_1sigma_in_60_76pct": judged(within is not None and 0.60 <= within <= 0.76, within_1sigma=within,
                                               within_2sigma=cal.get("within_2sigma")),
     }
@@ -340,6 +351,8 @@ def pool(runs: list[tuple[Rows, dict]]) -> dict:
     visible = sum(rec["recall_counts"][1] for _, rec in runs)
     record = table_record(rows)
     record["recall"] = recalled / visible if visible else None
+    reported = [sum(rec["recall_reported_counts"][k] for _, rec in runs) for k in (0, 1)]
+    record["recall_reported"] = reported[0] / reported[1] if reported[1] else None
     painted = [sum(rec["recall_painted_counts"][k] for _, rec in runs) for k in (0, 1)]
     record["recall_painted"] = painted[0] / painted[1] if painted[1] else None
     record["misses_by_cause"] = {c: {k: sum(rec["misses_by_cause"][c][k] for _, rec in runs) for k in ("missed", "visible")}

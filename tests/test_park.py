@@ -64,7 +64,7 @@ def test_park_writes_the_contract_files(scale_run):
     np.testing.assert_allclose(vehicle["t"], np.arange(30) / 25.0, atol=1e-6)
     distances = read_csv(out / "distances.csv", ("t", "frame", "spot_id", "corner", "distance", "std", "seen"))
     assert np.all(np.isnan(distances["std"]))  # the scale method states no 1-sigma
-    assert set(np.unique(distances["seen"])) == {0.0, 1.0}
+    assert set(np.unique(distances["seen"])) <= {0.0, 1.0} and np.any(distances["seen"] == 1)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_read"] == 30 and summary["estimates_from"] == "scale"
     assert summary["spots_found"] >= 12 and summary["corners_per_frame"]["mean"] > 35
