@@ -139,10 +139,12 @@ class FilterOptions:
     """Carry the calibration's error (fx, fy, cx, cy, k1, k2) as states, with
     `intrinsics_prior_std`: it biases every frame's target alike (1 cm from a 0.3 %
     focal error on the simulated flights, which these states explain to 0.5 mm), and
-    shows in PnP's misfit. Off by default: with it (and misfits) the stated sigma
-    came out optimistic on scripts/survey_draws.py's flights, 2-sigma holding 80-90 %
-    (filter) and 58-86 % (RTS), the linear model's error along a track being read as
-    information (see the module docstring)."""
+    shows in PnP's misfit. Off by default, as measured on scripts/survey_draws.py's
+    flights (2-3 surveys each): with misfits too the stated sigma came out
+    optimistic, 2-sigma holding 80-90 % (filter) and 58-86 % (RTS); alone, the
+    sigma is conservative (2-sigma 94-97 %) but the hover p95 is worse than PnP's
+    (8.5 against 8.3 cm, RTS 9.7): the linear model's own error along a track is
+    read as information (see the module docstring)."""
     misfit_sigma_px: float | None = None
     """1-sigma per residual direction of what PnP's misfit shows besides the survey
     errors, pixels: mostly the calibration's error, a fraction of a pixel to a pixel,
