@@ -209,15 +209,9 @@ class RoiDetector:
         # that a marker on the limit is not lost to the downscale (the full-resolution pass applies it).
         self._coarse_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._coarse_params.minMarkerPerimeterRate = params.minMarkerPerimeterRate / 2
-        # One adaptive threshold instead of OpenCV's several (3, 13 and 23 px by default):
-        # the middle window, about three cells of a marker at the coarse scale, shows the
-        # outlines the full-resolution pass then decodes with all of them. A 1920 px search
-        # costs 40 % as much; on the bench's 500-frame 4K flight the same markers are found
-        # (one more, in one frame).
-        windows = range(params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax + 1,
-                        max(1, params.adaptiveThreshWinSizeStep))
-        middle = windows[len(windows) // 2] if len(windows) else params.adaptiveThreshWinSizeMin
-        self._coarse_params.adaptiveThreshWinSizeMin = self._coarse_params.adaptiveThreshWinSizeMax = middle
+        # The coarse search keeps all of OpenCV's adaptive-threshold windows: one window
+        # (the middle, 13 px) cost 40 % as much on a 4K flight with the same markers, but
+        # lost a 16 px marker of a 640 px flight in every frame until the next search.
         self._tracks: dict[int, list[_Sighting]] = {}
         self._last_search: int | None = None
         self._frames = self._searches = self._on_missing = self._regions = 0

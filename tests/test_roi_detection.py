@@ -67,6 +67,25 @@ def test_regions_find_the_full_frame_markers_with_identical_corners_on_a_follow_
     assert counts.searched_fraction < 0.35 and counts.coarse_searches < len(images)
 
 
+def test_small_markers_of_a_low_resolution_hover_are_found_in_every_frame():
+    """16 px markers (640 px, 12 m): the whole-frame search of the first frame must not
+    lose one that the full-frame detector finds, or every frame until the next search
+    lacks it (a marker entering the view later waits for that search, by design)."""
+    config = paving_config(seed=2, frames=4, fps=25.0, width_px=640, altitude_m=12.0, follow=False,
+                           degradations=parse_noise("mild"))
+    flight = simulate_paving(config)
+    camera = camera_model(flight.reported_camera)
+    full = MarkerDetector(DetectorConfig(DICT), camera)
+    roi = RoiDetector(DetectorConfig(DICT), camera)
+    first = None
+    for frame in range(config.frames):
+        image = flight.render_frame(frame)
+        expected = set(full.detect(image, frame, 0).by_id())
+        first = expected if first is None else first
+        assert set(roi.detect(image, frame, 0).by_id()) >= expected & first, frame
+    assert len(first) >= 4
+
+
 def _tile(marker_id: int, side_px: int = 48) -> np.ndarray:
     return cv2.copyMakeBorder(cv2.aruco.generateImageMarker(ARUCO, marker_id, side_px), 12, 12, 12, 12,
                               cv2.BORDER_CONSTANT, value=255)
