@@ -44,11 +44,22 @@ def load_camera(path: str | Path) -> CameraModel:
             return None if n.empty() else n
 
         def matrix(name: str) -> np.ndarray | None:
-            try:
-                return node(name).mat()
-            except cv2.error:  # rows x cols disagreeing with the data, or no matrix at all
-                raise ConfigError(path, f"{name}: expected an !!opencv-matrix whose rows x cols match its data") \
-                    from None
+            # Read field by field rather than by FileNode.mat(), which on some mangled
+            # matrices aborts the whole process instead of raising cv2.error.
+            wrong = ConfigError(path, f"{name}: expected an !!opencv-matrix whose rows x cols match its data")
+            n = node(name)
+            if n is None or not n.isMap():
+                raise wrong
+            rows, cols, data = n.getNode("rows"), n.getNode("cols"), n.getNode("data")
+            if not (rows.isInt() and cols.isInt() and data.isSeq()):
+                raise wrong
+            shape = (int(rows.real()), int(cols.real()))
+            if shape[0] < 1 or shape[1] < 1 or data.size() != shape[0] * shape[1]:
+                raise wrong
+            items = [data.at(i) for i in range(data.size())]
+            if not all(item.isInt() or item.isReal() for item in items):
+                raise wrong
+            return np.array([item.real() for item in items], dtype=np.float64).reshape(shape)
 
         missing = [n for n in ("image_width", "image_height", "camera_matrix", "distortion_coefficients") if node(n) is None]
         if missing:
