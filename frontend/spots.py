@@ -127,10 +127,11 @@ class SpotDetectorConfig:
     """A separator whose paint stops up to this short of its row's entrance line (the
     line through the other separators' ends) still has its entrance corners, where its
     inner edges cross that line (paint worn through at the end)."""
-    junction_gap_m: float = 1.0
+    junction_gap_m: float = 0.5
     """A separator seen up to this short of the back line still meets it (a worn
-    or faint last piece of paint, up to 0.4 m broken and the piece before it faded
-    below the line detector's contrast): its back corners are where the edges meet."""
+    or faint last piece of paint): its back corners are where the edges meet. At
+    1.0 m a separator that truly ends short of the back line got back corners 0.3 m
+    off (tests/test_parking_merge.py's flight b)."""
     refine: bool = True
     """Sub-pixel edge fits (else the joined FastLineDetector lines)."""
 
