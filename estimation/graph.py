@@ -28,7 +28,7 @@ import gtsam
 import numpy as np
 
 from frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
-from estimation import factors, keys
+from estimation import factors, keys, noise
 from estimation import gps_factors as gps
 from estimation import homography_factors as ground
 from estimation.types import GpsFixes, SmootherOptions
@@ -187,7 +187,7 @@ def corner_sigmas_px(corners_px: np.ndarray, options: SmootherOptions) -> np.nda
     them equal): a property and a function call per detection were a fifth of a
     flight's build."""
     perimeter = np.sum(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=1), axis=2), axis=1)
-    return options.pixel_sigma_px * np.maximum(1.0, options.full_quality_perimeter_px / np.maximum(perimeter, 1.0))
+    return noise.corner_sigma_for_perimeter_px(perimeter, options)
 
 
 def world_corner_keys(observation: Observation) -> list[int]:

@@ -60,10 +60,16 @@ def pose_sigmas(rotation_rad, translation_m) -> gtsam.noiseModel.Diagonal:
 
 
 def corner_sigma_px(detection: MarkerDetection, options: SmootherOptions) -> float:
-    """Corner 1-sigma of one detection: the base sigma, grown as full / perimeter
-    below `full_quality_perimeter_px` (fewer edge pixels, so a noisier sub-pixel fit)."""
-    perimeter = max(detection.perimeter_px, 1.0)
-    return options.pixel_sigma_px * max(1.0, options.full_quality_perimeter_px / perimeter)
+    """Corner 1-sigma of one detection (see `corner_sigma_for_perimeter_px`)."""
+    return float(corner_sigma_for_perimeter_px(detection.perimeter_px, options))
+
+
+def corner_sigma_for_perimeter_px(perimeter_px, options: SmootherOptions):
+    """Corner 1-sigma of markers of these perimeters (a number or an array): the base
+    sigma, grown as full / perimeter below `full_quality_perimeter_px` (fewer edge
+    pixels, so a noisier sub-pixel fit)."""
+    perimeter = np.maximum(perimeter_px, 1.0)
+    return options.pixel_sigma_px * np.maximum(1.0, options.full_quality_perimeter_px / perimeter)
 
 
 def corner_noise(sigma_px: float, options: SmootherOptions) -> gtsam.noiseModel.Base:
