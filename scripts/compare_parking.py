@@ -370,6 +370,18 @@ def pool(runs: list[tuple[Rows, dict]]) -> dict:
 # plots
 
 
+def _finish(fig, ax, path: Path) -> str:
+    """Grid, legend, save and close one plot; its file name."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
 def plots(rows_by_method: dict[str, Rows], out_json: Path) -> list[str]:
     import matplotlib
 
@@ -389,13 +401,7 @@ def plots(rows_by_method: dict[str, Rows], out_json: Path) -> list[str]:
     if tails:
         ax.set_xlim(0, max(max(tails), 4.0))  # the last half per cent (a few metres of scale outliers) off the plot
     ax.set(xlabel="|distance error|, cm (0-10 m)", ylabel="share of rows", title="car-to-corner distance errors")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    path = Path(f"{stem}_cdf.png")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path.name)
+    written.append(_finish(fig, ax, Path(f"{stem}_cdf.png")))
 
     rows = rows_by_method.get("smoother")
     if rows is not None and np.any(np.isfinite(rows.std_m)):
@@ -409,13 +415,7 @@ def plots(rows_by_method: dict[str, Rows], out_json: Path) -> list[str]:
         ax.plot(k, 2 * norm.cdf(k) - 1, "k--", label="Gaussian (honest)")
         ax.axhspan(0.60, 0.76, xmin=0.22, xmax=0.28, color="green", alpha=0.2, label="1-sigma target 60-76 %")
         ax.set(xlabel="k (|error| / stated sigma)", ylabel="share of rows within k sigma", title="uncertainty calibration")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        path = Path(f"{stem}_calibration.png")
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path.name)
+        written.append(_finish(fig, ax, Path(f"{stem}_calibration.png")))
 
     fig, ax = plt.subplots(figsize=(6, 4))
     bins = np.arange(0, 10.01, 0.5)
@@ -431,13 +431,7 @@ def plots(rows_by_method: dict[str, Rows], out_json: Path) -> list[str]:
         ax.plot(centres, means, marker="o", label=f"{method} mean")
         ax.plot(centres, rms, ls="--", label=f"{method} RMS")
     ax.set(xlabel="true distance, m", ylabel="error, cm", title="distance error against distance")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    path = Path(f"{stem}_profile.png")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path.name)
+    written.append(_finish(fig, ax, Path(f"{stem}_profile.png")))
     return written
 
 
