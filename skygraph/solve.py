@@ -259,8 +259,8 @@ def pnp_solution(estimates: Sequence[FrameEstimate], site: Site, requested: str 
 
 
 def _filter_target(index: int, target: Target, detections: Sequence[FrameDetections],
-                   estimates: Sequence[FrameEstimate], camera: CameraModel, site: Site,
-                   options: SolveOptions) -> tuple[list, list[str], dict]:
+                   estimates: Sequence[FrameEstimate], poses: Mapping[int, PoseSurveySensitivity],
+                   camera: CameraModel, site: Site, options: SolveOptions) -> tuple[list, list[str], dict]:
     """Per frame read: the target's SolvedTarget or None, and the filter's status where
     there is none; and the filter's counts."""
     n = len(estimates)
@@ -269,22 +269,19 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
     measured = np.full((n, 3), np.nan)
     measurement_std = np.full((n, 3), np.nan)
 
+    # A frame without its sensitivity is left out: its survey error would enter as white noise.
     sensitivity: dict[int, TargetSurveySensitivity] = {}
-    poses: dict[int, PoseSurveySensitivity] = {}
     failed = 0
     for i, e in enumerate(estimates):
-        if e.targets[index].ok:
+        if e.targets[index].ok and i in poses:
             try:
-                poses[i] = pose_survey_sensitivity(detections[i], e.camera, camera, site,
-                                                   intrinsics=options.filter.model_intrinsics)
                 sensitivity[i] = target_survey_sensitivity(detections[i], poses[i], e.targets[index], camera, target)
             except ValueError:
-                poses.pop(i, None)
                 failed += 1
     if failed:
-        # Without its sensitivity a frame's survey error would enter as white noise.
-        warn(f"--method filter: {target.name}: PnP did not re-solve with the survey moved, {failed} times; "
+        warn(f"--method filter: {target.name}: no survey sensitivity of the target, {failed} times; "
              f"those frames are left out")
+    poses = {i: poses[i] for i in sensitivity}
     ok = sorted(sensitivity)
     marker_ids = tuple(sorted({m for s in sensitivity.values() for m in s.marker_ids}))
     column = {m: 3 * k for k, m in enumerate(marker_ids)}
@@ -327,6 +324,23 @@ def _filter_target(index: int, target: Target, detections: Sequence[FrameDetecti
     return solved, status, {**result.counts, "measurements": len(ok), "survey_markers": len(marker_ids)}
 
 
+def _pose_sensitivities(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
+                        camera: CameraModel, site: Site, options: SolveOptions) -> dict[int, PoseSurveySensitivity]:
+    """Per frame read where some target has a PnP estimate: how its camera pose moves
+    with the survey, computed once for every target of the frame."""
+    poses, failed = {}, 0
+    for i, e in enumerate(estimates):
+        if any(t.ok for t in e.targets):
+            try:
+                poses[i] = pose_survey_sensitivity(detections[i], e.camera, camera, site,
+                                                   intrinsics=options.filter.model_intrinsics)
+            except ValueError:
+                failed += 1
+    if failed:
+        warn(f"--method filter: PnP did not re-solve with the survey moved, {failed} times; those frames are left out")
+    return poses
+
+
 def _state_columns(d_survey: np.ndarray, d_intrinsics: np.ndarray, marker_ids: Sequence[int],
                    column: Mapping[int, int], intrinsics: Sequence[float]) -> np.ndarray:
     """A frame's sensitivities (to its own markers' x, y, z, and to the intrinsics)
@@ -367,9 +381,10 @@ def _spaced_misfits(n: int, poses: Mapping[int, PoseSurveySensitivity], detectio
 def _filter_solution(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
                      camera: CameraModel, site: Site, options: SolveOptions) -> TrackSolution:
     solved, status, counts = [], [], {}
+    poses = _pose_sensitivities(detections, estimates, camera, site, options)
     for index, target in enumerate(site.targets):
         target_solved, target_status, counts[target.name] = _filter_target(index, target, detections, estimates,
-                                                                           camera, site, options)
+                                                                           poses, camera, site, options)
         solved.append(target_solved)
         status.append(target_status)
     frames = tuple(
