@@ -257,6 +257,9 @@ class _Attachment:
     entrance_line: tuple[np.ndarray, np.ndarray] | None = None
     """(point, unit direction): the row's entrance line, where this separator's own end
     is worn short of it (the corner is where its inner edge crosses that line)."""
+    entrance_stub: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
+    """((outward normal, entrance corner) per edge): the last piece of a separator a
+    parked car otherwise hides, measured where it ends on the row's entrance line."""
 
 
 def _intersect(p1, d1, p2, d2) -> np.ndarray | None:
@@ -304,10 +307,10 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     edges, angle = _oriented_edges(ground, segments, config, px)
     lines = _join(ground, edges, config, px)
     stripes = _consistent_width(_stripes(ground, lines, config, px))
-    attachments = _attach(ground, stripes, config, px)
-    free = _free_separators(ground, stripes, attachments, config, px)
     widths = [st.width_px for st in stripes if st.b.support_px > 0]
     line_px = float(np.median(widths)) if widths else config.geometry.line_width_m * px
+    attachments = _roots(ground, _attach(ground, stripes, config, px), config, px, line_px)
+    free = _free_separators(ground, stripes, attachments, config, px)
     spots = _spots(ground, attachments, free, config, px, line_px)
     return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
                           None if angle is None else math.degrees(angle),
@@ -437,6 +440,7 @@ def _gap_hidden(ground: Preprocessed, p, d, t_from: float, t_to: float) -> bool:
 def _stripes(ground: Preprocessed, lines: list[_Edge], config: SpotDetectorConfig, px: float) -> list[_Stripe]:
     lo_w, hi_w = (w * px for w in config.line_width_range_m)
     lo_w = max(lo_w, 1.0)
+    nominal = config.geometry.line_width_m * px
     candidates = []
     for i, a in enumerate(lines):
         for j in range(i + 1, len(lines)):
@@ -453,10 +457,13 @@ def _stripes(ground: Preprocessed, lines: list[_Edge], config: SpotDetectorConfi
             shorter = min(a.t1 - a.t0, b1 - b0)
             if overlap < 0.5 * shorter:
                 continue
-            candidates.append((overlap, i, j, 0.5 * (width + width_b)))
+            # The nearer antiparallel edge is the paint's other edge: a parked car's edge
+            # beyond it may run longer, so a pair wider than the nominal line ranks lower.
+            mean_width = 0.5 * (width + width_b)
+            candidates.append((overlap * min(1.0, nominal / mean_width) ** 2, i, j, mean_width))
     taken: set[int] = set()
     stripes = []
-    for overlap, i, j, width in sorted(candidates, reverse=True):
+    for _, i, j, width in sorted(candidates, reverse=True):
         if i in taken or j in taken:
             continue
         a, b = lines[i], lines[j]
@@ -469,7 +476,6 @@ def _stripes(ground: Preprocessed, lines: list[_Edge], config: SpotDetectorConfi
         taken.update((i, j))
         stripes.append(stripe)
     # A line with one edge against the masked car: its other edge assumed a nominal width away.
-    nominal = config.geometry.line_width_m * px
     for i, a in enumerate(lines):
         if i in taken or not _partner_hidden(ground, a, nominal):
             continue
@@ -926,6 +932,226 @@ def _suppress(ground: Preprocessed, attachments: list[_Attachment], width_px: fl
     return kept
 
 
+def _asphalt(ground: Preprocessed) -> float:
+    """The frame's asphalt gray level (smooth image): the median of the usable pixels not called paint."""
+    ground_only = (ground.usable > 0) & (ground.binary == 0)
+    return float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+
+
+def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDetectorConfig, px: float,
+           line_px: float) -> list[_Attachment]:
+    """Separators' roots at their back line where the rest of the separator is hidden.
+    A parked car standing over a separator leaves at most a stub of its paint where
+    it leaves the back line; the back corners are there all the same. Per back line:
+    a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
+    width, the car over the gap) meets it if its own root is seen there; and at each
+    place on the row's lattice of spot widths where no separator was found, a root
+    seen within `size_tolerance_m` of the place is a separator of its own (its back
+    corners only). A root is paint a line wide, bounded on both sides, leaving the
+    back line's inner edge in the separators' direction."""
+    if not config.refine or not attachments:
+        return attachments
+    asphalt = _asphalt(ground)
+    if not np.isfinite(asphalt):
+        return attachments
+    width = config.geometry.width_m * px
+    by_back: dict[int, list[_Attachment]] = {}
+    for a in attachments:
+        by_back.setdefault(id(a.back), []).append(a)
+    out = list(attachments)
+    for group in by_back.values():
+        back = group[0].back
+        paint = _line_paint(ground, back)
+        for a in group:
+            if a.back_reached:
+                continue
+            q = _intersect(a.separator.centre_p, a.separator.d, a.inner.p, a.inner.d)
+            if q is None or not _usable_at(ground, q[None, :])[0]:
+                continue
+            u = a.separator.d if a.separator.d @ a.toward_back < 0 else -a.separator.d
+            gap = min(a.inner.offset(e) for e in a.separator.ends())
+            if gap <= config.junction_gap_m * px + 0.25 * width and \
+                    _root_at(ground, q, u, paint, line_px, max(1.5, 0.5 * line_px), asphalt) is not None:
+                a.back_reached = True
+        reached = [a for a in group if a.back_reached]
+        added: list[_Attachment] = []
+        empty: list = []  # lattice places with nothing found at the back line
+        if not reached:
+            continue
+        positions = np.array(sorted(a.position for a in group))
+        steps = np.round((positions - positions[0]) / width)
+        spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
+        phase = float(np.median(positions - steps * spacing))
+        search = config.size_tolerance_m * px
+        places = range(int(math.floor((back.t0 - phase) / spacing)), int(math.ceil((back.t1 - phase) / spacing)) + 1)
+        for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
+            place = phase + k * spacing
+            if not back.t0 + line_px <= place <= back.t1 - line_px:
+                continue
+            if np.min(np.abs(positions - place)) < 0.5 * spacing:
+                continue
+            near = min(group, key=lambda a: abs(a.position - place))
+            inner = near.inner
+            q = inner.at(inner.t_of(back.at(place)))
+            if not _usable_at(ground, q[None, :])[0]:
+                continue
+            u = near.separator.d if near.separator.d @ near.toward_back < 0 else -near.separator.d
+            root = _root_at(ground, q, u, paint, line_px, search, asphalt)
+            if root is None:
+                empty.append((q, u, search, near))
+                continue
+            lo, hi, length = root
+            v = np.array([-u[1], u[0]])
+            edges = [_Edge(q + off * v, u.copy(), side * v, 0.0, length, length, 0.0, near.separator.family, True)
+                     for off, side in ((lo, -1.0), (hi, 1.0))]
+            centre = q + 0.5 * (lo + hi) * v
+            stripe = _Stripe(edges[0], edges[1], centre, u.copy(), 0.0, length, hi - lo, near.separator.family)
+            cross = _intersect(centre, u, inner.p, inner.d)
+            added.append(_Attachment(stripe, back, inner, float(back.t_of(cross)), True, None, near.toward_back.copy()))
+        _entrance_stubs(ground, group, added, empty, config, px, line_px, paint, asphalt)
+        out += added
+    return out
+
+
+def _entrance_stubs(ground: Preprocessed, group: list[_Attachment], added: list[_Attachment], empty,
+                    config: SpotDetectorConfig, px: float, line_px: float, paint: float, asphalt: float) -> None:
+    """Entrance corners of a row's separators whose paint a parked car hides but for
+    the last piece: on the row's entrance line (through two or more separators' own
+    ends), paint a line wide ending there on asphalt, in line with the separator (a
+    separator found, or a lattice place in `empty`: (inner-edge point, direction
+    from the back line, search half-width px, nearest separator); a separator of its
+    own is added for each of those)."""
+    with_end = [a for a in group if a.entrance_t is not None]
+    if len(with_end) < 2:
+        return
+    toward = with_end[0].toward_back
+    across = np.array([-toward[1], toward[0]])
+    line = _line_through(np.array([_entrance_point(ground, a) for a in with_end]), across)[:2]
+    if abs(float(line[1] @ toward)) > math.sin(math.radians(5.0)):
+        return
+    for a in group + added:
+        if a.entrance_t is None and a.entrance_line is None:
+            w = a.separator.d if a.separator.d @ a.toward_back > 0 else -a.separator.d
+            a.entrance_stub = _entrance_stub(ground, a.separator.centre_p, w, line, max(2.0, 0.5 * line_px),
+                                             config, px, line_px, paint, asphalt)
+    for q, u, search, near in empty:
+        corners = _entrance_stub(ground, q, -u, line, search, config, px, line_px, paint, asphalt)
+        if corners is None:
+            continue
+        (_, c0), (_, c1) = corners
+        stripe = _Stripe(near.separator.a, near.separator.b, 0.5 * (c0 + c1), u.copy(), 0.0, 0.0,
+                         float(np.linalg.norm(c1 - c0)), near.separator.family)
+        cross = _intersect(stripe.centre_p, u, near.inner.p, near.inner.d)
+        added.append(_Attachment(stripe, near.back, near.inner, float(near.back.t_of(cross)), False, None,
+                                 near.toward_back.copy(), entrance_stub=corners))
+
+
+def _entrance_stub(ground: Preprocessed, p: np.ndarray, w: np.ndarray, line, search_px: float,
+                   config: SpotDetectorConfig, px: float, line_px: float, paint: float, asphalt: float):
+    """The entrance corners ((outward normal, corner) per edge) of paint a line wide
+    along the line through `p` in direction `w` (towards the back line), ending on
+    the entrance `line` (point, direction) with asphalt beyond; None if none does."""
+    e = _intersect(p, w, line[0], line[1])
+    if e is None or not _usable_at(ground, e[None, :])[0]:
+        return None
+    v = np.array([-w[1], w[0]])
+    stub = _root_at(ground, e, w, paint, line_px, search_px, asphalt)
+    if stub is None:
+        return None
+    lo, hi, length = stub
+    centre = e + 0.5 * (lo + hi) * v
+    t_end = _stub_end(ground, centre, w, v, hi - lo, length, paint, asphalt)
+    if t_end is None or abs(t_end) > max(1.5, config.entrance_consistency_m * px) + 1.0:
+        return None
+    beyond = np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+    past = centre[None, :] + (t_end - beyond)[:, None] * w[None, :]
+    if not _usable_at(ground, past).all() or abs(float(np.median(_sample(ground.smooth, past))) - asphalt) > 20.0:
+        return None  # the paint runs on, or a car stands there: not the line's end
+    return (-v, e + lo * v + t_end * w), (v, e + hi * v + t_end * w)
+
+
+def _stub_end(ground: Preprocessed, centre: np.ndarray, w: np.ndarray, v: np.ndarray, width_px: float,
+              length_px: float, paint: float, asphalt: float) -> float | None:
+    """Where paint running along -w from `centre + length_px w` ends: the last fall
+    through the level halfway between `paint` and `asphalt`, as an offset along w
+    from `centre` (negative: past it); None if it does not end within the profile."""
+    step = 0.25
+    t = np.arange(length_px, -max(6.0, 3.0 * width_px), -step)
+    lateral = np.array([-0.2, 0.0, 0.2]) * width_px
+    points = centre[None, None, :] + t[None, :, None] * w[None, None, :] + lateral[:, None, None] * v[None, None, :]
+    profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    level = 0.5 * (paint + asphalt)
+    above = profile >= level
+    if not above[0]:
+        return None
+    falls = np.flatnonzero(above[:-1] & ~above[1:])
+    for i in falls[::-1]:
+        if above[i + 1:].any():
+            continue
+        return float(t[i] - step * (profile[i] - level) / (profile[i] - profile[i + 1]))
+    return None
+
+
+def _line_paint(ground: Preprocessed, line: _Stripe) -> float:
+    """A painted line's gray level (smooth image): the median along its centre line where usable."""
+    points = line.centre_p[None, :] + np.linspace(line.t0, line.t1, 64)[:, None] * line.d[None, :]
+    usable = _usable_at(ground, points)
+    return float(np.median(_sample(ground.smooth, points[usable]))) if usable.any() else float("nan")
+
+
+def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, line_px: float,
+             search_px: float, asphalt: float) -> tuple[float, float, float] | None:
+    """Paint a line wide leaving `q` along `u` (a separator's root at its back line, or
+    its last piece before its entrance): the offsets (along u's left normal, from q)
+    of its two edges and how far along u it is seen; None where no paint a line wide
+    (both its edges seen, darker beyond each) starts within 3 pixels of q and
+    `search_px` of u's line through it. Each row across it is cut at the level
+    halfway from asphalt to the lot's `paint` (an edge's blurred step crosses it at
+    the edge)."""
+    v = np.array([-u[1], u[0]])
+    if not paint - asphalt >= 20.0:
+        return None
+    level = 0.5 * (paint + asphalt)
+    step = 0.25
+    reach = search_px + line_px + 3.0
+    s = np.arange(-reach, reach + 1e-9, step)
+    rows = np.arange(1.0, max(6.0, 2.5 * line_px) + 1e-9, 1.0)
+    points = q[None, None, :] + rows[:, None, None] * u[None, None, :] + s[None, :, None] * v[None, None, :]
+    profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(rows), len(s))
+    usable = _usable_at(ground, points.reshape(-1, 2)).reshape(len(rows), len(s))
+    flank = int(round(3.0 / step))
+    found = []  # (row t, lower edge, upper edge)
+    for r in range(len(rows)):
+        above = (profile[r] >= level) & usable[r]
+        starts = np.flatnonzero(above[1:] & ~above[:-1]) + 1
+        ends = np.flatnonzero(above[:-1] & ~above[1:])
+        best = None
+        for i in starts:
+            later = ends[ends >= i]
+            if not len(later):
+                continue
+            j = int(later[0])
+            if i - flank < 0 or j + flank >= len(s) or not usable[r, i - flank:j + flank + 1].all():
+                continue  # an edge not seen: the view stops beside it
+            lo = s[i - 1] + step * (level - profile[r, i - 1]) / (profile[r, i] - profile[r, i - 1])
+            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1])
+            centre = 0.5 * (lo + hi)
+            if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
+                if best is None or abs(centre) < abs(0.5 * (best[0] + best[1])):
+                    best = (lo, hi)
+        if best is not None:
+            found.append((rows[r], *best))
+    if len(found) < 3 or found[0][0] > 3.0:
+        return None  # no paint a line wide leaving the back line
+    found = np.array(found)
+    centres = 0.5 * (found[:, 1] + found[:, 2])
+    straight = np.abs(centres - np.median(centres)) <= 1.0
+    if straight.sum() < 3:
+        return None
+    found = found[straight]
+    return float(np.median(found[:, 1])), float(np.median(found[:, 2])), float(found[:, 0].max())
+
+
 def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Attachment],
            config: SpotDetectorConfig, px: float, line_px: float) -> list[DetectedSpot]:
     g = config.geometry
@@ -971,17 +1197,20 @@ def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Att
     return _merge_halves(spots, 0.3 * width)
 
 
-def _merge_halves(spots: list[DetectedSpot], tolerance_px: float) -> list[DetectedSpot]:
-    """Halves of one spot found apart (each beside its own separator) as one spot:
-    their completed outlines coincide and their corners differ."""
+def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float = 2.0) -> list[DetectedSpot]:
+    """Halves of one spot found apart (each beside its own separator, or twice: a
+    separator of two back line pieces) as one spot: their completed outlines
+    coincide and the corners they share lie within `same_px` of each other."""
     merged: list[DetectedSpot] = []
     for spot in spots:
         for k, other in enumerate(merged):
-            if (set(spot.corner_index) & set(other.corner_index)
-                    or np.linalg.norm(spot.centre_px - other.centre_px) > tolerance_px):
+            if np.linalg.norm(spot.centre_px - other.centre_px) > tolerance_px:
                 continue
             corners = dict(zip(other.corner_index, other.corners_px))
-            corners.update(zip(spot.corner_index, spot.corners_px))
+            if any(np.linalg.norm(corners[i] - p) > same_px for i, p in zip(spot.corner_index, spot.corners_px)
+                   if i in corners):
+                continue
+            corners.update((i, p) for i, p in zip(spot.corner_index, spot.corners_px) if i not in corners)
             index = tuple(sorted(corners))
             outline = np.array([corners.get(i, (spot.outline_px[i] + other.outline_px[i]) / 2) for i in range(4)])
             merged[k] = DetectedSpot(index, np.array([corners[i] for i in index]), outline, 2)
@@ -1039,6 +1268,8 @@ def _assemble(ground: Preprocessed, members, back_d: np.ndarray, config: SpotDet
             end = _entrance(ground, coarse, attachment, config, px, refined)
         elif attachment.entrance_line is not None:
             end = _bridged_entrance(coarse, attachment, config, refined)
+        elif attachment.entrance_stub is not None:
+            end = next(p for o, p in attachment.entrance_stub if o @ spot_side > 0)
         if end is not None:
             corners[entrance_index] = end
     if not corners:
@@ -1092,6 +1323,8 @@ class _EdgeFits:
         self._cache: dict = {}
 
     def fit(self, edge: _Edge, spans) -> _Edge | None:
+        if edge.refined:
+            return edge  # measured sub-pixel already (a separator's root)
         key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
         if key not in self._cache:
             self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans, self.asphalt)
