@@ -978,27 +978,34 @@ def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
         empty: list = []  # lattice places with nothing found at the back line
         if not reached:
             continue
-        positions = np.array(sorted(a.position for a in group))
+        # The lattice from the separators seen at the back line (a piece seen only near
+        # its entrance, extended to the back line, may miss its place by pixels).
+        reached_at = np.array(sorted(a.position for a in reached))
+        positions = reached_at if len(set(np.round((reached_at - reached_at[0]) / width).tolist())) >= 2 \
+            else np.array(sorted(a.position for a in group))
         steps = np.round((positions - positions[0]) / width)
         spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
         phase = float(np.median(positions - steps * spacing))
-        search = config.size_tolerance_m * px
+        search = max(3.0, 0.1 * px)  # the lattice places a separator to half a pixel
         places = range(int(math.floor((back.t0 - phase) / spacing)), int(math.ceil((back.t1 - phase) / spacing)) + 1)
         for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
             place = phase + k * spacing
             if not back.t0 + line_px <= place <= back.t1 - line_px:
                 continue
-            if np.min(np.abs(positions - place)) < 0.5 * spacing:
+            if np.min(np.abs(reached_at - place)) < 0.5 * spacing:
                 continue
-            near = min(group, key=lambda a: abs(a.position - place))
+            # A separator seen only away from the back line may stand here; its root is still looked for.
+            unreached_here = any(abs(a.position - place) < 0.5 * spacing for a in group)
+            near = min(reached, key=lambda a: abs(a.position - place))
             inner = near.inner
             q = inner.at(inner.t_of(back.at(place)))
             if not _usable_at(ground, q[None, :])[0]:
                 continue
             u = near.separator.d if near.separator.d @ near.toward_back < 0 else -near.separator.d
-            root = _root_at(ground, q, u, paint, line_px, search, asphalt)
+            root = _root_at(ground, q, u, paint, line_px, search, asphalt, one_sided=True)
             if root is None:
-                empty.append((q, u, search, near))
+                if not unreached_here:
+                    empty.append((q, u, search, near))
                 continue
             lo, hi, length = root
             v = np.array([-u[1], u[0]])
@@ -1029,7 +1036,11 @@ def _entrance_stubs(ground: Preprocessed, group: list[_Attachment], added: list[
     line = _line_through(np.array([_entrance_point(ground, a) for a in with_end]), across)[:2]
     if abs(float(line[1] @ toward)) > math.sin(math.radians(5.0)):
         return
+    width = config.geometry.width_m * px
     for a in group + added:
+        if any(abs(b.position - a.position) < 0.5 * width and (b.entrance_t is not None or b.entrance_line is not None)
+               for b in group):
+            continue  # this place's entrance is seen already (a separator's own piece by it)
         if a.entrance_t is None and a.entrance_line is None:
             w = a.separator.d if a.separator.d @ a.toward_back > 0 else -a.separator.d
             a.entrance_stub = _entrance_stub(ground, a.separator.centre_p, w, line, max(2.0, 0.5 * line_px),
@@ -1100,45 +1111,65 @@ def _line_paint(ground: Preprocessed, line: _Stripe) -> float:
 
 
 def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, line_px: float,
-             search_px: float, asphalt: float) -> tuple[float, float, float] | None:
+             search_px: float, asphalt: float, one_sided: bool = False) -> tuple[float, float, float] | None:
     """Paint a line wide leaving `q` along `u` (a separator's root at its back line, or
     its last piece before its entrance): the offsets (along u's left normal, from q)
     of its two edges and how far along u it is seen; None where no paint a line wide
     (both its edges seen, darker beyond each) starts within 3 pixels of q and
     `search_px` of u's line through it. Each row across it is cut at the level
     halfway from asphalt to the lot's `paint` (an edge's blurred step crosses it at
-    the edge)."""
+    the edge). With `one_sided` (q on the row's lattice, which places a separator
+    to half a pixel), a row may show one edge only, within 1.5 pixels of where the
+    lattice puts it, and a parked car's body over the rest: light paint running on
+    into a light car, or a strip of paint narrower than the line against a dark one;
+    the other edge is then a line width over."""
     v = np.array([-u[1], u[0]])
     if not paint - asphalt >= 20.0:
         return None
     level = 0.5 * (paint + asphalt)
     step = 0.25
-    reach = search_px + line_px + 3.0
+    reach = search_px + 2.0 * line_px + 3.0
     s = np.arange(-reach, reach + 1e-9, step)
     rows = np.arange(1.0, max(6.0, 2.5 * line_px) + 1e-9, 1.0)
     points = q[None, None, :] + rows[:, None, None] * u[None, None, :] + s[None, :, None] * v[None, None, :]
     profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(rows), len(s))
     usable = _usable_at(ground, points.reshape(-1, 2)).reshape(len(rows), len(s))
     flank = int(round(3.0 / step))
+    half = 0.5 * line_px
     found = []  # (row t, lower edge, upper edge)
     for r in range(len(rows)):
         above = (profile[r] >= level) & usable[r]
         starts = np.flatnonzero(above[1:] & ~above[:-1]) + 1
         ends = np.flatnonzero(above[:-1] & ~above[1:])
-        best = None
+        best, partial = None, None
         for i in starts:
             later = ends[ends >= i]
-            if not len(later):
-                continue
-            j = int(later[0])
-            if i - flank < 0 or j + flank >= len(s) or not usable[r, i - flank:j + flank + 1].all():
-                continue  # an edge not seen: the view stops beside it
+            j = int(later[0]) if len(later) else None
+            lo_seen = i - flank >= 0 and usable[r, i - flank:i + 1].all()
+            hi_seen = j is not None and j + flank < len(s) and usable[r, j:j + flank + 1].all()
             lo = s[i - 1] + step * (level - profile[r, i - 1]) / (profile[r, i] - profile[r, i - 1])
-            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1])
-            centre = 0.5 * (lo + hi)
-            if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
-                if best is None or abs(centre) < abs(0.5 * (best[0] + best[1])):
-                    best = (lo, hi)
+            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1]) if j is not None \
+                else s[-1]
+            if lo_seen and hi_seen:
+                centre = 0.5 * (lo + hi)
+                if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
+                    if best is None or abs(centre) < abs(0.5 * (best[0] + best[1])):
+                        best = (lo, hi)
+                    continue
+            if not one_sided:
+                continue
+            run = hi - lo
+            dark_beyond = lambda k: usable[r, k] and profile[r, k] < asphalt - 20.0  # noqa: E731
+            # (seen edge, which side the paint is on): the light car runs on, or the dark one cuts it short.
+            if lo_seen and abs(lo + half) <= 1.5 and (
+                    run > line_px + 1.5 or (j is not None and 1.0 <= run <= line_px - 1.0
+                                            and dark_beyond(min(len(s) - 1, j + int(2.0 / step))))):
+                partial = (lo, lo + line_px)
+            elif hi_seen and abs(hi - half) <= 1.5 and (
+                    run > line_px + 1.5 or (1.0 <= run <= line_px - 1.0 and dark_beyond(max(0, i - int(2.0 / step))))):
+                partial = (hi - line_px, hi)
+        if best is None:
+            best = partial
         if best is not None:
             found.append((rows[r], *best))
     if len(found) < 3 or found[0][0] > 3.0:

@@ -1,6 +1,6 @@
 """Spot corners that only part of a spot's paint marks: a row whose back line is out of
-view, a separator worn through at its entrance, lines cut by the image border; and
-nothing on bare asphalt. Frames are rendered top-down from a lot laid out in metres
+view, a separator worn through at its entrance, lines cut by the image border, a
+separator a parked car stands over; and nothing on bare asphalt. Frames are rendered top-down from a lot laid out in metres
 (4 x 4 sub-samples a pixel, asphalt grain, paint fading), so every inner corner is
 known exactly."""
 
@@ -33,6 +33,7 @@ class Lot:
         self.R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
         self.origin = np.asarray(origin_px, dtype=float)
         self.paint: list[tuple[np.ndarray, float]] = []
+        self.cars: list[tuple[np.ndarray, float]] = []
         self.corners: list[np.ndarray] = []
 
     def px(self, xy_m) -> np.ndarray:
@@ -41,6 +42,10 @@ class Lot:
 
     def rect(self, x0, x1, y0, y1, level: float = 1.0) -> None:
         self.paint.append((self.px([(x0, y0), (x1, y0), (x1, y1), (x0, y1)]), level))
+
+    def car(self, x0, x1, y0, y1, gray: float) -> None:
+        """A parked car's body seen from above (flat, `gray` level) over whatever is painted there."""
+        self.cars.append((self.px([(x0, y0), (x1, y0), (x1, y1), (x0, y1)]), gray))
 
     def row(self, n_spots: int, y_entrance: float, facing: int, short_m: dict[int, float] | None = None) -> None:
         """Separators at x = 0, 2.5, ... from the entrance at y_entrance to a back line
@@ -61,18 +66,26 @@ class Lot:
                 self.corners.append(self.px([(x, y_entrance)])[0])
                 self.corners.append(self.px([(x, inner_back)])[0])
 
-    def render(self, rng: np.random.Generator) -> np.ndarray:
+    def _coverage(self, polygons) -> np.ndarray:
         w, h = self.size_px
         big = np.zeros((h * SUPER, w * SUPER), np.float32)
-        for polygon, level in self.paint:
+        for polygon, level in polygons:
             # Pixel centres at integer coordinates: sub-sample (i + 0.5) / SUPER - 0.5.
             points = np.round(((polygon + 0.5) * SUPER - 0.5) * 16).astype(np.int32)
             cv2.fillPoly(big, [points], float(level), lineType=cv2.LINE_8, shift=4)
-        coverage = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+        return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+
+    def render(self, rng: np.random.Generator) -> np.ndarray:
+        w, h = self.size_px
+        coverage = self._coverage(self.paint)
         grain = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 1.5)
         stains = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 25.0)
         asphalt = 96.0 + 40.0 * grain + 300.0 * stains
-        image = asphalt + coverage * (212.0 - asphalt) + rng.normal(0.0, 2.0, (h, w))
+        image = asphalt + coverage * (212.0 - asphalt)
+        for polygon, gray in self.cars:
+            body = self._coverage([(polygon, 1.0)])
+            image = image * (1.0 - body) + body * gray
+        image = image + rng.normal(0.0, 2.0, (h, w))
         return np.clip(image, 0, 255).astype(np.uint8)
 
     def detect(self, rng: np.random.Generator):
@@ -156,3 +169,47 @@ def test_bare_asphalt_gives_no_corner(rng, angle_deg):
     lot.rect(6.0, 6.11, 4.0, 9.0)
     result = lot.detect(rng)
     assert reported(result).size == 0
+
+
+def _lot_with_a_car_over_separator_2(x0, x1, y0, y1, gray) -> Lot:
+    """Two facing rows of four spots (the lower one's entrances at 5 m, its back line's
+    inner edge at 9.945 m), a car over the lower row's separator 2 (x = 5 m)."""
+    lot = Lot((640, 480), -2.0, (120.0, 40.0))
+    lot.row(4, 5.0, +1)
+    lot.row(4, 0.0, -1)
+    lot.car(x0, x1, y0, y1, gray)
+    return lot
+
+
+def _found_within(lot: Lot, result, corners_m, tolerance_px: float) -> list[float]:
+    points = reported(result)
+    distance, _ = lot.nearest(points)
+    assert np.all(distance < 1.0), distance.max()  # nothing the paint does not mark
+    return [float(np.linalg.norm(points - c, axis=1).min()) for c in lot.px(corners_m)]
+
+
+INNER_BACK_M = 10.0 - LINE_M / 2
+SEPARATOR_EDGES_M = (2 * WIDTH_M - LINE_M / 2, 2 * WIDTH_M + LINE_M / 2)
+
+
+@pytest.mark.parametrize("gray", [40.0, 150.0])
+def test_a_separator_a_car_hides_but_for_its_root_gives_its_back_corners(rng, gray):
+    # The car stands over the whole separator but its last 15 cm before the back line.
+    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, gray)
+    gaps = _found_within(lot, lot.detect(rng), [(x, INNER_BACK_M) for x in SEPARATOR_EDGES_M], 1.0)
+    assert max(gaps) < 1.0, gaps
+
+
+def test_a_separator_a_car_hides_but_for_its_last_piece_gives_its_entrance_corners(rng):
+    # The car stands on the back line's edge, over all of the separator but 15 cm at its entrance.
+    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 5.15, INNER_BACK_M + 0.02, 40.0)
+    gaps = _found_within(lot, lot.detect(rng), [(x, 5.0) for x in SEPARATOR_EDGES_M], 1.0)
+    assert max(gaps) < 1.0, gaps
+
+
+def test_a_light_car_over_half_a_separators_width_leaves_the_back_corner_beside_it(rng):
+    # A white car covers the separator's right half up to the back line: its paint and
+    # the car's body merge, one edge of the root is seen (where the row's lattice puts it).
+    lot = _lot_with_a_car_over_separator_2(2 * WIDTH_M, 6.8, 4.0, INNER_BACK_M + 0.02, 235.0)
+    gaps = _found_within(lot, lot.detect(rng), [(SEPARATOR_EDGES_M[0], INNER_BACK_M)], 1.0)
+    assert max(gaps) < 1.0, gaps
