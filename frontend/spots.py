@@ -530,8 +530,7 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
     junction_gap = config.junction_gap_m * px + 1.0
     reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
     search = config.end_search_m * px
-    ground_only = (ground.usable > 0) & (ground.binary == 0)
-    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+    asphalt = _asphalt(ground)
     found = []
     min_separator = config.min_separator_m * px
     for s in stripes:
@@ -619,8 +618,7 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
     lattice = config.size_tolerance_m * px
     min_separator = max(config.min_separator_m, 2.0 * config.min_segment_m) * px
     out_px = max(3.0, 0.15 * px)
-    ground_only = (ground.usable > 0) & (ground.binary == 0)
-    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+    asphalt = _asphalt(ground)
     candidates: list[_Attachment] = []
     for s in stripes:
         if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
@@ -1189,8 +1187,7 @@ def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Att
     width = g.width_m * px
     tol = config.size_tolerance_m * px
     refined = _EdgeFits(ground, line_px)
-    ground_only = (ground.usable > 0) & (ground.binary == 0)
-    asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+    asphalt = _asphalt(ground)
     spots = []
     by_back: dict[int, list[_Attachment]] = {}
     for a in attachments:
@@ -1349,8 +1346,7 @@ class _EdgeFits:
 
     def __init__(self, ground: Preprocessed, line_px: float):
         self.ground, self.line_px = ground, line_px
-        ground_only = (ground.usable > 0) & (ground.binary == 0)
-        self.asphalt = float(np.median(ground.smooth[ground_only])) if ground_only.any() else float("nan")
+        self.asphalt = _asphalt(ground)
         self._cache: dict = {}
 
     def fit(self, edge: _Edge, spans) -> _Edge | None:
