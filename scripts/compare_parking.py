@@ -236,14 +236,15 @@ def judge_run(estimate: Path, truth: Path, tolerance_m: float = 0.10) -> tuple[R
     return rows, record
 
 
-CAUSES = ("near_car", "image_border", "worn_through", "worn", "other")
+CAUSES = ("near_car", "at_border", "image_border", "worn_through", "worn", "other")
 
 
 def miss_causes(truth: Path, truth_spots: SpotTable, visible: dict[int, set[int]], found: dict[int, set[int]],
                 frames: set[int]) -> dict:
     """The visible truth corners, and those missed, by their likeliest cause (first that
-    applies): within 0.6 m of the car's box, within 2 % of the image width of its
-    border, paint worn through (0), worn (paint under 0.5), other."""
+    applies): within 0.6 m of the car's box, within 3 pixels of the image border (an
+    edge needs picture on both its sides: a line there is cut by the border), within
+    2 % of the image width of it, paint worn through (0), worn (paint under 0.5), other."""
     import cv2
 
     from skygraph.config import load_camera, load_vehicle
@@ -277,8 +278,8 @@ def miss_causes(truth: Path, truth_spots: SpotTable, visible: dict[int, set[int]
         out_y = np.maximum(np.abs(ly) - vehicle.width_m / 2, 0.0)
         near_car = np.hypot(out_x, out_y) < 0.6
         for k, i in enumerate(idx):
-            cause = ("near_car" if near_car[k] else "image_border" if edge[k] < border_px
-                     else "worn_through" if paint[i] <= 0 else "worn" if paint[i] < 0.5 else "other")
+            cause = ("near_car" if near_car[k] else "at_border" if edge[k] < 3.0
+                     else "image_border" if edge[k] < border_px else "worn_through" if paint[i] <= 0 else "worn" if paint[i] < 0.5 else "other")
             counts[cause][1] += 1
             counts[cause][0] += int(i not in found.get(f, set()))
     return {c: {"missed": m, "visible": n} for c, (m, n) in counts.items()}

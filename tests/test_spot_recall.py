@@ -1,8 +1,8 @@
 """Spot corners that only part of a spot's paint marks: a row whose back line is out of
 view, a separator worn through at its entrance, lines cut by the image border, a
-separator a parked car stands over; and nothing on bare asphalt. Frames are rendered top-down from a lot laid out in metres
-(4 x 4 sub-samples a pixel, asphalt grain, paint fading), so every inner corner is
-known exactly."""
+separator a parked car stands over; and nothing on bare asphalt. Frames are rendered
+top-down from a lot laid out in metres (4 x 4 sub-samples a pixel, asphalt grain,
+paint fading), so every inner corner is known exactly."""
 
 from __future__ import annotations
 
