@@ -1082,17 +1082,17 @@ def _entrance_stub(ground: Preprocessed, p: np.ndarray, w: np.ndarray, line, sea
 def _stub_end(ground: Preprocessed, centre: np.ndarray, w: np.ndarray, v: np.ndarray, width_px: float,
               length_px: float, paint: float, asphalt: float) -> float | None:
     """Where paint running along -w from `centre + length_px w` ends: the last fall
-    through the level halfway between `paint` and `asphalt`, as an offset along w
-    from `centre` (negative: past it); None if it does not end within the profile."""
+    through the level halfway between the piece's own paint (at most `paint`: worn
+    paint is dimmer) and `asphalt`, as an offset along w from `centre` (negative:
+    past it); None if it does not end within the profile."""
     step = 0.25
     t = np.arange(length_px, -max(6.0, 3.0 * width_px), -step)
     lateral = np.array([-0.2, 0.0, 0.2]) * width_px
     points = centre[None, None, :] + t[None, :, None] * w[None, None, :] + lateral[:, None, None] * v[None, None, :]
     profile = _sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
-    level = 0.5 * (paint + asphalt)
+    own = float(np.percentile(profile[t >= 1.0], 80)) if np.any(t >= 1.0) else paint
+    level = asphalt + 0.5 * (min(own, paint) - asphalt)
     above = profile >= level
-    if not above[0]:
-        return None
     falls = np.flatnonzero(above[:-1] & ~above[1:])
     for i in falls[::-1]:
         if above[i + 1:].any():
@@ -1115,8 +1115,8 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
     of its two edges and how far along u it is seen; None where no paint a line wide
     (both its edges seen, darker beyond each) starts within 3 pixels of q and
     `search_px` of u's line through it. Each row across it is cut at the level
-    halfway from asphalt to the lot's `paint` (an edge's blurred step crosses it at
-    the edge). With `one_sided` (q on the row's lattice, which places a separator
+    halfway from asphalt to its paint's height (the lot's `paint` at most: worn paint
+    is dimmer; an edge's blurred step crosses that level at the edge). With `one_sided` (q on the row's lattice, which places a separator
     to half a pixel), a row may show one edge only, within 1.5 pixels of where the
     lattice puts it, and a parked car's body over the rest: light paint running on
     into a light car, or a strip of paint narrower than the line against a dark one;
@@ -1124,7 +1124,6 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
     v = np.array([-u[1], u[0]])
     if not paint - asphalt >= 20.0:
         return None
-    level = 0.5 * (paint + asphalt)
     step = 0.25
     reach = search_px + 2.0 * line_px + 3.0
     s = np.arange(-reach, reach + 1e-9, step)
@@ -1135,7 +1134,13 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
     flank = int(round(3.0 / step))
     half = 0.5 * line_px
     found = []  # (row t, lower edge, upper edge)
+    near = np.abs(s) <= search_px + line_px
     for r in range(len(rows)):
+        # Worn paint is dimmer than the lot's: cut at half its own height, if it stands clear of the grain.
+        peak = float(np.max(np.where(usable[r] & near, profile[r], -np.inf)))
+        if peak - asphalt < 0.3 * (paint - asphalt):
+            continue
+        level = asphalt + 0.5 * (min(peak, paint) - asphalt)
         above = (profile[r] >= level) & usable[r]
         starts = np.flatnonzero(above[1:] & ~above[:-1]) + 1
         ends = np.flatnonzero(above[:-1] & ~above[1:])

@@ -213,3 +213,12 @@ def test_a_light_car_over_half_a_separators_width_leaves_the_back_corner_beside_
     lot = _lot_with_a_car_over_separator_2(2 * WIDTH_M, 6.8, 4.0, INNER_BACK_M + 0.02, 235.0)
     gaps = _found_within(lot, lot.detect(rng), [(SEPARATOR_EDGES_M[0], INNER_BACK_M)], 1.0)
     assert max(gaps) < 1.0, gaps
+
+
+def test_a_worn_separators_root_beside_a_car_gives_its_back_corners(rng):
+    # Separator 2's paint worn to a third of its contrast, a car over all of it but its root.
+    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, 40.0)
+    polygon, _ = lot.paint[3]  # the lower row's back line, then its separators 0, 1, 2, ...
+    lot.paint[3] = (polygon, 0.35)
+    gaps = _found_within(lot, lot.detect(rng), [(x, INNER_BACK_M) for x in SEPARATOR_EDGES_M], 1.0)
+    assert max(gaps) < 1.0, gaps
