@@ -985,11 +985,11 @@ def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
         spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
         phase = float(np.median(positions - steps * spacing))
         search = max(3.0, 0.1 * px)  # the lattice places a separator to half a pixel
-        places = range(int(math.floor((back.t0 - phase) / spacing)), int(math.ceil((back.t1 - phase) / spacing)) + 1)
+        # Places up to four spot widths past the back line's seen ends too: a car may
+        # hide the back line there and leave a separator's entrance piece in view.
+        places = range(int(math.floor((back.t0 - phase) / spacing)) - 4, int(math.ceil((back.t1 - phase) / spacing)) + 5)
         for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
             place = phase + k * spacing
-            if not back.t0 + line_px <= place <= back.t1 - line_px:
-                continue
             if np.min(np.abs(reached_at - place)) < 0.5 * spacing:
                 continue
             # A separator seen only away from the back line may stand here; its root is still looked for.
@@ -997,9 +997,11 @@ def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
             near = min(reached, key=lambda a: abs(a.position - place))
             inner = near.inner
             q = inner.at(inner.t_of(back.at(place)))
-            if not _usable_at(ground, q[None, :])[0]:
-                continue
             u = near.separator.d if near.separator.d @ near.toward_back < 0 else -near.separator.d
+            if not (back.t0 + line_px <= place <= back.t1 - line_px and _usable_at(ground, q[None, :])[0]):
+                if not unreached_here:
+                    empty.append((q, u, search, near))
+                continue
             root = _root_at(ground, q, u, paint, line_px, search, asphalt, one_sided=True)
             if root is None:
                 if not unreached_here:
@@ -1064,7 +1066,7 @@ def _entrance_stub(ground: Preprocessed, p: np.ndarray, w: np.ndarray, line, sea
     if e is None or not _usable_at(ground, e[None, :])[0]:
         return None
     v = np.array([-w[1], w[0]])
-    stub = _root_at(ground, e, w, paint, line_px, search_px, asphalt)
+    stub = _root_at(ground, e, w, paint, line_px, search_px, asphalt, one_sided=True)
     if stub is None:
         return None
     lo, hi, length = stub
@@ -1215,7 +1217,8 @@ def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Att
                     members = [(a, side), (group[j], -side)]
                 else:
                     # A lone separator: a spot beside it only where the back line runs on along it.
-                    if _lot_ends(ground, back, a, side, px, asphalt):
+                    if _lot_ends(ground, back, a, side, px, asphalt) or _row_ends_at_piece(ground, a, back.d, side,
+                                                                                          width, px, asphalt):
                         continue
                     members = [(a, side)]
                 spot = _assemble(ground, members, back.d, config, px, refined)
@@ -1251,6 +1254,19 @@ def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float
         else:
             merged.append(spot)
     return merged
+
+
+def _row_ends_at_piece(ground: Preprocessed, a: _Attachment, along: np.ndarray, side: int, width_px: float,
+                       px: float, asphalt: float) -> bool:
+    """Whether a separator seen only as its entrance piece ends the row on `side`: where
+    the next separator's last piece would be (a spot width along the row), plain
+    asphalt is in view (a car there may hide it; asphalt would show it)."""
+    if a.entrance_stub is None or a.back_reached or a.entrance_t is not None or not np.isfinite(asphalt):
+        return False
+    end = 0.5 * (a.entrance_stub[0][1] + a.entrance_stub[1][1])
+    t = np.arange(0.0, 0.3 * px, 1.0)
+    points = end[None, :] + side * width_px * along[None, :] + t[:, None] * a.toward_back[None, :]
+    return bool(_usable_at(ground, points).all()) and abs(float(np.median(_sample(ground.smooth, points))) - asphalt) <= 15.0
 
 
 def _lot_ends(ground: Preprocessed, back: _Stripe, a: _Attachment, side: int, px: float, asphalt: float) -> bool:

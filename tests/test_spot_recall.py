@@ -222,3 +222,13 @@ def test_a_worn_separators_root_beside_a_car_gives_its_back_corners(rng):
     lot.paint[3] = (polygon, 0.35)
     gaps = _found_within(lot, lot.detect(rng), [(x, INNER_BACK_M) for x in SEPARATOR_EDGES_M], 1.0)
     assert max(gaps) < 1.0, gaps
+
+
+def test_entrance_pieces_past_where_a_car_hides_the_back_line_give_their_corners(rng):
+    # The car covers the row's last two separators and the back line's end, all but the
+    # separators' last 15 cm at the entrance: the row's lattice still places them.
+    # Past the last one, asphalt where the next one's piece would be: the row ends there.
+    lot = _lot_with_a_car_over_separator_2(6.9, 10.4, 5.15, 10.3, 40.0)
+    gaps = _found_within(lot, lot.detect(rng), [(3 * WIDTH_M - LINE_M / 2, 5.0), (3 * WIDTH_M + LINE_M / 2, 5.0),
+                                                (4 * WIDTH_M - LINE_M / 2, 5.0)], 1.0)
+    assert max(gaps) < 1.0, gaps
