@@ -1152,9 +1152,12 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
             j = int(later[0]) if len(later) else None
             lo_seen = i - flank >= 0 and usable[r, i - flank:i + 1].all()
             hi_seen = j is not None and j + flank < len(s) and usable[r, j:j + flank + 1].all()
-            lo = s[i - 1] + step * (level - profile[r, i - 1]) / (profile[r, i] - profile[r, i - 1])
-            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1]) if j is not None \
-                else s[-1]
+            # Sub-pixel where the profile crosses the level; where the view stops instead, the last sample seen.
+            rises = usable[r, i - 1] and profile[r, i] > profile[r, i - 1]
+            lo = s[i - 1] + step * (level - profile[r, i - 1]) / (profile[r, i] - profile[r, i - 1]) if rises else s[i]
+            falls = j is not None and usable[r, j + 1] and profile[r, j] > profile[r, j + 1]
+            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1]) if falls \
+                else s[j] if j is not None else s[-1]
             if lo_seen and hi_seen:
                 centre = 0.5 * (lo + hi)
                 if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
