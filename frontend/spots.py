@@ -29,6 +29,12 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
    separators' free ends: a stripe of the separators' direction whose end lies
    on asphalt, on the line through two other separators' ends (or beside one a
    spot width over), gives its entrance corners without a back line.
+   A separator a parked car stands over shows at most its root at the back
+   line or its last piece at the entrance line: where the row's lattice of
+   spot widths (fitted to the separators seen at the back line) puts one, paint
+   a line wide leaving the back line, or ending on the row's entrance line with
+   asphalt past it, gives those corners (one edge seen is enough beside a car,
+   the other a line width over).
 6. Inner corners: a back corner where a separator's inner edge meets the back
    line's inner edge, an entrance corner where the separator's inner edge
    ends. Edges are refined to sub-pixel by fitting a line to the gradient
