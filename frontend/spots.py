@@ -944,15 +944,16 @@ def _asphalt(ground: Preprocessed) -> float:
 
 def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDetectorConfig, px: float,
            line_px: float) -> list[_Attachment]:
-    """Separators' roots at their back line where the rest of the separator is hidden.
-    A parked car standing over a separator leaves at most a stub of its paint where
-    it leaves the back line; the back corners are there all the same. Per back line:
+    """Separators a parked car hides but for their root at the back line or their last
+    piece at the entrance line; their corners are there all the same. Per back line:
     a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
     width, the car over the gap) meets it if its own root is seen there; and at each
-    place on the row's lattice of spot widths where no separator was found, a root
-    seen within `size_tolerance_m` of the place is a separator of its own (its back
-    corners only). A root is paint a line wide, bounded on both sides, leaving the
-    back line's inner edge in the separators' direction."""
+    place on the row's lattice of spot widths (fitted to the separators seen at the
+    back line, up to four places past its seen ends) where none was seen there, a
+    root within 0.1 m of the place is a separator of its own (its back corners), and
+    so is a last piece (its entrance corners, see _entrance_stubs). A root is paint a
+    line wide leaving the back line's inner edge in the separators' direction (see
+    _root_at)."""
     if not config.refine or not attachments:
         return attachments
     asphalt = _asphalt(ground)
@@ -993,7 +994,8 @@ def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
         search = max(3.0, 0.1 * px)  # the lattice places a separator to half a pixel
         # Places up to four spot widths past the back line's seen ends too: a car may
         # hide the back line there and leave a separator's entrance piece in view.
-        places = range(int(math.floor((back.t0 - phase) / spacing)) - 4, int(math.ceil((back.t1 - phase) / spacing)) + 5)
+        first, last = math.floor((back.t0 - phase) / spacing) - 4, math.ceil((back.t1 - phase) / spacing) + 4
+        places = range(int(first), int(last) + 1)
         for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
             place = phase + k * spacing
             if np.min(np.abs(reached_at - place)) < 0.5 * spacing:
@@ -1055,9 +1057,10 @@ def _entrance_stubs(ground: Preprocessed, group: list[_Attachment], added: list[
         corners = _entrance_stub(ground, q, -u, line, search, config, px, line_px, paint, asphalt)
         if corners is None:
             continue
-        (_, c0), (_, c1) = corners
-        stripe = _Stripe(near.separator.a, near.separator.b, 0.5 * (c0 + c1), u.copy(), 0.0, 0.0,
-                         float(np.linalg.norm(c1 - c0)), near.separator.family)
+        # The piece's edges end at its corners (only its end is measured: no length).
+        edges = [_Edge(c, u.copy(), o, 0.0, 0.0, 1.0, 0.0, near.separator.family, True) for o, c in corners]
+        stripe = _Stripe(edges[0], edges[1], 0.5 * (edges[0].p + edges[1].p), u.copy(), 0.0, 0.0,
+                         float(np.linalg.norm(edges[1].p - edges[0].p)), near.separator.family)
         cross = _intersect(stripe.centre_p, u, near.inner.p, near.inner.d)
         added.append(_Attachment(stripe, near.back, near.inner, float(near.back.t_of(cross)), False, None,
                                  near.toward_back.copy(), entrance_stub=corners))
@@ -1124,11 +1127,12 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
     (both its edges seen, darker beyond each) starts within 3 pixels of q and
     `search_px` of u's line through it. Each row across it is cut at the level
     halfway from asphalt to its paint's height (the lot's `paint` at most: worn paint
-    is dimmer; an edge's blurred step crosses that level at the edge). With `one_sided` (q on the row's lattice, which places a separator
-    to half a pixel), a row may show one edge only, within 1.5 pixels of where the
-    lattice puts it, and a parked car's body over the rest: light paint running on
-    into a light car, or a strip of paint narrower than the line against a dark one;
-    the other edge is then a line width over."""
+    is dimmer; an edge's blurred step crosses that level at the edge). With
+    `one_sided` (q on the row's lattice, which places a separator to half a pixel), a
+    row may show one edge only, within 1.5 pixels of where the lattice puts it, and a
+    parked car's body over the rest: light paint running on into a light car, or a
+    strip of paint narrower than the line against a dark one; the other edge is then
+    a line width over."""
     v = np.array([-u[1], u[0]])
     if not paint - asphalt >= 20.0:
         return None
@@ -1143,6 +1147,12 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
     half = 0.5 * line_px
     found = []  # (row t, lower edge, upper edge)
     near = np.abs(s) <= search_px + line_px
+    past = int(2.0 / step)  # samples beyond a run's end where a dark car's body is looked for
+
+    def dark(r: int, k: int) -> bool:
+        k = min(max(k, 0), len(s) - 1)
+        return bool(usable[r, k] and profile[r, k] < asphalt - 20.0)
+
     for r in range(len(rows)):
         # Worn paint is dimmer than the lot's: cut at half its own height, if it stands clear of the grain.
         peak = float(np.max(np.where(usable[r] & near, profile[r], -np.inf)))
@@ -1173,14 +1183,12 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
             if not one_sided:
                 continue
             run = hi - lo
-            dark_beyond = lambda k: usable[r, k] and profile[r, k] < asphalt - 20.0  # noqa: E731
-            # (seen edge, which side the paint is on): the light car runs on, or the dark one cuts it short.
+            # One edge seen: a light car runs on from the paint, or a dark one cuts it short.
             if lo_seen and abs(lo + half) <= 1.5 and (
-                    run > line_px + 1.5 or (j is not None and 1.0 <= run <= line_px - 1.0
-                                            and dark_beyond(min(len(s) - 1, j + int(2.0 / step))))):
+                    run > line_px + 1.5 or (j is not None and 1.0 <= run <= line_px - 1.0 and dark(r, j + past))):
                 partial = (lo, lo + line_px)
             elif hi_seen and abs(hi - half) <= 1.5 and (
-                    run > line_px + 1.5 or (1.0 <= run <= line_px - 1.0 and dark_beyond(max(0, i - int(2.0 / step))))):
+                    run > line_px + 1.5 or (1.0 <= run <= line_px - 1.0 and dark(r, i - past))):
                 partial = (hi - line_px, hi)
         if best is None:
             best = partial
@@ -1275,7 +1283,9 @@ def _row_ends_at_piece(ground: Preprocessed, a: _Attachment, along: np.ndarray, 
     end = 0.5 * (a.entrance_stub[0][1] + a.entrance_stub[1][1])
     t = np.arange(0.0, 0.3 * px, 1.0)
     points = end[None, :] + side * width_px * along[None, :] + t[:, None] * a.toward_back[None, :]
-    return bool(_usable_at(ground, points).all()) and abs(float(np.median(_sample(ground.smooth, points))) - asphalt) <= 15.0
+    if not _usable_at(ground, points).all():
+        return False
+    return abs(float(np.median(_sample(ground.smooth, points))) - asphalt) <= 15.0
 
 
 def _lot_ends(ground: Preprocessed, back: _Stripe, a: _Attachment, side: int, px: float, asphalt: float) -> bool:
