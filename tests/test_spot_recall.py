@@ -171,9 +171,9 @@ def test_bare_asphalt_gives_no_corner(rng, angle_deg):
     assert reported(result).size == 0
 
 
-def _lot_with_a_car_over_separator_2(x0, x1, y0, y1, gray) -> Lot:
-    """Two facing rows of four spots (the lower one's entrances at 5 m, its back line's
-    inner edge at 9.945 m), a car over the lower row's separator 2 (x = 5 m)."""
+def _two_rows_and_a_car(x0, x1, y0, y1, gray) -> Lot:
+    """Two facing rows of four spots (the lower one's separators at x = 0, 2.5, ... 10 m,
+    its entrances at 5 m, its back line's inner edge at 9.945 m) and a parked car's body."""
     lot = Lot((640, 480), -2.0, (120.0, 40.0))
     lot.row(4, 5.0, +1)
     lot.row(4, 0.0, -1)
@@ -182,9 +182,11 @@ def _lot_with_a_car_over_separator_2(x0, x1, y0, y1, gray) -> Lot:
 
 
 def _found_within(lot: Lot, result, corners_m, tolerance_px: float) -> list[float]:
+    """How far the nearest reported corner is from each of `corners_m`; every reported
+    corner lies within `tolerance_px` of a corner of the lot."""
     points = reported(result)
     distance, _ = lot.nearest(points)
-    assert np.all(distance < 1.0), distance.max()  # nothing the paint does not mark
+    assert np.all(distance < tolerance_px), distance.max()  # nothing the paint does not mark
     return [float(np.linalg.norm(points - c, axis=1).min()) for c in lot.px(corners_m)]
 
 
@@ -195,14 +197,14 @@ SEPARATOR_EDGES_M = (2 * WIDTH_M - LINE_M / 2, 2 * WIDTH_M + LINE_M / 2)
 @pytest.mark.parametrize("gray", [40.0, 150.0])
 def test_a_separator_a_car_hides_but_for_its_root_gives_its_back_corners(rng, gray):
     # The car stands over the whole separator but its last 15 cm before the back line.
-    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, gray)
+    lot = _two_rows_and_a_car(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, gray)
     gaps = _found_within(lot, lot.detect(rng), [(x, INNER_BACK_M) for x in SEPARATOR_EDGES_M], 1.0)
     assert max(gaps) < 1.0, gaps
 
 
 def test_a_separator_a_car_hides_but_for_its_last_piece_gives_its_entrance_corners(rng):
     # The car stands on the back line's edge, over all of the separator but 15 cm at its entrance.
-    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 5.15, INNER_BACK_M + 0.02, 40.0)
+    lot = _two_rows_and_a_car(4.2, 6.0, 5.15, INNER_BACK_M + 0.02, 40.0)
     gaps = _found_within(lot, lot.detect(rng), [(x, 5.0) for x in SEPARATOR_EDGES_M], 1.0)
     assert max(gaps) < 1.0, gaps
 
@@ -210,14 +212,14 @@ def test_a_separator_a_car_hides_but_for_its_last_piece_gives_its_entrance_corne
 def test_a_light_car_over_half_a_separators_width_leaves_the_back_corner_beside_it(rng):
     # A white car covers the separator's right half up to the back line: its paint and
     # the car's body merge, one edge of the root is seen (where the row's lattice puts it).
-    lot = _lot_with_a_car_over_separator_2(2 * WIDTH_M, 6.8, 4.0, INNER_BACK_M + 0.02, 235.0)
+    lot = _two_rows_and_a_car(2 * WIDTH_M, 6.8, 4.0, INNER_BACK_M + 0.02, 235.0)
     gaps = _found_within(lot, lot.detect(rng), [(SEPARATOR_EDGES_M[0], INNER_BACK_M)], 1.0)
     assert max(gaps) < 1.0, gaps
 
 
 def test_a_worn_separators_root_beside_a_car_gives_its_back_corners(rng):
     # Separator 2's paint worn to a third of its contrast, a car over all of it but its root.
-    lot = _lot_with_a_car_over_separator_2(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, 40.0)
+    lot = _two_rows_and_a_car(4.2, 6.0, 4.6, INNER_BACK_M - 0.15, 40.0)
     polygon, _ = lot.paint[3]  # the lower row's back line, then its separators 0, 1, 2, ...
     lot.paint[3] = (polygon, 0.35)
     gaps = _found_within(lot, lot.detect(rng), [(x, INNER_BACK_M) for x in SEPARATOR_EDGES_M], 1.0)
@@ -228,7 +230,7 @@ def test_entrance_pieces_past_where_a_car_hides_the_back_line_give_their_corners
     # The car covers the row's last two separators and the back line's end, all but the
     # separators' last 15 cm at the entrance: the row's lattice still places them.
     # Past the last one, asphalt where the next one's piece would be: the row ends there.
-    lot = _lot_with_a_car_over_separator_2(6.9, 10.4, 5.15, 10.3, 40.0)
+    lot = _two_rows_and_a_car(6.9, 10.4, 5.15, 10.3, 40.0)
     gaps = _found_within(lot, lot.detect(rng), [(3 * WIDTH_M - LINE_M / 2, 5.0), (3 * WIDTH_M + LINE_M / 2, 5.0),
                                                 (4 * WIDTH_M - LINE_M / 2, 5.0)], 1.0)
     assert max(gaps) < 1.0, gaps
