@@ -315,9 +315,10 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     stripes = _consistent_width(_stripes(ground, lines, config, px))
     widths = [st.width_px for st in stripes if st.b.support_px > 0]
     line_px = float(np.median(widths)) if widths else config.geometry.line_width_m * px
-    attachments = _roots(ground, _attach(ground, stripes, config, px), config, px, line_px)
-    free = _free_separators(ground, stripes, attachments, config, px)
-    spots = _spots(ground, attachments, free, config, px, line_px)
+    asphalt = _asphalt(ground)  # a median over the frame: once, for every stage
+    attachments = _roots(ground, _attach(ground, stripes, config, px, asphalt), config, px, line_px, asphalt)
+    free = _free_separators(ground, stripes, attachments, config, px, asphalt)
+    spots = _spots(ground, attachments, free, config, px, line_px, asphalt)
     return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
                           None if angle is None else math.degrees(angle),
                           tuple(np.array(s.ends()) for s in stripes))
@@ -526,7 +527,8 @@ def _paint_fraction(ground: Preprocessed, stripe: _Stripe) -> float:
     return float(values[usable].mean()) if usable.any() else 0.0
 
 
-def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorConfig, px: float) -> list[_Attachment]:
+def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorConfig, px: float,
+            asphalt: float) -> list[_Attachment]:
     """Separators: stripes that meet a perpendicular back line's inner edge, or end one
     spot depth from it; at most one per spot width along a back line, and only on
     back lines that carry two of them (or one seen from end to end)."""
@@ -536,7 +538,6 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
     junction_gap = config.junction_gap_m * px + 1.0
     reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
     search = config.end_search_m * px
-    asphalt = _asphalt(ground)
     found = []
     min_separator = config.min_separator_m * px
     for s in stripes:
@@ -609,7 +610,8 @@ def _attach(ground: Preprocessed, stripes: list[_Stripe], config: SpotDetectorCo
 
 
 def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: list[_Attachment],
-                     config: SpotDetectorConfig, px: float) -> list[tuple[_Attachment, tuple[int, ...]]]:
+                     config: SpotDetectorConfig, px: float,
+                     asphalt: float) -> list[tuple[_Attachment, tuple[int, ...]]]:
     """Separators whose back line is not seen (out of view, under a parked car): a
     stripe of the separators' direction with a free end (paint stopping on asphalt in
     view) on the line of another separator's entrance, a whole number of spot widths
@@ -624,7 +626,6 @@ def _free_separators(ground: Preprocessed, stripes: list[_Stripe], attachments: 
     lattice = config.size_tolerance_m * px
     min_separator = max(config.min_separator_m, 2.0 * config.min_segment_m) * px
     out_px = max(3.0, 0.15 * px)
-    asphalt = _asphalt(ground)
     candidates: list[_Attachment] = []
     for s in stripes:
         if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
@@ -943,7 +944,7 @@ def _asphalt(ground: Preprocessed) -> float:
 
 
 def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDetectorConfig, px: float,
-           line_px: float) -> list[_Attachment]:
+           line_px: float, asphalt: float) -> list[_Attachment]:
     """Separators a parked car hides but for their root at the back line or their last
     piece at the entrance line; their corners are there all the same. Per back line:
     a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
@@ -954,10 +955,7 @@ def _roots(ground: Preprocessed, attachments: list[_Attachment], config: SpotDet
     so is a last piece (its entrance corners, see _entrance_stubs). A root is paint a
     line wide leaving the back line's inner edge in the separators' direction (see
     _root_at)."""
-    if not config.refine or not attachments:
-        return attachments
-    asphalt = _asphalt(ground)
-    if not np.isfinite(asphalt):
+    if not config.refine or not attachments or not np.isfinite(asphalt):
         return attachments
     width = config.geometry.width_m * px
     by_back: dict[int, list[_Attachment]] = {}
@@ -1206,12 +1204,11 @@ def _root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, l
 
 
 def _spots(ground: Preprocessed, attachments: list[_Attachment], free: list[_Attachment],
-           config: SpotDetectorConfig, px: float, line_px: float) -> list[DetectedSpot]:
+           config: SpotDetectorConfig, px: float, line_px: float, asphalt: float) -> list[DetectedSpot]:
     g = config.geometry
     width = g.width_m * px
     tol = config.size_tolerance_m * px
-    refined = _EdgeFits(ground, line_px)
-    asphalt = _asphalt(ground)
+    refined = _EdgeFits(ground, line_px, asphalt)
     spots = []
     by_back: dict[int, list[_Attachment]] = {}
     for a in attachments:
@@ -1382,11 +1379,11 @@ def _complete(corners: dict[int, np.ndarray], toward_back, left, g: SpotGeometry
 
 class _EdgeFits:
     """Sub-pixel fits of edges, each computed once per frame; `line_px` is the lot's
-    line width in working pixels (the median of the frame's painted lines)."""
+    line width in working pixels (the median of the frame's painted lines), `asphalt`
+    the frame's asphalt gray level."""
 
-    def __init__(self, ground: Preprocessed, line_px: float):
-        self.ground, self.line_px = ground, line_px
-        self.asphalt = _asphalt(ground)
+    def __init__(self, ground: Preprocessed, line_px: float, asphalt: float):
+        self.ground, self.line_px, self.asphalt = ground, line_px, asphalt
         self._cache: dict = {}
 
     def fit(self, edge: _Edge, spans) -> _Edge | None:
