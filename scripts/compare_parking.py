@@ -279,7 +279,8 @@ def miss_causes(truth: Path, truth_spots: SpotTable, visible: dict[int, set[int]
         near_car = np.hypot(out_x, out_y) < 0.6
         for k, i in enumerate(idx):
             cause = ("near_car" if near_car[k] else "at_border" if edge[k] < 3.0
-                     else "image_border" if edge[k] < border_px else "worn_through" if paint[i] <= 0 else "worn" if paint[i] < 0.5 else "other")
+                     else "image_border" if edge[k] < border_px else "worn_through" if paint[i] <= 0
+                     else "worn" if paint[i] < 0.5 else "other")
             counts[cause][1] += 1
             counts[cause][0] += int(i not in found.get(f, set()))
     return {c: {"missed": m, "visible": n} for c, (m, n) in counts.items()}
