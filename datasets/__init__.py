@@ -1,5 +1,5 @@
 """Simulated flights with exact truth, and loaders for recorded flights.
 
 Not the PyPI package of the same name: `tests/test_architecture.py` checks that
-`datasets.__file__` lies in this repository.
+`skygraph.datasets.__file__` lies in this repository.
 """

@@ -4,14 +4,14 @@ keeps a car's roof marker under the nadir camera.
 
 Frames and units
 ----------------
-- world: right-handed, z up, metres (the parking map frame, or site ENU).
+- site: right-handed, z up, metres (the parking map frame, or site ENU).
 - body: x forward, y left, z up (FLU), origin at the camera centre. `yaw_rad`
-  is the counter-clockwise angle, seen from above, from world x to body x.
+  is the counter-clockwise angle, seen from above, from site x to body x.
 - camera: OpenCV axes, x right, y down, z along the optical axis. The nadir
   camera looks straight down and, at yaw 0, the image top points along body x
   (the drone's forward direction). Seen as displayed, the image is a map view
   turned so that forward is up: u (right) is body right (-y), v (down) is body
-  backward (-x), the optical axis is world down. Pinned by
+  backward (-x), the optical axis is site down. Pinned by
   tests/test_drone.py::test_nadir_camera_convention.
 
 DJI's virtual sticks in body velocity mode use FRD axes and a clockwise yaw
@@ -157,7 +157,7 @@ class DisturbanceConfig:
     seeded rng (`sample_disturbance`), so it integrates exactly over any step."""
 
     gust_rms_mps: float = 0.15
-    """RMS of the horizontal velocity disturbance per world axis, m/s."""
+    """RMS of the horizontal velocity disturbance per site axis, m/s."""
     gust_period_s: tuple[float, float] = (0.7, 20.0)
     """Range of the gust periods, seconds (log-uniform): hover jitter to slow gusts."""
     drift_mps: float = 0.05
@@ -239,13 +239,13 @@ class DroneState:
 
     t_s: float
     px_m: float
-    """World x of the camera centre, metres."""
+    """Site x of the camera centre, metres."""
     py_m: float
-    """World y of the camera centre, metres."""
+    """Site y of the camera centre, metres."""
     yaw_rad: float
-    """Heading, counter-clockwise from world x, radians (not wrapped)."""
+    """Heading, counter-clockwise from site x, radians (not wrapped)."""
     height_m: float
-    """Camera height above the ground (world z), metres."""
+    """Camera height above the ground (site z), metres."""
     forward_mps: float = 0.0
     """Achieved body-x velocity, m/s."""
     left_mps: float = 0.0
@@ -279,7 +279,7 @@ HOVER = VelocityCommand()
 
 @dataclass(frozen=True)
 class Disturbance:
-    """One realisation of `DisturbanceConfig`. Rows of the (4, K) arrays: world
+    """One realisation of `DisturbanceConfig`. Rows of the (4, K) arrays: site
     x and y velocity (m/s), yaw rate (deg/s) as sums of a*cos(w t + phi), and a
     height offset (m) as a sum of a*sin(w t + phi)."""
 
@@ -287,10 +287,10 @@ class Disturbance:
     omega_rad_s: np.ndarray
     phase_rad: np.ndarray
     drift_mps: np.ndarray
-    """Steady world-frame velocity (x, y), m/s."""
+    """Steady site-frame velocity (x, y), m/s."""
 
     def displacement(self, t0_s: float, t1_s: float) -> np.ndarray:
-        """Exact change over [t0, t1] of (world x m, world y m, yaw deg, height m)."""
+        """Exact change over [t0, t1] of (site x m, site y m, yaw deg, height m)."""
         a, w, p = self.amplitude, self.omega_rad_s, self.phase_rad
         s1, s0 = np.sin(w * t1_s + p), np.sin(w * t0_s + p)
         out = np.empty(4)
@@ -359,7 +359,7 @@ def step(
 
     The velocities follow the clamped command through a first-order lag
     (integrated exactly); the position moves by the body velocity turned into
-    the world, with the chord of the yaw arc (exact for a constant body velocity
+    the site, with the chord of the yaw arc (exact for a constant body velocity
     and yaw rate); the disturbance adds its exact displacement on top.
     """
     if not dt_s >= 0:
@@ -408,13 +408,13 @@ _BODY_R_FORWARD_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0
 """Columns: camera x = body right, camera y = down, camera z = body forward."""
 
 
-def world_T_cam_from_drone(state: DroneState | np.ndarray, camera_pitch_down: bool = True) -> np.ndarray:
-    """4x4 pose mapping camera coordinates (OpenCV axes) to world coordinates.
+def site_T_cam_from_drone(state: DroneState | np.ndarray, camera_pitch_down: bool = True) -> np.ndarray:
+    """4x4 pose mapping camera coordinates (OpenCV axes) to site coordinates.
 
     `state` is a DroneState or a pose [px_m, py_m, yaw_rad, height_m]. The
     gimbal keeps the camera level, so only the yaw turns it. With
     camera_pitch_down (gimbal at -90 deg) the camera is nadir: optical axis
-    world down, image top along the drone's forward direction. Without it the
+    site down, image top along the drone's forward direction. Without it the
     camera looks straight ahead along the heading, image top up.
     """
     if isinstance(state, DroneState):
@@ -422,9 +422,9 @@ def world_T_cam_from_drone(state: DroneState | np.ndarray, camera_pitch_down: bo
     else:
         px, py, yaw, height = (float(v) for v in np.asarray(state, dtype=np.float64).reshape(4))
     c, s = math.cos(yaw), math.sin(yaw)
-    world_R_body = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    site_R_body = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     T = np.eye(4)
-    T[:3, :3] = world_R_body @ (_BODY_R_NADIR_CAM if camera_pitch_down else _BODY_R_FORWARD_CAM)
+    T[:3, :3] = site_R_body @ (_BODY_R_NADIR_CAM if camera_pitch_down else _BODY_R_FORWARD_CAM)
     T[:3, 3] = (px, py, height)
     return T
 
@@ -446,20 +446,20 @@ class MarkerObservation:
 
 def observe_marker(
     state: DroneState,
-    world_t_marker: np.ndarray,
+    site_t_marker: np.ndarray,
     marker_yaw_rad: float,
     camera: FollowCamera,
     noise: MeasurementNoise | None = None,
     rng: np.random.Generator | None = None,
 ) -> MarkerObservation | None:
-    """Project a flat marker (centre world_t_marker, its x axis at marker_yaw_rad
-    counter-clockwise from world x) into the nadir camera. None when its centre
+    """Project a flat marker (centre site_t_marker, its x axis at marker_yaw_rad
+    counter-clockwise from site x) into the nadir camera. None when its centre
     is behind the camera or outside the image."""
-    cam_T_world = np.linalg.inv(world_T_cam_from_drone(state))
+    cam_T_site = np.linalg.inv(site_T_cam_from_drone(state))
     axis = np.array([math.cos(marker_yaw_rad), math.sin(marker_yaw_rad), 0.0])
-    centre = np.asarray(world_t_marker, dtype=np.float64)
+    centre = np.asarray(site_t_marker, dtype=np.float64)
     points = np.stack([centre, centre + 0.1 * axis])
-    cam = points @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    cam = points @ cam_T_site[:3, :3].T + cam_T_site[:3, 3]
     if np.any(cam[:, 2] <= 1e-6):
         return None
     uv = camera.fx_px * cam[:, :2] / cam[:, 2:3] + np.array([camera.cx, camera.cy])
@@ -586,7 +586,7 @@ class FollowResult:
     t_s: np.ndarray
     """(N,) seconds, as given."""
     poses: np.ndarray
-    """(N, 4): px_m, py_m, yaw_rad (continuous, not wrapped), height_m, world frame."""
+    """(N, 4): px_m, py_m, yaw_rad (continuous, not wrapped), height_m, site frame."""
     visible: np.ndarray
     """(N,) bool: the marker centre was inside the image (noise-free geometry)."""
     commands: np.ndarray
@@ -596,9 +596,9 @@ class FollowResult:
         """The poses as DroneStates (velocities are not kept: zero)."""
         return [DroneState(float(t), *map(float, p)) for t, p in zip(self.t_s, self.poses)]
 
-    def world_T_cam(self) -> np.ndarray:
+    def site_T_cam(self) -> np.ndarray:
         """(N, 4, 4) nadir camera poses."""
-        return np.stack([world_T_cam_from_drone(p) for p in self.poses])
+        return np.stack([site_T_cam_from_drone(p) for p in self.poses])
 
 
 def _target_at(t: float, t_s: np.ndarray, xy_yaw_unwrapped: np.ndarray) -> np.ndarray:
@@ -614,8 +614,8 @@ def follow_trajectory(
 ) -> FollowResult:
     """Fly the follower after a roof marker and return the drone at every t_s.
 
-    target_xy_yaw: (N, 3) marker centre world x, y (m) and the marker's x-axis
-    yaw (rad, counter-clockwise from world x), linearly interpolated between
+    target_xy_yaw: (N, 3) marker centre site x, y (m) and the marker's x-axis
+    yaw (rad, counter-clockwise from site x), linearly interpolated between
     samples; the marker lies config.marker_height_m above the ground.
     t_s: (N,) strictly increasing seconds. initial: the drone at t_s[0]
     (default: above the marker, heading along it, at the hold height, at rest).
@@ -659,7 +659,7 @@ def follow_trajectory(
             s = step(s, command, span / n, config.dynamics, disturbance)
         return s
 
-    def marker_world(t: float) -> tuple[np.ndarray, float]:
+    def marker_site(t: float) -> tuple[np.ndarray, float]:
         x, y, yaw = _target_at(t, times, target)
         return np.array([x, y, config.marker_height_m]), float(yaw)
 
@@ -672,7 +672,7 @@ def follow_trajectory(
     for i, t_frame in enumerate(times):
         while next_control <= t_frame + 1e-9:
             state = advance(state, next_control)
-            centre, yaw = marker_world(next_control)
+            centre, yaw = marker_site(next_control)
             pending.append((next_control, observe_marker(state, centre, yaw, config.camera, config.noise, rng)))
             # the follower acts on the newest image at least latency_s old
             # (so the latency rounds up to whole control periods); none yet: hover
@@ -685,7 +685,7 @@ def follow_trajectory(
             next_control = times[0] + tick * period
         state = advance(state, float(t_frame))
         poses[i] = state.pose
-        centre, yaw = marker_world(float(t_frame))
+        centre, yaw = marker_site(float(t_frame))
         visible[i] = observe_marker(state, centre, yaw, config.camera) is not None
         commands[i] = command.as_array()
     return FollowResult(times.copy(), poses, visible, commands)

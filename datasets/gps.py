@@ -53,7 +53,7 @@ from typing import Sequence
 import numpy as np
 import pymap3d
 
-from datasets.errors import DataFileError
+from skygraph.datasets.errors import DataFileError
 
 DEFAULT_SIGMA_M: dict[int, tuple[float, float]] = {
     1: (2.5, 5.0),

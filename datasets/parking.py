@@ -1,22 +1,22 @@
 """The parking thesis's experiment as a simulated flight, with all of its truth.
 
 A car with a 0.40 m roof marker (DICT_6X6_250 id 7, 1.45 m up) stands in the
-aisle of a car park (datasets.parking_lot: two rows of 2.5 m x 5 m spots,
+aisle of a car park (skygraph.datasets.parking_lot: two rows of 2.5 m x 5 m spots,
 worn white lines, parked cars), drives slowly along the aisle, stops, turns
 left into a free spot and parks, with standstills at the start, before the
 turn and at the end. A 4K camera with a 55 deg horizontal field of view looks
 straight down from about 22 m, its altitude wandering by up to ~1 m as the
 thesis observed; the drone hovers (with jitter) over the manoeuvre or follows
-the roof marker with the thesis's PID follower (datasets.drone). As in
-datasets.drone, the image top points along the drone's heading, which starts
+the roof marker with the thesis's PID follower (skygraph.datasets.drone). As in
+skygraph.datasets.drone, the image top points along the drone's heading, which starts
 along the car's.
 
-Frames: the renderer's world is the lot frame (datasets.parking_lot). The
+Frames: the renderer's site frame is the lot frame (skygraph.datasets.parking_lot). The
 truth is given in the map frame of the contract: the ground plane, origin at
 the vehicle origin (rear-axle midpoint on the ground) in the first frame, x
 along the vehicle's forward axis, y to its left, z up. `map_T_lot` converts.
 
-Everything is a plane, rendered exactly by datasets.render; the truth is the
+Everything is a plane, rendered exactly by skygraph.datasets.render; the truth is the
 same geometry the renderer uses, so the two cannot disagree.
 """
 
@@ -29,21 +29,21 @@ from typing import Callable
 
 import numpy as np
 
-from datasets.drone import (
+from skygraph.datasets.drone import (
     DisturbanceConfig, FollowCamera, FollowerConfig, MeasurementNoise, SimulationConfig, follow_trajectory,
-    sample_disturbance, world_T_cam_from_drone,
+    sample_disturbance, site_T_cam_from_drone,
 )
-from datasets.parking_lot import (
+from skygraph.datasets.parking_lot import (
     CarShape, LotLayout, ParkingLot, build_lot, debris_surfaces, ground_surface, segments_hit, solids_in,
 )
-from datasets.paving import SmoothNoise
-from datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
-from datasets.scene import (
+from skygraph.datasets.paving import SmoothNoise
+from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
+from skygraph.datasets.scene import (
     CalibrationError, MarkerTexture, PinholeCamera, Rig, Scene, Surface, aruco_dictionary, flat_pose, invert,
-    marker_corners_world, marker_surface, pose, rot_x, rot_y, rot_z,
+    marker_corners_site, marker_surface, pose, rot_x, rot_y, rot_z,
 )
 
-#: (time s) -> world_T_cam, 4x4 (OpenCV camera axes to lot axes).
+#: (time s) -> site_T_cam, 4x4 (OpenCV camera axes to lot axes).
 CameraPath = Callable[[float], np.ndarray]
 
 EGO_BGR = (150, 92, 38)
@@ -119,7 +119,7 @@ class EgoVehicle:
         """4x2 corners of the printed board (marker and quiet zone), vehicle frame."""
         texture = MarkerTexture(self.dictionary, self.marker_id)
         half = self.marker_size_m * texture.cells_across / (texture.cells_across - 2) / 2
-        return marker_corners_world(self.vehicle_T_marker, 2 * half)[:, :2]
+        return marker_corners_site(self.vehicle_T_marker, 2 * half)[:, :2]
 
 
 @dataclass(frozen=True)
@@ -354,8 +354,8 @@ class GimbalJitter:
     about_x: SmoothNoise
     about_y: SmoothNoise
 
-    def apply(self, world_T_cam: np.ndarray, t_s: float) -> np.ndarray:
-        T = world_T_cam.copy()
+    def apply(self, site_T_cam: np.ndarray, t_s: float) -> np.ndarray:
+        T = site_T_cam.copy()
         T[:3, :3] = T[:3, :3] @ rot_x(float(self.about_x(t_s))) @ rot_y(float(self.about_y(t_s)))
         return T
 
@@ -363,7 +363,7 @@ class GimbalJitter:
 @dataclass(frozen=True, eq=False)
 class HoverFlight:
     """A drone holding position over `centre_xy_m`, heading `yaw_rad`, with a slow
-    horizontal and heading wander and the altitude wander of datasets.drone's
+    horizontal and heading wander and the altitude wander of skygraph.datasets.drone's
     disturbance model (bounded by its `altitude_wander_m`)."""
 
     centre_xy_m: np.ndarray
@@ -372,7 +372,7 @@ class HoverFlight:
     wander: tuple[SmoothNoise, SmoothNoise, SmoothNoise]
     """x, y (m) and heading (rad)."""
     altitude: object
-    """A datasets.drone.Disturbance; its height row is used."""
+    """A skygraph.datasets.drone.Disturbance; its height row is used."""
     gimbal: GimbalJitter
 
     def drone_pose(self, t_s: float) -> np.ndarray:
@@ -382,12 +382,12 @@ class HoverFlight:
         return np.array([self.centre_xy_m[0] + dx, self.centre_xy_m[1] + dy, self.yaw_rad + dyaw, self.altitude_m + dz])
 
     def __call__(self, t_s: float) -> np.ndarray:
-        return self.gimbal.apply(world_T_cam_from_drone(self.drone_pose(t_s)), t_s)
+        return self.gimbal.apply(site_T_cam_from_drone(self.drone_pose(t_s)), t_s)
 
 
 @dataclass(frozen=True, eq=False)
 class FollowFlight:
-    """The thesis's PID follower on the roof marker (datasets.drone.follow_trajectory),
+    """The thesis's PID follower on the roof marker (skygraph.datasets.drone.follow_trajectory),
     flown on a fine time grid and interpolated, plus the gimbal's wander."""
 
     t_grid_s: np.ndarray
@@ -401,7 +401,7 @@ class FollowFlight:
         return np.array([np.interp(t_s, self.t_grid_s, self.poses[:, k]) for k in range(4)])
 
     def __call__(self, t_s: float) -> np.ndarray:
-        return self.gimbal.apply(world_T_cam_from_drone(self.drone_pose(t_s)), t_s)
+        return self.gimbal.apply(site_T_cam_from_drone(self.drone_pose(t_s)), t_s)
 
 
 def follower_camera(base: PinholeCamera) -> FollowCamera:
@@ -466,7 +466,7 @@ def hover_approach_m(config: ParkingConfig, base: PinholeCamera) -> float:
     return float(np.clip(view - 2 * _VIEW_MARGIN_M - extent - 0.1, 1.0, 30.0))
 
 
-def seen_ground(camera: PinholeCamera, world_T_cam: np.ndarray, margin_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+def seen_ground(camera: PinholeCamera, site_T_cam: np.ndarray, margin_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """Bounding box (lo, hi) of the ground (z = 0) that the image border sees over
     the flight, from the exact rays of border pixels; rays above the horizon reach 300 m."""
     W, H = camera.width_px, camera.height_px
@@ -475,7 +475,7 @@ def seen_ground(camera: PinholeCamera, world_T_cam: np.ndarray, margin_m: float 
                         np.column_stack([np.full_like(v, u[0]), v]), np.column_stack([np.full_like(v, u[-1]), v])])
     rays_cam = np.column_stack([undistorted_rays(camera, border), np.ones(len(border))])
     points = []
-    for T in world_T_cam[:: max(1, len(world_T_cam) // 60)]:
+    for T in site_T_cam[:: max(1, len(site_T_cam) // 60)]:
         rays = rays_cam @ T[:3, :3].T
         down = -rays[:, 2]
         reach = np.where(down > 1e-6, T[2, 3] / np.maximum(down, 1e-6), np.inf)
@@ -502,7 +502,7 @@ class InViewScene:
     _static_corners: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
-        corners = np.array([s.corners_world() for s in self.scene.static]).reshape(-1, 4, 3)
+        corners = np.array([s.corners_site() for s in self.scene.static]).reshape(-1, 4, 3)
         object.__setattr__(self, "_static_corners", corners)
 
     @staticmethod
@@ -519,8 +519,8 @@ class InViewScene:
     def background_bgr(self):
         return self.scene.background_bgr
 
-    def _keep(self, corners_world: np.ndarray, cam_T_world: np.ndarray) -> np.ndarray:
-        cam = corners_world @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    def _keep(self, corners_site: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
+        cam = corners_site @ cam_T_site[:3, :3].T + cam_T_site[:3, 3]
         z = cam[..., 2]
         in_front = np.all(z > 1e-3, axis=1)
         zs = np.where(z > 1e-3, z, 1.0)
@@ -530,12 +530,12 @@ class InViewScene:
         return ~(in_front & outside)
 
     def surfaces_at(self, t_s: float) -> tuple[Surface, ...]:
-        cam_T_world = invert(self.camera_path(t_s))
-        keep = self._keep(self._static_corners, cam_T_world)
+        cam_T_site = invert(self.camera_path(t_s))
+        keep = self._keep(self._static_corners, cam_T_site)
         static = [s for s, k in zip(self.scene.static, keep) if k]
-        moving = [s.posed(rig.world_T_body(t_s)) for rig in self.scene.rigs for s in rig.body_surfaces]
+        moving = [s.posed(rig.site_T_body(t_s)) for rig in self.scene.rigs for s in rig.body_surfaces]
         if moving:
-            keep = self._keep(np.array([s.corners_world() for s in moving]), cam_T_world)
+            keep = self._keep(np.array([s.corners_site() for s in moving]), cam_T_site)
             moving = [s for s, k in zip(moving, keep) if k]
         return (*static, *moving)
 
@@ -557,7 +557,7 @@ class ParkingFlight:
     manoeuvre: ParkingManoeuvre
     t_s: np.ndarray
     """F frame times, seconds (frame / fps; the middle of each exposure)."""
-    world_T_cam: np.ndarray
+    site_T_cam: np.ndarray
     """Fx4x4 camera poses in the lot frame."""
     map_T_lot: np.ndarray
     """4x4: lot frame to the contract's map frame (the vehicle origin at frame 0)."""
@@ -601,7 +601,7 @@ class ParkingFlight:
     @cached_property
     def map_T_cam(self) -> np.ndarray:
         """Fx4x4 camera poses (OpenCV camera axes to map axes)."""
-        return np.einsum("ij,fjk->fik", self.map_T_lot, self.world_T_cam)
+        return np.einsum("ij,fjk->fik", self.map_T_lot, self.site_T_cam)
 
     @cached_property
     def vehicle_xy_yaw(self) -> np.ndarray:
@@ -618,7 +618,7 @@ class ParkingFlight:
 
     def marker_corners_map(self, frame: int) -> np.ndarray:
         """4x3 roof-marker corners (OpenCV order) in the map frame."""
-        return marker_corners_world(self.map_T_vehicle(frame) @ self.vehicle.vehicle_T_marker, self.vehicle.marker_size_m)
+        return marker_corners_site(self.map_T_vehicle(frame) @ self.vehicle.vehicle_T_marker, self.vehicle.marker_size_m)
 
     @cached_property
     def spot_ids(self) -> np.ndarray:
@@ -647,12 +647,12 @@ class ParkingFlight:
         in_view = np.zeros((self.frames, len(points)), dtype=bool)
         visible = np.zeros_like(in_view)
         for f, t in enumerate(self.t_s):
-            cam_T_world = invert(self.world_T_cam[f])
-            front = self.camera.depth(points, cam_T_world) > 0
-            uv = self.camera.project(points, cam_T_world)
+            cam_T_site = invert(self.site_T_cam[f])
+            front = self.camera.depth(points, cam_T_site) > 0
+            uv = self.camera.project(points, cam_T_site)
             inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= H - 0.5)
             ego = solids_in(self.manoeuvre.lot_T_vehicle(float(t)), self.vehicle.shape)
-            hidden = segments_hit(self.world_T_cam[f][:3, 3], points, parked + ego)
+            hidden = segments_hit(self.site_T_cam[f][:3, 3], points, parked + ego)
             in_view[f], visible[f] = inside, inside & ~hidden
         shape = (self.frames, len(self.lot.spots), 4)
         return in_view.reshape(shape), visible.reshape(shape)
@@ -684,7 +684,7 @@ def simulate_parking(config: ParkingConfig) -> ParkingFlight:
     fly = fly_follow if config.follow else fly_hover
     t_cover = max(t_end, manoeuvre.end_s)
     camera_path = fly(config, base, manoeuvre, t_cover, gimbal, rng_flight)
-    world_T_cam = np.array([camera_path(float(t)) for t in t_s])
+    site_T_cam = np.array([camera_path(float(t)) for t in t_s])
 
     # The lot under everything the camera sees over the whole manoeuvre, through the
     # 4K camera: the same lot for any --frames and --width.
@@ -724,7 +724,7 @@ def simulate_parking(config: ParkingConfig) -> ParkingFlight:
     scene = Scene(tuple(static), (Rig("ego", tuple(ego_surfaces), manoeuvre.lot_T_vehicle),), background_bgr=(70.0, 96.0, 62.0))
     map_T_lot = invert(manoeuvre.lot_T_vehicle(float(t_s[0])))
     gain = SmoothNoise(d.gain_variation, rng_scene, 0.05, 0.4)
-    return ParkingFlight(config, camera, reported, lot, manoeuvre, t_s, world_T_cam, map_T_lot, scene, camera_path,
+    return ParkingFlight(config, camera, reported, lot, manoeuvre, t_s, site_T_cam, map_T_lot, scene, camera_path,
                          target_spot_id, tuple(stray_ids), gain)
 
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from datasets.scene import (
+from skygraph.datasets.scene import (
     ImageTexture, Surface, UniformTexture, box_surfaces, flat_pose, fractal_noise, polygon_texture, pose,
 )
 

@@ -10,7 +10,7 @@ target: by default with the parking thesis's PID follower (datasets/drone.py,
 `PidFollowPath`), or with an idealised smooth follower (`FollowPath`). Any
 other flight plugs in through `simulate_paving(..., camera_path_factory=...)`.
 
-Everything is a plane, rendered exactly by datasets.render; the truth is the
+Everything is a plane, rendered exactly by skygraph.datasets.render; the truth is the
 same geometry the renderer uses, so they cannot disagree.
 """
 
@@ -23,18 +23,18 @@ from typing import Callable
 
 import numpy as np
 
-from datasets.drone import (
+from skygraph.datasets.drone import (
     DisturbanceConfig, FollowCamera, FollowerConfig, FollowResult, MeasurementNoise, SimulationConfig, follow_trajectory,
-    world_T_cam_from_drone,
+    site_T_cam_from_drone,
 )
-from datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
-from datasets.scene import (
+from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
+from skygraph.datasets.scene import (
     NADIR_R, CalibrationError, ImageTexture, PinholeCamera, Rig, Scene, Surface, UniformTexture, aruco_dictionary,
-    box_surfaces, flat_pose, fractal_noise, invert, marker_area_ratio, marker_corners_world, marker_surface,
+    box_surfaces, flat_pose, fractal_noise, invert, marker_area_ratio, marker_corners_site, marker_surface,
     polygon_texture, pose, rot_x, rot_y, rot_z,
 )
 
-#: (time s) -> world_T_cam, 4x4 (OpenCV camera axes to site axes).
+#: (time s) -> site_T_cam, 4x4 (OpenCV camera axes to site axes).
 CameraPath = Callable[[float], np.ndarray]
 
 FOLLOW_MODES = ("pid", "smooth")
@@ -289,7 +289,7 @@ class TargetPath:
     pattern: PassPattern
     marker_height_m: float
 
-    def world_T_body(self, t_s: float) -> np.ndarray:
+    def site_T_body(self, t_s: float) -> np.ndarray:
         """Body frame: origin on the ground below the marker centre, x forward, z up."""
         xy, yaw, _ = self.pattern.state(t_s)
         return flat_pose(xy[0, 0], xy[0, 1], 0.0, yaw[0])
@@ -318,8 +318,8 @@ class HoverPath:
 
     def __call__(self, t_s: float) -> np.ndarray:
         jx, jy, jz, rx, ry, rz = (float(j(t_s)) for j in self.jitter)
-        world_R_cam = rot_z(self.yaw_rad) @ NADIR_R @ rot_x(self.tilt_rad) @ rot_x(rx) @ rot_y(ry) @ rot_z(rz)
-        return pose(world_R_cam, self.centre_at(t_s) + (jx, jy, jz))
+        site_R_cam = rot_z(self.yaw_rad) @ NADIR_R @ rot_x(self.tilt_rad) @ rot_x(rx) @ rot_y(ry) @ rot_z(rz)
+        return pose(site_R_cam, self.centre_at(t_s) + (jx, jy, jz))
 
 
 @dataclass(frozen=True, eq=False)
@@ -387,7 +387,7 @@ class PidFollowPath:
         return np.array([np.interp(t_s, t, poses[:, k]) for k in range(4)])
 
     def __call__(self, t_s: float) -> np.ndarray:
-        return world_T_cam_from_drone(self.pose_at(t_s))
+        return site_T_cam_from_drone(self.pose_at(t_s))
 
 
 def pid_follow_path(target: TargetPath, config: PavingConfig, rng: np.random.Generator,
@@ -419,7 +419,7 @@ class MarkerTruth:
 
     marker_id: int
     size_m: float
-    world_T_marker: np.ndarray
+    site_T_marker: np.ndarray
     """True pose, 4x4 (flat on the ground, a random yaw)."""
     surveyed_site_t_marker: np.ndarray
     """The survey's (noisy) centre, metres."""
@@ -427,10 +427,10 @@ class MarkerTruth:
 
     @property
     def site_t_marker(self) -> np.ndarray:
-        return self.world_T_marker[:3, 3]
+        return self.site_T_marker[:3, 3]
 
-    def corners_world(self) -> np.ndarray:
-        return marker_corners_world(self.world_T_marker, self.size_m)
+    def corners_site(self) -> np.ndarray:
+        return marker_corners_site(self.site_T_marker, self.size_m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -447,7 +447,7 @@ class TargetTruth:
     """F headings of the marker's x axis, counter-clockwise from east."""
     path: TargetPath
 
-    def world_T_marker(self, frame: int) -> np.ndarray:
+    def site_T_marker(self, frame: int) -> np.ndarray:
         return flat_pose(*self.site_t_target[frame], self.yaw_rad[frame])
 
 
@@ -464,7 +464,7 @@ class PavingFlight:
     targets: tuple[TargetTruth, ...]
     t_s: np.ndarray
     """F frame times, seconds (frame / fps; the middle of each exposure)."""
-    world_T_cam: np.ndarray
+    site_T_cam: np.ndarray
     """Fx4x4 camera poses (OpenCV camera axes to site axes)."""
     scene: Scene
     camera_path: CameraPath
@@ -493,13 +493,13 @@ class PavingFlight:
 
     def area_ratios(self, frame: int) -> dict[int, float]:
         """S_m of every marker (features and targets) wholly in view in a frame, by id."""
-        cam_T_world = invert(self.world_T_cam[frame])
+        cam_T_site = invert(self.site_T_cam[frame])
         out = {}
         for m in self.markers:
-            out[m.marker_id] = marker_area_ratio(self.camera, cam_T_world, m.corners_world())
+            out[m.marker_id] = marker_area_ratio(self.camera, cam_T_site, m.corners_site())
         for target in self.targets:
             out[target.marker_id] = marker_area_ratio(
-                self.camera, cam_T_world, marker_corners_world(target.world_T_marker(frame), target.marker_size_m))
+                self.camera, cam_T_site, marker_corners_site(target.site_T_marker(frame), target.marker_size_m))
         return {k: v for k, v in out.items() if np.isfinite(v)}
 
     def target_visible(self, target: TargetTruth) -> np.ndarray:
@@ -524,7 +524,7 @@ def simulate_paving(config: PavingConfig,
 
     `camera_path_factory(target_path, config, rng)` replaces the built-in hover /
     follow flight (for instance with a PID-controlled drone); it gets the true
-    target motion and must return a function of time giving world_T_cam.
+    target motion and must return a function of time giving site_T_cam.
     """
     rng = np.random.default_rng(config.seed)
     rng_layout, rng_survey, rng_motion, rng_scene = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 4))
@@ -567,20 +567,20 @@ def simulate_paving(config: PavingConfig,
             camera_path = HoverPath((x_mid, 0.0), config.altitude_m, jitter, tilt)
 
     t_s = np.arange(config.frames) / config.fps
-    world_T_cam = np.array([camera_path(float(t)) for t in t_s])
+    site_T_cam = np.array([camera_path(float(t)) for t in t_s])
     xy, yaw, _ = pattern.state(t_s)
     target = TargetTruth("roller1" if config.target == "roller" else "trolley1", target_id, config.marker_size_m,
                          preset.marker_height_m, preset.kind, preset.working_width_m,
                          np.column_stack([xy, np.full(len(xy), preset.marker_height_m)]), yaw, target_path)
 
-    ground = _ground_surface(config, camera, world_T_cam, rng_scene)
+    ground = _ground_surface(config, camera, site_T_cam, rng_scene)
     extras, distractor_ids = _clutter(config, markers, ground, rng_scene, n_ids, first_feature_id + config.marker_count)
-    static = (ground, *(marker_surface(f"marker{m.marker_id}", config.dictionary, m.marker_id, m.size_m, m.world_T_marker)
+    static = (ground, *(marker_surface(f"marker{m.marker_id}", config.dictionary, m.marker_id, m.size_m, m.site_T_marker)
                         for m in markers), *extras)
-    rig = Rig(target.name, _equipment_surfaces(config, target_id), target_path.world_T_body)
+    rig = Rig(target.name, _equipment_surfaces(config, target_id), target_path.site_T_body)
     scene = Scene(static, (rig,))
     gain = SmoothNoise(config.degradations.gain_variation, rng_scene, 0.05, 0.4)
-    return PavingFlight(config, camera, reported, markers, (target,), t_s, world_T_cam, scene, camera_path,
+    return PavingFlight(config, camera, reported, markers, (target,), t_s, site_T_cam, scene, camera_path,
                         distractor_ids, gain)
 
 
@@ -589,7 +589,7 @@ def _footprint_m(camera: PinholeCamera, altitude_m: float) -> tuple[float, float
     return altitude_m * camera.width_px / camera.camera_matrix[0, 0], altitude_m * camera.height_px / camera.camera_matrix[1, 1]
 
 
-def _seen_ground(camera: PinholeCamera, world_T_cam: np.ndarray, margin_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+def _seen_ground(camera: PinholeCamera, site_T_cam: np.ndarray, margin_m: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """Bounding box (lo, hi) of the ground (z = 0) that the image border sees over
     the flight, from the exact rays of border pixels; rays above the horizon reach 300 m."""
     W, H = camera.width_px, camera.height_px
@@ -599,7 +599,7 @@ def _seen_ground(camera: PinholeCamera, world_T_cam: np.ndarray, margin_m: float
                         np.column_stack([np.full_like(v, u[0]), v]), np.column_stack([np.full_like(v, u[-1]), v])])
     rays_cam = np.column_stack([undistorted_rays(camera, border), np.ones(len(border))])
     points = []
-    for T in world_T_cam[:: max(1, len(world_T_cam) // 50)]:
+    for T in site_T_cam[:: max(1, len(site_T_cam) // 50)]:
         rays = rays_cam @ T[:3, :3].T
         down = -rays[:, 2]
         reach = np.where(down > 1e-6, T[2, 3] / np.maximum(down, 1e-6), np.inf)
@@ -623,10 +623,10 @@ def _lay_out_markers(config: PavingConfig, rng_layout, rng_survey, first_id: int
     return tuple(markers)
 
 
-def _ground_surface(config: PavingConfig, camera: PinholeCamera, world_T_cam: np.ndarray, rng) -> Surface:
+def _ground_surface(config: PavingConfig, camera: PinholeCamera, site_T_cam: np.ndarray, rng) -> Surface:
     """Road and shoulders under everything the camera sees, textured at about the
     ground sampling distance (1 to 5 cm per texel)."""
-    lo, hi = _seen_ground(camera, world_T_cam)
+    lo, hi = _seen_ground(camera, site_T_cam)
     texel = float(np.clip(config.altitude_m / camera.focal_px, 0.01, 0.05))
     cols, rows = int(math.ceil((hi[0] - lo[0]) / texel)), int(math.ceil((hi[1] - lo[1]) / texel))
     # Row 0 is the north edge (texture rows go down = south).
@@ -683,15 +683,15 @@ def _clutter(config: PavingConfig, markers, ground: Surface, rng, n_ids: int, fi
         polygon = np.column_stack([np.cos(angles), np.sin(angles)]) * radius * rng.uniform(0.7, 1.0, (len(angles), 1))
         extent = 2.1 * radius
         colour = [(40, 90, 60), (30, 60, 95), (35, 35, 40)][k % 3]  # leaf, dry leaf, a boot
-        world_T_blob = m.world_T_marker @ pose(np.eye(3), (centre[0], centre[1], 0.01))
-        surfaces.append(Surface(f"occluder{k}", world_T_blob, extent, extent,
+        site_T_blob = m.site_T_marker @ pose(np.eye(3), (centre[0], centre[1], 0.01))
+        surfaces.append(Surface(f"occluder{k}", site_T_blob, extent, extent,
                                 polygon_texture(polygon, extent, extent, colour), layer=2))
 
     ids = [i for i in range(first_free_id + 5, n_ids)]
     stray_ids = tuple(int(i) for i in rng.choice(ids, size=min(len(ids), (d.distractors + 1) // 2), replace=False)) if ids else ()
     # On the shoulders, within the ground the camera sees.
     half_road = config.road_width_m / 2
-    centre, half = ground.world_T_plane[:2, 3], np.array([ground.width_m, ground.height_m]) / 2 - 1.0
+    centre, half = ground.site_T_plane[:2, 3], np.array([ground.width_m, ground.height_m]) / 2 - 1.0
     x_lo, x_hi = centre[0] - half[0], centre[0] + half[0]
     placed = [m.site_t_marker[:2] for m in markers]
     for k in range(d.distractors):

@@ -24,7 +24,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from datasets.scene import PinholeCamera, Scene, Surface, invert
+from skygraph.datasets.scene import PinholeCamera, Scene, Surface, invert
 
 #: Sub-samples per pixel per axis for marker-like surfaces (sharp edges). Powers
 #: of two put the sub-samples exactly on cv2.remap's 1/32 px grid (3 is ~4x less exact).
@@ -65,26 +65,26 @@ class PlanarRenderer:
 
     # -- the whole frame ----------------------------------------------------
 
-    def render(self, cam_T_world: np.ndarray, surfaces, background_bgr=(0.0, 0.0, 0.0)) -> np.ndarray:
+    def render(self, cam_T_site: np.ndarray, surfaces, background_bgr=(0.0, 0.0, 0.0)) -> np.ndarray:
         """HxWx3 float32 linear BGR (8-bit scale, not clipped) of the surfaces."""
-        cam_T_world = np.asarray(cam_T_world, dtype=np.float64)
+        cam_T_site = np.asarray(cam_T_site, dtype=np.float64)
         image = np.empty((self.camera.height_px, self.camera.width_px, 3), dtype=np.float32)
         image[:] = np.asarray(background_bgr, dtype=np.float32)
-        for surface in sorted(surfaces, key=lambda s: (s.layer, -self._depth(cam_T_world, s))):
-            self._draw(image, cam_T_world, surface)
+        for surface in sorted(surfaces, key=lambda s: (s.layer, -self._depth(cam_T_site, s))):
+            self._draw(image, cam_T_site, surface)
         return image
 
-    def render_scene(self, scene: Scene, world_T_cam: np.ndarray, t_s: float) -> np.ndarray:
-        return self.render(invert(world_T_cam), scene.surfaces_at(t_s), scene.background_bgr)
+    def render_scene(self, scene: Scene, site_T_cam: np.ndarray, t_s: float) -> np.ndarray:
+        return self.render(invert(site_T_cam), scene.surfaces_at(t_s), scene.background_bgr)
 
     @staticmethod
-    def _depth(cam_T_world: np.ndarray, surface: Surface) -> float:
-        return float(cam_T_world[2, :3] @ surface.world_T_plane[:3, 3] + cam_T_world[2, 3])
+    def _depth(cam_T_site: np.ndarray, surface: Surface) -> float:
+        return float(cam_T_site[2, :3] @ surface.site_T_plane[:3, 3] + cam_T_site[2, 3])
 
     # -- one plane ------------------------------------------------------------
 
-    def _draw(self, image: np.ndarray, cam_T_world: np.ndarray, surface: Surface) -> None:
-        cam_T_plane = cam_T_world @ surface.world_T_plane
+    def _draw(self, image: np.ndarray, cam_T_site: np.ndarray, surface: Surface) -> None:
+        cam_T_plane = cam_T_site @ surface.site_T_plane
         R, t = cam_T_plane[:3, :3], cam_T_plane[:3, 3]
         camera_height = -float(R[:, 2] @ t)  # the camera centre's z in the plane frame
         if abs(camera_height) < 1e-9 or (not surface.two_sided and camera_height < 0):
@@ -262,7 +262,7 @@ class Degradations:
                 raise ValueError(f"{name}: out of range, got {getattr(self, name)}")
 
 
-def blur_samples(camera: PinholeCamera, scene: Scene, world_T_cam_at: Callable[[float], np.ndarray],
+def blur_samples(camera: PinholeCamera, scene: Scene, site_T_cam_at: Callable[[float], np.ndarray],
                  t_s: float, exposure_s: float, step_px: float = 0.5, cap: int = 24) -> int:
     """Renders needed over the exposure so that no visible surface moves more than
     `step_px` between two of them."""
@@ -270,9 +270,9 @@ def blur_samples(camera: PinholeCamera, scene: Scene, world_T_cam_at: Callable[[
         return 1
     ends = []
     for t in (t_s - exposure_s / 2, t_s + exposure_s / 2):
-        cam_T_world = invert(world_T_cam_at(t))
-        centres = np.array([s.world_T_plane[:3, 3] for s in scene.surfaces_at(t)])
-        ends.append((camera.project(centres, cam_T_world), camera.depth(centres, cam_T_world)))
+        cam_T_site = invert(site_T_cam_at(t))
+        centres = np.array([s.site_T_plane[:3, 3] for s in scene.surfaces_at(t)])
+        ends.append((camera.project(centres, cam_T_site), camera.depth(centres, cam_T_site)))
     (uv0, z0), (uv1, z1) = ends
     visible = (z0 > 0) & (z1 > 0) & (np.abs(uv0[:, 0] - camera.width_px / 2) < camera.width_px) & \
               (np.abs(uv0[:, 1] - camera.height_px / 2) < camera.height_px)
@@ -282,17 +282,17 @@ def blur_samples(camera: PinholeCamera, scene: Scene, world_T_cam_at: Callable[[
     return int(min(cap, max(2, math.ceil(motion / step_px) + 1)))
 
 
-def render_exposure(renderer: PlanarRenderer, scene: Scene, world_T_cam_at: Callable[[float], np.ndarray],
+def render_exposure(renderer: PlanarRenderer, scene: Scene, site_T_cam_at: Callable[[float], np.ndarray],
                     t_s: float, exposure_s: float = 0.0) -> np.ndarray:
     """The scene as a shutter open over [t - e/2, t + e/2] records it: renders at
     evenly spread instants, averaged. The truth belongs to the mid-exposure time t."""
-    samples = blur_samples(renderer.camera, scene, world_T_cam_at, t_s, exposure_s)
+    samples = blur_samples(renderer.camera, scene, site_T_cam_at, t_s, exposure_s)
     if samples <= 1:
-        return renderer.render_scene(scene, world_T_cam_at(t_s), t_s)
+        return renderer.render_scene(scene, site_T_cam_at(t_s), t_s)
     total = None
     for k in range(samples):
         t = t_s + exposure_s * ((k + 0.5) / samples - 0.5)
-        image = renderer.render_scene(scene, world_T_cam_at(t), t)
+        image = renderer.render_scene(scene, site_T_cam_at(t), t)
         total = image if total is None else total + image
     return total / samples
 

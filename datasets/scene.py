@@ -2,7 +2,7 @@
 
 Every surface is a rectangle in its own plane frame (x along the texture's
 columns, y up its rows, z the normal, origin at the rectangle's centre), posed
-in the world by `world_T_plane`. Textures are premultiplied BGRA (colour times
+in the site by `site_T_plane`. Textures are premultiplied BGRA (colour times
 coverage, alpha = coverage), so edges and cut-outs composite exactly.
 
 Marker convention (pinned by tests/test_render.py): the marker frame has x to
@@ -13,7 +13,7 @@ the marker image's right and y to its top, z out of the printed face; corner
 north, so seen from above it looks upright in an image whose top points north.
 
 No frontend/skygraph types here (datasets imports neither); the pixel-centre
-convention is OpenCV's, the same as frontend.types.CameraModel.
+convention is OpenCV's, the same as skygraph.frontend.types.CameraModel.
 """
 
 from __future__ import annotations
@@ -41,11 +41,11 @@ def _frozen(value, shape: tuple[int | None, ...], name: str) -> np.ndarray:
 # poses
 
 
-def pose(world_R_body: np.ndarray, world_t_body) -> np.ndarray:
-    """4x4 world_T_body from a rotation and a translation."""
+def pose(site_R_body: np.ndarray, site_t_body) -> np.ndarray:
+    """4x4 site_T_body from a rotation and a translation."""
     T = np.eye(4)
-    T[:3, :3] = world_R_body
-    T[:3, 3] = world_t_body
+    T[:3, :3] = site_R_body
+    T[:3, 3] = site_t_body
     return T
 
 
@@ -65,7 +65,7 @@ def rot_z(angle_rad: float) -> np.ndarray:
 
 
 def flat_pose(x_m: float, y_m: float, z_m: float, yaw_rad: float) -> np.ndarray:
-    """world_T_plane of a plane lying face up, its x axis `yaw_rad` counter-clockwise from east."""
+    """site_T_plane of a plane lying face up, its x axis `yaw_rad` counter-clockwise from east."""
     return pose(rot_z(yaw_rad), (x_m, y_m, z_m))
 
 
@@ -81,7 +81,7 @@ def invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
-#: world_R_cam of a camera looking straight down with the image top to the north:
+#: site_R_cam of a camera looking straight down with the image top to the north:
 #: camera x (right) east, camera y (down the image) south, optical axis down.
 NADIR_R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
 
@@ -122,18 +122,18 @@ class PinholeCamera:
         K[1, 2] = factor * (K[1, 2] + 0.5) - 0.5
         return PinholeCamera(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs)
 
-    def project(self, world_points: np.ndarray, cam_T_world: np.ndarray) -> np.ndarray:
-        """Nx2 distorted pixels of Nx3 world points (cv2.projectPoints, the reference)."""
-        points = np.asarray(world_points, dtype=np.float64).reshape(-1, 3)
-        rvec, _ = cv2.Rodrigues(np.asarray(cam_T_world[:3, :3], dtype=np.float64))
-        uv, _ = cv2.projectPoints(points, rvec, np.asarray(cam_T_world[:3, 3], dtype=np.float64),
+    def project(self, site_points: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
+        """Nx2 distorted pixels of Nx3 site points (cv2.projectPoints, the reference)."""
+        points = np.asarray(site_points, dtype=np.float64).reshape(-1, 3)
+        rvec, _ = cv2.Rodrigues(np.asarray(cam_T_site[:3, :3], dtype=np.float64))
+        uv, _ = cv2.projectPoints(points, rvec, np.asarray(cam_T_site[:3, 3], dtype=np.float64),
                                   self.camera_matrix, self.dist_coeffs)
         return uv.reshape(-1, 2)
 
-    def depth(self, world_points: np.ndarray, cam_T_world: np.ndarray) -> np.ndarray:
-        """Camera-frame z (metres along the optical axis) of Nx3 world points."""
-        points = np.asarray(world_points, dtype=np.float64).reshape(-1, 3)
-        return points @ cam_T_world[2, :3] + cam_T_world[2, 3]
+    def depth(self, site_points: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
+        """Camera-frame z (metres along the optical axis) of Nx3 site points."""
+        points = np.asarray(site_points, dtype=np.float64).reshape(-1, 3)
+        return points @ cam_T_site[2, :3] + cam_T_site[2, 3]
 
 
 @dataclass(frozen=True)
@@ -172,13 +172,13 @@ class CalibrationError:
         return PinholeCamera(camera.width_px, camera.height_px, K, dist)
 
 
-def marker_area_ratio(camera: PinholeCamera, cam_T_world: np.ndarray, corners_world: np.ndarray) -> float:
+def marker_area_ratio(camera: PinholeCamera, cam_T_site: np.ndarray, corners_site: np.ndarray) -> float:
     """S_m of the paving paper (Eq. 6): the marker's image area over the image area,
     from its projected corners; NaN unless all four corners are in the image, in front."""
-    corners_world = np.asarray(corners_world, dtype=np.float64).reshape(4, 3)
-    if np.any(camera.depth(corners_world, cam_T_world) <= 0):
+    corners_site = np.asarray(corners_site, dtype=np.float64).reshape(4, 3)
+    if np.any(camera.depth(corners_site, cam_T_site) <= 0):
         return float("nan")
-    uv = camera.project(corners_world, cam_T_world)
+    uv = camera.project(corners_site, cam_T_site)
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] <= camera.width_px - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= camera.height_px - 0.5)
     if not inside.all():
         return float("nan")
@@ -353,7 +353,7 @@ class Surface:
     rows, z the normal (the side it faces), origin at the centre."""
 
     name: str
-    world_T_plane: np.ndarray
+    site_T_plane: np.ndarray
     """4x4; for a surface of a rig, body_T_plane (posed by the rig)."""
     width_m: float
     height_m: float
@@ -366,7 +366,7 @@ class Surface:
     """False: not drawn when seen from behind (box sides)."""
 
     def __post_init__(self):
-        object.__setattr__(self, "world_T_plane", _frozen(self.world_T_plane, (4, 4), f"{self.name}.world_T_plane"))
+        object.__setattr__(self, "site_T_plane", _frozen(self.site_T_plane, (4, 4), f"{self.name}.site_T_plane"))
         if not (self.width_m > 0 and self.height_m > 0):
             raise ValueError(f"{self.name}: expected a positive size, got {self.width_m} x {self.height_m} m")
 
@@ -375,12 +375,12 @@ class Surface:
         w, h = self.width_m / 2, self.height_m / 2
         return np.array([[-w, h], [w, h], [w, -h], [-w, -h]])
 
-    def corners_world(self) -> np.ndarray:
+    def corners_site(self) -> np.ndarray:
         c = self.corners_plane()
-        return (self.world_T_plane @ np.column_stack([c, np.zeros(4), np.ones(4)]).T).T[:, :3]
+        return (self.site_T_plane @ np.column_stack([c, np.zeros(4), np.ones(4)]).T).T[:, :3]
 
-    def posed(self, world_T_body: np.ndarray) -> "Surface":
-        return replace(self, world_T_plane=np.asarray(world_T_body) @ self.world_T_plane)
+    def posed(self, site_T_body: np.ndarray) -> "Surface":
+        return replace(self, site_T_plane=np.asarray(site_T_body) @ self.site_T_plane)
 
 
 def marker_corners(size_m: float) -> np.ndarray:
@@ -389,18 +389,18 @@ def marker_corners(size_m: float) -> np.ndarray:
     return np.array([[-s, s, 0.0], [s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0]])
 
 
-def marker_corners_world(world_T_marker: np.ndarray, size_m: float) -> np.ndarray:
+def marker_corners_site(site_T_marker: np.ndarray, size_m: float) -> np.ndarray:
     c = marker_corners(size_m)
-    return c @ np.asarray(world_T_marker)[:3, :3].T + np.asarray(world_T_marker)[:3, 3]
+    return c @ np.asarray(site_T_marker)[:3, :3].T + np.asarray(site_T_marker)[:3, 3]
 
 
-def marker_surface(name: str, dictionary: str, marker_id: int, size_m: float, world_T_marker: np.ndarray,
+def marker_surface(name: str, dictionary: str, marker_id: int, size_m: float, site_T_marker: np.ndarray,
                    layer: int = 1, quiet_zone_cells: int = 1, ink: float = 22.0, paper: float = 232.0) -> Surface:
     """A printed marker board: `size_m` is the outer edge of the black border; the
     white quiet zone around it makes the board larger."""
     texture = MarkerTexture(dictionary, marker_id, quiet_zone_cells, ink, paper)
     board_m = size_m * texture.cells_across / (texture.cells_across - 2 * quiet_zone_cells)
-    return Surface(name, world_T_marker, board_m, board_m, texture, layer=layer)
+    return Surface(name, site_T_marker, board_m, board_m, texture, layer=layer)
 
 
 def box_surfaces(name: str, length_m: float, width_m: float, height_m: float, top_bgr, side_bgr,
@@ -430,9 +430,9 @@ class Rig:
 
     name: str
     body_surfaces: tuple[Surface, ...]
-    """Posed in the body frame (their world_T_plane is body_T_plane)."""
-    world_T_body: Callable[[float], np.ndarray]
-    """Time in seconds -> 4x4 pose of the body in the world."""
+    """Posed in the body frame (their site_T_plane is body_T_plane)."""
+    site_T_body: Callable[[float], np.ndarray]
+    """Time in seconds -> 4x4 pose of the body in the site."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -445,5 +445,5 @@ class Scene:
     """Seen where no surface is (beyond the modelled ground)."""
 
     def surfaces_at(self, t_s: float) -> tuple[Surface, ...]:
-        moving = [s.posed(rig.world_T_body(t_s)) for rig in self.rigs for s in rig.body_surfaces]
+        moving = [s.posed(rig.site_T_body(t_s)) for rig in self.rigs for s in rig.body_surfaces]
         return (*self.static, *moving)

@@ -43,7 +43,7 @@ from typing import Sequence
 
 import numpy as np
 
-from datasets.errors import DataFileError
+from skygraph.datasets.errors import DataFileError
 
 _MAX_LISTED = 5  # line numbers quoted per aggregated warning
 _MAX_BLOCK_WARNINGS = 20  # individual skipped-block warnings before a summary

@@ -9,7 +9,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from datasets.errors import DataFileError
+from skygraph.datasets.errors import DataFileError
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.errors import DataFileError
+from skygraph.datasets.errors import DataFileError
 
 BACKENDS = ("auto", "ffmpeg", "opencv")
 

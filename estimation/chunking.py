@@ -1,22 +1,22 @@
 """A flight too long for one graph, smoothed as overlapping chunks in time order.
 
-    result = smooth_chunked(frames, site, camera, options)   # estimation.smoother.smooth dispatches here
+    result = smooth_chunked(frames, site, camera, options)   # skygraph.estimation.smoother.smooth dispatches here
 
 Memory of the whole-flight solve grows with the frames (the graph, its Values,
 the Bayes tree; scripts/bench_memory.py measured 138 MiB per 1000 frames), so a
 flight longer than `SmootherOptions.chunk_frames` is cut into chunks of at most
 that many frames, consecutive chunks sharing `chunk_overlap_frames`. Each chunk
-is the whole-flight graph of its frames (estimation.graph, the same factors and
+is the whole-flight graph of its frames (skygraph.estimation.graph, the same factors and
 noise), plus one prior carried in from the chunks before it. A chunk reports
 the states of its frames up to the hand-over frame h, where the next chunk
 starts; the overlap after h is its look-ahead.
 
 The carried prior is the marginal, on the variables the next chunk shares, of
-the factors of the frames before h: the flight-wide variables (the four world
+the factors of the frames before h: the flight-wide variables (the four site
 corner points C of every feature marker seen, the calibration K(0) when
 refined) jointly with the states at h (the camera X(h), each target's pose
 E(t, h) and twist V(t, h)), their cross-correlations kept. Corners, not the
-markers' poses: a world point's tangent space does not turn with the
+markers' poses: a site point's tangent space does not turn with the
 solution. On poses, the marginal knows the markers' positions relative to
 each other and to the cameras to a tenth of a millimetre and their height
 only to centimetres, in each marker's own axes; a few milliradians of tilt
@@ -104,11 +104,11 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from estimation import covariance, factors, graph as graphs, keys, ordering
-from estimation import homography_factors as ground
-from estimation import smoother
-from estimation.types import (
+from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.estimation import covariance, factors, graph as graphs, keys, ordering
+from skygraph.estimation import homography_factors as ground
+from skygraph.estimation import smoother
+from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
     FAILED,
@@ -166,7 +166,7 @@ class _Carry:
     seeds: gtsam.Values
     """The previous chunk's solution for the feature markers and the overlap's target states."""
     cameras: dict[int, np.ndarray]
-    """world_T_cam of the overlap's frames in the previous chunk's solution."""
+    """site_T_cam of the overlap's frames in the previous chunk's solution."""
 
 
 @dataclass(frozen=True)
@@ -196,14 +196,14 @@ def smooth_chunked(
     site: Site,
     camera: CameraModel,
     options: SmootherOptions,
-    initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+    initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     *,
     homographies: Sequence[HomographyObservation] = (),
     target_gps: Mapping[str, GpsFixes] | None = None,
     camera_gps: GpsFixes | None = None,
     parallel: bool | None = None,
 ) -> SmootherResult:
-    """estimation.smoother.smooth's answer, chunk by chunk (see the module docstring);
+    """skygraph.estimation.smoother.smooth's answer, chunk by chunk (see the module docstring);
     `options.chunk_frames` must be set. Errors are summed over the chunks (overlaps
     counted in both), iterations too; the status is the worst chunk's.
 
@@ -229,7 +229,7 @@ def smooth_chunked(
     def inputs(chunk: Chunk, carry: _Carry | None):
         part = ordered[chunk.first:chunk.end]
         inside = {f.frame for f in part}
-        given = {f: T for f, T in (initial_world_T_cam or {}).items() if f in inside}
+        given = {f: T for f, T in (initial_site_T_cam or {}).items() if f in inside}
         if carry is not None:
             given.update(carry.cameras)
         aids = dict(homographies=[h for h in homographies if h.frame_a in inside and h.frame_b in inside],
@@ -450,7 +450,7 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Ca
 
 def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | None) -> _ChunkResult:
     """A solved chunk's states up to `handover` (None: to the end), with their
-    covariances (estimation.covariance on the chunk's graph), residuals and checks."""
+    covariances (skygraph.estimation.covariance on the chunk's graph), residuals and checks."""
     started = time.perf_counter()
     problem, graph, values, projections = solved.problem, solved.graph, solved.values, solved.projections
     status, reason, residuals_px = solved.status, solved.reason, solved.residuals_px
@@ -623,7 +623,7 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
         m = gtsam.Symbol(key).index()
         pose = values.atPose3(key)
         marker = problem.site.feature_markers[m]
-        cov = smoother._translation_cov_world(pose, marginals[key]) if marginals is not None else None
+        cov = smoother._translation_cov_site(pose, marginals[key]) if marginals is not None else None
         states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
                                    marker.site_t_marker, 0))
     return tuple(states)
@@ -778,7 +778,7 @@ def marginal_prior(marginal: gtsam.HessianFactor, linearization: gtsam.Values) -
     gtsam.LinearContainerFactor keeps its Jacobian fixed, as if a pose's tangent
     space did not turn with the pose; with markers' poses carried that put their
     height std 7-13 % below the whole-flight solve's (60-90 frames in chunks of
-    35-40), 0-5 % with the Jacobian. The markers now travel as world points (see
+    35-40), 0-5 % with the Jacobian. The markers now travel as site points (see
     the module docstring); the camera's and targets' poses at the hand-over keep
     the Jacobian. None when the marginal is empty."""
     root = _square_root(marginal)

@@ -19,7 +19,7 @@ approximation: the result equals gtsam.Marginals to rounding
 (tests/test_covariance.py). Cliques without a wanted key below them (the
 corner points under every camera) are never touched.
 
-With estimation.ordering's elimination, linearisation, elimination and
+With skygraph.estimation.ordering's elimination, linearisation, elimination and
 recursion cost 0.33 CPU ms a frame (a camera and a target pose) at 1,000 and at
 15,000 frames, 10x less than gtsam.Marginals on the same keys; the stds agree
 to 2e-8 (scripts/bench_smoother.py).

@@ -1,11 +1,11 @@
 """Factor families of the smoother, each a small function returning a small graph,
-and the conversions from frontend types to GTSAM's at this boundary.
+and the conversions from skygraph.frontend types to GTSAM's at this boundary.
 
 How a marker corner enters the graph (chosen by measurement, see
-scripts/bench_smoother.py and the module docstring of estimation.smoother):
+scripts/bench_smoother.py and the module docstring of skygraph.estimation.smoother):
 
-    T        world_T_marker                        (Pose3: L(m) or E(t, frame))
-    W        the corner in the world frame         (Point3: C(m, k) or P(t, frame, k))
+    T        site_T_marker                        (Pose3: L(m) or E(t, frame))
+    W        the corner in the site frame         (Point3: C(m, k) or P(t, frame, k))
     c_k      corner k in the marker's own frame    (constant: the marker size is known)
 
     BearingRangeFactor3D(T, W, bearing c_k, range |c_k|):  T^-1 W = c_k to RIGID_SIGMA_M
@@ -35,9 +35,9 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FeatureMarker, Target
-from estimation import keys, noise
-from estimation.types import SmootherOptions
+from skygraph.frontend.types import CameraModel, FeatureMarker, Target
+from skygraph.estimation import keys, noise
+from skygraph.estimation.types import SmootherOptions
 
 #: OpenCV coefficients gtsam.Cal3DS2 has (k1 k2 p1 p2); beyond them, k3, k4..k6
 #: (rational) and s1..s4 (thin prism) are folded into the measurements.
@@ -53,10 +53,10 @@ def marker_corners_local(size_m: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
-def pose3_from_matrix(world_T_x: np.ndarray) -> gtsam.Pose3:
+def pose3_from_matrix(site_T_x: np.ndarray) -> gtsam.Pose3:
     """A 4x4 rigid transform as a Pose3, re-orthonormalised (a matrix that went
     through text or float32 is a few ulps off SO(3))."""
-    T = np.asarray(world_T_x, dtype=np.float64)
+    T = np.asarray(site_T_x, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"pose: expected a 4x4 matrix, got shape {T.shape}")
     u, _, vt = np.linalg.svd(T[:3, :3])
@@ -175,11 +175,11 @@ def cal3ds2_pixels(camera: CameraModel, points_px) -> np.ndarray:
 # Factor families
 
 
-def rigid_corners(marker_pose_key: int, world_corner_keys: Sequence[int], size_m: float) -> gtsam.NonlinearFactorGraph:
-    """Tie a marker's four world corners to its pose: world_T_marker^-1 W_k = c_k."""
+def rigid_corners(marker_pose_key: int, site_corner_keys: Sequence[int], size_m: float) -> gtsam.NonlinearFactorGraph:
+    """Tie a marker's four site corners to its pose: site_T_marker^-1 W_k = c_k."""
     graph = gtsam.NonlinearFactorGraph()
-    for world_key, (bearing, distance, model) in zip(world_corner_keys, _rigid_ties(float(size_m))):
-        graph.add(gtsam.BearingRangeFactor3D(marker_pose_key, world_key, bearing, distance, model))
+    for site_key, (bearing, distance, model) in zip(site_corner_keys, _rigid_ties(float(size_m))):
+        graph.add(gtsam.BearingRangeFactor3D(marker_pose_key, site_key, bearing, distance, model))
     return graph
 
 
@@ -197,7 +197,7 @@ def _rigid_ties(size_m: float) -> tuple:
 
 def corner_projections(
     camera_key: int,
-    world_corner_keys: Sequence[int],
+    site_corner_keys: Sequence[int],
     corners_px: np.ndarray,
     model: gtsam.noiseModel.Base,
     calibration: gtsam.Cal3DS2 | None,
@@ -205,18 +205,18 @@ def corner_projections(
     """Four corner pixels (already `cal3ds2_pixels`) of one detection. With a
     calibration the intrinsics are fixed; with None they are the variable K(0)."""
     graph = gtsam.NonlinearFactorGraph()
-    for world_key, uv in zip(world_corner_keys, np.asarray(corners_px, dtype=np.float64)):
+    for site_key, uv in zip(site_corner_keys, np.asarray(corners_px, dtype=np.float64)):
         if calibration is None:
-            factor = gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, world_key, keys.calibration_key())
+            factor = gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, site_key, keys.calibration_key())
         else:
-            factor = gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, world_key, calibration)
+            factor = gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, site_key, calibration)
         graph.add(factor)
     return graph
 
 
 def observation_projections(
     camera_keys: Sequence[int],
-    world_corner_keys: Sequence[Sequence[int]],
+    site_corner_keys: Sequence[Sequence[int]],
     corners_px: Sequence[np.ndarray],
     sigmas_px: Sequence[float],
     options: SmootherOptions,
@@ -228,15 +228,15 @@ def observation_projections(
     graph = gtsam.NonlinearFactorGraph()
     models: dict[float, gtsam.noiseModel.Base] = {}
     calibration_key = keys.calibration_key()
-    for camera_key, world_keys, uvs, sigma in zip(camera_keys, world_corner_keys, corners_px, sigmas_px):
+    for camera_key, site_keys, uvs, sigma in zip(camera_keys, site_corner_keys, corners_px, sigmas_px):
         model = models.get(sigma)
         if model is None:
             model = models[sigma] = noise.corner_noise(sigma, options)
-        for world_key, uv in zip(world_keys, uvs):
+        for site_key, uv in zip(site_keys, uvs):
             if calibration is None:
-                graph.add(gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, world_key, calibration_key))
+                graph.add(gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, site_key, calibration_key))
             else:
-                graph.add(gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, world_key, calibration))
+                graph.add(gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, site_key, calibration))
     return graph
 
 

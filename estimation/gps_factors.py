@@ -20,7 +20,7 @@ with b_k = B(k) a bias that random-walks between fixes
 as a loose prior with a bias, precise about changes and not about its zero).
 Where markers fix the camera, the bias is learnt; where they do not, the
 camera is as good as the bias and the fix, metres, honestly. The factor is a
-gtsam.CustomFactor (no built-in one adds a world-frame offset to a pose's
+gtsam.CustomFactor (no built-in one adds a site-frame offset to a pose's
 translation); at one fix per second its Python cost is a few microseconds
 per second of video per iteration.
 """
@@ -35,8 +35,8 @@ from typing import Collection, Mapping, Sequence
 import gtsam
 import numpy as np
 
-from estimation import keys, noise
-from estimation.types import GpsFixes, SmootherOptions
+from skygraph.estimation import keys, noise
+from skygraph.estimation.types import GpsFixes, SmootherOptions
 
 
 @dataclass(frozen=True)

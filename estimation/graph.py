@@ -1,15 +1,15 @@
 """The smoother's problem: which variables exist, the factor graph over them, and a
 first guess for every one.
 
-Steps, as `estimation.smoother.smooth` runs them:
+Steps, as `skygraph.estimation.smoother.smooth` runs them:
 
 1. `index_problem`: sort the frames, match detections to the site, decide the
    variables: a camera per frame with a detection or a ground homography, a
    pose per feature marker seen, a pose and twist per target per frame from
    its first to last sighting or GPS fix; the aids (ground homographies, GPS
    fixes) converted for the graph.
-2. `build_graph`: concatenate the factor families of estimation.factors,
-   estimation.homography_factors and estimation.gps_factors.
+2. `build_graph`: concatenate the factor families of skygraph.estimation.factors,
+   skygraph.estimation.homography_factors and skygraph.estimation.gps_factors.
 3. `initial_values`: cameras from the caller (the PnP baseline) where given,
    else from a homography of the feature markers (numpy DLT, below), else
    carried along ground homographies from a posed frame; markers and targets
@@ -27,11 +27,11 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
-from estimation import factors, keys, noise
-from estimation import gps_factors as gps
-from estimation import homography_factors as ground
-from estimation.types import GpsFixes, SmootherOptions
+from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
+from skygraph.estimation import factors, keys, noise
+from skygraph.estimation import gps_factors as gps
+from skygraph.estimation import homography_factors as ground
+from skygraph.estimation.types import GpsFixes, SmootherOptions
 
 
 @dataclass(frozen=True)
@@ -190,7 +190,7 @@ def corner_sigmas_px(corners_px: np.ndarray, options: SmootherOptions) -> np.nda
     return noise.corner_sigma_for_perimeter_px(perimeter, options)
 
 
-def world_corner_keys(observation: Observation) -> list[int]:
+def site_corner_keys(observation: Observation) -> list[int]:
     if observation.is_target:
         return [keys.target_corner_key(observation.marker_index, observation.frame, k) for k in range(keys.CORNERS)]
     return list(_feature_corner_keys(observation.marker_index))
@@ -256,7 +256,7 @@ def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOption
     projections = [(observation, first + keys.CORNERS * i) for i, observation in enumerate(problem.observations)]
     graph.push_back(factors.observation_projections(
         [keys.camera_key(o.frame) for o in problem.observations],
-        [world_corner_keys(o) for o in problem.observations],
+        [site_corner_keys(o) for o in problem.observations],
         [o.corners_px for o in problem.observations],
         [o.sigma_px for o in problem.observations], options, calibration))
     return graph, projections
@@ -309,14 +309,14 @@ def homography_dlt_batch(plane_xy: np.ndarray, image_xy: np.ndarray) -> tuple[np
 
 
 def camera_from_homography(H: np.ndarray, plane_z_m: float) -> gtsam.Pose3 | None:
-    """world_T_cam from H mapping site (x, y) on the plane z = plane_z_m to the
+    """site_T_cam from H mapping site (x, y) on the plane z = plane_z_m to the
     normalised image plane: H ~ [r1 r2 t] of cam_T_plane."""
-    world_T_cam, ok = cameras_from_homographies(np.asarray(H, dtype=float)[None], plane_z_m)
-    return gtsam.Pose3(world_T_cam[0]) if ok[0] else None
+    site_T_cam, ok = cameras_from_homographies(np.asarray(H, dtype=float)[None], plane_z_m)
+    return gtsam.Pose3(site_T_cam[0]) if ok[0] else None
 
 
 def cameras_from_homographies(H: np.ndarray, plane_z_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """`camera_from_homography` of n homographies at once: (n x 4 x 4 world_T_cam,
+    """`camera_from_homography` of n homographies at once: (n x 4 x 4 site_T_cam,
     n flags, False where the pose is not finite)."""
     scale = 2.0 / (np.linalg.norm(H[:, :, 0], axis=1) + np.linalg.norm(H[:, :, 1], axis=1))
     M = scale[:, None, None] * H
@@ -327,21 +327,21 @@ def cameras_from_homographies(H: np.ndarray, plane_z_m: float) -> tuple[np.ndarr
     flip = np.ones((len(H), 3))
     flip[:, 2] = np.linalg.det(u @ vt)
     cam_R_plane = (u * flip[:, None, :]) @ vt
-    # cam_T_world = cam_T_plane * plane_T_world, plane_T_world lowering by plane_z_m.
-    cam_t_world = t - plane_z_m * cam_R_plane[:, :, 2]
-    world_T_cam = np.zeros((len(H), 4, 4))
-    world_T_cam[:, :3, :3] = np.transpose(cam_R_plane, (0, 2, 1))
-    world_T_cam[:, :3, 3] = -np.einsum("nji,nj->ni", cam_R_plane, cam_t_world)
-    world_T_cam[:, 3, 3] = 1.0
-    ok = np.all(np.isfinite(world_T_cam.reshape(len(H), -1)), axis=1)
-    return world_T_cam, ok
+    # cam_T_site = cam_T_plane * plane_T_site, plane_T_site lowering by plane_z_m.
+    cam_t_site = t - plane_z_m * cam_R_plane[:, :, 2]
+    site_T_cam = np.zeros((len(H), 4, 4))
+    site_T_cam[:, :3, :3] = np.transpose(cam_R_plane, (0, 2, 1))
+    site_T_cam[:, :3, 3] = -np.einsum("nji,nj->ni", cam_R_plane, cam_t_site)
+    site_T_cam[:, 3, 3] = 1.0
+    ok = np.all(np.isfinite(site_T_cam.reshape(len(H), -1)), axis=1)
+    return site_T_cam, ok
 
 
-def ray_plane(world_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) -> np.ndarray | None:
+def ray_plane(site_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) -> np.ndarray | None:
     """Nx3 site points where the rays through ideal image points meet z = plane_z_m;
     None if any ray misses (parallel, or the plane behind the camera)."""
-    R = world_T_cam.rotation().matrix()
-    origin = world_T_cam.translation()
+    R = site_T_cam.rotation().matrix()
+    origin = site_T_cam.translation()
     directions = (R @ np.c_[ideal_xy, np.ones(len(ideal_xy))].T).T
     if np.any(np.abs(directions[:, 2]) < 1e-9):
         return None
@@ -351,9 +351,9 @@ def ray_plane(world_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) 
     return origin + s[:, None] * directions
 
 
-def _yaw_from_corners(world_corners: np.ndarray) -> float:
+def _yaw_from_corners(site_corners: np.ndarray) -> float:
     """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
-    x_axis = (world_corners[1] - world_corners[0]) + (world_corners[2] - world_corners[3])
+    x_axis = (site_corners[1] - site_corners[0]) + (site_corners[2] - site_corners[3])
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
 
@@ -367,8 +367,8 @@ _YAW_SAMPLES = 30
 def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
                     ground_plane_z_m: float = 0.0, known_markers: Mapping[int, gtsam.Pose3] | None = None,
                     ) -> tuple[dict[int, gtsam.Pose3], dict[int, float]]:
-    """A world_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
-    `known_markers` (feature marker index -> world_T_marker, e.g. the previous
+    """A site_T_cam guess for every camera frame, and a yaw guess per feature marker seen.
+    `known_markers` (feature marker index -> site_T_marker, e.g. the previous
     chunk's solution) place those markers' corners instead of the survey and yaws.
 
     The caller's poses are kept. Other frames: a homography from the centres of
@@ -432,7 +432,7 @@ def initial_cameras(problem: Problem, given: Mapping[int, np.ndarray] | None,
 
 
 def _homography_cameras(jobs, plane_z: float) -> dict[int, gtsam.Pose3]:
-    """frame -> world_T_cam for each (frame, plane_xy, image_xy) whose homography
+    """frame -> site_T_cam for each (frame, plane_xy, image_xy) whose homography
     gives a pose; frames with as many points are solved in one batch."""
     by_count: dict[int, list] = {}
     for job in jobs:
@@ -441,8 +441,8 @@ def _homography_cameras(jobs, plane_z: float) -> dict[int, gtsam.Pose3]:
     cameras = {}
     for group in by_count.values():
         H, ok = homography_dlt_batch(np.stack([p for _, p, _ in group]), np.stack([i for _, _, i in group]))
-        world_T_cam, finite = cameras_from_homographies(H, plane_z)
-        for (frame, _, _), good, T in zip(group, ok & finite, world_T_cam):
+        site_T_cam, finite = cameras_from_homographies(H, plane_z)
+        for (frame, _, _), good, T in zip(group, ok & finite, site_T_cam):
             if good:
                 cameras[frame] = gtsam.Pose3(T)
     return cameras
@@ -528,13 +528,13 @@ def _carry_along_homographies(problem: Problem, cameras: dict[int, gtsam.Pose3],
                 changed = True
 
 
-def _resect_from_pairs(pairs: ground.GroundPairs, world_T_cam_known: gtsam.Pose3, known_is_a: bool,
+def _resect_from_pairs(pairs: ground.GroundPairs, site_T_cam_known: gtsam.Pose3, known_is_a: bool,
                        plane_z: float) -> gtsam.Pose3 | None:
     """The other frame's camera: the known frame's rays meet the ground, and the
     plane-to-image homography of those points gives the pose. None when fewer
     than four rays meet it."""
     known, other = (pairs.ideal_a, pairs.ideal_b) if known_is_a else (pairs.ideal_b, pairs.ideal_a)
-    hits = [ray_plane(world_T_cam_known, known[j : j + 1], plane_z) for j in range(len(known))]
+    hits = [ray_plane(site_T_cam_known, known[j : j + 1], plane_z) for j in range(len(known))]
     ok = [j for j, hit in enumerate(hits) if hit is not None]
     if len(ok) < 4:
         return None
@@ -567,8 +567,8 @@ def _fill_from_nearest(frames: Sequence[int], poses: dict, stamps_ns: Mapping[in
 
 def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, options: SmootherOptions,
                    known_markers: Mapping[int, gtsam.Pose3] | None = None) -> gtsam.Values:
-    """A guess for every variable of `build_graph` (given: world_T_cam per frame, e.g. PnP;
-    known_markers: feature marker index -> world_T_marker, as initial_cameras takes it)."""
+    """A guess for every variable of `build_graph` (given: site_T_cam per frame, e.g. PnP;
+    known_markers: feature marker index -> site_T_marker, as initial_cameras takes it)."""
     site, camera = problem.site, problem.camera
     values = gtsam.Values()
     cameras, yaws = initial_cameras(problem, given, options.ground_plane_z_m, known_markers)
@@ -619,8 +619,8 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
     sightings: dict[int, tuple[np.ndarray, float]] = {}
     seen_by = [o for o in problem.observations if o.is_target and o.marker_index == t]
     if seen_by:
-        world_T_cam = np.array([cameras[o.frame].matrix() for o in seen_by])
-        corners, hit = _rays_on_plane(world_T_cam, np.array([o.ideal_xy for o in seen_by]), target.marker_height_m)
+        site_T_cam = np.array([cameras[o.frame].matrix() for o in seen_by])
+        corners, hit = _rays_on_plane(site_T_cam, np.array([o.ideal_xy for o in seen_by]), target.marker_height_m)
         # _yaw_from_corners of every sighting at once.
         x_axis = (corners[:, 1] - corners[:, 0]) + (corners[:, 2] - corners[:, 3])
         yaw = np.arctan2(x_axis[:, 1], x_axis[:, 0])
@@ -654,12 +654,12 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
     return {frame: factors.planar_pose(p, float(y)) for frame, p, y in zip(frames, position, yaw)}
 
 
-def _rays_on_plane(world_T_cam: np.ndarray, ideal_xy: np.ndarray, plane_z_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """`ray_plane` of n cameras (n x 4 x 4 world_T_cam) and their n x k ideal points
+def _rays_on_plane(site_T_cam: np.ndarray, ideal_xy: np.ndarray, plane_z_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """`ray_plane` of n cameras (n x 4 x 4 site_T_cam) and their n x k ideal points
     at once: (n x k x 3 points, n flags, False where a ray of that camera misses)."""
-    directions = np.einsum("nij,nkj->nki", world_T_cam[:, :3, :3],
+    directions = np.einsum("nij,nkj->nki", site_T_cam[:, :3, :3],
                            np.concatenate([ideal_xy, np.ones(ideal_xy.shape[:2] + (1,))], axis=2))
-    origin = world_T_cam[:, None, :3, 3]
+    origin = site_T_cam[:, None, :3, 3]
     parallel = np.abs(directions[..., 2]) < 1e-9
     s = (plane_z_m - origin[..., 2]) / np.where(parallel, 1.0, directions[..., 2])
     hit = ~np.any(parallel | (s <= 0), axis=1)

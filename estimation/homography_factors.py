@@ -1,10 +1,10 @@
 """Ground homographies between two frames as factors between their camera poses.
 
-A HomographyObservation (frontend.types) carries point pairs of the ground seen
+A HomographyObservation (skygraph.frontend.types) carries point pairs of the ground seen
 in frames a and b. Each pair becomes a landmark on the road plane, in built-in
 C++ factors:
 
-    G(h, j)   the pair's ground point, world frame (Point3)
+    G(h, j)   the pair's ground point, site frame (Point3)
     PriorFactorPoint3(G, (., ., ground_plane_z_m))     z to ground_relief_sigma_m, x y free
     GenericProjectionFactorCal3DS2(uv_a, X(a), G)      Huber, ground_pixel_sigma_px
     GenericProjectionFactorCal3DS2(uv_b, X(b), G)      (GeneralSFMFactor2Cal3DS2 with K(0)
@@ -23,7 +23,7 @@ that depends on X(a), itself a variable, so a between factor would freeze the
 scale at the initial guess; and its covariance would have to be propagated
 by hand from the point pairs, which the landmarks carry exactly.
 Pairs are measured in distorted pixels (the lens model is in the factor);
-moving equipment is masked out upstream (frontend.homography.equipment_mask).
+moving equipment is masked out upstream (skygraph.frontend.homography.equipment_mask).
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, HomographyObservation
-from estimation import factors, keys, noise
-from estimation.types import SmootherOptions
+from skygraph.frontend.types import CameraModel, HomographyObservation
+from skygraph.estimation import factors, keys, noise
+from skygraph.estimation.types import SmootherOptions
 
 
 @dataclass(frozen=True)

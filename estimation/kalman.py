@@ -10,7 +10,7 @@ so the target position it gives is, to first order,
 with p_k the true marker centre (x, y), d the survey errors of all markers
 (surveyed minus true, x, y, z each), J_k (2 x 3M) that frame's sensitivity of
 the target position to them (nonzero only for the markers PnP used;
-frontend.pnp_sensitivity finds it) and w_k white pixel noise. Filtering z_k as
+skygraph.frontend.pnp_sensitivity finds it) and w_k white pixel noise. Filtering z_k as
 p_k + white noise takes an offset that stays while the marker set stays, and
 jumps when it changes, for noise: the reported sigma is then far too small and
 the jumps drag the track. Here d is part of the state:
@@ -31,7 +31,7 @@ the jumps drag the track. Here d is part of the state:
 - optionally (FilterOptions.model_intrinsics, misfit_sigma_px; off by default)
   the calibration's error as states too, and PnP's misfit (SurveyMisfit: the
   2M - 6 marker-centre residuals no camera pose absorbs) as a measurement of d
-  and of it, taken only as often as the view changes (skygraph.solve). Both
+  and of it, taken only as often as the view changes (skygraph.paving.solve). Both
   are what the first-order model says; what it leaves out is the model's own
   error, J evaluated at the survey and not at the truth (2-5 % of J d), which
   varies along a track and is then read as information: the sigma came out
@@ -61,7 +61,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from frontend.types import TARGET_KINDS, CameraModel
+from skygraph.frontend.types import TARGET_KINDS, CameraModel
 
 MOTION_DIM = 4
 """x, y, vx, vy: the state's first entries; the survey errors follow, 3 per marker."""
@@ -97,7 +97,7 @@ class KindMotion:
 
 #: One table for every kind. Pavers lay at up to 1 m/s and barely change speed;
 #: rollers run at up to 2.5 m/s and reverse from 2 m/s in a few seconds; cars
-#: park at walking pace, ~3 m/s. Same PSDs as estimation.noise's smoother
+#: park at walking pace, ~3 m/s. Same PSDs as skygraph.estimation.noise's smoother
 #: table (0.04, 0.5, 1, 2 m^2/s^3) to within rounding.
 KIND_MOTION = {
     "paver": KindMotion(max_speed_mps=1.0, accel_sigma_mps2=0.2),
@@ -249,7 +249,7 @@ class SurveyTerms:
     """The static errors one target's per-frame PnP positions carry: the feature
     markers' survey errors (3 states per marker: x, y, z, metres) and, optionally,
     the calibration's (one state per entry of `intrinsics_sigma`, in the units of
-    frontend.pnp_sensitivity.INTRINSICS); their priors, and each frame's
+    skygraph.frontend.pnp_sensitivity.INTRINSICS); their priors, and each frame's
     sensitivity to them."""
 
     marker_ids: tuple[int, ...]
@@ -304,9 +304,9 @@ class SurveyTerms:
 
 
 def intrinsics_prior_std(camera: CameraModel) -> tuple[float, ...]:
-    """Prior 1-sigma of the calibration's error in frontend.pnp_sensitivity.INTRINSICS
+    """Prior 1-sigma of the calibration's error in skygraph.frontend.pnp_sensitivity.INTRINSICS
     order (fx, fy, cx, cy px; k1, k2): 1 % of f, 1 % of the width for the principal
-    point, 0.02 for k1 and k2, as the smoother's intrinsics prior (estimation.noise)."""
+    point, 0.02 for k1 and k2, as the smoother's intrinsics prior (skygraph.estimation.noise)."""
     return (0.01 * camera.fx, 0.01 * camera.fy, 0.01 * camera.width_px, 0.01 * camera.width_px, 0.02, 0.02)
 
 

@@ -2,16 +2,16 @@
 
 Symbols (gtsam.symbol_shorthand: a character in the top 8 bits, a 56-bit index):
 
-- ``X(frame)``: world_T_cam, the camera pose of a video frame (Pose3).
-- ``L(m)``: world_T_marker of feature marker m, m its position in
+- ``X(frame)``: site_T_cam, the camera pose of a video frame (Pose3).
+- ``L(m)``: site_T_marker of feature marker m, m its position in
   ``Site.feature_markers`` (Pose3).
-- ``C(4 m + k)``: corner k of feature marker m in the world frame (Point3).
-- ``E(t, frame)``: world_T_marker of target t's marker in a frame (Pose3).
+- ``C(4 m + k)``: corner k of feature marker m in the site frame (Point3).
+- ``E(t, frame)``: site_T_marker of target t's marker in a frame (Pose3).
 - ``V(t, frame)``: that marker's body-frame twist (Vector6, rad/s then m/s).
-- ``P(t, frame, k)``: corner k of target t's marker in the world frame (Point3).
+- ``P(t, frame, k)``: corner k of target t's marker in the site frame (Point3).
 - ``K(0)``: the Cal3DS2 calibration, a variable only when intrinsics are refined.
 - ``G(h, j)``: ground landmark of point pair j of ground homography h (Point3,
-  world frame), h the homography's position in the list given to the smoother.
+  site frame), h the homography's position in the list given to the smoother.
 - ``B(k)``: bias of the drone's GPS (Point3, m, site axes) over its k-th fix used.
 
 The (target, frame[, corner]) packing into one integer is done only by

@@ -262,11 +262,11 @@ class CameraMetrics:
 
 
 def evaluate_camera(
-    estimate_frames, estimate_world_T_cam, truth_frames, truth_world_T_cam, truth_t_s, rate_hz: float | None = None
+    estimate_frames, estimate_site_T_cam, truth_frames, truth_site_T_cam, truth_t_s, rate_hz: float | None = None
 ) -> CameraMetrics:
-    """Metrics of camera poses (Nx4x4 world_T_cam, OpenCV camera axes to site)."""
-    est = np.asarray(estimate_world_T_cam, dtype=float).reshape(-1, 4, 4)
-    truth = np.asarray(truth_world_T_cam, dtype=float).reshape(-1, 4, 4)
+    """Metrics of camera poses (Nx4x4 site_T_cam, OpenCV camera axes to site)."""
+    est = np.asarray(estimate_site_T_cam, dtype=float).reshape(-1, 4, 4)
+    truth = np.asarray(truth_site_T_cam, dtype=float).reshape(-1, 4, 4)
     est_idx, truth_idx = join_by_frame(estimate_frames, truth_frames)
     n_truth = len(truth)
     delta = est[est_idx, :3, 3] - truth[truth_idx, :3, 3]

@@ -17,8 +17,8 @@ import math
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, MarkerDetection, Target
-from estimation.types import MotionNoise, SmootherOptions
+from skygraph.frontend.types import CameraModel, MarkerDetection, Target
+from skygraph.estimation.types import MotionNoise, SmootherOptions
 
 #: Motion limits per Target.kind. Speeds are the top working speeds (pavers lay
 #: at up to 1 m/s, rollers run at up to 2.5 m/s, cars park at walking pace);

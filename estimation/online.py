@@ -5,13 +5,13 @@ filtered), not as the whole flight later revises it.
     smoother = OnlineSmoother(site, camera, SmootherOptions())
     for frame in frames:
         ending = [h for h in homographies if h.frame_b == frame.frame]
-        for estimate in smoother.add(frame, world_T_cam=pnp.get(frame.frame), homographies=ending):
+        for estimate in smoother.add(frame, site_T_cam=pnp.get(frame.frame), homographies=ending):
             ...  # estimate.camera, estimate.targets: this frame, filtered
-    result = smoother.result()  # a SmootherResult, as estimation.smoother.smooth gives
+    result = smoother.result()  # a SmootherResult, as skygraph.estimation.smoother.smooth gives
 
 or, for a list of frames, `smooth_online(frames, site, camera, options, pnp, homographies=...)`.
 
-Graph: the batch smoother's (estimation.factors: corner projections,
+Graph: the batch smoother's (skygraph.estimation.factors: corner projections,
 bearing-range rigid corners, survey and planar priors, WNOA target motion,
 camera random walk), assembled frame by frame. Solvers:
 
@@ -38,7 +38,7 @@ camera random walk), assembled frame by frame. Solvers:
 - `lag_s=None`: plain gtsam.ISAM2 over the whole history, relinearising; its
   cost per frame grows with the flight (scripts/bench_online.py).
 
-Ground homographies (estimation.homography_factors; skygraph.aids.GroundPairing
+Ground homographies (skygraph.estimation.homography_factors; skygraph.paving.aids.GroundPairing
 pairs each frame with fewer than four feature markers to a keyframe before
 it) are given with their frame b, causally: `add(frame, homographies=[...])`.
 Frame a must still have a camera in the solver. The keyframe's camera (frame
@@ -57,7 +57,7 @@ and counted (`OnlineResult.homographies_unused`).
 
 Start: frames wait until one shows a feature marker (nothing ties a camera to
 the site before); that frame and the waiting ones are solved as a small batch
-(estimation.graph's initial guess and Levenberg-Marquardt) and enter the
+(skygraph.estimation.graph's initial guess and Levenberg-Marquardt) and enter the
 incremental solver together, their estimates reported at that moment.
 Homographies among the waiting frames go into that batch. Afterwards new
 variables start from the PnP pose given for the frame, else from the last
@@ -86,10 +86,10 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from estimation import factors, graph as graphs, keys, noise
-from estimation import homography_factors as ground
-from estimation.types import (
+from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.estimation import factors, graph as graphs, keys, noise
+from skygraph.estimation import homography_factors as ground
+from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
     FAILED,
@@ -101,14 +101,14 @@ from estimation.types import (
     TargetState,
     TargetTrack,
 )
-from estimation.smoother import GATE_ROUNDS
+from skygraph.estimation.smoother import GATE_ROUNDS
 
 DEFAULT_LAG_S = 0.1
 """Seconds of history the fixed-lag solver keeps (3 frames at 30 fps): the
 estimates do not depend on it (see the module docstring), the cost does."""
 
 _GATE_HISTORY = 2000
-"""Corner residuals (the latest) whose median scales the gate (estimation.smoother's
+"""Corner residuals (the latest) whose median scales the gate (skygraph.estimation.smoother's
 uses the whole flight's)."""
 
 _RESECTION_STEPS = 4
@@ -236,7 +236,7 @@ class OnlineSmoother:
     # ----------------------------------------------------------------------------------
     # Feeding frames
 
-    def add(self, frame: FrameDetections, world_T_cam: np.ndarray | None = None,
+    def add(self, frame: FrameDetections, site_T_cam: np.ndarray | None = None,
             homographies: Sequence[HomographyObservation] = ()) -> tuple[OnlineEstimate, ...]:
         """Take one frame (after every earlier one), with the ground homographies
         that end at it (frame_b this frame, frame_a an earlier one); return the
@@ -266,12 +266,12 @@ class OnlineSmoother:
         try:
             if not self._started:
                 if problem.observations or self._pending:
-                    self._pending.append((frame, world_T_cam, homographies))
+                    self._pending.append((frame, site_T_cam, homographies))
                 if not problem.features_seen:
                     return ()
                 estimates = self._bootstrap()
             else:
-                estimates = self._step(frame, problem, world_T_cam, homographies)
+                estimates = self._step(frame, problem, site_T_cam, homographies)
         except (RuntimeError, IndexError, ValueError) as error:  # gtsam's exceptions, as pybind11 maps them
             text = _first_line(error)
             status = DEGENERATE if "ndetermin" in text else FAILED
@@ -283,7 +283,7 @@ class OnlineSmoother:
         return estimates
 
     def _bootstrap(self) -> tuple[OnlineEstimate, ...]:
-        """The waiting frames as one small batch problem: estimation.graph's guess,
+        """The waiting frames as one small batch problem: skygraph.estimation.graph's guess,
         LM, then into the incremental solver."""
         started = time.perf_counter()
         frames = [f for f, _, _ in self._pending]
@@ -349,7 +349,7 @@ class OnlineSmoother:
             estimates.append(OnlineEstimate(frame, problem.stamps_ns[frame], camera, targets))
         return tuple(estimates)
 
-    def _step(self, frame: FrameDetections, problem: graphs.Problem, world_T_cam,
+    def _step(self, frame: FrameDetections, problem: graphs.Problem, site_T_cam,
               homographies: Sequence[HomographyObservation] = (),
               gate_rounds: int = GATE_ROUNDS) -> tuple[OnlineEstimate, ...]:
         """One frame's variables and factors, one incremental update, its estimates read back.
@@ -368,17 +368,17 @@ class OnlineSmoother:
         guess = None
         camera_key = keys.camera_key(frame.frame)
         corner_graphs = [
-            factors.corner_projections(camera_key, graphs.world_corner_keys(o), o.corners_px,
+            factors.corner_projections(camera_key, graphs.site_corner_keys(o), o.corners_px,
                                        noise.corner_noise(o.sigma_px, options), self._calibration)
             for o in observations
         ]
         ground_graphs = []
         if observations or pairs:
             known = [(o, g) for o, g in zip(observations, corner_graphs) if not o.is_target and o.marker_index in self._features]
-            starts = [factors.pose3_from_matrix(world_T_cam) if world_T_cam is not None else self._predict_camera(frame.stamp_ns)]
+            starts = [factors.pose3_from_matrix(site_T_cam) if site_T_cam is not None else self._predict_camera(frame.stamp_ns)]
             fixed = gtsam.Values()
             for o, _ in known:
-                for key in graphs.world_corner_keys(o):
+                for key in graphs.site_corner_keys(o):
                     fixed.insert(key, self._solver.point(key))
             plane_z = options.ground_plane_z_m
             ground_linear = []
@@ -415,7 +415,7 @@ class OnlineSmoother:
                                  else site.feature_markers[misread.marker_index].marker_id)
                     self._rejected.append((frame.frame, marker_id))
                     kept = replace(frame, markers=tuple(m for m in frame.markers if m.marker_id != marker_id))
-                    return self._step(kept, graphs.index_problem([kept], site, self.camera, options), world_T_cam,
+                    return self._step(kept, graphs.index_problem([kept], site, self.camera, options), site_T_cam,
                                       homographies, gate_rounds - 1)
             values.insert(camera_key, guess)
             stamps_s[camera_key] = now_s
@@ -545,7 +545,7 @@ class OnlineSmoother:
                  guess: gtsam.Pose3) -> graphs.Observation | None:
         """The detection of this frame that what is known so far explains worst, if it lies
         beyond `gate_sigma` sigmas; None when every one is inside. The batch smoother's gate
-        (estimation.smoother) judges a detection by the whole flight; this one can only use
+        (skygraph.estimation.smoother) judges a detection by the whole flight; this one can only use
         the past, so each kind is judged by what it already has:
         - a feature marker already mapped: its corners' RMS reprojection at the camera resected
           on the frame's markers, in sigmas, against the gate times the run's median (a camera
@@ -723,7 +723,7 @@ class OnlineSmoother:
         """Every variable the projections touch, at the guess (new) or the current estimate."""
         values = gtsam.Values()
         for o, _ in projections:
-            for key in [keys.camera_key(o.frame), *graphs.world_corner_keys(o)]:
+            for key in [keys.camera_key(o.frame), *graphs.site_corner_keys(o)]:
                 if values.exists(key):
                     continue
                 is_camera = key == keys.camera_key(o.frame)
@@ -760,7 +760,7 @@ class OnlineSmoother:
         key = keys.target_pose_key(t, frame)
         pose = self._solver.pose(key)
         cov6 = self._covariance(key, frame)
-        cov = None if cov6 is None else _translation_cov_world(pose, cov6)
+        cov = None if cov6 is None else _translation_cov_site(pose, cov6)
         observed = any(o.is_target and o.marker_index == t and o.frame == frame for o in observations)
         state = TargetState(frame, stamp_ns, pose.translation(), factors.yaw_of(pose), cov, observed)
         self._tracks[t].states.append(state)
@@ -809,7 +809,7 @@ class OnlineSmoother:
             cov6 = self._covariance(key, self._last[0])
             marker = self.site.feature_markers[m]
             features.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose),
-                                         None if cov6 is None else _translation_cov_world(pose, cov6),
+                                         None if cov6 is None else _translation_cov_site(pose, cov6),
                                          marker.site_t_marker, self._feature_frames.get(m, 0)))
         status, reason = CONVERGED, (f"{len(self._camera_states)} cameras, {self._updates} incremental updates "
                                      f"({'fixed lag %g s' % lag if lag is not None else 'full history'})")
@@ -861,17 +861,17 @@ def smooth_online(
     site: Site,
     camera: CameraModel,
     options: SmootherOptions = SmootherOptions(),
-    initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+    initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     lag_s: float | None = DEFAULT_LAG_S,
     homographies: Sequence[HomographyObservation] = (),
 ) -> OnlineResult:
-    """Run OnlineSmoother over frames in frame order; `initial_world_T_cam` (frame ->
+    """Run OnlineSmoother over frames in frame order; `initial_site_T_cam` (frame ->
     4x4, e.g. PnP) seeds each frame's camera; each ground homography is given
     with its frame b (frame a must come earlier). The result's states are the
     per-frame estimates; `initial_error`/`final_error` sum the corner
     projections' errors at each frame's guess and at its estimate."""
     smoother = OnlineSmoother(site, camera, options, lag_s)
-    given = initial_world_T_cam or {}
+    given = initial_site_T_cam or {}
     ordered = sorted(frames, key=lambda f: f.frame)
     for a, b in zip(ordered, ordered[1:]):
         if a.frame == b.frame:
@@ -921,13 +921,13 @@ def _factors_on(graph: gtsam.NonlinearFactorGraph, key: int) -> gtsam.NonlinearF
     return out
 
 
-def _yaw_from_corners(world_corners: np.ndarray) -> float:
+def _yaw_from_corners(site_corners: np.ndarray) -> float:
     """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
-    x_axis = (world_corners[1] - world_corners[0]) + (world_corners[2] - world_corners[3])
+    x_axis = (site_corners[1] - site_corners[0]) + (site_corners[2] - site_corners[3])
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
 
-def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
+def _translation_cov_site(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
     R = pose.rotation().matrix()
     return R @ cov6[3:, 3:] @ R.T
 

@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import gtsam
 
-from estimation import keys
-from estimation.graph import Problem
+from skygraph.estimation import keys
+from skygraph.estimation.graph import Problem
 
 LEAF_FRAMES = 32
 """Frames ordered in plain time order at the bottom of the recursion."""

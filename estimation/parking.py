@@ -8,7 +8,7 @@ Frames (the contract's map frame): the ground plane z = 0, origin at the
 vehicle origin (rear-axle midpoint on the ground) in the first frame given, x
 along the vehicle's forward axis, y to its left, z up; metres, radians.
 
-The graph (factor families of estimation.factors where they fit):
+The graph (factor families of skygraph.estimation.factors where they fit):
 
 - a camera pose X(frame) (Pose3, map_T_cam, OpenCV axes) for every frame with
   a spot corner or the roof marker seen, joined by a random walk
@@ -47,7 +47,7 @@ corner are placed through the same cameras, so the map frame's own error (the
 first car pose's yaw, the scale) largely cancels; leaving them out overstates
 the std of a corner 8 m away several times.
 
-Solve: the paving smoother's Levenberg-Marquardt loop (estimation.smoother),
+Solve: the paving smoother's Levenberg-Marquardt loop (skygraph.estimation.smoother),
 then gtsam.Marginals; the covariances are read from one joint marginal per
 `covariance_chunk_frames` car poses with every corner.
 
@@ -70,17 +70,17 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import S
 
-from frontend.types import (
+from skygraph.frontend.types import (
     CameraModel, FrameDetections, FrameSpots, Target, Vehicle, diagonal_intersection,
 )
-from estimation import factors, keys, noise
-from estimation.graph import camera_from_homography, homography_dlt, ray_plane
-from estimation.smoother import _optimise as optimise_lm
-from estimation.types import CONVERGED, DEGENERATE, FAILED, MAX_ITERATIONS, NO_DATA, MotionNoise, SmootherOptions
+from skygraph.estimation import factors, keys, noise
+from skygraph.estimation.graph import camera_from_homography, homography_dlt, ray_plane
+from skygraph.estimation.smoother import _optimise as optimise_lm
+from skygraph.estimation.types import CONVERGED, DEGENERATE, FAILED, MAX_ITERATIONS, NO_DATA, MotionNoise, SmootherOptions
 
-#: The car's index among "targets" in estimation.keys (E, V, P keys).
+#: The car's index among "targets" in skygraph.estimation.keys (E, V, P keys).
 _CAR = 0
-#: Camera-walk and marker-corner keys follow estimation.keys; spot corners are S(4 i + k).
+#: Camera-walk and marker-corner keys follow skygraph.estimation.keys; spot corners are S(4 i + k).
 _CORNERS = keys.CORNERS
 
 
@@ -190,8 +190,8 @@ class ParkingOptions:
         self.smoother_options()  # checks robust_kernel
 
     def smoother_options(self) -> SmootherOptions:
-        """The shared settings in the paving smoother's options, for estimation.noise
-        and estimation.factors."""
+        """The shared settings in the paving smoother's options, for skygraph.estimation.noise
+        and skygraph.estimation.factors."""
         motion = MotionNoise(self.accel_psd_m2_s3, self.yaw_accel_psd_rad2_s3, self.max_speed_mps)
         return SmootherOptions(
             pixel_sigma_px=self.marker_sigma_px, full_quality_perimeter_px=self.full_quality_perimeter_px,
@@ -321,7 +321,7 @@ class ParkingResult:
     """A batch solve of one parking flight: how it ended, and what it found."""
 
     status: str
-    """CONVERGED, MAX_ITERATIONS, DEGENERATE, NO_DATA or FAILED (estimation.types)."""
+    """CONVERGED, MAX_ITERATIONS, DEGENERATE, NO_DATA or FAILED (skygraph.estimation.types)."""
     reason: str
     iterations: int = 0
     initial_error: float = float("nan")

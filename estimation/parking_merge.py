@@ -46,7 +46,7 @@ class SpotMap:
     name: str
     spot_id: np.ndarray
     corner: np.ndarray
-    """0..3 (frontend.types.SpotObservation's numbering)."""
+    """0..3 (skygraph.frontend.types.SpotObservation's numbering)."""
     xy: np.ndarray
     """Nx2 metres."""
     frames_seen: np.ndarray

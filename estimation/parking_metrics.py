@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from estimation.metrics import ErrorStats, error_stats
+from skygraph.estimation.metrics import ErrorStats, error_stats
 
 #: The thesis's Table 3.1 bins of the true distance, metres, half-open [lo, hi).
 DISTANCE_BINS_M = ((0.0, 2.0), (2.0, 10.0), (0.0, 10.0))
@@ -236,7 +236,7 @@ class DistanceCalibration:
     n: int
     """Rows with a finite std > 0."""
     within_1sigma: float
-    """Share of |e| <= std: 0.683 (estimation.metrics.P_1SIGMA) when honest."""
+    """Share of |e| <= std: 0.683 (skygraph.estimation.metrics.P_1SIGMA) when honest."""
     within_2sigma: float
     """Share of |e| <= 2 std: 0.954 when honest."""
 

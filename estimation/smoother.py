@@ -1,12 +1,12 @@
 """Batch factor-graph smoother over a whole flight: detections in, smoothed states out.
 
-    result = smooth(frames, site, camera, SmootherOptions(), initial_world_T_cam=pnp_poses)
+    result = smooth(frames, site, camera, SmootherOptions(), initial_site_T_cam=pnp_poses)
 
 Every corner of every detected marker, feature or target, is projected through
-the real lens model (gtsam.Cal3DS2) in C++ factors: a marker pose, four world
+the real lens model (gtsam.Cal3DS2) in C++ factors: a marker pose, four site
 corner points tied to it by BearingRangeFactor3D, each seen by a
 GenericProjectionFactorCal3DS2 (GeneralSFMFactor2Cal3DS2 when the intrinsics
-are refined); see estimation.factors. Measured against the alternatives
+are refined); see skygraph.estimation.factors. Measured against the alternatives
 (scripts/bench_smoother.py, 8,000 corners, one Gauss-Newton step: linearise,
 order, eliminate, solve):
 
@@ -15,7 +15,7 @@ order, eliminate, solve):
   and numerically fragile: with 1e-6 m ties next to 5 cm survey priors
   GTSAM's Cholesky declared the flight indeterminate (LM stalled at its first
   step, Marginals threw);
-- CustomFactor projecting world_T_marker * corner in Python: 15 us per step,
+- CustomFactor projecting site_T_marker * corner in Python: 15 us per step,
   13 us of it the Python linearisation alone, paid again at every error
   evaluation of LM's trial steps;
 - PlanarProjectionFactor3: 5.3 us, the fastest, but it projects a constant
@@ -30,17 +30,17 @@ a frame, 2 cores shared): 300 frames 0.04 s per LM iteration, 10 iterations,
 Marginals 0.7 s; 3,000 frames 0.47 s per iteration (elimination 80 %,
 linearisation 20 %), 9 iterations, Marginals 12 s.
 
-Aids (optional, estimation.homography_factors and estimation.gps_factors):
+Aids (optional, skygraph.estimation.homography_factors and skygraph.estimation.gps_factors):
 ground homographies add a landmark per point pair, three factors each; 300
 frames with 30 pairs between every consecutive pair cost 0.22 s per LM
 iteration instead of 0.06 s and build in 1.3 s instead of 0.4 s, so pair only
 the frames that need it (few feature markers). GPS factors cost next to nothing.
 
 Solve: Levenberg-Marquardt on the whole graph, eliminated in
-estimation.ordering's nested dissection over time (cost per frame flat in the
+skygraph.estimation.ordering's nested dissection over time (cost per frame flat in the
 flight's length, where COLAMD's grows), one iteration at a time so the reason
 it stops can be told; then every reported covariance, exactly, from one
-recursion down the Bayes tree (estimation.covariance), about 10x cheaper than
+recursion down the Bayes tree (skygraph.estimation.covariance), about 10x cheaper than
 gtsam.Marginals queried per key (scripts/bench_smoother.py). Corner residuals
 (gate, outlier counts, per-frame RMS) are projected in numpy from the solution,
 equal to the factors' own errors (tests/test_smoother.py).
@@ -56,11 +56,11 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from estimation import covariance, factors, graph as graphs, keys, ordering
-from estimation.graph import Observation
-from estimation import homography_factors as ground
-from estimation.types import (
+from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.estimation import covariance, factors, graph as graphs, keys, ordering
+from skygraph.estimation.graph import Observation
+from skygraph.estimation import homography_factors as ground
+from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
     FAILED,
@@ -85,32 +85,32 @@ def smooth(
     site: Site,
     camera: CameraModel,
     options: SmootherOptions = SmootherOptions(),
-    initial_world_T_cam: Mapping[int, np.ndarray] | None = None,
+    initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     *,
     homographies: Sequence[HomographyObservation] = (),
     target_gps: Mapping[str, GpsFixes] | None = None,
     camera_gps: GpsFixes | None = None,
     parallel: bool | None = None,
 ) -> SmootherResult:
-    """Smooth a flight. `initial_world_T_cam` (frame -> 4x4, e.g. the PnP result)
+    """Smooth a flight. `initial_site_T_cam` (frame -> 4x4, e.g. the PnP result)
     seeds the cameras it covers; the rest start from a homography of the feature
     markers. Expected failures are a status and a reason, not an exception.
 
     Optional aids: `homographies`, ground homographies between frames given
-    (frontend.homography), keep cameras constrained where few markers are seen;
+    (skygraph.frontend.homography), keep cameras constrained where few markers are seen;
     `target_gps`, a rover's fixes per target name, carry a target where its
     marker is not seen; `camera_gps`, the drone's fixes (metre-level, with a
-    learnt bias: estimation.gps_factors).
+    learnt bias: skygraph.estimation.gps_factors).
 
     A flight of more than `options.chunk_frames` frames is solved in overlapping
-    chunks (estimation.chunking: memory bounded by the chunk, not the flight), with
+    chunks (skygraph.estimation.chunking: memory bounded by the chunk, not the flight), with
     each chunk's covariances and states recovered in a forked child beside the next
     chunk's solve when `parallel` (None: when there is a second core); the answer
     is the same either way."""
     if options.chunk_frames is not None and len(frames) > options.chunk_frames:
-        from estimation.chunking import smooth_chunked  # it builds on this module's steps
+        from skygraph.estimation.chunking import smooth_chunked  # it builds on this module's steps
 
-        return smooth_chunked(frames, site, camera, options, initial_world_T_cam, homographies=homographies,
+        return smooth_chunked(frames, site, camera, options, initial_site_T_cam, homographies=homographies,
                               target_gps=target_gps, camera_gps=camera_gps, parallel=parallel)
     started = time.perf_counter()
     problem = graphs.index_problem(frames, site, camera, options, homographies=homographies,
@@ -122,7 +122,7 @@ def smooth(
             NO_DATA, "no feature marker seen in any frame: nothing ties the cameras to the site frame", 0, 0.0, 0.0
         )
 
-    initial = graphs.initial_values(problem, initial_world_T_cam, options)
+    initial = graphs.initial_values(problem, initial_site_T_cam, options)
     graph, projections = graphs.build_graph(problem, initial, options)
     built = time.perf_counter()
 
@@ -229,16 +229,16 @@ def _corner_residuals_px(values: gtsam.Values, projections, calibration: gtsam.C
     observations = [o for o, _ in projections]
     frames = sorted({o.frame for o in observations})
     row = {f: i for i, f in enumerate(frames)}
-    world_T_cam = np.array([values.atPose3(keys.camera_key(f)).matrix() for f in frames])
+    site_T_cam = np.array([values.atPose3(keys.camera_key(f)).matrix() for f in frames])
     points: dict[int, np.ndarray] = {}
-    world_keys = [k for o in observations for k in graphs.world_corner_keys(o)]
-    for key in world_keys:
+    site_keys = [k for o in observations for k in graphs.site_corner_keys(o)]
+    for key in site_keys:
         if key not in points:
             points[key] = values.atPoint3(key)
-    world = np.array([points[k] for k in world_keys])
+    site_points = np.array([points[k] for k in site_keys])
     camera = np.repeat(np.array([row[o.frame] for o in observations]), keys.CORNERS)
-    rotation, centre = world_T_cam[camera, :3, :3], world_T_cam[camera, :3, 3]
-    in_camera = np.einsum("nji,nj->ni", rotation, world - centre)
+    rotation, centre = site_T_cam[camera, :3, :3], site_T_cam[camera, :3, 3]
+    in_camera = np.einsum("nji,nj->ni", rotation, site_points - centre)
     K = calibration if calibration is not None else values.atCal3DS2(keys.calibration_key())
     predicted, ahead = factors.project_cal3ds2(K, in_camera)
     measured = np.concatenate([o.corners_px for o in observations])
@@ -276,7 +276,7 @@ def _inconsistent_detections(problem, projections, residuals_px, options: Smooth
 
 def _optimise(graph, initial, options: SmootherOptions, elimination: gtsam.Ordering | None = None):
     """LM one iteration at a time, so the reason it stopped can be told. `elimination`:
-    the ordering (estimation.ordering.flight_ordering: cost per frame flat in the
+    the ordering (skygraph.estimation.ordering.flight_ordering: cost per frame flat in the
     flight's length, where COLAMD's grows); None: COLAMD."""
     params = gtsam.LevenbergMarquardtParams()
     if elimination is not None:
@@ -311,7 +311,7 @@ def _optimise(graph, initial, options: SmootherOptions, elimination: gtsam.Order
 
 def _marginal_covariances(graph, values, problem) -> dict[int, np.ndarray]:
     """Marginal covariance of every reported pose (cameras, targets, feature markers),
-    exact, from one elimination in flight order (estimation.covariance: gtsam.Marginals'
+    exact, from one elimination in flight order (skygraph.estimation.covariance: gtsam.Marginals'
     answer at a fraction of its per-key cost); RuntimeError when the system is singular."""
     wanted = [keys.camera_key(f) for f in problem.camera_frames]
     wanted += [keys.target_pose_key(t, f) for t, frames in problem.target_frames.items() for f in frames]
@@ -324,7 +324,7 @@ def _first_line(error: Exception) -> str:
     return lines[0] if lines else type(error).__name__
 
 
-def _translation_cov_world(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
+def _translation_cov_site(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
     R = pose.rotation().matrix()
     return R @ cov6[3:, 3:] @ R.T
 
@@ -346,7 +346,7 @@ def _camera_states(problem, values, marginals, projections, residuals_px,
             CameraState(
                 frame=frame,
                 stamp_ns=problem.stamps_ns[frame],
-                world_T_cam=pose.matrix(),
+                site_T_cam=pose.matrix(),
                 covariance=marginals[key] if marginals is not None else None,
                 markers_seen=features_in_frame.get(frame, 0),
                 reprojection_rms_px=float(np.sqrt(np.mean(squared[frame]))) if frame in squared else float("nan"),
@@ -366,7 +366,7 @@ def _target_tracks(problem, values, marginals, before: float = math.inf) -> tupl
         for frame in (f for f in frames if f < before):
             key = keys.target_pose_key(t, frame)
             pose = values.atPose3(key)
-            cov = _translation_cov_world(pose, marginals[key]) if marginals is not None else None
+            cov = _translation_cov_site(pose, marginals[key]) if marginals is not None else None
             states.append(TargetState(frame, problem.stamps_ns[frame], pose.translation(), factors.yaw_of(pose), cov,
                                       frame in observed))
         tracks.append(TargetTrack(target.name, target.marker_id, tuple(states)))
@@ -379,7 +379,7 @@ def _feature_states(problem, values, marginals) -> tuple[FeatureState, ...]:
         key = keys.feature_key(m)
         pose = values.atPose3(key)
         marker = problem.site.feature_markers[m]
-        cov = _translation_cov_world(pose, marginals[key]) if marginals is not None else None
+        cov = _translation_cov_site(pose, marginals[key]) if marginals is not None else None
         states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
                                    marker.site_t_marker, problem.frames_seen(m, False)))
     return tuple(states)

@@ -1,7 +1,7 @@
 """The smoother's options and results: frozen dataclasses over numpy arrays (no gtsam).
 
-Frames: site = world = local ENU (x east, y north, z up), metres. Camera axes
-are OpenCV's (x right, y down, z along the optical axis); ``world_T_cam`` maps
+Frames: site = local ENU (x east, y north, z up), metres. Camera axes
+are OpenCV's (x right, y down, z along the optical axis); ``site_T_cam`` maps
 camera coordinates to site coordinates. A marker's own frame has x to its
 right, y to its top (as printed), z up out of its plane, origin at its centre.
 
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from frontend.types import TARGET_KINDS
+from skygraph.frontend.types import TARGET_KINDS
 
 ROBUST_KERNELS = ("huber", "cauchy", "none")
 HUBER_GPS_K = 2.0
@@ -50,7 +50,7 @@ def _readonly(value, shape: tuple[int, ...], name: str) -> np.ndarray:
 @dataclass(frozen=True)
 class MotionNoise:
     """White-noise-on-acceleration power spectral densities of one kind of equipment,
-    in the marker's body frame (see estimation.noise for where they come from)."""
+    in the marker's body frame (see skygraph.estimation.noise for where they come from)."""
 
     accel_psd_m2_s3: float
     """Horizontal acceleration PSD, m^2/s^3: velocity std grows as sqrt(q t)."""
@@ -94,7 +94,7 @@ class SmootherOptions:
     """Random walk of the camera position between frames, m per sqrt(second)
     (loose: a following drone moves several m/s; it only bridges frames without markers)."""
     motion_noise: tuple[tuple[str, MotionNoise], ...] | None = None
-    """Per-kind overrides of estimation.noise.DEFAULT_MOTION_NOISE."""
+    """Per-kind overrides of skygraph.estimation.noise.DEFAULT_MOTION_NOISE."""
     motion_noise_scale: float = 1.0
     """Multiplies every acceleration PSD (and so the gap std by its square root)."""
     refine_intrinsics: bool = False
@@ -109,7 +109,7 @@ class SmootherOptions:
     one iteration fewer (a third of the time on 15,000 frames)."""
     absolute_error_tol: float = 1e-9
     compute_covariance: bool = True
-    """Recover marginal covariances (estimation.covariance, exact as gtsam.Marginals); off for speed tests."""
+    """Recover marginal covariances (skygraph.estimation.covariance, exact as gtsam.Marginals); off for speed tests."""
     outlier_sigma: float = 5.0
     gate_sigma: float | None = 10.0
     """A detection whose corners' RMS residual after the robust solve exceeds this many
@@ -143,7 +143,7 @@ class SmootherOptions:
     minutes, barometers drift with the weather)."""
     chunk_frames: int | None = 3000
     """A flight of more frames than this is solved as overlapping chunks of at most
-    this many frames in time order (estimation.chunking), so memory is bounded by the
+    this many frames in time order (skygraph.estimation.chunking), so memory is bounded by the
     chunk, not the flight; None: always one solve over the whole flight."""
     chunk_overlap_frames: int = 300
     """Frames shared by consecutive chunks: the look-ahead of the states reported
@@ -193,7 +193,7 @@ class SmootherOptions:
 
 @dataclass(frozen=True)
 class GpsFixes:
-    """Position fixes of one antenna, joined to video frames (datasets.timejoin),
+    """Position fixes of one antenna, joined to video frames (skygraph.datasets.timejoin),
     in the site frame (ENU, metres). Arrays are read-only.
 
     A target's fixes: its rover's antenna, taken to sit at the marker centre.
@@ -247,7 +247,7 @@ class CameraState:
 
     frame: int
     stamp_ns: int
-    world_T_cam: np.ndarray
+    site_T_cam: np.ndarray
     """4x4, OpenCV camera axes to site ENU, metres."""
     covariance: np.ndarray | None
     """6x6 in the Pose3 tangent order (rotation rad, translation m, body axes); None
@@ -258,20 +258,20 @@ class CameraState:
     """RMS corner residual (distorted pixels) of every marker seen in this frame."""
 
     def __post_init__(self):
-        object.__setattr__(self, "world_T_cam", _readonly(self.world_T_cam, (4, 4), "world_T_cam"))
+        object.__setattr__(self, "site_T_cam", _readonly(self.site_T_cam, (4, 4), "site_T_cam"))
         if self.covariance is not None:
             object.__setattr__(self, "covariance", _readonly(self.covariance, (6, 6), "covariance"))
 
     @property
     def site_t_cam(self) -> np.ndarray:
-        return self.world_T_cam[:3, 3]
+        return self.site_T_cam[:3, 3]
 
     @property
     def cov_site_t_cam(self) -> np.ndarray | None:
         """3x3 covariance of the camera centre in the site frame, m^2."""
         if self.covariance is None:
             return None
-        R = self.world_T_cam[:3, :3]
+        R = self.site_T_cam[:3, :3]
         return R @ self.covariance[3:, 3:] @ R.T
 
     @property

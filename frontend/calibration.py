@@ -4,7 +4,7 @@ Three pure stages: `detect_pattern` (one image to one `PatternDetection`),
 `select_views` (a bounded, diverse subset of many detections, for video) and
 `calibrate` (detections to a `CalibrationResult` holding a `CameraModel`).
 Board coordinates are metres in the board plane (z = 0); pixels follow OpenCV
-(see frontend.types).
+(see skygraph.frontend.types).
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Sequence, Union
 import cv2
 import numpy as np
 
-from frontend.dictionaries import load_dictionary
-from frontend.types import CameraModel
+from skygraph.frontend.dictionaries import load_dictionary
+from skygraph.frontend.types import CameraModel
 
 #: OpenCV's own calibration test (modules/python/test/test_calibration.py)
 #: refines chessboard corners with these settings; keeping them makes our

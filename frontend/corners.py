@@ -62,7 +62,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel
+from skygraph.frontend.types import CameraModel
 
 #: Fraction of a side next to each corner left out.
 CORNER_MARGIN = 0.15

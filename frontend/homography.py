@@ -43,8 +43,8 @@ from typing import Collection, Iterable
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel, HomographyObservation, MarkerDetection
-from frontend.undistort import undistort_px
+from skygraph.frontend.types import CameraModel, HomographyObservation, MarkerDetection
+from skygraph.frontend.undistort import undistort_px
 
 METHODS = ("sift", "klt")
 _RANSAC = getattr(cv2, "USAC_MAGSAC", cv2.RANSAC)

@@ -7,7 +7,7 @@ at pixel centres), in pixels of the image as given, whichever backend found
 them:
 
 - `opencv`: cv2.aruco.ArucoDetector, tuned by DetectorParameters names, its
-  corners by default from the sides' edges (frontend.corners: unbiased where
+  corners by default from the sides' edges (skygraph.frontend.corners: unbiased where
   cornerSubPix pulls them 0.1-0.5 px inwards).
 - `apriltag`: the AprilTag 3 C library through pupil-apriltags, the default for
   the AprilTag families it has (16h5, 25h9, 36h11). On the apriltag library's
@@ -31,17 +31,17 @@ from typing import Any, Collection, Mapping
 import cv2
 import numpy as np
 
-from frontend.corners import refine_markers_on_edges
-from frontend.dictionaries import apriltag_family, load_dictionary
-from frontend.types import CameraModel, FrameDetections, MarkerDetection
+from skygraph.frontend.corners import refine_markers_on_edges
+from skygraph.frontend.dictionaries import apriltag_family, load_dictionary
+from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection
 
 #: Our own cornerRefinementMethod, beside OpenCV's four (0-3): OpenCV finds the
-#: markers unrefined, frontend.corners fits the sides' edges.
+#: markers unrefined, skygraph.frontend.corners fits the sides' edges.
 CORNER_REFINE_EDGES = 100
 
 REFINE_METHODS: dict[str, int] = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
-    # SUBPIX pulls corners 0.1-0.5 px towards the marker centre (see frontend.corners).
+    # SUBPIX pulls corners 0.1-0.5 px towards the marker centre (see skygraph.frontend.corners).
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     # CONTOUR fits lines to the contour pixels, which lie inside the black
     # border: corners come out ~0.8 px towards the marker centre.
@@ -62,7 +62,7 @@ PARAMETER_TYPES: dict[str, type] = {
 }
 
 #: Where we depart from OpenCV's defaults. Corners from the sides' edges
-#: (frontend.corners): on rendered 12-70 px markers, clean or with noise, blur,
+#: (skygraph.frontend.corners): on rendered 12-70 px markers, clean or with noise, blur,
 #: motion blur and JPEG, the corners' mean inward offset is within 0.01 px
 #: (0.02 under 1.2 px of lens blur) and their RMS 0.01-0.06 px, where SUBPIX
 #: leaves them 0.05-0.7 px inwards (RMS 0.2-0.9 px); on the five real ChArUco
@@ -272,7 +272,7 @@ class _OpenCVBackend:
 
 class _PupilBackend:
     FAMILIES = ("tag16h5", "tag25h9", "tag36h11")
-    """The families of frontend.dictionaries.APRILTAG_FAMILIES that pupil-apriltags builds in."""
+    """The families of skygraph.frontend.dictionaries.APRILTAG_FAMILIES that pupil-apriltags builds in."""
 
     def __init__(self, family: str, overrides: Mapping[str, Any]):
         from pupil_apriltags import Detector

@@ -11,13 +11,13 @@ Per frame, on its own (no motion model, no memory):
    which moves a raised marker away from the nadir by height x offset /
    (camera height - height)).
 
-Pixels are undistorted first (`frontend.undistort`) and solvePnP is given zero
+Pixels are undistorted first (`skygraph.frontend.undistort`) and solvePnP is given zero
 distortion, so one pixel convention (ideal pinhole, same K) holds throughout,
 including the reprojection RMS reported.
 
-Poses: OpenCV's rvec/tvec is cam_T_world; everything here is world_T_cam (4x4,
+Poses: OpenCV's rvec/tvec is cam_T_site; everything here is site_T_cam (4x4,
 maps OpenCV camera coordinates, x right, y down, z forward, to site ENU).
-`world_T_cam_from_rvec_tvec` is the one place that converts.
+`site_T_cam_from_rvec_tvec` is the one place that converts.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel, FrameDetections, Site, Target, diagonal_intersection
-from frontend.undistort import undistort_px
+from skygraph.frontend.types import CameraModel, FrameDetections, Site, Target, diagonal_intersection
+from skygraph.frontend.undistort import undistort_px
 
 # Camera estimate status values.
 CAMERA_OK = "ok"
@@ -77,20 +77,20 @@ class CameraEstimate:
     """Why there is no estimate, in words ("" when status is ok)."""
     marker_ids: tuple[int, ...]
     """Feature markers in view (used by the solve when status is ok)."""
-    world_T_cam: np.ndarray | None = None
+    site_T_cam: np.ndarray | None = None
     """4x4, OpenCV camera axes to site ENU, metres; None unless status is ok."""
     reprojection_rms_px: float = float("nan")
     """RMS distance (undistorted pixels) between detected and reprojected marker centres."""
 
     def __post_init__(self):
-        if (self.world_T_cam is None) != (self.status != CAMERA_OK):
-            raise ValueError(f"world_T_cam: expected a pose exactly when status is ok, got status {self.status}")
-        if self.world_T_cam is not None:
-            pose = np.array(self.world_T_cam, dtype=np.float64)
+        if (self.site_T_cam is None) != (self.status != CAMERA_OK):
+            raise ValueError(f"site_T_cam: expected a pose exactly when status is ok, got status {self.status}")
+        if self.site_T_cam is not None:
+            pose = np.array(self.site_T_cam, dtype=np.float64)
             if pose.shape != (4, 4):
-                raise ValueError(f"world_T_cam: expected 4x4, got {pose.shape}")
+                raise ValueError(f"site_T_cam: expected 4x4, got {pose.shape}")
             pose.setflags(write=False)
-            object.__setattr__(self, "world_T_cam", pose)
+            object.__setattr__(self, "site_T_cam", pose)
 
     @property
     def ok(self) -> bool:
@@ -103,9 +103,9 @@ class CameraEstimate:
     @property
     def site_t_cam(self) -> np.ndarray:
         """Camera centre in the site frame, metres (status must be ok)."""
-        if self.world_T_cam is None:
+        if self.site_T_cam is None:
             raise ValueError(f"frame {self.frame}: no camera estimate ({self.reason})")
-        return self.world_T_cam[:3, 3]
+        return self.site_T_cam[:3, 3]
 
 
 @dataclass(frozen=True)
@@ -156,23 +156,23 @@ class FrameEstimate:
 # pose conventions (the one conversion from OpenCV's rvec/tvec)
 
 
-def world_T_cam_from_rvec_tvec(rvec, tvec) -> np.ndarray:
-    """OpenCV's solvePnP output (rvec, tvec: cam_T_world, x_cam = R x_world + t)
-    -> world_T_cam (4x4): R^T and the camera centre -R^T t."""
-    cam_R_world, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-    cam_t_world = np.asarray(tvec, dtype=np.float64).reshape(3)
-    world_T_cam = np.eye(4)
-    world_T_cam[:3, :3] = cam_R_world.T
-    world_T_cam[:3, 3] = -cam_R_world.T @ cam_t_world
-    return world_T_cam
+def site_T_cam_from_rvec_tvec(rvec, tvec) -> np.ndarray:
+    """OpenCV's solvePnP output (rvec, tvec: cam_T_site, x_cam = R x_site + t)
+    -> site_T_cam (4x4): R^T and the camera centre -R^T t."""
+    cam_R_site, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    cam_t_site = np.asarray(tvec, dtype=np.float64).reshape(3)
+    site_T_cam = np.eye(4)
+    site_T_cam[:3, :3] = cam_R_site.T
+    site_T_cam[:3, 3] = -cam_R_site.T @ cam_t_site
+    return site_T_cam
 
 
-def rvec_tvec_from_world_T_cam(world_T_cam) -> tuple[np.ndarray, np.ndarray]:
-    """The inverse of `world_T_cam_from_rvec_tvec`: what cv2.projectPoints wants."""
-    pose = np.asarray(world_T_cam, dtype=np.float64)
-    cam_R_world = pose[:3, :3].T
-    rvec, _ = cv2.Rodrigues(cam_R_world)
-    return rvec.reshape(3), -cam_R_world @ pose[:3, 3]
+def rvec_tvec_from_site_T_cam(site_T_cam) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of `site_T_cam_from_rvec_tvec`: what cv2.projectPoints wants."""
+    pose = np.asarray(site_T_cam, dtype=np.float64)
+    cam_R_site = pose[:3, :3].T
+    rvec, _ = cv2.Rodrigues(cam_R_site)
+    return rvec.reshape(3), -cam_R_site @ pose[:3, 3]
 
 
 # ---------------------------------------------------------------------------
@@ -212,13 +212,13 @@ def estimate_camera(
     solved = _solve_pnp(object_points, image_points, np.asarray(camera.camera_matrix))
     if isinstance(solved, str):
         return failed(PNP_FAILED, f"PnP failed: {solved}")
-    world_T_cam, rms_px = solved
+    site_T_cam, rms_px = solved
     if rms_px > config.max_reprojection_rms_px:
         return failed(
             PNP_FAILED,
             f"PnP failed: reprojection RMS above {config.max_reprojection_rms_px:g} px",
         )
-    return CameraEstimate(detections.frame, detections.stamp_ns, CAMERA_OK, "", ids, world_T_cam, rms_px)
+    return CameraEstimate(detections.frame, detections.stamp_ns, CAMERA_OK, "", ids, site_T_cam, rms_px)
 
 
 def _spread_ratio(points: np.ndarray) -> tuple[float, float]:
@@ -228,7 +228,7 @@ def _spread_ratio(points: np.ndarray) -> tuple[float, float]:
 
 
 def _solve_pnp(object_points: np.ndarray, ideal_px: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, float] | str:
-    """(world_T_cam, reprojection RMS px), or the reason the solve failed."""
+    """(site_T_cam, reprojection RMS px), or the reason the solve failed."""
     obj = object_points.reshape(-1, 1, 3)
     img = ideal_px.reshape(-1, 1, 2)
     no_distortion = np.zeros(5)
@@ -244,14 +244,14 @@ def _solve_pnp(object_points: np.ndarray, ideal_px: np.ndarray, K: np.ndarray) -
         return f"OpenCV error ({exc.err})"
     if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
         return "the iterative refinement did not converge"
-    world_T_cam = world_T_cam_from_rvec_tvec(rvec, tvec)
-    cam_points = (object_points - world_T_cam[:3, 3]) @ world_T_cam[:3, :3]
+    site_T_cam = site_T_cam_from_rvec_tvec(rvec, tvec)
+    cam_points = (object_points - site_T_cam[:3, 3]) @ site_T_cam[:3, :3]
     if np.any(cam_points[:, 2] <= 0):
         return "the solution puts feature markers behind the camera"
     projected, _ = cv2.projectPoints(obj, rvec, tvec, K, no_distortion)
     residual = projected.reshape(-1, 2) - ideal_px
     rms_px = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
-    return world_T_cam, rms_px
+    return site_T_cam, rms_px
 
 
 # ---------------------------------------------------------------------------
@@ -287,10 +287,10 @@ def estimate_target(
         return missing(NOT_SEEN, "target not seen")
     if not camera_estimate.ok:
         return missing(NO_CAMERA, "no camera estimate")
-    world_T_cam = camera_estimate.world_T_cam
+    site_T_cam = camera_estimate.site_T_cam
     cam_ray = np.linalg.solve(camera.camera_matrix, [*ideal_centre_px(camera, detection.corners_px), 1.0])
-    site_d_ray = world_T_cam[:3, :3] @ cam_ray
-    site_t_cam = world_T_cam[:3, 3]
+    site_d_ray = site_T_cam[:3, :3] @ cam_ray
+    site_t_cam = site_T_cam[:3, 3]
     distance = ray_plane_distance(site_t_cam, site_d_ray, plane_z_m)
     if not np.isfinite(distance) or distance <= 0:
         return missing(NO_INTERSECTION, f"the viewing ray does not meet the plane z = {plane_z_m:g} m in front of the camera")

@@ -1,6 +1,6 @@
 """How the per-frame PnP camera, its misfit and its target positions move with the survey.
 
-The paving paper's per-frame method (frontend.pnp) takes the feature markers'
+The paving paper's per-frame method (skygraph.frontend.pnp) takes the feature markers'
 surveyed positions as exact. They are not: each is off by a few centimetres,
 and every frame that solves its camera from a set of markers inherits their
 errors, so the target position it gives is, to first order,
@@ -9,7 +9,7 @@ errors, so the target position it gives is, to first order,
 
 with J the 3 x 3M sensitivity of the target position to the M used markers'
 surveyed x, y, z. A filter that knows J can carry the survey errors as states
-(estimation.kalman). The pose's sensitivity is found by central differences
+(skygraph.estimation.kalman). The pose's sensitivity is found by central differences
 of the same solve: each surveyed coordinate is moved by +-`step_m` and the
 camera re-solved from the frame's own pose on the same undistorted marker
 centres; a target's J follows through its ray and plane (a closed form of the
@@ -33,15 +33,15 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from frontend.pnp import (
+from skygraph.frontend.pnp import (
     CameraEstimate,
     TargetEstimate,
     ideal_centre_px,
     ray_plane_distance,
-    rvec_tvec_from_world_T_cam,
-    world_T_cam_from_rvec_tvec,
+    rvec_tvec_from_site_T_cam,
+    site_T_cam_from_rvec_tvec,
 )
-from frontend.types import CameraModel, FrameDetections, Site, Target
+from skygraph.frontend.types import CameraModel, FrameDetections, Site, Target
 
 _CONVERGED = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 20, 1e-12)
 
@@ -87,7 +87,7 @@ class PoseSurveySensitivity:
     frame: int
     marker_ids: tuple[int, ...]
     """The feature markers PnP used, in the order of the columns below (3 each: x, y, z)."""
-    world_T_cam: np.ndarray
+    site_T_cam: np.ndarray
     """4x4, the pose re-solved to convergence on the surveyed positions."""
     d_pose_d_survey: np.ndarray
     """(6, 3M): OpenCV's rvec (rad), then tvec (m), per metre of each surveyed coordinate."""
@@ -110,7 +110,7 @@ class PoseSurveySensitivity:
     def __post_init__(self):
         m = len(self.marker_ids)
         object.__setattr__(self, "marker_ids", tuple(int(i) for i in self.marker_ids))
-        for name, shape in (("world_T_cam", (4, 4)), ("d_pose_d_survey", (6, 3 * m)), ("residual_px", (2 * m,)),
+        for name, shape in (("site_T_cam", (4, 4)), ("d_pose_d_survey", (6, 3 * m)), ("residual_px", (2 * m,)),
                             ("residual_basis", (2 * m, 2 * m - 6)), ("d_residual_d_survey", (2 * m, 3 * m)),
                             ("d_residual_d_intrinsics", (2 * m, len(self.intrinsics_solves)))):
             object.__setattr__(self, name, _frozen(getattr(self, name), shape, name))
@@ -165,10 +165,10 @@ class TargetSurveySensitivity:
         object.__setattr__(self, "d_target_d_intrinsics", _frozen(cal, cal.shape, "d_target_d_intrinsics"))
 
 
-def _target_on_plane(world_T_cam: np.ndarray, cam_ray: np.ndarray, plane_z_m: float) -> np.ndarray:
-    site_d_ray = world_T_cam[:3, :3] @ cam_ray
-    distance = ray_plane_distance(world_T_cam[:3, 3], site_d_ray, plane_z_m)
-    return world_T_cam[:3, 3] + distance * site_d_ray
+def _target_on_plane(site_T_cam: np.ndarray, cam_ray: np.ndarray, plane_z_m: float) -> np.ndarray:
+    site_d_ray = site_T_cam[:3, :3] @ cam_ray
+    distance = ray_plane_distance(site_T_cam[:3, 3], site_d_ray, plane_z_m)
+    return site_T_cam[:3, 3] + distance * site_d_ray
 
 
 def pose_survey_sensitivity(
@@ -179,7 +179,7 @@ def pose_survey_sensitivity(
     step_m: float = 0.01,
     intrinsics: bool = False,
 ) -> PoseSurveySensitivity:
-    """How `camera_estimate` (frontend.pnp.estimate_camera of this frame) and its
+    """How `camera_estimate` (skygraph.frontend.pnp.estimate_camera of this frame) and its
     reprojection misfit move with the surveyed positions of the markers it used,
     and, with `intrinsics`, with the calibration's INTRINSICS (12 more re-solves,
     each on re-undistorted points: about 8x the cost). Raises ValueError when the
@@ -194,7 +194,7 @@ def pose_survey_sensitivity(
     seen = detections.by_id()
     ids = camera_estimate.marker_ids
     object_points = np.array([features[i].site_t_marker for i in ids])
-    rvec0, tvec0 = (v.reshape(3, 1) for v in rvec_tvec_from_world_T_cam(camera_estimate.world_T_cam))
+    rvec0, tvec0 = (v.reshape(3, 1) for v in rvec_tvec_from_site_T_cam(camera_estimate.site_T_cam))
 
     def centres(cam: CameraModel) -> np.ndarray:
         return np.array([ideal_centre_px(cam, seen[i].corners_px) for i in ids])
@@ -237,7 +237,7 @@ def pose_survey_sensitivity(
     _, d_px = cv2.projectPoints(object_points.reshape(-1, 1, 3), pose[:3], pose[3:], camera.camera_matrix,
                                 np.zeros(5))
     u, _, _ = np.linalg.svd(d_px[:, :6], full_matrices=True)
-    return PoseSurveySensitivity(detections.frame, ids, world_T_cam_from_rvec_tvec(pose[:3], pose[3:]),
+    return PoseSurveySensitivity(detections.frame, ids, site_T_cam_from_rvec_tvec(pose[:3], pose[3:]),
                                  np.column_stack(d_pose), residual, u[:, 6:], np.column_stack(d_residual),
                                  np.reshape(np.column_stack(d_residual_cal) if solves else (), (len(residual), -1)),
                                  tuple(solves), step_m)
@@ -250,7 +250,7 @@ def target_survey_sensitivity(
     camera: CameraModel,
     target: Target,
 ) -> TargetSurveySensitivity:
-    """The sensitivity J of `target_estimate` (frontend.pnp.estimate_target of this
+    """The sensitivity J of `target_estimate` (skygraph.frontend.pnp.estimate_target of this
     frame) to the surveyed positions of the markers its camera was solved from: the
     pose's sensitivity (`pose_survey_sensitivity`) carried through the target's ray
     and plane. Raises ValueError when the estimate is not ok or is another frame's,
@@ -263,9 +263,9 @@ def target_survey_sensitivity(
 
     def target_for(p: np.ndarray, cam: CameraModel = camera) -> np.ndarray:
         cam_ray = np.linalg.solve(cam.camera_matrix, [*ideal_centre_px(cam, detection.corners_px), 1.0])
-        return _target_on_plane(world_T_cam_from_rvec_tvec(p[:3], p[3:]), cam_ray, target_estimate.plane_z_m)
+        return _target_on_plane(site_T_cam_from_rvec_tvec(p[:3], p[3:]), cam_ray, target_estimate.plane_z_m)
 
-    pose0 = np.concatenate(rvec_tvec_from_world_T_cam(pose.world_T_cam))
+    pose0 = np.concatenate(rvec_tvec_from_site_T_cam(pose.site_T_cam))
     d_target_d_pose = np.column_stack([(target_for(pose0 + step) - target_for(pose0 - step)) / (2 * _POSE_STEP)
                                        for step in _POSE_STEP * np.eye(6)])
     jacobian = d_target_d_pose @ pose.d_pose_d_survey

@@ -21,7 +21,7 @@ Steps, in the thesis's order:
    paint flecks.
 5. Threshold: adaptive (paint brighter than its neighbourhood mean by an
    offset), since light varies across a lot; Otsu's global threshold as an option.
-6. The ego car masked out (its projected box, from frontend.vehicle_pose): its
+6. The ego car masked out (its projected box, from skygraph.frontend.vehicle_pose): its
    roof, windows and bodywork are full of straight edges.
 
 Pixels: working pixels are those of the ideal camera `WorkingView.camera`
@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel
+from skygraph.frontend.types import CameraModel
 
 THRESHOLDS = ("adaptive", "otsu")
 

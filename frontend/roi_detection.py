@@ -18,16 +18,16 @@ marker's recent track in the image and, per frame:
    look: ids and corners always come from full-resolution pixels), rejects
    what full-frame detection would reject (perimeters under
    minMarkerPerimeterRate of the whole image), and refines all corners of the
-   frame together on the edges of the full image (frontend.corners, with the
+   frame together on the edges of the full image (skygraph.frontend.corners, with the
    camera as MarkerDetector does), so the corners are the full-frame ones.
    Grey levels are converted from BGR only in the boxes searched (and the whole
    frame for a whole-frame search).
 
 `detect()` is `finish(search())`: steps 1-3 up to the refinement, then the
 refinement, which may run on a frame while later frames are searched
-(skygraph.frame_pipeline does). Boxes are searched through an injected
+(skygraph.paving.frames does). Boxes are searched through an injected
 `map_fn` (the builtin `map` by default; a thread pool's `map` in
-skygraph.frame_pipeline uses both cores: OpenCV releases the GIL). The
+skygraph.paving.frames uses both cores: OpenCV releases the GIL). The
 detector is stateful (the tracks) and must search the frames of one video in
 order; it holds no image between calls.
 
@@ -44,9 +44,9 @@ from typing import Callable, Collection, Iterable
 import cv2
 import numpy as np
 
-from frontend.corners import refine_markers_on_edges
-from frontend.markers import CORNER_REFINE_EDGES, DetectorConfig, MarkerDetector
-from frontend.types import CameraModel, FrameDetections, MarkerDetection
+from skygraph.frontend.corners import refine_markers_on_edges
+from skygraph.frontend.markers import CORNER_REFINE_EDGES, DetectorConfig, MarkerDetector
+from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection
 
 @dataclass(frozen=True)
 class RoiConfig:
@@ -368,7 +368,7 @@ class RoiDetector:
         return [r.corners_px if r.refined.all() else self._corner_subpix(gray, c, r) for c, r in zip(corners, refined)]
 
     def _corner_subpix(self, gray: np.ndarray, start: np.ndarray, refined) -> np.ndarray:
-        """As frontend.markers' OpenCV backend: corners whose sides did not fit go through
+        """As skygraph.frontend.markers' OpenCV backend: corners whose sides did not fit go through
         cornerSubPix with a window of relativeCornerRefinmentWinSize module widths."""
         relative, largest, criteria = self._subpix
         corners = refined.corners_px.copy()

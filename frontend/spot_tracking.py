@@ -5,7 +5,7 @@
 
 The thesis's two trackers, both matching each detected spot to a known one by
 the distance between their centres (the centre of a partly seen spot completed
-from its visible corners and the nominal size, frontend.spots.DetectedSpot),
+from its visible corners and the nominal size, skygraph.frontend.spots.DetectedSpot),
 nearest first, within a gate, with the spot's direction (entrance to back)
 agreeing:
 
@@ -13,7 +13,7 @@ agreeing:
   (`plane_from_image` scales working pixels to metres and nothing else). A spot
   unseen for `max_missed_frames` is forgotten; seen again, it is a new spot.
 - `homography`: centres compared in the ground plane of the map, where the
-  caller puts each frame through its ground homography (frontend.homography,
+  caller puts each frame through its ground homography (skygraph.frontend.homography,
   SIFT with the car masked, chained to the map). A spot keeps its place there
   while it is out of view or driven over, and takes its old id when seen again.
 
@@ -33,7 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
-from frontend.spots import DetectedSpot
+from skygraph.frontend.spots import DetectedSpot
 
 METHODS = ("homography", "centre")
 

@@ -1,6 +1,6 @@
 """Parking spots in one pre-processed frame: their inner corners, sub-pixel.
 
-    found = detect_spots(ground, SpotDetectorConfig())   # ground: frontend.preprocess.Preprocessed
+    found = detect_spots(ground, SpotDetectorConfig())   # ground: skygraph.frontend.preprocess.Preprocessed
     for spot in found.spots: spot.corner_index, spot.corners_px   # working pixels
 
 The thesis's chain, with its contour stage replaced where worn paint breaks it:
@@ -51,7 +51,7 @@ The thesis's chain, with its contour stage replaced where worn paint breaks it:
    seen up to it: a corner at the image border, under the car or past a worn
    end is left out, and the spot keeps its other corners.
 
-Corner numbering (frontend.types.SpotObservation): 0 entrance-left,
+Corner numbering (skygraph.frontend.types.SpotObservation): 0 entrance-left,
 1 entrance-right, 2 back-right, 3 back-left, as a driver entering the spot
 sees them. The working image is a nadir view whose (u, v) pixels show the
 ground mirrored (v runs down), so the driver's left of an image direction
@@ -66,7 +66,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from frontend.preprocess import Preprocessed
+from skygraph.frontend.preprocess import Preprocessed
 
 
 @dataclass(frozen=True)

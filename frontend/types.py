@@ -237,7 +237,7 @@ class Vehicle:
 class HomographyObservation:
     """The ground plane seen in two frames: the homography that carries frame a's
     pixels of the ground to frame b's, and a well-spread subset of its inlier
-    point pairs (frontend.homography.ground_homography makes these).
+    point pairs (skygraph.frontend.homography.ground_homography makes these).
 
     Pixel conventions, both full resolution: `H_b_from_a` maps UNDISTORTED pixels
     (the ideal pinhole camera with the same K; raw pixels when `undistorted` is

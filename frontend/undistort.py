@@ -11,7 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel
+from skygraph.frontend.types import CameraModel
 
 # OpenCV's default runs a fixed 5 iterations without checking convergence,
 # which leaves a visible error towards the image corners with strong distortion.

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from frontend.types import CameraModel, MarkerDetection, Vehicle, diagonal_intersection
-from frontend.undistort import undistort_px
+from skygraph.frontend.types import CameraModel, MarkerDetection, Vehicle, diagonal_intersection
+from skygraph.frontend.undistort import undistort_px
 
 
 # ---------------------------------------------------------------------------
@@ -129,7 +129,7 @@ def _rot(theta: float) -> np.ndarray:
 class ScaleFrame:
     """The scale method's view of one frame: the image as a nadir top view at one
     scale, in the pixels of a working image (an ideal pinhole image; see
-    frontend.preprocess.WorkingView)."""
+    skygraph.frontend.preprocess.WorkingView)."""
 
     height_m: float
     """Camera above the roof marker's plane (Equation 3.1)."""

@@ -136,7 +136,7 @@ class Answer:
 def build_fixtures(root: Path) -> Fixtures:
     import cv2
 
-    from datasets.gps import load_nmea, write_gps_csv
+    from skygraph.datasets.gps import load_nmea, write_gps_csv
 
     root.mkdir(parents=True, exist_ok=True)
     flight = root / "flight"

@@ -16,10 +16,10 @@
    end of pass 1 (when solve_run is called): the allocation sites whose size grows
    with the frames, in bytes per frame, say what is kept per frame.
 
-4. Runs the smoother alone (estimation.smoother.smooth, in a fresh subprocess each)
+4. Runs the smoother alone (skygraph.estimation.smoother.smooth, in a fresh subprocess each)
    on long synthetic observation streams (tests/test_smoother.py's generator, as
    scripts/bench_smoother.py uses it: a drone hovering at 20 m over 6 feature markers
-   and a roller, 7 markers a frame), whole-flight and chunked (estimation.chunking),
+   and a roller, 7 markers a frame), whole-flight and chunked (skygraph.estimation.chunking),
    and reads the resident high-water mark before and after the solve: what the solve
    adds, against the frames.
 
@@ -64,7 +64,7 @@ sys.stderr.write(done.stderr[-2000:])
 _STAGES = """
 import json, re, sys
 from pathlib import Path
-import skygraph.track as track
+import skygraph.paving.track as track
 from skygraph.cli import main
 
 def high_water_mib():
@@ -104,7 +104,7 @@ def peak_rss(argv: list[str]) -> dict:
 
 
 def skygraph(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "skygraph.cli", *argv]
+    return [sys.executable, "-m", "skygraph", *argv]
 
 
 def make_flights(scratch: Path, short: int, long: int, width: int) -> tuple[Path, Path]:
@@ -131,8 +131,8 @@ def frames_read(out: Path) -> int:
 
 
 def rss_of_methods(flight: Path, long_video: Path, scratch: Path, methods: list[str]) -> dict:
-    imports = peak_rss([sys.executable, "-c", "import cv2, gtsam, numpy, scipy, mcap, skygraph.track, skygraph.solve, "
-                                              "frontend.markers, estimation.smoother"])
+    imports = peak_rss([sys.executable, "-c", "import cv2, gtsam, numpy, scipy, mcap, skygraph.paving.track, skygraph.paving.solve, "
+                                              "skygraph.frontend.markers, skygraph.estimation.smoother"])
     results = {"imports_only": imports}
     for method in methods:
         record = {}
@@ -173,7 +173,7 @@ def growth_by_stage(record: dict) -> dict:
 _TRACE = """
 import json, sys, tracemalloc
 from pathlib import Path
-import skygraph.track as track
+import skygraph.paving.track as track
 from skygraph.cli import main
 
 video, flight, out = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
@@ -230,8 +230,8 @@ import json, re, sys, time
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])
 import numpy as np
-from estimation.smoother import smooth
-from estimation.types import SmootherOptions
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import SmootherOptions
 from tests.test_smoother import CAMERA, make_flight
 
 def high_water_mib():
@@ -267,10 +267,10 @@ def smoother_streams(runs: list[tuple[int, int | None]]) -> dict:
         print(f"smoother alone: {record}", flush=True)
         records.append(record)
     return {
-        "what": "the smoother alone (estimation.smoother.smooth) on synthetic observation streams: the resident "
+        "what": "the smoother alone (skygraph.estimation.smoother.smooth) on synthetic observation streams: the resident "
                 "high-water mark before the solve (imports and the stream of detections, which pass 1 keeps, see "
                 "pass1_python_heap) and what the solve adds to it; whole-flight against chunked "
-                "(SmootherOptions.chunk_frames, estimation.chunking; overlap a tenth of a chunk)",
+                "(SmootherOptions.chunk_frames, skygraph.estimation.chunking; overlap a tenth of a chunk)",
         "stream": "tests/test_smoother.py make_flight(default_rng(11), N, pixel_sigma=0.3, survey_sigma=0.05, "
                   "target_speed=0.0): 6 feature markers and a roller, 28 corners a frame, 30 fps",
         "track_runs": TRACK_RUNS_NOTE,
@@ -285,7 +285,7 @@ def stream_growth(records: list[dict]) -> dict:
     with the states it reports (its outputs) and with the length of its chunks, which
     plan_chunks evens out over the flight (so the growth between two lengths is an upper
     bound on the outputs' share)."""
-    from estimation.chunking import plan_chunks
+    from skygraph.estimation.chunking import plan_chunks
 
     summary = {}
     for chunk in sorted({r["chunk_frames"] for r in records}, key=lambda c: -1 if c is None else c):

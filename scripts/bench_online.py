@@ -10,7 +10,7 @@ back and forth across the view (hidden for 1 s every 30 s, as a paver
 passing over it would hide it); corners projected with OpenCV's
 cv2.projectPoints, 0.3 px noise; every 20 s, for 3 s, only two feature
 markers are detected and ground homographies carry the camera, chained to a
-keyframe as skygraph.aids.GroundPairing chains them (the frame before the
+keyframe as skygraph.paving.aids.GroundPairing chains them (the frame before the
 stretch, a new one every 10 frames, the frame after closing it; 30 pairs of
 0.5 px on the z = 0 ground each). Its statistics do not change over time, so
 the first and last tenth of the run see the same load: a later tenth slower
@@ -43,10 +43,10 @@ sys.path.insert(0, str(ROOT))
 
 from tqdm import tqdm  # noqa: E402
 
-from estimation.online import DEFAULT_LAG_S, OnlineSmoother  # noqa: E402
-from estimation.types import SmootherOptions  # noqa: E402
-from frontend.types import FeatureMarker, FrameDetections, HomographyObservation, MarkerDetection, Site, Target  # noqa: E402
-from frontend.undistort import undistort_px  # noqa: E402
+from skygraph.estimation.online import DEFAULT_LAG_S, OnlineSmoother  # noqa: E402
+from skygraph.estimation.types import SmootherOptions  # noqa: E402
+from skygraph.frontend.types import FeatureMarker, FrameDetections, HomographyObservation, MarkerDetection, Site, Target  # noqa: E402
+from skygraph.frontend.undistort import undistort_px  # noqa: E402
 from tests.test_smoother import CAMERA, DOWN, _pose, _rot, project  # noqa: E402
 
 FPS = 30.0
@@ -64,16 +64,16 @@ TARGETS_P95_M = 40e-3  # the latency target: p95 per frame
 GROWTH_LIMIT = 1.5  # the latency target: last tenth against the first
 
 
-def _ground_observation(rng, world_T_a, world_T_b, a: int, b: int) -> HomographyObservation:
+def _ground_observation(rng, site_T_a, site_T_b, a: int, b: int) -> HomographyObservation:
     """Ground points (z = 0) at random pixels of frame a that frame b sees too, with
-    GROUND_SIGMA_PX noise, as frontend.homography reports them."""
+    GROUND_SIGMA_PX noise, as skygraph.frontend.homography reports them."""
     K, n = CAMERA.camera_matrix, GROUND_PAIRS
     pixels = np.c_[rng.uniform(0, CAMERA.width_px - 1, 4 * n), rng.uniform(0, CAMERA.height_px - 1, 4 * n)]
-    rays = world_T_a[:3, :3] @ np.linalg.solve(K, np.c_[undistort_px(CAMERA, pixels), np.ones(len(pixels))].T)
-    ground = world_T_a[:3, 3] + (-world_T_a[2, 3] / rays[2])[:, None] * rays.T
-    b_T_world = np.linalg.inv(world_T_b)
-    rvec, _ = cv2.Rodrigues(b_T_world[:3, :3])
-    in_b, _ = cv2.projectPoints(ground, rvec, b_T_world[:3, 3], K, CAMERA.dist_coeffs)
+    rays = site_T_a[:3, :3] @ np.linalg.solve(K, np.c_[undistort_px(CAMERA, pixels), np.ones(len(pixels))].T)
+    ground = site_T_a[:3, 3] + (-site_T_a[2, 3] / rays[2])[:, None] * rays.T
+    b_T_site = np.linalg.inv(site_T_b)
+    rvec, _ = cv2.Rodrigues(b_T_site[:3, :3])
+    in_b, _ = cv2.projectPoints(ground, rvec, b_T_site[:3, 3], K, CAMERA.dist_coeffs)
     in_b = in_b.reshape(-1, 2)
     inside = np.all((in_b >= 0) & (in_b <= [CAMERA.width_px - 1, CAMERA.height_px - 1]), axis=1)
     pa = pixels[inside][:n] + rng.normal(0, GROUND_SIGMA_PX, (n, 2))
@@ -83,7 +83,7 @@ def _ground_observation(rng, world_T_a, world_T_b, a: int, b: int) -> Homography
 
 
 def make_stream(n_frames: int, seed: int = 5):
-    """(frames, site, truth, homographies): truth holds per-frame world_T_cam and
+    """(frames, site, truth, homographies): truth holds per-frame site_T_cam and
     site_t_target, and the true marker poses; homographies maps a frame to those
     ending at it."""
     rng = np.random.default_rng(seed)
@@ -100,7 +100,7 @@ def make_stream(n_frames: int, seed: int = 5):
         t = i / FPS
         centre = np.array([0.8 * np.sin(0.05 * t) + 0.1 * np.sin(0.7 * t), 0.4 * np.cos(0.04 * t), 20.0 + 0.3 * np.sin(0.1 * t)])
         R = _rot("z", 0.08 * np.sin(0.03 * t)) @ DOWN @ _rot("x", 0.03 * np.sin(0.5 * t)) @ _rot("y", 0.02 * np.cos(0.4 * t))
-        world_T_cam = _pose(R, centre)
+        site_T_cam = _pose(R, centre)
         # Passes along x, forward then in reverse as rollers drive, slowing smoothly
         # into each reversal (top speed 0.63 m/s).
         along = 4.0 * np.sin(2 * np.pi * t / PASS_PERIOD_S)
@@ -112,11 +112,11 @@ def make_stream(n_frames: int, seed: int = 5):
         features = {m: T for m, T in true_markers.items() if not blind or m in BLIND_KEPT_IDS}
         markers = []
         for marker_id, pose in [*features.items(), *([] if hidden else [(TARGET_ID, target_pose)])]:
-            corners = project(CAMERA, world_T_cam, pose, 0.5)
+            corners = project(CAMERA, site_T_cam, pose, 0.5)
             if corners is not None:
                 markers.append(MarkerDetection(marker_id, corners + rng.normal(0, PIXEL_SIGMA_PX, corners.shape)))
         frames.append(FrameDetections(i, int(round(t * 1e9)), tuple(markers)))
-        cams[i], path[i] = world_T_cam, site_t_target
+        cams[i], path[i] = site_T_cam, site_t_target
     homographies: dict[int, list[HomographyObservation]] = {}
     key = None
     for i in range(1, n_frames):
@@ -129,7 +129,7 @@ def make_stream(n_frames: int, seed: int = 5):
             key = None  # the stretch closed on a frame PnP fixes
         elif i - key >= KEYFRAME_INTERVAL_FRAMES:
             key = i
-    return frames, site, {"world_T_cam": cams, "site_t_target": path, "markers": true_markers}, homographies
+    return frames, site, {"site_T_cam": cams, "site_t_target": path, "markers": true_markers}, homographies
 
 
 def _summary_ms(values_s: np.ndarray) -> dict:
@@ -158,7 +158,7 @@ def run(frames, site, truth, homographies, lag_s) -> dict:
     updated = {f for f, _ in result.frame_latency_s}
     cpu_updated = np.array([c for frame, c in zip(frames, cpu_s) if frame.frame in updated])
     latency = _summary_ms(np.array([s for _, s in result.frame_latency_s]))
-    cam = np.array([np.linalg.norm(c.site_t_cam - truth["world_T_cam"][c.frame][:3, 3]) for c in result.cameras])
+    cam = np.array([np.linalg.norm(c.site_t_cam - truth["site_T_cam"][c.frame][:3, 3]) for c in result.cameras])
     states = [s for track in result.targets for s in track.states]
     target = np.array([np.linalg.norm(s.site_t_target[:2] - truth["site_t_target"][s.frame][:2]) for s in states if s.observed])
     bridged = np.array([np.linalg.norm(s.site_t_target[:2] - truth["site_t_target"][s.frame][:2]) for s in states if not s.observed])

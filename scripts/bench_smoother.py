@@ -4,24 +4,24 @@
 
 1. Cost of one linearisation per marker corner, for the ways GTSAM can project
    a corner of a moving marker through Cal3DS2:
-   - bearing_range (chosen): GenericProjectionFactorCal3DS2 on a world corner
+   - bearing_range (chosen): GenericProjectionFactorCal3DS2 on a site corner
      point + BearingRangeFactor3D tying it to the marker pose;
    - reference_frame: the same, tied by ReferenceFrameFactorPoint3Pose3 to a
      shared local-corner variable (what the ticket suggested);
    - planar_projection: PlanarProjectionFactor3 (inverse planar marker pose,
      camera as its offset, calibration variable), one factor per corner;
-   - custom: a Python CustomFactor projecting world_T_marker * corner.
+   - custom: a Python CustomFactor projecting site_T_marker * corner.
 2. Scaling with flight length on a long synthetic observation stream
    (tests/test_smoother.py's generator: a drone hovering at 20 m over 6 feature
    markers, a roller weaving in place so that every frame carries the same
    observations): the smoother's stages run as smooth() runs them, CPU and wall
    time of each, per frame, and as ratios of the longest flight's per-frame
    cost to the shortest's (1 = linear in flight length); the nested-dissection
-   ordering (estimation.ordering) against COLAMD and plain time order (one
+   ordering (skygraph.estimation.ordering) against COLAMD and plain time order (one
    elimination, one LM iteration, the largest clique); the covariance
-   recursion (estimation.covariance) against gtsam.Marginals queried for the
+   recursion (skygraph.estimation.covariance) against gtsam.Marginals queried for the
    same keys, its speedup and the relative error of every std. The longest
-   flight also runs smooth() end to end (chunked, estimation.chunking), with
+   flight also runs smooth() end to end (chunked, skygraph.estimation.chunking), with
    its chunk workers forked beside the solve and again inline, and is
    compared with the whole-flight solve: estimates apart in sigmas, std ratios.
 
@@ -46,9 +46,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from estimation import factors, graph as graphs, keys, noise, ordering  # noqa: E402
-from estimation import smoother  # noqa: E402
-from estimation.types import SmootherOptions  # noqa: E402
+from skygraph.estimation import factors, graph as graphs, keys, noise, ordering  # noqa: E402
+from skygraph.estimation import smoother  # noqa: E402
+from skygraph.estimation.types import SmootherOptions  # noqa: E402
 from tests.test_smoother import CAMERA, make_flight  # noqa: E402
 
 CAL = factors.cal3ds2(CAMERA)
@@ -73,9 +73,9 @@ def _bearing_range(cams, markers):
         graph.push_back(factors.rigid_corners(keys.target_pose_key(0, i), corner_keys, 0.5))
         camera = gtsam.PinholeCameraCal3DS2(cam, CAL)
         for key, c in zip(corner_keys, local):
-            world = marker.transformFrom(c)
-            values.insert(key, world)
-            graph.add(gtsam.GenericProjectionFactorCal3DS2(camera.project(world), PIXEL, keys.camera_key(i), key, CAL))
+            site_point = marker.transformFrom(c)
+            values.insert(key, site_point)
+            graph.add(gtsam.GenericProjectionFactorCal3DS2(camera.project(site_point), PIXEL, keys.camera_key(i), key, CAL))
     return graph, values
 
 
@@ -93,10 +93,10 @@ def _reference_frame(cams, markers):
         camera = gtsam.PinholeCameraCal3DS2(cam, CAL)
         for k, c in enumerate(local):
             key = keys.target_corner_key(0, i, k)
-            world = marker.transformFrom(c)
-            values.insert(key, world)
+            site_point = marker.transformFrom(c)
+            values.insert(key, site_point)
             graph.add(gtsam.ReferenceFrameFactorPoint3Pose3(q[k], keys.target_pose_key(0, i), key, tie))
-            graph.add(gtsam.GenericProjectionFactorCal3DS2(camera.project(world), PIXEL, keys.camera_key(i), key, CAL))
+            graph.add(gtsam.GenericProjectionFactorCal3DS2(camera.project(site_point), PIXEL, keys.camera_key(i), key, CAL))
     return graph, values
 
 
@@ -212,7 +212,7 @@ def _flight(n_frames: int):
 
 
 def _accuracy(result, flight) -> dict:
-    cam = np.array([c.site_t_cam - flight.world_T_cam[c.frame][:3, 3] for c in result.cameras])
+    cam = np.array([c.site_t_cam - flight.site_T_cam[c.frame][:3, 3] for c in result.cameras])
     target = np.array([s.site_t_target - flight.target_path[s.frame] for s in result.targets[0].states]) \
         if result.targets else np.zeros((0, 3))
     features = np.array([f.site_t_marker - flight.true_markers[f.marker_id][:3, 3] for f in result.features])
@@ -322,7 +322,7 @@ def _whole_states(problem, values, covariances) -> dict:
     from the whole-flight solve, by frame."""
     def position_std(key):
         pose = values.atPose3(key)
-        return pose.translation(), np.sqrt(np.diag(smoother._translation_cov_world(pose, covariances[key])))
+        return pose.translation(), np.sqrt(np.diag(smoother._translation_cov_site(pose, covariances[key])))
 
     cameras = {f: position_std(keys.camera_key(f)) for f in problem.camera_frames}
     t = min(problem.target_frames) if problem.target_frames else None

@@ -6,11 +6,11 @@ Runs over the same video, one after the other (or, with --parallel, all at
 once), each in its own process (wall and CPU seconds of that process, all its
 threads):
 
-1. decode only: datasets.video.iter_frames over every frame (the limit);
+1. decode only: skygraph.datasets.video.iter_frames over every frame (the limit);
 2. the paper's way: decode, then cv2.aruco.ArucoDetector with default
    DetectorParameters on every whole frame (its detections kept);
 3. `skygraph track` as a user runs it (default: predicted-region detection,
-   frontend.roi_detection, in the threaded frame pipeline);
+   skygraph.frontend.roi_detection, in the threaded frame pipeline);
 4. `skygraph track --params paper_params.yaml`: the same fast frontend with
    OpenCV's default DetectorParameters (no corner refinement), so its corners
    are the paper's, found in predicted regions;
@@ -21,7 +21,7 @@ markers and the target) whose four true corners project inside the image is
 expected; a detection of its id within 3 px of its true centre counts. Corner
 RMS is over the expected markers each run found (and, for the pairs compared,
 over the markers both found). The true corners come from rebuilding the same
-flight (datasets.paving.simulate_paving with the simulate options below; no
+flight (skygraph.datasets.paving.simulate_paving with the simulate options below; no
 rendering) and projecting with the true camera.
 
 The flight is simulated once into results/_scratch/bench_track/flight
@@ -49,7 +49,7 @@ MATCH_PX = 3.0
 
 _DECODE_ONLY = """
 import sys
-from datasets.video import iter_frames
+from skygraph.datasets.video import iter_frames
 n = 0
 for frame in iter_frames(sys.argv[1]):
     n += 1
@@ -59,7 +59,7 @@ print(n)
 _PAPER = """
 import json, sys
 import cv2
-from datasets.video import iter_frames
+from skygraph.datasets.video import iter_frames
 detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, sys.argv[2])),
                                    cv2.aruco.DetectorParameters())
 rows = []
@@ -118,9 +118,9 @@ def simulate(flight: Path, options: dict) -> None:
 
 def truth_corners(frames: int, options: dict):
     """{frame: {marker_id: 4x2 true corners}} of the site markers wholly in view."""
-    from datasets.paving import simulate_paving
-    from datasets.scene import invert, marker_corners_world
-    from skygraph.simulate import paving_config, parse_noise
+    from skygraph.datasets.paving import simulate_paving
+    from skygraph.datasets.scene import invert, marker_corners_site
+    from skygraph.paving.simulate import paving_config, parse_noise
 
     config = paving_config(seed=options["seed"], frames=options["frames"], width_px=options["width"],
                            follow=options["follow"], degradations=parse_noise(options["noise"]))
@@ -128,15 +128,15 @@ def truth_corners(frames: int, options: dict):
     camera = flight.camera
     out = {}
     for frame in range(min(frames, flight.frames)):
-        cam_T_world = invert(flight.world_T_cam[frame])
-        worlds = {m.marker_id: m.corners_world() for m in flight.markers}
-        worlds.update({t.marker_id: marker_corners_world(t.world_T_marker(frame), t.marker_size_m)
+        cam_T_site = invert(flight.site_T_cam[frame])
+        corners_by_id = {m.marker_id: m.corners_site() for m in flight.markers}
+        corners_by_id.update({t.marker_id: marker_corners_site(t.site_T_marker(frame), t.marker_size_m)
                        for t in flight.targets})
         seen = {}
-        for marker_id, corners in worlds.items():
-            if np.any(camera.depth(corners, cam_T_world) <= 0):
+        for marker_id, corners in corners_by_id.items():
+            if np.any(camera.depth(corners, cam_T_site) <= 0):
                 continue
-            uv = camera.project(corners, cam_T_world)
+            uv = camera.project(corners, cam_T_site)
             if np.all(uv >= 0) and np.all(uv[:, 0] <= camera.width_px - 1) and np.all(uv[:, 1] <= camera.height_px - 1):
                 seen[marker_id] = uv
         out[frame] = seen
@@ -145,7 +145,7 @@ def truth_corners(frames: int, options: dict):
 
 def track_detections(mcap: Path) -> dict:
     """{frame: {id: 4x2}} from run.mcap's /diagnostics/frame."""
-    from skygraph.replay import iter_decoded
+    from skygraph.logs.replay import iter_decoded
 
     out = {}
     for message in iter_decoded(mcap, ["/diagnostics/frame"]):
@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     flight = args.flight.resolve()
     if not (flight / "video.mp4").is_file() or not (flight / "truth/simulation.json").is_file():
         simulate(flight, options)
-    from datasets.video import probe_video
+    from skygraph.datasets.video import probe_video
     from skygraph.config import load_site
 
     video = flight / "video.mp4"

@@ -220,7 +220,7 @@ def check_with_mcap_core(modules: Path, logs: list[Path]) -> list[dict]:
 
 def expected_rows(log: Path) -> dict[str, int]:
     """Rows Rerun should make per topic: one per message, one per transform of a FrameTransforms."""
-    from skygraph.replay import iter_decoded
+    from skygraph.logs.replay import iter_decoded
 
     rows: Counter[str] = Counter()
     for m in iter_decoded(log):
@@ -273,7 +273,7 @@ def scene_contents(log: Path) -> dict[str, dict]:
     1 sigma per corner) and the range of their 1-sigma semi-axes, metres."""
     import json as _json
 
-    from skygraph.replay import iter_decoded
+    from skygraph.logs.replay import iter_decoded
 
     scenes: dict[str, dict] = {}
     last: dict[str, object] = {}
@@ -302,7 +302,7 @@ GENERATED = ("skygraph simulate parking --width 960 --frames 12, parked with --m
 def generate(out: Path) -> list[Path]:
     """Fresh park and demo logs in `out` from the installed skygraph."""
     def cli(*args: str) -> None:
-        result = subprocess.run([sys.executable, "-m", "skygraph.cli", *args], capture_output=True, text=True)
+        result = subprocess.run([sys.executable, "-m", "skygraph", *args], capture_output=True, text=True)
         if result.returncode != 0:
             raise SystemExit(f"check_logs: skygraph {' '.join(args)} failed: {result.stderr.strip()[-2000:]}")
 

@@ -26,7 +26,7 @@ method, and would only add the same cost to every run.
 
 The smoother's feature-marker positions are compared with the truth
 (truth/site_true.yaml) beside the survey's (site.yaml) when the smoother's
-output directory has a features.csv (`marker_id,x,y,z`, as skygraph.report_data
+output directory has a features.csv (`marker_id,x,y,z`, as skygraph.report.track_data
 reads it); the survey's errors are reported either way.
 
 Writes --out (results/compare_methods.json): settings, per case and method the
@@ -56,7 +56,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from estimation.metrics import P_1SIGMA, P_2SIGMA, calibration, error_stats, join_by_frame  # noqa: E402
+from skygraph.estimation.metrics import P_1SIGMA, P_2SIGMA, calibration, error_stats, join_by_frame  # noqa: E402
 from skygraph.config import load_site  # noqa: E402
 from skygraph.evaluate import VISIBILITY_COLUMNS, evaluate_dirs  # noqa: E402
 from skygraph.outputs import read_csv, read_target_csv, write_json  # noqa: E402
@@ -185,7 +185,7 @@ def run_skygraph(argv: list[str], log_path: Path) -> Step:
     code = code_state()
     started = time.perf_counter()
     with log_path.open("wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "skygraph.cli", *argv], stdout=log, stderr=subprocess.STDOUT,
+        proc = subprocess.Popen([sys.executable, "-m", "skygraph", *argv], stdout=log, stderr=subprocess.STDOUT,
                                 cwd=ROOT)
         try:
             # wait4 rather than wait: the rusage of this child alone, even with --jobs 2.
@@ -793,7 +793,7 @@ def markdown_table(pooled: dict, methods: tuple[Method, ...]) -> str:
 
 def online_available() -> bool:
     """Whether `skygraph track` takes --online (the online smoother)."""
-    help_text = subprocess.run([sys.executable, "-m", "skygraph.cli", "track", "--help"], capture_output=True,
+    help_text = subprocess.run([sys.executable, "-m", "skygraph", "track", "--help"], capture_output=True,
                                text=True, cwd=ROOT, check=False).stdout
     return "--online" in help_text
 

@@ -11,8 +11,8 @@ and the follower brings the drone back over it:
 - yaw: the marker turned 90 deg counter-clockwise from the drone's heading,
 - joint: all three at once.
 
-Responses are measured in the marker's frame (the marker heads along world x,
-so image x at the end is world -y and image y is world -x), as the distance
+Responses are measured in the marker's frame (the marker heads along site x,
+so image x at the end is site -y and image y is site -x), as the distance
 covered towards the marker: 0 at the step, the step size when on top of it.
 Nominal runs are noise-free, their figures measured against the settled value
 with a 2 % band. The disturbed runs add gusts, hover jitter, altitude wander and
@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from datasets.drone import (  # noqa: E402
+from skygraph.datasets.drone import (  # noqa: E402
     DisturbanceConfig,
     DroneState,
     MeasurementNoise,
@@ -79,7 +79,7 @@ def responses(poses: np.ndarray, start: tuple[float, float, float]) -> dict[str,
     """Distance covered towards the marker along each axis, from the poses of a run."""
     px0, py0, yaw0_deg = start
     return {
-        # image x of the final heading is world -y; image y is world -x
+        # image x of the final heading is site -y; image y is site -x
         "x": (py0 - poses[:, 1]) * np.sign(py0) if py0 else -poses[:, 1],
         "y": (px0 - poses[:, 0]) * np.sign(px0) if px0 else -poses[:, 0],
         "yaw": np.degrees(poses[:, 2]) - yaw0_deg,
@@ -89,7 +89,7 @@ def responses(poses: np.ndarray, start: tuple[float, float, float]) -> dict[str,
 def run_step(name: str, config: SimulationConfig, duration_s: float, rng=None):
     start, _ = STEPS[name]
     t = np.arange(0.0, duration_s, 1.0 / FRAME_RATE_HZ)
-    marker = np.zeros((t.size, 3))  # still, at the origin, heading along world x
+    marker = np.zeros((t.size, 3))  # still, at the origin, heading along site x
     initial = DroneState(0.0, start[0], start[1], math.radians(start[2]), config.follower.hold_height_m)
     result = follow_trajectory(marker, t, config, rng, initial=initial)
     return t, responses(result.poses, start), result

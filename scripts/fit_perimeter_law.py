@@ -7,7 +7,7 @@
 samples.csv has a header `height,perimeter_px` (or `height_m,perimeter_px`):
 the camera's distance to the roof marker's plane in metres, and the marker's
 perimeter in undistorted pixels of the video (what `skygraph park` measures).
-The fit is least squares on the perimeters (frontend.vehicle_pose.fit_perimeter_law),
+The fit is least squares on the perimeters (skygraph.frontend.vehicle_pose.fit_perimeter_law),
 R^2 on the perimeters too. The thesis found a = 6978.9, b = 1.012 for its camera
 and marker; an ideal pinhole has a = 4 * marker_size * f_px, b = 1.
 
@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from frontend.vehicle_pose import PerimeterLaw, fit_perimeter_law  # noqa: E402
+from skygraph.frontend.vehicle_pose import PerimeterLaw, fit_perimeter_law  # noqa: E402
 
 THESIS = {"a": 6978.9, "b": 1.012}
 
@@ -61,10 +61,10 @@ def read_samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate_samples(width_px: int, heights_m: list[float], seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
     """(heights above the marker, perimeters, the camera and marker) from single hover frames."""
-    from datasets.parking import ParkingConfig, simulate_parking
-    from frontend.markers import DetectorConfig, MarkerDetector
-    from frontend.vehicle_pose import marker_perimeter_px
-    from skygraph.simulate import camera_model
+    from skygraph.datasets.parking import ParkingConfig, simulate_parking
+    from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+    from skygraph.frontend.vehicle_pose import marker_perimeter_px
+    from skygraph.paving.simulate import camera_model
 
     heights, perimeters = [], []
     camera = None

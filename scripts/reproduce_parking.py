@@ -60,7 +60,7 @@ def _script(name: str):
 cp = _script("compare_parking")
 law_script = _script("fit_perimeter_law")
 
-from frontend.vehicle_pose import fit_perimeter_law  # noqa: E402
+from skygraph.frontend.vehicle_pose import fit_perimeter_law  # noqa: E402
 from skygraph.outputs import write_json  # noqa: E402
 
 BIN_M = 0.20
@@ -97,7 +97,7 @@ def law_part(width_px: int, heights_m: tuple[float, ...], seed: int, cache: Path
         samples = {"height_above_marker_m": heights.tolist(), "perimeter_px": perimeters.tolist(), "info": info}
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps({"key": key, "samples": samples}, indent=1))
-    from datasets.parking import ParkingConfig, simulate_parking
+    from skygraph.datasets.parking import ParkingConfig, simulate_parking
 
     marker_height = simulate_parking(ParkingConfig(seed=seed, width_px=64, frames=1)).vehicle.marker_height_m
     h = np.array(samples["height_above_marker_m"])

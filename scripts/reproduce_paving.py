@@ -67,7 +67,7 @@ def _compare_methods():
 
 cm = _compare_methods()
 
-from frontend.types import FeatureMarker, Site  # noqa: E402
+from skygraph.frontend.types import FeatureMarker, Site  # noqa: E402
 from skygraph.config import load_site, site_to_yaml  # noqa: E402
 from skygraph.outputs import write_json  # noqa: E402
 
@@ -225,11 +225,11 @@ def pass1(flight: Flight, cache_dir: Path, resume: bool):
     --method smoother --full-frame` reads it with the flight's own site.yaml (cached per flight)."""
     import pickle
 
-    from datasets.video import iter_frames, probe_video
-    from frontend.markers import DetectorConfig, MarkerDetector
-    from skygraph.aids import GroundPairing, PairingConfig, homography_config
+    from skygraph.datasets.video import iter_frames, probe_video
+    from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+    from skygraph.paving.aids import GroundPairing, PairingConfig, homography_config
     from skygraph.config import load_camera
-    from skygraph.track import TrackOptions, track_frames
+    from skygraph.paving.track import TrackOptions, track_frames
 
     video_path = flight.directory / "video.mp4"
     stat = video_path.stat()
@@ -262,7 +262,7 @@ def only_known(detections, site: Site):
 
 SOLVE_AS = {"pnp_paper": ("pnp", True, False), "pnp": ("pnp", False, False), "filter": ("filter", False, False),
             "filter_rts": ("filter", False, True), "smoother": ("smoother", False, False)}
-"""Method name -> (skygraph.solve method, the paper's z = 0 plane, RTS pass)."""
+"""Method name -> (skygraph.paving.solve method, the paper's z = 0 plane, RTS pass)."""
 
 
 def cached_solve_record(flight: Flight, run, layout: Layout | None, method, scratch: Path, resume: bool) -> dict:
@@ -284,14 +284,14 @@ def cached_solve_record(flight: Flight, run, layout: Layout | None, method, scra
 
 def solve_record(flight: Flight, run, layout: Layout | None, method) -> dict:
     """One method on one flight's pass 1 with a site variant, scored against the truth:
-    the same skygraph.solve.solve that `skygraph track` calls after its pass 1."""
-    from frontend.pnp import estimate_frame
+    the same skygraph.paving.solve.solve that `skygraph track` calls after its pass 1."""
+    from skygraph.frontend.pnp import estimate_frame
     from skygraph.config import load_camera
     from skygraph.outputs import read_target_csv
-    from skygraph.solve import SolveOptions, SmootherAids, solve
-    from skygraph.track import TrackOptions
+    from skygraph.paving.solve import SolveOptions, SmootherAids, solve
+    from skygraph.paving.track import TrackOptions
 
-    from estimation.metrics import update_rate_hz
+    from skygraph.estimation.metrics import update_rate_hz
 
     camera = load_camera(flight.directory / "camera.yaml")
     site = load_site(flight.directory / "site.yaml") if layout is None else layout.site(flight.directory)

@@ -12,7 +12,7 @@ flight compare_methods rendered, detects its markers once (the same pass 1 as
 `skygraph track`, with its ground homographies), and then, for each of --draws
 surveys drawn anew around the true positions (site_true.yaml) with the flight's
 sigma, solves every method on the same detections through the same code
-`skygraph track` runs (frontend.pnp.estimate_frame, skygraph.solve.solve).
+`skygraph track` runs (skygraph.frontend.pnp.estimate_frame, skygraph.paving.solve.solve).
 
 Writes --out (results/survey_draws.json): per mode (hover, follow) and method the
 pooled horizontal error percentiles, the 1/2-sigma containment, the p95 ratios to
@@ -38,13 +38,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from estimation.metrics import calibration  # noqa: E402
-from frontend.pnp import estimate_frame  # noqa: E402
-from frontend.types import FeatureMarker, Site  # noqa: E402
+from skygraph.estimation.metrics import calibration  # noqa: E402
+from skygraph.frontend.pnp import estimate_frame  # noqa: E402
+from skygraph.frontend.types import FeatureMarker, Site  # noqa: E402
 from skygraph.config import load_camera, load_site  # noqa: E402
 from skygraph.outputs import read_target_csv  # noqa: E402
-from skygraph.solve import SolveOptions, SmootherAids, solve  # noqa: E402
-from skygraph.track import TrackOptions, track_frames  # noqa: E402
+from skygraph.paving.solve import SolveOptions, SmootherAids, solve  # noqa: E402
+from skygraph.paving.track import TrackOptions, track_frames  # noqa: E402
 
 SCRATCH = ROOT / "results" / "_scratch" / "compare_methods"
 CACHE = ROOT / "results" / "_scratch" / "survey_draws"
@@ -52,7 +52,7 @@ CASES = tuple(f"{mode}_{h}m" for mode in ("hover", "follow") for h in (13, 18, 2
 
 
 def methods(refine_intrinsics: bool) -> dict[str, tuple[str, SolveOptions]]:
-    from estimation.types import SmootherOptions
+    from skygraph.estimation.types import SmootherOptions
 
     smoother = SmootherOptions()
     out = {
@@ -71,9 +71,9 @@ def pass1(case: str):
     """The flight's detections, PnP estimates and homographies, as `skygraph track
     --method smoother --full-frame` reads them (cached per case, keyed on the video file;
     a pass 1 cut short by Ctrl-C is never cached)."""
-    from datasets.video import iter_frames, probe_video
-    from frontend.markers import DetectorConfig, MarkerDetector
-    from skygraph.aids import GroundPairing, PairingConfig, homography_config
+    from skygraph.datasets.video import iter_frames, probe_video
+    from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+    from skygraph.paving.aids import GroundPairing, PairingConfig, homography_config
 
     flight = SCRATCH / case / "flight"
     video_path = flight / "video.mp4"

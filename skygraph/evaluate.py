@@ -1,10 +1,10 @@
 """Comparing a `track` or `park` output directory with the ground truth of `simulate`.
 
 Paving: reads every target CSV present in both directories, and camera.csv,
-through `skygraph.outputs`; computes `estimation.metrics`. Parking (a truth
+through `skygraph.outputs`; computes `skygraph.estimation.metrics`. Parking (a truth
 directory with vehicle.csv and spots.csv): reads spots.csv, distances.csv,
 vehicle.csv (and camera.csv) of the estimate, the truth's spots.csv,
-vehicle.csv and spot_visibility.csv; computes `estimation.parking_metrics`,
+vehicle.csv and spot_visibility.csv; computes `skygraph.estimation.parking_metrics`,
 the parking thesis's Table 3.1 and more. Either way, formats the table that
 `skygraph evaluate` prints and the dictionary it writes as metrics.json.
 
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from estimation.metrics import CameraMetrics, TargetMetrics, evaluate_camera, evaluate_target
-from estimation.parking_metrics import (
+from skygraph.estimation.metrics import CameraMetrics, TargetMetrics, evaluate_camera, evaluate_target
+from skygraph.estimation.parking_metrics import (
     DEFAULT_TOLERANCE_M, THESIS_TABLE_3_1, DistanceTable, ParkingMetrics, SpotTable, VehicleTable, VisibilityTable,
     evaluate_parking,
 )

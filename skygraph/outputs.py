@@ -120,36 +120,36 @@ def read_csv(path: str | Path, required: Sequence[str]) -> Table:
 # --- poses -----------------------------------------------------------------
 
 
-def quaternion_xyzw(world_R_cam: np.ndarray) -> np.ndarray:
+def quaternion_xyzw(site_R_cam: np.ndarray) -> np.ndarray:
     """Hamilton quaternion, scalar last, of a rotation matrix (or a stack of them)."""
-    return Rotation.from_matrix(world_R_cam).as_quat()
+    return Rotation.from_matrix(site_R_cam).as_quat()
 
 
 def rotation_from_xyzw(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q).as_matrix()
 
 
-def write_camera_csv(path: str | Path, t_s: np.ndarray, frames: np.ndarray, world_T_cam: np.ndarray) -> None:
+def write_camera_csv(path: str | Path, t_s: np.ndarray, frames: np.ndarray, site_T_cam: np.ndarray) -> None:
     """camera.csv: the camera centre in the site frame and the rotation taking
     OpenCV camera axes (x right, y down, z forward) to site axes."""
-    world_T_cam = np.asarray(world_T_cam).reshape(-1, 4, 4)
-    quats = quaternion_xyzw(world_T_cam[:, :3, :3]) if len(world_T_cam) else np.zeros((0, 4))
+    site_T_cam = np.asarray(site_T_cam).reshape(-1, 4, 4)
+    quats = quaternion_xyzw(site_T_cam[:, :3, :3]) if len(site_T_cam) else np.zeros((0, 4))
     rows = (
-        (float(t), int(f), *world_T_cam[i, :3, 3], *quats[i])
+        (float(t), int(f), *site_T_cam[i, :3, 3], *quats[i])
         for i, (t, f) in enumerate(zip(t_s, frames))
     )
     write_csv(path, CAMERA_COLUMNS, rows)
 
 
 def read_camera_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_s, frames, world_T_cam Nx4x4) from camera.csv."""
+    """(t_s, frames, site_T_cam Nx4x4) from camera.csv."""
     table = read_csv(path, CAMERA_COLUMNS)
     n = len(table)
-    world_T_cam = np.tile(np.eye(4), (n, 1, 1))
+    site_T_cam = np.tile(np.eye(4), (n, 1, 1))
     if n:
-        world_T_cam[:, :3, :3] = rotation_from_xyzw(np.column_stack([table[c] for c in ("qx", "qy", "qz", "qw")]))
-        world_T_cam[:, :3, 3] = np.column_stack([table[c] for c in ("x", "y", "z")])
-    return table["t"], table["frame"].astype(int), world_T_cam
+        site_T_cam[:, :3, :3] = rotation_from_xyzw(np.column_stack([table[c] for c in ("qx", "qy", "qz", "qw")]))
+        site_T_cam[:, :3, 3] = np.column_stack([table[c] for c in ("x", "y", "z")])
+    return table["t"], table["frame"].astype(int), site_T_cam
 
 
 def write_target_csv(path: str | Path, t_s, frames, site_t_target, std_m=None) -> None:
@@ -167,15 +167,15 @@ def read_target_csv(path: str | Path) -> Table:
     return read_csv(path, TRUTH_TARGET_COLUMNS)
 
 
-def write_tum(path: str | Path, t_s, site_t_target, world_q_xyzw=None) -> None:
+def write_tum(path: str | Path, t_s, site_t_target, site_q_xyzw=None) -> None:
     """TUM trajectory format (evo): `timestamp tx ty tz qx qy qz qw`, space separated.
     A marker centre without orientation gets the identity quaternion."""
     site_t_target = np.asarray(site_t_target, dtype=float).reshape(-1, 3)
-    if world_q_xyzw is None:
-        world_q_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (len(site_t_target), 1))
+    if site_q_xyzw is None:
+        site_q_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (len(site_t_target), 1))
     lines = [
         " ".join(f"{v:.9f}" if i == 0 else f"{v:.6f}" for i, v in enumerate((float(t), *p, *q)))
-        for t, p, q in zip(t_s, site_t_target, world_q_xyzw)
+        for t, p, q in zip(t_s, site_t_target, site_q_xyzw)
     ]
     atomic_write_text(path, "".join(line + "\n" for line in lines))
 
@@ -188,7 +188,7 @@ def write_features_csv(path: str | Path, features) -> None:
     """features.csv: each feature marker as the smoother estimates it from the whole
     flight (centre in the site frame, yaw in radians from east, 1-sigma per axis,
     empty when unknown) beside the surveyed centre it was given; `features` are
-    estimation.types.FeatureState."""
+    skygraph.estimation.types.FeatureState."""
     rows = []
     for f in features:
         std = np.full(3, np.nan) if f.cov_site_t_marker is None else np.sqrt(np.diag(f.cov_site_t_marker))

@@ -77,7 +77,7 @@ def test_the_console_script_gives_the_same_answer(name, fixtures, tmp_path):
     """The real process, not skygraph.cli.main in this one: nothing else reaches stderr's last line."""
     case = CASES[name]
     argv, named = case.build(fixtures, tmp_path)
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", case.command, *argv], capture_output=True,
+    done = subprocess.run([sys.executable, "-m", "skygraph", case.command, *argv], capture_output=True,
                           text=True, timeout=120)
     assert "Traceback" not in done.stderr
     if case.expect == "error":
@@ -176,7 +176,7 @@ def test_vehicle_parser_raises_nothing_but_config_error(tmp_path, data):
                                                "detectInvertedMarker", "polygonalApproxAccuracyRate", "typo"]),
                               _scalars, max_size=4))
 def test_detector_config_parser_raises_nothing_but_config_error(tmp_path, params):
-    from skygraph.detector_config import load_detector_config
+    from skygraph.config.detector import load_detector_config
 
     path = tmp_path / "detector.yaml"
     path.write_text(_dump(params), encoding="utf-8")

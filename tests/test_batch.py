@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from skygraph.batch import FlightJob, prepare_flight, run_flight
+from skygraph.paving.batch import FlightJob, prepare_flight, run_flight
 from skygraph.cli import main
 from skygraph.errors import ConfigError
 
@@ -145,7 +145,7 @@ def test_bad_arguments_give_one_line_errors(flights, tmp_path, capsys, extra, pr
 def test_the_console_script_exits_2_with_one_line_on_bad_arguments(flights, tmp_path):
     import subprocess
 
-    run = subprocess.run([sys.executable, "-m", "skygraph.cli", "batch", str(flights["north"]), "--out",
+    run = subprocess.run([sys.executable, "-m", "skygraph", "batch", str(flights["north"]), "--out",
                           str(tmp_path / "runs"), "--workers", "-1"], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines()[-1] == ("skygraph: error: --workers: expected a positive number of "
@@ -237,7 +237,7 @@ def test_run_flight_returns_the_flights_error_instead_of_raising(flights, tmp_pa
 
 
 def test_a_bug_in_one_flight_is_a_failed_result_with_its_traceback_logged(flights, tmp_path, monkeypatch):
-    from skygraph import cmd_track
+    from skygraph.cli import track as cmd_track
 
     def broken(args):
         raise RuntimeError("solver exploded")

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from frontend.calibration import (
+from skygraph.frontend.calibration import (
     CalibrationOptions,
     CharucoGeometry,
     ChessboardGeometry,

@@ -1,4 +1,4 @@
-"""A long flight solved in overlapping chunks (estimation.chunking) against the same
+"""A long flight solved in overlapping chunks (skygraph.estimation.chunking) against the same
 flight solved whole: the estimates agree to a small fraction of their sigma and the
 stds stay honest. Short chunks (tens of frames) keep the tests fast; the flights are
 tests/test_smoother.py's (OpenCV's own projection, seeded pixel and survey noise)."""
@@ -10,10 +10,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from estimation.chunking import plan_chunks
-from estimation.smoother import smooth
-from estimation.types import CONVERGED, DEGENERATE, SmootherOptions
-from frontend.types import CameraModel, MarkerDetection
+from skygraph.estimation.chunking import plan_chunks
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import CONVERGED, DEGENERATE, SmootherOptions
+from skygraph.frontend.types import CameraModel, MarkerDetection
 from tests.test_smoother import CAMERA, _without_target, make_flight
 
 WHOLE = SmootherOptions(pixel_sigma_px=0.3, chunk_frames=None)
@@ -64,7 +64,7 @@ def test_flight_within_one_chunk_is_solved_whole(rng):
     whole = smooth(flight.frames, flight.site, CAMERA, WHOLE)
     assert chunked.reason == whole.reason and "chunks" not in chunked.reason
     for a, b in zip(whole.cameras, chunked.cameras):
-        np.testing.assert_array_equal(a.world_T_cam, b.world_T_cam)
+        np.testing.assert_array_equal(a.site_T_cam, b.site_T_cam)
 
 
 def test_chunk_length_must_exceed_twice_the_overlap():
@@ -230,7 +230,7 @@ def test_reports_in_forked_children_equal_the_inline_ones_to_the_bit(surveyed_fl
     assert forked.iterations == inline.iterations and forked.final_error == inline.final_error
     for a, b in zip(forked.cameras, inline.cameras, strict=True):
         assert a.frame == b.frame and a.reprojection_rms_px == b.reprojection_rms_px
-        np.testing.assert_array_equal(a.world_T_cam, b.world_T_cam)
+        np.testing.assert_array_equal(a.site_T_cam, b.site_T_cam)
         np.testing.assert_array_equal(a.covariance, b.covariance)
     for a, b in zip(forked.target("roller1").states, inline.target("roller1").states, strict=True):
         np.testing.assert_array_equal(a.site_t_target, b.site_t_target)
@@ -245,7 +245,7 @@ def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveye
     _expected_carry predicts; a wrong prediction would cost a second build. Checked
     on each hand-over of a flight, the calibration refined or not, and with the
     roller unseen across the second hand-over."""
-    from estimation import chunking
+    from skygraph.estimation import chunking
 
     options = replace(CHUNKED, refine_intrinsics=refine)
     frames = _without_target(surveyed_flight.frames, 45, 60)
@@ -270,7 +270,7 @@ def test_a_worker_killed_midway_leaves_its_work_to_the_parent(surveyed_flight, m
     the hand-over marginal: the parent reports that chunk itself, the same answer."""
     import os
 
-    from estimation import chunking
+    from skygraph.estimation import chunking
 
     parent = os.getpid()
     report = chunking._report_chunk
@@ -290,7 +290,7 @@ def test_a_worker_killed_midway_leaves_its_work_to_the_parent(surveyed_flight, m
 
 
 def _fork_allowed(queue) -> None:
-    from estimation.chunking import _parallel_reports
+    from skygraph.estimation.chunking import _parallel_reports
 
     queue.put(_parallel_reports(None))
 

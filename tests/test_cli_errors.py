@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SKYGRAPH = [sys.executable, "-m", "skygraph.cli"]
+SKYGRAPH = [sys.executable, "-m", "skygraph"]
 
 
 def run(*argv, cwd):
@@ -27,7 +27,7 @@ def assert_one_line_error(result, *fragments):
 
 @pytest.fixture
 def camera_yaml(tmp_path):
-    from frontend.types import CameraModel
+    from skygraph.frontend.types import CameraModel
     from skygraph.config import save_camera
 
     path = tmp_path / "camera.yaml"

@@ -194,7 +194,7 @@ def test_bad_input_gives_one_line_error_and_exit_2(realdata, tmp_path, capsys, c
 def test_console_script_reports_an_unreadable_video_in_one_line(tmp_path):
     video = tmp_path / "flight.mp4"
     video.write_bytes(b"\x00" * 2048)
-    result = subprocess.run([sys.executable, "-m", "skygraph.cli", "detect", str(video), "--dictionary", "DICT_6X6_250"],
+    result = subprocess.run([sys.executable, "-m", "skygraph", "detect", str(video), "--dictionary", "DICT_6X6_250"],
                             capture_output=True, text=True, timeout=60, cwd=Path(__file__).parents[1])
     assert result.returncode == 2
     assert result.stderr.strip().splitlines()[-1].startswith(f"skygraph: error: {video}: ")
@@ -202,7 +202,7 @@ def test_console_script_reports_an_unreadable_video_in_one_line(tmp_path):
 
 
 def test_params_files_read_as_opencvs_readDetectorParameters_reads_them(realdata):
-    from skygraph.detector_config import load_detector_config
+    from skygraph.config.detector import load_detector_config
 
     path = realdata / "aruco_opencv_tutorial" / "detector_params.yml"
     ours = load_detector_config(path)
@@ -216,7 +216,7 @@ def test_params_files_read_as_opencvs_readDetectorParameters_reads_them(realdata
 
 
 def test_params_in_filestorage_yaml_xml_and_plain_yaml_agree(tmp_path):
-    from skygraph.detector_config import load_detector_config
+    from skygraph.config.detector import load_detector_config
 
     params = cv2.aruco.DetectorParameters()
     params.minMarkerPerimeterRate = 0.01

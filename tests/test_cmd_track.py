@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-import skygraph.track
-from frontend.pnp import rvec_tvec_from_world_T_cam
-from frontend.types import CameraModel, FeatureMarker, Site, Target
+import skygraph.paving.track
+from skygraph.frontend.pnp import rvec_tvec_from_site_T_cam
+from skygraph.frontend.types import CameraModel, FeatureMarker, Site, Target
 from skygraph.cli import main
 from skygraph.config import save_camera, site_to_yaml
 from skygraph.outputs import read_camera_csv, read_target_csv
@@ -33,16 +33,16 @@ THREE_MARKER_FRAME = 7  # only three feature markers are visible
 
 
 def _nadir(x: float, y: float) -> np.ndarray:
-    world_T_cam = np.eye(4)
-    world_T_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # image right = east, image down = south
-    world_T_cam[:3, 3] = [x, y, ALTITUDE_M]
-    return world_T_cam
+    site_T_cam = np.eye(4)
+    site_T_cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # image right = east, image down = south
+    site_T_cam[:3, 3] = [x, y, ALTITUDE_M]
+    return site_T_cam
 
 
-def _render(world_T_cam: np.ndarray, markers: dict[int, list[float]]) -> np.ndarray:
+def _render(site_T_cam: np.ndarray, markers: dict[int, list[float]]) -> np.ndarray:
     """Grey ground with flat markers (a white quiet zone round each), pinhole camera, no blur."""
     frame = np.full((HEIGHT, WIDTH), 110.0)
-    rvec, tvec = rvec_tvec_from_world_T_cam(world_T_cam)
+    rvec, tvec = rvec_tvec_from_site_T_cam(site_T_cam)
     bits_px, margin_px = 60, 12
     for marker_id, centre in markers.items():
         tile = cv2.copyMakeBorder(cv2.aruco.generateImageMarker(DICTIONARY, marker_id, bits_px),
@@ -106,9 +106,9 @@ def test_track_pnp_writes_contract_files_with_centimetre_targets(flight, tmp_pat
     assert horizontal.max() < 0.01
     assert np.allclose(roller["z"], ROLLER_HEIGHT_M)
 
-    _, frames, world_T_cam = read_camera_csv(out / "camera.csv")
+    _, frames, site_T_cam = read_camera_csv(out / "camera.csv")
     assert frames.tolist() == [f for f in range(N_FRAMES) if f != THREE_MARKER_FRAME]
-    centre_error = [np.linalg.norm(p[:3, 3] - camera_truth(f)[:3, 3]) for f, p in zip(frames, world_T_cam)]
+    centre_error = [np.linalg.norm(p[:3, 3] - camera_truth(f)[:3, 3]) for f, p in zip(frames, site_T_cam)]
     assert max(centre_error) < 0.02
     assert len((out / "roller1.tum").read_text().splitlines()) == len(expected_frames)
     assert (out / "run.mcap").is_file()
@@ -137,14 +137,14 @@ def test_track_plane_z0_pushes_the_roller_away_from_the_nadir(flight, tmp_path):
 
 
 def test_interrupted_track_writes_partial_outputs_and_exits_130(flight, tmp_path, monkeypatch):
-    real = skygraph.track.estimate_frame
+    real = skygraph.paving.track.estimate_frame
 
     def interrupt_at_frame_4(detections, *args, **kwargs):
         if detections.frame == 4:
             raise KeyboardInterrupt
         return real(detections, *args, **kwargs)
 
-    monkeypatch.setattr(skygraph.track, "estimate_frame", interrupt_at_frame_4)
+    monkeypatch.setattr(skygraph.paving.track, "estimate_frame", interrupt_at_frame_4)
     out = tmp_path / "partial"
     assert _track(flight, out) == 130
     summary = json.loads((out / "summary.json").read_text())

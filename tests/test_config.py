@@ -7,7 +7,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from frontend.types import CameraModel
+from skygraph.frontend.types import CameraModel
 from skygraph.config import load_camera, load_site, load_vehicle, save_camera, site_to_yaml
 from skygraph.errors import ConfigError
 

@@ -1,4 +1,4 @@
-"""Edge refinement of marker corners (frontend.corners): on rendered flights,
+"""Edge refinement of marker corners (skygraph.frontend.corners): on rendered flights,
 whose corners are exact to ~0.005 px, the corners are unbiased where
 cornerSubPix pulls them inwards; on real ChArUco photos they fit the board
 better; occluded and cut-off sides fall back."""
@@ -12,15 +12,15 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.paving import dji_4k_camera
-from datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure
-from datasets.scene import (
-    NADIR_R, ImageTexture, Scene, Surface, flat_pose, fractal_noise, marker_corners_world, marker_surface, pose, rot_x,
+from skygraph.datasets.paving import dji_4k_camera
+from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure
+from skygraph.datasets.scene import (
+    NADIR_R, ImageTexture, Scene, Surface, flat_pose, fractal_noise, marker_corners_site, marker_surface, pose, rot_x,
     rot_y, rot_z,
 )
-from frontend.corners import refine_corners_on_edges, refine_markers_on_edges
-from frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector
-from frontend.types import CameraModel, diagonal_intersection
+from skygraph.frontend.corners import refine_corners_on_edges, refine_markers_on_edges
+from skygraph.frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector
+from skygraph.frontend.types import CameraModel, diagonal_intersection
 
 DICTIONARY = "DICT_6X6_250"
 CELLS = 8  # 6x6 bits and the black border
@@ -50,31 +50,31 @@ def _flight_frame(renderer: PlanarRenderer, rng, marker_px: float, degradations=
     camera = renderer.camera
     altitude = 10.0
     size = marker_px * altitude / camera.camera_matrix[0, 0]
-    world_R_cam = rot_z(rng.uniform(-math.pi, math.pi)) @ NADIR_R @ rot_x(rng.uniform(-0.12, 0.12)) @ rot_y(rng.uniform(-0.12, 0.12))
+    site_R_cam = rot_z(rng.uniform(-math.pi, math.pi)) @ NADIR_R @ rot_x(rng.uniform(-0.12, 0.12)) @ rot_y(rng.uniform(-0.12, 0.12))
     heading = rng.uniform(-math.pi, math.pi)
     velocity = speed_mps * np.array([math.cos(heading), math.sin(heading), 0.0])
 
-    def world_T_cam_at(t_s: float) -> np.ndarray:
-        return pose(world_R_cam, np.array([0.0, 0.0, altitude]) + velocity * t_s)
+    def site_T_cam_at(t_s: float) -> np.ndarray:
+        return pose(site_R_cam, np.array([0.0, 0.0, altitude]) + velocity * t_s)
 
-    world_T_cam = world_T_cam_at(0.0)
+    site_T_cam = site_T_cam_at(0.0)
     ids = rng.choice(250, 12, replace=False)
     markers = []
     for k, (gu, gv) in enumerate(np.stack(np.meshgrid(np.linspace(0.12, 0.88, 4), np.linspace(0.2, 0.8, 3)), -1).reshape(-1, 2)):
         uv = np.array([gu * camera.width_px, gv * camera.height_px]) + rng.uniform(-0.04, 0.04, 2) * camera.width_px
         ray = cv2.undistortPoints(uv.reshape(1, 1, 2), camera.camera_matrix, camera.dist_coeffs).ravel()
-        direction = world_T_cam[:3, :3] @ np.array([ray[0], ray[1], 1.0])
-        ground = world_T_cam[:3, 3] - direction * world_T_cam[2, 3] / direction[2]
+        direction = site_T_cam[:3, :3] @ np.array([ray[0], ray[1], 1.0])
+        ground = site_T_cam[:3, 3] - direction * site_T_cam[2, 3] / direction[2]
         markers.append((int(ids[k]), flat_pose(ground[0], ground[1], 0.0, rng.uniform(-math.pi, math.pi))))
     n = 3000  # 2 cm texels over 60 m
     grey = np.clip(95 + 14 * fractal_noise((n, n), rng, scales_px=(1, 3, 12, 60), weights=(0.45, 0.3, 0.15, 0.1)), 0, 255)
     texture = np.dstack([grey, grey, grey, np.full_like(grey, 255)]).astype(np.uint8)
     surfaces = [Surface("ground", flat_pose(0, 0, 0, 0), 60.0, 60.0, ImageTexture(texture), layer=0, supersample=1)]
     surfaces += [marker_surface(f"m{i}", DICTIONARY, i, size, T) for i, T in markers]
-    linear = render_exposure(renderer, Scene(tuple(surfaces)), world_T_cam_at, 0.0, degradations.exposure_s)
+    linear = render_exposure(renderer, Scene(tuple(surfaces)), site_T_cam_at, 0.0, degradations.exposure_s)
     image = finish_image(linear, degradations, 1.0, rng)
-    cam_T_world = np.linalg.inv(world_T_cam)
-    truth = {i: camera.project(marker_corners_world(T, size), cam_T_world) for i, T in markers}
+    cam_T_site = np.linalg.inv(site_T_cam)
+    truth = {i: camera.project(marker_corners_site(T, size), cam_T_site) for i, T in markers}
     return image, truth
 
 
@@ -146,7 +146,7 @@ def test_band_pixels_ruled_out_row_by_row_are_only_those_the_exact_test_rejects(
     # 70 px markers at 960 px, through the lens (its linear stand-in's error bound
     # matters most there) and without: the corners from every pixel of each band's
     # box, as the fit took them before, are the same.
-    import frontend.corners as corners
+    import skygraph.frontend.corners as corners
 
     image, _ = _flight_frame(renderer, rng, 70)
     found = _detector("none").detect(image).markers
@@ -246,7 +246,7 @@ def test_a_side_cut_by_the_image_border_keeps_its_corners(rng):
 
 
 def test_the_detector_gives_corners_whose_sides_do_not_fit_to_subpix(rng, monkeypatch):
-    import frontend.markers
+    import skygraph.frontend.markers
 
     image, truth = _one_marker(rng)
     subpix = _detector("subpix").detect(image).by_id()[7].corners_px
@@ -257,7 +257,7 @@ def test_the_detector_gives_corners_whose_sides_do_not_fit_to_subpix(rng, monkey
                      for r, start in zip(refine_markers_on_edges(gray, corners, cells_across, camera), corners))
 
     edges = _detector("edges").detect(image).by_id()[7].corners_px
-    monkeypatch.setattr(frontend.markers, "refine_markers_on_edges", two_sides_unfitted)
+    monkeypatch.setattr(skygraph.frontend.markers, "refine_markers_on_edges", two_sides_unfitted)
     mixed = _detector("edges").detect(image).by_id()[7].corners_px
     np.testing.assert_allclose(mixed[1:3], subpix[1:3], atol=1e-4)
     np.testing.assert_array_equal(mixed[[0, 3]], edges[[0, 3]])

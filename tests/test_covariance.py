@@ -1,5 +1,5 @@
 """Marginal covariances by recursion down the Bayes tree of a flight-ordered
-elimination (estimation.covariance, estimation.ordering), against gtsam.Marginals on short
+elimination (skygraph.estimation.covariance, skygraph.estimation.ordering), against gtsam.Marginals on short
 synthetic flights (tests/test_smoother.py's generator, seeded pixel noise)."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimation import covariance, graph as graphs, keys, ordering
-from estimation.smoother import smooth
-from estimation.types import SmootherOptions
+from skygraph.estimation import covariance, graph as graphs, keys, ordering
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import SmootherOptions
 from tests.test_graph_aids import _drone_fixes, ground_observation
 from tests.test_smoother import CAMERA, make_flight
 

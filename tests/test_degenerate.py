@@ -13,11 +13,11 @@ import cv2
 import numpy as np
 import pytest
 
-from frontend.pnp import PnPConfig, estimate_frame
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
-from skygraph.cmd_track import geometry_warnings, weak_geometry
-from skygraph.solve import SmootherAids, SolveOptions, solve
-from skygraph.track import Timing, TrackOptions, TrackRun, summary
+from skygraph.frontend.pnp import PnPConfig, estimate_frame
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
+from skygraph.cli.track import geometry_warnings, weak_geometry
+from skygraph.paving.solve import SmootherAids, SolveOptions, solve
+from skygraph.paving.track import Timing, TrackOptions, TrackRun, summary
 
 FPS = 25.0
 N_FRAMES = 40
@@ -35,12 +35,12 @@ COLLINEAR = range(24, 32)
 """Frames in which only the four markers of one row are seen."""
 
 
-def _corners(world_T_cam: np.ndarray, centre: np.ndarray) -> np.ndarray:
+def _corners(site_T_cam: np.ndarray, centre: np.ndarray) -> np.ndarray:
     half = MARKER_M / 2
     local = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
-    cam_T_world = np.linalg.inv(world_T_cam)
-    rvec, _ = cv2.Rodrigues(cam_T_world[:3, :3])
-    pixels, _ = cv2.projectPoints(local + centre, rvec, cam_T_world[:3, 3], CAMERA.camera_matrix, CAMERA.dist_coeffs)
+    cam_T_site = np.linalg.inv(site_T_cam)
+    rvec, _ = cv2.Rodrigues(cam_T_site[:3, :3])
+    pixels, _ = cv2.projectPoints(local + centre, rvec, cam_T_site[:3, 3], CAMERA.camera_matrix, CAMERA.dist_coeffs)
     return pixels.reshape(4, 2)
 
 
@@ -52,12 +52,12 @@ def _flight(rng, seen=lambda frame: FEATURES):
     frames = []
     for k in range(N_FRAMES):
         t = k / FPS
-        world_T_cam = np.eye(4)
-        world_T_cam[:3, :3], world_T_cam[:3, 3] = DOWN, [0.3 * np.sin(0.5 * t), 0.2 * t, 20.0]
+        site_T_cam = np.eye(4)
+        site_T_cam[:3, :3], site_T_cam[:3, 3] = DOWN, [0.3 * np.sin(0.5 * t), 0.2 * t, 20.0]
         roller = np.array([-4.0 + 1.5 * t, 0.5, 1.1])
-        markers = [MarkerDetection(i, _corners(world_T_cam, p) + rng.normal(0, 0.3, (4, 2)))
+        markers = [MarkerDetection(i, _corners(site_T_cam, p) + rng.normal(0, 0.3, (4, 2)))
                    for i, p in FEATURES.items() if i in seen(k)]
-        markers.append(MarkerDetection(0, _corners(world_T_cam, roller) + rng.normal(0, 0.3, (4, 2))))
+        markers.append(MarkerDetection(0, _corners(site_T_cam, roller) + rng.normal(0, 0.3, (4, 2))))
         frames.append(FrameDetections(k, round(t * 1e9), tuple(markers)))
     return site, tuple(frames)
 
@@ -125,11 +125,11 @@ def test_the_smoother_std_grows_where_the_geometry_is_weak(weak_flight):
 
 def test_markers_a_few_pixels_wide_are_named_as_the_cause(tmp_path):
     flight = tmp_path / "high"
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", "paving", "--out", str(flight),
+    done = subprocess.run([sys.executable, "-m", "skygraph", "simulate", "paving", "--out", str(flight),
                            "--frames", "3", "--width", "640", "--altitude", "60"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     out = tmp_path / "out"
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", "track", str(flight / "video.mp4"), "--camera",
+    done = subprocess.run([sys.executable, "-m", "skygraph", "track", str(flight / "video.mp4"), "--camera",
                            str(flight / "camera.yaml"), "--site", str(flight / "site.yaml"), "--out", str(out),
                            "--no-report"], capture_output=True, text=True)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr

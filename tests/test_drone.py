@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from datasets.drone import (
+from skygraph.datasets.drone import (
     DisturbanceConfig,
     DroneDynamicsConfig,
     DroneState,
@@ -31,7 +31,7 @@ from datasets.drone import (
     sample_disturbance,
     step,
     step_response_metrics,
-    world_T_cam_from_drone,
+    site_T_cam_from_drone,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,7 +96,7 @@ def test_step_rejects_negative_time():
 
 
 def test_nadir_camera_convention():
-    T = world_T_cam_from_drone(DroneState(0.0, 4.0, -2.0, 0.0, 12.0))
+    T = site_T_cam_from_drone(DroneState(0.0, 4.0, -2.0, 0.0, 12.0))
     R = T[:3, :3]
     np.testing.assert_allclose(R[:, 0], [0, -1, 0], atol=1e-12)  # image right = drone's right
     np.testing.assert_allclose(R[:, 1], [-1, 0, 0], atol=1e-12)  # image down = drone's back
@@ -117,7 +117,7 @@ def test_nadir_camera_convention():
 
 
 def test_forward_camera_looks_along_the_heading():
-    T = world_T_cam_from_drone(np.array([0.0, 0.0, math.pi / 2, 5.0]), camera_pitch_down=False)
+    T = site_T_cam_from_drone(np.array([0.0, 0.0, math.pi / 2, 5.0]), camera_pitch_down=False)
     np.testing.assert_allclose(T[:3, 2], [0, 1, 0], atol=1e-12)
     np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-12)
     assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)

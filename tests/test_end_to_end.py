@@ -46,12 +46,12 @@ def horizontal_errors(flight, estimate_dir, target="roller1"):
 def test_simulated_flight_follows_the_contract(flight):
     for name in ("video.mp4", "camera.yaml", "site.yaml", "truth/roller1.csv", "truth/camera.csv", "truth/site_true.yaml"):
         assert (flight / name).is_file(), name
-    t, frames, world_T_cam = read_camera_csv(flight / "truth" / "camera.csv")
+    t, frames, site_T_cam = read_camera_csv(flight / "truth" / "camera.csv")
     assert frames.tolist() == list(range(FRAMES))
     np.testing.assert_allclose(t, frames / 25.0)
     # A nadir camera 18 m up: its optical axis (third column) points down.
-    assert np.all(world_T_cam[:, 2, 2] < -0.99)
-    assert np.allclose(world_T_cam[:, 2, 3], 18.0, atol=0.5)
+    assert np.all(site_T_cam[:, 2, 2] < -0.99)
+    assert np.allclose(site_T_cam[:, 2, 3], 18.0, atol=0.5)
 
 
 def test_pnp_recovers_the_raised_target_within_centimetres(flight, tmp_path):
@@ -86,7 +86,7 @@ def test_evaluate_writes_metrics_for_the_run(flight, tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "skygraph.cli", "demo", "--out", str(tmp_path / "demo"),
+    result = subprocess.run([sys.executable, "-m", "skygraph", "demo", "--out", str(tmp_path / "demo"),
                              "--frames", "8", "--width", "640"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "comparison" in result.stdout

@@ -1,4 +1,4 @@
-"""skygraph.frame_pipeline: frames decoded and detected in other threads arrive in order
+"""skygraph.paving.frames: frames decoded and detected in other threads arrive in order
 with the detector's answers, errors surface in the caller's loop, and closing stops
 every thread; `skygraph track` gives the same outputs through it as with --full-frame."""
 
@@ -12,11 +12,11 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.errors import DataFileError
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.roi_detection import RoiDetector
+from skygraph.datasets.errors import DataFileError
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.roi_detection import RoiDetector
 from skygraph.cli import main
-from skygraph.frame_pipeline import FramePipeline
+from skygraph.paving.frames import FramePipeline
 from skygraph.outputs import read_camera_csv, read_target_csv
 
 ARUCO = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)

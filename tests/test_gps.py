@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datasets.errors import DataFileError
-from datasets.gps import (
+from skygraph.datasets.errors import DataFileError
+from skygraph.datasets.gps import (
     DEFAULT_SIGMA_M,
     geodetic_to_enu,
     load_gps,
@@ -26,7 +26,7 @@ from datasets.gps import (
     write_gps_csv,
     write_nmea,
 )
-from datasets.timejoin import frame_times_ns, join_to_frames
+from skygraph.datasets.timejoin import frame_times_ns, join_to_frames
 
 DATA = Path(__file__).parent / "data" / "gps"
 S = 1_000_000_000

@@ -13,25 +13,25 @@ import numpy as np
 import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
-from estimation import gps_factors, keys
-from estimation.smoother import smooth
-from estimation.types import CONVERGED, DEGENERATE, GpsFixes, SmootherOptions
-from frontend.types import HomographyObservation
-from frontend.undistort import undistort_px
+from skygraph.estimation import gps_factors, keys
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import CONVERGED, DEGENERATE, GpsFixes, SmootherOptions
+from skygraph.frontend.types import HomographyObservation
+from skygraph.frontend.undistort import undistort_px
 from test_smoother import CAMERA, _without_target, make_flight
 
 
 def ground_observation(rng, flight, a: int, b: int, n: int = 30, sigma_px: float = 0.5) -> HomographyObservation:
-    """What frontend.homography reports for frames a and b: ground points (z = 0)
+    """What skygraph.frontend.homography reports for frames a and b: ground points (z = 0)
     seen in both, at random pixels of a, in distorted pixels with `sigma_px` noise."""
     K = CAMERA.camera_matrix
-    world_T_a, world_T_b = flight.world_T_cam[a], flight.world_T_cam[b]
+    site_T_a, site_T_b = flight.site_T_cam[a], flight.site_T_cam[b]
     pixels = np.c_[rng.uniform(0, CAMERA.width_px - 1, 4 * n), rng.uniform(0, CAMERA.height_px - 1, 4 * n)]
-    rays = world_T_a[:3, :3] @ np.linalg.solve(K, np.c_[undistort_px(CAMERA, pixels), np.ones(len(pixels))].T)
-    ground = world_T_a[:3, 3] + (-world_T_a[2, 3] / rays[2])[:, None] * rays.T
-    b_T_world = np.linalg.inv(world_T_b)
-    rvec, _ = cv2.Rodrigues(b_T_world[:3, :3])
-    in_b, _ = cv2.projectPoints(ground, rvec, b_T_world[:3, 3], K, CAMERA.dist_coeffs)
+    rays = site_T_a[:3, :3] @ np.linalg.solve(K, np.c_[undistort_px(CAMERA, pixels), np.ones(len(pixels))].T)
+    ground = site_T_a[:3, 3] + (-site_T_a[2, 3] / rays[2])[:, None] * rays.T
+    b_T_site = np.linalg.inv(site_T_b)
+    rvec, _ = cv2.Rodrigues(b_T_site[:3, :3])
+    in_b, _ = cv2.projectPoints(ground, rvec, b_T_site[:3, 3], K, CAMERA.dist_coeffs)
     in_b = in_b.reshape(-1, 2)
     inside = np.all((in_b >= 0) & (in_b <= [CAMERA.width_px - 1, CAMERA.height_px - 1]), axis=1)
     pa = pixels[inside][:n] + rng.normal(0, sigma_px, (n, 2))
@@ -48,7 +48,7 @@ def _keep_features(frames, first: int, last: int, keep=()):
 
 def _camera_errors(result, flight, frames):
     cameras = result.camera_by_frame()
-    error = np.array([cameras[f].site_t_cam - flight.world_T_cam[f][:3, 3] for f in frames])
+    error = np.array([cameras[f].site_t_cam - flight.site_T_cam[f][:3, 3] for f in frames])
     std = np.array([np.sqrt(np.diag(cameras[f].cov_site_t_cam)) for f in frames])
     return error, std
 
@@ -233,7 +233,7 @@ def test_target_gps_for_a_name_the_site_lacks_is_rejected(rng):
 def _drone_fixes(rng, flight, bias_m, white_m) -> GpsFixes:
     """Video-rate fixes of the camera centre with a constant offset and white noise."""
     frames = np.arange(len(flight.frames))
-    truth = np.array([flight.world_T_cam[f][:3, 3] for f in frames])
+    truth = np.array([flight.site_T_cam[f][:3, 3] for f in frames])
     return GpsFixes.from_frames(frames, truth + bias_m + rng.normal(0, 1, truth.shape) * white_m, white_m[0], white_m[2])
 
 

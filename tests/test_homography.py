@@ -1,5 +1,5 @@
 """Ground homographies between rendered frames of a paving flight
-(datasets.paving: the road's texture, the feature markers and a roller, drawn
+(skygraph.datasets.paving: the road's texture, the feature markers and a roller, drawn
 exactly), checked against the homography the true poses induce on the ground."""
 
 from __future__ import annotations
@@ -9,21 +9,21 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from datasets.paving import PavingConfig, simulate_paving
-from datasets.render import Degradations
-from datasets.scene import invert
-from estimation.smoother import smooth
-from estimation.types import CONVERGED, SmootherOptions
-from frontend.homography import (
+from skygraph.datasets.paving import PavingConfig, simulate_paving
+from skygraph.datasets.render import Degradations
+from skygraph.datasets.scene import invert
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import CONVERGED, SmootherOptions
+from skygraph.frontend.homography import (
     HomographyConfig,
     HomographyFailure,
     equipment_mask,
     ground_features,
     ground_homography,
 )
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.types import CameraModel, FeatureMarker, HomographyObservation, Site, Target
-from frontend.undistort import undistort_px
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.types import CameraModel, FeatureMarker, HomographyObservation, Site, Target
+from skygraph.frontend.undistort import undistort_px
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +50,10 @@ def _ground_transfer(flight, camera, a: int, b: int, ideal_a: np.ndarray) -> np.
     """Undistorted pixels of frame a -> undistorted pixels of frame b, through the
     ground z = 0 and the true poses."""
     K = camera.camera_matrix
-    world_T_a, world_T_b = flight.world_T_cam[a], flight.world_T_cam[b]
-    rays = world_T_a[:3, :3] @ np.linalg.solve(K, np.c_[ideal_a, np.ones(len(ideal_a))].T)
-    ground = world_T_a[:3, 3] + (-world_T_a[2, 3] / rays[2])[:, None] * rays.T
-    in_b = (invert(world_T_b) @ np.c_[ground, np.ones(len(ground))].T)[:3]
+    site_T_a, site_T_b = flight.site_T_cam[a], flight.site_T_cam[b]
+    rays = site_T_a[:3, :3] @ np.linalg.solve(K, np.c_[ideal_a, np.ones(len(ideal_a))].T)
+    ground = site_T_a[:3, 3] + (-site_T_a[2, 3] / rays[2])[:, None] * rays.T
+    in_b = (invert(site_T_b) @ np.c_[ground, np.ones(len(ground))].T)[:3]
     return (K @ (in_b / in_b[2]))[:2].T
 
 
@@ -88,7 +88,7 @@ def test_point_pairs_are_distorted_pixels_of_one_ground_point_spread_over_the_im
     assert found.pairs == 40
     # Through the lens both ways: distorted a -> ground -> distorted b.
     ideal_b = _ground_transfer(flight, camera, 1, 4, undistort_px(camera, found.inliers_a_px))
-    expected_b = flight.camera.project(_lift(flight, camera, 4, ideal_b), invert(flight.world_T_cam[4]))
+    expected_b = flight.camera.project(_lift(flight, camera, 4, ideal_b), invert(flight.site_T_cam[4]))
     assert np.max(np.linalg.norm(found.inliers_b_px - expected_b, axis=1)) < 0.5
     cols, rows = config.grid
     cells = {(int(u / camera.width_px * cols), int(v / camera.height_px * rows)) for u, v in found.inliers_a_px}
@@ -97,9 +97,9 @@ def test_point_pairs_are_distorted_pixels_of_one_ground_point_spread_over_the_im
 
 def _lift(flight, camera, frame, ideal_px):
     """Undistorted pixels of a frame back to their ground points (z = 0)."""
-    world_T_cam = flight.world_T_cam[frame]
-    rays = world_T_cam[:3, :3] @ np.linalg.solve(camera.camera_matrix, np.c_[ideal_px, np.ones(len(ideal_px))].T)
-    return world_T_cam[:3, 3] + (-world_T_cam[2, 3] / rays[2])[:, None] * rays.T
+    site_T_cam = flight.site_T_cam[frame]
+    rays = site_T_cam[:3, :3] @ np.linalg.solve(camera.camera_matrix, np.c_[ideal_px, np.ones(len(ideal_px))].T)
+    return site_T_cam[:3, 3] + (-site_T_cam[2, 3] / rays[2])[:, None] * rays.T
 
 
 def test_equipment_mask_covers_the_roller_and_no_pair_falls_on_it(scene):
@@ -113,9 +113,9 @@ def test_equipment_mask_covers_the_roller_and_no_pair_falls_on_it(scene):
                 for sd in (-1, 1) for sx in (-1, 1) for sy in (-1, 1)]
     for frame in (0, 3):
         assert 0 in detections[frame].by_id()  # the roller's marker, which the mask is drawn from
-        world_T_body = flight.targets[0].path.world_T_body(float(flight.t_s[frame]))
+        site_T_body = flight.targets[0].path.site_T_body(float(flight.t_s[frame]))
         body = np.array([[x, y, z, 1.0] for x, y in outline for z in (0.0, preset.marker_height_m)])
-        pixels = flight.camera.project((world_T_body @ body.T).T[:, :3], invert(flight.world_T_cam[frame]))
+        pixels = flight.camera.project((site_T_body @ body.T).T[:, :3], invert(flight.site_T_cam[frame]))
         cols, rows = np.round(pixels).astype(int).T
         assert np.all(masks[frame][rows, cols] == 0)
     found = ground_homography(images[0], images[3], masks[0], masks[3], frame_a=0, frame_b=3, camera=camera)
@@ -196,4 +196,4 @@ def test_rendered_homographies_hold_the_smoothed_camera_where_feature_markers_ar
         with_h, without = aided.camera_by_frame()[frame], alone.camera_by_frame()[frame]
         std = np.sqrt(np.diag(with_h.cov_site_t_cam))
         assert np.linalg.norm(std) < 0.4 * np.linalg.norm(np.sqrt(np.diag(without.cov_site_t_cam)))
-        assert np.all(np.abs(with_h.site_t_cam - flight.world_T_cam[frame][:3, 3]) < 3.5 * std)
+        assert np.all(np.abs(with_h.site_t_cam - flight.site_T_cam[frame][:3, 3]) < 3.5 * std)

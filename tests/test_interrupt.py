@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 from skygraph.outputs import StagedOutputs, read_camera_csv, read_csv, read_target_csv
 
-SKYGRAPH = [sys.executable, "-m", "skygraph.cli"]
+SKYGRAPH = [sys.executable, "-m", "skygraph"]
 FRAMES = 30
 
 
@@ -93,8 +93,8 @@ def _assert_one_consistent_track_run(out: Path) -> dict:
     summary = json.loads((out / "summary.json").read_text())
     counts = _read_mcap_completely(out / "run.mcap")
     assert counts.get("/diagnostics/frame", 0) == summary["frames_read"]
-    t, frames, world_T_cam = read_camera_csv(out / "camera.csv")
-    assert len(frames) == summary["frames_with_camera"] and np.all(np.isfinite(world_T_cam))
+    t, frames, site_T_cam = read_camera_csv(out / "camera.csv")
+    assert len(frames) == summary["frames_with_camera"] and np.all(np.isfinite(site_T_cam))
     assert set(frames) <= set(range(summary["frames_read"]))
     for name, count in summary["frames_with_estimate"].items():
         assert len(read_target_csv(out / f"{name}.csv")) == count

@@ -1,4 +1,4 @@
-"""The Kalman filter and RTS smoother on per-frame target positions (estimation.kalman).
+"""The Kalman filter and RTS smoother on per-frame target positions (skygraph.estimation.kalman).
 
 Synthetic tracks at 25 Hz: a roller going back and forth at 2 m/s with smooth
 (cosine) turnarounds, measured with 2 cm white noise and random dropouts; and,
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from estimation.kalman import (
+from skygraph.estimation.kalman import (
     LOST,
     PREDICTED,
     REJECTED,
@@ -310,7 +310,7 @@ def test_bad_kind_and_options_raise_value_error():
 
 
 def test_white_noise_is_read_from_the_tracks_own_scatter_not_its_bias():
-    from estimation.kalman import white_noise_from_track
+    from skygraph.estimation.kalman import white_noise_from_track
 
     rng = np.random.default_rng(7)
     frames = np.arange(500)

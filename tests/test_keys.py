@@ -3,7 +3,7 @@
 import gtsam
 import pytest
 
-from estimation import keys
+from skygraph.estimation import keys
 
 
 @pytest.mark.parametrize("target", [0, 1, 7, keys.MAX_TARGETS - 1])

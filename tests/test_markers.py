@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector, normalise_overrides
+from skygraph.frontend.markers import CORNER_REFINE_EDGES, DEFAULT_OVERRIDES, DetectorConfig, MarkerDetector, normalise_overrides
 
 DATA = Path(__file__).parent / "data" / "markers"
 GOLD = yaml.safe_load((DATA / "aruco_opencv_tutorial.yaml").read_text())
@@ -187,7 +187,7 @@ def test_an_id_seen_on_many_tags_is_rejected_in_that_frame(realdata):
 
 
 def test_diamond_ids_repeat_as_opencv_expects_and_repeated_ids_are_rejected(realdata):
-    from skygraph.detector_config import load_detector_config
+    from skygraph.config.detector import load_detector_config
 
     spec = GOLD["diamond_id_counts"]
     overrides = {**load_detector_config(_tutorial(realdata) / spec["params"]), **spec["overrides"]}
@@ -288,7 +288,7 @@ def test_many_apriltag_detectors_can_come_and_go_without_corrupting_memory():
     # process a few detectors later; run in a child so a crash fails this test only.
     code = (
         "import gc, numpy as np\n"
-        "from frontend.markers import DetectorConfig, MarkerDetector\n"
+        "from skygraph.frontend.markers import DetectorConfig, MarkerDetector\n"
         "for _ in range(40):\n"
         "    for name in ('DICT_APRILTAG_16h5', 'DICT_APRILTAG_36h11'):\n"
         "        MarkerDetector(DetectorConfig(name)).detect(np.full((40, 40), 255, np.uint8))\n"

@@ -13,14 +13,14 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from frontend.pnp import estimate_frame, rvec_tvec_from_world_T_cam
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
+from skygraph.frontend.pnp import estimate_frame, rvec_tvec_from_site_T_cam
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 from skygraph.errors import InputError
-from skygraph.mcap_log import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TrackLog
-from estimation.types import FeatureState
-from skygraph.run_log import END_METADATA, ImageSpool, LogSettings, distortion_model, parse_start_time_ns
-from skygraph.replay import JsonDecoderFactory
-from skygraph.solve import SolvedCamera, SolvedFrame, SolvedTarget
+from skygraph.logs.track import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TrackLog
+from skygraph.estimation.types import FeatureState
+from skygraph.logs.base import END_METADATA, ImageSpool, LogSettings, distortion_model, parse_start_time_ns
+from skygraph.logs.replay import JsonDecoderFactory
+from skygraph.paving.solve import SolvedCamera, SolvedFrame, SolvedTarget
 
 WIDTH, HEIGHT, FPS = 1920, 1080, 10.0
 K = np.array([[1400.0, 0.0, 959.5], [0.0, 1400.0, 539.5], [0.0, 0.0, 1.0]])
@@ -43,7 +43,7 @@ def _site() -> Site:
                 (Target("roller1", ROLLER_ID, ROLLER_HEIGHT_M, MARKER_SIZE_M, kind="roller"),))
 
 
-def _world_T_cam(frame: int) -> np.ndarray:
+def _site_T_cam(frame: int) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
     pose[:3, 3] = [0.1 * frame, -0.05 * frame, 9.0]
@@ -52,7 +52,7 @@ def _world_T_cam(frame: int) -> np.ndarray:
 
 def _detections(frame: int, stamp_ns: int, rng) -> FrameDetections:
     """Corners projected through the distorted camera, with 0.1 px noise."""
-    rvec, tvec = rvec_tvec_from_world_T_cam(_world_T_cam(frame))
+    rvec, tvec = rvec_tvec_from_site_T_cam(_site_T_cam(frame))
     half = MARKER_SIZE_M / 2
     square = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
     centres = {i: np.array(p) for i, p in FEATURES.items() if frame != LOST_FRAME or i < 3}
@@ -67,7 +67,7 @@ def _detections(frame: int, stamp_ns: int, rng) -> FrameDetections:
 def _solved(estimate, std=None) -> SolvedFrame:
     """The per-frame estimate as the solve step hands it on, with `std` for every target."""
     return SolvedFrame(estimate.frame, estimate.stamp_ns,
-                       SolvedCamera(estimate.camera.world_T_cam) if estimate.camera.ok else None,
+                       SolvedCamera(estimate.camera.site_T_cam) if estimate.camera.ok else None,
                        tuple(SolvedTarget(t.site_t_target, std) if t.ok else None for t in estimate.targets))
 
 
@@ -211,7 +211,7 @@ def test_transforms_and_poses_state_zero_translation_and_identity_rotation(rng):
         if channel.topic == "/camera/pose":
             _, estimate = next(f for f in frames if f[1].camera.ok and f[1].stamp_ns + BASE_NS == _stamp(decoded))
             p = decoded.pose.position
-            assert [p.x, p.y, p.z] == estimate.camera.world_T_cam[:3, 3].tolist()
+            assert [p.x, p.y, p.z] == estimate.camera.site_T_cam[:3, 3].tolist()
             assert decoded.frame_id == "site"
 
 
@@ -244,7 +244,7 @@ def test_calibration_and_annotations_match_the_downscaled_image(rng):
     detections = frames[0][0]
     roller = next(m for m in detections.markers if m.marker_id == ROLLER_ID)
     outline = next(p for p, t in zip(annotations[t0].points, annotations[t0].texts) if t.text == "10 roller1")
-    rvec, tvec = rvec_tvec_from_world_T_cam(_world_T_cam(0))
+    rvec, tvec = rvec_tvec_from_site_T_cam(_site_T_cam(0))
     centre = np.array([-1.5, 0.3, ROLLER_HEIGHT_M])
     half = MARKER_SIZE_M / 2
     corner, _ = cv2.projectPoints(centre + [[-half, half, 0]], rvec, tvec, K_logged, np.array(calibration.D))
@@ -480,7 +480,7 @@ def test_without_feature_estimates_the_map_is_published_once():
 
 
 def test_the_ellipse_of_a_covariance_is_its_eigen_decomposition():
-    from skygraph.run_log import horizontal_ellipse
+    from skygraph.logs.base import horizontal_ellipse
 
     rotation = np.array([[np.cos(2.5), -np.sin(2.5)], [np.sin(2.5), np.cos(2.5)]])
     cov = rotation @ np.diag([0.03**2, 0.01**2]) @ rotation.T

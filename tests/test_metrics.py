@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimation.metrics import (
+from skygraph.estimation.metrics import (
     ELLIPSE_RADIUS_1SIGMA,
     ELLIPSE_RADIUS_2SIGMA,
     calibration,

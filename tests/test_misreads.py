@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.video import iter_frames, probe_video
-from estimation.types import SmootherOptions
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.types import FrameDetections, MarkerDetection
+from skygraph.datasets.video import iter_frames, probe_video
+from skygraph.estimation.types import SmootherOptions
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.types import FrameDetections, MarkerDetection
 from skygraph.cli import main
 from skygraph.config import load_camera, load_site
-from skygraph.solve import SolveOptions, solve
-from skygraph.track import TrackOptions, rejected_warning, track_frames
+from skygraph.paving.solve import SolveOptions, solve
+from skygraph.paving.track import TrackOptions, rejected_warning, track_frames
 
 FRAMES = 16
 
@@ -136,7 +136,7 @@ def test_the_online_gate_rejects_each_misread_as_it_comes_and_nothing_else(pass1
 
 def test_track_counts_the_rejected_detections_in_its_summary(flight, tmp_path, pass1, monkeypatch, capsys):
     """The same corruption through the CLI: summary.json says what the gate left out."""
-    import skygraph.track as track
+    import skygraph.paving.track as track
 
     camera, site, _ = pass1
     original = track.track_frames

@@ -1,4 +1,4 @@
-"""The online smoother (estimation.online) against the batch smoother and the truth,
+"""The online smoother (skygraph.estimation.online) against the batch smoother and the truth,
 on tests/test_smoother.py's synthetic flights (cv2.projectPoints, seeded noise)."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimation import online
-from estimation.online import OnlineSmoother, smooth_online
-from estimation.smoother import smooth
-from estimation.types import CONVERGED, FAILED, NO_DATA, SmootherOptions, SmootherResult
+from skygraph.estimation import online
+from skygraph.estimation.online import OnlineSmoother, smooth_online
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import CONVERGED, FAILED, NO_DATA, SmootherOptions, SmootherResult
 from tests.test_graph_aids import ground_observation
 from tests.test_smoother import CAMERA, DOWN, _pose, _rot, _without_target, make_flight
 
@@ -28,7 +28,7 @@ BLACKOUT = (200, 203)
 
 
 def _errors_m(result, flight):
-    cameras = np.array([np.linalg.norm(c.site_t_cam - flight.world_T_cam[c.frame][:3, 3]) for c in result.cameras])
+    cameras = np.array([np.linalg.norm(c.site_t_cam - flight.site_T_cam[c.frame][:3, 3]) for c in result.cameras])
     states = result.target("roller1").states
     observed = np.array([np.linalg.norm(s.site_t_target[:2] - flight.target_path[s.frame][:2]) for s in states if s.observed])
     return cameras, observed
@@ -112,7 +112,7 @@ def test_per_frame_std_is_honest():
         result = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS)
         assert result.status == CONVERGED, result.reason
         for camera in result.cameras[::4]:
-            error = camera.site_t_cam - flight.world_T_cam[camera.frame][:3, 3]
+            error = camera.site_t_cam - flight.site_T_cam[camera.frame][:3, 3]
             normalised.extend(error / np.sqrt(np.diag(camera.cov_site_t_cam)))
         for state in result.target("roller1").states[::4]:
             normalised.extend((state.site_t_target - flight.target_path[state.frame])[:2] / state.std_m[:2])
@@ -133,7 +133,7 @@ def test_estimates_do_not_depend_on_the_lag():
     full = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS, lag_s=None)
     assert short.lag_s == 0.05 and full.lag_s is None and full.status == CONVERGED
     for a, b, c in zip(short.cameras, long.cameras, full.cameras):
-        np.testing.assert_allclose(a.world_T_cam, b.world_T_cam, atol=1e-8)
+        np.testing.assert_allclose(a.site_T_cam, b.site_T_cam, atol=1e-8)
         np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-6, atol=1e-12)
         assert np.linalg.norm(a.site_t_cam - c.site_t_cam) < 0.03
     for a, b in zip(short.target("roller1").states, long.target("roller1").states):
@@ -146,11 +146,11 @@ def test_given_start_poses_are_refined_not_trusted():
     flight = make_flight(np.random.default_rng(6), 40, pixel_sigma=0.3, survey_sigma=0.05)
     rng = np.random.default_rng(60)
     given = {}
-    for frame, world_T_cam in flight.world_T_cam.items():
+    for frame, site_T_cam in flight.site_T_cam.items():
         offset = np.eye(4)
         offset[:3, 3] = rng.normal(0, 0.05, 3)
-        given[frame] = world_T_cam @ offset
-    seeded = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS, initial_world_T_cam=given)
+        given[frame] = site_T_cam @ offset
+    seeded = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS, initial_site_T_cam=given)
     plain = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS)
     assert seeded.status == CONVERGED, seeded.reason
     for a, b in zip(seeded.cameras[1:], plain.cameras[1:]):
@@ -178,7 +178,7 @@ def test_frames_before_the_first_feature_marker_wait_for_it(rng):
     # Only the random walk ties the first five cameras (and so the target) to frame 5:
     # loose, and said so.
     for camera in result.cameras[:5]:
-        error = camera.site_t_cam - flight.world_T_cam[camera.frame][:3, 3]
+        error = camera.site_t_cam - flight.site_T_cam[camera.frame][:3, 3]
         assert np.all(np.abs(error) < 3 * np.sqrt(np.diag(camera.cov_site_t_cam)))
     for state in result.target("roller1").states[:5]:
         assert np.all(np.abs(state.site_t_target - flight.target_path[state.frame])[:2] < 3 * state.std_m[:2])
@@ -264,7 +264,7 @@ def _follow_drone(t_s: float) -> np.ndarray:
 
 
 def _pairing_chain(rng, flight, first: int, last: int, interval: int = 10):
-    """Homographies as skygraph.aids.GroundPairing makes them for a stretch first..last:
+    """Homographies as skygraph.paving.aids.GroundPairing makes them for a stretch first..last:
     each frame (and the one after the stretch) paired to the current keyframe,
     the frame before the stretch at first, a new keyframe every `interval` frames."""
     out, key = [], first - 1
@@ -296,7 +296,7 @@ def _stretch_errors_m(result, flight):
     cameras = result.camera_by_frame()
     states = {s.frame: s for s in result.target("roller1").states}
     blind = range(FOLLOW_BLIND[0], FOLLOW_BLIND[1] + 1)
-    camera = np.array([np.linalg.norm(cameras[f].site_t_cam - flight.world_T_cam[f][:3, 3]) for f in blind])
+    camera = np.array([np.linalg.norm(cameras[f].site_t_cam - flight.site_T_cam[f][:3, 3]) for f in blind])
     target = np.array([np.hypot(*(states[f].site_t_target - flight.target_path[f])[:2]) for f in blind])
     return camera, target
 
@@ -330,7 +330,7 @@ def test_stated_std_covers_the_error_through_the_stretch(follow):
     cameras = aided.camera_by_frame()
     states = {s.frame: s for s in aided.target("roller1").states}
     for f in range(FOLLOW_BLIND[0], FOLLOW_BLIND[1] + 1):
-        error = cameras[f].site_t_cam - flight.world_T_cam[f][:3, 3]
+        error = cameras[f].site_t_cam - flight.site_T_cam[f][:3, 3]
         assert np.all(np.abs(error) < 3.5 * np.sqrt(np.diag(cameras[f].cov_site_t_cam)))
         assert np.all(np.abs(states[f].site_t_target - flight.target_path[f])[:2] < 3.5 * states[f].std_m[:2])
 

@@ -12,21 +12,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.spot_tracking import TrackerConfig
-from frontend.types import Vehicle
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.spot_tracking import TrackerConfig
+from skygraph.frontend.types import Vehicle
 from skygraph.config import vehicle_to_yaml
 from skygraph.evaluate import evaluate_parking_dirs
 from skygraph.outputs import read_csv
-from skygraph.park import ParkOptions, park_frames, solve_park
-from skygraph.replay import read_info
-from skygraph.simulate import camera_model
-from skygraph.simulate_parking import vehicle_of
+from skygraph.parking.park import ParkOptions, park_frames, solve_park
+from skygraph.logs.replay import read_info
+from skygraph.paving.simulate import camera_model
+from skygraph.parking.simulate import vehicle_of
 
 
 def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
@@ -93,7 +93,7 @@ def test_run_log_holds_the_car_the_map_and_the_annotated_video(scale_run):
     assert topics["/camera/image/compressed"].message_count >= 5  # 5 Hz of a 1.2 s flight
     assert topics["/camera/annotations"].message_count == topics["/camera/image/compressed"].message_count
     assert topics["/diagnostics/frame"].message_count == 30
-    from skygraph.replay import iter_decoded
+    from skygraph.logs.replay import iter_decoded
 
     scene = [m for m in iter_decoded(out / "run.mcap", ["/map/parking_spots"])][-1].message
     ids = {e.id for e in scene.entities}
@@ -166,7 +166,7 @@ class _Frames:
         self.flight, self.frames, self.interrupt_after = flight, list(frames), interrupt_after
 
     def __iter__(self):
-        from datasets.video import VideoFrame
+        from skygraph.datasets.video import VideoFrame
 
         for k, f in enumerate(self.frames):
             if self.interrupt_after is not None and k == self.interrupt_after:
@@ -181,7 +181,7 @@ def hover():
 
 def _truth_spot(flight, frame, observation, camera) -> int | None:
     """The truth spot whose corners the observation's corners are (through the true camera)."""
-    from frontend.undistort import normalised_rays
+    from skygraph.frontend.undistort import normalised_rays
 
     rays = normalised_rays(camera, observation.corners_px)
     T = flight.map_T_cam[frame]
@@ -234,7 +234,7 @@ def test_an_interrupted_run_keeps_its_frames_and_the_smoother_gives_way(hover):
 
 
 def test_spot_outlines_in_the_log_run_along_the_lines_of_partly_seen_spots():
-    from skygraph.park_log import outline_order, spot_scene
+    from skygraph.logs.park import outline_order, spot_scene
 
     assert outline_order((0, 1, 2, 3)) == [0, 1, 2, 3]
     assert outline_order((0, 2, 3)) == [2, 3, 0]  # corner 1 missing: 2-3-0, not across the spot

@@ -15,14 +15,14 @@ import pytest
 from mcap.reader import make_reader
 
 from skygraph.outputs import read_csv
-from skygraph.park_log import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TOPIC_SPOTS, spot_scene
-from skygraph.replay import decoder_factories, read_info
+from skygraph.logs.park import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TOPIC_SPOTS, spot_scene
+from skygraph.logs.replay import decoder_factories, read_info
 
 CSVS = ("spots.csv", "vehicle.csv", "distances.csv")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", *args], capture_output=True, text=True, timeout=240)
+    return subprocess.run([sys.executable, "-m", "skygraph", *args], capture_output=True, text=True, timeout=240)
 
 
 @pytest.fixture(scope="module")
@@ -98,13 +98,13 @@ def test_replay_lists_the_park_topics_from_the_summary(runs):
 
 
 def _messages(log: Path):
-    from skygraph.replay import iter_decoded
+    from skygraph.logs.replay import iter_decoded
 
     return list(iter_decoded(log))
 
 
 def test_a_park_log_cut_before_its_end_exports_the_last_map_shown_and_says_so(runs, tmp_path, capsys):
-    from skygraph.replay import export_park_csvs
+    from skygraph.logs.replay import export_park_csvs
 
     log = runs["scale"] / "run.mcap"
     messages = _messages(log)
@@ -125,7 +125,7 @@ def test_a_park_log_cut_before_its_end_exports_the_last_map_shown_and_says_so(ru
 def test_a_park_log_without_distances_exports_the_rest_and_says_so(runs, tmp_path, capsys):
     from dataclasses import replace
 
-    from skygraph.replay import export_park_csvs
+    from skygraph.logs.replay import export_park_csvs
 
     log = runs["smoother"] / "run.mcap"
     older = [replace(m, message={k: v for k, v in m.message.items() if k != "distances"})

@@ -7,12 +7,12 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from estimation.parking import ParkingOptions, marker_corner_sigma_px
-from frontend.markers import DetectorConfig, MarkerDetector
-from skygraph.park import ParkOptions, park_frames, solve_park
-from skygraph.simulate import camera_model
-from skygraph.simulate_parking import vehicle_of
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.estimation.parking import ParkingOptions, marker_corner_sigma_px
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.parking.park import ParkOptions, park_frames, solve_park
+from skygraph.paving.simulate import camera_model
+from skygraph.parking.simulate import vehicle_of
 
 
 def _project(points_map: np.ndarray, map_T_cam: np.ndarray, camera) -> np.ndarray:
@@ -33,8 +33,8 @@ def flight():
 @pytest.fixture(scope="module")
 def run(flight, tmp_path_factory):
     """Pass 1 on the H.264 video, as `skygraph park` reads it (compression is part of the noise)."""
-    from datasets.video import iter_frames
-    from skygraph.simulate_parking import write_parking
+    from skygraph.datasets.video import iter_frames
+    from skygraph.parking.simulate import write_parking
 
     out = tmp_path_factory.mktemp("calibration")
     write_parking(flight, out)

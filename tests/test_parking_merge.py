@@ -1,4 +1,4 @@
-"""Merging the spot maps of several flights over one lot (estimation.parking_merge,
+"""Merging the spot maps of several flights over one lot (skygraph.estimation.parking_merge,
 `skygraph merge`): registration across the lot's lattice, id reconciliation,
 the joint refinement, and the CLI on two rendered flights with different starts."""
 
@@ -12,8 +12,8 @@ import sys
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from estimation.parking_merge import MergeOptions, SpotMap, apply, fit_rigid_2d, merge_spot_maps, planar
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.estimation.parking_merge import MergeOptions, SpotMap, apply, fit_rigid_2d, merge_spot_maps, planar
 
 
 @pytest.fixture(scope="module")
@@ -119,13 +119,13 @@ def test_a_map_of_another_lot_is_left_out_with_a_reason(lot, rng):
 
 
 def _cli(*args, timeout=400):
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 
 def test_merge_cli_on_two_rendered_flights_with_different_starts(tmp_path):
     from skygraph.outputs import read_csv
-    from skygraph.simulate_parking import write_parking
+    from skygraph.parking.simulate import write_parking
 
     flights = []
     for name, approach in (("a", None), ("b", 7.0)):

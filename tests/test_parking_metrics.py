@@ -1,4 +1,4 @@
-"""Parking metrics (estimation.parking_metrics) on arrays with known answers, and
+"""Parking metrics (skygraph.estimation.parking_metrics) on arrays with known answers, and
 `skygraph evaluate` on a parking truth directory from `skygraph simulate parking`."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from estimation.parking_metrics import (
+from skygraph.estimation.parking_metrics import (
     DistanceTable, SpotTable, VehicleTable, VisibilityTable, distance_bin, distance_calibration, distance_table,
     evaluate_parking, match_corners, signed_error_profile, vehicle_metrics,
 )
@@ -142,7 +142,7 @@ def test_vehicle_yaw_error_wraps():
 @pytest.fixture(scope="module")
 def parking_sim(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "park"
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", "parking", "--width", "640",
+    done = subprocess.run([sys.executable, "-m", "skygraph", "simulate", "parking", "--width", "640",
                            "--frames", "10", "--out", str(out)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return out
@@ -214,7 +214,7 @@ def test_evaluate_parking_needs_the_park_outputs(parking_sim, tmp_path):
     est = tmp_path / "est"
     est.mkdir()
     write_csv(est / "spots.csv", ("spot_id", "corner", "x", "y"), [(1, 0, 0.0, 0.0)])
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", "evaluate", "--estimate", str(est), "--truth",
+    done = subprocess.run([sys.executable, "-m", "skygraph", "evaluate", "--estimate", str(est), "--truth",
                            str(parking_sim)], capture_output=True, text=True)
     assert done.returncode == 2
     last = done.stderr.strip().splitlines()[-1]
@@ -228,7 +228,7 @@ def test_evaluate_parking_refuses_a_bad_corner_index(parking_sim, tmp_path, rng)
     write_csv(est / "spots.csv", ("spot_id", "corner", "x", "y"),
               ((int(s), 7 if i == 2 else int(c), x, y) for i, (s, c, x, y) in
                enumerate(zip(table["spot_id"], table["corner"], table["x"], table["y"]))))
-    done = subprocess.run([sys.executable, "-m", "skygraph.cli", "evaluate", "--estimate", str(est), "--truth",
+    done = subprocess.run([sys.executable, "-m", "skygraph", "evaluate", "--estimate", str(est), "--truth",
                            str(parking_sim)], capture_output=True, text=True)
     assert done.returncode == 2
     assert "spots.csv: column corner: expected integers 0..3, got 7.0 on line 4" in done.stderr.strip().splitlines()[-1]

@@ -11,18 +11,18 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from datasets.parking_lot import segments_hit, solids_in
-from datasets.scene import invert
-from datasets.video import probe_video
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.datasets.parking_lot import segments_hit, solids_in
+from skygraph.datasets.scene import invert
+from skygraph.datasets.video import probe_video
 from skygraph.config import load_camera, load_vehicle
 from skygraph.outputs import CAMERA_COLUMNS, read_camera_csv, read_csv
-from skygraph.simulate import parse_noise
-from skygraph.simulate_parking import write_parking_truth
+from skygraph.paving.simulate import parse_noise
+from skygraph.parking.simulate import write_parking_truth
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", "simulate", *args], capture_output=True, text=True,
                           timeout=300)
 
 
@@ -185,7 +185,7 @@ def test_spot_inner_corners_lie_on_the_inner_edges_of_the_lines(hover):
                 probes.append(spot[c] + step * (3 * u_edge - u_side))
             probes = np.array(probes)
             patches = np.vstack([probes + step * d for d in (0 * u_edge, u_edge, -u_edge, u_side, -u_side)])
-            if segments_hit(hover.world_T_cam[frame][:3, 3], patches @ lot_T_map[:3, :3].T + lot_T_map[:3, 3], solids).any():
+            if segments_hit(hover.site_T_cam[frame][:3, 3], patches @ lot_T_map[:3, :3].T + lot_T_map[:3, 3], solids).any():
                 continue  # a car stands between the camera and the probed patches (not the corner)
             values = [_grey_at(grey, uv) for uv in _project(camera, hover.map_T_cam[frame], probes)]
             asphalt, paint = values[0], values[1:]
@@ -205,7 +205,7 @@ def test_lines_are_worn_and_parked_cars_hide_some_of_them(hover):
     # Rendered: a faded piece is dimmer than a fresh one, both in view and unhidden.
     frame = 0
     grey = cv2.cvtColor(hover.render_frame(frame), cv2.COLOR_BGR2GRAY).astype(np.float32)
-    lot_T_cam = hover.world_T_cam[frame]  # the renderer's world is the lot frame
+    lot_T_cam = hover.site_T_cam[frame]  # the renderer's site frame is the lot frame
     cam_T_lot = invert(lot_T_cam)
     parked = [s for car in hover.lot.cars for s in solids_in(car.lot_T_body, car.shape)]
     solids = parked + solids_in(hover.manoeuvre.lot_T_vehicle(0.0), hover.vehicle.shape)

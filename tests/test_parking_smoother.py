@@ -1,4 +1,4 @@
-"""estimation.parking.smooth_parking on observations made by projecting the
+"""skygraph.estimation.parking.smooth_parking on observations made by projecting the
 simulator's true geometry (spot corners, roof-marker corners) through its true
 camera with cv2.projectPoints, plus seeded pixel noise, with corners missing
 where cars hide them and at random."""
@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from estimation.parking import ParkingOptions, marker_corner_sigma_px, smooth_parking
-from estimation.parking_metrics import rigid_2d
-from estimation.types import NO_DATA
-from frontend.types import CameraModel, FrameDetections, FrameSpots, MarkerDetection, SpotObservation
-from skygraph.simulate_parking import vehicle_of
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.estimation.parking import ParkingOptions, marker_corner_sigma_px, smooth_parking
+from skygraph.estimation.parking_metrics import rigid_2d
+from skygraph.estimation.types import NO_DATA
+from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, MarkerDetection, SpotObservation
+from skygraph.parking.simulate import vehicle_of
 
 FRAMES = 40
 #: 40 frames over 24 s: the whole manoeuvre, standstills, the turn and the car
@@ -48,7 +48,7 @@ def _project(points_map: np.ndarray, map_T_cam: np.ndarray, camera: CameraModel)
 
 
 def _marker_sigma(corners_px: np.ndarray) -> float:
-    """The sigma the smoother assumes for this marker (estimation.noise.corner_sigma_px)."""
+    """The sigma the smoother assumes for this marker (skygraph.estimation.noise.corner_sigma_px)."""
     perimeter = MarkerDetection(0, corners_px).perimeter_px
     return marker_corner_sigma_px(perimeter, OPTIONS)
 

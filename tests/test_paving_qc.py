@@ -8,15 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from datasets.paving import PavingConfig, simulate_paving
-from estimation.qc import (
+from skygraph.datasets.paving import PavingConfig, simulate_paving
+from skygraph.estimation.qc import (
     PassMap, PassOptions, StopOptions, compare_pass_maps, distance_m, find_stops, pass_count_map, speed_profile,
     split_passes,
 )
-from frontend.types import FeatureMarker, Site, Target
+from skygraph.frontend.types import FeatureMarker, Site, Target
 from skygraph.errors import InputError
 from skygraph.outputs import read_csv, write_target_csv
-from skygraph.paving_qc import DEFAULT_WORKING_WIDTH_M, read_pass_map, write_qc
+from skygraph.paving.qc import DEFAULT_WORKING_WIDTH_M, read_pass_map, write_qc
 
 FPS = 25.0
 FRAME_S = 1 / FPS

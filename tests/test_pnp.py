@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from frontend.pnp import (
+from skygraph.frontend.pnp import (
     CAMERA_OK,
     DEGENERATE,
     NO_CAMERA,
@@ -20,11 +20,11 @@ from frontend.pnp import (
     estimate_frame,
     ideal_centre_px,
     ray_plane_distance,
-    rvec_tvec_from_world_T_cam,
-    world_T_cam_from_rvec_tvec,
+    rvec_tvec_from_site_T_cam,
+    site_T_cam_from_rvec_tvec,
 )
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target, diagonal_intersection
-from frontend.undistort import normalised_rays, undistort_px
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target, diagonal_intersection
+from skygraph.frontend.undistort import normalised_rays, undistort_px
 
 K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.12, 0.03, 0.0005, -0.0003, 0.0])
@@ -47,12 +47,12 @@ SITE = Site(
 )
 
 
-def nadir_world_T_cam(x: float = 0.3, y: float = -0.2, z: float = ALTITUDE_M) -> np.ndarray:
+def nadir_site_T_cam(x: float = 0.3, y: float = -0.2, z: float = ALTITUDE_M) -> np.ndarray:
     """Camera looking straight down: image right = east, image down = south."""
-    world_T_cam = np.eye(4)
-    world_T_cam[:3, :3] = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]])
-    world_T_cam[:3, 3] = [x, y, z]
-    return world_T_cam
+    site_T_cam = np.eye(4)
+    site_T_cam[:3, :3] = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]])
+    site_T_cam[:3, 3] = [x, y, z]
+    return site_T_cam
 
 
 def marker_corners_site(centre, size_m: float = MARKER_SIZE_M) -> np.ndarray:
@@ -61,16 +61,16 @@ def marker_corners_site(centre, size_m: float = MARKER_SIZE_M) -> np.ndarray:
     return np.asarray(centre, dtype=float) + np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
 
 
-def project(world_T_cam: np.ndarray, points_site: np.ndarray, camera: CameraModel = CAMERA) -> np.ndarray:
-    rvec, tvec = rvec_tvec_from_world_T_cam(world_T_cam)
+def project(site_T_cam: np.ndarray, points_site: np.ndarray, camera: CameraModel = CAMERA) -> np.ndarray:
+    rvec, tvec = rvec_tvec_from_site_T_cam(site_T_cam)
     px, _ = cv2.projectPoints(np.asarray(points_site, dtype=float), rvec, tvec, camera.camera_matrix, camera.dist_coeffs)
     return px.reshape(-1, 2)
 
 
-def detections(world_T_cam, site_positions: dict[int, np.ndarray], noise_px: float = 0.0, rng=None, frame: int = 0):
+def detections(site_T_cam, site_positions: dict[int, np.ndarray], noise_px: float = 0.0, rng=None, frame: int = 0):
     markers = []
     for marker_id, centre in site_positions.items():
-        corners = project(world_T_cam, marker_corners_site(centre))
+        corners = project(site_T_cam, marker_corners_site(centre))
         if noise_px:
             corners = corners + rng.normal(0.0, noise_px, corners.shape)
         markers.append(MarkerDetection(marker_id, corners))
@@ -87,21 +87,21 @@ ROLLER_SITE = np.array([2.0, 1.0, ROLLER_HEIGHT_M])
 # --- conventions -----------------------------------------------------------
 
 
-def test_world_T_cam_from_rvec_tvec_inverts_opencvs_cam_T_world(rng):
+def test_site_T_cam_from_rvec_tvec_inverts_opencvs_cam_T_site(rng):
     rvec = rng.normal(0, 1, 3)
     tvec = rng.normal(0, 10, 3)
-    world_T_cam = world_T_cam_from_rvec_tvec(rvec, tvec)
-    cam_R_world, _ = cv2.Rodrigues(rvec)
-    x_world = rng.normal(0, 5, 3)
-    x_cam = cam_R_world @ x_world + tvec  # OpenCV's meaning of (rvec, tvec)
-    assert np.allclose(world_T_cam @ [*x_cam, 1.0], [*x_world, 1.0], atol=1e-12)
-    assert np.allclose(world_T_cam[:3, 3], -cam_R_world.T @ tvec)
-    back_r, back_t = rvec_tvec_from_world_T_cam(world_T_cam)
-    assert np.allclose(cv2.Rodrigues(back_r)[0], cam_R_world) and np.allclose(back_t, tvec)
+    site_T_cam = site_T_cam_from_rvec_tvec(rvec, tvec)
+    cam_R_site, _ = cv2.Rodrigues(rvec)
+    x_site = rng.normal(0, 5, 3)
+    x_cam = cam_R_site @ x_site + tvec  # OpenCV's meaning of (rvec, tvec)
+    assert np.allclose(site_T_cam @ [*x_cam, 1.0], [*x_site, 1.0], atol=1e-12)
+    assert np.allclose(site_T_cam[:3, 3], -cam_R_site.T @ tvec)
+    back_r, back_t = rvec_tvec_from_site_T_cam(site_T_cam)
+    assert np.allclose(cv2.Rodrigues(back_r)[0], cam_R_site) and np.allclose(back_t, tvec)
 
 
 def test_nadir_camera_sees_site_east_as_image_right():
-    px = project(nadir_world_T_cam(0, 0), np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), CameraModel(1280, 720, K))
+    px = project(nadir_site_T_cam(0, 0), np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), CameraModel(1280, 720, K))
     assert np.allclose(px[0], [639.5, 359.5])
     assert px[1, 0] > px[0, 0] and abs(px[1, 1] - px[0, 1]) < 1e-9  # east -> right
     assert px[2, 1] < px[0, 1]  # north -> up
@@ -125,13 +125,13 @@ def test_undistort_px_is_identity_without_distortion():
 
 
 def test_marker_centre_is_diagonal_intersection_of_undistorted_corners():
-    world_T_cam = nadir_world_T_cam()
+    site_T_cam = nadir_site_T_cam()
     centre = np.array([9.0, -5.0, 0.0])  # near the image corner, where distortion is strongest
-    corners = project(world_T_cam, marker_corners_site(centre))
-    true_centre_ideal = project(world_T_cam, centre[None], CameraModel(1280, 720, K))[0]
+    corners = project(site_T_cam, marker_corners_site(centre))
+    true_centre_ideal = project(site_T_cam, centre[None], CameraModel(1280, 720, K))[0]
     assert np.linalg.norm(ideal_centre_px(CAMERA, corners) - true_centre_ideal) < 1e-6
     # The distorted corners' own diagonal intersection is measurably off the projected centre.
-    distorted_centre = project(world_T_cam, centre[None])[0]
+    distorted_centre = project(site_T_cam, centre[None])[0]
     assert np.linalg.norm(diagonal_intersection(corners) - distorted_centre) > 1e-3
 
 
@@ -139,17 +139,17 @@ def test_marker_centre_is_diagonal_intersection_of_undistorted_corners():
 
 
 def test_pnp_recovers_nadir_pose_within_a_millimetre_without_noise():
-    truth = nadir_world_T_cam()
+    truth = nadir_site_T_cam()
     estimate = estimate_camera(detections(truth, feature_positions()), CAMERA, SITE)
     assert estimate.status == CAMERA_OK and estimate.reason == ""
     assert estimate.markers_used == 10
     assert np.linalg.norm(estimate.site_t_cam - truth[:3, 3]) < 1e-3
-    assert np.abs(estimate.world_T_cam[:3, :3] - truth[:3, :3]).max() < 1e-6
+    assert np.abs(estimate.site_T_cam[:3, :3] - truth[:3, :3]).max() < 1e-6
     assert estimate.reprojection_rms_px < 1e-3
 
 
 def test_pnp_with_0p2px_corner_noise_keeps_camera_within_centimetres(rng):
-    truth = nadir_world_T_cam()
+    truth = nadir_site_T_cam()
     camera_err, target_err, rms = [], [], []
     positions = {**feature_positions(), ROLLER_ID: ROLLER_SITE}
     for _ in range(40):
@@ -166,26 +166,26 @@ def test_pnp_with_0p2px_corner_noise_keeps_camera_within_centimetres(rng):
 
 
 def test_fewer_than_four_feature_markers_gives_reason_and_no_pose():
-    truth = nadir_world_T_cam()
+    truth = nadir_site_T_cam()
     frame = detections(truth, {**feature_positions({0, 4, 7}), ROLLER_ID: ROLLER_SITE})
     result = estimate_frame(frame, CAMERA, SITE)
     assert result.camera.status == TOO_FEW_MARKERS
     assert result.camera.reason == "3 feature markers in view, need 4"
-    assert result.camera.world_T_cam is None and result.camera.markers_used == 0
+    assert result.camera.site_T_cam is None and result.camera.markers_used == 0
     assert result.camera.marker_ids == (0, 4, 7)  # the target marker never counts as a feature
     assert result.targets[0].status == NO_CAMERA and result.targets[0].site_t_target is None
 
 
 def test_collinear_feature_markers_are_degenerate():
     line = Site("DICT_6X6_250", MARKER_SIZE_M, tuple(FeatureMarker(i, [-6.0 + 3 * i, 0.5, 0.0]) for i in range(5)), ())
-    truth = nadir_world_T_cam()
+    truth = nadir_site_T_cam()
     frame = detections(truth, {m.marker_id: m.site_t_marker for m in line.feature_markers})
     estimate = estimate_camera(frame, CAMERA, line)
     assert estimate.status == DEGENERATE and "collinear" in estimate.reason
 
 
 def test_misidentified_marker_fails_pnp_on_reprojection():
-    truth = nadir_world_T_cam()
+    truth = nadir_site_T_cam()
     positions = feature_positions({0, 1, 2, 3, 4})
     positions[0], positions[4] = positions[4], positions[0]  # two ids read the wrong way round
     estimate = estimate_camera(detections(truth, positions), CAMERA, SITE, PnPConfig(max_reprojection_rms_px=5.0))
@@ -203,7 +203,7 @@ def test_camera_estimate_refuses_a_pose_without_ok_status():
 
 
 def test_target_on_its_height_plane_is_exact_and_z0_plane_pins_the_papers_error():
-    truth = nadir_world_T_cam(0.3, -0.2)
+    truth = nadir_site_T_cam(0.3, -0.2)
     frame = detections(truth, {**feature_positions(), ROLLER_ID: ROLLER_SITE})
     at_height = estimate_frame(frame, CAMERA, SITE).targets[0]
     assert at_height.status == TARGET_OK and at_height.plane_z_m == ROLLER_HEIGHT_M
@@ -220,7 +220,7 @@ def test_target_on_its_height_plane_is_exact_and_z0_plane_pins_the_papers_error(
 
 
 def test_target_not_in_view_is_not_seen():
-    frame = detections(nadir_world_T_cam(), feature_positions())
+    frame = detections(nadir_site_T_cam(), feature_positions())
     target = estimate_frame(frame, CAMERA, SITE).targets[0]
     assert target.status == NOT_SEEN and target.reason == "target not seen"
 

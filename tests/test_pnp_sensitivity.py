@@ -1,4 +1,4 @@
-"""How the per-frame PnP target position follows the survey (frontend.pnp_sensitivity),
+"""How the per-frame PnP target position follows the survey (skygraph.frontend.pnp_sensitivity),
 on synthetic detections: cv2.projectPoints of the true corners through a tilted,
 distorted camera 20 m up, the site given with its survey errors."""
 
@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from frontend.pnp import estimate_frame, rvec_tvec_from_world_T_cam
-from frontend.pnp_sensitivity import INTRINSICS, pose_survey_sensitivity, target_survey_sensitivity
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
+from skygraph.frontend.pnp import estimate_frame, rvec_tvec_from_site_T_cam
+from skygraph.frontend.pnp_sensitivity import INTRINSICS, pose_survey_sensitivity, target_survey_sensitivity
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 
 K = np.array([[1000.0, 0.0, 639.5], [0.0, 1000.0, 359.5], [0.0, 0.0, 1.0]])
 CAMERA = CameraModel(1280, 720, K, [-0.1, 0.02, 0.0, 0.0, 0.0])
@@ -20,7 +20,7 @@ ROLLER = Target("roller1", 100, 1.1, 0.5, "roller")
 FEATURE_XY = np.array([[-9.0, -5.0], [-4.5, 4.0], [0.0, -5.5], [3.5, 5.0], [9.0, -4.0], [8.0, 4.5]])
 
 
-def tilted_world_T_cam() -> np.ndarray:
+def tilted_site_T_cam() -> np.ndarray:
     """20 m up, looking down with a 4 degree tilt about the east axis."""
     nadir = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)
     tilt, _ = cv2.Rodrigues(np.array([np.radians(4.0), 0.0, 0.0]))
@@ -31,7 +31,7 @@ def tilted_world_T_cam() -> np.ndarray:
 
 
 def frame(true_xyz: dict[int, np.ndarray]) -> FrameDetections:
-    rvec, tvec = rvec_tvec_from_world_T_cam(tilted_world_T_cam())
+    rvec, tvec = rvec_tvec_from_site_T_cam(tilted_site_T_cam())
     markers = []
     for marker_id, centre in true_xyz.items():
         corners = centre + np.array([[-0.25, 0.25, 0], [0.25, 0.25, 0], [0.25, -0.25, 0], [-0.25, -0.25, 0]])

@@ -8,13 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.paving import dji_4k_camera
-from datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, to_uint8, undistorted_rays
-from datasets.scene import (
-    NADIR_R, PinholeCamera, Rig, Scene, Surface, UniformTexture, flat_pose, invert, marker_corners_world,
+from skygraph.datasets.paving import dji_4k_camera
+from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, to_uint8, undistorted_rays
+from skygraph.datasets.scene import (
+    NADIR_R, PinholeCamera, Rig, Scene, Surface, UniformTexture, flat_pose, invert, marker_corners_site,
     marker_surface, pose, rot_x, rot_y, rot_z,
 )
-from frontend.types import CameraModel, diagonal_intersection
+from skygraph.frontend.types import CameraModel, diagonal_intersection
 
 DICTIONARY = "DICT_6X6_250"
 
@@ -41,7 +41,7 @@ def _ground(size_m: float = 40.0) -> Surface:
 
 
 def _nadir(x: float, y: float, altitude_m: float, tilt=(0.0, 0.0)) -> np.ndarray:
-    """cam_T_world of a camera looking down with the image top to the north."""
+    """cam_T_site of a camera looking down with the image top to the north."""
     return invert(pose(NADIR_R @ rot_x(tilt[0]) @ rot_y(tilt[1]), (x, y, altitude_m)))
 
 
@@ -72,13 +72,13 @@ def test_marker_corner_convention_upright_from_above(camera, renderer):
     image top to the north: corner 0 top-left, then clockwise in the image."""
     size = 0.5
     for yaw_deg, first_corner_at in ((0, "top-left"), (90, "bottom-left"), (180, "bottom-right"), (-90, "top-right")):
-        world_T_marker = flat_pose(0.3, -0.2, 0.0, math.radians(yaw_deg))
-        cam_T_world = _nadir(0.3, -0.2, 4.0)
-        image = to_uint8(renderer.render(cam_T_world, [_ground(), marker_surface("m", DICTIONARY, 7, size, world_T_marker)]))
+        site_T_marker = flat_pose(0.3, -0.2, 0.0, math.radians(yaw_deg))
+        cam_T_site = _nadir(0.3, -0.2, 4.0)
+        image = to_uint8(renderer.render(cam_T_site, [_ground(), marker_surface("m", DICTIONARY, 7, size, site_T_marker)]))
         corners, ids, _ = _detector().detectMarkers(image)
         assert ids is not None and ids.ravel().tolist() == [7]
         detected = corners[0].reshape(4, 2)
-        expected = camera.project(marker_corners_world(world_T_marker, size), cam_T_world)
+        expected = camera.project(marker_corners_site(site_T_marker, size), cam_T_site)
         assert np.abs(detected - expected).max() < 0.5
         centre = detected.mean(axis=0)
         quadrant = ("top" if detected[0, 1] < centre[1] else "bottom") + "-" + ("left" if detected[0, 0] < centre[0] else "right")
@@ -87,7 +87,7 @@ def test_marker_corner_convention_upright_from_above(camera, renderer):
         x, y = detected[:, 0], detected[:, 1]
         assert np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) > 0
     # The marker frame itself: corner 0 at (-s/2, +s/2), i.e. north-west at yaw 0.
-    np.testing.assert_allclose(marker_corners_world(np.eye(4), 1.0)[:, :2], [[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]])
+    np.testing.assert_allclose(marker_corners_site(np.eye(4), 1.0)[:, :2], [[-0.5, 0.5], [0.5, 0.5], [0.5, -0.5], [-0.5, -0.5]])
 
 
 def test_edges_land_exactly_where_the_projection_puts_them():
@@ -100,10 +100,10 @@ def test_edges_land_exactly_where_the_projection_puts_them():
     errors = []
     for _ in range(8):
         width, height = 0.1, 0.2
-        world_T_plane = pose(np.diag([1.0, -1.0, -1.0]) @ rot_z(rng.uniform(-0.6, 0.6)), (*rng.uniform(-0.01, 0.01, 2), 1.0))
-        square = Surface("s", world_T_plane, width, height, UniformTexture((255, 255, 255), height / width))
+        site_T_plane = pose(np.diag([1.0, -1.0, -1.0]) @ rot_z(rng.uniform(-0.6, 0.6)), (*rng.uniform(-0.01, 0.01, 2), 1.0))
+        square = Surface("s", site_T_plane, width, height, UniformTexture((255, 255, 255), height / width))
         image = renderer.render(np.eye(4), [square])[..., 0] / 255.0
-        tl, tr, br, bl = camera.project(square.corners_world(), np.eye(4))
+        tl, tr, br, bl = camera.project(square.corners_site(), np.eye(4))
         x_at = lambda p, q, v: p[0] + (q[0] - p[0]) * (v - p[1]) / (q[1] - p[1])  # noqa: E731
         for row in range(200):
             if row - 0.5 > max(tl[1], tr[1]) + 1 and row + 0.5 < min(bl[1], br[1]) - 1:
@@ -117,13 +117,13 @@ def test_coverage_with_distortion_matches_a_point_sampled_reference(camera, rend
     """Every pixel's coverage of a tilted, rotated square near the image corner (where
     the distortion is largest) agrees with 40 x 40 point samples per pixel, each
     traced through the exact inverse of cv2.projectPoints onto the plane."""
-    cam_T_world = _nadir(0.0, 0.0, 3.0, tilt=(0.08, -0.05))
+    cam_T_site = _nadir(0.0, 0.0, 3.0, tilt=(0.08, -0.05))
     # Centred on the ground point seen at pixel (60, 55), near the top-left corner.
-    ray = invert(cam_T_world)[:3, :3] @ np.append(undistorted_rays(camera, [[60.0, 55.0]])[0], 1.0)
-    centre = invert(cam_T_world)[:3, 3] + ray * (-invert(cam_T_world)[2, 3] / ray[2])
-    world_T_square = flat_pose(centre[0], centre[1], 0.0, 0.4)
-    square = Surface("s", world_T_square, 0.16, 0.16, UniformTexture((255, 255, 255)), layer=1)
-    image = renderer.render(cam_T_world, [square])[..., 0] / 255.0
+    ray = invert(cam_T_site)[:3, :3] @ np.append(undistorted_rays(camera, [[60.0, 55.0]])[0], 1.0)
+    centre = invert(cam_T_site)[:3, 3] + ray * (-invert(cam_T_site)[2, 3] / ray[2])
+    site_T_square = flat_pose(centre[0], centre[1], 0.0, 0.4)
+    square = Surface("s", site_T_square, 0.16, 0.16, UniformTexture((255, 255, 255)), layer=1)
+    image = renderer.render(cam_T_site, [square])[..., 0] / 255.0
     v, u = np.nonzero(image > 0)
     assert u.min() > 5 and v.min() > 5 and u.max() < 120 and v.max() < 110 and u.max() - u.min() > 20
     n = 40
@@ -132,7 +132,7 @@ def test_coverage_with_distortion_matches_a_point_sampled_reference(camera, rend
     box_v = np.arange(v.min() - 1, v.max() + 2)
     su, sv = np.meshgrid((box_u[:, None] + offsets).ravel(), (box_v[:, None] + offsets).ravel())
     rays = np.column_stack([undistorted_rays(camera, np.column_stack([su.ravel(), sv.ravel()])), np.ones(su.size)])
-    plane_T_cam = invert(world_T_square) @ invert(cam_T_world)
+    plane_T_cam = invert(site_T_square) @ invert(cam_T_site)
     origin = plane_T_cam[:3, 3]
     directions = rays @ plane_T_cam[:3, :3].T
     along = -origin[2] / directions[:, 2]
@@ -162,17 +162,17 @@ def test_detected_corners_agree_with_projectpoints(camera, renderer, rng):
     truth = {}
     for k, (x, y) in enumerate((x, y) for x in np.linspace(-0.6, 0.6, 4) * altitude * 0.75
                                for y in np.linspace(-0.3, 0.3, 3) * altitude):
-        world_T_marker = flat_pose(x + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), 0.0, rng.uniform(-math.pi, math.pi))
-        truth[k] = world_T_marker
-        surfaces.append(marker_surface(f"m{k}", DICTIONARY, k, 0.5, world_T_marker))
-    cam_T_world = _nadir(0.0, 0.0, altitude, tilt=tuple(rng.uniform(-0.05, 0.05, 2)))
-    image = to_uint8(renderer.render(cam_T_world, surfaces))
+        site_T_marker = flat_pose(x + rng.uniform(-0.1, 0.1), y + rng.uniform(-0.1, 0.1), 0.0, rng.uniform(-math.pi, math.pi))
+        truth[k] = site_T_marker
+        surfaces.append(marker_surface(f"m{k}", DICTIONARY, k, 0.5, site_T_marker))
+    cam_T_site = _nadir(0.0, 0.0, altitude, tilt=tuple(rng.uniform(-0.05, 0.05, 2)))
+    image = to_uint8(renderer.render(cam_T_site, surfaces))
     corners, ids, _ = _detector().detectMarkers(image)
     assert ids is not None and len(ids) >= 10
     corner_errors, centre_errors = [], []
     for found, marker_id in zip(corners, ids.ravel()):
         detected = found.reshape(4, 2).astype(np.float64)
-        expected = camera.project(marker_corners_world(truth[int(marker_id)], 0.5), cam_T_world)
+        expected = camera.project(marker_corners_site(truth[int(marker_id)], 0.5), cam_T_site)
         corner_errors.append(np.linalg.norm(detected - expected, axis=1))
         centre_errors.append(np.linalg.norm(diagonal_intersection(detected) - diagonal_intersection(expected)))
     corner_errors = np.concatenate(corner_errors)
@@ -183,12 +183,12 @@ def test_detected_corners_agree_with_projectpoints(camera, renderer, rng):
 
 def test_nearer_planes_cover_farther_ones(camera, renderer):
     """Painter's order: a plate above a ground marker hides it; a marker on the plate shows."""
-    cam_T_world = _nadir(0.0, 0.0, 5.0)
+    cam_T_site = _nadir(0.0, 0.0, 5.0)
     hidden = marker_surface("ground-marker", DICTIONARY, 3, 0.5, flat_pose(0, 0, 0, 0))
     plate = Surface("plate", flat_pose(0, 0, 1.0, 0.3), 1.2, 1.2, UniformTexture((40, 180, 220)), layer=3)
     on_top = marker_surface("top-marker", DICTIONARY, 4, 0.3, flat_pose(0.05, 0, 1.01, 0.3), layer=4)
     for order in ([_ground(), hidden, plate, on_top], [on_top, plate, hidden, _ground()]):
-        _, ids, _ = _detector().detectMarkers(to_uint8(renderer.render(cam_T_world, order)))
+        _, ids, _ = _detector().detectMarkers(to_uint8(renderer.render(cam_T_site, order)))
         assert ids is not None and ids.ravel().tolist() == [4]
 
 
@@ -199,9 +199,9 @@ def test_motion_blur_smears_along_the_image_motion(camera, renderer):
     speed = 3.0  # m/s east
     body = (Surface("plate", pose(np.eye(3), (0, 0, 0.5)), 0.4, 0.4, UniformTexture((230, 230, 230)), layer=2),)
     scene = Scene((_ground(),), (Rig("cart", body, lambda t: flat_pose(speed * t, 0.0, 0.0, 0.0)),))
-    world_T_cam = invert(_nadir(0.0, 0.0, 4.0))
-    sharp = render_exposure(renderer, scene, lambda t: world_T_cam, 0.0, 0.0)[..., 0] - 80
-    blurred = render_exposure(renderer, scene, lambda t: world_T_cam, 0.0, 1 / 50)[..., 0] - 80
+    site_T_cam = invert(_nadir(0.0, 0.0, 4.0))
+    sharp = render_exposure(renderer, scene, lambda t: site_T_cam, 0.0, 0.0)[..., 0] - 80
+    blurred = render_exposure(renderer, scene, lambda t: site_T_cam, 0.0, 1 / 50)[..., 0] - 80
     smear = speed / 50 * camera.focal_px / 3.5
     assert smear > 6
 

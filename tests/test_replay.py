@@ -14,16 +14,16 @@ from mcap.reader import make_reader
 from mcap.writer import IndexType
 from mcap.writer import Writer as McapWriter
 
-import datasets.video
-from frontend.pnp import estimate_frame, rvec_tvec_from_world_T_cam
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
+import skygraph.datasets.video
+from skygraph.frontend.pnp import estimate_frame, rvec_tvec_from_site_T_cam
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 from skygraph.cli import main
 from skygraph.config import save_camera, site_to_yaml
-from skygraph.mcap_log import TrackLog
-from skygraph.run_log import END_METADATA, LogSettings
+from skygraph.logs.track import TrackLog
+from skygraph.logs.base import END_METADATA, LogSettings
 from skygraph.outputs import read_csv
-from skygraph.replay import export_csvs, iter_decoded, read_info
-from skygraph.solve import SolvedCamera, SolvedFrame, SolvedTarget
+from skygraph.logs.replay import export_csvs, iter_decoded, read_info
+from skygraph.paving.solve import SolvedCamera, SolvedFrame, SolvedTarget
 
 WIDTH, HEIGHT, FPS = 640, 480, 10.0
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
@@ -37,7 +37,7 @@ THREE_MARKER_FRAME = 7   # three feature markers only: no camera
 CSVS = ("camera.csv", "roller1.csv", "roller1.tum")
 
 
-def _world_T_cam(frame: int) -> np.ndarray:
+def _site_T_cam(frame: int) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # nadir: image right = east, image down = south
     pose[:3, 3] = [0.1 * frame, -0.05 * frame, ALTITUDE_M]
@@ -51,7 +51,7 @@ def _roller(frame: int) -> list[float]:
 def _render(frame: int) -> np.ndarray:
     """Grey ground and flat ArUco tiles (white quiet zone), pinhole camera."""
     image = np.full((HEIGHT, WIDTH), 110.0)
-    rvec, tvec = rvec_tvec_from_world_T_cam(_world_T_cam(frame))
+    rvec, tvec = rvec_tvec_from_site_T_cam(_site_T_cam(frame))
     markers = {i: p for i, p in FEATURES.items() if frame != THREE_MARKER_FRAME or i < 3}
     markers[ROLLER_ID] = _roller(frame)
     bits_px, margin_px = 60, 12
@@ -141,7 +141,7 @@ def test_replay_export_writes_the_csvs_of_track_again_byte_for_byte(tracked, tmp
 
 
 def test_interrupted_track_leaves_a_finished_mcap_that_exports_the_partial_csvs(flight, tmp_path, monkeypatch):
-    real = datasets.video.iter_frames
+    real = skygraph.datasets.video.iter_frames
 
     def interrupted_after_4(*args, **kwargs):
         for frame in real(*args, **kwargs):
@@ -149,7 +149,7 @@ def test_interrupted_track_leaves_a_finished_mcap_that_exports_the_partial_csvs(
                 raise KeyboardInterrupt
             yield frame
 
-    monkeypatch.setattr(datasets.video, "iter_frames", interrupted_after_4)
+    monkeypatch.setattr(skygraph.datasets.video, "iter_frames", interrupted_after_4)
     out = tmp_path / "partial"
     assert _track(flight, out) == 130
     info = read_info(out / "run.mcap")
@@ -209,7 +209,7 @@ def test_export_keeps_the_sigmas_a_method_states(tmp_path):
     camera = CameraModel(WIDTH, HEIGHT, K)
     site = Site("DICT_4X4_50", MARKER_SIZE_M, tuple(FeatureMarker(i, p, 0.01) for i, p in FEATURES.items()),
                 (Target("roller1", ROLLER_ID, ROLLER_HEIGHT_M, MARKER_SIZE_M),))
-    rvec, tvec = rvec_tvec_from_world_T_cam(_world_T_cam(0))
+    rvec, tvec = rvec_tvec_from_site_T_cam(_site_T_cam(0))
     half = MARKER_SIZE_M / 2
     square = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
     markers = []
@@ -221,7 +221,7 @@ def test_export_keeps_the_sigmas_a_method_states(tmp_path):
             detections = FrameDetections(frame, frame * 100_000_000, tuple(markers))
             estimate = estimate_frame(detections, camera, site)
             std = [0.004, 0.005, 0.0123456] if frame != 1 else [np.nan] * 3
-            solved = SolvedFrame(frame, detections.stamp_ns, SolvedCamera(estimate.camera.world_T_cam),
+            solved = SolvedFrame(frame, detections.stamp_ns, SolvedCamera(estimate.camera.site_T_cam),
                                  (SolvedTarget(estimate.targets[0].site_t_target, std),))
             log.frame(detections, estimate, solved)
     export_csvs(tmp_path / "run.mcap", tmp_path / "again")

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontend.types import FeatureMarker, Site, Target
+from skygraph.frontend.types import FeatureMarker, Site, Target
 from skygraph.cli import main
 from skygraph.outputs import write_camera_csv, write_csv, write_json, write_target_csv
-from skygraph.report import write_comparison, write_report
+from skygraph.report.track import write_comparison, write_report
 
 SECTION_IDS = ("overview", "site-map", "accuracy", "paving-qc")
 

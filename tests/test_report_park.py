@@ -19,8 +19,8 @@ import pytest
 from skygraph.cli import main
 from skygraph.errors import InputError
 from skygraph.outputs import read_csv, write_csv
-from skygraph.report_parking import write_park_report
-from skygraph.report_parking_data import load_parking_run
+from skygraph.report.park import write_park_report
+from skygraph.report.park_data import load_parking_run
 
 FRAMES = 6
 

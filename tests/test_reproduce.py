@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontend.types import FeatureMarker, Site
+from skygraph.frontend.types import FeatureMarker, Site
 from skygraph.config import feature_spread
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""Predicted-region detection (frontend.roi_detection) gives full-frame detection's
+"""Predicted-region detection (skygraph.frontend.roi_detection) gives full-frame detection's
 markers and corners: on a simulated follow flight with truth, and on synthetic
 frames where a marker jumps, appears or is printed twice."""
 
@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.paving import simulate_paving
-from datasets.scene import invert, marker_corners_world
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.roi_detection import Region, RoiConfig, RoiDetector, merge_regions
-from skygraph.simulate import camera_model, paving_config, parse_noise
+from skygraph.datasets.paving import simulate_paving
+from skygraph.datasets.scene import invert, marker_corners_site
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.roi_detection import Region, RoiConfig, RoiDetector, merge_regions
+from skygraph.paving.simulate import camera_model, paving_config, parse_noise
 
 DICT = "DICT_6X6_250"
 ARUCO = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
@@ -28,12 +28,12 @@ def follow_flight():
 
 
 def _truth(flight, frame: int) -> dict[int, np.ndarray]:
-    camera, cam_T_world = flight.camera, invert(flight.world_T_cam[frame])
-    worlds = {m.marker_id: m.corners_world() for m in flight.markers}
-    worlds.update({t.marker_id: marker_corners_world(t.world_T_marker(frame), t.marker_size_m) for t in flight.targets})
+    camera, cam_T_site = flight.camera, invert(flight.site_T_cam[frame])
+    corners_by_id = {m.marker_id: m.corners_site() for m in flight.markers}
+    corners_by_id.update({t.marker_id: marker_corners_site(t.site_T_marker(frame), t.marker_size_m) for t in flight.targets})
     out = {}
-    for marker_id, corners in worlds.items():
-        uv = camera.project(corners, cam_T_world)
+    for marker_id, corners in corners_by_id.items():
+        uv = camera.project(corners, cam_T_site)
         if np.all(uv >= 0) and np.all(uv[:, 0] <= camera.width_px - 1) and np.all(uv[:, 1] <= camera.height_px - 1):
             out[marker_id] = uv
     return out
@@ -141,7 +141,7 @@ def test_unknown_ids_are_rejected_and_tracked_markers_need_no_whole_frame_search
 
 
 def test_frames_finished_after_later_frames_were_searched_get_detects_answers():
-    # skygraph.frame_pipeline refines a frame while the next ones are searched.
+    # skygraph.paving.frames refines a frame while the next ones are searched.
     frames = [_frame({3: (100 + 7 * k, 100 + 2 * k), 4: (600, 300 - 5 * k), 8: (900, 500)}) for k in range(6)]
     whole = RoiDetector(DetectorConfig(DICT), roi=RoiConfig(search_interval_frames=4))
     expected = [whole.detect(image, k, 40 * k, known_ids={3, 4}) for k, image in enumerate(frames)]

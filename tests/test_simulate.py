@@ -11,14 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.paving import PavingConfig, simulate_paving
-from datasets.render import Degradations
-from datasets.scene import CalibrationError, invert, marker_corners_world
-from datasets.video import iter_frames, probe_video
-from datasets.video_writer import VideoWriter
+from skygraph.datasets.paving import PavingConfig, simulate_paving
+from skygraph.datasets.render import Degradations
+from skygraph.datasets.scene import CalibrationError, invert, marker_corners_site
+from skygraph.datasets.video import iter_frames, probe_video
+from skygraph.datasets.video_writer import VideoWriter
 from skygraph.config import feature_spread, load_camera, load_site
 from skygraph.outputs import read_camera_csv, read_target_csv
-from skygraph.simulate import parse_calibration_error, parse_noise
+from skygraph.paving.simulate import parse_calibration_error, parse_noise
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,7 +44,7 @@ def flight():
 def test_solvepnp_on_rendered_corners_recovers_the_true_pose(flight):
     """Truth and rendering agree: PnP on the detected feature-marker corners against
     the TRUE marker corners gives back the camera pose the frame was rendered from."""
-    truth = {m.marker_id: m.corners_world() for m in flight.markers}
+    truth = {m.marker_id: m.corners_site() for m in flight.markers}
     K, dist = flight.camera.camera_matrix, flight.camera.dist_coeffs
     for frame in (0, 19, 39):
         found = {k: v for k, v in _detect(flight.render_frame(frame)).items() if k in truth}
@@ -55,11 +55,11 @@ def test_solvepnp_on_rendered_corners_recovers_the_true_pose(flight):
         ok, rvec, tvec = cv2.solvePnP(object_points, image_points, K, dist, rvec, tvec, useExtrinsicGuess=True,
                                       flags=cv2.SOLVEPNP_ITERATIVE)
         assert ok
-        cam_R_world = cv2.Rodrigues(rvec)[0]
-        centre = -cam_R_world.T @ tvec.ravel()
-        true = flight.world_T_cam[frame]
+        cam_R_site = cv2.Rodrigues(rvec)[0]
+        centre = -cam_R_site.T @ tvec.ravel()
+        true = flight.site_T_cam[frame]
         assert np.linalg.norm(centre - true[:3, 3]) < 0.03
-        assert _rotation_deg(cam_R_world.T, true[:3, :3]) < 0.1
+        assert _rotation_deg(cam_R_site.T, true[:3, :3]) < 0.1
 
 
 def test_target_marker_is_rendered_where_its_truth_says(flight):
@@ -67,8 +67,8 @@ def test_target_marker_is_rendered_where_its_truth_says(flight):
     for frame in (0, 39):
         found = _detect(flight.render_frame(frame))
         assert target.marker_id in found
-        expected = flight.camera.project(marker_corners_world(target.world_T_marker(frame), target.marker_size_m),
-                                         invert(flight.world_T_cam[frame]))
+        expected = flight.camera.project(marker_corners_site(target.site_T_marker(frame), target.marker_size_m),
+                                         invert(flight.site_T_cam[frame]))
         assert np.abs(found[target.marker_id] - expected).max() < 1.2  # ~23 px marker: cornerSubPix's own bias
         np.testing.assert_allclose(found[target.marker_id].mean(axis=0), expected.mean(axis=0), atol=0.3)
 
@@ -111,11 +111,11 @@ def test_trolley_target_is_a_low_marker_of_kind_other():
 
 def test_hover_jitter_is_a_slow_wander_of_centimetres_and_half_a_degree():
     flight = simulate_paving(PavingConfig(seed=2, frames=1000, width_px=640, altitude_m=20.0))
-    positions = flight.world_T_cam[:, :3, 3]
+    positions = flight.site_T_cam[:, :3, 3]
     assert 0.01 < positions[:, 0].std() < 0.08 and 0.01 < positions[:, 1].std() < 0.08
     assert positions[:, 2].mean() == pytest.approx(20.0, abs=0.05)
     nadir = np.array([0.0, 0.0, -1.0])
-    tilt = np.degrees(np.arccos(np.clip(flight.world_T_cam[:, :3, 2] @ nadir, -1, 1)))
+    tilt = np.degrees(np.arccos(np.clip(flight.site_T_cam[:, :3, 2] @ nadir, -1, 1)))
     assert 0.2 < np.sqrt(np.mean(tilt ** 2)) < 1.5
     step = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     assert step.max() < 0.01  # slow: under 25 cm/s
@@ -125,10 +125,10 @@ def test_follow_keeps_the_target_near_the_image_centre():
     flight = simulate_paving(PavingConfig(seed=5, frames=750, width_px=640, altitude_m=20.0, follow=True, follow_mode="smooth",
                                           speed_mps=2.5))
     target = flight.targets[0]
-    lag = np.linalg.norm(flight.world_T_cam[:, :2, 3] - target.site_t_target[:, :2], axis=1)
+    lag = np.linalg.norm(flight.site_T_cam[:, :2, 3] - target.site_t_target[:, :2], axis=1)
     assert lag.max() < 1.5  # lags only while the target speeds up, slows or reverses
     assert flight.target_visible(target).all()
-    assert np.ptp(flight.world_T_cam[:, 0, 3]) > 10  # it really moves along the road
+    assert np.ptp(flight.site_T_cam[:, 0, 3]) > 10  # it really moves along the road
 
 
 def test_marker_area_ratio_falls_as_one_over_altitude_squared():
@@ -209,7 +209,7 @@ def test_video_writer_round_trip_and_interrupted_run(tmp_path, rng, backend):
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", "simulate", *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
 
 
@@ -235,11 +235,11 @@ def test_cli_writes_a_contract_directory(tmp_path):
     offsets = [np.linalg.norm(a.site_t_marker - b.site_t_marker) for a, b in zip(site.feature_markers, site_true.feature_markers)]
     assert 0 < np.mean(offsets) < 0.25 and all(m.sigma_m == 0.05 for m in site.feature_markers)
 
-    t, frames, world_T_cam = read_camera_csv(out / "truth" / "camera.csv")
+    t, frames, site_T_cam = read_camera_csv(out / "truth" / "camera.csv")
     np.testing.assert_allclose(t, np.arange(6) / 25.0)
     np.testing.assert_array_equal(frames, np.arange(6))
-    assert np.all(world_T_cam[:, 2, 2] < -0.99)  # the optical axis points down
-    assert world_T_cam[0, 2, 3] == pytest.approx(15.0, abs=0.1)
+    assert np.all(site_T_cam[:, 2, 2] < -0.99)  # the optical axis points down
+    assert site_T_cam[0, 2, 3] == pytest.approx(15.0, abs=0.1)
     target = read_target_csv(out / "truth" / "roller1.csv")
     assert len(target) == 6 and np.all(target["z"] == 1.10) and np.all(target["visible"] == 1)
 
@@ -247,9 +247,9 @@ def test_cli_writes_a_contract_directory(tmp_path):
     image = next(iter_frames(out / "video.mp4")).image
     found = _detect(image)
     assert 0 in found
-    rvec, _ = cv2.Rodrigues(invert(world_T_cam[0])[:3, :3])
+    rvec, _ = cv2.Rodrigues(invert(site_T_cam[0])[:3, :3])
     centre_px, _ = cv2.projectPoints(np.array([[target["x"][0], target["y"][0], target["z"][0]]]), rvec,
-                                     invert(world_T_cam[0])[:3, 3], true_camera.camera_matrix, true_camera.dist_coeffs)
+                                     invert(site_T_cam[0])[:3, 3], true_camera.camera_matrix, true_camera.dist_coeffs)
     assert np.linalg.norm(found[0].mean(axis=0) - centre_px.ravel()) < 0.5
 
 

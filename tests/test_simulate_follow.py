@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.drone import REFERENCE_FX_PX, FollowerConfig
-from datasets.paving import PavingConfig, PidFollowPath, simulate_paving
-from datasets.video import iter_frames
+from skygraph.datasets.drone import REFERENCE_FX_PX, FollowerConfig
+from skygraph.datasets.paving import PavingConfig, PidFollowPath, simulate_paving
+from skygraph.datasets.video import iter_frames
 from skygraph.config import load_camera, load_site
 from skygraph.outputs import read_camera_csv, read_target_csv
 
@@ -21,13 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", "simulate", *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
 
 
-def _image_up_heading_deg(world_T_cam: np.ndarray) -> np.ndarray:
+def _image_up_heading_deg(site_T_cam: np.ndarray) -> np.ndarray:
     """Direction of the image top (minus camera y) on the ground, counter-clockwise from east."""
-    up = -world_T_cam[:, :3, 1]
+    up = -site_T_cam[:, :3, 1]
     return np.degrees(np.arctan2(up[:, 1], up[:, 0]))
 
 
@@ -41,11 +41,11 @@ def test_pid_follower_keeps_the_target_in_view_with_a_bounded_lag(seed, altitude
     assert isinstance(flight.camera_path, PidFollowPath)
     target = flight.targets[0]
     assert flight.target_visible(target).all()
-    lag = np.linalg.norm(flight.world_T_cam[:, :2, 3] - target.site_t_target[:, :2], axis=1)
+    lag = np.linalg.norm(flight.site_T_cam[:, :2, 3] - target.site_t_target[:, :2], axis=1)
     steady_lag = speed_mps * (altitude_m - target.marker_height_m) / (FollowerConfig().x.kp * REFERENCE_FX_PX)
     assert lag.max() < 1.5 * steady_lag
     assert lag.mean() > 0.3 * steady_lag  # a P-dominated follower without feed-forward really lags
-    assert np.ptp(flight.world_T_cam[:, 0, 3]) > 10  # it flies along the road
+    assert np.ptp(flight.site_T_cam[:, 0, 3]) > 10  # it flies along the road
 
 
 def test_pid_follower_obeys_the_thesis_limits_yaws_and_wanders_in_height():
@@ -59,12 +59,12 @@ def test_pid_follower_obeys_the_thesis_limits_yaws_and_wanders_in_height():
 
     # The camera pose is the drone's nadir camera: optical axis straight down (level gimbal),
     # image top kept north while the roller faces east, turning as the yaw loop says.
-    np.testing.assert_allclose(flight.world_T_cam[:, :3, 2], np.tile([0.0, 0.0, -1.0], (750, 1)), atol=1e-12)
-    heading = _image_up_heading_deg(flight.world_T_cam)
+    np.testing.assert_allclose(flight.site_T_cam[:, :3, 2], np.tile([0.0, 0.0, -1.0], (750, 1)), atol=1e-12)
+    heading = _image_up_heading_deg(flight.site_T_cam)
     assert np.all(np.abs(heading - 90.0) < 5.0) and np.ptp(heading) > 0.2
 
     # Altitude: the disturbance's wander (up to 1 m) against the height loop's 0.25 m dead band.
-    height = flight.world_T_cam[:, 2, 3]
+    height = flight.site_T_cam[:, 2, 3]
     assert np.all(np.abs(height - 20.0) < 1.0) and np.ptp(height) > 0.05
 
 
@@ -95,9 +95,9 @@ def test_truth_camera_csv_is_the_pose_the_follow_frames_were_rendered_from(tmp_p
 
     camera = load_camera(out / "truth" / "camera_true.yaml")
     site = load_site(out / "truth" / "site_true.yaml")
-    t, frames, world_T_cam = read_camera_csv(out / "truth" / "camera.csv")
+    t, frames, site_T_cam = read_camera_csv(out / "truth" / "camera.csv")
     target = read_target_csv(out / "truth" / "roller1.csv")
-    assert abs(_image_up_heading_deg(world_T_cam) - 90.0).max() < 5.0
+    assert abs(_image_up_heading_deg(site_T_cam) - 90.0).max() < 5.0
 
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -107,15 +107,15 @@ def test_truth_camera_csv_is_the_pose_the_follow_frames_were_rendered_from(tmp_p
         k = frame.frame
         truth = {m.marker_id: m.site_t_marker for m in site.feature_markers}
         truth[0] = np.array([target["x"][k], target["y"][k], target["z"][k]])
-        cam_T_world = np.linalg.inv(world_T_cam[k])
+        cam_T_site = np.linalg.inv(site_T_cam[k])
         corners, ids, _ = detector.detectMarkers(frame.image)
         assert ids is not None and 0 in ids.ravel()
         for marker_id, c in zip(ids.ravel(), corners):
             if int(marker_id) not in truth:
                 continue
             features_seen += int(marker_id) != 0
-            expected, _ = cv2.projectPoints(truth[int(marker_id)][None], cv2.Rodrigues(cam_T_world[:3, :3])[0],
-                                            cam_T_world[:3, 3], camera.camera_matrix, camera.dist_coeffs)
+            expected, _ = cv2.projectPoints(truth[int(marker_id)][None], cv2.Rodrigues(cam_T_site[:3, :3])[0],
+                                            cam_T_site[:3, 3], camera.camera_matrix, camera.dist_coeffs)
             errors.append(np.linalg.norm(_centre_px(c.reshape(4, 2).astype(float)) - expected.ravel()))
     assert features_seen >= 8  # at least one feature marker per frame
     assert max(errors) < 1.0 and np.median(errors) < 0.3

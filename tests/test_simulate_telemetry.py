@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.gps import FIX_RTK_FIXED, FIX_RTK_FLOAT, geodetic_to_enu, load_gps
-from datasets.paving import PavingConfig, simulate_paving
-from datasets.srt import load_srt, write_srt
+from skygraph.datasets.gps import FIX_RTK_FIXED, FIX_RTK_FLOAT, geodetic_to_enu, load_gps
+from skygraph.datasets.paving import PavingConfig, simulate_paving
+from skygraph.datasets.srt import load_srt, write_srt
 from skygraph.config import load_site
 from skygraph.outputs import read_camera_csv, read_target_csv
-from skygraph.simulate import (
+from skygraph.paving.simulate import (
     GEOID_SEPARATION_M, VIDEO_START_UTC, GpsLogConfig, SensorLogs, SrtConfig, drone_telemetry, outage_mask,
     write_sensor_logs, write_truth,
 )
@@ -28,7 +28,7 @@ ORIGIN = (52.23631, 6.86102, 85.0)
 
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "skygraph.cli", "simulate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "skygraph", "simulate", *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=300)
 
 
@@ -129,7 +129,7 @@ def test_srt_has_one_entry_per_frame_with_the_drone_position_and_a_bounded_altit
     out, _ = cli_flight
     telemetry = load_srt(out / "video.SRT")
     assert telemetry.warnings == ()
-    t, frames, world_T_cam = read_camera_csv(out / "truth" / "camera.csv")
+    t, frames, site_T_cam = read_camera_csv(out / "truth" / "camera.csv")
     assert len(telemetry) == len(frames) == 75
     np.testing.assert_allclose(telemetry.start_ns / 1e9, np.arange(75) / 25.0, atol=5e-4)
     np.testing.assert_allclose(telemetry.end_ns / 1e9, np.arange(1, 76) / 25.0, atol=5e-4)
@@ -140,11 +140,11 @@ def test_srt_has_one_entry_per_frame_with_the_drone_position_and_a_bounded_altit
 
     origin = load_site(out / "site.yaml").origin_lla
     enu = geodetic_to_enu(telemetry.column("lat_deg"), telemetry.column("lon_deg"), np.full(75, origin[2]), origin)
-    error = enu[:, :2] - world_T_cam[:, :2, 3]
+    error = enu[:, :2] - site_T_cam[:, :2, 3]
     assert np.all(np.abs(error) < 4 * 1.5)
     assert np.abs(np.diff(error, axis=0)).max() < 0.3  # a slow wander (plus the file's 1e-6 deg rounding)
 
-    altitude_error = telemetry.column("abs_alt_m") + GEOID_SEPARATION_M - origin[2] - world_T_cam[:, 2, 3]
+    altitude_error = telemetry.column("abs_alt_m") + GEOID_SEPARATION_M - origin[2] - site_T_cam[:, 2, 3]
     assert np.all(np.abs(altitude_error) <= 2.0 + 1e-6)
     # A bias drifting over minutes, not noise: the drift (amplitudes summing to 2 m / 4,
     # periods of 2 minutes or more) changes it by at most 0.5 m x 2 pi / 120 s per second.

@@ -10,11 +10,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from estimation import factors, keys
-from estimation.noise import DEFAULT_MOTION_NOISE, corner_sigma_px
-from estimation.smoother import smooth
-from estimation.types import CONVERGED, DEGENERATE, MAX_ITERATIONS, NO_DATA, SmootherOptions
-from frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
+from skygraph.estimation import factors, keys
+from skygraph.estimation.noise import DEFAULT_MOTION_NOISE, corner_sigma_px
+from skygraph.estimation.smoother import smooth
+from skygraph.estimation.types import CONVERGED, DEGENERATE, MAX_ITERATIONS, NO_DATA, SmootherOptions
+from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 
 FPS = 30.0
 DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])
@@ -47,8 +47,8 @@ class Flight:
     site: Site
     """As surveyed (what the smoother is given)."""
     true_markers: dict[int, np.ndarray]
-    """marker id -> true world_T_marker (4x4)."""
-    world_T_cam: dict[int, np.ndarray]
+    """marker id -> true site_T_marker (4x4)."""
+    site_T_cam: dict[int, np.ndarray]
     target_path: dict[int, np.ndarray]
     """frame -> true site_t_target of the single target."""
 
@@ -74,7 +74,7 @@ def make_flight(
     roller drives past at `target_speed` m/s, weaving by 0.3 m (times `wobble`).
     With wobble=0 and camera_drift=0 the camera stands still and the target runs
     straight at constant speed: the motion models are then exact. `camera_path`
-    (time s -> world_T_cam) replaces the hovering drone."""
+    (time s -> site_T_cam) replaces the hovering drone."""
     grid = [(x, y) for y in (-3.0, 3.0) for x in (-6.0, 0.0, 6.0)] + [(-3.0, 0.0), (3.0, 0.0)]
     true_markers, features = {}, []
     for i, (x, y) in enumerate(grid[:n_features]):
@@ -93,8 +93,8 @@ def make_flight(
         centre = np.array([camera_drift * np.sin(0.4 * t), 0.5 * camera_drift * np.cos(0.3 * t) - altitude * np.tan(tilt_rad - 0.05), altitude])
         R = (_rot("z", wobble * 0.1 * np.sin(0.2 * t)) @ DOWN
              @ _rot("x", tilt_rad + wobble * 0.03 * np.sin(0.5 * t)) @ _rot("y", 0.02 + wobble * 0.02 * np.cos(0.4 * t)))
-        world_T_cam = _pose(R, centre) if camera_path is None else camera_path(t)
-        cams[i] = world_T_cam
+        site_T_cam = _pose(R, centre) if camera_path is None else camera_path(t)
+        cams[i] = site_T_cam
         along = -3.0 + target_speed * t
         weave = wobble * 0.3 * np.sin(0.5 * t)
         target_t = np.array([along * np.cos(heading) - weave * np.sin(heading), 1.0 + along * np.sin(heading) + weave * np.cos(heading), 1.1])
@@ -102,7 +102,7 @@ def make_flight(
         target_pose = _pose(_rot("z", heading + wobble * 0.05 * np.sin(0.5 * t) + 0.4), target_t)
         markers = []
         for marker_id, pose in [*true_markers.items(), (100, target_pose)]:
-            corners = project(camera, world_T_cam, pose, 0.5)
+            corners = project(camera, site_T_cam, pose, 0.5)
             if corners is None:
                 continue
             markers.append(MarkerDetection(marker_id, corners + rng.normal(0, pixel_sigma, corners.shape)))
@@ -111,7 +111,7 @@ def make_flight(
 
 
 def look_at(centre, target) -> np.ndarray:
-    """world_T_cam of a camera at `centre` with its optical axis on `target`, image
+    """site_T_cam of a camera at `centre` with its optical axis on `target`, image
     x axis horizontal."""
     z = np.asarray(target, float) - centre
     z /= np.linalg.norm(z)
@@ -120,15 +120,15 @@ def look_at(centre, target) -> np.ndarray:
     return _pose(np.c_[x, np.cross(z, x), z], centre)
 
 
-def project(camera: CameraModel, world_T_cam, world_T_marker, size) -> np.ndarray | None:
+def project(camera: CameraModel, site_T_cam, site_T_marker, size) -> np.ndarray | None:
     """OpenCV's projection of a marker's corners; None unless all four are in the image."""
-    world = (world_T_marker @ np.c_[factors.marker_corners_local(size), np.ones(4)].T).T[:, :3]
-    cam_T_world = np.linalg.inv(world_T_cam)
-    in_cam = (cam_T_world @ np.c_[world, np.ones(4)].T).T[:, :3]
+    corners_site = (site_T_marker @ np.c_[factors.marker_corners_local(size), np.ones(4)].T).T[:, :3]
+    cam_T_site = np.linalg.inv(site_T_cam)
+    in_cam = (cam_T_site @ np.c_[corners_site, np.ones(4)].T).T[:, :3]
     if np.any(in_cam[:, 2] <= 0):
         return None
-    rvec, _ = cv2.Rodrigues(cam_T_world[:3, :3])
-    pixels, _ = cv2.projectPoints(world, rvec, cam_T_world[:3, 3], camera.camera_matrix, camera.dist_coeffs)
+    rvec, _ = cv2.Rodrigues(cam_T_site[:3, :3])
+    pixels, _ = cv2.projectPoints(corners_site, rvec, cam_T_site[:3, 3], camera.camera_matrix, camera.dist_coeffs)
     pixels = pixels.reshape(4, 2)
     if np.any(pixels < 0) or np.any(pixels[:, 0] > camera.width_px - 1) or np.any(pixels[:, 1] > camera.height_px - 1):
         return None
@@ -144,7 +144,7 @@ def _without_target(frames, first, last):
 
 
 def _max_error_m(result, flight) -> tuple[float, float, float]:
-    cams = max(np.linalg.norm(c.site_t_cam - flight.world_T_cam[c.frame][:3, 3]) for c in result.cameras)
+    cams = max(np.linalg.norm(c.site_t_cam - flight.site_T_cam[c.frame][:3, 3]) for c in result.cameras)
     target = max(np.linalg.norm(s.site_t_target - flight.target_path[s.frame]) for s in result.targets[0].states)
     features = max(np.linalg.norm(f.site_t_marker - flight.true_markers[f.marker_id][:3, 3]) for f in result.features)
     return cams, target, features
@@ -157,39 +157,39 @@ def _max_error_m(result, flight) -> tuple[float, float, float]:
 def test_marker_corners_follow_opencv_order_seen_from_a_nadir_camera():
     """Corner 0 of a marker lying flat with yaw 0 (its x east, y north) appears at
     the top-left of a north-up nadir image, then clockwise: ArUco's order."""
-    world_T_cam = _pose(DOWN, [0.0, 0.0, 10.0])
-    pixels = project(CAMERA, world_T_cam, np.eye(4), 1.0)
+    site_T_cam = _pose(DOWN, [0.0, 0.0, 10.0])
+    pixels = project(CAMERA, site_T_cam, np.eye(4), 1.0)
     u, v = pixels[:, 0], pixels[:, 1]
     assert u[0] < u[1] and v[0] < v[3]  # 0 left of 1, above 3
     assert u[2] > u[3] and v[2] > v[1]  # 2 right of 3, below 1
     np.testing.assert_allclose(factors.marker_corners_local(0.5)[0], [-0.25, 0.25, 0.0])
 
 
-def test_bearing_range_tie_puts_each_corner_at_world_T_marker_times_its_local_point():
-    world_T_marker = gtsam.Pose3(gtsam.Rot3.Yaw(0.7), np.array([3.0, 4.0, 0.5]))
+def test_bearing_range_tie_puts_each_corner_at_site_T_marker_times_its_local_point():
+    site_T_marker = gtsam.Pose3(gtsam.Rot3.Yaw(0.7), np.array([3.0, 4.0, 0.5]))
     corner_keys = [keys.feature_corner_key(0, k) for k in range(4)]
     graph = factors.rigid_corners(keys.feature_key(0), corner_keys, 0.5)
     values = gtsam.Values()
-    values.insert(keys.feature_key(0), world_T_marker)
+    values.insert(keys.feature_key(0), site_T_marker)
     for key, local in zip(corner_keys, factors.marker_corners_local(0.5)):
-        values.insert(key, world_T_marker.transformFrom(local))
+        values.insert(key, site_T_marker.transformFrom(local))
     assert graph.error(values) < 1e-12
-    values.update(corner_keys[2], world_T_marker.transformTo(factors.marker_corners_local(0.5)[2]))
+    values.update(corner_keys[2], site_T_marker.transformTo(factors.marker_corners_local(0.5)[2]))
     assert graph.error(values) > 1e3
 
 
 def test_cal3ds2_with_remapped_pixels_reproduces_opencv_projection_with_k3(rng):
-    world_T_cam = _pose(DOWN @ _rot("x", 0.2), [0.0, 0.0, 15.0])
+    site_T_cam = _pose(DOWN @ _rot("x", 0.2), [0.0, 0.0, 15.0])
     points = np.c_[rng.uniform(-12, 12, (50, 2)), rng.uniform(-1, 1, 50)]
-    cam_T_world = np.linalg.inv(world_T_cam)
-    rvec, _ = cv2.Rodrigues(cam_T_world[:3, :3])
-    opencv_px, _ = cv2.projectPoints(points, rvec, cam_T_world[:3, 3], CAMERA.camera_matrix, CAMERA.dist_coeffs)
+    cam_T_site = np.linalg.inv(site_T_cam)
+    rvec, _ = cv2.Rodrigues(cam_T_site[:3, :3])
+    opencv_px, _ = cv2.projectPoints(points, rvec, cam_T_site[:3, 3], CAMERA.camera_matrix, CAMERA.dist_coeffs)
     opencv_px = opencv_px.reshape(-1, 2)
-    gtsam_camera = gtsam.PinholeCameraCal3DS2(factors.pose3_from_matrix(world_T_cam), factors.cal3ds2(CAMERA))
+    gtsam_camera = gtsam.PinholeCameraCal3DS2(factors.pose3_from_matrix(site_T_cam), factors.cal3ds2(CAMERA))
     predicted = np.array([gtsam_camera.project(p) for p in points])
     np.testing.assert_allclose(factors.cal3ds2_pixels(CAMERA, opencv_px), predicted, atol=1e-6)
     assert np.max(np.abs(opencv_px - predicted)) > 0.05  # k3 matters here, so the remap is tested
-    in_cam = (cam_T_world @ np.c_[points, np.ones(50)].T).T[:, :3]
+    in_cam = (cam_T_site @ np.c_[points, np.ones(50)].T).T[:, :3]
     np.testing.assert_allclose(factors.undistort_normalised(CAMERA, opencv_px), in_cam[:, :2] / in_cam[:, 2:], atol=1e-10)
 
 
@@ -216,13 +216,13 @@ def test_exact_observations_give_the_exact_answer(rng, seeded):
     flight = make_flight(rng, 4, pixel_sigma=0.0, wobble=0.0, camera_drift=0.0)
     given = None
     if seeded:  # a PnP-like start, decimetres and degrees off
-        given = {f: T @ _pose(_rot("z", 0.03) @ _rot("x", -0.02), [0.2, -0.1, 0.3]) for f, T in flight.world_T_cam.items()}
-    result = smooth(flight.frames, flight.site, CAMERA, EXACT_MOTION, initial_world_T_cam=given)
+        given = {f: T @ _pose(_rot("z", 0.03) @ _rot("x", -0.02), [0.2, -0.1, 0.3]) for f, T in flight.site_T_cam.items()}
+    result = smooth(flight.frames, flight.site, CAMERA, EXACT_MOTION, initial_site_T_cam=given)
     assert result.status == CONVERGED, result.reason
     assert max(_max_error_m(result, flight)) < 1e-6
     assert max(c.reprojection_rms_px for c in result.cameras) < 1e-5
     for c in result.cameras:
-        np.testing.assert_allclose(c.world_T_cam, flight.world_T_cam[c.frame], atol=1e-7)
+        np.testing.assert_allclose(c.site_T_cam, flight.site_T_cam[c.frame], atol=1e-7)
     assert result.outlier_corners == 0
 
 
@@ -301,7 +301,7 @@ def test_misread_id_is_outvoted_by_the_rest_of_the_flight(rng):
         cams, target, features = _max_error_m(result, flight)
         assert features < 0.01 and target < 0.02
         camera_7 = result.camera_by_frame()[7]
-        assert np.linalg.norm(camera_7.site_t_cam - flight.world_T_cam[7][:3, 3]) < 0.15
+        assert np.linalg.norm(camera_7.site_t_cam - flight.site_T_cam[7][:3, 3]) < 0.15
 
 
 def test_flight_improves_on_the_survey_and_reports_calibrated_std():
@@ -321,7 +321,7 @@ def test_flight_improves_on_the_survey_and_reports_calibrated_std():
             survey_errors.append(survey[feature.marker_id] - truth)
             normalised.extend((feature.site_t_marker - truth) / feature.std_m)
         for camera in result.cameras[::4]:
-            error = camera.site_t_cam - flight.world_T_cam[camera.frame][:3, 3]
+            error = camera.site_t_cam - flight.site_T_cam[camera.frame][:3, 3]
             normalised.extend(error / np.sqrt(np.diag(camera.cov_site_t_cam)))
         for state in result.target("roller1").states[::4]:
             normalised.extend((state.site_t_target - flight.target_path[state.frame])[:2] / state.std_m[:2])
@@ -371,7 +371,7 @@ def test_two_feature_markers_hovering_give_large_but_honest_std(rng):
     assert std(two) > 2 * std(six)
     flight = _hover.last
     for camera in two.cameras:
-        error = camera.site_t_cam - flight.world_T_cam[camera.frame][:3, 3]
+        error = camera.site_t_cam - flight.site_T_cam[camera.frame][:3, 3]
         assert np.all(np.abs(error) < 4 * np.sqrt(np.diag(camera.cov_site_t_cam)))
 
 
@@ -406,7 +406,7 @@ def test_iteration_limit_is_reported_as_such(rng):
 
 
 def _built_flight(rng, n_frames, **options):
-    from estimation import graph as graphs
+    from skygraph.estimation import graph as graphs
 
     flight = make_flight(rng, n_frames, pixel_sigma=0.3)
     opts = SmootherOptions(pixel_sigma_px=0.3, **options)
@@ -421,7 +421,7 @@ def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine)
     """smoother._corner_residuals_px projects every corner in numpy; each must be the
     norm of its GTSAM factor's unwhitenedError (fixed Cal3DS2, and K(0) refined), at
     a perturbed point so that the residuals are pixels, not noise."""
-    from estimation.smoother import _corner_residuals_px
+    from skygraph.estimation.smoother import _corner_residuals_px
 
     _, problem, initial, graph, projections = _built_flight(rng, 12, refine_intrinsics=refine)
     values = gtsam.Values(initial)
@@ -437,7 +437,7 @@ def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine)
 
 
 def test_corner_behind_the_camera_has_an_infinite_residual(rng):
-    from estimation.smoother import _corner_residuals_px
+    from skygraph.estimation.smoother import _corner_residuals_px
 
     _, problem, initial, _, projections = _built_flight(rng, 3)
     values = gtsam.Values(initial)
@@ -451,15 +451,15 @@ def test_corner_behind_the_camera_has_an_infinite_residual(rng):
 
 
 def test_batched_homographies_equal_one_at_a_time_and_recover_the_camera(rng):
-    from estimation import graph as graphs
+    from skygraph.estimation import graph as graphs
 
     cases, truths = [], []
     for count in (4, 4, 7, 24):
-        world_T_cam = factors.pose3_from_matrix(look_at(np.r_[rng.normal(0, 2, 2), 20.0], np.r_[rng.normal(0, 2, 2), 0.3]))
+        site_T_cam = factors.pose3_from_matrix(look_at(np.r_[rng.normal(0, 2, 2), 20.0], np.r_[rng.normal(0, 2, 2), 0.3]))
         plane = rng.uniform(-8, 8, (count, 2))
-        in_camera = np.array([world_T_cam.transformTo(np.r_[xy, 0.3]) for xy in plane])
+        in_camera = np.array([site_T_cam.transformTo(np.r_[xy, 0.3]) for xy in plane])
         cases.append((plane, in_camera[:, :2] / in_camera[:, 2:]))
-        truths.append(world_T_cam.matrix())
+        truths.append(site_T_cam.matrix())
     for (plane, image), truth in zip(cases, truths):
         H = graphs.homography_dlt(plane, image)
         np.testing.assert_allclose(graphs.camera_from_homography(H, 0.3).matrix(), truth, atol=1e-8)
@@ -472,7 +472,7 @@ def test_batched_homographies_equal_one_at_a_time_and_recover_the_camera(rng):
 
 
 def test_vectorised_corner_sigmas_equal_the_per_detection_rule(rng):
-    from estimation import graph as graphs
+    from skygraph.estimation import graph as graphs
 
     options = SmootherOptions(pixel_sigma_px=0.3)
     corners = np.array([rng.uniform(0, 40) + rng.uniform(0, 120, (4, 2)) for _ in range(50)])
@@ -483,7 +483,7 @@ def test_vectorised_corner_sigmas_equal_the_per_detection_rule(rng):
 
 
 def test_batched_rays_meet_the_plane_where_one_at_a_time_do(rng):
-    from estimation import graph as graphs
+    from skygraph.estimation import graph as graphs
 
     poses = [factors.pose3_from_matrix(look_at(np.r_[rng.normal(0, 3, 2), 20.0], np.r_[rng.normal(0, 3, 2), 1.1]))
              for _ in range(5)]

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from frontend.preprocess import preprocess
-from frontend.spots import SpotDetectorConfig, detect_spots
+from skygraph.frontend.preprocess import preprocess
+from skygraph.frontend.spots import SpotDetectorConfig, detect_spots
 
 GSD_M = 0.025
 """Metres of ground per pixel (a 960 px frame from about 22 m)."""

@@ -9,20 +9,20 @@ import cv2
 import numpy as np
 import pytest
 
-from datasets.parking import ParkingConfig, simulate_parking
-from datasets.render import Degradations
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.preprocess import PreprocessConfig, WorkingView, polygon_mask, preprocess
-from frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid
-from frontend.spots import DetectedSpot, SpotDetectorConfig, detect_spots
-from frontend.types import CameraModel, MarkerDetection, Vehicle
-from frontend.undistort import normalised_rays
-from frontend.vehicle_pose import (
+from skygraph.datasets.parking import ParkingConfig, simulate_parking
+from skygraph.datasets.render import Degradations
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.preprocess import PreprocessConfig, WorkingView, polygon_mask, preprocess
+from skygraph.frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid
+from skygraph.frontend.spots import DetectedSpot, SpotDetectorConfig, detect_spots
+from skygraph.frontend.types import CameraModel, MarkerDetection, Vehicle
+from skygraph.frontend.undistort import normalised_rays
+from skygraph.frontend.vehicle_pose import (
     PerimeterLaw, cam_T_vehicle, fit_perimeter_law, marker_perimeter_px, marker_pose, scale_car_outline_px,
     scale_frame, vehicle_T_marker,
 )
-from skygraph.simulate import camera_model
-from skygraph.simulate_parking import vehicle_of
+from skygraph.paving.simulate import camera_model
+from skygraph.parking.simulate import vehicle_of
 
 FRAMES = (0, 150, 300, 450, 600)
 """Standing, driving along the aisle, turning in, entering the spot, parked."""
@@ -30,7 +30,7 @@ MATCH_M = 0.15
 
 
 class Frontend:
-    """What skygraph.park does to a frame before tracking, on a simulated flight."""
+    """What skygraph.parking.park does to a frame before tracking, on a simulated flight."""
 
     def __init__(self, flight):
         self.flight = flight
@@ -280,9 +280,9 @@ def test_working_view_round_trips_pixels_of_the_video(hover):
     border = np.array([[0, 0], [959, 0], [959, 539], [0, 539], [480, 0], [0, 270]], dtype=float)
     inside = view.to_working(border)
     assert np.all(inside >= -0.5) and np.all(inside <= [view.size[0] - 0.5, view.size[1] - 0.5])
-    # Straight lines in the world are straight in the working image: the truth's separator ends.
+    # Straight lines in the site are straight in the working image: the truth's separator ends.
     flight = hover.flight
-    from datasets.scene import invert
+    from skygraph.datasets.scene import invert
 
     uv = flight.camera.project(np.column_stack([flight.spot_corners_map[:, 0], np.zeros(len(flight.spot_ids))]),
                                invert(flight.map_T_cam[0]))

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datasets.errors import DataFileError
-from datasets.srt import DAYLIGHT_CAMERA, TelemetryEntry, load_srt, parse_srt, write_srt
+from skygraph.datasets.errors import DataFileError
+from skygraph.datasets.srt import DAYLIGHT_CAMERA, TelemetryEntry, load_srt, parse_srt, write_srt
 
 S = 1_000_000_000
 

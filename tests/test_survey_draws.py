@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from frontend.types import FeatureMarker, Site, Target
+from skygraph.frontend.types import FeatureMarker, Site, Target
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "survey_draws.py"
 

@@ -17,19 +17,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.video import iter_frames, probe_video
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.types import Site, Target
-from skygraph.aids import (
+from skygraph.datasets.video import iter_frames, probe_video
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.types import Site, Target
+from skygraph.paving.aids import (
     GroundPairing, PairingConfig, epoch_ns, homography_config, join_fixes, load_drone_log, load_target_log,
     log_offset_ns, parse_video_start,
 )
 from skygraph.cli import main
 from skygraph.config import load_camera, load_site
 from skygraph.outputs import read_csv, read_target_csv
-from skygraph.simulate import VIDEO_START_UTC
-from skygraph.solve import SmootherAids, SolveOptions, solve
-from skygraph.track import TrackOptions, track_frames
+from skygraph.paving.simulate import VIDEO_START_UTC
+from skygraph.paving.solve import SmootherAids, SolveOptions, solve
+from skygraph.paving.track import TrackOptions, track_frames
 
 HOVER_FRAMES = 60
 FOLLOW_FRAMES = 40

@@ -17,17 +17,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import datasets.video
-from datasets.video import iter_frames, probe_video
-from frontend.markers import DetectorConfig, MarkerDetector
-from frontend.pnp import estimate_frame
-from frontend.types import FrameDetections
+import skygraph.datasets.video
+from skygraph.datasets.video import iter_frames, probe_video
+from skygraph.frontend.markers import DetectorConfig, MarkerDetector
+from skygraph.frontend.pnp import estimate_frame
+from skygraph.frontend.types import FrameDetections
 from skygraph.cli import main
 from skygraph.config import load_camera, load_site
 from skygraph.outputs import read_csv, read_target_csv
-from skygraph.replay import export_csvs, iter_decoded, read_info
-from skygraph.solve import solve
-from skygraph.track import TrackOptions, track_frames
+from skygraph.logs.replay import export_csvs, iter_decoded, read_info
+from skygraph.paving.solve import solve
+from skygraph.paving.track import TrackOptions, track_frames
 
 FRAMES = 20
 FPS = 25.0
@@ -293,7 +293,7 @@ def test_solve_refuses_estimates_of_other_frames(pass1):
 
 @pytest.fixture
 def interrupted_at_frame_10(monkeypatch):
-    real = datasets.video.iter_frames
+    real = skygraph.datasets.video.iter_frames
 
     def frames(*args, **kwargs):
         for frame in real(*args, **kwargs):
@@ -301,7 +301,7 @@ def interrupted_at_frame_10(monkeypatch):
                 raise KeyboardInterrupt
             yield frame
 
-    monkeypatch.setattr(datasets.video, "iter_frames", frames)
+    monkeypatch.setattr(skygraph.datasets.video, "iter_frames", frames)
 
 
 def test_an_interrupted_filter_run_solves_what_it_read(flight, tmp_path, interrupted_at_frame_10, capsys):

@@ -1,0 +1,88 @@
+"""The `skygraph` command: one console script, one module per subcommand.
+
+Each `skygraph/cli/<name>.py` has `HELP`, `add_arguments(parser)` and
+`run(args) -> int`. Modules are imported only for the command being run, so
+`skygraph --help` stays fast and heavy imports (open3d, gtsam) stay lazy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from skygraph import __version__
+
+#: name -> one-line help; the module is skygraph.cli.<name>.
+COMMANDS: dict[str, str] = {
+    "calibrate": "calibrate a camera from chessboard or ChArUco images or video",
+    "detect": "detect fiducial markers in images or a video",
+    "simulate": "render a simulated flight with exact ground truth",
+    "track": "estimate camera poses and target trajectories from a flight",
+    "batch": "track many flights on a local process pool or a Dask cluster",
+    "park": "map parking spots and measure car-to-spot distances",
+    "merge": "merge the spot maps of several park runs over the same lot",
+    "evaluate": "compare estimates with ground truth",
+    "replay": "print an MCAP log's topics and export its CSVs",
+    "demo": "simulate, track, evaluate and report on a built-in flight",
+    "report": "write the HTML report of track output directories",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the contract's error line: usage, then `skygraph: error: ...` last."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        where = self.prog.removeprefix("skygraph").strip()
+        self.exit(2, f"skygraph: error: {where + ': ' if where else ''}{message}\n")
+
+
+def build_parser(load: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="skygraph",
+        description="Centimetre-accurate ground truth from drone video of fiducial markers.",
+    )
+    parser.add_argument("--version", action="version", version=f"skygraph {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
+    for name, help_text in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        # Only the command being run is imported; the others get a placeholder parser.
+        if load in (name, "*"):
+            importlib.import_module(f"skygraph.cli.{name}").add_arguments(p)
+        else:
+            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    return parser
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from skygraph.datasets.errors import DataFileError
+    from skygraph.errors import SkygraphError
+
+    return (SkygraphError, DataFileError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    module = importlib.import_module(f"skygraph.cli.{args.command}")
+    from skygraph.errors import sigterm_as_interrupt
+
+    try:
+        # A `kill` (or a scheduler's stop) ends every command as Ctrl-C does: with what it has written.
+        with sigterm_as_interrupt():
+            return int(module.run(args) or 0)
+    except _known_errors() as exc:
+        print(f"skygraph: error: {str(exc).strip()}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("skygraph: error: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""`skygraph calibrate`: camera intrinsics from chessboard or ChArUco images or a video."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import math
+import re
+import sys
+from pathlib import Path
+
+HELP = "calibrate a camera from chessboard or ChArUco images or video"
+
+DEFAULT_VIDEO_VIEWS = 40
+DEFAULT_VIDEO_CANDIDATES = 200
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Calibrate a camera (OpenCV pinhole model, k1 k2 p1 p2 k3 distortion) from views of a "
+        "chessboard or ChArUco board; writes camera.yaml and prints the RMS reprojection error in pixels."
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--images", metavar="GLOB", help="calibration images, a glob such as 'calib/*.jpg' (quote it)")
+    source.add_argument("--video", metavar="FILE", help="a video of the board; well-spread frames are chosen automatically")
+    board = parser.add_mutually_exclusive_group(required=True)
+    board.add_argument("--chessboard", metavar="COLSxROWS", help="chessboard, counted by INNER corners, e.g. 9x6")
+    board.add_argument("--charuco", metavar="COLSxROWS", help="ChArUco board, counted by SQUARES as cv2.aruco.CharucoBoard takes them, e.g. 5x7")
+    parser.add_argument("--dictionary", metavar="NAME", help="ChArUco marker dictionary: a cv2.aruco name such as DICT_6X6_250, or a dictionary file")
+    parser.add_argument("--marker-length", metavar="M", type=float, help="ChArUco marker side, metres")
+    parser.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6 (matters for an even number of rows)")
+    parser.add_argument("--square", metavar="M", type=float, required=True, help="side of one chessboard square, metres")
+    parser.add_argument("--out", metavar="camera.yaml", required=True, help="output camera file (OpenCV FileStorage YAML)")
+    parser.add_argument("--model", choices=("standard", "rational"), default="standard",
+                        help="distortion model: standard (k1 k2 p1 p2 k3, default) or rational (8 coefficients, wide lenses)")
+    parser.add_argument("--fix-k3", action="store_true", help="hold k3 at zero (advised with few views or a narrow lens)")
+    parser.add_argument("--fix-aspect-ratio", action="store_true", help="force fx = fy")
+    parser.add_argument("--max-views", metavar="N", type=int,
+                        help=f"use at most N well-spread views (default: all images; {DEFAULT_VIDEO_VIEWS} for a video)")
+    parser.add_argument("--candidates", metavar="N", type=int, default=DEFAULT_VIDEO_CANDIDATES,
+                        help=f"video: frames, evenly spaced, searched for the board (default {DEFAULT_VIDEO_CANDIDATES})")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from skygraph.frontend.calibration import CalibrationOptions, PatternDetector, board_description, calibrate, select_views
+    from skygraph.config import save_camera
+    from skygraph.errors import InputError
+
+    geometry = _geometry(args)
+    options = CalibrationOptions(rational=args.model == "rational", fix_k3=args.fix_k3, fix_aspect_ratio=args.fix_aspect_ratio)
+    for name, value in (("--max-views", args.max_views), ("--candidates", args.candidates)):
+        if value is not None and value < 3:
+            raise InputError(name, f"expected at least 3, got {value}")
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise InputError(out, f"directory {out.parent} does not exist")
+    if out.is_dir():
+        raise InputError(out, "is a directory; expected a file name such as camera.yaml")
+
+    try:
+        detector = PatternDetector(geometry, fast_check=args.video is not None)
+    except ValueError as exc:
+        raise InputError("--dictionary", str(exc)) from None
+
+    if args.images is not None:
+        input_name = args.images
+        detections = _detect_images(args.images, detector, tqdm)
+        kind = "image"
+    else:
+        input_name = args.video
+        detections = _detect_video(args.video, detector, args.candidates, tqdm)
+        kind = "frame"
+
+    usable = [d for d in detections if d.usable]
+    if len(usable) < 3:
+        raise InputError(
+            input_name,
+            f"the {board_description(geometry)} was found in {len(usable)} of {len(detections)} {kind}(s); "
+            "calibration needs at least 3 (check COLSxROWS: inner corners for --chessboard, squares for --charuco)",
+        )
+
+    max_views = args.max_views if args.max_views is not None else (DEFAULT_VIDEO_VIEWS if args.video else None)
+    selected = detections
+    if max_views is not None:
+        keep = set(select_views(detections, max_views=max_views or len(detections)))
+        if len(keep) < 3:
+            raise InputError(
+                input_name,
+                f"only {len(keep)} distinct view(s) of the board among {len(usable)}; move the board "
+                "(or camera) to new positions and tilts",
+            )
+        left_out = len(usable) - len(keep)
+        selected = [d for i, d in enumerate(detections) if i in keep or not d.usable]
+        print(f"{kind}s: {len(detections)} searched, board in {len(usable)}, {len(keep)} well-spread view(s) kept"
+              f" ({left_out} similar or surplus left out)")
+
+    try:
+        result = calibrate(selected, options)
+    except ValueError as exc:
+        raise InputError(input_name, str(exc)) from None
+
+    _print_table(result)
+    camera = result.camera
+    comment = (f"skygraph calibrate: {board_description(geometry)}; {len(result.used_sources)} views; "
+               f"model {args.model}; RMS {result.rms_px:.4f} px")
+    save_camera(out, camera, comment)
+    sfx, sfy, scx, scy = result.intrinsics_sigma_px
+    print(f"fx = {camera.fx:.2f} +- {sfx:.2f}  fy = {camera.fy:.2f} +- {sfy:.2f}  "
+          f"cx = {camera.cx:.2f} +- {scx:.2f}  cy = {camera.cy:.2f} +- {scy:.2f} px")
+    print("distortion (k1 k2 p1 p2 k3 ...): " + " ".join(f"{c:.6g}" for c in camera.dist_coeffs))
+    print(f"wrote {out}")
+    print(f"RMS reprojection error: {result.rms_px:.3f} px")
+    return 0
+
+
+def _parse_grid(option: str, text: str, what: str, minimum: int):
+    from skygraph.errors import InputError
+
+    match = re.fullmatch(r"\s*(\d+)\s*[xX*]\s*(\d+)\s*", text or "")
+    if not match:
+        raise InputError(option, f"expected COLSxROWS of {what}, such as 9x6, got {text!r}")
+    cols, rows = int(match.group(1)), int(match.group(2))
+    if cols < minimum or rows < minimum:
+        raise InputError(option, f"expected at least {minimum}x{minimum} {what}, got {cols}x{rows}")
+    return cols, rows
+
+
+def _length(option: str, value: float | None):
+    from skygraph.errors import InputError
+
+    if value is None or not math.isfinite(value) or value <= 0:
+        raise InputError(option, f"expected a positive length in metres, got {value}")
+    return float(value)
+
+
+def _geometry(args):
+    from skygraph.frontend.calibration import CharucoGeometry, ChessboardGeometry
+    from skygraph.frontend.dictionaries import load_dictionary
+    from skygraph.errors import ConfigError, InputError
+
+    square = _length("--square", args.square)
+    if args.chessboard is not None:
+        for option in ("dictionary", "marker_length"):
+            if getattr(args, option) is not None:
+                raise InputError(f"--{option.replace('_', '-')}", "only applies to --charuco boards")
+        cols, rows = _parse_grid("--chessboard", args.chessboard, "inner corners", 3)
+        return ChessboardGeometry(cols, rows, square)
+    cols, rows = _parse_grid("--charuco", args.charuco, "squares", 2)
+    missing = [name for name, value in (("--dictionary", args.dictionary), ("--marker-length", args.marker_length)) if value is None]
+    if missing:
+        raise InputError("--charuco", f"a ChArUco board also needs {' and '.join(missing)}")
+    marker = _length("--marker-length", args.marker_length)
+    if marker >= square:
+        raise InputError("--marker-length", f"expected less than the square size ({square} m), got {marker}")
+    try:
+        load_dictionary(args.dictionary)
+    except ValueError as exc:
+        raise ConfigError("--dictionary", str(exc)) from None
+    return CharucoGeometry(cols, rows, square, marker, args.dictionary, legacy_pattern=args.legacy_pattern)
+
+
+def _detect_images(pattern: str, detector, tqdm):
+    import cv2
+
+    from skygraph.errors import InputError, warn
+
+    paths = sorted(Path(p) for p in glob.glob(str(Path(pattern).expanduser())))
+    paths = [p for p in paths if p.is_file()]
+    if not paths:
+        raise InputError(pattern, "matches no files")
+    detections, unreadable = [], []
+    first = None
+    for path in tqdm(paths, desc="detecting", unit="image", disable=None, file=sys.stderr):
+        # Grey straight from the decoder, as OpenCV's calibration test reads them.
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            unreadable.append(path.name)
+            continue
+        size = (image.shape[1], image.shape[0])
+        if first is None:
+            first = (path, size)
+        elif size != first[1]:
+            raise InputError(path, f"image is {size[0]}x{size[1]} px, expected {first[1][0]}x{first[1][1]} like "
+                                   f"{first[0].name}; all views must come from the same camera mode")
+        detections.append(detector.detect(image, str(path)))
+    if unreadable:
+        shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
+        warn(f"{pattern}: skipped {len(unreadable)} unreadable image(s) of {len(paths)}: {shown}")
+    if not detections:
+        raise InputError(pattern, f"none of the {len(paths)} file(s) is an image OpenCV can read")
+    return detections
+
+
+def _detect_video(path: str, detector, candidates: int, tqdm):
+    from skygraph.datasets.video import VideoDamage, iter_frames, probe_video
+    from skygraph.errors import warn
+
+    info = probe_video(path)
+    step = max(1, math.ceil(info.frame_count / candidates)) if info.frame_count else 1
+    total = math.ceil(info.frame_count / step) if info.frame_count else None
+    damage = VideoDamage(Path(path))
+    frames = iter_frames(path, step=step, damage=damage)
+    detections = []
+    for frame in tqdm(frames, desc="detecting", unit="frame", total=total, disable=None, file=sys.stderr):
+        detections.append(detector.detect(frame.image, f"frame {frame.frame}"))
+        if len(detections) >= candidates:
+            break
+    for line in damage.messages():
+        warn(line)
+    if not detections:
+        from skygraph.errors import InputError
+
+        raise InputError(path, "the video has no decodable frames")
+    return detections
+
+
+def _print_table(result) -> None:
+    import numpy as np
+
+    names = [_short(s) for s in result.used_sources]
+    width = max([len("view"), *map(len, names), *(len(_short(s)) for s, _ in result.rejected)])
+    median = float(np.median(result.per_view_rms_px))
+    print(f"{'view':<{width}}  points  rms_px")
+    for name, count, error in zip(names, result.point_counts, result.per_view_rms_px):
+        # A view far above the median usually has a misdetected or blurred board.
+        flag = "  high: check this view" if error > 3 * median and error > 0.5 else ""
+        print(f"{name:<{width}}  {count:6d}  {error:6.3f}{flag}")
+    if len(result.rejected) <= 20:
+        for source, reason in result.rejected:
+            print(f"{_short(source):<{width}}       -       -  not used: {reason}")
+        return
+    reasons: dict[str, int] = {}
+    for _, reason in result.rejected:
+        reasons[reason] = reasons.get(reason, 0) + 1
+    for reason, count in sorted(reasons.items(), key=lambda item: -item[1]):
+        print(f"not used: {count} view(s): {reason}")
+
+
+def _short(source: str) -> str:
+    return Path(source).name if ("/" in source or "\\" in source) else source

@@ -1,0 +1,1 @@
+"""Parking: mapping spots and measuring car-to-spot distances (`skygraph park`, `simulate parking`)."""

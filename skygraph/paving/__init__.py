@@ -1,0 +1,1 @@
+"""Paving: tracking equipment over a marker-surveyed site (`skygraph track`, `batch`, `simulate paving`), pass-count QC."""

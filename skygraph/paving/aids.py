@@ -1,0 +1,460 @@
+"""The smoother's aids for `skygraph track`: GNSS logs joined to the video's frames,
+and the ground homographies pass 1 computes where few feature markers are seen.
+
+GPS (a target's rover log, `--gps TARGET=FILE`; the drone's DJI SRT,
+`--telemetry`) goes through two steps:
+
+1. `load_target_log` / `load_drone_log`, before the video is read (so a bad
+   file fails at once): the log is read (skygraph.datasets.gps, skygraph.datasets.srt), its
+   warnings printed, and its positions converted to the site's ENU frame
+   about site.yaml's `origin`.
+2. `join_fixes`, after pass 1, on the stamps of the frames read: each fix is
+   given to the frame nearest in time, when one lies within half a frame
+   period (skygraph.datasets.timejoin, nearest), and moved along the log's own
+   velocity from the fix time to that frame's time (at most half a frame:
+   20 ms at 25 fps, 3 cm of a roller at 1.5 m/s, as much as an RTK fix's
+   sigma). Each fix lands on at most one frame: interpolating a 1 Hz log to
+   25 fps would make 25 correlated pseudo-fixes of one measurement, and the
+   smoother would believe them 5 times too much.
+
+Time: a log on relative time has its zero at video frame 0; a UTC log needs
+the UTC of frame 0 (`video_start_ns`: --video-start, or the SRT's clock). An
+SRT's entry times are video time already (its timecodes); its clock (the
+`datetime` lines) is the drone's LOCAL time in real DJI files, hence the UTC
+offset the caller gives.
+
+Heights: GPS heights are ellipsoidal, as site.yaml's origin is; the SRT's
+`abs_alt` is above sea level (geoid) and barometric, so the drone's z is off
+by the geoid height and a drift: the smoother learns that offset (its drone
+GPS bias, tens of metres of prior in z), which is why the drone's white sigma
+stays small (`DRONE_WHITE_SIGMA_M`).
+
+Homographies: `GroundPairing` is offered every frame of pass 1 and pairs only
+the frames that need it (fewer than `min_feature_markers` feature markers
+detected) and their neighbours (the frame before such a stretch is its first
+keyframe; the frame after it is paired to close the chain on a well-fixed
+camera), each with the current keyframe. It keeps one keyframe (image, mask
+and working-resolution features) and the previous frame: memory does not grow
+with the flight.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from skygraph.estimation.types import GpsFixes
+from skygraph.frontend.homography import (
+    GroundFeatures, HomographyConfig, HomographyFailure, equipment_mask, ground_features, ground_homography,
+)
+from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.errors import ConfigError, InputError, warn
+
+DRONE_WHITE_SIGMA_M = (0.5, 0.5, 0.3)
+"""White 1-sigma (east, north, up) of a drone fix about its slowly wandering
+bias (skygraph.estimation.gps_factors learns the bias; this is the frame-to-frame noise
+of a consumer receiver and barometer)."""
+VELOCITY_SPAN_S = 2.0
+"""A fix's velocity is taken from its neighbours within this time (central
+difference); without one, the fix is not moved to its frame's time."""
+_NS_PER_S = 1_000_000_000
+_NS_PER_DAY = 86_400 * _NS_PER_S
+_EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+
+
+@dataclass(frozen=True, eq=False)
+class FixLog:
+    """A GNSS log in the site frame, before it is joined to frames. Arrays read-only."""
+
+    name: str
+    """The target's name, or "drone"."""
+    source: str
+    """The file it came from."""
+    stamp_ns: np.ndarray
+    """(N,) int64 on the log's clock (see `time_reference`)."""
+    time_reference: str
+    """utc, utc_time_of_day (skygraph.datasets.gps) or video (already video time: the SRT's
+    timecodes, or a log on relative time)."""
+    site_t: np.ndarray
+    """(N, 3) ENU metres; NaN z where the log has no height."""
+    sigma_m: np.ndarray
+    """(N, 3) per-axis 1-sigma (east, north, up), metres."""
+
+    def __post_init__(self):
+        for name in ("stamp_ns", "site_t", "sigma_m"):
+            getattr(self, name).setflags(write=False)
+
+    def __len__(self) -> int:
+        return len(self.stamp_ns)
+
+
+# ---------------------------------------------------------------------------
+# --gps TARGET=FILE
+
+
+def parse_gps_option(text: str, site: Site) -> tuple[str, Path]:
+    """(target name, path) of one `--gps TARGET=FILE`; InputError naming the
+    site's targets when TARGET is none of them."""
+    name, sep, path = text.partition("=")
+    name = name.strip()
+    if not sep or not name or not path:
+        raise InputError("--gps", f"expected TARGET=FILE (a target of the site and its rover log), got {text!r}")
+    names = [t.name for t in site.targets]
+    if name not in names:
+        raise InputError("--gps", f"expected a target of the site ({', '.join(names) or 'the site has none'}), "
+                                  f"got {name!r}")
+    return name, Path(path)
+
+
+def parse_gps_options(values: Sequence[str] | None, site: Site) -> list[tuple[str, Path]]:
+    """Every `--gps`, at most one log per target."""
+    out: list[tuple[str, Path]] = []
+    for text in values or ():
+        name, path = parse_gps_option(text, site)
+        if any(name == seen for seen, _ in out):
+            raise InputError("--gps", f"expected one log per target, got two for {name!r}")
+        out.append((name, path))
+    return out
+
+
+def _origin(site: Site, site_path: str | Path) -> tuple[float, float, float]:
+    if site.origin_lla is None:
+        raise ConfigError(site_path, "origin is required to use GPS (add origin: [lat, lon, alt], the WGS84 point "
+                                     "of the site's ENU origin, ellipsoidal height)")
+    return site.origin_lla
+
+
+def _warn_all(source: str, warnings: Sequence[str]) -> None:
+    for text in warnings:
+        warn(f"{source}: {text}")
+
+
+def load_target_log(name: str, path: str | Path, site: Site, site_path: str | Path) -> FixLog:
+    """A target's rover log (NMEA or CSV) in the site frame. Raises DataFileError
+    for an unusable file, ConfigError when a geodetic log meets a site without
+    origin; the log's recoverable trouble is printed as warnings."""
+    from skygraph.datasets.gps import load_gps
+
+    track = load_gps(path)
+    _warn_all(str(path), track.warnings)
+    origin = _origin(site, site_path) if track.geodetic else None
+    site_t = track.enu_m(origin)
+    sigma = np.column_stack([track.sigma_h_m, track.sigma_h_m, track.sigma_v_m])
+    reference = "video" if track.time_reference == "relative" else track.time_reference
+    return FixLog(name, str(path), np.array(track.stamp_ns, dtype=np.int64), reference, site_t, sigma)
+
+
+@dataclass(frozen=True)
+class DroneLog:
+    """The drone's telemetry: its fixes on video time and, when its clock is known,
+    the UTC of video frame 0 it implies."""
+
+    fixes: FixLog
+    video_start_ns: int | None
+    """UTC of frame 0, ns since 1970, from the first entry with a clock (None without one)."""
+
+
+def load_drone_log(path: str | Path, site: Site, site_path: str | Path, utc_offset_h: float = 0.0,
+                   white_sigma_m: Sequence[float] = DRONE_WHITE_SIGMA_M) -> DroneLog:
+    """A DJI SRT as drone fixes (lat, lon, abs_alt through the site origin; an entry
+    without a position is left out, one without abs_alt has no z). `utc_offset_h`:
+    the drone clock's offset from UTC (local = UTC + offset)."""
+    from skygraph.datasets.gps import geodetic_to_enu
+    from skygraph.datasets.srt import load_srt
+
+    origin = _origin(site, site_path)
+    telemetry = load_srt(path)
+    _warn_all(str(path), telemetry.warnings)
+    lat, lon, alt = (telemetry.column(c) for c in ("lat_deg", "lon_deg", "abs_alt_m"))
+    has = np.isfinite(lat) & np.isfinite(lon)
+    if not np.any(has):
+        raise InputError(path, "no entry with a GPS position: nothing to use as drone fixes")
+    site_t = np.full((len(telemetry), 3), np.nan)
+    site_t[has] = geodetic_to_enu(lat[has], lon[has], np.where(np.isfinite(alt[has]), alt[has], origin[2]), origin)
+    site_t[~np.isfinite(alt), 2] = np.nan
+    starts = telemetry.start_ns
+    keep = np.flatnonzero(has)
+    sigma = np.broadcast_to(np.asarray(white_sigma_m, dtype=float), (len(keep), 3)).copy()
+    fixes = FixLog("drone", str(path), starts[keep].copy(), "video", site_t[keep], sigma)
+    video_start = None
+    for entry in telemetry.entries:
+        if entry.datetime is not None:
+            local = entry.datetime.replace(tzinfo=dt.timezone(dt.timedelta(hours=utc_offset_h)))
+            video_start = epoch_ns(local) - entry.start_ns
+            break
+    return DroneLog(fixes, video_start)
+
+
+def epoch_ns(moment: dt.datetime) -> int:
+    """ns since 1970-01-01 UTC of a zone-aware datetime, exactly."""
+    delta = moment - _EPOCH
+    return (delta.days * 86_400 + delta.seconds) * _NS_PER_S + delta.microseconds * 1000
+
+
+def parse_video_start(text: str) -> int:
+    """`--video-start`: ISO 8601 (`2024-06-12T09:30:00.387Z`, or with an offset);
+    a time without a zone is UTC. ns since 1970 UTC."""
+    try:
+        moment = dt.datetime.fromisoformat(text.strip())
+    except ValueError:
+        raise InputError("--video-start", f"expected an ISO 8601 UTC time such as 2024-06-12T09:30:00.387Z, "
+                                          f"got {text!r}") from None
+    if moment.tzinfo is None:
+        moment = moment.replace(tzinfo=dt.timezone.utc)
+    return epoch_ns(moment)
+
+
+def log_offset_ns(log: FixLog, video_start_ns: int | None) -> int:
+    """The log-clock time of video frame 0 (skygraph.datasets.timejoin's offset_ns).
+    InputError when the log is on UTC and no video start is known."""
+    if log.time_reference == "video":
+        return 0
+    if video_start_ns is None:
+        raise InputError(log.source, "times are UTC: give --video-start (the UTC of the first video frame) or "
+                                     "--telemetry (the drone's SRT, whose clock gives it)")
+    if log.time_reference == "utc":
+        return int(video_start_ns)
+    # NMEA without a date: days counted from the first fix's. Take the video's time
+    # of day on whichever day puts the log's middle nearest the video.
+    time_of_day = int(video_start_ns) % _NS_PER_DAY
+    middle = int(np.median(log.stamp_ns)) if len(log) else 0
+    return min((time_of_day + k * _NS_PER_DAY for k in (-1, 0, 1, 2)), key=lambda o: abs(middle - o))
+
+
+@dataclass(frozen=True)
+class JoinReport:
+    """How a log met the frames read."""
+
+    fixes: int
+    """Fixes in the log."""
+    joined: int
+    """Fixes given to a frame."""
+    log_span_s: tuple[float, float] | None
+    """First and last fix, seconds of video time."""
+
+    def as_dict(self) -> dict:
+        span = None if self.log_span_s is None else [round(v, 3) for v in self.log_span_s]
+        return {"fixes": self.fixes, "joined": self.joined, "log_span_s": span}
+
+
+def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], frame_rate_hz: float,
+               offset_ns: int = 0) -> tuple[GpsFixes, JoinReport]:
+    """The log's fixes on the frames read (see the module docstring): nearest frame
+    within half a frame period, each fix once, moved to the frame's time along
+    the log's velocity."""
+    from skygraph.datasets.timejoin import join_to_frames
+
+    frames = np.asarray(frames, dtype=np.int64)
+    frame_ns = np.asarray(frame_ns, dtype=np.int64)
+    video_ns = log.stamp_ns - np.int64(offset_ns)
+    span = (float(video_ns[0]) / 1e9, float(video_ns[-1]) / 1e9) if len(log) else None
+    empty = GpsFixes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
+    if not len(log) or not len(frames):
+        return empty, JoinReport(len(log), 0, span)
+    half_frame_ns = int(0.5e9 / frame_rate_hz)
+    joined = join_to_frames(video_ns, np.arange(len(log), dtype=float), frame_ns, tolerance_ns=half_frame_ns)
+    rows = np.flatnonzero(joined.mask)
+    samples = joined.sample_index[rows]
+    usable = np.all(np.isfinite(log.site_t[samples, :2]), axis=1)
+    rows, samples = rows[usable], samples[usable]
+    # A fix midway between two frames is the nearest of both: give it to the first.
+    samples, first = np.unique(samples, return_index=True)
+    rows = rows[first]
+    if not len(rows):
+        return empty, JoinReport(len(log), 0, span)
+    velocity = _velocity(video_ns, log.site_t)[samples]
+    dt_s = (frame_ns[rows] - video_ns[samples]) * 1e-9
+    site_t = log.site_t[samples] + np.where(np.isfinite(velocity), velocity, 0.0) * dt_s[:, None]
+    order = np.argsort(frames[rows], kind="stable")
+    fixes = GpsFixes(frames[rows][order], site_t[order], log.sigma_m[samples][order])
+    return fixes, JoinReport(len(log), len(fixes), span)
+
+
+def _velocity(stamp_ns: np.ndarray, site_t: np.ndarray) -> np.ndarray:
+    """(N, 3) m/s by the difference of the neighbours within VELOCITY_SPAN_S (one-sided
+    at an end or a gap); NaN where the fix has no neighbour that near."""
+    n = len(stamp_ns)
+    t = stamp_ns * 1e-9
+    out = np.full((n, 3), np.nan)
+    if n < 2:
+        return out
+    before = np.r_[False, np.diff(t) <= VELOCITY_SPAN_S]
+    after = np.r_[np.diff(t) <= VELOCITY_SPAN_S, False]
+    lo = np.where(before, np.arange(n) - 1, np.arange(n))
+    hi = np.where(after, np.arange(n) + 1, np.arange(n))
+    moved = hi > lo
+    out[moved] = (site_t[hi[moved]] - site_t[lo[moved]]) / (t[hi[moved]] - t[lo[moved]])[:, None]
+    return out
+
+
+# ---------------------------------------------------------------------------
+# ground homographies during pass 1
+
+HOMOGRAPHY_METHODS = ("klt", "sift", "off")
+
+
+KLT_MAX_CORNERS = 300
+"""Corners KLT tracks per pair. The smoother takes 30 spread pairs of a homography;
+300 corners leave RANSAC ten times that, and cost 13 ms a pair at 640x360 where
+skygraph.frontend.homography's 1,000 cost 67 ms (LK's time grows faster than the count)."""
+
+
+def homography_config(method: str) -> HomographyConfig:
+    """The pipeline's settings for `method` (klt or sift): KLT tracks KLT_MAX_CORNERS
+    corners; SIFT keeps skygraph.frontend.homography's 1,000 keypoints (its ratio test
+    discards most, and its cost is the detection, not the matching)."""
+    if method == "klt":
+        return HomographyConfig(method="klt", max_features=KLT_MAX_CORNERS)
+    return HomographyConfig(method=method)
+
+
+@dataclass(frozen=True)
+class PairingConfig:
+    """Which frames pass 1 pairs by a ground homography, and how."""
+
+    homography: HomographyConfig = field(default_factory=lambda: homography_config("klt"))
+    """skygraph.frontend.homography settings (`homography_config`)."""
+    min_feature_markers: int = 4
+    """A frame with fewer feature markers detected needs a homography (PnP needs four)."""
+    keyframe_interval_frames: int = 10
+    """A new keyframe at least this often within a stretch: the shared ground
+    shrinks as the drone moves, and KLT wants small motion."""
+    min_keyframe_inliers: int = 80
+    """A pair with fewer inliers makes its frame the next keyframe (the overlap is going)."""
+
+    def __post_init__(self):
+        if self.min_feature_markers < 1:
+            raise ValueError(f"min_feature_markers: expected at least 1, got {self.min_feature_markers}")
+        if self.keyframe_interval_frames < 1:
+            raise ValueError(f"keyframe_interval_frames: expected at least 1, got {self.keyframe_interval_frames}")
+        if self.min_keyframe_inliers < 0:
+            raise ValueError(f"min_keyframe_inliers: expected >= 0, got {self.min_keyframe_inliers}")
+
+
+@dataclass(eq=False)
+class _View:
+    """A frame pass 1 keeps for pairing: its image (as given), detections and,
+    once it is a keyframe, its mask and features."""
+
+    frame: int
+    image: np.ndarray
+    detections: FrameDetections
+    mask: np.ndarray | None = None
+    features: GroundFeatures | None = None
+
+
+class GroundPairing:
+    """Offered every frame of pass 1 in video order (`offer`); computes the ground
+    homographies the smoother needs (see the module docstring). `observations`
+    and `counts()` are read after the pass. It keeps the images offered (the
+    previous frame and the keyframe) by reference: a frame source must not reuse
+    its buffers (skygraph.datasets.video.iter_frames does not)."""
+
+    def __init__(self, site: Site, camera: CameraModel, config: PairingConfig = PairingConfig()):
+        self._camera = camera
+        self._config = config
+        self._feature_ids = frozenset(m.marker_id for m in site.feature_markers)
+        self._target_ids = frozenset(t.marker_id for t in site.targets)
+        self._previous: _View | None = None
+        self._previous_needy = False
+        self._key: _View | None = None
+        self.observations: list[HomographyObservation] = []
+        self._needy = 0
+        self._attempts = 0
+        self._failures: Counter = Counter()
+        self._keyframes = 0
+        self._seconds = 0.0
+
+    def needs_pair(self, detections: FrameDetections) -> bool:
+        """Fewer than min_feature_markers feature markers in the frame."""
+        seen = sum(m.marker_id in self._feature_ids for m in detections.markers)
+        return seen < self._config.min_feature_markers
+
+    def offer(self, detections: FrameDetections, image: np.ndarray) -> float:
+        """Pair this frame if it or the one before needs it; seconds spent."""
+        started = time.perf_counter()
+        needy = self.needs_pair(detections)
+        self._needy += needy
+        current = _View(detections.frame, image, detections)
+        if needy or self._previous_needy:
+            self._pair(current, needy)
+        else:
+            self._key = None
+        self._previous, self._previous_needy = current, needy
+        spent = time.perf_counter() - started
+        self._seconds += spent
+        return spent
+
+    def _pair(self, current: _View, needy: bool) -> None:
+        if self._key is None:
+            if self._previous is None:
+                self._key = self._keyframe(current)  # the flight starts in a stretch
+                return
+            self._key = self._keyframe(self._previous)
+        found = self._homography(self._key, current)
+        if isinstance(found, HomographyFailure) and self._previous is not None and self._key is not self._previous:
+            # The keyframe's ground may have gone out of view: the frame before shares the most.
+            self._key = self._keyframe(self._previous)
+            found = self._homography(self._key, current)
+        if isinstance(found, HomographyFailure):
+            self._key = self._keyframe(current) if needy else None  # the chain restarts here
+            return
+        self.observations.append(found)
+        if not needy:
+            self._key = None  # the stretch is closed on a frame PnP fixes
+        elif (current.frame - self._key.frame >= self._config.keyframe_interval_frames
+              or found.inlier_count < self._config.min_keyframe_inliers):
+            self._key = self._keyframe(current)
+
+    def _mask(self, view: _View) -> np.ndarray:
+        if view.mask is None:
+            view.mask = equipment_mask(view.image.shape, view.detections.markers, self._target_ids,
+                                       self._config.homography.equipment_radius_marker_sizes)
+        return view.mask
+
+    def _keyframe(self, view: _View) -> _View:
+        if view.features is None:
+            view.features = ground_features(view.image, self._mask(view), self._config.homography)
+        self._keyframes += 1
+        return view
+
+    def _homography(self, key: _View, current: _View) -> HomographyObservation | HomographyFailure:
+        self._attempts += 1
+        config = self._config.homography
+        if config.method == "sift":
+            # Found once here, kept if this frame becomes the next keyframe.
+            current.features = ground_features(current.image, self._mask(current), config)
+        found = ground_homography(key.image, current.image, self._mask(key), self._mask(current), config,
+                                  frame_a=key.frame, frame_b=current.frame, camera=self._camera,
+                                  features_a=key.features, features_b=current.features)
+        if isinstance(found, HomographyFailure):
+            self._failures[_reason_kind(found.reason)] += 1
+        return found
+
+    def counts(self) -> dict:
+        """For summary.json: frames that needed a pair, pairs tried, made, failed
+        (by reason), keyframes, wall time."""
+        failed = sum(self._failures.values())
+        return {
+            "method": self._config.homography.method,
+            "min_feature_markers": self._config.min_feature_markers,
+            "frames_needing": self._needy,
+            "attempts": self._attempts,
+            "made": len(self.observations),
+            "failed": failed,
+            "failures": dict(self._failures.most_common()),
+            "keyframes": self._keyframes,
+            "wall_s": round(self._seconds, 3),
+        }
+
+
+def _reason_kind(reason: str) -> str:
+    """A failure's reason without its numbers, so that counts group."""
+    words = [w for w in reason.replace("(", " ").replace(")", " ").split() if not any(c.isdigit() for c in w)]
+    return " ".join(words[:8])
