@@ -68,8 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     module = importlib.import_module(f"skygraph.cli.{args.command}")
-    from skygraph.errors import sigterm_as_interrupt
+    from skygraph.errors import show_warnings, sigterm_as_interrupt
 
+    show_warnings()  # `skygraph: warning: ...` lines on stderr, as the contract has them
     try:
         # A `kill` (or a scheduler's stop) ends every command as Ctrl-C does: with what it has written.
         with sigterm_as_interrupt():

@@ -32,17 +32,12 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable, Collection, Iterable, Iterator, Protocol
+from typing import Callable, Collection, Iterable, Iterator
 
 import numpy as np
 
+from skygraph.frames import Frame
 from skygraph.frontend.types import FrameDetections
-
-
-class SourceFrame(Protocol):
-    frame: int
-    stamp_ns: int
-    image: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,7 +57,7 @@ class PipelineFrame:
 class _Searched:
     """A frame between the search and the finish."""
 
-    source: SourceFrame
+    source: Frame
     result: object
     search_s: float
 
@@ -82,7 +77,7 @@ class FramePipeline:
     run in two threads, `finish(search(image, frame, stamp_ns, known_ids, map_fn))`;
     others (MarkerDetector) are called as they are."""
 
-    def __init__(self, frames: Iterable[SourceFrame], detector, known_ids: Collection[int] | None = None,
+    def __init__(self, frames: Iterable[Frame], detector, known_ids: Collection[int] | None = None,
                  workers: int = 2, queue_frames: int = 3):
         if workers < 1:
             raise ValueError(f"workers: expected at least 1, got {workers}")
@@ -215,12 +210,12 @@ class FramePipeline:
     def _map(self) -> dict:
         return {"map_fn": self._pool.map} if self._takes_map and self._pool is not None else {}
 
-    def _detect(self, frame: SourceFrame) -> PipelineFrame:
+    def _detect(self, frame: Frame) -> PipelineFrame:
         started = time.perf_counter()
         found = self._detector.detect(frame.image, frame.frame, frame.stamp_ns, self._known_ids, **self._map())
         return PipelineFrame(frame.frame, frame.stamp_ns, frame.image, found, time.perf_counter() - started)
 
-    def _search(self, frame: SourceFrame) -> _Searched:
+    def _search(self, frame: Frame) -> _Searched:
         started = time.perf_counter()
         result = self._detector.search(frame.image, frame.frame, frame.stamp_ns, self._known_ids, **self._map())
         return _Searched(frame, result, time.perf_counter() - started)

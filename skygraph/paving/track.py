@@ -29,6 +29,7 @@ from skygraph.estimation.metrics import update_rate_hz
 from skygraph.frontend.pnp import FrameEstimate, PnPConfig, estimate_frame
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from skygraph.outputs import write_camera_csv, write_features_csv, write_json, write_target_csv, write_tum
+from skygraph.frames import Detector, Frame, ImageStore
 from skygraph.timing import Stopwatch, Timing
 from skygraph.paving.solve import (
     METHODS, SmootherAids, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve,
@@ -36,24 +37,6 @@ from skygraph.paving.solve import (
 
 #: Methods whose solve is quick enough to run on what an interrupted pass 1 read.
 QUICK_METHODS = ("pnp", "filter")
-
-
-class Detector(Protocol):
-    def detect(self, image: np.ndarray, frame: int, stamp_ns: int, known_ids) -> FrameDetections: ...
-
-
-class Frame(Protocol):
-    frame: int
-    stamp_ns: int
-    image: np.ndarray
-
-
-class ImageStore(Protocol):
-    """Where pass 1 leaves the pictures the log will show (skygraph.logs.track.ImageSpool)."""
-
-    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool: ...
-
-    def jpeg(self, frame: int) -> bytes | None: ...
 
 
 class Pairing(Protocol):
