@@ -105,14 +105,13 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from skygraph.estimation import covariance, factors, graph as graphs, keys, ordering
+from skygraph.estimation import checks, covariance, factors, graph as graphs, keys, ordering, states
 from skygraph.estimation import homography_factors as ground
-from skygraph.estimation import smoother
+from skygraph.estimation.gate import Built, gated_optimise
 from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
     FAILED,
-    MAX_ITERATIONS,
     NO_DATA,
     CameraState,
     FeatureState,
@@ -122,9 +121,6 @@ from skygraph.estimation.types import (
     TargetState,
     TargetTrack,
 )
-
-_SEVERITY = {CONVERGED: 0, MAX_ITERATIONS: 1, DEGENERATE: 2, FAILED: 3, NO_DATA: 4}
-"""Which chunk's status the flight reports: the worst."""
 
 
 @dataclass(frozen=True)
@@ -217,10 +213,9 @@ def smooth_chunked(
     feature_ids = {m.marker_id for m in site.feature_markers}
     target_ids = {t.marker_id for t in site.targets}
     if not any(m.marker_id in feature_ids or m.marker_id in target_ids for f in ordered for m in f.markers):
-        return SmootherResult(NO_DATA, "no frame shows a marker of the site", 0, 0.0, 0.0)
+        return SmootherResult(NO_DATA, checks.NO_SITE_MARKER, 0, 0.0, 0.0)
     if not any(m.marker_id in feature_ids for f in ordered for m in f.markers):
-        return SmootherResult(
-            NO_DATA, "no feature marker seen in any frame: nothing ties the cameras to the site frame", 0, 0.0, 0.0)
+        return SmootherResult(NO_DATA, checks.NO_FEATURE_MARKER, 0, 0.0, 0.0)
     known = feature_ids | target_ids
     unknown = sum(1 for f in ordered for m in f.markers if m.marker_id not in known)
     spans = _target_spans(ordered, site, target_gps)
@@ -416,36 +411,24 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Ca
     built = time.perf_counter()
     initial_error = graph.error(initial)
     calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
-    elimination = ordering.flight_ordering(problem, initial)
-    status, reason, values, iterations = smoother._optimise(graph, initial, options, elimination)
-    rejected: tuple[tuple[int, int], ...] = ()
-    residuals_px = None
-    for _ in range(smoother.GATE_ROUNDS if options.gate_sigma is not None else 0):
-        if values is None:
-            break
-        residuals_px = smoother._corner_residuals_px(values, projections, calibration)
-        worst = smoother._inconsistent_detections(problem, projections, residuals_px, options)
-        if not worst:
-            break
-        rejected += worst
-        dropped = set(worst)
-        part = [replace(f, markers=tuple(m for m in f.markers if (f.frame, m.marker_id) not in dropped)) for f in part]
-        solved = {f: values.atPose3(keys.camera_key(f)).matrix() for f in problem.camera_frames
-                  if values.exists(keys.camera_key(f))}
-        problem, initial, graph, projections = _build(part, *build, solved, carry, spans, **aids)
+
+    def rebuild(kept, solved) -> Built | None:
+        problem, initial, graph, projections = _build(kept, *build, solved, carry, spans, **aids)
         if graph is None:
-            return _empty(f"{span}: no feature marker left after gating")
-        elimination = ordering.flight_ordering(problem, initial)
-        status, reason, values, more = smoother._optimise(graph, initial, options, elimination)
-        iterations += more
-        residuals_px = None
-    if values is None:
-        return _empty(f"{span}: {reason}", status, iterations)
-    if residuals_px is None:  # the gate's, when it found nothing to leave out (the same graph and values)
-        residuals_px = smoother._corner_residuals_px(values, projections, calibration)
+            return None
+        return Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
+
+    first = Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
+    gated = gated_optimise(part, first, rebuild, options, calibration)
+    if gated.built is None:
+        return _empty(f"{span}: no feature marker left after gating")
+    if gated.lm.values is None:
+        return _empty(f"{span}: {gated.lm.reason}", gated.lm.status, gated.iterations)
     optimised = time.perf_counter()
-    return _Solved(problem, graph, values, projections, elimination, residuals_px, status, reason, iterations,
-                   initial_error, rejected, span, {"build": built - started, "optimise": optimised - built})
+    solved = gated.built
+    return _Solved(solved.problem, solved.graph, gated.lm.values, solved.projections, solved.elimination,
+                   gated.residuals_px, gated.lm.status, gated.lm.reason, gated.iterations, initial_error,
+                   gated.rejected, span, {"build": built - started, "optimise": optimised - built})
 
 
 def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | None) -> _ChunkResult:
@@ -465,34 +448,27 @@ def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | Non
             marginals = covariance.marginal_covariances(graph, values, wanted, solved.elimination)
         except RuntimeError as error:
             status = DEGENERATE
-            reason = (f"covariance recovery failed ({smoother._first_line(error)}): the geometry leaves a state "
-                      f"free ({len(problem.features_seen)} feature markers seen)")
+            reason = checks.covariance_failure(checks.first_line(error), len(problem.features_seen))
     reported_rows = np.array([o.frame < report_end for o, _ in projections], dtype=bool)
-    cameras = tuple(c for c in smoother._camera_states(problem, values, marginals, projections, residuals_px,
-                                                       before=report_end))
-    if marginals is not None and status != DEGENERATE and cameras:
-        weakest = max(cameras, key=lambda c: float(np.max(c.rotation_std_rad)))
-        worst = float(np.max(weakest.rotation_std_rad))
-        if worst > options.max_camera_rotation_std_rad:
-            status = DEGENERATE
-            reason = (f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
-                      f"{options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
-                      f"({len(problem.features_seen)} feature markers seen) to fix the camera's attitude")
+    cameras = states.camera_states(problem, values, marginals, projections, residuals_px, before=report_end)
+    if marginals is not None and status != DEGENERATE:
+        weak = checks.attitude_failure(cameras, options.max_camera_rotation_std_rad, len(problem.features_seen))
+        if weak is not None:
+            status, reason = DEGENERATE, weak
     sigma_px = np.array([o.sigma_px for o, _ in projections])
     all_sigmas = (residuals_px / sigma_px[:, None]).ravel() if len(projections) else np.zeros(0)
     sigmas = (residuals_px[reported_rows] / sigma_px[reported_rows, None]).ravel() if len(projections) else all_sigmas
-    median_sigmas = float(np.median(all_sigmas))
-    if median_sigmas > options.max_median_residual_sigma:
-        status = FAILED
-        reason = (f"median corner residual {median_sigmas:.3g} sigmas after {solved.iterations} iterations: a wrong "
-                  f"local minimum or inconsistent data (the survey, the camera model or marker ids)")
+    failure = checks.median_residual_failure(all_sigmas, options.max_median_residual_sigma,
+                                             f"after {solved.iterations} iterations")
+    if failure is not None:
+        status, reason = FAILED, failure
     calibration = None if options.refine_intrinsics else factors.cal3ds2(problem.camera)
     pairs = [p for p in problem.ground if p.frame_a < report_end]
     ground_outliers = sum(
         int(np.sum(np.any(ground.pair_residuals_px(p, values, options, calibration)
                           > options.outlier_sigma * options.ground_pixel_sigma_px, axis=1))) for p in pairs)
     targets = {}
-    for t, track in zip(problem.target_frames, smoother._target_tracks(problem, values, marginals, before=report_end)):
+    for t, track in zip(problem.target_frames, states.target_tracks(problem, values, marginals, before=report_end)):
         if track.states:
             targets[t] = track.states
     sightings: dict[int, int] = {}
@@ -618,15 +594,15 @@ def _empty(reason: str, status: str = NO_DATA, iterations: int = 0) -> _ChunkRes
 def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, ...]:
     """Every feature marker the flight has seen, as the last chunk places it
     (frames_seen is filled in over all chunks by _combine)."""
-    states = []
+    features = []
     for key in sorted(feature_keys):
         m = gtsam.Symbol(key).index()
         pose = values.atPose3(key)
         marker = problem.site.feature_markers[m]
-        cov = smoother._translation_cov_site(pose, marginals[key]) if marginals is not None else None
-        states.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
+        cov = covariance.translation_cov_site(pose, marginals[key]) if marginals is not None else None
+        features.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose), cov,
                                    marker.site_t_marker, 0))
-    return tuple(states)
+    return tuple(features)
 
 
 # --------------------------------------------------------------------------------------
@@ -867,7 +843,7 @@ def _combine(ordered, site: Site, plan, results, unknown: int) -> SmootherResult
     solved = [r for _, r in results if r.cameras or r.features]
     # A chunk left unsolved leaves frames without an estimate: not a flight to trust whole.
     statuses = [DEGENERATE if r.status == NO_DATA else r.status for _, r in results]
-    status = max(statuses, key=_SEVERITY.get) if solved else NO_DATA
+    status = checks.worst_status(statuses) if solved else NO_DATA
     troubled = [r.reason for _, r in results if r.status != CONVERGED]
     reason = (f"{len(plan)} chunks of up to {max(c.end - c.first for c in plan)} frames "
               f"({sum(1 for r in solved if r.status == CONVERGED)} converged)")
@@ -875,9 +851,9 @@ def _combine(ordered, site: Site, plan, results, unknown: int) -> SmootherResult
         reason += "; " + "; ".join(troubled[:5]) + (f"; and {len(troubled) - 5} more" if len(troubled) > 5 else "")
     tracks = []
     for t, target in enumerate(site.targets):
-        states = tuple(s for _, r in results for s in r.targets.get(t, ()))
-        if states:
-            tracks.append(TargetTrack(target.name, target.marker_id, states))
+        track_states = tuple(s for _, r in results for s in r.targets.get(t, ()))
+        if track_states:
+            tracks.append(TargetTrack(target.name, target.marker_id, track_states))
     sightings: dict[int, int] = {}
     for _, r in results:
         for m, n in r.feature_sightings.items():

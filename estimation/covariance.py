@@ -86,6 +86,13 @@ def bayes_tree_covariances(tree: gtsam.GaussianBayesTree, dims: dict[int, int],
     return covariances
 
 
+def translation_cov_site(site_T_body: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
+    """The 3x3 translation block of a Pose3 tangent covariance (rotation, then
+    translation, body axes) rotated into the site frame, m^2."""
+    R = site_T_body.rotation().matrix()
+    return R @ cov6[3:, 3:] @ R.T
+
+
 def _clique_id(clique) -> int:
     return int(clique.conditional().firstFrontalKey())
 

@@ -87,7 +87,7 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from skygraph.estimation import factors, graph as graphs, keys, noise
+from skygraph.estimation import checks, factors, graph as graphs, keys, lm, noise
 from skygraph.estimation import homography_factors as ground
 from skygraph.estimation.types import (
     CONVERGED,
@@ -101,7 +101,7 @@ from skygraph.estimation.types import (
     TargetState,
     TargetTrack,
 )
-from skygraph.estimation.smoother import GATE_ROUNDS
+from skygraph.estimation.gate import GATE_ROUNDS
 
 DEFAULT_LAG_S = 0.1
 """Seconds of history the fixed-lag solver keeps (3 frames at 30 fps): the
@@ -273,7 +273,7 @@ class OnlineSmoother:
             else:
                 estimates = self._step(frame, problem, site_T_cam, homographies)
         except (RuntimeError, IndexError, ValueError) as error:  # gtsam's exceptions, as pybind11 maps them
-            text = _first_line(error)
+            text = checks.first_sentence(error)
             status = DEGENERATE if "ndetermin" in text else FAILED
             self._failure = (status, f"incremental update failed at frame {frame.frame} ({text}); "
                                      f"estimates up to the frame before are kept")
@@ -304,7 +304,7 @@ class OnlineSmoother:
         problem = replace(problem, target_frames=spans)
         initial = graphs.initial_values(problem, given or None, self.options)
         graph, projections = graphs.build_graph(problem, initial, self.options)
-        values = _levenberg_marquardt(graph, initial, self.options)
+        values = lm.optimise_to_tolerance(graph, initial, self.options)
 
         # Every variable enters now: older stamps would have the solver marginalise
         # the first frames in the very update that adds them.
@@ -776,8 +776,7 @@ class OnlineSmoother:
                 raise RuntimeError("non-finite covariance")
         except (RuntimeError, IndexError) as error:
             if self._degenerate is None:
-                self._degenerate = (f"covariance recovery failed at frame {frame} ({_first_line(error)}): the geometry "
-                                    f"leaves a state free ({len(self._features)} feature markers seen)")
+                self._degenerate = checks.covariance_failure(checks.first_sentence(error), len(self._features), frame)
             cov = None
         self._timings["covariance"] += time.perf_counter() - started
         return cov
@@ -792,8 +791,7 @@ class OnlineSmoother:
         latency = tuple(self._latencies)
         lag = self._solver.lag_s
         if not self._started:
-            reason = ("no feature marker seen in any frame: nothing ties the cameras to the site frame"
-                      if self._seen_any else "no frame shows a marker of the site")
+            reason = checks.NO_FEATURE_MARKER if self._seen_any else checks.NO_SITE_MARKER
             return OnlineResult(NO_DATA, reason, 0, 0.0, 0.0, unknown_detections=self._unknown, lag_s=lag)
         tracks = []
         for t, track in sorted(self._tracks.items()):
@@ -817,19 +815,18 @@ class OnlineSmoother:
             status, reason = self._failure
         elif self._degenerate is not None:
             status, reason = DEGENERATE, self._degenerate
-        elif self.options.compute_covariance and self._camera_states:
-            weakest = max(self._camera_states, key=lambda c: float(np.max(c.rotation_std_rad)))
-            worst = float(np.max(weakest.rotation_std_rad))
-            if worst > self.options.max_camera_rotation_std_rad:
-                status, reason = DEGENERATE, (
-                    f"camera rotation std {worst:.3g} rad at frame {weakest.frame} exceeds "
-                    f"{self.options.max_camera_rotation_std_rad:g} rad: too few or too close feature markers "
-                    f"({len(self._features)} feature markers seen) to fix the camera's attitude")
+        elif self.options.compute_covariance:
+            weak = checks.attitude_failure(self._camera_states, self.options.max_camera_rotation_std_rad,
+                                           len(self._features))
+            if weak is not None:
+                status, reason = DEGENERATE, weak
         sigmas = np.array(self._residual_sigmas)
-        if status != FAILED and sigmas.size and float(np.median(sigmas)) > self.options.max_median_residual_sigma:
-            status, reason = FAILED, (
-                f"median corner residual {float(np.median(sigmas)):.3g} sigmas at the per-frame estimates: a wrong "
-                f"start or inconsistent data (the survey, the camera model or marker ids)")
+        if status != FAILED and sigmas.size:
+            failure = checks.median_residual_failure(sigmas, self.options.max_median_residual_sigma,
+                                                     "at the per-frame estimates",
+                                                     f"a wrong start or {checks.PAVING_SUSPECTS}")
+            if failure is not None:
+                status, reason = FAILED, failure
         intrinsics = None
         if self.options.refine_intrinsics:
             intrinsics = self._solver.calibration(keys.calibration_key()).vector()
@@ -893,14 +890,6 @@ def smooth_online(
 # Helpers
 
 
-def _levenberg_marquardt(graph, initial, options: SmootherOptions) -> gtsam.Values:
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(options.max_iterations)
-    params.setRelativeErrorTol(options.relative_error_tol)
-    params.setAbsoluteErrorTol(options.absolute_error_tol)
-    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
-
-
 def _error_at(constraints, values: gtsam.Values, camera_key: int, pose: gtsam.Pose3) -> float:
     """The constraints' error with the camera at `pose` (values holds the rest)."""
     trial = gtsam.Values(values)
@@ -938,10 +927,3 @@ def _residual_px(factor, values) -> float:
     except RuntimeError:
         return float("inf")
 
-
-def _first_line(error: Exception) -> str:
-    """gtsam's message up to its first full stop (its key names run over two lines)."""
-    text = " ".join(str(error).split())
-    if not text:
-        return type(error).__name__
-    return text.split(". ")[0].rstrip(".")

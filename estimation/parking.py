@@ -73,9 +73,8 @@ from gtsam.symbol_shorthand import S
 from skygraph.frontend.types import (
     CameraModel, FrameDetections, FrameSpots, Target, Vehicle, diagonal_intersection,
 )
-from skygraph.estimation import factors, keys, noise
+from skygraph.estimation import checks, factors, keys, lm, noise
 from skygraph.estimation.graph import camera_from_homography, homography_dlt, ray_plane
-from skygraph.estimation.smoother import _optimise as optimise_lm
 from skygraph.estimation.types import CONVERGED, DEGENERATE, FAILED, MAX_ITERATIONS, NO_DATA, MotionNoise, SmootherOptions
 
 #: The car's index among "targets" in skygraph.estimation.keys (E, V, P keys).
@@ -752,7 +751,8 @@ def smooth_parking(
     graph, first, order = _build(problem, initial, options)
     built = time.perf_counter()
     initial_error = graph.error(initial)
-    status, reason, values, iterations = optimise_lm(graph, initial, options.smoother_options())
+    outcome = lm.optimise(graph, initial, options.smoother_options())
+    status, reason, values, iterations = outcome.status, outcome.reason, outcome.values, outcome.iterations
     optimised = time.perf_counter()
     timings = [("build", built - started), ("optimise", optimised - built)]
     if values is None:
@@ -764,14 +764,14 @@ def smooth_parking(
             covariances = _covariances(gtsam.Marginals(graph, values), problem, values, options)
         except RuntimeError as error:
             status = DEGENERATE
-            reason = f"covariance recovery failed ({_first_line(error)}): the geometry leaves a state free"
+            reason = checks.covariance_failure(checks.first_line(error))
     residuals = np.array([_residual_px(graph.at(first + i), values) for i in range(len(order))])
     sigmas = residuals / np.array([s.sigma_px for s in order])
-    median = float(np.median(sigmas))
-    if median > options.max_median_residual_sigma:
-        status = FAILED
-        reason = (f"median corner residual {median:.3g} sigmas after {iterations} iterations: a wrong local minimum "
-                  "or inconsistent data (camera model, vehicle.yaml or spot tracking)")
+    failure = checks.median_residual_failure(
+        sigmas, options.max_median_residual_sigma, f"after {iterations} iterations",
+        "a wrong local minimum or inconsistent data (camera model, vehicle.yaml or spot tracking)")
+    if failure is not None:
+        status, reason = FAILED, failure
     timings.append(("covariance", time.perf_counter() - optimised))
     return ParkingResult(
         status=status, reason=reason, iterations=iterations, initial_error=initial_error,
@@ -780,11 +780,6 @@ def smooth_parking(
         cameras=_camera_states(problem, values, order, residuals),
         outlier_corners=int(np.sum(sigmas > options.outlier_sigma)), timings_s=tuple(timings), **counts,
     )
-
-
-def _first_line(error: Exception) -> str:
-    lines = str(error).strip().splitlines()
-    return lines[0] if lines else type(error).__name__
 
 
 def _residual_px(factor, values) -> float:

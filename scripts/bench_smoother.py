@@ -46,8 +46,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from skygraph.estimation import factors, graph as graphs, keys, noise, ordering  # noqa: E402
-from skygraph.estimation import smoother  # noqa: E402
+from skygraph.estimation import covariance, factors, graph as graphs, keys, lm, noise, ordering  # noqa: E402
+from skygraph.estimation import smoother, states  # noqa: E402
 from skygraph.estimation.types import SmootherOptions  # noqa: E402
 from tests.test_smoother import CAMERA, make_flight  # noqa: E402
 
@@ -240,13 +240,13 @@ def bench_scaling(n_frames: int, marginals: bool, orderings: bool, keep_states: 
     stages = {"build": _since(started)}
 
     started = _clock()
-    status, reason, values, iterations = smoother._optimise(graph, initial, options,
-                                                            ordering.flight_ordering(problem, initial))
+    outcome = lm.optimise(graph, initial, options, ordering.flight_ordering(problem, initial))
+    status, reason, values, iterations = outcome.status, outcome.reason, outcome.values, outcome.iterations
     stages["optimise"] = {**_since(started), "iterations": iterations, "status": status, "reason": reason}
     stages["optimise"]["final_error"] = graph.error(values)
 
     started = _clock()
-    ours = smoother._marginal_covariances(graph, values, problem)
+    ours = states.reported_covariances(graph, values, problem)
     stages["covariance"] = {**_since(started), "keys": len(ours)}
 
     report = {"frames": n_frames, "corners": 4 * len(problem.observations), "variables": values.size(),
@@ -322,7 +322,7 @@ def _whole_states(problem, values, covariances) -> dict:
     from the whole-flight solve, by frame."""
     def position_std(key):
         pose = values.atPose3(key)
-        return pose.translation(), np.sqrt(np.diag(smoother._translation_cov_site(pose, covariances[key])))
+        return pose.translation(), np.sqrt(np.diag(covariance.translation_cov_site(pose, covariances[key])))
 
     cameras = {f: position_std(keys.camera_key(f)) for f in problem.camera_frames}
     t = min(problem.target_frames) if problem.target_frames else None

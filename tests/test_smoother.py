@@ -418,10 +418,10 @@ def _built_flight(rng, n_frames, **options):
 
 @pytest.mark.parametrize("refine", [False, True])
 def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine):
-    """smoother._corner_residuals_px projects every corner in numpy; each must be the
+    """gate.corner_residuals_px projects every corner in numpy; each must be the
     norm of its GTSAM factor's unwhitenedError (fixed Cal3DS2, and K(0) refined), at
     a perturbed point so that the residuals are pixels, not noise."""
-    from skygraph.estimation.smoother import _corner_residuals_px
+    from skygraph.estimation.gate import corner_residuals_px
 
     _, problem, initial, graph, projections = _built_flight(rng, 12, refine_intrinsics=refine)
     values = gtsam.Values(initial)
@@ -429,7 +429,7 @@ def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine)
         key = keys.camera_key(frame)
         values.update(key, values.atPose3(key).retract(rng.normal(0, [0.01] * 3 + [0.2] * 3)))
     calibration = None if refine else factors.cal3ds2(CAMERA)
-    ours = _corner_residuals_px(values, projections, calibration)
+    ours = corner_residuals_px(values, projections, calibration)
     reference = np.array([[np.linalg.norm(graph.at(i).unwhitenedError(values)) for i in range(first, first + 4)]
                           for _, first in projections])
     assert ours.shape == (len(projections), 4) and np.median(reference) > 1.0
@@ -437,7 +437,7 @@ def test_numpy_corner_residuals_equal_each_projection_factors_error(rng, refine)
 
 
 def test_corner_behind_the_camera_has_an_infinite_residual(rng):
-    from skygraph.estimation.smoother import _corner_residuals_px
+    from skygraph.estimation.gate import corner_residuals_px
 
     _, problem, initial, _, projections = _built_flight(rng, 3)
     values = gtsam.Values(initial)
@@ -445,7 +445,7 @@ def test_corner_behind_the_camera_has_an_infinite_residual(rng):
     pose = values.atPose3(keys.camera_key(flipped))
     # Turned about its x axis by pi: every marker now lies behind it.
     values.update(keys.camera_key(flipped), pose.compose(gtsam.Pose3(gtsam.Rot3.Rx(np.pi), np.zeros(3))))
-    residuals = _corner_residuals_px(values, projections, factors.cal3ds2(CAMERA))
+    residuals = corner_residuals_px(values, projections, factors.cal3ds2(CAMERA))
     behind = np.array([o.frame == flipped for o, _ in projections])
     assert np.all(np.isinf(residuals[behind])) and np.all(np.isfinite(residuals[~behind]))
 
