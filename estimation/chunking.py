@@ -315,8 +315,8 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, homo
         return problem, None, None, None
     # The markers where the chunk before put them (not the 5 cm survey): the new
     # frames' cameras start within pixel noise of their optimum.
-    known = None if carry is None else {gtsam.Symbol(int(k)).index(): carry.seeds.atPose3(int(k))
-                                        for k in carry.seeds.keys() if chr(gtsam.Symbol(int(k)).chr()) == "l"}
+    known = None if carry is None else {keys.feature_index(int(k)): carry.seeds.atPose3(int(k))
+                                        for k in carry.seeds.keys() if keys.kind_of(int(k)) == keys.FEATURE}
     initial = graphs.initial_values(problem, given, options, known)
     if carry is not None:
         _seed(initial, carry, problem)
@@ -337,7 +337,7 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, homo
 
 def _carried_markers(carry: _Carry) -> set[int]:
     """Feature marker indices whose corners the carried marginal holds."""
-    return {gtsam.Symbol(k).index() // keys.CORNERS for k in carry.prior_keys if chr(gtsam.Symbol(k).chr()) == "c"}
+    return {keys.feature_corner(k)[0] for k in carry.prior_keys if keys.kind_of(k) == keys.FEATURE_CORNER}
 
 
 def _seed(initial: gtsam.Values, carry: _Carry, problem) -> None:
@@ -346,23 +346,23 @@ def _seed(initial: gtsam.Values, carry: _Carry, problem) -> None:
     markers = _carried_markers(carry)
     for key in carry.seeds.keys():
         key = int(key)
-        name = chr(gtsam.Symbol(key).chr()).lower()
-        value = carry.seeds.atVector(key) if name == "v" else carry.seeds.atPose3(key)
+        kind = keys.kind_of(key)
+        value = carry.seeds.atVector(key) if kind == keys.TARGET_VELOCITY else carry.seeds.atPose3(key)
         if initial.exists(key):
             initial.update(key, value)
-        elif key in carry.prior_keys or (name == "l" and gtsam.Symbol(key).index() in markers):
+        elif key in carry.prior_keys or (kind == keys.FEATURE and keys.feature_index(key) in markers):
             initial.insert(key, value)
         else:
             continue  # nothing of this chunk would hold it
-        if name == "l":
-            m = gtsam.Symbol(key).index()
+        if kind == keys.FEATURE:
+            m = keys.feature_index(key)
             for k, corner in enumerate(factors.marker_corners_local(problem.site.marker_size_m)):
                 corner_key = keys.feature_corner_key(m, k)
                 if initial.exists(corner_key):
                     initial.update(corner_key, value.transformFrom(corner))
                 else:
                     initial.insert(corner_key, value.transformFrom(corner))
-        elif name == "e":
+        elif kind == keys.TARGET_POSE:
             _, t, frame, _ = keys.unpack_target_key(key)
             size = problem.site.targets[t].marker_size_m
             for k, corner in enumerate(factors.marker_corners_local(size)):
@@ -438,7 +438,7 @@ def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | Non
     problem, graph, values, projections = solved.problem, solved.graph, solved.values, solved.projections
     status, reason, residuals_px = solved.status, solved.reason, solved.residuals_px
     report_end = math.inf if handover is None else handover
-    carried_features = [int(k) for k in values.keys() if chr(gtsam.Symbol(int(k)).chr()) == "l"]
+    carried_features = [int(k) for k in values.keys() if keys.kind_of(int(k)) == keys.FEATURE]
     marginals = None
     if options.compute_covariance:
         wanted = [keys.camera_key(f) for f in problem.camera_frames if f < report_end]
@@ -596,7 +596,7 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
     (frames_seen is filled in over all chunks by _combine)."""
     features = []
     for key in sorted(feature_keys):
-        m = gtsam.Symbol(key).index()
+        m = keys.feature_index(key)
         pose = values.atPose3(key)
         marker = problem.site.feature_markers[m]
         cov = covariance.translation_cov_site(pose, marginals[key]) if marginals is not None else None
@@ -607,6 +607,12 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
 
 # --------------------------------------------------------------------------------------
 # The hand-over
+
+_FLIGHT_WIDE_CARRIED = (keys.FEATURE_CORNER, keys.CALIBRATION)
+"""The flight-wide variables a hand-over's marginal holds: the markers' corners
+(not their poses, see the module docstring) and the refined intrinsics."""
+_POSES = (keys.CAMERA, keys.FEATURE, keys.TARGET_POSE)
+"""Kinds of variable that are a Pose3 (a prior's residual is then their Log)."""
 
 
 @dataclass(frozen=True)
@@ -639,7 +645,7 @@ def _past_marginal(solved: _Solved, handover: int, carried_in: _Carry | None) ->
     prior, the graph's last factor, is part of the past)."""
     graph, values, problem = solved.graph, solved.values, solved.problem
     shared = _shared_keys(problem, handover)
-    frame_of = _frame_lookup(problem)
+    frame_of = ordering.frame_lookup(problem)
     carried_prior = graph.size() - 1 if carried_in is not None and carried_in.prior is not None else None
     before = gtsam.NonlinearFactorGraph()
     # Corner projections (most of the graph) are told apart by their frame alone: on
@@ -663,7 +669,7 @@ def _past_marginal(solved: _Solved, handover: int, carried_in: _Carry | None) ->
     past(range(after_projections, graph.size()))
 
     involved = {int(k) for k in before.keyVector()}
-    kept = {k for k in involved if k in shared or (frame_of(k) is None and chr(gtsam.Symbol(k).chr()).lower() in "ck")}
+    kept = {k for k in involved if k in shared or (frame_of(k) is None and keys.kind_of(k) in _FLIGHT_WIDE_CARRIED)}
     try:
         linear = before.linearize(values)
         full = solved.elimination
@@ -684,25 +690,25 @@ def _expected_carry(solved: _Solved, handover: int, carried_in: _Carry | None) -
     calibration when refined), so that the next chunk can be built while the
     marginal is computed; `_with_marginal` checks the keys."""
     values, problem = solved.values, solved.problem
-    frame_of = _frame_lookup(problem)
+    frame_of = ordering.frame_lookup(problem)
     seeds = gtsam.Values()
     cameras = {}
     for key in values.keys():
         key = int(key)
         frame = frame_of(key)
-        name = chr(gtsam.Symbol(key).chr()).lower()
-        if frame is None and name == "l":
+        kind = keys.kind_of(key)
+        if frame is None and kind == keys.FEATURE:
             seeds.insert(key, values.atPose3(key))
         elif frame is not None and frame >= handover:
-            if name == "x":
+            if kind == keys.CAMERA:
                 cameras[frame] = values.atPose3(key).matrix()
-            elif name == "e":
+            elif kind == keys.TARGET_POSE:
                 seeds.insert(key, values.atPose3(key))
-            elif name == "v":
+            elif kind == keys.TARGET_VELOCITY:
                 seeds.insert(key, values.atVector(key))
     expected = set()
     if any(f < handover for f in problem.camera_frames):  # the camera walk reaches the first camera after
-        expected.update(k for k in _shared_keys(problem, handover) if chr(gtsam.Symbol(k).chr()) == "x")
+        expected.update(k for k in _shared_keys(problem, handover) if keys.kind_of(k) == keys.CAMERA)
     for t, frames in problem.target_frames.items():
         if handover in frames and frames[0] < handover:  # the motion model runs into h
             expected.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
@@ -710,7 +716,7 @@ def _expected_carry(solved: _Solved, handover: int, carried_in: _Carry | None) -
     for m in {o.marker_index for o in past_projections if not o.is_target}:
         expected.update(keys.feature_corner_key(m, k) for k in range(keys.CORNERS))
     if carried_in is not None:
-        expected.update(k for k in carried_in.prior_keys if chr(gtsam.Symbol(k).chr()).lower() in "ck")
+        expected.update(k for k in carried_in.prior_keys if keys.kind_of(k) in _FLIGHT_WIDE_CARRIED)
     if values.exists(keys.calibration_key()) and (past_projections or keys.calibration_key() in expected):
         expected.add(keys.calibration_key())
     expected_keys = frozenset(expected)
@@ -770,13 +776,14 @@ def _prior_from_root(root: _Marginal, linearization: gtsam.Values) -> gtsam.Cust
     for key in order:
         columns.append(slice(start, start + dims[key]))
         start += dims[key]
-    kinds = [chr(gtsam.Symbol(key).chr()).lower() for key in order]
+    kinds = [keys.kind_of(key) for key in order]
+
     def value_of(values: gtsam.Values, key: int, kind: str):
-        if kind in "xle":
+        if kind in _POSES:
             return values.atPose3(key)
-        if kind == "k":
+        if kind == keys.CALIBRATION:
             return values.atCal3DS2(key).vector()
-        return values.atPoint3(key) if kind == "c" else values.atVector(key)
+        return values.atPoint3(key) if kind == keys.FEATURE_CORNER else values.atVector(key)
 
     points = {key: value_of(linearization, key, kind) for key, kind in zip(order, kinds)}
 
@@ -784,7 +791,7 @@ def _prior_from_root(root: _Marginal, linearization: gtsam.Values) -> gtsam.Cust
         delta = np.empty(n)
         local = []
         for key, kind, cols in zip(order, kinds, columns):
-            if kind in "xle":
+            if kind in _POSES:
                 H = np.zeros((6, 6), order="F")
                 delta[cols] = gtsam.Pose3.Logmap(points[key].between(values.atPose3(key)), H)
                 local.append(H)
@@ -797,22 +804,6 @@ def _prior_from_root(root: _Marginal, linearization: gtsam.Values) -> gtsam.Cust
         return R @ delta - d
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), order, error)
-
-
-def _frame_lookup(problem):
-    """key -> the frame it belongs to (None: flight-wide). A ground landmark belongs
-    to the earlier frame of its pair, so that a pair into the hand-over frame (whose
-    camera is carried) is wholly in the marginal; a GPS bias to its fix's frame."""
-    ground_frame = {pairs.index: min(pairs.frame_a, pairs.frame_b) for pairs in problem.ground}
-    bias_frame = {fix.bias_index: fix.frame for fix in problem.camera_fixes}
-    cache: dict[int, int | None] = {}
-
-    def frame_of(key: int) -> int | None:
-        if key not in cache:
-            cache[key] = ordering._frame_of(key, ground_frame, bias_frame)[0]
-        return cache[key]
-
-    return frame_of
 
 
 def _before_handover(factor_keys, frame_of, handover: int, shared: set[int]) -> bool:

@@ -13,16 +13,22 @@ Symbols (gtsam.symbol_shorthand: a character in the top 8 bits, a 56-bit index):
 - ``G(h, j)``: ground landmark of point pair j of ground homography h (Point3,
   site frame), h the homography's position in the list given to the smoother.
 - ``B(k)``: bias of the drone's GPS (Point3, m, site axes) over its k-th fix used.
+- ``S(4 i + k)``: corner k of parking spot i (Point3, map frame; the parking
+  smoother, skygraph.estimation.parking_graph, whose car is target 0).
 
-The (target, frame[, corner]) packing into one integer is done only by
-`_pack` / `unpack_target_key`, the (homography, pair) packing only by
+Keys are made and read here only: `kind_of` tells which variable a key names
+(one of the kind names below, e.g. CAMERA), and one decoder per symbol gives
+back what its maker packed (`camera_frame`, `feature_index`, `feature_corner`,
+`unpack_target_key`, `unpack_ground_key`, `camera_gps_bias_index`,
+`spot_corner`). The (target, frame[, corner]) packing into one integer is done
+only by `_pack` / `unpack_target_key`, the (homography, pair) packing only by
 `ground_point_key` / `unpack_ground_key`.
 """
 
 from __future__ import annotations
 
 import gtsam
-from gtsam.symbol_shorthand import B, C, E, G, K, L, P, V, X
+from gtsam.symbol_shorthand import B, C, E, G, K, L, P, S, V, X
 
 CORNERS = 4
 _FRAME_BITS = 32
@@ -34,8 +40,33 @@ _PAIR_BITS = 16
 MAX_PAIRS = 1 << _PAIR_BITS
 MAX_HOMOGRAPHIES = 1 << (56 - _PAIR_BITS)
 
+# The kinds of variable, as kind_of names them.
+CAMERA = "camera"
+"""X(frame)"""
+FEATURE = "feature"
+"""L(m)"""
+FEATURE_CORNER = "feature_corner"
+"""C(4 m + k)"""
+TARGET_POSE = "target_pose"
+"""E(t, frame)"""
+TARGET_VELOCITY = "target_velocity"
+"""V(t, frame)"""
+TARGET_CORNER = "target_corner"
+"""P(t, frame, k)"""
+CALIBRATION = "calibration"
+"""K(0)"""
+GROUND_POINT = "ground_point"
+"""G(h, j)"""
+CAMERA_GPS_BIAS = "camera_gps_bias"
+"""B(k)"""
+SPOT_CORNER = "spot_corner"
+"""S(4 i + k)"""
+
 # gtsam's shorthands print lower case (X(3) is "x3"); compare what they make.
-_TARGET_CHARS = {gtsam.Symbol(E(0)).chr(), gtsam.Symbol(V(0)).chr(), gtsam.Symbol(P(0)).chr()}
+_KINDS = {gtsam.Symbol(maker(0)).chr(): kind for maker, kind in (
+    (X, CAMERA), (L, FEATURE), (C, FEATURE_CORNER), (E, TARGET_POSE), (V, TARGET_VELOCITY), (P, TARGET_CORNER),
+    (K, CALIBRATION), (G, GROUND_POINT), (B, CAMERA_GPS_BIAS), (S, SPOT_CORNER))}
+_TARGET_KINDS = (TARGET_POSE, TARGET_VELOCITY, TARGET_CORNER)
 
 
 def camera_key(frame: int) -> int:
@@ -77,26 +108,71 @@ def ground_point_key(homography_index: int, pair_index: int) -> int:
 
 def unpack_ground_key(key: int) -> tuple[int, int]:
     """(homography index, pair index) of a G key."""
-    symbol = gtsam.Symbol(key)
-    if symbol.chr() != gtsam.Symbol(G(0)).chr():
-        raise ValueError(f"key {gtsam.DefaultKeyFormatter(key)}: expected a ground landmark key (G)")
-    return symbol.index() >> _PAIR_BITS, symbol.index() & (MAX_PAIRS - 1)
+    index = _index_of(key, GROUND_POINT, "a ground landmark key (G)")
+    return index >> _PAIR_BITS, index & (MAX_PAIRS - 1)
 
 
 def camera_gps_bias_key(fix_index: int) -> int:
     return B(_check_index(fix_index, "GPS fix index"))
 
 
+def spot_corner_key(spot_index: int, corner: int) -> int:
+    return S(CORNERS * _check_index(spot_index, "spot index") + _check_corner(corner))
+
+
+def kind_of(key: int) -> str | None:
+    """Which variable `key` names: CAMERA, FEATURE, FEATURE_CORNER, TARGET_POSE,
+    TARGET_VELOCITY, TARGET_CORNER, CALIBRATION, GROUND_POINT, CAMERA_GPS_BIAS or
+    SPOT_CORNER; None for a key not made here."""
+    return _KINDS.get(gtsam.Symbol(key).chr())
+
+
+def camera_frame(key: int) -> int:
+    """The frame of an X key."""
+    return _index_of(key, CAMERA, "a camera key (X)")
+
+
+def feature_index(key: int) -> int:
+    """The feature marker index of an L key."""
+    return _index_of(key, FEATURE, "a feature marker key (L)")
+
+
+def feature_corner(key: int) -> tuple[int, int]:
+    """(feature marker index, corner) of a C key."""
+    index = _index_of(key, FEATURE_CORNER, "a feature corner key (C)")
+    return index // CORNERS, index % CORNERS
+
+
+def camera_gps_bias_index(key: int) -> int:
+    """The fix index of a B key."""
+    return _index_of(key, CAMERA_GPS_BIAS, "a drone GPS bias key (B)")
+
+
+def spot_corner(key: int) -> tuple[int, int]:
+    """(spot index, corner) of an S key."""
+    index = _index_of(key, SPOT_CORNER, "a spot corner key (S)")
+    return index // CORNERS, index % CORNERS
+
+
 def unpack_target_key(key: int) -> tuple[str, int, int, int]:
-    """(symbol character as gtsam prints it, target index, frame, corner) of an E, V or P key."""
+    """(kind: TARGET_POSE, TARGET_VELOCITY or TARGET_CORNER; target index, frame,
+    corner) of an E, V or P key (corner 0 for E and V)."""
     symbol = gtsam.Symbol(key)
-    if symbol.chr() not in _TARGET_CHARS:
+    kind = _KINDS.get(symbol.chr())
+    if kind not in _TARGET_KINDS:
         raise ValueError(f"key {gtsam.DefaultKeyFormatter(key)}: expected a target key (E, V or P)")
     index = symbol.index()
     corner = index & ((1 << _CORNER_BITS) - 1)
     frame = (index >> _CORNER_BITS) & MAX_FRAME
     target = index >> (_CORNER_BITS + _FRAME_BITS)
-    return chr(symbol.chr()), target, frame, corner
+    return kind, target, frame, corner
+
+
+def _index_of(key: int, kind: str, what: str) -> int:
+    symbol = gtsam.Symbol(key)
+    if _KINDS.get(symbol.chr()) != kind:
+        raise ValueError(f"key {gtsam.DefaultKeyFormatter(key)}: expected {what}")
+    return symbol.index()
 
 
 def _pack(target_index: int, frame: int, corner: int) -> int:

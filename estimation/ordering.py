@@ -29,6 +29,8 @@ starting there, the camera, each target's pose and twist, then GPS biases.
 
 from __future__ import annotations
 
+from typing import Callable, Mapping
+
 import gtsam
 
 from skygraph.estimation import keys
@@ -37,20 +39,21 @@ from skygraph.estimation.graph import Problem
 LEAF_FRAMES = 32
 """Frames ordered in plain time order at the bottom of the recursion."""
 
-_RANKS = {"p": 0, "g": 1, "x": 2, "e": 3, "v": 4, "b": 5}
+_RANKS = {keys.TARGET_CORNER: 0, keys.GROUND_POINT: 1, keys.CAMERA: 2, keys.TARGET_POSE: 3, keys.TARGET_VELOCITY: 4,
+          keys.CAMERA_GPS_BIAS: 5}
+_FRAME_KINDS = (keys.TARGET_POSE, keys.TARGET_VELOCITY, keys.TARGET_CORNER)
 
 
 def flight_ordering(problem: Problem, values: gtsam.Values, leaf_frames: int = LEAF_FRAMES) -> gtsam.Ordering:
     """Every variable of `values`: frames by nested dissection over time (plain time
     order within runs of `leaf_frames`), then the variables not tied to one frame
     (feature markers, their corners, the calibration, anything unknown)."""
-    ground_frame = {pairs.index: min(pairs.frame_a, pairs.frame_b) for pairs in problem.ground}
-    bias_frame = {fix.bias_index: fix.frame for fix in problem.camera_fixes}
+    ground_frame, bias_frame = _aid_frames(problem)
     by_frame: dict[int, list[tuple[int, int]]] = {}
     flight_wide = []
     for key in values.keys():
         key = int(key)
-        frame, rank = _frame_of(key, ground_frame, bias_frame)
+        frame, rank = _frame_and_rank(key, ground_frame, bias_frame)
         if frame is None:
             flight_wide.append(key)
         else:
@@ -76,17 +79,39 @@ def flight_ordering(problem: Problem, values: gtsam.Values, leaf_frames: int = L
     return gtsam.Ordering(ordered + sorted(flight_wide))
 
 
-def _frame_of(key: int, ground_frame: dict[int, int], bias_frame: dict[int, int]) -> tuple[int | None, int]:
+def frame_lookup(problem: Problem) -> Callable[[int], int | None]:
+    """key -> the frame its variable belongs to, as flight_ordering places it (None:
+    flight-wide). A ground landmark belongs to the earlier frame of its pair, a
+    drone-GPS bias to its fix's frame."""
+    ground_frame, bias_frame = _aid_frames(problem)
+    cache: dict[int, int | None] = {}
+
+    def frame_of(key: int) -> int | None:
+        if key not in cache:
+            cache[key] = _frame_and_rank(key, ground_frame, bias_frame)[0]
+        return cache[key]
+
+    return frame_of
+
+
+def _aid_frames(problem: Problem) -> tuple[dict[int, int], dict[int, int]]:
+    """(homography index -> the earlier frame of its pair, bias index -> its fix's frame)."""
+    ground_frame = {pairs.index: min(pairs.frame_a, pairs.frame_b) for pairs in problem.ground}
+    bias_frame = {fix.bias_index: fix.frame for fix in problem.camera_fixes}
+    return ground_frame, bias_frame
+
+
+def _frame_and_rank(key: int, ground_frame: Mapping[int, int],
+                    bias_frame: Mapping[int, int]) -> tuple[int | None, int]:
     """(frame, rank within the frame) of a variable; frame None when flight-wide."""
-    symbol = gtsam.Symbol(key)
-    name = chr(symbol.chr()).lower()
-    rank = _RANKS.get(name, len(_RANKS))
-    if name == "x":
-        return symbol.index(), rank
-    if name in "epv":
+    kind = keys.kind_of(key)
+    rank = _RANKS.get(kind, len(_RANKS))
+    if kind == keys.CAMERA:
+        return keys.camera_frame(key), rank
+    if kind in _FRAME_KINDS:
         return keys.unpack_target_key(key)[2], rank
-    if name == "g":
+    if kind == keys.GROUND_POINT:
         return ground_frame.get(keys.unpack_ground_key(key)[0]), rank
-    if name == "b":
-        return bias_frame.get(symbol.index()), rank
+    if kind == keys.CAMERA_GPS_BIAS:
+        return bias_frame.get(keys.camera_gps_bias_index(key)), rank
     return None, rank
