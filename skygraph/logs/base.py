@@ -538,30 +538,16 @@ class ImageSpool:
 
 
 # ---------------------------------------------------------------------------
-# the command line's side (skygraph track, skygraph park)
+# the --log-* options' values (skygraph track, skygraph park, batch's flight.yaml)
 
 
-def add_log_arguments(parser) -> None:
-    """The --log-* options (argparse)."""
-    defaults = LogSettings()
-    group = parser.add_argument_group("run.mcap", "the MCAP log (Foxglove, Lichtblick, Rerun) written to DIR/run.mcap")
-    group.add_argument("--log-image-rate", metavar="HZ", type=float, default=defaults.image_rate_hz,
-                       help=f"JPEG frames per second of video in the log, with their calibration and "
-                            f"annotations (default {defaults.image_rate_hz:g}; 0: none)")
-    group.add_argument("--log-image-width", metavar="PX", type=int, default=defaults.image_width_px,
-                       help=f"logged frames are downscaled to at most this width (default {defaults.image_width_px})")
-    group.add_argument("--log-start-time", metavar="TIME",
-                       help="absolute time of the first video frame, as ns since the Unix epoch or ISO 8601 with a "
-                            "time zone (2024-05-01T10:00:00Z); default: log times count from the first frame")
-
-
-def log_settings_from_args(args) -> LogSettings:
+def log_settings_from_options(image_rate_hz: float, image_width_px: int, base_time_ns: int = 0) -> LogSettings:
+    """LogSettings from the values of --log-image-rate, --log-image-width and
+    --log-start-time (as ns); InputError naming the option that is out of range."""
     from skygraph.errors import InputError
 
-    base_ns = 0 if args.log_start_time is None else parse_start_time_ns(args.log_start_time)
     try:
-        return LogSettings(image_rate_hz=args.log_image_rate, image_width_px=args.log_image_width,
-                           base_time_ns=base_ns)
+        return LogSettings(image_rate_hz=image_rate_hz, image_width_px=image_width_px, base_time_ns=base_time_ns)
     except ValueError as exc:
         option = "--log-image-rate" if "rate" in str(exc) else "--log-image-width"
         raise InputError(option, str(exc)) from None

@@ -26,13 +26,14 @@ from typing import Iterable, Protocol
 import numpy as np
 
 from skygraph.estimation.metrics import update_rate_hz
+from skygraph.estimation.types import SmootherAids
 from skygraph.frontend.pnp import FrameEstimate, PnPConfig, estimate_frame
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from skygraph.outputs import write_camera_csv, write_features_csv, write_json, write_target_csv, write_tum
 from skygraph.frames import Detector, Frame, ImageStore
 from skygraph.timing import Stopwatch, Timing
 from skygraph.paving.solve import (
-    METHODS, SmootherAids, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve,
+    METHODS, SolvedFrame, SolveOptions, TrackSolution, absence_reason, pnp_solution, solve,
 )
 
 #: Methods whose solve is quick enough to run on what an interrupted pass 1 read.
@@ -126,10 +127,11 @@ def track_frames(
     total_frames: int | None = None,
     images: ImageStore | None = None,
     pairing: Pairing | None = None,
+    progress: bool | None = None,
 ) -> TrackRun:
     """Pass 1 over `frames`: detections and per-frame PnP for each, and the frame offered
     to `images` and to `pairing`. Ctrl-C stops it: the run so far comes back with
-    partial=True."""
+    partial=True. `progress`: a progress bar on stderr (None: when it is a terminal)."""
     from tqdm import tqdm
 
     known_ids = site.known_ids()
@@ -138,8 +140,8 @@ def track_frames(
     clock = Stopwatch()
     partial = False
     cameras = 0
-    progress = tqdm(total=total_frames or None, unit="frame", desc="track", file=sys.stderr, disable=None,
-                    dynamic_ncols=True)
+    progress_bar = tqdm(total=total_frames or None, unit="frame", desc="track", file=sys.stderr,
+                        disable=_tqdm_disable(progress), dynamic_ncols=True)
     try:
         for video_frame in frames:
             started = time.perf_counter()
@@ -158,13 +160,13 @@ def track_frames(
                 stages += (("homography", pairing.offer(found, video_frame.image)),)
             rows.append((found, estimate, stages))
             cameras += estimate.camera.ok
-            progress.update(1)
+            progress_bar.update(1)
             if len(rows) % 25 == 0:
-                progress.set_postfix(camera=f"{cameras}/{len(rows)}", refresh=False)
+                progress_bar.set_postfix(camera=f"{cameras}/{len(rows)}", refresh=False)
     except KeyboardInterrupt:
         partial = True
     finally:
-        progress.close()
+        progress_bar.close()
         close = getattr(frames, "close", None)
         if close is not None:
             close()  # releases the video decoder now, not whenever the generator is collected
@@ -204,16 +206,17 @@ def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOpti
 
 
 def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: ImageStore | None = None,
-            interrupted: bool = False) -> None:
-    """Every frame of the run into `log`, in video (so log-time) order, then its end."""
+            interrupted: bool = False, progress: bool | None = None) -> None:
+    """Every frame of the run into `log`, in video (so log-time) order, then its end.
+    `progress`: a progress bar on stderr (None: when it is a terminal)."""
     from tqdm import tqdm
 
     if len(solution.frames) != run.frames_read:
         raise ValueError(f"solution: expected {run.frames_read} frames, got {len(solution.frames)}")
     rows = zip(run.detections, run.estimates, solution.frames, run.timings_s)
     for k, (detections, measured, solved, stages) in enumerate(
-            tqdm(rows, total=run.frames_read, unit="frame", desc="log", file=sys.stderr, disable=None,
-                 dynamic_ncols=True)):
+            tqdm(rows, total=run.frames_read, unit="frame", desc="log", file=sys.stderr,
+                 disable=_tqdm_disable(progress), dynamic_ncols=True)):
         log.frame(detections, measured, solved, None if images is None else images.jpeg(detections.frame),
                   dict(stages))
         if k == 0 and solution.fallback_reason:
@@ -224,6 +227,11 @@ def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: Image
         log.end(partial=True, reason="interrupted", features=solution.features)
     else:
         log.end(features=solution.features)
+
+
+def _tqdm_disable(progress: bool | None) -> bool | None:
+    """tqdm's `disable` for a progress wish: None leaves it to tqdm (off unless stderr is a terminal)."""
+    return None if progress is None else not progress
 
 
 def rejected_warning(solution: TrackSolution) -> str:
