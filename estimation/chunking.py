@@ -104,7 +104,7 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.frontend.types import CameraModel, FrameDetections, Site
 from skygraph.estimation import checks, covariance, factors, graph as graphs, keys, ordering, states
 from skygraph.estimation import homography_factors as ground
 from skygraph.estimation.gate import Built, gated_optimise
@@ -116,6 +116,7 @@ from skygraph.estimation.types import (
     CameraState,
     FeatureState,
     GpsFixes,
+    SmootherAids,
     SmootherOptions,
     SmootherResult,
     TargetState,
@@ -194,9 +195,7 @@ def smooth_chunked(
     options: SmootherOptions,
     initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     *,
-    homographies: Sequence[HomographyObservation] = (),
-    target_gps: Mapping[str, GpsFixes] | None = None,
-    camera_gps: GpsFixes | None = None,
+    aids: SmootherAids = SmootherAids(),
     parallel: bool | None = None,
 ) -> SmootherResult:
     """skygraph.estimation.smoother.smooth's answer, chunk by chunk (see the module docstring);
@@ -218,7 +217,7 @@ def smooth_chunked(
         return SmootherResult(NO_DATA, checks.NO_FEATURE_MARKER, 0, 0.0, 0.0)
     known = feature_ids | target_ids
     unknown = sum(1 for f in ordered for m in f.markers if m.marker_id not in known)
-    spans = _target_spans(ordered, site, target_gps)
+    spans = _target_spans(ordered, site, aids.target_gps)
     plan = plan_chunks(len(ordered), options.chunk_frames, options.chunk_overlap_frames)
 
     def inputs(chunk: Chunk, carry: _Carry | None):
@@ -227,9 +226,9 @@ def smooth_chunked(
         given = {f: T for f, T in (initial_site_T_cam or {}).items() if f in inside}
         if carry is not None:
             given.update(carry.cameras)
-        aids = dict(homographies=[h for h in homographies if h.frame_a in inside and h.frame_b in inside],
-                    target_gps=target_gps, camera_gps=camera_gps)
-        return part, given, aids
+        inside_aids = replace(aids, homographies=[h for h in aids.homographies
+                                                  if h.frame_a in inside and h.frame_b in inside])
+        return part, given, inside_aids
 
     carry: _Carry | None = None
     results: list[tuple[Chunk, _ChunkResult]] = []
@@ -237,9 +236,9 @@ def smooth_chunked(
     hand_over_s: dict[Chunk, float] = {}
     prebuilt = None
     for index, chunk in enumerate(plan):
-        part, given, aids = inputs(chunk, carry)
+        part, given, chunk_aids = inputs(chunk, carry)
         handover = ordered[chunk.handover].frame if chunk.handover < len(ordered) else None
-        solved = _solve_chunk(part, site, camera, options, given, carry, spans, prebuilt=prebuilt, **aids)
+        solved = _solve_chunk(part, site, camera, options, given, carry, spans, chunk_aids, prebuilt=prebuilt)
         prebuilt = None
         results.extend(worker.collect())
         if isinstance(solved, _ChunkResult):
@@ -257,7 +256,7 @@ def smooth_chunked(
         del solved  # inline, this chunk's graph goes before the next one's is built
         built_at = time.perf_counter()
         next_part, next_given, next_aids = inputs(plan[index + 1], expected)
-        built = _build(next_part, site, camera, options, next_given, expected, spans, **next_aids)
+        built = _build(next_part, site, camera, options, next_given, expected, spans, next_aids)
         build_s = time.perf_counter() - built_at
         carry = _with_marginal(expected, worker.marginal(), values)
         if built[2] is not None and carry.prior is not None and carry.prior_keys == expected.prior_keys:
@@ -275,7 +274,7 @@ def smooth_chunked(
     return combined
 
 
-def _target_spans(ordered, site: Site, target_gps) -> dict[int, tuple[int, int]]:
+def _target_spans(ordered, site: Site, target_gps: Mapping[str, GpsFixes]) -> dict[int, tuple[int, int]]:
     """Target index -> (first, last) frame of its sightings and GPS fixes over the whole
     flight: each chunk's target variables are the whole flight's on its frames, so the
     motion model runs on across a hand-over even when the marker is out of view there."""
@@ -287,7 +286,7 @@ def _target_spans(ordered, site: Site, target_gps) -> dict[int, tuple[int, int]]
             if m.marker_id in by_id:
                 seen.setdefault(by_id[m.marker_id], []).append(f.frame)
     names = {t.name: i for i, t in enumerate(site.targets)}
-    for name, fixes in (target_gps or {}).items():
+    for name, fixes in target_gps.items():
         if name in names:
             seen.setdefault(names[name], []).extend(int(f) for f in fixes.frames if int(f) in given)
     return {t: (min(v), max(v)) for t, v in seen.items() if v}
@@ -297,11 +296,10 @@ def _target_spans(ordered, site: Site, target_gps) -> dict[int, tuple[int, int]]
 # One chunk
 
 
-def _build(part, site, camera, options, given, carry: _Carry | None, spans, homographies, target_gps, camera_gps):
+def _build(part, site, camera, options, given, carry: _Carry | None, spans, aids: SmootherAids):
     """The chunk's problem, initial values, graph (its repeated priors dropped, the
     carried prior appended) and projections (as graph.build_graph returns them)."""
-    problem = graphs.index_problem(part, site, camera, options, homographies=homographies,
-                                   target_gps=target_gps, camera_gps=camera_gps)
+    problem = graphs.index_problem(part, site, camera, options, aids)
     frames = [f.frame for f in sorted(part, key=lambda f: f.frame)]
     carried = carry.prior_keys if carry is not None else frozenset()
     target_frames = {}
@@ -393,18 +391,17 @@ class _Solved:
 
 
 def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Carry | None,
-                 spans, *, homographies, target_gps, camera_gps, prebuilt=None) -> _Solved | _ChunkResult:
+                 spans, aids: SmootherAids, prebuilt=None) -> _Solved | _ChunkResult:
     """smoother.smooth's steps on one chunk up to its optimum (build, optimise,
     gate); a _ChunkResult without states when it cannot be solved. `prebuilt`:
     (what _build returns for these inputs, the seconds it took), built already."""
     started = time.perf_counter()
     build = (site, camera, options)
-    aids = dict(homographies=homographies, target_gps=target_gps, camera_gps=camera_gps)
     if prebuilt is not None:
         (problem, initial, graph, projections), build_s = prebuilt
         started -= build_s
     else:
-        problem, initial, graph, projections = _build(part, *build, given, carry, spans, **aids)
+        problem, initial, graph, projections = _build(part, *build, given, carry, spans, aids)
     span = f"frames {part[0].frame}-{part[-1].frame}"
     if graph is None:
         return _empty(f"{span}: no feature marker seen")
@@ -413,7 +410,7 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Ca
     calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
 
     def rebuild(kept, solved) -> Built | None:
-        problem, initial, graph, projections = _build(kept, *build, solved, carry, spans, **aids)
+        problem, initial, graph, projections = _build(kept, *build, solved, carry, spans, aids)
         if graph is None:
             return None
         return Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))

@@ -27,11 +27,11 @@ from typing import Mapping, Sequence
 import gtsam
 import numpy as np
 
-from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, MarkerDetection, Site
+from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
 from skygraph.estimation import factors, keys, noise
 from skygraph.estimation import gps_factors as gps
 from skygraph.estimation import homography_factors as ground
-from skygraph.estimation.types import GpsFixes, SmootherOptions
+from skygraph.estimation.types import GpsFixes, SmootherAids, SmootherOptions
 
 
 @dataclass(frozen=True)
@@ -82,15 +82,13 @@ def index_problem(
     site: Site,
     camera: CameraModel,
     options: SmootherOptions,
-    *,
-    homographies: Sequence[HomographyObservation] = (),
-    target_gps: Mapping[str, GpsFixes] | None = None,
-    camera_gps: GpsFixes | None = None,
+    aids: SmootherAids = SmootherAids(),
 ) -> Problem:
     """The variables and observations of a flight. Aids are optional: ground
     homographies between frames given (each frame of one gets a camera), GPS
     fixes of targets by name (fixes on frames not given are left out) and of
     the drone."""
+    homographies, camera_gps = aids.homographies, aids.camera_gps
     ordered = sorted(frames, key=lambda f: f.frame)
     for a, b in zip(ordered, ordered[1:]):
         if a.frame == b.frame:
@@ -127,7 +125,7 @@ def index_problem(
                 raise ValueError(f"homographies: expected frames among those given, got frame {frame} "
                                  f"(homography {h.frame_a} -> {h.frame_b})")
     camera_frames = sorted(set(camera_frames) | {f for h in homographies for f in (h.frame_a, h.frame_b)})
-    target_fixes = _target_fixes(site, target_gps, given)
+    target_fixes = _target_fixes(site, aids.target_gps, given)
     target_frames: dict[int, tuple[int, ...]] = {}
     for t in range(len(site.targets)):
         sightings = [o.frame for o in observations if o.is_target and o.marker_index == t]
@@ -154,11 +152,11 @@ def index_problem(
     )
 
 
-def _target_fixes(site: Site, target_gps: Mapping[str, GpsFixes] | None, given: set[int]) -> dict[int, GpsFixes]:
+def _target_fixes(site: Site, target_gps: Mapping[str, GpsFixes], given: set[int]) -> dict[int, GpsFixes]:
     """Target index -> its fixes on frames given."""
     index = {t.name: i for i, t in enumerate(site.targets)}
     out = {}
-    for name, fixes in (target_gps or {}).items():
+    for name, fixes in target_gps.items():
         if name not in index:
             raise ValueError(f"target_gps: expected names of the site's targets ({', '.join(index) or 'none'}), "
                              f"got {name!r}")

@@ -9,7 +9,7 @@ filtered), not as the whole flight later revises it.
             ...  # estimate.camera, estimate.targets: this frame, filtered
     result = smoother.result()  # a SmootherResult, as skygraph.estimation.smoother.smooth gives
 
-or, for a list of frames, `smooth_online(frames, site, camera, options, pnp, homographies=...)`.
+or, for a list of frames, `smooth_online(frames, site, camera, options, pnp, aids=SmootherAids(homographies=...))`.
 
 Graph: the batch smoother's (skygraph.estimation.factors: corner projections,
 bearing-range rigid corners, survey and planar priors, WNOA target motion,
@@ -96,6 +96,7 @@ from skygraph.estimation.types import (
     NO_DATA,
     CameraState,
     FeatureState,
+    SmootherAids,
     SmootherOptions,
     SmootherResult,
     TargetState,
@@ -292,7 +293,8 @@ class OnlineSmoother:
         homographies = [h for _, _, hs in self._pending for h in hs if h.frame_a in waiting]
         self._homographies_dropped += sum(len(hs) for _, _, hs in self._pending) - len(homographies)
         self._pending = []
-        problem = graphs.index_problem(frames, self.site, self.camera, self.options, homographies=homographies)
+        problem = graphs.index_problem(frames, self.site, self.camera, self.options,
+                                       SmootherAids(homographies=homographies))
         self._homographies = len(problem.ground)
         self._ground_pairs += sum(len(p.pixels_a) for p in problem.ground)
         if problem.ground:
@@ -860,13 +862,17 @@ def smooth_online(
     options: SmootherOptions = SmootherOptions(),
     initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     lag_s: float | None = DEFAULT_LAG_S,
-    homographies: Sequence[HomographyObservation] = (),
+    aids: SmootherAids = SmootherAids(),
 ) -> OnlineResult:
     """Run OnlineSmoother over frames in frame order; `initial_site_T_cam` (frame ->
-    4x4, e.g. PnP) seeds each frame's camera; each ground homography is given
-    with its frame b (frame a must come earlier). The result's states are the
+    4x4, e.g. PnP) seeds each frame's camera; each ground homography of `aids`
+    is given with its frame b (frame a must come earlier). GPS fixes are not
+    used online: ValueError when `aids` has some. The result's states are the
     per-frame estimates; `initial_error`/`final_error` sum the corner
     projections' errors at each frame's guess and at its estimate."""
+    if aids.gps:
+        raise ValueError("aids: expected no GPS fixes (the online smoother uses ground homographies only)")
+    homographies = aids.homographies
     smoother = OnlineSmoother(site, camera, options, lag_s)
     given = initial_site_T_cam or {}
     ordered = sorted(frames, key=lambda f: f.frame)

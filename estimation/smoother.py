@@ -34,12 +34,12 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
+from skygraph.frontend.types import CameraModel, FrameDetections, Site
 from skygraph.estimation import checks, factors, graph as graphs, keys, ordering, states
 from skygraph.estimation import homography_factors as ground
 from skygraph.estimation.chunking import smooth_chunked
 from skygraph.estimation.gate import Built, gated_optimise
-from skygraph.estimation.types import DEGENERATE, FAILED, NO_DATA, GpsFixes, SmootherOptions, SmootherResult
+from skygraph.estimation.types import DEGENERATE, FAILED, NO_DATA, SmootherAids, SmootherOptions, SmootherResult
 
 
 def smooth(
@@ -49,20 +49,18 @@ def smooth(
     options: SmootherOptions = SmootherOptions(),
     initial_site_T_cam: Mapping[int, np.ndarray] | None = None,
     *,
-    homographies: Sequence[HomographyObservation] = (),
-    target_gps: Mapping[str, GpsFixes] | None = None,
-    camera_gps: GpsFixes | None = None,
+    aids: SmootherAids = SmootherAids(),
     parallel: bool | None = None,
 ) -> SmootherResult:
     """Smooth a flight. `initial_site_T_cam` (frame -> 4x4, e.g. the PnP result)
     seeds the cameras it covers; the rest start from a homography of the feature
     markers. Expected failures are a status and a reason, not an exception.
 
-    Optional aids: `homographies`, ground homographies between frames given
-    (skygraph.frontend.homography), keep cameras constrained where few markers are seen;
-    `target_gps`, a rover's fixes per target name, carry a target where its
-    marker is not seen; `camera_gps`, the drone's fixes (metre-level, with a
-    learnt bias: skygraph.estimation.gps_factors).
+    Optional `aids`: ground homographies between frames given
+    (skygraph.frontend.homography) keep cameras constrained where few markers
+    are seen; a rover's fixes per target name carry a target where its marker
+    is not seen; the drone's fixes (metre-level, with a learnt bias:
+    skygraph.estimation.gps_factors) hold the cameras.
 
     A flight of more than `options.chunk_frames` frames is solved in overlapping
     chunks (skygraph.estimation.chunking: memory bounded by the chunk, not the flight), with
@@ -70,13 +68,11 @@ def smooth(
     chunk's solve when `parallel` (None: when there is a second core); the answer
     is the same either way."""
     if options.chunk_frames is not None and len(frames) > options.chunk_frames:
-        return smooth_chunked(frames, site, camera, options, initial_site_T_cam, homographies=homographies,
-                              target_gps=target_gps, camera_gps=camera_gps, parallel=parallel)
+        return smooth_chunked(frames, site, camera, options, initial_site_T_cam, aids=aids, parallel=parallel)
     started = time.perf_counter()
 
     def index(frames: Sequence[FrameDetections]):
-        return graphs.index_problem(frames, site, camera, options, homographies=homographies,
-                                    target_gps=target_gps, camera_gps=camera_gps)
+        return graphs.index_problem(frames, site, camera, options, aids)
 
     def build(problem: graphs.Problem, given: Mapping[int, np.ndarray] | None) -> Built:
         initial = graphs.initial_values(problem, given, options)

@@ -14,11 +14,13 @@ for the perturbation ``T * Exp(xi)``. Translation covariances named
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping
 
 import numpy as np
 
-from skygraph.frontend.types import TARGET_KINDS
+from skygraph.frontend.types import TARGET_KINDS, HomographyObservation
 
 ROBUST_KERNELS = ("huber", "cauchy", "none")
 HUBER_GPS_K = 2.0
@@ -239,6 +241,33 @@ class GpsFixes:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+
+@dataclass(frozen=True)
+class SmootherAids:
+    """What the smoother may use besides the markers: each aid optional, all of
+    them on the frames of the flight given (skygraph.estimation.smoother.smooth)."""
+
+    homographies: tuple[HomographyObservation, ...] = ()
+    """Ground homographies between frames given (skygraph.frontend.homography)."""
+    target_gps: Mapping[str, GpsFixes] = field(default_factory=dict)
+    """Target name -> its rover's fixes, joined to frames (site frame); read-only."""
+    camera_gps: GpsFixes | None = None
+    """The drone's fixes, joined to frames (site frame; z barometric)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "homographies", tuple(self.homographies))
+        object.__setattr__(self, "target_gps", MappingProxyType(dict(self.target_gps)))
+
+    @property
+    def given(self) -> bool:
+        """Any aid at all."""
+        return bool(self.homographies or self.target_gps or self.camera_gps is not None)
+
+    @property
+    def gps(self) -> bool:
+        """Any GPS fixes, a target's or the drone's."""
+        return bool(self.target_gps or self.camera_gps is not None)
 
 
 @dataclass(frozen=True)

@@ -288,7 +288,8 @@ def solve_record(flight: Flight, run, layout: Layout | None, method) -> dict:
     from skygraph.frontend.pnp import estimate_frame
     from skygraph.config import load_camera
     from skygraph.outputs import read_target_csv
-    from skygraph.paving.solve import SolveOptions, SmootherAids, solve
+    from skygraph.estimation.types import SmootherAids
+    from skygraph.paving.solve import SolveOptions, solve
     from skygraph.paving.track import TrackOptions
 
     from skygraph.estimation.metrics import update_rate_hz

@@ -43,7 +43,8 @@ from skygraph.frontend.pnp import estimate_frame  # noqa: E402
 from skygraph.frontend.types import FeatureMarker, Site  # noqa: E402
 from skygraph.config import load_camera, load_site  # noqa: E402
 from skygraph.outputs import read_target_csv  # noqa: E402
-from skygraph.paving.solve import SolveOptions, SmootherAids, solve  # noqa: E402
+from skygraph.estimation.types import SmootherAids  # noqa: E402
+from skygraph.paving.solve import SolveOptions, solve  # noqa: E402
 from skygraph.paving.track import TrackOptions, track_frames  # noqa: E402
 
 SCRATCH = ROOT / "results" / "_scratch" / "compare_methods"

@@ -12,7 +12,7 @@ import pytest
 
 from skygraph.estimation.chunking import plan_chunks
 from skygraph.estimation.smoother import smooth
-from skygraph.estimation.types import CONVERGED, DEGENERATE, SmootherOptions
+from skygraph.estimation.types import CONVERGED, DEGENERATE, SmootherAids, SmootherOptions
 from skygraph.frontend.types import CameraModel, MarkerDetection
 from tests.test_smoother import CAMERA, _without_target, make_flight
 
@@ -183,10 +183,10 @@ def test_aids_across_a_handover_homographies_and_drone_gps(rng):
     frames = _keep_features(flight.frames, 45, 60, keep=(10, 11))
     homographies = [ground_observation(rng, flight, i, i + 1, n=10) for i in range(40, 70)]
     fixes = _drone_fixes(rng, flight, np.array([2.0, -1.0, 5.0]), np.array([0.5, 0.5, 1.0]))
-    aids = dict(homographies=homographies, camera_gps=fixes)
+    aids = SmootherAids(homographies=homographies, camera_gps=fixes)
     options = dict(ground_pixel_sigma_px=0.5)
-    whole = smooth(frames, flight.site, CAMERA, replace(WHOLE, **options), **aids)
-    chunked = smooth(frames, flight.site, CAMERA, replace(CHUNKED, **options), **aids)
+    whole = smooth(frames, flight.site, CAMERA, replace(WHOLE, **options), aids=aids)
+    chunked = smooth(frames, flight.site, CAMERA, replace(CHUNKED, **options), aids=aids)
     assert whole.status == chunked.status == CONVERGED, chunked.reason
     assert chunked.ground_pairs == whole.ground_pairs == 30 * 10
     pairs = _target_pairs(whole, chunked)
@@ -250,13 +250,13 @@ def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveye
     options = replace(CHUNKED, refine_intrinsics=refine)
     frames = _without_target(surveyed_flight.frames, 45, 60)
     plan = plan_chunks(len(frames), options.chunk_frames, options.chunk_overlap_frames)
-    spans = chunking._target_spans(frames, surveyed_flight.site, None)
+    spans = chunking._target_spans(frames, surveyed_flight.site, {})
     carry = None
     for chunk in plan[:-1]:
         part = list(frames[chunk.first:chunk.end])
         given = dict(carry.cameras) if carry is not None else {}
         solved = chunking._solve_chunk(part, surveyed_flight.site, CAMERA, options, given, carry, spans,
-                                       homographies=[], target_gps=None, camera_gps=None)
+                                       SmootherAids())
         handover = frames[chunk.handover].frame
         expected = chunking._expected_carry(solved, handover, carry)
         marginal = chunking._past_marginal(solved, handover, carry)

@@ -10,7 +10,7 @@ import pytest
 
 from skygraph.estimation import covariance, graph as graphs, keys, ordering
 from skygraph.estimation.smoother import smooth
-from skygraph.estimation.types import SmootherOptions
+from skygraph.estimation.types import SmootherAids, SmootherOptions
 from tests.test_graph_aids import _drone_fixes, ground_observation
 from tests.test_smoother import CAMERA, make_flight
 
@@ -21,12 +21,13 @@ def _built(rng, n_frames, aids: bool = False, **flight_options):
     """(problem, graph, initial values) of a synthetic flight; with `aids`, ground
     homographies between a few frame pairs and the drone's GPS too."""
     flight = make_flight(rng, n_frames, pixel_sigma=0.3, survey_sigma=0.05, **flight_options)
-    aided = {}
+    aided = SmootherAids()
     if aids:
         pairs = [(i, i + 1) for i in range(3, n_frames - 1, 7)] + [(n_frames - 1, 1)]
-        aided = {"homographies": [ground_observation(rng, flight, a, b, n=8) for a, b in pairs],
-                 "camera_gps": _drone_fixes(rng, flight, np.array([1.0, -2.0, 5.0]), np.array([0.5, 0.5, 1.0]))}
-    problem = graphs.index_problem(flight.frames, flight.site, CAMERA, OPTIONS, **aided)
+        aided = SmootherAids(homographies=[ground_observation(rng, flight, a, b, n=8) for a, b in pairs],
+                             camera_gps=_drone_fixes(rng, flight, np.array([1.0, -2.0, 5.0]),
+                                                     np.array([0.5, 0.5, 1.0])))
+    problem = graphs.index_problem(flight.frames, flight.site, CAMERA, OPTIONS, aided)
     initial = graphs.initial_values(problem, None, OPTIONS)
     graph, _ = graphs.build_graph(problem, initial, OPTIONS)
     return problem, graph, initial

@@ -15,8 +15,9 @@ import pytest
 
 from skygraph.frontend.pnp import PnPConfig, estimate_frame
 from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
-from skygraph.cli.track import geometry_warnings, weak_geometry
-from skygraph.paving.solve import SmootherAids, SolveOptions, solve
+from skygraph.paving.run import geometry_warnings, weak_geometry
+from skygraph.estimation.types import SmootherAids
+from skygraph.paving.solve import SolveOptions, solve
 from skygraph.paving.track import Timing, TrackOptions, TrackRun, summary
 
 FPS = 25.0

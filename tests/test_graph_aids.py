@@ -15,7 +15,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDer
 
 from skygraph.estimation import gps_factors, keys
 from skygraph.estimation.smoother import smooth
-from skygraph.estimation.types import CONVERGED, DEGENERATE, GpsFixes, SmootherOptions
+from skygraph.estimation.types import CONVERGED, DEGENERATE, GpsFixes, SmootherAids, SmootherOptions
 from skygraph.frontend.types import HomographyObservation
 from skygraph.frontend.undistort import undistort_px
 from test_smoother import CAMERA, _without_target, make_flight
@@ -116,7 +116,7 @@ def test_ground_homographies_hold_the_camera_through_a_stretch_with_few_markers(
     homographies = [ground_observation(rng, flight, i, i + 1) for i in range(39)]
     options = SmootherOptions(pixel_sigma_px=0.3, ground_pixel_sigma_px=0.5)
     alone = smooth(frames, flight.site, CAMERA, options)
-    aided = smooth(frames, flight.site, CAMERA, options, homographies=homographies)
+    aided = smooth(frames, flight.site, CAMERA, options, aids=SmootherAids(homographies=homographies))
     assert aided.status == CONVERGED, aided.reason
     assert aided.ground_pairs == 39 * 30 and aided.ground_outlier_pairs == 0
     stretch = range(10, 30)
@@ -142,7 +142,7 @@ def test_frames_without_any_marker_get_a_camera_from_the_homographies(rng):
     alone = smooth(frames, flight.site, CAMERA, options)
     assert not set(range(12, 20)) & set(alone.camera_by_frame())
     aided = smooth(frames, flight.site, CAMERA, options,
-                   homographies=[ground_observation(rng, flight, i, i + 1) for i in range(29)])
+                   aids=SmootherAids(homographies=[ground_observation(rng, flight, i, i + 1) for i in range(29)]))
     assert aided.status == CONVERGED, aided.reason
     error, std = _camera_errors(aided, flight, range(12, 20))
     assert np.max(np.linalg.norm(error, axis=1)) < 0.25
@@ -161,7 +161,7 @@ def test_pairs_on_something_that_moved_are_outvoted(rng):
     moved[:8] += [15.0, -5.0]
     homographies[9] = replace(bad, inliers_b_px=moved)
     options = SmootherOptions(pixel_sigma_px=0.3, ground_pixel_sigma_px=0.5)
-    result = smooth(frames, flight.site, CAMERA, options, homographies=homographies)
+    result = smooth(frames, flight.site, CAMERA, options, aids=SmootherAids(homographies=homographies))
     assert result.status == CONVERGED, result.reason
     assert result.ground_outlier_pairs >= 8
     error, std = _camera_errors(result, flight, [9, 10])
@@ -172,7 +172,7 @@ def test_a_homography_of_an_unknown_frame_is_rejected(rng):
     flight = make_flight(rng, 5, pixel_sigma=0.3)
     observation = ground_observation(rng, flight, 1, 2)
     with pytest.raises(ValueError, match="homographies: expected frames among those given"):
-        smooth(flight.frames[:2], flight.site, CAMERA, homographies=[observation])
+        smooth(flight.frames[:2], flight.site, CAMERA, aids=SmootherAids(homographies=[observation]))
 
 
 # --------------------------------------------------------------------------------------
@@ -194,7 +194,7 @@ def test_rtk_fixes_carry_a_target_through_50_frames_without_its_marker(rng):
     fixes = _rtk_fixes(rng, flight, range(0, 100, 30))
     options = SmootherOptions(pixel_sigma_px=0.3)
     alone = smooth(frames, flight.site, CAMERA, options)
-    aided = smooth(frames, flight.site, CAMERA, options, target_gps={"roller1": fixes})
+    aided = smooth(frames, flight.site, CAMERA, options, aids=SmootherAids(target_gps={"roller1": fixes}))
     assert aided.status == CONVERGED, aided.reason
     assert aided.gps_fixes == 4
     states = {s.frame: s for s in aided.target("roller1").states}
@@ -212,11 +212,11 @@ def test_rtk_fixes_extend_a_track_past_its_last_sighting_and_make_one_for_an_uns
     flight = make_flight(rng, 60, pixel_sigma=0.3)
     options = SmootherOptions(pixel_sigma_px=0.3)
     lost = smooth(_without_target(flight.frames, 30, 59), flight.site, CAMERA, options,
-                  target_gps={"roller1": _rtk_fixes(rng, flight, range(0, 60, 10))})
+                  aids=SmootherAids(target_gps={"roller1": _rtk_fixes(rng, flight, range(0, 60, 10))}))
     assert lost.status == CONVERGED, lost.reason
     assert lost.target("roller1").frames == tuple(range(51))  # to the last fix
     unseen = smooth(_without_target(flight.frames, 0, 59), flight.site, CAMERA, options,
-                    target_gps={"roller1": _rtk_fixes(rng, flight, range(0, 60, 3))})
+                    aids=SmootherAids(target_gps={"roller1": _rtk_fixes(rng, flight, range(0, 60, 3))}))
     assert unseen.status == CONVERGED, unseen.reason
     track = unseen.target("roller1")
     assert not any(s.observed for s in track.states)
@@ -227,7 +227,8 @@ def test_rtk_fixes_extend_a_track_past_its_last_sighting_and_make_one_for_an_uns
 def test_target_gps_for_a_name_the_site_lacks_is_rejected(rng):
     flight = make_flight(rng, 5, pixel_sigma=0.3)
     with pytest.raises(ValueError, match="target_gps: expected names of the site's targets"):
-        smooth(flight.frames, flight.site, CAMERA, target_gps={"paver9": _rtk_fixes(rng, flight, [0, 1])})
+        smooth(flight.frames, flight.site, CAMERA,
+               aids=SmootherAids(target_gps={"paver9": _rtk_fixes(rng, flight, [0, 1])}))
 
 
 def _drone_fixes(rng, flight, bias_m, white_m) -> GpsFixes:
@@ -246,7 +247,7 @@ def test_drone_gps_alone_gives_a_metre_level_camera_not_a_centimetre_one(rng):
     frames = _keep_features(flight.frames, 5, 89)
     fixes = _drone_fixes(rng, flight, np.array([1.2, -1.5, 8.0]), np.array([0.5, 0.5, 0.3]))
     options = SmootherOptions(pixel_sigma_px=0.3)
-    result = smooth(frames, flight.site, CAMERA, options, camera_gps=fixes)
+    result = smooth(frames, flight.site, CAMERA, options, aids=SmootherAids(camera_gps=fixes))
     assert result.gps_fixes == 3  # one a second of the 30 Hz fixes
     assert result.status == DEGENERATE and "rotation std" in result.reason
     error, std = _camera_errors(result, flight, range(5, 90))
@@ -265,7 +266,7 @@ def test_drone_gps_learns_its_offset_where_markers_fix_the_camera_and_leaves_the
     fixes = _drone_fixes(rng, flight, bias, np.array([0.5, 0.5, 0.3]))
     options = SmootherOptions(pixel_sigma_px=0.3, camera_gps_interval_s=0.1)
     markers = smooth(flight.frames, flight.site, CAMERA, options)
-    both = smooth(flight.frames, flight.site, CAMERA, options, camera_gps=fixes)
+    both = smooth(flight.frames, flight.site, CAMERA, options, aids=SmootherAids(camera_gps=fixes))
     assert both.status == CONVERGED, both.reason
     assert both.gps_fixes == 20
     np.testing.assert_allclose(both.camera_gps_bias_m, bias, atol=0.4)

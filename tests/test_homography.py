@@ -13,7 +13,7 @@ from skygraph.datasets.paving import PavingConfig, simulate_paving
 from skygraph.datasets.render import Degradations
 from skygraph.datasets.scene import invert
 from skygraph.estimation.smoother import smooth
-from skygraph.estimation.types import CONVERGED, SmootherOptions
+from skygraph.estimation.types import CONVERGED, SmootherAids, SmootherOptions
 from skygraph.frontend.homography import (
     HomographyConfig,
     HomographyFailure,
@@ -189,7 +189,7 @@ def test_rendered_homographies_hold_the_smoothed_camera_where_feature_markers_ar
     frames = [replace(d, markers=tuple(m for m in d.markers if m.marker_id == 0)) if d.frame in (2, 3) else d
               for d in detections]
     alone = smooth(frames, site, camera, SmootherOptions())
-    aided = smooth(frames, site, camera, SmootherOptions(), homographies=homographies)
+    aided = smooth(frames, site, camera, SmootherOptions(), aids=SmootherAids(homographies=homographies))
     assert aided.status == CONVERGED, aided.reason
     assert aided.ground_outlier_pairs == 0
     for frame in (2, 3):

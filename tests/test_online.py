@@ -15,7 +15,8 @@ import pytest
 from skygraph.estimation import online
 from skygraph.estimation.online import OnlineSmoother, smooth_online
 from skygraph.estimation.smoother import smooth
-from skygraph.estimation.types import CONVERGED, FAILED, NO_DATA, SmootherOptions, SmootherResult
+from skygraph.estimation.types import (CONVERGED, FAILED, NO_DATA, GpsFixes, SmootherAids, SmootherOptions,
+                                       SmootherResult)
 from tests.test_graph_aids import ground_observation
 from tests.test_smoother import CAMERA, DOWN, _pose, _rot, _without_target, make_flight
 
@@ -192,6 +193,14 @@ def test_no_feature_marker_is_no_data(rng):
     assert smooth_online((), flight.site, CAMERA).status == NO_DATA
 
 
+def test_gps_fixes_are_refused_not_ignored(rng):
+    """The online smoother has no GPS factors: fixes given to it are an error, not dropped unseen."""
+    flight = make_flight(rng, 3, pixel_sigma=0.3)
+    fixes = GpsFixes([0, 1], [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [[1.0, 1.0, 1.0]] * 2)
+    with pytest.raises(ValueError, match="GPS"):
+        smooth_online(flight.frames, flight.site, CAMERA, aids=SmootherAids(camera_gps=fixes))
+
+
 def test_frames_out_of_order_are_rejected(rng):
     flight = make_flight(rng, 3, pixel_sigma=0.3)
     smoother = OnlineSmoother(flight.site, CAMERA)
@@ -287,7 +296,7 @@ def follow():
         first <= f.frame <= last and m.marker_id != 100))) for f in flight.frames)
     homographies = _pairing_chain(rng, flight, first, last)
     options = replace(OPTIONS, ground_pixel_sigma_px=0.5)
-    aided = smooth_online(frames, flight.site, CAMERA, options, homographies=homographies)
+    aided = smooth_online(frames, flight.site, CAMERA, options, aids=SmootherAids(homographies=homographies))
     alone = smooth_online(frames, flight.site, CAMERA, options)
     return flight, frames, homographies, aided, alone
 
@@ -319,7 +328,8 @@ def test_homographies_carry_the_online_camera_where_the_feature_markers_are_lost
 
 def test_online_with_homographies_stays_within_one_and_a_half_times_the_batch(follow):
     flight, frames, homographies, aided, _ = follow
-    batch = smooth(frames, flight.site, CAMERA, replace(OPTIONS, ground_pixel_sigma_px=0.5), homographies=homographies)
+    batch = smooth(frames, flight.site, CAMERA, replace(OPTIONS, ground_pixel_sigma_px=0.5),
+                   aids=SmootherAids(homographies=homographies))
     _, online_target = _stretch_errors_m(aided, flight)
     _, batch_target = _stretch_errors_m(batch, flight)
     assert np.percentile(online_target, 95) <= 1.5 * np.percentile(batch_target, 95)
@@ -341,7 +351,8 @@ def test_a_homography_from_a_frame_without_a_camera_is_left_out_and_counted(rng)
     flight = make_flight(rng, 10, pixel_sigma=0.3)
     frames = tuple(replace(f, markers=()) if f.frame == 5 else f for f in flight.frames)
     result = smooth_online(frames, flight.site, CAMERA, OPTIONS,
-                           homographies=[ground_observation(rng, flight, 5, 6), ground_observation(rng, flight, 6, 7)])
+                           aids=SmootherAids(homographies=[ground_observation(rng, flight, 5, 6),
+                                                           ground_observation(rng, flight, 6, 7)]))
     assert result.status == CONVERGED, result.reason
     assert result.homographies_unused == 1 and result.ground_pairs == 30
     assert 5 not in result.camera_by_frame() and 6 in result.camera_by_frame()
@@ -354,4 +365,5 @@ def test_homographies_must_end_at_the_frame_they_are_given_with(rng):
     with pytest.raises(ValueError, match="homographies: expected frame_b 1"):
         smoother.add(flight.frames[1], homographies=[ground_observation(rng, flight, 0, 2)])
     with pytest.raises(ValueError, match="homographies: expected frames among those given"):
-        smooth_online(flight.frames[:2], flight.site, CAMERA, homographies=[ground_observation(rng, flight, 1, 3)])
+        smooth_online(flight.frames[:2], flight.site, CAMERA,
+                      aids=SmootherAids(homographies=[ground_observation(rng, flight, 1, 3)]))

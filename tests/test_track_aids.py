@@ -28,7 +28,8 @@ from skygraph.cli import main
 from skygraph.config import load_camera, load_site
 from skygraph.outputs import read_csv, read_target_csv
 from skygraph.paving.simulate import VIDEO_START_UTC
-from skygraph.paving.solve import SmootherAids, SolveOptions, solve
+from skygraph.estimation.types import SmootherAids
+from skygraph.paving.solve import SolveOptions, solve
 from skygraph.paving.track import TrackOptions, track_frames
 
 HOVER_FRAMES = 60

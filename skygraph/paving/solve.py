@@ -9,8 +9,9 @@ per-frame PnP estimate. `solve` turns them into the method's estimates:
   frame's sensitivity to them from skygraph.frontend.pnp_sensitivity; `SolveOptions.rts`
   adds its RTS smoother); the camera stays PnP's;
 - smoother: skygraph.estimation.smoother's batch factor graph on every marker corner,
-  its cameras seeded with the PnP poses, with its optional aids (SmootherAids:
-  ground homographies, target and drone GPS fixes); a solve that does not end
+  its cameras seeded with the PnP poses, with its optional aids
+  (skygraph.estimation.types.SmootherAids: ground homographies, target and drone
+  GPS fixes; the online smoother takes the homographies only); a solve that does not end
   CONVERGED or MAX_ITERATIONS falls back to pnp, and the solution says why.
   The other methods take no aids.
 
@@ -29,11 +30,11 @@ import numpy as np
 
 from skygraph.estimation.kalman import (FilterOptions, SurveyMisfit, SurveyTerms, filter_track, intrinsics_prior_std, pnp_white_std,
                                rts_smooth, white_noise_from_track)
-from skygraph.estimation.types import FeatureState, GpsFixes, SmootherOptions
+from skygraph.estimation.types import FeatureState, SmootherAids, SmootherOptions
 from skygraph.frontend.pnp import FrameEstimate, ideal_centre_px
 from skygraph.frontend.pnp_sensitivity import (PoseSurveySensitivity, TargetSurveySensitivity, pose_survey_sensitivity,
                                       target_survey_sensitivity)
-from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site, Target
+from skygraph.frontend.types import CameraModel, FrameDetections, Site, Target
 from skygraph.errors import warn
 
 METHODS = ("pnp", "filter", "smoother")
@@ -68,27 +69,6 @@ class SolveOptions:
     def __post_init__(self):
         if not (math.isfinite(self.marker_height_sigma_m) and self.marker_height_sigma_m > 0):
             raise ValueError(f"marker_height_sigma_m: expected > 0 m, got {self.marker_height_sigma_m}")
-
-
-@dataclass(frozen=True)
-class SmootherAids:
-    """What the smoother may use besides the markers (skygraph.estimation.smoother.smooth)."""
-
-    homographies: tuple[HomographyObservation, ...] = ()
-    """Ground homographies between frames read (skygraph.frontend.homography)."""
-    target_gps: Mapping[str, GpsFixes] = field(default_factory=dict)
-    """Target name -> its rover's fixes, joined to frames (site frame)."""
-    camera_gps: GpsFixes | None = None
-    """The drone's fixes, joined to frames (site frame; z barometric)."""
-
-    def __post_init__(self):
-        object.__setattr__(self, "homographies", tuple(self.homographies))
-        object.__setattr__(self, "target_gps", MappingProxyType(dict(self.target_gps)))
-
-    @property
-    def given(self) -> bool:
-        """Any aid at all."""
-        return bool(self.homographies or self.target_gps or self.camera_gps is not None)
 
 
 @dataclass(frozen=True)
@@ -414,10 +394,11 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
 
     initial = {e.frame: e.camera.site_T_cam for e in estimates if e.camera.ok}
     if options.online:
-        result = smooth_online(detections, site, camera, options.smoother, initial, homographies=aids.homographies)
+        # The incremental smoother takes no GPS yet (the CLI says so): the homographies only.
+        result = smooth_online(detections, site, camera, options.smoother, initial,
+                               aids=SmootherAids(homographies=aids.homographies))
     else:
-        result = smooth(detections, site, camera, options.smoother, initial, homographies=aids.homographies,
-                        target_gps=dict(aids.target_gps) or None, camera_gps=aids.camera_gps)
+        result = smooth(detections, site, camera, options.smoother, initial, aids=aids)
     label = "smoother_online" if options.online else "smoother"
     details = {
         "status": result.status, "reason": result.reason, "iterations": result.iterations,
