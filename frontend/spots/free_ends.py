@@ -1,0 +1,135 @@
+"""Separators of a row whose back line is not seen: free ends on the row's entrance line."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.geometry import Attachment, Stripe
+from skygraph.frontend.spots.context import sample, usable_at
+from skygraph.frontend.spots.profiles import line_end
+from skygraph.frontend.spots.rows import entrance_point
+
+
+def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: list[Attachment],
+                     config: SpotDetectorConfig, px: float,
+                     asphalt: float) -> list[tuple[Attachment, tuple[int, ...]]]:
+    """Separators whose back line is not seen (out of view, under a parked car): a
+    stripe of the separators' direction with a free end (paint stopping on asphalt in
+    view) on the line of another separator's entrance, a whole number of spot widths
+    along it. Each comes with the sides (+1, -1 along the row) that have a spot: a
+    neighbour one width over, or that place out of view (room for a spot)."""
+    if not attachments:
+        return []  # which way the separators run is known only from a back line
+    g = config.geometry
+    family = attachments[0].separator.family
+    used = {id(a.separator) for a in attachments}
+    width = g.width_m * px
+    lattice = config.size_tolerance_m * px
+    min_separator = max(config.min_separator_m, 2.0 * config.min_segment_m) * px
+    out_px = max(3.0, 0.15 * px)
+    candidates: list[Attachment] = []
+    for s in stripes:
+        if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
+            continue
+        if any(_beside(s, a.separator, 0.5 * width) for a in attachments):
+            continue  # a car's edge along a separator found with its back line
+        free_ends = []
+        for t_end, sign in ((s.t1, 1.0), (s.t0, -1.0)):
+            # Faint paint carries the line on a little (no further: an end that wanders
+            # over asphalt could land on any row's line).
+            t_found = line_end(ground, s, t_end, sign, t_end + sign * 0.3 * px, 0.1 * px)
+            end = s.at(t_found)
+            if not usable_at(ground, (end + out_px * sign * s.d)[None, :])[0]:
+                continue  # the view stops there, not the paint
+            if not _on_asphalt(ground, s, end, sign, asphalt, px):
+                continue  # a light line on a car's body (its windscreen's edge, a trim)
+            toward_back = -sign * s.d
+            free_ends.append(Attachment(s, None, None, 0.0, False, float(t_found), toward_back))
+        candidates += free_ends
+    if not candidates:
+        return []
+    known = [a for a in attachments if a.entrance_t is not None]
+    ends = {id(a): entrance_point(ground, a) for a in candidates + known}
+    consistency = max(1.5, config.entrance_consistency_m * px)
+    accepted = []
+    for a in candidates:
+        toward = a.toward_back
+        across = np.array([-toward[1], toward[0]])
+        here = ends[id(a)]
+        partners = []  # (spot widths along the row, end point)
+        for b in candidates + known:
+            if b is a or b.separator is a.separator or b.toward_back @ toward < math.cos(math.radians(5.0)):
+                continue
+            along = float((ends[id(b)] - here) @ across)
+            k = round(along / width)
+            if k != 0 and abs(along - k * width) <= lattice:
+                partners.append((k, ends[id(b)]))
+        if not _on_entrance_line(here, toward, partners, consistency):
+            continue
+        steps = [k for k, _ in partners]
+        sides = []
+        for side in (-1, 1):
+            # Where the neighbour's entrance would be: seen, and no separator found there, is
+            # the end of the row.
+            neighbour = here + side * width * across + np.array([[0.0], [0.3 * px]]) * toward[None, :]
+            if side in steps or not usable_at(ground, neighbour).all():
+                sides.append(side)
+        if sides:
+            accepted.append((a, tuple(sides)))
+    return accepted
+
+
+def _beside(a: Stripe, b: Stripe, distance_px: float) -> bool:
+    """Whether two stripes of one direction run side by side closer than `distance_px`."""
+    mid = a.at(0.5 * (a.t0 + a.t1))
+    normal = np.array([-b.d[1], b.d[0]])
+    if abs(float((mid - b.centre_p) @ normal)) >= distance_px:
+        return False
+    lo, hi = sorted((b.t_of(a.at(a.t0)), b.t_of(a.at(a.t1))))
+    return min(hi, b.t1) - max(lo, b.t0) > 0
+
+
+def _on_entrance_line(end: np.ndarray, toward: np.ndarray, partners, consistency_px: float) -> bool:
+    """Whether a separator's free end lies on the row's entrance line: within
+    `consistency_px` of the line through two other separators' ends (perspective
+    keeps it straight in the image), or, beside a single neighbour one spot width over,
+    at its depth (a pixel of perspective allowed)."""
+    for i, (k_i, p_i) in enumerate(partners):
+        for k_j, p_j in partners[i + 1:]:
+            if k_i == k_j:
+                continue
+            d = (p_j - p_i) / np.linalg.norm(p_j - p_i)
+            if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+                continue
+            if abs(float((end - p_i) @ np.array([-d[1], d[0]]))) <= consistency_px:
+                return True
+    return any(abs(k) == 1 and abs(float((p - end) @ toward)) <= consistency_px + 1.0 for k, p in partners)
+
+
+def _on_asphalt(ground: Preprocessed, stripe: Stripe, end: np.ndarray, sign: float, asphalt: float,
+                px: float, tolerance: float = 20.0) -> bool:
+    """Whether a line ending at `end` (running on along sign * stripe.d) is paint on
+    asphalt: the ground (gray level `asphalt`) lies beyond its end, into the aisle, and
+    along at least one of its sides; a light line on a parked car's body has the car
+    round it."""
+    if not np.isfinite(asphalt):
+        return False
+    t = np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+    beyond = end[None, :] + sign * t[:, None] * stripe.d[None, :]
+    usable = usable_at(ground, beyond)
+    if usable.sum() < 0.5 * len(t) or abs(float(np.median(sample(ground.smooth, beyond[usable]))) - asphalt) > tolerance:
+        return False
+    normal = np.array([-stripe.d[1], stripe.d[0]])
+    along = np.linspace(stripe.t0, stripe.t1, max(5, int((stripe.t1 - stripe.t0) / 2.0)))
+    base = stripe.centre_p[None, :] + along[:, None] * stripe.d[None, :]
+    off = 0.5 * stripe.width_px + max(3.0, 0.15 * px)
+    sides = [base + side * off * normal[None, :] for side in (-1.0, 1.0)]
+    usable = [usable_at(ground, points) for points in sides]
+    if min(u.mean() for u in usable) < 0.5:
+        return False  # along the border of the view: no telling what it is
+    return any(np.mean(np.abs(sample(ground.smooth, points[u]) - asphalt) <= tolerance) >= 0.5
+               for points, u in zip(sides, usable))

@@ -1,0 +1,133 @@
+"""Edges of paint: line segments, the lot's two directions, collinear segments joined into lines."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.geometry import Edge
+from skygraph.frontend.spots.context import sample, usable_at
+
+
+def find_segments(ground: Preprocessed, config: SpotDetectorConfig, px: float) -> np.ndarray:
+    length = max(8, int(round(config.min_segment_m * px)))
+    low, high = config.canny_thresholds
+    detector = cv2.ximgproc.createFastLineDetector(length, 1.414, float(low), float(high), 3, False)
+    found = detector.detect(ground.enhanced)
+    if found is None:
+        return np.zeros((0, 4))
+    segments = found.reshape(-1, 4).astype(np.float64)
+    middle = (segments[:, :2] + segments[:, 2:]) / 2
+    return segments[usable_at(ground, middle)]
+
+
+def oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetectorConfig, px: float):
+    """Edges with paint on one side, in the lot's two directions; and that direction (rad, mod pi/2)."""
+    if not len(segments):
+        return [], None
+    p1, p2 = segments[:, :2], segments[:, 2:]
+    vec = p2 - p1
+    length = np.linalg.norm(vec, axis=1)
+    d = vec / length[:, None]
+    n = np.column_stack([-d[:, 1], d[:, 0]])
+    off = float(np.clip(0.35 * config.geometry.line_width_m * px, 1.2, 4.0))
+    fractions = np.array([0.25, 0.5, 0.75])
+    along = p1[:, None, :] + fractions[None, :, None] * vec[:, None, :]
+    plus = sample(ground.smooth, (along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    minus = sample(ground.smooth, (along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    contrast = np.abs(plus - minus)
+    keep = contrast >= config.min_contrast
+    if not keep.any():
+        return [], None
+    # Paint on the brighter side: the outward normal points to the darker one.
+    o = np.where((plus > minus)[:, None], -n, n)
+
+    phi = np.mod(np.arctan2(d[:, 1], d[:, 0]), math.pi / 2)
+    weights = np.where(keep, length * contrast, 0.0)
+    bins = 90
+    histogram = np.bincount(np.floor(phi / (math.pi / 2) * bins).astype(int) % bins, weights=weights, minlength=bins)
+    smoothed = histogram + np.roll(histogram, 1) + np.roll(histogram, -1)
+    peak = (np.argmax(smoothed) + 0.5) * (math.pi / 2) / bins
+    # Circular mean about the peak of the nearby directions (period pi/2).
+    delta = np.mod(phi - peak + math.pi / 4, math.pi / 2) - math.pi / 4
+    near = keep & (np.abs(delta) < math.radians(3.0))
+    angle = float(peak + np.average(delta[near], weights=weights[near])) if near.any() else float(peak)
+
+    tol = math.radians(config.angle_tolerance_deg)
+    direction = np.mod(np.arctan2(d[:, 1], d[:, 0]) - angle, math.pi)  # 0 or pi: family 0; pi/2: family 1
+    off0 = np.minimum(direction, math.pi - direction)
+    off1 = np.abs(direction - math.pi / 2)
+    edges = []
+    for k in np.flatnonzero(keep):
+        family = 0 if off0[k] < tol else 1 if off1[k] < tol else -1
+        if family < 0:
+            continue
+        edges.append(Edge(p1[k].copy(), d[k].copy(), o[k].copy(), 0.0, float(length[k]), float(length[k]),
+                           float(contrast[k]), family))
+    return edges, angle
+
+
+def join_edges(ground: Preprocessed, edges: list[Edge], config: SpotDetectorConfig, px: float) -> list[Edge]:
+    """Collinear edges of one side of paint joined into lines, split where the paint breaks for too long."""
+    tol = max(1.5, config.join_offset_m * px)
+    max_gap = config.max_gap_m * px
+    lines: list[Edge] = []
+    for family in (0, 1):
+        members = [e for e in edges if e.family == family]
+        if not members:
+            continue
+        ends = np.array([[e.at(e.t0), e.at(e.t1)] for e in members])  # N x 2 x 2
+        normals = np.array([e.o for e in members])
+        lengths = np.array([e.support_px for e in members])
+        free = np.ones(len(members), dtype=bool)
+        for seed in np.argsort(-lengths):
+            if not free[seed]:
+                continue
+            p, d, o = ends[seed, 0].copy(), members[seed].d.copy(), members[seed].o.copy()
+            group = np.array([seed])
+            for _ in range(3):
+                dist = np.abs((ends - p[None, None, :]) @ o)  # N x 2
+                same_side = normals @ o > 0.9
+                chosen = np.flatnonzero(free & same_side & (dist.max(axis=1) < tol))
+                if seed not in chosen:
+                    chosen = np.append(chosen, seed)
+                group = chosen
+                points = ends[group].reshape(-1, 2)
+                weight = np.repeat(lengths[group], 2)
+                centre = np.average(points, axis=0, weights=weight)
+                cov = np.cov((points - centre).T, aweights=weight)
+                direction = np.linalg.eigh(cov)[1][:, -1]
+                if direction @ d < 0:
+                    direction = -direction
+                p, d = centre, direction
+                o = np.array([-d[1], d[0]])
+                if o @ members[seed].o < 0:
+                    o = -o
+            free[group] = False
+            t = (ends[group] - p[None, None, :]) @ d  # G x 2
+            lo, hi = t.min(axis=1), t.max(axis=1)
+            order = np.argsort(lo)
+            run_lo, run_hi, run_support, run_contrast = lo[order[0]], hi[order[0]], 0.0, []
+            for k in order:
+                if lo[k] - run_hi > max_gap and not _gap_hidden(ground, p, d, run_hi, lo[k]):
+                    lines.append(Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
+                                       float(np.mean(run_contrast)), family))
+                    run_lo, run_support, run_contrast = lo[k], 0.0, []
+                run_hi = max(run_hi, hi[k])
+                run_support += float(lengths[group[k]])
+                run_contrast.append(members[group[k]].contrast)
+            lines.append(Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
+                               float(np.mean(run_contrast)), family))
+    return [line for line in lines if line.t1 - line.t0 >= config.min_segment_m * px]
+
+
+def _gap_hidden(ground: Preprocessed, p, d, t_from: float, t_to: float) -> bool:
+    """Whether most of a gap along a line lies where the image shows nothing (the car, the border)."""
+    steps = max(2, int(t_to - t_from))
+    t = np.linspace(t_from, t_to, steps)
+    points = p[None, :] + t[:, None] * d[None, :]
+    return float(np.mean(~usable_at(ground, points))) >= 0.5

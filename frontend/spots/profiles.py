@@ -1,0 +1,186 @@
+"""Paint read from intensity profiles along and across a painted line: its end, its root, its gray level."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.geometry import Edge, Stripe
+from skygraph.frontend.spots.context import sample, usable_at
+
+
+def piece_end(ground: Preprocessed, centre: np.ndarray, w: np.ndarray, v: np.ndarray, width_px: float,
+              length_px: float, paint: float, asphalt: float) -> float | None:
+    """Where paint running along -w from `centre + length_px w` ends: the last fall
+    through the level halfway between the piece's own paint (at most `paint`: worn
+    paint is dimmer) and `asphalt`, as an offset along w from `centre` (negative:
+    past it); None if it does not end within the profile."""
+    step = 0.25
+    t = np.arange(length_px, -max(6.0, 3.0 * width_px), -step)
+    lateral = np.array([-0.2, 0.0, 0.2]) * width_px
+    points = centre[None, None, :] + t[None, :, None] * w[None, None, :] + lateral[:, None, None] * v[None, None, :]
+    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    own = float(np.percentile(profile[t >= 1.0], 80)) if np.any(t >= 1.0) else paint
+    level = asphalt + 0.5 * (min(own, paint) - asphalt)
+    above = profile >= level
+    falls = np.flatnonzero(above[:-1] & ~above[1:])
+    for i in falls[::-1]:
+        if above[i + 1:].any():
+            continue
+        return float(t[i] - step * (profile[i] - level) / (profile[i] - profile[i + 1]))
+    return None
+
+
+def line_paint(ground: Preprocessed, line: Stripe) -> float:
+    """A painted line's gray level (smooth image): the median along its centre line where usable."""
+    points = line.centre_p[None, :] + np.linspace(line.t0, line.t1, 64)[:, None] * line.d[None, :]
+    usable = usable_at(ground, points)
+    return float(np.median(sample(ground.smooth, points[usable]))) if usable.any() else float("nan")
+
+
+def root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, line_px: float,
+             search_px: float, asphalt: float, one_sided: bool = False) -> tuple[float, float, float] | None:
+    """Paint a line wide leaving `q` along `u` (a separator's root at its back line, or
+    its last piece before its entrance): the offsets (along u's left normal, from q)
+    of its two edges and how far along u it is seen; None where no paint a line wide
+    (both its edges seen, darker beyond each) starts within 3 pixels of q and
+    `search_px` of u's line through it. Each row across it is cut at the level
+    halfway from asphalt to its paint's height (the lot's `paint` at most: worn paint
+    is dimmer; an edge's blurred step crosses that level at the edge). With
+    `one_sided` (q on the row's lattice, which places a separator to half a pixel), a
+    row may show one edge only, within 1.5 pixels of where the lattice puts it, and a
+    parked car's body over the rest: light paint running on into a light car, or a
+    strip of paint narrower than the line against a dark one; the other edge is then
+    a line width over."""
+    v = np.array([-u[1], u[0]])
+    if not paint - asphalt >= 20.0:
+        return None
+    step = 0.25
+    reach = search_px + 2.0 * line_px + 3.0
+    s = np.arange(-reach, reach + 1e-9, step)
+    rows = np.arange(1.0, max(6.0, 2.5 * line_px) + 1e-9, 1.0)
+    points = q[None, None, :] + rows[:, None, None] * u[None, None, :] + s[None, :, None] * v[None, None, :]
+    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(rows), len(s))
+    usable = usable_at(ground, points.reshape(-1, 2)).reshape(len(rows), len(s))
+    flank = int(round(3.0 / step))
+    half = 0.5 * line_px
+    found = []  # (row t, lower edge, upper edge)
+    near = np.abs(s) <= search_px + line_px
+    past = int(2.0 / step)  # samples beyond a run's end where a dark car's body is looked for
+
+    def dark(r: int, k: int) -> bool:
+        k = min(max(k, 0), len(s) - 1)
+        return bool(usable[r, k] and profile[r, k] < asphalt - 20.0)
+
+    for r in range(len(rows)):
+        # Worn paint is dimmer than the lot's: cut at half its own height, if it stands clear of the grain.
+        peak = float(np.max(np.where(usable[r] & near, profile[r], -np.inf)))
+        if peak - asphalt < 0.3 * (paint - asphalt):
+            continue
+        level = asphalt + 0.5 * (min(peak, paint) - asphalt)
+        above = (profile[r] >= level) & usable[r]
+        starts = np.flatnonzero(above[1:] & ~above[:-1]) + 1
+        ends = np.flatnonzero(above[:-1] & ~above[1:])
+        best, partial = None, None
+        for i in starts:
+            later = ends[ends >= i]
+            j = int(later[0]) if len(later) else None
+            lo_seen = i - flank >= 0 and usable[r, i - flank:i + 1].all()
+            hi_seen = j is not None and j + flank < len(s) and usable[r, j:j + flank + 1].all()
+            # Sub-pixel where the profile crosses the level; where the view stops instead, the last sample seen.
+            rises = usable[r, i - 1] and profile[r, i] > profile[r, i - 1]
+            lo = s[i - 1] + step * (level - profile[r, i - 1]) / (profile[r, i] - profile[r, i - 1]) if rises else s[i]
+            falls = j is not None and usable[r, j + 1] and profile[r, j] > profile[r, j + 1]
+            hi = s[j] + step * (profile[r, j] - level) / (profile[r, j] - profile[r, j + 1]) if falls \
+                else s[j] if j is not None else s[-1]
+            if lo_seen and hi_seen:
+                centre = 0.5 * (lo + hi)
+                if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
+                    if best is None or abs(centre) < abs(0.5 * (best[0] + best[1])):
+                        best = (lo, hi)
+                    continue
+            if not one_sided:
+                continue
+            run = hi - lo
+            # One edge seen: a light car runs on from the paint, or a dark one cuts it short.
+            if lo_seen and abs(lo + half) <= 1.5 and (
+                    run > line_px + 1.5 or (j is not None and 1.0 <= run <= line_px - 1.0 and dark(r, j + past))):
+                partial = (lo, lo + line_px)
+            elif hi_seen and abs(hi - half) <= 1.5 and (
+                    run > line_px + 1.5 or (1.0 <= run <= line_px - 1.0 and dark(r, i - past))):
+                partial = (hi - line_px, hi)
+        if best is None:
+            best = partial
+        if best is not None:
+            found.append((rows[r], *best))
+    if len(found) < 3 or found[0][0] > 3.0:
+        return None  # no paint a line wide leaving the back line
+    found = np.array(found)
+    centres = 0.5 * (found[:, 1] + found[:, 2])
+    straight = np.abs(centres - np.median(centres)) <= 1.0
+    if straight.sum() < 3:
+        return None
+    found = found[straight]
+    return float(np.median(found[:, 1])), float(np.median(found[:, 2])), float(found[:, 0].max())
+
+
+def line_end(ground: Preprocessed, stripe: Stripe, t_from: float, sign: float, t_limit: float,
+              max_gap_px: float) -> float:
+    """How far paint carries a line on from `t_from` towards `t_limit` (along `sign`):
+    runs of paint (at least a third of the way from the asphalt to the line's own
+    paint level) chained over gaps up to `max_gap_px`."""
+    width = stripe.width_px
+    known = max(4.0, 3.0 * width)
+    span = abs(t_limit - t_from)
+    steps = np.arange(-known, span + 1e-9, 0.5)
+    t = t_from + sign * steps
+    lateral = np.array([-0.2, 0.0, 0.2]) * width
+    normal = np.array([-stripe.d[1], stripe.d[0]])
+    base = stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]
+    points = base[None, :, :] + lateral[:, None, None] * normal[None, None, :]
+    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    usable = usable_at(ground, base)
+    paint = np.percentile(profile[steps <= -1.0], 80)
+    # Asphalt beside the line, a few widths off it.
+    aside = sample(ground.smooth, (base + 3.0 * max(width, 2.0) * normal[None, :]))
+    asphalt = np.median(aside)
+    if paint - asphalt < 6.0:
+        return t_from
+    painted = (profile >= asphalt + (paint - asphalt) / 3.0) & usable
+    end, gap = 0.0, 0.0
+    for step, is_paint in zip(steps[steps > 0], painted[steps > 0]):
+        if is_paint:
+            end, gap = step, 0.0
+        else:
+            gap += 0.5
+            if gap > max_gap_px:
+                break
+    return float(t_from + sign * end)
+
+
+def refine_end(ground: Preprocessed, edge: Edge, t_end: float, sign: float, width_px: float) -> float:
+    """Sub-pixel position of a painted line's end along its edge: where the
+    intensity just inside the paint last falls through the level halfway between
+    paint and asphalt for good (a fleck or a seam inside the paint dips and recovers)."""
+    inside_px = max(4.0, 3.0 * width_px)
+    outside_px = max(6.0, 4.0 * width_px)
+    step = 0.25
+    steps = np.arange(-inside_px, outside_px + 1e-9, step)
+    lateral = np.array([0.2, 0.3, 0.4]) * width_px
+    t = t_end + sign * steps
+    base = edge.p[None, :] + t[:, None] * edge.d[None, :]
+    points = base[None, :, :] - lateral[:, None, None] * edge.o[None, None, :]
+    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    settle = max(1.5, 0.3 * width_px)
+    paint = np.percentile(profile[steps <= -settle], 80)
+    asphalt = np.median(profile[steps >= 0.6 * outside_px])
+    if paint - asphalt < 6.0:
+        return t_end
+    level = 0.5 * (paint + asphalt)
+    above = profile >= level
+    hold = int(round(settle / step))
+    for i in range(len(steps) - 2, -1, -1):
+        if above[i] and not above[i + 1] and not above[i + 1:i + 1 + hold].any():
+            frac = (profile[i] - level) / max(profile[i] - profile[i + 1], 1e-9)
+            return float(t_end + sign * (steps[i] + step * frac))
+    return t_end

@@ -1,0 +1,97 @@
+"""Roots: separators a parked car hides but for their paint leaving the back line."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.geometry import Attachment, Edge, Stripe, intersect
+from skygraph.frontend.spots.context import usable_at
+from skygraph.frontend.spots.profiles import line_paint, root_at
+from skygraph.frontend.spots.pieces import add_entrance_pieces
+
+
+def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotDetectorConfig, px: float,
+           line_px: float, asphalt: float) -> list[Attachment]:
+    """Separators a parked car hides but for their root at the back line or their last
+    piece at the entrance line; their corners are there all the same. Per back line:
+    a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
+    width, the car over the gap) meets it if its own root is seen there; and at each
+    place on the row's lattice of spot widths (fitted to the separators seen at the
+    back line, up to four places past its seen ends) where none was seen there, a
+    root within 0.1 m of the place is a separator of its own (its back corners), and
+    so is a last piece (its entrance corners, see add_entrance_pieces). A root is paint a
+    line wide leaving the back line's inner edge in the separators' direction (see
+    root_at)."""
+    if not config.refine or not attachments or not np.isfinite(asphalt):
+        return attachments
+    width = config.geometry.width_m * px
+    by_back: dict[int, list[Attachment]] = {}
+    for a in attachments:
+        by_back.setdefault(id(a.back), []).append(a)
+    out = list(attachments)
+    for group in by_back.values():
+        back = group[0].back
+        paint = line_paint(ground, back)
+        for a in group:
+            if a.back_reached:
+                continue
+            q = intersect(a.separator.centre_p, a.separator.d, a.inner.p, a.inner.d)
+            if q is None or not usable_at(ground, q[None, :])[0]:
+                continue
+            u = a.separator.d if a.separator.d @ a.toward_back < 0 else -a.separator.d
+            gap = min(a.inner.offset(e) for e in a.separator.ends())
+            if gap <= config.junction_gap_m * px + 0.25 * width and \
+                    root_at(ground, q, u, paint, line_px, max(1.5, 0.5 * line_px), asphalt) is not None:
+                a.back_reached = True
+        reached = [a for a in group if a.back_reached]
+        added: list[Attachment] = []
+        empty: list = []  # lattice places with nothing found at the back line
+        if not reached:
+            continue
+        # The lattice from the separators seen at the back line (a piece seen only near
+        # its entrance, extended to the back line, may miss its place by pixels).
+        reached_at = np.array(sorted(a.position for a in reached))
+        positions = reached_at if len(set(np.round((reached_at - reached_at[0]) / width).tolist())) >= 2 \
+            else np.array(sorted(a.position for a in group))
+        steps = np.round((positions - positions[0]) / width)
+        spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
+        phase = float(np.median(positions - steps * spacing))
+        search = max(3.0, 0.1 * px)  # the lattice places a separator to half a pixel
+        # Places up to four spot widths past the back line's seen ends too: a car may
+        # hide the back line there and leave a separator's entrance piece in view.
+        first, last = math.floor((back.t0 - phase) / spacing) - 4, math.ceil((back.t1 - phase) / spacing) + 4
+        places = range(int(first), int(last) + 1)
+        for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
+            place = phase + k * spacing
+            if np.min(np.abs(reached_at - place)) < 0.5 * spacing:
+                continue
+            # A separator seen only away from the back line may stand here; its root is still looked for.
+            unreached_here = any(abs(a.position - place) < 0.5 * spacing for a in group)
+            near = min(reached, key=lambda a: abs(a.position - place))
+            inner = near.inner
+            q = inner.at(inner.t_of(back.at(place)))
+            u = near.separator.d if near.separator.d @ near.toward_back < 0 else -near.separator.d
+            if not (back.t0 + line_px <= place <= back.t1 - line_px and usable_at(ground, q[None, :])[0]):
+                if not unreached_here:
+                    empty.append((q, u, search, near))
+                continue
+            root = root_at(ground, q, u, paint, line_px, search, asphalt, one_sided=True)
+            if root is None:
+                if not unreached_here:
+                    empty.append((q, u, search, near))
+                continue
+            lo, hi, length = root
+            v = np.array([-u[1], u[0]])
+            edges = [Edge(q + off * v, u.copy(), side * v, 0.0, length, length, 0.0, near.separator.family, True)
+                     for off, side in ((lo, -1.0), (hi, 1.0))]
+            centre = q + 0.5 * (lo + hi) * v
+            stripe = Stripe(edges[0], edges[1], centre, u.copy(), 0.0, length, hi - lo, near.separator.family)
+            cross = intersect(centre, u, inner.p, inner.d)
+            added.append(Attachment(stripe, back, inner, float(back.t_of(cross)), True, None, near.toward_back.copy()))
+        add_entrance_pieces(ground, group, added, empty, config, px, line_px, paint, asphalt)
+        out += added
+    return out

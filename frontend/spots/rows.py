@@ -1,0 +1,165 @@
+"""A back line's row: its separators on a lattice of spot widths, and the row's entrance line."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.geometry import Attachment, intersect, line_through, robust_line
+from skygraph.frontend.spots.context import usable_at
+from skygraph.frontend.spots.profiles import refine_end
+
+
+def _on_lattice(group: list[Attachment], width_px: float, tolerance_px: float) -> list[Attachment]:
+    """A row's separators stand whole spot widths apart: of the candidates on one back
+    line, the best per place on the lattice most of them share (a car's edge beside a
+    line, where the line itself is seen too, loses to the line: it is off the lattice,
+    or farther from its place), those off it dropped; any that stand closer than half a
+    spot width otherwise the best of them."""
+    ranked = sorted(group, key=_quality, reverse=True)
+    if len(group) < 3:
+        chosen: list[Attachment] = []
+        for a in ranked:
+            if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
+                chosen.append(a)
+        return chosen
+    positions = np.array([a.position for a in group])
+    best = None
+    for reference in positions:
+        steps = np.round((positions - reference) / width_px)
+        residual = np.abs(positions - reference - steps * width_px)
+        inliers = residual <= tolerance_px
+        score = (len(set(steps[inliers].tolist())), int(inliers.sum()), -float(residual[inliers].sum()))
+        if best is None or score > best[0]:
+            best = (score, reference, inliers)
+    _, reference, inliers = best
+    steps = np.round((positions - reference) / width_px)
+    phase = reference + float(np.median(positions[inliers] - reference - steps[inliers] * width_px))
+    residual = np.abs(positions - phase - steps * width_px)
+    slots: dict[int, int] = {}
+    for i in np.flatnonzero(inliers):
+        k = int(steps[i])
+        j = slots.get(k)
+        if j is None or (_quality(group[i]) // 1, -residual[i]) > (_quality(group[j]) // 1, -residual[j]):
+            slots[k] = i
+    return [group[i] for i in sorted(slots.values())]
+
+
+def entrance_point(ground: Preprocessed, a: Attachment) -> np.ndarray:
+    """The separator's free end on its centre line, refined along one of its edges."""
+    stripe = a.separator
+    sign = 1.0 if stripe.d @ (-a.toward_back) > 0 else -1.0
+    edge = stripe.a
+    t_end = refine_end(ground, edge, edge.t_of(stripe.at(a.entrance_t)), edge.d @ stripe.d * sign, stripe.width_px)
+    return stripe.at(stripe.t_of(edge.at(t_end)))
+
+
+def _entrance_line(ground: Preprocessed, chosen: list[Attachment], consistency_px: float):
+    """A row's entrances lie on one straight line in the image (the aisle's edge; not
+    at one depth from the back line: the view's perspective changes the spot depth in
+    pixels along a row). With three or more, the line most ends lie on, and ends
+    farther than `consistency_px` off it lose their entrance (worn paint, not a corner);
+    the line (point, unit direction) through two or more ends, else None."""
+    with_entrance = [a for a in chosen if a.entrance_t is not None]
+    if len(with_entrance) < 2:
+        return None
+    ends = np.array([entrance_point(ground, a) for a in with_entrance])
+    toward = with_entrance[0].toward_back
+    across = np.array([-toward[1], toward[0]])
+    inliers = np.ones(len(ends), dtype=bool)
+    if len(ends) >= 3:
+        best = None
+        for i in range(len(ends)):
+            for j in range(i + 1, len(ends)):
+                d = ends[j] - ends[i]
+                d = d / np.linalg.norm(d)
+                o = np.array([-d[1], d[0]])
+                if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+                    continue
+                o = o if o @ toward > 0 else -o
+                signed = (ends - ends[i]) @ o  # > 0: short of the line, towards the back
+                residual = np.abs(signed)
+                inlier = residual <= consistency_px
+                # Wear only shortens a line: a line with ends beyond it is the wrong one.
+                score = (int(np.sum(inlier)), -int(np.sum(~inlier & (signed < 0))),
+                         -float(np.sum(np.minimum(residual, consistency_px))))
+                if best is None or score > best[0]:
+                    best = (score, inlier)
+        if best is None:
+            return None
+        inliers = best[1]
+    else:
+        # Two ends a row apart differ in depth by a pixel or so of perspective; more, and
+        # the shorter is worn (wear only ever shortens a line).
+        depths = np.array([a.inner.offset(e) for a, e in zip(with_entrance, ends)])
+        if abs(depths[0] - depths[1]) > consistency_px:
+            inliers = depths > depths.min()
+    for a, keep in zip(with_entrance, inliers):
+        if not keep:
+            a.entrance_t = None
+    if inliers.sum() < 2:
+        return None
+    p, d, _ = robust_line(ends, inliers, across) if inliers.sum() >= 5 else line_through(ends[inliers], across)
+    # The aisle's edge runs across the separators.
+    if abs(float(d @ with_entrance[0].toward_back)) > math.sin(math.radians(5.0)):
+        return None
+    return p, d
+
+
+def _bridge_entrances(ground: Preprocessed, chosen: list[Attachment], line, reach_px: float) -> None:
+    """Separators whose paint stops short of the row's entrance line (worn through at
+    the end, up to `reach_px`): their entrance is where the line crosses them, when
+    that point is in view."""
+    p, d = line
+    for a in chosen:
+        if a.entrance_t is not None:
+            continue
+        stripe = a.separator
+        cross = intersect(stripe.centre_p, stripe.d, p, d)
+        if cross is None:
+            continue
+        ends = [stripe.at(stripe.t0), stripe.at(stripe.t1)]
+        far = min(ends, key=lambda e: float((e - cross) @ a.toward_back))  # the end nearer the entrance
+        short = float((far - cross) @ a.toward_back)
+        if not (-2.0 <= short <= reach_px):
+            continue
+        beyond = cross - max(3.0, 0.5 * stripe.width_px) * a.toward_back
+        if usable_at(ground, np.array([cross, beyond])).all():
+            a.entrance_line = line
+
+
+def _quality(a: Attachment) -> float:
+    return 2.0 * a.back_reached + 2.0 * (a.entrance_t is not None) + (a.separator.t1 - a.separator.t0) * 1e-4
+
+
+def choose_row_separators(ground: Preprocessed, attachments: list[Attachment], width_px: float,
+              consistency_px: float, lattice_px: float, bridge_px: float) -> list[Attachment]:
+    """Separators of the lot's one direction; per back line, the best of any that stand
+    closer than half a spot width (a car's edge beside a line), those on the row's
+    lattice of spot widths; back lines with a single separator only when it is seen
+    from its entrance to the back line."""
+    kept = []
+    # Every separator runs one way, every back line across it: the way most
+    # separators run wins (a back line's piece cut off by the border or a car can
+    # pass for a separator ending on one).
+    votes = np.bincount([a.separator.family for a in attachments], minlength=2)
+    family = int(np.argmax(votes))
+    by_back: dict[int, list[Attachment]] = {}
+    for a in attachments:
+        if a.separator.family == family:
+            by_back.setdefault(id(a.back), []).append(a)
+    for group in by_back.values():
+        chosen = _on_lattice(group, width_px, lattice_px)
+        # A row's entrances lie on one line (the aisle's edge); an end short of it is
+        # worn paint, not a corner, and the corner is where the line crosses the separator.
+        line = _entrance_line(ground, chosen, consistency_px)
+        if line is not None:
+            _bridge_entrances(ground, chosen, line, bridge_px)
+        if len(chosen) == 1 and not (chosen[0].back_reached and chosen[0].entrance_t is not None):
+            continue
+        if not any(a.back_reached for a in chosen):
+            continue  # no separator meets it: a kerb, or a car's edge, not a back line
+        kept += chosen
+    return kept

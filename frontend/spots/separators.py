@@ -1,0 +1,143 @@
+"""Separators: stripes that meet a perpendicular back line, or end one spot depth from it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.geometry import Attachment, Stripe, intersect
+from skygraph.frontend.spots.context import sample, usable_at
+from skygraph.frontend.spots.profiles import line_end
+from skygraph.frontend.spots.rows import choose_row_separators
+
+
+def attach_separators(ground: Preprocessed, stripes: list[Stripe], config: SpotDetectorConfig, px: float,
+            asphalt: float) -> list[Attachment]:
+    """Separators: stripes that meet a perpendicular back line's inner edge, or end one
+    spot depth from it; at most one per spot width along a back line, and only on
+    back lines that carry two of them (or one seen from end to end)."""
+    g = config.geometry
+    depth = g.inner_depth_m * px
+    entrance_tol = config.entrance_tolerance_m * px
+    junction_gap = config.junction_gap_m * px + 1.0
+    reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
+    search = config.end_search_m * px
+    found = []
+    min_separator = config.min_separator_m * px
+    for s in stripes:
+        if s.t1 - s.t0 < min_separator:
+            continue
+        best = None
+        middle = s.at((s.t0 + s.t1) / 2)
+        for b in stripes:
+            if b.family == s.family:
+                continue
+            # The back line's edge facing the separator's body.
+            inner = b.a if b.a.offset(middle) > 0 else b.b
+            if inner.offset(middle) <= 0:
+                continue
+            cross = intersect(s.centre_p, s.d, inner.p, inner.d)
+            if cross is None:
+                continue
+            position = b.t_of(cross)
+            if not (b.t0 - reach_tol <= position <= b.t1 + reach_tol):
+                continue
+            ends = [s.at(s.t0), s.at(s.t1)]
+            offsets = [inner.offset(e) for e in ends]
+            near, far = (0, 1) if offsets[0] < offsets[1] else (1, 0)
+            d_near, d_far = offsets[near], offsets[far]
+            if d_near < -junction_gap - s.width_px:
+                continue
+            sign = 1.0 if far == 1 else -1.0
+            overlong = None
+            if d_far > depth + entrance_tol:
+                if d_near > junction_gap:
+                    continue  # not from the back line to the entrance: another row's line
+                # Joined on past the entrance (a stain's or a shadow's edge in line with the
+                # paint's): it is a separator if its paint ends where the entrance belongs.
+                t_near = s.t0 if near == 0 else s.t1
+                t_inside = t_near + sign * (depth - 0.5 * px - d_near)
+                t_found = line_end(ground, s, t_inside, sign, t_inside + sign * (0.5 * px + entrance_tol + 2.0),
+                                    config.max_gap_m * px)
+                if abs(inner.offset(s.at(t_found)) - depth) > entrance_tol:
+                    continue
+                # Nothing light past that end (a parked car's body along the line is).
+                t_past = t_found + sign * np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+                past = s.centre_p[None, :] + t_past[:, None] * s.d[None, :]
+                if not np.isfinite(asphalt) or float(np.median(sample(ground.smooth, past))) > asphalt + 15.0:
+                    continue
+                overlong = t_found
+            back_reached = d_near <= junction_gap and bool(usable_at(ground, cross[None, :])[0])
+            entrance_t = None
+            if overlong is not None:
+                entrance_t = overlong
+            elif d_far >= depth - search:
+                # Faint or broken paint may carry the line on to where its end belongs.
+                t_far = s.t1 if far == 1 else s.t0
+                t_found = line_end(ground, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
+                                    config.max_gap_m * px)
+                end = s.at(t_found)
+                beyond = end + max(3.0, 0.15 * px) * sign * s.d
+                # An end where the view stops (image border, the car) is no entrance.
+                if abs(inner.offset(end) - depth) <= entrance_tol and usable_at(ground, beyond[None, :])[0]:
+                    entrance_t = t_found
+            if not (back_reached or entrance_t is not None):
+                continue
+            if best is None or abs(d_near) < best[0]:
+                best = (abs(d_near), Attachment(s, b, inner, float(position), bool(back_reached), entrance_t,
+                                                 -inner.o))
+        if best is not None:
+            found.append(best[1])
+    return choose_row_separators(ground, _merge_back_lines(found, px), g.width_m * px,
+                     max(1.5, config.entrance_consistency_m * px), config.size_tolerance_m * px,
+                     config.entrance_bridge_m * px)
+
+
+def _merge_back_lines(attachments: list[Attachment], px: float) -> list[Attachment]:
+    """One back line per row: stripes of it found apart (a parked car over it splits
+    its edges for longer than a gap is joined) are one line if their inner edges
+    are; each attachment's position is then measured along that line."""
+    backs: list[Stripe] = []
+    for a in attachments:
+        if all(a.back is not b for b in backs):
+            backs.append(a.back)
+    inner_of = {id(a.back): a.inner for a in attachments}
+    group = list(range(len(backs)))
+    tol = max(2.0, 0.05 * px)
+    for i, bi in enumerate(backs):
+        for j in range(i + 1, len(backs)):
+            ei, ej = inner_of[id(bi)], inner_of[id(backs[j])]
+            if abs(ei.d @ ej.d) < math.cos(math.radians(2.0)) or ei.o @ ej.o < 0:
+                continue
+            if max(abs(ei.offset(ej.at(ej.t0))), abs(ei.offset(ej.at(ej.t1)))) <= tol:
+                root_i, root_j = _group_root(group, i), _group_root(group, j)
+                group[max(root_i, root_j)] = min(root_i, root_j)
+    merged: dict[int, Stripe] = {}
+    for i, b in enumerate(backs):
+        root = _group_root(group, i)
+        if root == i:
+            members = [backs[k] for k in range(len(backs)) if _group_root(group, k) == root]
+            if len(members) == 1:
+                merged[root] = b
+                continue
+            ts = [(m.at(t) - b.centre_p) @ b.d for m in members for t in (m.t0, m.t1)]
+            merged[root] = Stripe(b.a, b.b, b.centre_p, b.d, float(min(ts)), float(max(ts)), b.width_px, b.family)
+    out = []
+    for a in attachments:
+        back = merged[_group_root(group, backs.index(a.back))]
+        if back is a.back:
+            out.append(a)
+            continue
+        junction = a.back.at(a.position)
+        out.append(Attachment(a.separator, back, a.inner, float((junction - back.centre_p) @ back.d), a.back_reached,
+                               a.entrance_t, a.toward_back))
+    return out
+
+
+def _group_root(group: list[int], i: int) -> int:
+    while group[i] != i:
+        i = group[i]
+    return i

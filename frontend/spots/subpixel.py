@@ -1,0 +1,108 @@
+"""Sub-pixel edges: a line through the gradient peaks across an edge, each fitted once per frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.geometry import Edge, Stripe, robust_line
+from skygraph.frontend.spots.context import sample, usable_at
+
+
+class EdgeFits:
+    """Sub-pixel fits of edges, each computed once per frame; `line_px` is the lot's
+    line width in working pixels (the median of the frame's painted lines), `asphalt`
+    the frame's asphalt gray level."""
+
+    def __init__(self, ground: Preprocessed, line_px: float, asphalt: float):
+        self.ground, self.line_px, self.asphalt = ground, line_px, asphalt
+        self._cache: dict = {}
+
+    def fit(self, edge: Edge, spans) -> Edge | None:
+        if edge.refined:
+            return edge  # measured sub-pixel already (a separator's root)
+        key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
+        if key not in self._cache:
+            self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans, self.asphalt)
+        return self._cache[key]
+
+    @staticmethod
+    def partner(stripe: Stripe, edge: Edge) -> Edge:
+        return stripe.b if edge is stripe.a else stripe.a
+
+    def fit_or_parallel(self, stripe: Stripe, edge: Edge, rays, parallel: bool = True) -> Edge | None:
+        """`edge` of `stripe` fitted along `rays` ((start point, unit image direction)
+        pairs: from the point on, that way); where that fails and `parallel`, its
+        partner edge fitted along the same rays and moved one line width over
+        (support_px < 0 marks it)."""
+        fitted = self.fit(edge, _spans_of(edge, rays))
+        if fitted is not None or not parallel:
+            return fitted
+        other = self.partner(stripe, edge)
+        if other.support_px <= 0:
+            return None
+        fitted = self.fit(other, _spans_of(other, rays))
+        if fitted is None:
+            return None
+        o = -fitted.o
+        return Edge(fitted.p + self.line_px * o, fitted.d, o, fitted.t0, fitted.t1, -1.0, fitted.contrast,
+                     fitted.family, True)
+
+
+def _spans_of(edge: Edge, rays) -> list[tuple[float, float]]:
+    spans = []
+    for start, toward in rays:
+        t0 = edge.t_of(start)
+        spans.append(tuple(sorted((t0, t0 + (1e6 if edge.d @ toward > 0 else -1e6)))))
+    return spans
+
+
+def _refine_edge(ground: Preprocessed, edge: Edge, line_px: float, spans, asphalt: float) -> Edge | None:
+    """The edge as a line through the sub-pixel gradient peaks across it, sampled
+    along the edge in the `spans` ((t_from, t_to) pairs) only. A sample counts
+    where the paint meets asphalt (gray level `asphalt`) or is a whole line wide
+    (`line_px`, to the opposite edge; a car may stand beside it): where a parked
+    car's body lies over part of the line, the edge seen is the car's, with the
+    car beyond it and less than a line's width of paint. None with fewer than
+    five samples (the edge is hidden)."""
+    clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
+    t = np.concatenate([np.arange(a, b, 1.0) for a, b in clipped if b - a >= 1.0] or [np.zeros(0)])
+    if len(t) < 5:
+        return None
+    reach = max(2.0, min(0.45 * line_px, 6.0))
+    k = np.arange(-(line_px + reach), reach + 1e-9, 0.5)
+    base = edge.p[None, :] + t[:, None] * edge.d[None, :]
+    points = base[:, None, :] + k[None, :, None] * edge.o[None, None, :]
+    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(t), len(k))
+    usable = usable_at(ground, base)
+    gradient = np.gradient(profile, 0.5, axis=1)  # along o: falling at this edge, rising at the far one
+    near = k >= -reach
+    steepest = np.argmin(np.where(near[None, :], gradient, np.inf), axis=1)
+    interior = (steepest > np.argmax(near)) & (steepest < len(k) - 1) & usable
+    drop = -gradient[np.arange(len(t)), steepest]
+    interior &= drop >= 0.25 * max(edge.contrast, 1.0) / max(line_px, 1.0) + 0.5
+    far = k <= -(line_px - reach)
+    far_edge = np.argmax(np.where(far[None, :], gradient, -np.inf), axis=1)
+    width = k[steepest] - k[far_edge]
+    far_seen = usable_at(ground, base - line_px * edge.o[None, :])
+    whole = (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
+    if np.isfinite(asphalt):
+        outer = profile[:, -1]
+        paint = np.median(profile[:, np.argmin(np.abs(k + 0.5 * line_px))])
+        whole |= np.abs(outer - asphalt) <= max(0.25 * (paint - asphalt), 15.0)
+    interior &= whole
+    if interior.sum() < 5:
+        return None
+    rows = np.flatnonzero(interior)
+    i = steepest[rows]
+    g0, g1, g2 = gradient[rows, i - 1], gradient[rows, i], gradient[rows, i + 1]
+    denom = g0 - 2 * g1 + g2
+    shift = np.where(np.abs(denom) > 1e-9, 0.5 * (g0 - g2) / np.where(np.abs(denom) > 1e-9, denom, 1.0), 0.0)
+    offset = k[i] + 0.5 * np.clip(shift, -1.0, 1.0)
+    samples = base[rows] + offset[:, None] * edge.o[None, :]
+    p, d, _ = robust_line(samples, np.ones(len(samples), dtype=bool), edge.d)
+    o = np.array([-d[1], d[0]])
+    if o @ edge.o < 0:
+        o = -o
+    ts = [(edge.at(x) - p) @ d for x in (edge.t0, edge.t1)]
+    return Edge(p, d, o, float(min(ts)), float(max(ts)), edge.support_px, edge.contrast, edge.family, True)
