@@ -35,11 +35,48 @@ _EXPORTS: dict[str, str] = {
     "BatchRequest": "skygraph.paving.batch",
     "BatchOutcome": "skygraph.paving.batch",
     "run_batch": "skygraph.paving.batch",
-    "track_request_for_flight": "skygraph.paving.batch",
+    "prepare_flight": "skygraph.paving.batch",
     # demo: simulate, track with every method, evaluate, report (skygraph demo)
     "DemoRequest": "skygraph.paving.demo",
     "DemoOutcome": "skygraph.paving.demo",
     "run_demo": "skygraph.paving.demo",
+    # simulate: a flight rendered with exact ground truth, one request per scenario (skygraph simulate)
+    "PavingSimulationRequest": "skygraph.paving.simulate",
+    "PavingSimulationOutcome": "skygraph.paving.simulate",
+    "run_paving_simulation": "skygraph.paving.simulate",
+    "paving_config": "skygraph.paving.simulate",
+    "sensor_logs": "skygraph.paving.simulate",
+    "ParkingSimulationRequest": "skygraph.parking.simulate",
+    "ParkingSimulationOutcome": "skygraph.parking.simulate",
+    "run_parking_simulation": "skygraph.parking.simulate",
+    "parking_config": "skygraph.parking.simulate",
+    # park: parking spots mapped, car-to-spot distances measured (skygraph park)
+    "ParkRequest": "skygraph.parking.request",
+    "ParkOutcome": "skygraph.parking.run",
+    "run_park": "skygraph.parking.run",
+    # merge: the spot maps of several park runs as one (skygraph merge)
+    "MergeRequest": "skygraph.parking.merge",
+    "MergeOutcome": "skygraph.parking.merge",
+    "run_merge": "skygraph.parking.merge",
+    # detect: markers in images or a video, as JSON lines (skygraph detect)
+    "DetectRequest": "skygraph.detect",
+    "DetectOutcome": "skygraph.detect",
+    "run_detect": "skygraph.detect",
+    # calibrate: camera intrinsics from board views (skygraph calibrate)
+    "CalibrateRequest": "skygraph.calibrate",
+    "CalibrateOutcome": "skygraph.calibrate",
+    "run_calibrate": "skygraph.calibrate",
+    # evaluate: an output directory against a simulated flight's truth (skygraph evaluate)
+    "EvaluateRequest": "skygraph.evaluate",
+    "EvaluateOutcome": "skygraph.evaluate",
+    "run_evaluate": "skygraph.evaluate",
+    # report: the HTML report of a track or park output directory (skygraph report)
+    "ReportRequest": "skygraph.report.run",
+    "ReportOutcome": "skygraph.report.run",
+    "run_report": "skygraph.report.run",
+    # replay: what a run.mcap holds, and its CSVs written again from it (skygraph replay)
+    "read_info": "skygraph.logs.replay",
+    "export_csvs": "skygraph.logs.replay",
 }
 
 __all__ = sorted(_EXPORTS)

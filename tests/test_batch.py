@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from skygraph.paving.batch import FlightJob, prepare_flight, run_flight
+from skygraph.paving.batch import BatchRequest, FlightJob, prepare_flight, run_batch, run_flight
+from skygraph.paving.request import TrackRequest
 from skygraph.cli import main
 from skygraph.errors import ConfigError
 
@@ -179,8 +180,13 @@ def test_flight_yaml_track_options_are_per_flight_with_paths_relative_to_it(flig
         "camera: ../shared/camera.yaml\n"
         "track:\n  method: smoother\n  telemetry: DJI_0001.SRT\n  gps: {roller1: gps/roller1.csv}\n"
         "  video_start: 2024-06-12T09:30:00.387Z\n  no-report: false\n")
-    wide = {"no_report": ["--no-report"], "max_frames": ["--max-frames", "4"]}
+    wide = {"report": False, "max_frames": 4}
     job = prepare_flight(flight, tmp_path / "runs", wide, site=None)
+    request = job.request
+    assert request.video == flight / "DJI_0001.MP4" and request.telemetry == flight / "DJI_0001.SRT"
+    assert request.gps == (("roller1", flight / "gps/roller1.csv"),) and request.video_start_utc_ns is not None
+    assert request.method == "smoother" and request.max_frames == 4 and request.report
+    # batch.json shows the same as a command line that redoes the flight alone.
     argv = list(job.track_argv)
     assert argv[0] == str(flight / "DJI_0001.MP4")  # the one video, whatever its name
     assert argv[argv.index("--camera") + 1] == str(flight / "../shared/camera.yaml")
@@ -199,7 +205,7 @@ def test_the_batch_camera_and_site_serve_flights_without_their_own(flights, tmp_
     own_site = tmp_path / "mine.yaml"
     shutil.copy(flights["north"] / "site.yaml", own_site)
     (flight / "flight.yaml").write_text("site: ../mine.yaml\ntrack: {max-frames: null}\n")
-    job = prepare_flight(flight, tmp_path / "runs", {"max_frames": ["--max-frames", "3"]},
+    job = prepare_flight(flight, tmp_path / "runs", {"max_frames": 3},
                          camera=flights["north"] / "camera.yaml", site=flights["south"] / "site.yaml")
     argv = list(job.track_argv)
     assert argv[0] == str(flight / "clip.MOV")
@@ -224,26 +230,126 @@ def test_a_bad_flight_yaml_names_itself(flights, tmp_path, text, problem):
     assert caught.value.source == str(flight / "flight.yaml") and problem in caught.value.message
 
 
-def _job(flight: Path, out: Path, *extra: str) -> FlightJob:
-    return FlightJob(flight.name, str(flight), str(out), (str(flight / "video.mp4"), "--camera",
-                     str(flight / "camera.yaml"), "--site", str(flight / "site.yaml"), "--out", str(out), *extra))
+def _job(flight: Path, out: Path, **options) -> FlightJob:
+    request = TrackRequest(video=flight / "video.mp4", camera=flight / "camera.yaml", site=flight / "site.yaml",
+                           out=out, **options)
+    return FlightJob(flight.name, str(flight), str(out), request)
 
 
 def test_run_flight_returns_the_flights_error_instead_of_raising(flights, tmp_path):
-    result = run_flight(_job(flights["north"], tmp_path / "north", "--max-frames", "0"))
-    assert result.status == "failed" and result.error_file == "--max-frames"
-    assert "expected a positive number of frames" in result.error
+    flight = tmp_path / "no_camera"
+    shutil.copytree(flights["north"], flight)
+    (flight / "camera.yaml").unlink()
+    result = run_flight(_job(flight, tmp_path / "out"))
+    assert result.status == "failed" and result.error_file == str(flight / "camera.yaml")
+    assert result.error == "no such file"
     assert result.worker and result.wall_s >= 0
+    assert (tmp_path / "out" / "track.log").read_text().strip().splitlines()[-1] == (
+        f"skygraph: error: {flight / 'camera.yaml'}: no such file")
+
+
+def test_a_bad_option_in_flight_yaml_fails_that_flight_with_the_tracks_error(flights, tmp_path):
+    flight = tmp_path / "f"
+    shutil.copytree(flights["north"], flight)
+    (flight / "flight.yaml").write_text("track: {max-frames: 0}\n")
+    code = main(["batch", str(flight), str(flights["south"]), "--workers", "1", "--method", "pnp", "--no-report",
+                 "--out", str(tmp_path / "runs")])
+    assert code == 1
+    by_name = {f["name"]: f for f in _record(tmp_path / "runs")["flights"]}
+    assert by_name["f"]["status"] == "failed" and by_name["f"]["error_file"] == "--max-frames"
+    assert by_name["f"]["error"] == "expected a positive number of frames, got 0"
+    assert by_name["south-lane"]["status"] == "ok"
 
 
 def test_a_bug_in_one_flight_is_a_failed_result_with_its_traceback_logged(flights, tmp_path, monkeypatch):
-    from skygraph.cli import track as cmd_track
+    import skygraph.paving.run
 
-    def broken(args):
+    def broken(request, progress=None):
         raise RuntimeError("solver exploded")
 
-    monkeypatch.setattr(cmd_track, "run", broken)
+    monkeypatch.setattr(skygraph.paving.run, "run_track", broken)
     result = run_flight(_job(flights["north"], tmp_path / "north"))
     assert result.status == "failed" and result.error == "internal error RuntimeError: solver exploded"
     log = (tmp_path / "north" / "track.log").read_text()
     assert "Traceback" in log and log.strip().splitlines()[-1].startswith("skygraph: error: ")
+
+
+def test_flights_running_side_by_side_keep_their_warnings_in_their_own_logs(flights, tmp_path, capfd):
+    """Dask runs flights in threads of one process: each flight's warnings go to its
+    track.log and its result, not to another's, and not to the terminal."""
+    import threading
+
+    from skygraph.errors import show_warnings
+
+    show_warnings()  # as the CLI has it: a warning that escaped its flight would show on stderr
+    warned = _job(flights["north"], tmp_path / "warned", method="pnp", homography="sift", report=False)
+    quiet = _job(flights["south"], tmp_path / "quiet", method="pnp", report=False)
+    results = {}
+    threads = [threading.Thread(target=lambda job=job: results.update({job.out_dir: run_flight(job)}))
+               for job in (warned, quiet)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    expected = "--method pnp computes no ground homographies: --homography sift ignored"
+    assert results[warned.out_dir].status == "ok" and results[warned.out_dir].warnings == (expected,)
+    assert results[quiet.out_dir].status == "ok" and results[quiet.out_dir].warnings == ()
+    assert f"skygraph: warning: {expected}\n" in (tmp_path / "warned" / "track.log").read_text()
+    assert "warning" not in (tmp_path / "quiet" / "track.log").read_text()
+    assert "warning" not in capfd.readouterr().err
+
+
+def test_batch_builds_track_requests_without_argparse(flights, sequential, tmp_path, monkeypatch):
+    """run_batch from a BatchRequest: no command line is built or parsed, and the outputs
+    are those of skygraph track."""
+    import argparse
+
+    def no_parsing(*args, **kwargs):
+        raise AssertionError("batch parsed a command line")
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_known_args", no_parsing)
+    job = prepare_flight(flights["south"], tmp_path / "runs", {"method": "filter", "report": False})
+    assert job.request.method == "pnp" and not job.request.report  # flight.yaml's method, the batch's report
+    assert run_flight(prepare_flight(flights["north"], tmp_path / "runs", {"method": "filter", "report": False})).ok
+    _same_outputs(tmp_path / "runs", {"north": sequential["north"]})
+
+
+def test_argparse_is_only_in_the_cli_layer():
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "skygraph"
+    offenders = []
+    for path in root.rglob("*.py"):
+        if path.parent.name == "cli":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module] if isinstance(node, ast.ImportFrom) else [])
+            if "argparse" in names:
+                offenders.append(str(path.relative_to(root)))
+    assert not offenders, offenders
+
+
+def test_run_batch_reports_every_flight_through_its_callbacks(flights, sequential, tmp_path):
+    seen, started = [], []
+    outcome = run_batch(BatchRequest(flights=(flights["north"], flights["broken"]), out=tmp_path / "runs",
+                                     track={"method": "filter", "report": False}, workers=1),
+                        on_start=lambda n, where: started.append((n, where)), on_result=seen.append)
+    assert started == [(2, "a local pool of 1")]
+    assert sorted(r.name for r in seen) == ["broken", "north"] and not outcome.interrupted
+    assert [r.name for r in outcome.failed] == ["broken"] and outcome.record == tmp_path / "runs" / "batch.json"
+    _same_outputs(tmp_path / "runs", {"north": sequential["north"]})
+
+
+@pytest.mark.parametrize("fields, problem", [
+    (dict(workers=0), "--workers: expected a positive number of processes, got 0"),
+    (dict(workers=2, scheduler="tcp://127.0.0.1:8786"), "--workers: expected either --workers"),
+    (dict(connect_timeout_s=0.0), "--connect-timeout: expected a positive number of seconds, got 0"),
+    (dict(track={"gps": ()}), "batch track options: expected TrackRequest fields for every flight"),
+])
+def test_a_bad_batch_request_raises_the_one_line_error(tmp_path, fields, problem):
+    from skygraph.errors import InputError
+
+    with pytest.raises(InputError) as caught:
+        BatchRequest(flights=(tmp_path,), out=tmp_path / "runs", **fields)
+    assert str(caught.value).startswith(problem)

@@ -1,84 +1,91 @@
 """`skygraph batch`: many flights through the track pipeline, on a local process pool or a Dask cluster.
 
 1. `prepare_flight` turns a flight directory (video, camera.yaml, site.yaml and an
-   optional flight.yaml) into a `FlightJob`: the exact `skygraph track` command
-   line of that flight, absolute paths only, checked by track's own parser. A
-   job is plain data, so it pickles to a pool process or a Dask worker, and
-   batch.json can show the user the command that reproduces the flight.
-2. `run_flight` (in a worker) runs `skygraph.cli.track.run` on it in-process,
-   with the flight's stderr in DIR/<flight>/track.log, and returns a
-   `FlightResult` whatever happens: a bad flight is data, never an exception.
-3. `local_results` and `dask_results` yield the results as flights finish.
+   optional flight.yaml, skygraph.config.flight) into a `FlightJob`: the flight's
+   `TrackRequest`, absolute paths only, the batch-wide track options overridden
+   by flight.yaml's option by option. A job is plain data, so it pickles to a
+   pool process or a Dask worker.
+2. `run_flight` (in a worker) runs `run_track` on it, with the flight's warnings
+   and closing lines in DIR/<flight>/track.log, and returns a `FlightResult`
+   whatever happens: a bad flight is data, never an exception.
+3. `local_results` and `dask_results` yield the results as flights finish;
+   `run_batch` runs a whole `BatchRequest` on one of them and keeps
+   DIR/batch.json up to date as results come.
 """
 
 from __future__ import annotations
 
-import argparse
-import datetime
-import io
 import os
 import socket
-import sys
 import threading
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
-from skygraph.errors import ConfigError, InputError, SkygraphError
+from skygraph.config.flight import load_flight_spec
+from skygraph.errors import InputError, SkygraphError, collect_warnings, route_warnings
+from skygraph.paving.request import LAYOUT_FIELDS, TrackRequest
+from skygraph.timing import Stopwatch
 
-FLIGHT_FILE = "flight.yaml"
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".mts", ".ts")
 LOG_FILE = "track.log"
-#: track options that name one flight's files or clock: given per flight in flight.yaml, not batch-wide.
-PER_FLIGHT_DESTS = ("gps", "telemetry", "video_start", "log_start_time")
-#: track arguments batch sets itself from the flight's layout and --out.
-LAYOUT_DESTS = ("video", "camera", "site", "out")
-_FLIGHT_KEYS = ("name", "video", "camera", "site", "track")
+RECORD_FILE = "batch.json"
+#: TrackRequest fields that name one flight's files or clock: given per flight in flight.yaml, not batch-wide.
+PER_FLIGHT_FIELDS = ("gps", "telemetry", "video_start_utc_ns", "log_start_time_ns")
 
 
-class _TrackParser(argparse.ArgumentParser):
-    """track's parser, raising instead of exiting: a bad flight.yaml must not end the batch."""
+@dataclass(frozen=True)
+class BatchRequest:
+    """One `skygraph batch` run: the flights, where their outputs go, where they run."""
 
-    def error(self, message: str):
-        raise ValueError(message)
+    flights: tuple[Path, ...]
+    """Flight directories, each tracked into out/<flight name>/."""
+    out: Path
+    """Output directory: a directory per flight and batch.json (created if missing)."""
+    track: Mapping[str, Any] = field(default_factory=dict)
+    """TrackRequest field -> value for every flight (flight.yaml's track options override them);
+    neither the layout fields (video, camera, site, out) nor the per-flight ones (PER_FLIGHT_FIELDS)."""
+    camera: Path | None = None
+    """camera.yaml of the flights without their own."""
+    site: Path | None = None
+    """site.yaml of the flights without their own."""
+    workers: int | None = None
+    """Local worker processes, one flight each at a time; None: the CPUs available, at most one per flight."""
+    scheduler: str | None = None
+    """A Dask distributed scheduler's address (tcp://HOST:8786) to run the flights on instead of a local pool."""
+    connect_timeout_s: float = 20.0
+    """With `scheduler`: seconds to wait for it."""
 
+    def __post_init__(self):
+        object.__setattr__(self, "flights", tuple(Path(f) for f in self.flights))
+        object.__setattr__(self, "out", Path(self.out))
+        for name in ("camera", "site"):
+            if isinstance(getattr(self, name), str):
+                object.__setattr__(self, name, Path(getattr(self, name)))
+        if self.workers is not None and self.scheduler:
+            raise InputError("--workers", "expected either --workers (the local pool) or --scheduler (the Dask "
+                                          "cluster's own workers), got both")
+        if self.workers is not None and self.workers < 1:
+            raise InputError("--workers", f"expected a positive number of processes, got {self.workers}")
+        if not self.connect_timeout_s > 0:
+            raise InputError("--connect-timeout", f"expected a positive number of seconds, got "
+                                                  f"{self.connect_timeout_s:g}")
+        allowed = {f.name for f in fields(TrackRequest)} - set(LAYOUT_FIELDS) - set(PER_FLIGHT_FIELDS)
+        unknown = sorted(set(self.track) - allowed)
+        if unknown:
+            raise InputError(None, f"batch track options: expected TrackRequest fields for every flight "
+                                   f"({', '.join(sorted(allowed))}), got {unknown[0]!r}")
+        object.__setattr__(self, "track", dict(self.track))
 
-def track_parser() -> argparse.ArgumentParser:
-    from skygraph.cli import track as cmd_track
-
-    parser = _TrackParser(prog="skygraph track", add_help=False)
-    cmd_track.add_arguments(parser)
-    return parser
-
-
-def batch_wide_actions(parser: argparse.ArgumentParser) -> list[argparse.Action]:
-    """track's options that may be given once for every flight."""
-    skip = set(PER_FLIGHT_DESTS) | set(LAYOUT_DESTS) | {"help"}
-    # argparse's own `parents=` copies actions this way; there is no public accessor.
-    return [a for a in parser._actions if a.dest not in skip]
-
-
-def _long_option(action: argparse.Action) -> str:
-    return max(action.option_strings, key=len)
-
-
-def _tokens(action: argparse.Action, value) -> list[str]:
-    """The command-line tokens that give `action` the parsed `value` ([] for its default)."""
-    if value is None or value == action.default:
-        return []
-    option = _long_option(action)
-    if action.nargs == 0:
-        return [option]
-    if isinstance(value, list):
-        return [token for item in value for token in (option, str(item))]
-    return [option, os.path.abspath(value) if isinstance(value, Path) else str(value)]
-
-
-def batch_wide_tokens(args: argparse.Namespace, actions: Sequence[argparse.Action]) -> dict[str, list[str]]:
-    """dest -> tokens of every track option the batch command line set (relative paths made absolute)."""
-    return {a.dest: t for a in actions if (t := _tokens(a, getattr(args, a.dest, a.default)))}
+    def worker_count(self) -> int:
+        """The local pool's size: --workers, else the CPUs this process may use, at most one per flight."""
+        flights = len(self.flights)
+        if self.workers is not None:
+            return min(self.workers, max(flights, 1))
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return max(1, min(cpus, flights))
 
 
 @dataclass(frozen=True)
@@ -89,8 +96,13 @@ class FlightJob:
     """Absolute path of the flight directory."""
     out_dir: str
     """Absolute path of DIR/<name>."""
-    track_argv: tuple[str, ...]
-    """`skygraph track` arguments that process this flight, absolute paths only."""
+    request: TrackRequest
+    """The flight's track run, absolute paths only."""
+
+    @property
+    def track_argv(self) -> tuple[str, ...]:
+        """`skygraph track` arguments that redo this flight alone (for display)."""
+        return tuple(self.request.command_line())
 
 
 @dataclass(frozen=True)
@@ -128,60 +140,57 @@ class FlightResult:
         return record
 
 
+@dataclass(frozen=True)
+class BatchOutcome:
+    """How a batch went."""
+
+    names: tuple[str, ...]
+    """Every flight's name, in the order given."""
+    results: Mapping[str, FlightResult]
+    """name -> the flight's result; a flight an interruption kept from running has none."""
+    record: Path
+    """DIR/batch.json."""
+    wall_s: float
+    interrupted: bool
+    """True when Ctrl-C or SIGTERM stopped the batch (batch.json says which flights finished)."""
+
+    @property
+    def failed(self) -> list[FlightResult]:
+        """The flights that did not succeed, in the order given."""
+        return [self.results[n] for n in self.names if n in self.results and not self.results[n].ok]
+
+
+# --- flights to jobs ---------------------------------------------------------------------------------------------
+
 def flight_name(flight_dir: Path) -> str:
     """The name a flight's outputs go under: flight.yaml's `name`, else the directory's name."""
-    path = flight_dir / FLIGHT_FILE
-    if path.is_file():
-        from skygraph.config import load_yaml_mapping
-
-        name = load_yaml_mapping(path).get("name")
-        if name is not None:
-            if not isinstance(name, str) or not name.strip() or "/" in name or name in (".", ".."):
-                raise ConfigError(path, f"name: expected a directory name (no '/'), got {name!r}")
-            return name
-    return flight_dir.resolve().name
+    return load_flight_spec(flight_dir).name or flight_dir.resolve().name
 
 
-def prepare_flight(flight_dir: Path, out: Path, wide: dict[str, list[str]], camera: Path | None = None,
-                   site: Path | None = None) -> FlightJob:
-    """The job of one flight directory. `wide`: dest -> tokens of the batch-wide track options,
-    which flight.yaml's `track` overrides option by option; `camera`, `site`: the batch's
-    files for flights without their own. Raises ConfigError/InputError naming the file."""
-    from skygraph.config import load_yaml_mapping
-
+def prepare_flight(flight_dir: Path, out: Path, track: Mapping[str, Any] | None = None,
+                   camera: Path | None = None, site: Path | None = None) -> FlightJob:
+    """The job of one flight directory. `track`: TrackRequest field -> value of the batch-wide
+    options, which flight.yaml's `track` overrides option by option (its null: track's
+    default); `camera`, `site`: the batch's files for flights without their own. Raises
+    ConfigError/InputError naming the file, or the option that does not go with the others."""
     flight_dir = flight_dir.resolve()
-    spec_path = flight_dir / FLIGHT_FILE
-    spec = load_yaml_mapping(spec_path) if spec_path.is_file() else {}
-    unknown = sorted(set(spec) - set(_FLIGHT_KEYS))
-    if unknown:
-        raise ConfigError(spec_path, f"unknown key {unknown[0]!r}; expected {', '.join(_FLIGHT_KEYS)}")
-    name = flight_name(flight_dir)
-    video = _flight_file(spec, spec_path, "video", flight_dir, None) or _find_video(flight_dir)
-    camera_path = _flight_file(spec, spec_path, "camera", flight_dir, camera)
-    site_path = _flight_file(spec, spec_path, "site", flight_dir, site)
+    spec = load_flight_spec(flight_dir)
+    name = spec.name or flight_dir.name
+    video = spec.video or _find_video(flight_dir)
     out_dir = (out / name).resolve()
-    parser = track_parser()
-    tokens = dict(wide)
-    tokens.update(_spec_tokens(spec.get("track"), spec_path, flight_dir, parser))
-    argv = [str(video), "--camera", str(camera_path), "--site", str(site_path), "--out", str(out_dir)]
-    argv += [token for dest_tokens in tokens.values() for token in dest_tokens]
-    try:
-        parser.parse_args(argv)
-    except ValueError as exc:
-        raise ConfigError(spec_path if spec.get("track") else flight_dir, f"track options: {exc}") from None
-    return FlightJob(name, str(flight_dir), str(out_dir), tuple(argv))
+    options = dict(track or {})
+    for key, value in spec.track.items():
+        if value is None:
+            options.pop(key, None)
+        else:
+            options[key] = value
+    request = TrackRequest(video=video, camera=spec.camera or _own_file(flight_dir, "camera", camera),
+                           site=spec.site or _own_file(flight_dir, "site", site), out=out_dir, **options)
+    return FlightJob(name, str(flight_dir), str(out_dir), request)
 
 
-def _flight_file(spec: dict, spec_path: Path, key: str, flight_dir: Path, fallback: Path | None) -> Path | None:
-    """flight.yaml's `key` (relative to the flight), else DIR/<key>.yaml, else the batch's
-    fallback; None for the video, whose default is found by _find_video."""
-    given = spec.get(key)
-    if given is not None:
-        if not isinstance(given, str) or not given:
-            raise ConfigError(spec_path, f"{key}: expected a file name, got {given!r}")
-        return flight_dir / given
-    if key == "video":
-        return None
+def _own_file(flight_dir: Path, key: str, fallback: Path | None) -> Path:
+    """DIR/<key>.yaml, else the batch's fallback."""
     own = flight_dir / f"{key}.yaml"
     if own.exists() or fallback is None:
         return own  # a missing one is reported by track, with its path
@@ -197,73 +206,119 @@ def _find_video(flight_dir: Path) -> Path:
                                  f"video: NAME, found {found}")
 
 
-def _spec_tokens(track, spec_path: Path, flight_dir: Path, parser: argparse.ArgumentParser) -> dict[str, list[str]]:
-    """dest -> tokens of flight.yaml's `track` mapping (option names with - or _, paths relative to the flight)."""
-    if track is None:
-        return {}
-    if not isinstance(track, dict):
-        raise ConfigError(spec_path, f"track: expected a mapping of skygraph track options, got {track!r}")
-    by_option = {_long_option(a): a for a in parser._actions if a.option_strings and a.dest not in LAYOUT_DESTS}
-    by_option.pop("--help", None)
-    tokens: dict[str, list[str]] = {}
-    for key, value in track.items():
-        option = "--" + str(key).replace("_", "-")
-        action = by_option.get(option)
-        if action is None:
-            raise ConfigError(spec_path, f"track: unknown option {key!r}; expected one of "
-                                         f"{', '.join(o[2:] for o in by_option)}")
-        tokens[action.dest] = _spec_value_tokens(action, option, value, spec_path, flight_dir)
-    return tokens
+# --- the whole batch ---------------------------------------------------------------------------------------------
+
+def run_batch(request: BatchRequest, on_start: Callable[[int, str], None] | None = None,
+              on_result: Callable[[FlightResult], None] | None = None) -> BatchOutcome:
+    """Track every flight of `request` and keep DIR/batch.json up to date as they finish.
+    Raises SkygraphError before any flight starts for a bad batch (a missing flight
+    directory, one given twice, two flights of one name, no scheduler); a bad flight is
+    a failed result, and the others go on. `on_start(flights, where)` is called once the
+    flights are ready to run; `on_result` with each result as it comes (the flights that
+    failed to prepare first). Ctrl-C ends the batch with the results so far
+    (`interrupted`)."""
+    clock = Stopwatch()
+    _check_files(request)
+    names, jobs, results = _prepare(request)
+    client = connect(request.scheduler, request.connect_timeout_s) if request.scheduler else None
+    request.out.mkdir(parents=True, exist_ok=True)
+    workers = request.worker_count()
+    interrupted = False
+    try:
+        if on_start is not None:
+            on_start(len(names), request.scheduler or f"a local pool of {workers}")
+        for result in results.values():
+            if on_result is not None:
+                on_result(result)
+        stream = dask_results(client, jobs) if client else local_results(jobs, workers)
+        for result in stream:
+            results[result.name] = result
+            if on_result is not None:
+                on_result(result)
+            write_record(request, names, results, clock.read().wall_s)  # a long batch shows its state as it goes
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if client is not None:
+            client.close()
+    wall_s = clock.read().wall_s
+    path = write_record(request, names, results, wall_s)
+    return BatchOutcome(tuple(names), results, path, wall_s, interrupted)
 
 
-def _spec_value_tokens(action: argparse.Action, option: str, value, spec_path: Path, flight_dir: Path) -> list[str]:
-    if value is None:
-        return []  # track's own default, whatever the batch's command line said
-    if action.nargs == 0:
-        if not isinstance(value, bool):
-            raise ConfigError(spec_path, f"track: {option[2:]}: expected true or false, got {value!r}")
-        return [option] if value else []
-    if action.dest == "gps":
-        # TARGET: FILE pairs (or TARGET=FILE strings), the files relative to the flight.
-        pairs = value.items() if isinstance(value, dict) else [str(v).partition("=")[::2] for v in
-                                                               (value if isinstance(value, list) else [value])]
-        return [t for target, path in pairs for t in (option, f"{target}={flight_dir / str(path)}")]
-    if isinstance(value, (list, dict)):
-        raise ConfigError(spec_path, f"track: {option[2:]}: expected one value, got {value!r}")
-    if isinstance(value, (datetime.date, datetime.datetime)):
-        value = value.isoformat()  # YAML reads an unquoted ISO time as a datetime
-    if action.type is Path:
-        value = flight_dir / str(value)
-    return [option, str(value)]
+def _check_files(request: BatchRequest) -> None:
+    if request.out.exists() and not request.out.is_dir():
+        raise InputError(request.out, "exists and is not a directory")
+    for path in (request.camera, request.site):
+        if path is not None and not path.is_file():
+            raise InputError(path, "no such file" if not path.exists() else "not a file")
+    for flight in request.flights:
+        if not flight.exists():
+            raise InputError(flight, "no such flight directory")
+        if not flight.is_dir():
+            raise InputError(flight, "expected a flight directory (video, camera.yaml, site.yaml), got a file")
+    seen: dict[Path, Path] = {}
+    for flight in request.flights:
+        if flight.resolve() in seen:
+            raise InputError(flight, f"given twice (also as {seen[flight.resolve()]})")
+        seen[flight.resolve()] = flight
 
 
-# --- in the worker ---------------------------------------------------------------------------------------------
+def _prepare(request: BatchRequest) -> tuple[list[str], list[FlightJob], dict[str, FlightResult]]:
+    """(flight names in the order given, the jobs to run, {name: FlightResult} of the flights
+    that failed already: no video, a bad flight.yaml). InputError when two flights share a name."""
+    results: dict[str, FlightResult] = {}
+    jobs = []
+    names: dict[str, Path] = {}
+    for flight in request.flights:
+        try:
+            name = flight_name(flight)
+            failure = None
+        except SkygraphError as exc:
+            name, failure = flight.resolve().name, exc
+        if name in names:
+            raise InputError(flight, f"two flights named {name!r} ({names[name]} and {flight}): their outputs "
+                                     f"would share {request.out / name}; give one a name in its flight.yaml")
+        names[name] = flight
+        if failure is None:
+            try:
+                jobs.append(prepare_flight(flight, request.out, request.track, request.camera, request.site))
+            except SkygraphError as exc:
+                failure = exc
+        if failure is not None:
+            results[name] = FlightResult(name, str(flight.resolve()), "failed", error_file=failure.source,
+                                         error=" ".join(failure.message.split()))
+    return list(names), jobs, results
 
-class _StderrRouter(io.TextIOBase):
-    """sys.stderr that sends each thread's writes to that thread's flight log, if it has one:
-    Dask workers run several flights in threads of one process."""
 
-    def __init__(self, default):
-        self.default = default
-        self.local = threading.local()
+def write_record(request: BatchRequest, names: Sequence[str], results: Mapping[str, FlightResult],
+                 wall_s: float) -> Path:
+    """DIR/batch.json: every flight's status (in the order given), times, errors and command."""
+    from skygraph import __version__
+    from skygraph.outputs import write_json
 
-    def _stream(self):
-        return getattr(self.local, "stream", None) or self.default
+    flights = [results[n].record() if n in results else {"name": n, "status": "not run"} for n in names]
+    counts: dict[str, int] = {}
+    for flight in flights:
+        counts[flight["status"]] = counts.get(flight["status"], 0) + 1
+    record = {
+        "skygraph": __version__,
+        "scheduler": request.scheduler or "local",
+        "workers": None if request.scheduler else request.worker_count(),
+        "counts": counts,
+        "wall_s": round(wall_s, 3),
+        "cpu_s": round(sum(f.get("cpu_s", 0.0) for f in flights), 3),
+        "cpu_s_note": "sum of the flights' worker-process CPU times (each flight's cpu_shared says whether it "
+                      "shared its process with another flight, whose CPU it then counts too)",
+        "flights": flights,
+    }
+    path = request.out / RECORD_FILE
+    write_json(path, record)
+    return path
 
-    def write(self, text: str) -> int:
-        return self._stream().write(text)
 
-    def flush(self) -> None:
-        self._stream().flush()
+# --- in the worker -----------------------------------------------------------------------------------------------
 
-    def isatty(self) -> bool:
-        return self._stream().isatty()  # a flight's log is no TTY, so its tqdm bars stay quiet
-
-    def writable(self) -> bool:
-        return True
-
-
-_router_lock = threading.Lock()
 _active_lock = threading.Lock()
 #: thread id of each flight running in this process -> whether another flight ran beside it.
 _active: dict[int, bool] = {}
@@ -282,13 +337,6 @@ def _pool_worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _router() -> _StderrRouter:
-    with _router_lock:
-        if not isinstance(sys.stderr, _StderrRouter):
-            sys.stderr = _StderrRouter(sys.stderr)
-        return sys.stderr
-
-
 def _begin_flight(thread: int) -> None:
     with _active_lock:
         for other in _active:
@@ -303,12 +351,13 @@ def _end_flight(thread: int) -> bool:
 
 
 def run_flight(job: FlightJob) -> FlightResult:
-    """Track one flight in this process (`skygraph track` with the job's arguments); never raises
-    for the flight's own trouble: SkygraphError and DataFileError give status failed with their file,
-    any other exception too with its type (and the traceback in DIR/<flight>/track.log)."""
+    """Track one flight in this process (run_track on the job's request); never raises for
+    the flight's own trouble: SkygraphError and DataFileError give status failed with their
+    file, any other exception too with its type (and the traceback in DIR/<flight>/track.log).
+    The flight's warnings go to its track.log only (flights share a Dask worker's process)."""
     from skygraph.datasets.errors import DataFileError
-    from skygraph.cli import track as cmd_track
-    from skygraph.paving.track import Stopwatch
+    # Imported here: the parent process only schedules; the pipeline (OpenCV, GTSAM) loads in the workers.
+    from skygraph.paving.run import run_track
 
     base = dict(name=job.name, flight_dir=job.flight_dir, track_argv=job.track_argv, out_dir=job.out_dir,
                 worker=f"{socket.gethostname()}:{os.getpid()}")
@@ -319,7 +368,6 @@ def run_flight(job: FlightJob) -> FlightResult:
     except OSError as exc:
         return FlightResult(status="failed", error_file=job.out_dir,
                             error=f"cannot write the outputs: {exc.strerror or exc}", **base)
-    router = _router()
     if _in_pool_worker:
         import signal
 
@@ -327,11 +375,16 @@ def run_flight(job: FlightJob) -> FlightResult:
     thread = threading.get_ident()
     _begin_flight(thread)
     status, error_file, error = "ok", None, None
+    warnings: list[str] = []
     clock = Stopwatch()
-    router.local.stream = log
     try:
         print("skygraph track " + " ".join(job.track_argv), file=log, flush=True)
-        cmd_track.run(track_parser().parse_args(list(job.track_argv)))
+        with route_warnings(log), collect_warnings() as warnings:
+            outcome = run_track(job.request, progress=False)  # a flight's log shows no progress bars
+        for line in outcome.closing_lines():
+            print(line, file=log)
+        if outcome.partial:
+            status, error = "interrupted", "interrupted (its outputs hold the frames read until then)"
     except (SkygraphError, DataFileError) as exc:
         status, error_file, error = "failed", exc.source, " ".join(exc.message.split())
     except KeyboardInterrupt:
@@ -345,23 +398,19 @@ def run_flight(job: FlightJob) -> FlightResult:
             import signal
 
             signal.signal(signal.SIGINT, signal.SIG_IGN)
-        router.local.stream = None
         shared = _end_flight(thread)
         if error is not None:
             print(f"skygraph: error: {error_file + ': ' if error_file else ''}{error}", file=log)
         log.close()
     return FlightResult(status=status, wall_s=timing.wall_s, cpu_s=timing.cpu_s, cpu_shared=shared,
-                        error_file=error_file, error=error, warnings=_warnings(log_path), **base)
+                        error_file=error_file, error=error, warnings=_first(warnings, log_path), **base)
 
 
-def _warnings(log_path: Path, keep: int = 20) -> tuple[str, ...]:
-    """The flight's `skygraph: warning:` lines (the first `keep`, then how many more)."""
-    prefix = "skygraph: warning: "
-    lines = [line[len(prefix):].rstrip() for line in log_path.read_text(encoding="utf-8", errors="replace")
-             .splitlines() if line.startswith(prefix)]
-    if len(lines) > keep:
-        lines = lines[:keep] + [f"... and {len(lines) - keep} more in {log_path}"]
-    return tuple(lines)
+def _first(warnings: Sequence[str], log_path: Path, keep: int = 20) -> tuple[str, ...]:
+    """The flight's warnings: the first `keep`, then how many more."""
+    if len(warnings) > keep:
+        return tuple(warnings[:keep]) + (f"... and {len(warnings) - keep} more in {log_path}",)
+    return tuple(warnings)
 
 
 def failed_result(job: FlightJob, error: str) -> FlightResult:
