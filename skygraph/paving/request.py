@@ -109,13 +109,14 @@ class TrackRequest:
                                          self.log_start_time_ns or 0)
 
     def command_line(self) -> list[str]:
-        """The `skygraph track` arguments of this request, options at their default left
-        out (for display: batch.json shows the command that reproduces a flight)."""
+        """The `skygraph track` arguments of this request: the files, the method, and the
+        other options not at their default (for display: batch.json shows the command that
+        reproduces a flight)."""
         argv = [str(self.video), "--camera", str(self.camera), "--site", str(self.site), "--out", str(self.out)]
         defaults = {f.name: f.default for f in fields(self)}
         for name, (option, kind) in OPTIONS.items():
             value = getattr(self, name)
-            if name in LAYOUT_FIELDS or value == defaults[name]:
+            if name in LAYOUT_FIELDS or (value == defaults[name] and name != "method"):
                 continue
             if kind in ("flag", "no-flag"):
                 argv.append(option)
