@@ -4,21 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
+from skygraph.frontend.spots.corners import spot_from_separators
 from skygraph.frontend.spots.detections import DetectedSpot
 from skygraph.frontend.spots.geometry import Attachment, Stripe
-from skygraph.frontend.spots.context import sample, usable_at
 from skygraph.frontend.spots.subpixel import EdgeFits
-from skygraph.frontend.spots.corners import spot_from_separators
 
 
-def assemble_spots(ground: Preprocessed, attachments: list[Attachment], free: list[Attachment],
-           config: SpotDetectorConfig, px: float, line_px: float, asphalt: float) -> list[DetectedSpot]:
-    g = config.geometry
-    width = g.width_m * px
-    tol = config.size_tolerance_m * px
-    refined = EdgeFits(ground, line_px, asphalt)
+def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: list[tuple[Attachment, tuple[int, ...]]]
+                   ) -> list[DetectedSpot]:
+    g = frame.config.geometry
+    width = frame.px(g.width_m)
+    tol = frame.px(frame.config.size_tolerance_m)
+    refined = EdgeFits(frame)
     spots = []
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
@@ -41,17 +39,16 @@ def assemble_spots(ground: Preprocessed, attachments: list[Attachment], free: li
                     members = [(a, side), (group[j], -side)]
                 else:
                     # A lone separator: a spot beside it only where the back line runs on along it.
-                    if _lot_ends(ground, back, a, side, px, asphalt) or _row_ends_at_piece(ground, a, back.d, side,
-                                                                                          width, px, asphalt):
+                    if _lot_ends(frame, back, a, side) or _row_ends_at_piece(frame, a, back.d, side, width):
                         continue
                     members = [(a, side)]
-                spot = spot_from_separators(ground, members, back.d, config, px, refined)
+                spot = spot_from_separators(frame, members, back.d, refined)
                 if spot is not None:
                     spots.append(spot)
     for a, sides in free:
         across = np.array([-a.toward_back[1], a.toward_back[0]])
         for side in sides:
-            spot = spot_from_separators(ground, [(a, side)], across, config, px, refined)
+            spot = spot_from_separators(frame, [(a, side)], across, refined)
             if spot is not None:
                 spots.append(spot)
     return _merge_halves(spots, 0.3 * width)
@@ -80,38 +77,39 @@ def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float
     return merged
 
 
-def _row_ends_at_piece(ground: Preprocessed, a: Attachment, along: np.ndarray, side: int, width_px: float,
-                       px: float, asphalt: float) -> bool:
+def _row_ends_at_piece(frame: FrameContext, a: Attachment, along: np.ndarray, side: int, width_px: float) -> bool:
     """Whether a separator seen only as its entrance piece ends the row on `side`: where
     the next separator's last piece would be (a spot width along the row), plain
     asphalt is in view (a car there may hide it; asphalt would show it)."""
+    asphalt = frame.asphalt_gray
     if a.entrance_stub is None or a.back_reached or a.entrance_t is not None or not np.isfinite(asphalt):
         return False
     end = 0.5 * (a.entrance_stub[0][1] + a.entrance_stub[1][1])
-    t = np.arange(0.0, 0.3 * px, 1.0)
+    t = np.arange(0.0, frame.px(0.3), 1.0)
     points = end[None, :] + side * width_px * along[None, :] + t[:, None] * a.toward_back[None, :]
-    if not usable_at(ground, points).all():
+    if not frame.usable_at(points).all():
         return False
-    return abs(float(np.median(sample(ground.smooth, points))) - asphalt) <= 15.0
+    return abs(float(np.median(frame.smooth_at(points))) - asphalt) <= 15.0
 
 
-def _lot_ends(ground: Preprocessed, back: Stripe, a: Attachment, side: int, px: float, asphalt: float) -> bool:
+def _lot_ends(frame: FrameContext, back: Stripe, a: Attachment, side: int) -> bool:
     """Whether the back line visibly stops at this separator on `side` (the end of a
-    row: no spot beyond): it ends flush with the separator and plain asphalt (gray
-    level `asphalt`) lies where it would run on. A back line that runs on past it,
+    row: no spot beyond): it ends flush with the separator and plain asphalt (the
+    frame's asphalt gray level) lies where it would run on. A back line that runs on past it,
     or whose end is not seen (out of view, masked, under a parked car), leaves room
     for a spot."""
+    asphalt = frame.asphalt_gray
     outer = a.position + side * 0.5 * a.separator.width_px
     b_end = back.t1 if side > 0 else back.t0
     beyond = side * (b_end - outer)
     # The line detector often stops a few pixels short of a line's square end.
-    if beyond >= 0.3 * px or beyond < -max(2.0, back.width_px + 0.15 * px):
+    if beyond >= frame.px(0.3) or beyond < -max(2.0, back.width_px + frame.px(0.15)):
         return False
     start = b_end if beyond >= 0 else outer
-    t = start + side * np.arange(max(3.0, 0.1 * px), 0.6 * px, 1.0)
+    t = start + side * np.arange(max(3.0, frame.px(0.1)), frame.px(0.6), 1.0)
     after = back.centre_p[None, :] + t[:, None] * back.d[None, :]
-    if not usable_at(ground, after).all() or not np.isfinite(asphalt):
+    if not frame.usable_at(after).all() or not np.isfinite(asphalt):
         return False
-    values = sample(ground.smooth, after)
+    values = frame.smooth_at(after)
     # Asphalt's grain, not paint (even faded paint stands well clear of it).
     return abs(float(np.median(values)) - asphalt) <= 15.0 and float(np.percentile(values, 90)) <= asphalt + 30.0

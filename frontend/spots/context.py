@@ -1,15 +1,71 @@
-"""Reading a frame's images: bilinear samples, the usable mask, the asphalt's gray level."""
+"""What every stage of the spot detector reads of one frame: `FrameContext`.
+
+The context holds the pre-processed images, the detector's configuration, the
+frame's scale (working pixels per metre, from the roof marker) and two levels
+measured once per frame: the asphalt's gray level and the lot's painted line
+width. Thresholds the configuration gives in metres become pixels through
+`FrameContext.px` and nowhere else.
+
+Pixels are working-image (u, v) coordinates with OpenCV's convention: integer
+coordinates at pixel centres, u to the right, v down.
+"""
 
 from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.config import SpotDetectorConfig
+
+
+@dataclass(frozen=True, eq=False)
+class FrameContext:
+    """One frame as the stages see it (build it with `FrameContext.of`)."""
+
+    ground: Preprocessed
+    """The frame's pre-processed images (smooth, enhanced, binary, usable)."""
+    config: SpotDetectorConfig
+    px_per_m: float
+    """Working pixels per metre on the ground (1 / ground.gsd_m)."""
+    asphalt_gray: float
+    """The asphalt's gray level in the smooth image (NaN when nothing usable is asphalt)."""
+    line_width_px: float
+    """The lot's painted line width in working pixels: the nominal width until
+    `with_line_width` gives the median of the frame's measured lines."""
+
+    @staticmethod
+    def of(ground: Preprocessed, config: SpotDetectorConfig) -> FrameContext:
+        px_per_m = 1.0 / ground.gsd_m
+        return FrameContext(ground, config, px_per_m, asphalt_level(ground), config.geometry.line_width_m * px_per_m)
+
+    def with_line_width(self, line_width_px: float) -> FrameContext:
+        return dataclasses.replace(self, line_width_px=line_width_px)
+
+    def px(self, metres: float) -> float:
+        """A length on the ground in working pixels."""
+        return metres * self.px_per_m
+
+    def smooth_at(self, points: np.ndarray) -> np.ndarray:
+        """Bilinear samples of the smooth image at Nx2 (u, v) points."""
+        return sample(self.ground.smooth, points)
+
+    def usable_at(self, points: np.ndarray) -> np.ndarray:
+        """Whether the usable mask's pixel nearest each of Nx2 (u, v) points is set (False outside the image)."""
+        usable = self.ground.usable
+        h, w = usable.shape
+        pts = np.round(np.asarray(points, dtype=np.float64).reshape(-1, 2)).astype(int)
+        inside = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
+        result = np.zeros(len(pts), dtype=bool)
+        result[inside] = usable[pts[inside, 1], pts[inside, 0]] > 0
+        return result
 
 
 def sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a gray image at Nx2 (u, v) points (OpenCV pixel centres)."""
+    """Bilinear samples of a gray image at Nx2 (u, v) points (OpenCV pixel centres; the border replicated)."""
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 2)
     n = len(pts)
     if not n:
@@ -23,15 +79,6 @@ def sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     out = cv2.remap(image, grid[:, :, 0].copy(), grid[:, :, 1].copy(), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_REPLICATE)
     return out.reshape(-1)[:n].astype(np.float64)
-
-
-def usable_at(ground: Preprocessed, points: np.ndarray) -> np.ndarray:
-    h, w = ground.usable.shape
-    pts = np.round(np.asarray(points, dtype=np.float64).reshape(-1, 2)).astype(int)
-    inside = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
-    result = np.zeros(len(pts), dtype=bool)
-    result[inside] = ground.usable[pts[inside, 1], pts[inside, 0]] > 0
-    return result
 
 
 def asphalt_level(ground: Preprocessed) -> float:

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig, SpotGeometry
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.detections import DetectedSpot
 from skygraph.frontend.spots.geometry import Attachment, Edge, Stripe, intersect
-from skygraph.frontend.spots.context import usable_at
 from skygraph.frontend.spots.profiles import refine_end
 from skygraph.frontend.spots.subpixel import EdgeFits
 
@@ -17,10 +15,9 @@ def _facing_edge(stripe: Stripe, toward: np.ndarray) -> Edge:
     return stripe.a if stripe.a.o @ toward > 0 else stripe.b
 
 
-def spot_from_separators(ground: Preprocessed, members, back_d: np.ndarray, config: SpotDetectorConfig, px: float,
-              refined: "EdgeFits") -> DetectedSpot | None:
+def spot_from_separators(frame: FrameContext, members, back_d: np.ndarray, refined: EdgeFits) -> DetectedSpot | None:
     """One spot's corners from its separators (each with the side of it the spot lies on)."""
-    g = config.geometry
+    g = frame.config.geometry
     first = members[0][0]
     toward_back = first.toward_back
     left = np.array([toward_back[1], -toward_back[0]])  # the driver's left (see the module docstring)
@@ -31,14 +28,14 @@ def spot_from_separators(ground: Preprocessed, members, back_d: np.ndarray, conf
         is_right = spot_side @ left > 0  # the spot is left of this separator: it is the spot's right side
         entrance_index, back_index = (1, 2) if is_right else (0, 3)
         if attachment.back_reached:
-            corner = _back_corner(ground, coarse, attachment, config, px, refined)
-            if corner is not None and usable_at(ground, (corner + 0.5 * g.line_width_m * px * toward_back)[None])[0]:
+            corner = _back_corner(frame, coarse, attachment, refined)
+            if corner is not None and frame.usable_at((corner + frame.px(0.5 * g.line_width_m) * toward_back)[None])[0]:
                 corners[back_index] = corner
         end = None
         if attachment.entrance_t is not None:
-            end = _entrance(ground, coarse, attachment, config, px, refined)
+            end = _entrance(frame, coarse, attachment, refined)
         elif attachment.entrance_line is not None:
-            end = _bridged_entrance(coarse, attachment, config, refined)
+            end = _bridged_entrance(frame, coarse, attachment, refined)
         elif attachment.entrance_stub is not None:
             end = next(p for o, p in attachment.entrance_stub if o @ spot_side > 0)
         if end is not None:
@@ -47,20 +44,19 @@ def spot_from_separators(ground: Preprocessed, members, back_d: np.ndarray, conf
         return None
     index = tuple(sorted(corners))
     observed = np.array([corners[i] for i in index])
-    outline = _complete(corners, toward_back, left, g, px)
+    outline = _complete(frame, corners, toward_back, left)
     return DetectedSpot(index, observed, outline, len(members))
 
 
-def _back_corner(ground: Preprocessed, edge: Edge, attachment: Attachment, config: SpotDetectorConfig,
-                 px: float, fits: "EdgeFits") -> np.ndarray | None:
+def _back_corner(frame: FrameContext, edge: Edge, attachment: Attachment, fits: EdgeFits) -> np.ndarray | None:
     """Where the separator's inner edge meets the back line's inner edge, both fitted
     to sub-pixel (an edge under a parked car's body from its line's other edge, one
     line width over); None where neither edge of a line is seen."""
     inner = attachment.inner
     corner = intersect(edge.p, edge.d, inner.p, inner.d)
-    if corner is None or not config.refine:
+    if corner is None or not frame.config.refine:
         return corner
-    margin = max(2.0, 1.5 * fits.line_px)
+    margin = max(2.0, 1.5 * frame.line_width_px)
     away = -attachment.toward_back  # along the separator, out of the spot
     fitted = fits.fit_or_parallel(attachment.separator, edge, [(corner + margin * away, away)])
     # The back line's inner edge either side of this separator (no edge where it meets).
@@ -73,29 +69,29 @@ def _back_corner(ground: Preprocessed, edge: Edge, attachment: Attachment, confi
     return intersect(fitted.p, fitted.d, fitted_inner.p, fitted_inner.d)
 
 
-def _complete(corners: dict[int, np.ndarray], toward_back, left, g: SpotGeometry, px: float) -> np.ndarray:
+def _complete(frame: FrameContext, corners: dict[int, np.ndarray], toward_back, left) -> np.ndarray:
     """All four corners: the seen ones, the others from the nominal inner size."""
-    half = 0.5 * g.inner_width_m * px
-    depth = g.inner_depth_m * px
+    g = frame.config.geometry
+    half = frame.px(0.5 * g.inner_width_m)
+    depth = frame.px(g.inner_depth_m)
     offsets = {0: half * left, 1: -half * left, 2: -half * left + depth * toward_back,
                3: half * left + depth * toward_back}
     entrance_centre = np.mean([corners[i] - offsets[i] for i in corners], axis=0)
     return np.array([corners.get(i, entrance_centre + offsets[i]) for i in range(4)])
 
 
-def _entrance(ground: Preprocessed, edge: Edge, attachment: Attachment, config: SpotDetectorConfig,
-              px: float, fits: EdgeFits) -> np.ndarray | None:
+def _entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: EdgeFits) -> np.ndarray | None:
     """The separator's inner edge at its free end, refined along the edge; None when
     the end is where the view stops (border, car) rather than where the paint does."""
-    g = config.geometry
+    g = frame.config.geometry
     away = -attachment.toward_back  # along the separator, out of the spot
     stripe = attachment.separator
     end = stripe.at(attachment.entrance_t)
     end = edge.at(edge.t_of(end))
-    if not usable_at(ground, (end + away * max(3.0, 0.15 * px))[None, :])[0]:
+    if not frame.usable_at((end + away * max(3.0, frame.px(0.15)))[None, :])[0]:
         return None
-    if config.refine:
-        margin = max(2.0, 1.5 * fits.line_px)
+    if frame.config.refine:
+        margin = max(2.0, 1.5 * frame.line_width_px)
         rays = [(end - margin * away, -away)]
         fitted = fits.fit_or_parallel(stripe, edge, rays)
         if fitted is None:
@@ -106,22 +102,21 @@ def _entrance(ground: Preprocessed, edge: Edge, attachment: Attachment, config: 
         if seen_fit is None:
             return None
         sign = 1.0 if seen_fit.d @ away > 0 else -1.0
-        t_end = refine_end(ground, seen_fit, seen_fit.t_of(end), sign, stripe.width_px)
+        t_end = refine_end(frame, seen_fit, seen_fit.t_of(end), sign, stripe.width_px)
         end = fitted.at(fitted.t_of(seen_fit.at(t_end)))
     if attachment.inner is not None and \
-            abs(attachment.inner.offset(end) - g.inner_depth_m * px) > config.entrance_tolerance_m * px:
+            abs(attachment.inner.offset(end) - frame.px(g.inner_depth_m)) > frame.px(frame.config.entrance_tolerance_m):
         return None
     return end
 
 
-def _bridged_entrance(edge: Edge, attachment: Attachment, config: SpotDetectorConfig,
-                      fits: "EdgeFits") -> np.ndarray | None:
+def _bridged_entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: EdgeFits) -> np.ndarray | None:
     """Where the separator's inner edge, fitted where its paint is seen, crosses the
     row's entrance line."""
     away = -attachment.toward_back
     start = attachment.separator.at(attachment.separator.t0 if attachment.separator.d @ away > 0
                                     else attachment.separator.t1)
-    fitted = fits.fit_or_parallel(attachment.separator, edge, [(start, away)]) if config.refine else edge
+    fitted = fits.fit_or_parallel(attachment.separator, edge, [(start, away)]) if frame.config.refine else edge
     if fitted is None:
         return None
     p, d = attachment.entrance_line

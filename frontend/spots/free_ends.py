@@ -6,17 +6,14 @@ import math
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Attachment, Stripe
-from skygraph.frontend.spots.context import sample, usable_at
 from skygraph.frontend.spots.profiles import line_end
 from skygraph.frontend.spots.rows import entrance_point
 
 
-def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: list[Attachment],
-                     config: SpotDetectorConfig, px: float,
-                     asphalt: float) -> list[tuple[Attachment, tuple[int, ...]]]:
+def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: list[Attachment]
+                    ) -> list[tuple[Attachment, tuple[int, ...]]]:
     """Separators whose back line is not seen (out of view, under a parked car): a
     stripe of the separators' direction with a free end (paint stopping on asphalt in
     view) on the line of another separator's entrance, a whole number of spot widths
@@ -24,13 +21,13 @@ def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: li
     neighbour one width over, or that place out of view (room for a spot)."""
     if not attachments:
         return []  # which way the separators run is known only from a back line
-    g = config.geometry
+    g = frame.config.geometry
     family = attachments[0].separator.family
     used = {id(a.separator) for a in attachments}
-    width = g.width_m * px
-    lattice = config.size_tolerance_m * px
-    min_separator = max(config.min_separator_m, 2.0 * config.min_segment_m) * px
-    out_px = max(3.0, 0.15 * px)
+    width = frame.px(g.width_m)
+    lattice = frame.px(frame.config.size_tolerance_m)
+    min_separator = frame.px(max(frame.config.min_separator_m, 2.0 * frame.config.min_segment_m))
+    out_px = max(3.0, frame.px(0.15))
     candidates: list[Attachment] = []
     for s in stripes:
         if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
@@ -41,11 +38,11 @@ def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: li
         for t_end, sign in ((s.t1, 1.0), (s.t0, -1.0)):
             # Faint paint carries the line on a little (no further: an end that wanders
             # over asphalt could land on any row's line).
-            t_found = line_end(ground, s, t_end, sign, t_end + sign * 0.3 * px, 0.1 * px)
+            t_found = line_end(frame, s, t_end, sign, t_end + sign * frame.px(0.3), frame.px(0.1))
             end = s.at(t_found)
-            if not usable_at(ground, (end + out_px * sign * s.d)[None, :])[0]:
+            if not frame.usable_at((end + out_px * sign * s.d)[None, :])[0]:
                 continue  # the view stops there, not the paint
-            if not _on_asphalt(ground, s, end, sign, asphalt, px):
+            if not _on_asphalt(frame, s, end, sign):
                 continue  # a light line on a car's body (its windscreen's edge, a trim)
             toward_back = -sign * s.d
             free_ends.append(Attachment(s, None, None, 0.0, False, float(t_found), toward_back))
@@ -53,8 +50,8 @@ def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: li
     if not candidates:
         return []
     known = [a for a in attachments if a.entrance_t is not None]
-    ends = {id(a): entrance_point(ground, a) for a in candidates + known}
-    consistency = max(1.5, config.entrance_consistency_m * px)
+    ends = {id(a): entrance_point(frame, a) for a in candidates + known}
+    consistency = max(1.5, frame.px(frame.config.entrance_consistency_m))
     accepted = []
     for a in candidates:
         toward = a.toward_back
@@ -75,8 +72,8 @@ def free_separators(ground: Preprocessed, stripes: list[Stripe], attachments: li
         for side in (-1, 1):
             # Where the neighbour's entrance would be: seen, and no separator found there, is
             # the end of the row.
-            neighbour = here + side * width * across + np.array([[0.0], [0.3 * px]]) * toward[None, :]
-            if side in steps or not usable_at(ground, neighbour).all():
+            neighbour = here + side * width * across + np.array([[0.0], [frame.px(0.3)]]) * toward[None, :]
+            if side in steps or not frame.usable_at(neighbour).all():
                 sides.append(side)
         if sides:
             accepted.append((a, tuple(sides)))
@@ -110,26 +107,26 @@ def _on_entrance_line(end: np.ndarray, toward: np.ndarray, partners, consistency
     return any(abs(k) == 1 and abs(float((p - end) @ toward)) <= consistency_px + 1.0 for k, p in partners)
 
 
-def _on_asphalt(ground: Preprocessed, stripe: Stripe, end: np.ndarray, sign: float, asphalt: float,
-                px: float, tolerance: float = 20.0) -> bool:
+def _on_asphalt(frame: FrameContext, stripe: Stripe, end: np.ndarray, sign: float, tolerance: float = 20.0) -> bool:
     """Whether a line ending at `end` (running on along sign * stripe.d) is paint on
-    asphalt: the ground (gray level `asphalt`) lies beyond its end, into the aisle, and
+    asphalt: the ground (the frame's asphalt gray level) lies beyond its end, into the aisle, and
     along at least one of its sides; a light line on a parked car's body has the car
     round it."""
+    asphalt = frame.asphalt_gray
     if not np.isfinite(asphalt):
         return False
-    t = np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+    t = np.arange(max(3.0, frame.px(0.1)), frame.px(0.5), 1.0)
     beyond = end[None, :] + sign * t[:, None] * stripe.d[None, :]
-    usable = usable_at(ground, beyond)
-    if usable.sum() < 0.5 * len(t) or abs(float(np.median(sample(ground.smooth, beyond[usable]))) - asphalt) > tolerance:
+    usable = frame.usable_at(beyond)
+    if usable.sum() < 0.5 * len(t) or abs(float(np.median(frame.smooth_at(beyond[usable]))) - asphalt) > tolerance:
         return False
     normal = np.array([-stripe.d[1], stripe.d[0]])
     along = np.linspace(stripe.t0, stripe.t1, max(5, int((stripe.t1 - stripe.t0) / 2.0)))
     base = stripe.centre_p[None, :] + along[:, None] * stripe.d[None, :]
-    off = 0.5 * stripe.width_px + max(3.0, 0.15 * px)
+    off = 0.5 * stripe.width_px + max(3.0, frame.px(0.15))
     sides = [base + side * off * normal[None, :] for side in (-1.0, 1.0)]
-    usable = [usable_at(ground, points) for points in sides]
+    usable = [frame.usable_at(points) for points in sides]
     if min(u.mean() for u in usable) < 0.5:
         return False  # along the border of the view: no telling what it is
-    return any(np.mean(np.abs(sample(ground.smooth, points[u]) - asphalt) <= tolerance) >= 0.5
+    return any(np.mean(np.abs(frame.smooth_at(points[u]) - asphalt) <= tolerance) >= 0.5
                for points, u in zip(sides, usable))

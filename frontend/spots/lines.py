@@ -7,25 +7,23 @@ import math
 import cv2
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Edge
-from skygraph.frontend.spots.context import sample, usable_at
 
 
-def find_segments(ground: Preprocessed, config: SpotDetectorConfig, px: float) -> np.ndarray:
-    length = max(8, int(round(config.min_segment_m * px)))
-    low, high = config.canny_thresholds
+def find_segments(frame: FrameContext) -> np.ndarray:
+    length = max(8, int(round(frame.px(frame.config.min_segment_m))))
+    low, high = frame.config.canny_thresholds
     detector = cv2.ximgproc.createFastLineDetector(length, 1.414, float(low), float(high), 3, False)
-    found = detector.detect(ground.enhanced)
+    found = detector.detect(frame.ground.enhanced)
     if found is None:
         return np.zeros((0, 4))
     segments = found.reshape(-1, 4).astype(np.float64)
     middle = (segments[:, :2] + segments[:, 2:]) / 2
-    return segments[usable_at(ground, middle)]
+    return segments[frame.usable_at(middle)]
 
 
-def oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetectorConfig, px: float):
+def oriented_edges(frame: FrameContext, segments: np.ndarray):
     """Edges with paint on one side, in the lot's two directions; and that direction (rad, mod pi/2)."""
     if not len(segments):
         return [], None
@@ -34,13 +32,13 @@ def oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetec
     length = np.linalg.norm(vec, axis=1)
     d = vec / length[:, None]
     n = np.column_stack([-d[:, 1], d[:, 0]])
-    off = float(np.clip(0.35 * config.geometry.line_width_m * px, 1.2, 4.0))
+    off = float(np.clip(frame.px(0.35 * frame.config.geometry.line_width_m), 1.2, 4.0))
     fractions = np.array([0.25, 0.5, 0.75])
     along = p1[:, None, :] + fractions[None, :, None] * vec[:, None, :]
-    plus = sample(ground.smooth, (along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
-    minus = sample(ground.smooth, (along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    plus = frame.smooth_at((along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    minus = frame.smooth_at((along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
     contrast = np.abs(plus - minus)
-    keep = contrast >= config.min_contrast
+    keep = contrast >= frame.config.min_contrast
     if not keep.any():
         return [], None
     # Paint on the brighter side: the outward normal points to the darker one.
@@ -57,7 +55,7 @@ def oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetec
     near = keep & (np.abs(delta) < math.radians(3.0))
     angle = float(peak + np.average(delta[near], weights=weights[near])) if near.any() else float(peak)
 
-    tol = math.radians(config.angle_tolerance_deg)
+    tol = math.radians(frame.config.angle_tolerance_deg)
     direction = np.mod(np.arctan2(d[:, 1], d[:, 0]) - angle, math.pi)  # 0 or pi: family 0; pi/2: family 1
     off0 = np.minimum(direction, math.pi - direction)
     off1 = np.abs(direction - math.pi / 2)
@@ -71,10 +69,10 @@ def oriented_edges(ground: Preprocessed, segments: np.ndarray, config: SpotDetec
     return edges, angle
 
 
-def join_edges(ground: Preprocessed, edges: list[Edge], config: SpotDetectorConfig, px: float) -> list[Edge]:
+def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
     """Collinear edges of one side of paint joined into lines, split where the paint breaks for too long."""
-    tol = max(1.5, config.join_offset_m * px)
-    max_gap = config.max_gap_m * px
+    tol = max(1.5, frame.px(frame.config.join_offset_m))
+    max_gap = frame.px(frame.config.max_gap_m)
     lines: list[Edge] = []
     for family in (0, 1):
         members = [e for e in edges if e.family == family]
@@ -113,7 +111,7 @@ def join_edges(ground: Preprocessed, edges: list[Edge], config: SpotDetectorConf
             order = np.argsort(lo)
             run_lo, run_hi, run_support, run_contrast = lo[order[0]], hi[order[0]], 0.0, []
             for k in order:
-                if lo[k] - run_hi > max_gap and not _gap_hidden(ground, p, d, run_hi, lo[k]):
+                if lo[k] - run_hi > max_gap and not _gap_hidden(frame, p, d, run_hi, lo[k]):
                     lines.append(Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
                                        float(np.mean(run_contrast)), family))
                     run_lo, run_support, run_contrast = lo[k], 0.0, []
@@ -122,12 +120,12 @@ def join_edges(ground: Preprocessed, edges: list[Edge], config: SpotDetectorConf
                 run_contrast.append(members[group[k]].contrast)
             lines.append(Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
                                float(np.mean(run_contrast)), family))
-    return [line for line in lines if line.t1 - line.t0 >= config.min_segment_m * px]
+    return [line for line in lines if line.t1 - line.t0 >= frame.px(frame.config.min_segment_m)]
 
 
-def _gap_hidden(ground: Preprocessed, p, d, t_from: float, t_to: float) -> bool:
+def _gap_hidden(frame: FrameContext, p, d, t_from: float, t_to: float) -> bool:
     """Whether most of a gap along a line lies where the image shows nothing (the car, the border)."""
     steps = max(2, int(t_to - t_from))
     t = np.linspace(t_from, t_to, steps)
     points = p[None, :] + t[:, None] * d[None, :]
-    return float(np.mean(~usable_at(ground, points))) >= 0.5
+    return float(np.mean(~frame.usable_at(points))) >= 0.5

@@ -6,16 +6,14 @@ import math
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Attachment, Edge, Stripe, intersect, line_through
-from skygraph.frontend.spots.context import sample, usable_at
 from skygraph.frontend.spots.profiles import piece_end, root_at
 from skygraph.frontend.spots.rows import entrance_point
 
 
-def add_entrance_pieces(ground: Preprocessed, group: list[Attachment], added: list[Attachment], empty,
-                    config: SpotDetectorConfig, px: float, line_px: float, paint: float, asphalt: float) -> None:
+def add_entrance_pieces(frame: FrameContext, group: list[Attachment], added: list[Attachment], empty,
+                        paint: float) -> None:
     """Entrance corners of a row's separators whose paint a parked car hides but for
     the last piece: on the row's entrance line (through two or more separators' own
     ends), paint a line wide ending there on asphalt, in line with the separator (a
@@ -27,20 +25,20 @@ def add_entrance_pieces(ground: Preprocessed, group: list[Attachment], added: li
         return
     toward = with_end[0].toward_back
     across = np.array([-toward[1], toward[0]])
-    line = line_through(np.array([entrance_point(ground, a) for a in with_end]), across)[:2]
+    line = line_through(np.array([entrance_point(frame, a) for a in with_end]), across)[:2]
     if abs(float(line[1] @ toward)) > math.sin(math.radians(5.0)):
         return
-    width = config.geometry.width_m * px
+    width = frame.px(frame.config.geometry.width_m)
     for a in group + added:
         if any(abs(b.position - a.position) < 0.5 * width and (b.entrance_t is not None or b.entrance_line is not None)
                for b in group):
             continue  # this place's entrance is seen already (a separator's own piece by it)
         if a.entrance_t is None and a.entrance_line is None:
             w = a.separator.d if a.separator.d @ a.toward_back > 0 else -a.separator.d
-            a.entrance_stub = _entrance_piece(ground, a.separator.centre_p, w, line, max(2.0, 0.5 * line_px),
-                                             config, px, line_px, paint, asphalt)
+            a.entrance_stub = _entrance_piece(frame, a.separator.centre_p, w, line, max(2.0, 0.5 * frame.line_width_px),
+                                              paint)
     for q, u, search, near in empty:
-        corners = _entrance_piece(ground, q, -u, line, search, config, px, line_px, paint, asphalt)
+        corners = _entrance_piece(frame, q, -u, line, search, paint)
         if corners is None:
             continue
         # The piece's edges end at its corners (only its end is measured: no length).
@@ -52,25 +50,24 @@ def add_entrance_pieces(ground: Preprocessed, group: list[Attachment], added: li
                                  near.toward_back.copy(), entrance_stub=corners))
 
 
-def _entrance_piece(ground: Preprocessed, p: np.ndarray, w: np.ndarray, line, search_px: float,
-                   config: SpotDetectorConfig, px: float, line_px: float, paint: float, asphalt: float):
+def _entrance_piece(frame: FrameContext, p: np.ndarray, w: np.ndarray, line, search_px: float, paint: float):
     """The entrance corners ((outward normal, corner) per edge) of paint a line wide
     along the line through `p` in direction `w` (towards the back line), ending on
     the entrance `line` (point, direction) with asphalt beyond; None if none does."""
     e = intersect(p, w, line[0], line[1])
-    if e is None or not usable_at(ground, e[None, :])[0]:
+    if e is None or not frame.usable_at(e[None, :])[0]:
         return None
     v = np.array([-w[1], w[0]])
-    stub = root_at(ground, e, w, paint, line_px, search_px, asphalt, one_sided=True)
+    stub = root_at(frame, e, w, paint, search_px, one_sided=True)
     if stub is None:
         return None
     lo, hi, length = stub
     centre = e + 0.5 * (lo + hi) * v
-    t_end = piece_end(ground, centre, w, v, hi - lo, length, paint, asphalt)
-    if t_end is None or abs(t_end) > max(1.5, config.entrance_consistency_m * px) + 1.0:
+    t_end = piece_end(frame, centre, w, v, hi - lo, length, paint)
+    if t_end is None or abs(t_end) > max(1.5, frame.px(frame.config.entrance_consistency_m)) + 1.0:
         return None
-    beyond = np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+    beyond = np.arange(max(3.0, frame.px(0.1)), frame.px(0.5), 1.0)
     past = centre[None, :] + (t_end - beyond)[:, None] * w[None, :]
-    if not usable_at(ground, past).all() or abs(float(np.median(sample(ground.smooth, past))) - asphalt) > 20.0:
+    if not frame.usable_at(past).all() or abs(float(np.median(frame.smooth_at(past))) - frame.asphalt_gray) > 20.0:
         return None  # the paint runs on, or a car stands there: not the line's end
     return (-v, e + lo * v + t_end * w), (v, e + hi * v + t_end * w)

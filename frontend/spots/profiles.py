@@ -4,22 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Edge, Stripe
-from skygraph.frontend.spots.context import sample, usable_at
 
 
-def piece_end(ground: Preprocessed, centre: np.ndarray, w: np.ndarray, v: np.ndarray, width_px: float,
-              length_px: float, paint: float, asphalt: float) -> float | None:
+def piece_end(frame: FrameContext, centre: np.ndarray, w: np.ndarray, v: np.ndarray, width_px: float,
+              length_px: float, paint: float) -> float | None:
     """Where paint running along -w from `centre + length_px w` ends: the last fall
     through the level halfway between the piece's own paint (at most `paint`: worn
-    paint is dimmer) and `asphalt`, as an offset along w from `centre` (negative:
+    paint is dimmer) and the asphalt, as an offset along w from `centre` (negative:
     past it); None if it does not end within the profile."""
+    asphalt = frame.asphalt_gray
     step = 0.25
     t = np.arange(length_px, -max(6.0, 3.0 * width_px), -step)
     lateral = np.array([-0.2, 0.0, 0.2]) * width_px
     points = centre[None, None, :] + t[None, :, None] * w[None, None, :] + lateral[:, None, None] * v[None, None, :]
-    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
     own = float(np.percentile(profile[t >= 1.0], 80)) if np.any(t >= 1.0) else paint
     level = asphalt + 0.5 * (min(own, paint) - asphalt)
     above = profile >= level
@@ -31,15 +31,15 @@ def piece_end(ground: Preprocessed, centre: np.ndarray, w: np.ndarray, v: np.nda
     return None
 
 
-def line_paint(ground: Preprocessed, line: Stripe) -> float:
+def line_paint(frame: FrameContext, line: Stripe) -> float:
     """A painted line's gray level (smooth image): the median along its centre line where usable."""
     points = line.centre_p[None, :] + np.linspace(line.t0, line.t1, 64)[:, None] * line.d[None, :]
-    usable = usable_at(ground, points)
-    return float(np.median(sample(ground.smooth, points[usable]))) if usable.any() else float("nan")
+    usable = frame.usable_at(points)
+    return float(np.median(frame.smooth_at(points[usable]))) if usable.any() else float("nan")
 
 
-def root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, line_px: float,
-             search_px: float, asphalt: float, one_sided: bool = False) -> tuple[float, float, float] | None:
+def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, search_px: float,
+            one_sided: bool = False) -> tuple[float, float, float] | None:
     """Paint a line wide leaving `q` along `u` (a separator's root at its back line, or
     its last piece before its entrance): the offsets (along u's left normal, from q)
     of its two edges and how far along u it is seen; None where no paint a line wide
@@ -52,6 +52,7 @@ def root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, li
     parked car's body over the rest: light paint running on into a light car, or a
     strip of paint narrower than the line against a dark one; the other edge is then
     a line width over."""
+    line_px, asphalt = frame.line_width_px, frame.asphalt_gray
     v = np.array([-u[1], u[0]])
     if not paint - asphalt >= 20.0:
         return None
@@ -60,8 +61,8 @@ def root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, li
     s = np.arange(-reach, reach + 1e-9, step)
     rows = np.arange(1.0, max(6.0, 2.5 * line_px) + 1e-9, 1.0)
     points = q[None, None, :] + rows[:, None, None] * u[None, None, :] + s[None, :, None] * v[None, None, :]
-    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(rows), len(s))
-    usable = usable_at(ground, points.reshape(-1, 2)).reshape(len(rows), len(s))
+    profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(rows), len(s))
+    usable = frame.usable_at(points.reshape(-1, 2)).reshape(len(rows), len(s))
     flank = int(round(3.0 / step))
     half = 0.5 * line_px
     found = []  # (row t, lower edge, upper edge)
@@ -124,7 +125,7 @@ def root_at(ground: Preprocessed, q: np.ndarray, u: np.ndarray, paint: float, li
     return float(np.median(found[:, 1])), float(np.median(found[:, 2])), float(found[:, 0].max())
 
 
-def line_end(ground: Preprocessed, stripe: Stripe, t_from: float, sign: float, t_limit: float,
+def line_end(frame: FrameContext, stripe: Stripe, t_from: float, sign: float, t_limit: float,
               max_gap_px: float) -> float:
     """How far paint carries a line on from `t_from` towards `t_limit` (along `sign`):
     runs of paint (at least a third of the way from the asphalt to the line's own
@@ -138,11 +139,11 @@ def line_end(ground: Preprocessed, stripe: Stripe, t_from: float, sign: float, t
     normal = np.array([-stripe.d[1], stripe.d[0]])
     base = stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]
     points = base[None, :, :] + lateral[:, None, None] * normal[None, None, :]
-    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
-    usable = usable_at(ground, base)
+    profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    usable = frame.usable_at(base)
     paint = np.percentile(profile[steps <= -1.0], 80)
     # Asphalt beside the line, a few widths off it.
-    aside = sample(ground.smooth, (base + 3.0 * max(width, 2.0) * normal[None, :]))
+    aside = frame.smooth_at((base + 3.0 * max(width, 2.0) * normal[None, :]))
     asphalt = np.median(aside)
     if paint - asphalt < 6.0:
         return t_from
@@ -158,7 +159,7 @@ def line_end(ground: Preprocessed, stripe: Stripe, t_from: float, sign: float, t
     return float(t_from + sign * end)
 
 
-def refine_end(ground: Preprocessed, edge: Edge, t_end: float, sign: float, width_px: float) -> float:
+def refine_end(frame: FrameContext, edge: Edge, t_end: float, sign: float, width_px: float) -> float:
     """Sub-pixel position of a painted line's end along its edge: where the
     intensity just inside the paint last falls through the level halfway between
     paint and asphalt for good (a fleck or a seam inside the paint dips and recovers)."""
@@ -170,7 +171,7 @@ def refine_end(ground: Preprocessed, edge: Edge, t_end: float, sign: float, widt
     t = t_end + sign * steps
     base = edge.p[None, :] + t[:, None] * edge.d[None, :]
     points = base[None, :, :] - lateral[:, None, None] * edge.o[None, None, :]
-    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
+    profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
     settle = max(1.5, 0.3 * width_px)
     paint = np.percentile(profile[steps <= -settle], 80)
     asphalt = np.median(profile[steps >= 0.6 * outside_px])

@@ -6,16 +6,13 @@ import math
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Attachment, Edge, Stripe, intersect
-from skygraph.frontend.spots.context import usable_at
-from skygraph.frontend.spots.profiles import line_paint, root_at
 from skygraph.frontend.spots.pieces import add_entrance_pieces
+from skygraph.frontend.spots.profiles import line_paint, root_at
 
 
-def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotDetectorConfig, px: float,
-           line_px: float, asphalt: float) -> list[Attachment]:
+def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
     """Separators a parked car hides but for their root at the back line or their last
     piece at the entrance line; their corners are there all the same. Per back line:
     a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
@@ -26,26 +23,27 @@ def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotD
     so is a last piece (its entrance corners, see add_entrance_pieces). A root is paint a
     line wide leaving the back line's inner edge in the separators' direction (see
     root_at)."""
-    if not config.refine or not attachments or not np.isfinite(asphalt):
+    line_px = frame.line_width_px
+    if not frame.config.refine or not attachments or not np.isfinite(frame.asphalt_gray):
         return attachments
-    width = config.geometry.width_m * px
+    width = frame.px(frame.config.geometry.width_m)
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
         by_back.setdefault(id(a.back), []).append(a)
     out = list(attachments)
     for group in by_back.values():
         back = group[0].back
-        paint = line_paint(ground, back)
+        paint = line_paint(frame, back)
         for a in group:
             if a.back_reached:
                 continue
             q = intersect(a.separator.centre_p, a.separator.d, a.inner.p, a.inner.d)
-            if q is None or not usable_at(ground, q[None, :])[0]:
+            if q is None or not frame.usable_at(q[None, :])[0]:
                 continue
             u = a.separator.d if a.separator.d @ a.toward_back < 0 else -a.separator.d
             gap = min(a.inner.offset(e) for e in a.separator.ends())
-            if gap <= config.junction_gap_m * px + 0.25 * width and \
-                    root_at(ground, q, u, paint, line_px, max(1.5, 0.5 * line_px), asphalt) is not None:
+            if gap <= frame.px(frame.config.junction_gap_m) + 0.25 * width and \
+                    root_at(frame, q, u, paint, max(1.5, 0.5 * line_px)) is not None:
                 a.back_reached = True
         reached = [a for a in group if a.back_reached]
         added: list[Attachment] = []
@@ -60,7 +58,7 @@ def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotD
         steps = np.round((positions - positions[0]) / width)
         spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
         phase = float(np.median(positions - steps * spacing))
-        search = max(3.0, 0.1 * px)  # the lattice places a separator to half a pixel
+        search = max(3.0, frame.px(0.1))  # the lattice places a separator to half a pixel
         # Places up to four spot widths past the back line's seen ends too: a car may
         # hide the back line there and leave a separator's entrance piece in view.
         first, last = math.floor((back.t0 - phase) / spacing) - 4, math.ceil((back.t1 - phase) / spacing) + 4
@@ -75,11 +73,11 @@ def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotD
             inner = near.inner
             q = inner.at(inner.t_of(back.at(place)))
             u = near.separator.d if near.separator.d @ near.toward_back < 0 else -near.separator.d
-            if not (back.t0 + line_px <= place <= back.t1 - line_px and usable_at(ground, q[None, :])[0]):
+            if not (back.t0 + line_px <= place <= back.t1 - line_px and frame.usable_at(q[None, :])[0]):
                 if not unreached_here:
                     empty.append((q, u, search, near))
                 continue
-            root = root_at(ground, q, u, paint, line_px, search, asphalt, one_sided=True)
+            root = root_at(frame, q, u, paint, search, one_sided=True)
             if root is None:
                 if not unreached_here:
                     empty.append((q, u, search, near))
@@ -92,6 +90,6 @@ def add_roots(ground: Preprocessed, attachments: list[Attachment], config: SpotD
             stripe = Stripe(edges[0], edges[1], centre, u.copy(), 0.0, length, hi - lo, near.separator.family)
             cross = intersect(centre, u, inner.p, inner.d)
             added.append(Attachment(stripe, back, inner, float(back.t_of(cross)), True, None, near.toward_back.copy()))
-        add_entrance_pieces(ground, group, added, empty, config, px, line_px, paint, asphalt)
+        add_entrance_pieces(frame, group, added, empty, paint)
         out += added
     return out

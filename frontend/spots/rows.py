@@ -6,9 +6,8 @@ import math
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Attachment, intersect, line_through, robust_line
-from skygraph.frontend.spots.context import usable_at
 from skygraph.frontend.spots.profiles import refine_end
 
 
@@ -47,16 +46,16 @@ def _on_lattice(group: list[Attachment], width_px: float, tolerance_px: float) -
     return [group[i] for i in sorted(slots.values())]
 
 
-def entrance_point(ground: Preprocessed, a: Attachment) -> np.ndarray:
+def entrance_point(frame: FrameContext, a: Attachment) -> np.ndarray:
     """The separator's free end on its centre line, refined along one of its edges."""
     stripe = a.separator
     sign = 1.0 if stripe.d @ (-a.toward_back) > 0 else -1.0
     edge = stripe.a
-    t_end = refine_end(ground, edge, edge.t_of(stripe.at(a.entrance_t)), edge.d @ stripe.d * sign, stripe.width_px)
+    t_end = refine_end(frame, edge, edge.t_of(stripe.at(a.entrance_t)), edge.d @ stripe.d * sign, stripe.width_px)
     return stripe.at(stripe.t_of(edge.at(t_end)))
 
 
-def _entrance_line(ground: Preprocessed, chosen: list[Attachment], consistency_px: float):
+def _entrance_line(frame: FrameContext, chosen: list[Attachment], consistency_px: float):
     """A row's entrances lie on one straight line in the image (the aisle's edge; not
     at one depth from the back line: the view's perspective changes the spot depth in
     pixels along a row). With three or more, the line most ends lie on, and ends
@@ -65,7 +64,7 @@ def _entrance_line(ground: Preprocessed, chosen: list[Attachment], consistency_p
     with_entrance = [a for a in chosen if a.entrance_t is not None]
     if len(with_entrance) < 2:
         return None
-    ends = np.array([entrance_point(ground, a) for a in with_entrance])
+    ends = np.array([entrance_point(frame, a) for a in with_entrance])
     toward = with_entrance[0].toward_back
     across = np.array([-toward[1], toward[0]])
     inliers = np.ones(len(ends), dtype=bool)
@@ -108,7 +107,7 @@ def _entrance_line(ground: Preprocessed, chosen: list[Attachment], consistency_p
     return p, d
 
 
-def _bridge_entrances(ground: Preprocessed, chosen: list[Attachment], line, reach_px: float) -> None:
+def _bridge_entrances(frame: FrameContext, chosen: list[Attachment], line, reach_px: float) -> None:
     """Separators whose paint stops short of the row's entrance line (worn through at
     the end, up to `reach_px`): their entrance is where the line crosses them, when
     that point is in view."""
@@ -126,7 +125,7 @@ def _bridge_entrances(ground: Preprocessed, chosen: list[Attachment], line, reac
         if not (-2.0 <= short <= reach_px):
             continue
         beyond = cross - max(3.0, 0.5 * stripe.width_px) * a.toward_back
-        if usable_at(ground, np.array([cross, beyond])).all():
+        if frame.usable_at(np.array([cross, beyond])).all():
             a.entrance_line = line
 
 
@@ -134,12 +133,16 @@ def _quality(a: Attachment) -> float:
     return 2.0 * a.back_reached + 2.0 * (a.entrance_t is not None) + (a.separator.t1 - a.separator.t0) * 1e-4
 
 
-def choose_row_separators(ground: Preprocessed, attachments: list[Attachment], width_px: float,
-              consistency_px: float, lattice_px: float, bridge_px: float) -> list[Attachment]:
+def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
     """Separators of the lot's one direction; per back line, the best of any that stand
     closer than half a spot width (a car's edge beside a line), those on the row's
     lattice of spot widths; back lines with a single separator only when it is seen
     from its entrance to the back line."""
+    g = frame.config.geometry
+    width_px = frame.px(g.width_m)
+    consistency_px = max(1.5, frame.px(frame.config.entrance_consistency_m))
+    lattice_px = frame.px(frame.config.size_tolerance_m)
+    bridge_px = frame.px(frame.config.entrance_bridge_m)
     kept = []
     # Every separator runs one way, every back line across it: the way most
     # separators run wins (a back line's piece cut off by the border or a car can
@@ -154,9 +157,9 @@ def choose_row_separators(ground: Preprocessed, attachments: list[Attachment], w
         chosen = _on_lattice(group, width_px, lattice_px)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
         # worn paint, not a corner, and the corner is where the line crosses the separator.
-        line = _entrance_line(ground, chosen, consistency_px)
+        line = _entrance_line(frame, chosen, consistency_px)
         if line is not None:
-            _bridge_entrances(ground, chosen, line, bridge_px)
+            _bridge_entrances(frame, chosen, line, bridge_px)
         if len(chosen) == 1 and not (chosen[0].back_reached and chosen[0].entrance_t is not None):
             continue
         if not any(a.back_reached for a in chosen):

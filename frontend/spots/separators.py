@@ -6,27 +6,24 @@ import math
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Attachment, Stripe, intersect
-from skygraph.frontend.spots.context import sample, usable_at
 from skygraph.frontend.spots.profiles import line_end
-from skygraph.frontend.spots.rows import choose_row_separators
 
 
-def attach_separators(ground: Preprocessed, stripes: list[Stripe], config: SpotDetectorConfig, px: float,
-            asphalt: float) -> list[Attachment]:
+def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attachment]:
     """Separators: stripes that meet a perpendicular back line's inner edge, or end one
     spot depth from it; at most one per spot width along a back line, and only on
     back lines that carry two of them (or one seen from end to end)."""
-    g = config.geometry
-    depth = g.inner_depth_m * px
-    entrance_tol = config.entrance_tolerance_m * px
-    junction_gap = config.junction_gap_m * px + 1.0
-    reach_tol = 0.5 * g.width_m * px  # a back line may end (worn, out of view) this far short of a separator
-    search = config.end_search_m * px
+    asphalt = frame.asphalt_gray
+    g = frame.config.geometry
+    depth = frame.px(g.inner_depth_m)
+    entrance_tol = frame.px(frame.config.entrance_tolerance_m)
+    junction_gap = frame.px(frame.config.junction_gap_m) + 1.0
+    reach_tol = frame.px(0.5 * g.width_m)  # a back line may end (worn, out of view) this far short of a separator
+    search = frame.px(frame.config.end_search_m)
     found = []
-    min_separator = config.min_separator_m * px
+    min_separator = frame.px(frame.config.min_separator_m)
     for s in stripes:
         if s.t1 - s.t0 < min_separator:
             continue
@@ -59,30 +56,30 @@ def attach_separators(ground: Preprocessed, stripes: list[Stripe], config: SpotD
                 # Joined on past the entrance (a stain's or a shadow's edge in line with the
                 # paint's): it is a separator if its paint ends where the entrance belongs.
                 t_near = s.t0 if near == 0 else s.t1
-                t_inside = t_near + sign * (depth - 0.5 * px - d_near)
-                t_found = line_end(ground, s, t_inside, sign, t_inside + sign * (0.5 * px + entrance_tol + 2.0),
-                                    config.max_gap_m * px)
+                t_inside = t_near + sign * (depth - frame.px(0.5) - d_near)
+                t_found = line_end(frame, s, t_inside, sign, t_inside + sign * (frame.px(0.5) + entrance_tol + 2.0),
+                                    frame.px(frame.config.max_gap_m))
                 if abs(inner.offset(s.at(t_found)) - depth) > entrance_tol:
                     continue
                 # Nothing light past that end (a parked car's body along the line is).
-                t_past = t_found + sign * np.arange(max(3.0, 0.1 * px), 0.5 * px, 1.0)
+                t_past = t_found + sign * np.arange(max(3.0, frame.px(0.1)), frame.px(0.5), 1.0)
                 past = s.centre_p[None, :] + t_past[:, None] * s.d[None, :]
-                if not np.isfinite(asphalt) or float(np.median(sample(ground.smooth, past))) > asphalt + 15.0:
+                if not np.isfinite(asphalt) or float(np.median(frame.smooth_at(past))) > asphalt + 15.0:
                     continue
                 overlong = t_found
-            back_reached = d_near <= junction_gap and bool(usable_at(ground, cross[None, :])[0])
+            back_reached = d_near <= junction_gap and bool(frame.usable_at(cross[None, :])[0])
             entrance_t = None
             if overlong is not None:
                 entrance_t = overlong
             elif d_far >= depth - search:
                 # Faint or broken paint may carry the line on to where its end belongs.
                 t_far = s.t1 if far == 1 else s.t0
-                t_found = line_end(ground, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
-                                    config.max_gap_m * px)
+                t_found = line_end(frame, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
+                                    frame.px(frame.config.max_gap_m))
                 end = s.at(t_found)
-                beyond = end + max(3.0, 0.15 * px) * sign * s.d
+                beyond = end + max(3.0, frame.px(0.15)) * sign * s.d
                 # An end where the view stops (image border, the car) is no entrance.
-                if abs(inner.offset(end) - depth) <= entrance_tol and usable_at(ground, beyond[None, :])[0]:
+                if abs(inner.offset(end) - depth) <= entrance_tol and frame.usable_at(beyond[None, :])[0]:
                     entrance_t = t_found
             if not (back_reached or entrance_t is not None):
                 continue
@@ -91,12 +88,10 @@ def attach_separators(ground: Preprocessed, stripes: list[Stripe], config: SpotD
                                                  -inner.o))
         if best is not None:
             found.append(best[1])
-    return choose_row_separators(ground, _merge_back_lines(found, px), g.width_m * px,
-                     max(1.5, config.entrance_consistency_m * px), config.size_tolerance_m * px,
-                     config.entrance_bridge_m * px)
+    return _merge_back_lines(frame, found)
 
 
-def _merge_back_lines(attachments: list[Attachment], px: float) -> list[Attachment]:
+def _merge_back_lines(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
     """One back line per row: stripes of it found apart (a parked car over it splits
     its edges for longer than a gap is joined) are one line if their inner edges
     are; each attachment's position is then measured along that line."""
@@ -106,7 +101,7 @@ def _merge_back_lines(attachments: list[Attachment], px: float) -> list[Attachme
             backs.append(a.back)
     inner_of = {id(a.back): a.inner for a in attachments}
     group = list(range(len(backs)))
-    tol = max(2.0, 0.05 * px)
+    tol = max(2.0, frame.px(0.05))
     for i, bi in enumerate(backs):
         for j in range(i + 1, len(backs)):
             ei, ej = inner_of[id(bi)], inner_of[id(backs[j])]

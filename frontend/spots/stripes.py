@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
-from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Edge, Stripe
-from skygraph.frontend.spots.context import usable_at
 
 
-def pair_stripes(ground: Preprocessed, lines: list[Edge], config: SpotDetectorConfig, px: float) -> list[Stripe]:
-    lo_w, hi_w = (w * px for w in config.line_width_range_m)
+def pair_stripes(frame: FrameContext, lines: list[Edge]) -> list[Stripe]:
+    lo_w, hi_w = (frame.px(w) for w in frame.config.line_width_range_m)
     lo_w = max(lo_w, 1.0)
-    nominal = config.geometry.line_width_m * px
+    nominal = frame.px(frame.config.geometry.line_width_m)
     candidates = []
     for i, a in enumerate(lines):
         for j in range(i + 1, len(lines)):
@@ -44,18 +42,18 @@ def pair_stripes(ground: Preprocessed, lines: list[Edge], config: SpotDetectorCo
         centre = (a.at((a.t0 + a.t1) / 2) + b.at((b.t0 + b.t1) / 2)) / 2
         ts = [((e.at(t) - centre) @ d) for e in (a, b) for t in (e.t0, e.t1)]
         stripe = Stripe(a, b, centre, d, float(min(ts)), float(max(ts)), float(width), a.family)
-        if _paint_fraction(ground, stripe) < config.min_paint_fraction:
+        if _paint_fraction(frame, stripe) < frame.config.min_paint_fraction:
             continue
         taken.update((i, j))
         stripes.append(stripe)
     # A line with one edge against the masked car: its other edge assumed a nominal width away.
     for i, a in enumerate(lines):
-        if i in taken or not _partner_hidden(ground, a, nominal):
+        if i in taken or not _partner_hidden(frame, a, nominal):
             continue
         b = Edge(a.p - nominal * a.o, a.d.copy(), -a.o, a.t0, a.t1, 0.0, a.contrast, a.family)
         stripe = Stripe(a, b, a.p - 0.5 * nominal * a.o, a.d.copy(), a.t0, a.t1, float(nominal), a.family)
         probe = Stripe(a, b, a.p - min(0.3 * nominal, 1.5) * a.o, a.d, a.t0, a.t1, float(nominal), a.family)
-        if _paint_fraction(ground, probe) >= config.min_paint_fraction:
+        if _paint_fraction(frame, probe) >= frame.config.min_paint_fraction:
             stripes.append(stripe)
     return stripes
 
@@ -71,23 +69,23 @@ def consistent_width(stripes: list[Stripe]) -> list[Stripe]:
     return [s for s in stripes if s.width_px <= typical + max(1.0, 0.3 * typical)]
 
 
-def _partner_hidden(ground: Preprocessed, edge: Edge, nominal_px: float) -> bool:
+def _partner_hidden(frame: FrameContext, edge: Edge, nominal_px: float) -> bool:
     """Whether most of the line's far side (a nominal width into the paint) is masked,
     or so close to the border of the view that no edge can be found there (the
     line detector's gradients need a few pixels of picture beyond an edge)."""
     t = np.linspace(edge.t0, edge.t1, max(2, int(edge.t1 - edge.t0)))
     far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + 3.0) * edge.o[None, :]
-    return float(np.mean(~usable_at(ground, far))) >= 0.5
+    return float(np.mean(~frame.usable_at(far))) >= 0.5
 
 
-def _paint_fraction(ground: Preprocessed, stripe: Stripe) -> float:
+def _paint_fraction(frame: FrameContext, stripe: Stripe) -> float:
     steps = max(2, int(stripe.t1 - stripe.t0))
     t = np.linspace(stripe.t0, stripe.t1, steps)
     points = np.round(stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]).astype(int)
-    h, w = ground.binary.shape
+    h, w = frame.ground.binary.shape
     inside = (points[:, 0] >= 0) & (points[:, 0] < w) & (points[:, 1] >= 0) & (points[:, 1] < h)
     if not inside.any():
         return 0.0
-    values = ground.binary[points[inside, 1], points[inside, 0]] > 0
-    usable = ground.usable[points[inside, 1], points[inside, 0]] > 0
+    values = frame.ground.binary[points[inside, 1], points[inside, 0]] > 0
+    usable = frame.ground.usable[points[inside, 1], points[inside, 0]] > 0
     return float(values[usable].mean()) if usable.any() else 0.0

@@ -4,18 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from skygraph.frontend.preprocess import Preprocessed
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.geometry import Edge, Stripe, robust_line
-from skygraph.frontend.spots.context import sample, usable_at
 
 
 class EdgeFits:
-    """Sub-pixel fits of edges, each computed once per frame; `line_px` is the lot's
-    line width in working pixels (the median of the frame's painted lines), `asphalt`
-    the frame's asphalt gray level."""
+    """Sub-pixel fits of edges, each computed once per frame."""
 
-    def __init__(self, ground: Preprocessed, line_px: float, asphalt: float):
-        self.ground, self.line_px, self.asphalt = ground, line_px, asphalt
+    def __init__(self, frame: FrameContext):
+        self.frame = frame
         self._cache: dict = {}
 
     def fit(self, edge: Edge, spans) -> Edge | None:
@@ -23,7 +20,7 @@ class EdgeFits:
             return edge  # measured sub-pixel already (a separator's root)
         key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
         if key not in self._cache:
-            self._cache[key] = _refine_edge(self.ground, edge, self.line_px, spans, self.asphalt)
+            self._cache[key] = _refine_edge(self.frame, edge, spans)
         return self._cache[key]
 
     @staticmethod
@@ -45,7 +42,7 @@ class EdgeFits:
         if fitted is None:
             return None
         o = -fitted.o
-        return Edge(fitted.p + self.line_px * o, fitted.d, o, fitted.t0, fitted.t1, -1.0, fitted.contrast,
+        return Edge(fitted.p + self.frame.line_width_px * o, fitted.d, o, fitted.t0, fitted.t1, -1.0, fitted.contrast,
                      fitted.family, True)
 
 
@@ -57,7 +54,7 @@ def _spans_of(edge: Edge, rays) -> list[tuple[float, float]]:
     return spans
 
 
-def _refine_edge(ground: Preprocessed, edge: Edge, line_px: float, spans, asphalt: float) -> Edge | None:
+def _refine_edge(frame: FrameContext, edge: Edge, spans) -> Edge | None:
     """The edge as a line through the sub-pixel gradient peaks across it, sampled
     along the edge in the `spans` ((t_from, t_to) pairs) only. A sample counts
     where the paint meets asphalt (gray level `asphalt`) or is a whole line wide
@@ -65,6 +62,7 @@ def _refine_edge(ground: Preprocessed, edge: Edge, line_px: float, spans, asphal
     car's body lies over part of the line, the edge seen is the car's, with the
     car beyond it and less than a line's width of paint. None with fewer than
     five samples (the edge is hidden)."""
+    line_px, asphalt = frame.line_width_px, frame.asphalt_gray
     clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
     t = np.concatenate([np.arange(a, b, 1.0) for a, b in clipped if b - a >= 1.0] or [np.zeros(0)])
     if len(t) < 5:
@@ -73,8 +71,8 @@ def _refine_edge(ground: Preprocessed, edge: Edge, line_px: float, spans, asphal
     k = np.arange(-(line_px + reach), reach + 1e-9, 0.5)
     base = edge.p[None, :] + t[:, None] * edge.d[None, :]
     points = base[:, None, :] + k[None, :, None] * edge.o[None, None, :]
-    profile = sample(ground.smooth, points.reshape(-1, 2)).reshape(len(t), len(k))
-    usable = usable_at(ground, base)
+    profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(t), len(k))
+    usable = frame.usable_at(base)
     gradient = np.gradient(profile, 0.5, axis=1)  # along o: falling at this edge, rising at the far one
     near = k >= -reach
     steepest = np.argmin(np.where(near[None, :], gradient, np.inf), axis=1)
@@ -84,7 +82,7 @@ def _refine_edge(ground: Preprocessed, edge: Edge, line_px: float, spans, asphal
     far = k <= -(line_px - reach)
     far_edge = np.argmax(np.where(far[None, :], gradient, -np.inf), axis=1)
     width = k[steepest] - k[far_edge]
-    far_seen = usable_at(ground, base - line_px * edge.o[None, :])
+    far_seen = frame.usable_at(base - line_px * edge.o[None, :])
     whole = (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
     if np.isfinite(asphalt):
         outer = profile[:, -1]
