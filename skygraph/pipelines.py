@@ -36,10 +36,6 @@ _EXPORTS: dict[str, str] = {
     "BatchOutcome": "skygraph.paving.batch",
     "run_batch": "skygraph.paving.batch",
     "prepare_flight": "skygraph.paving.batch",
-    # demo: simulate, track with every method, evaluate, report (skygraph demo)
-    "DemoRequest": "skygraph.paving.demo",
-    "DemoOutcome": "skygraph.paving.demo",
-    "run_demo": "skygraph.paving.demo",
     # simulate: a flight rendered with exact ground truth, one request per scenario (skygraph simulate)
     "PavingSimulationRequest": "skygraph.paving.simulate",
     "PavingSimulationOutcome": "skygraph.paving.simulate",

@@ -112,7 +112,7 @@ class TrackRequest:
         """The `skygraph track` arguments of this request: the files, the method, and the
         other options not at their default (for display: batch.json shows the command that
         reproduces a flight)."""
-        argv = [str(self.video), "--camera", str(self.camera), "--site", str(self.site), "--out", str(self.out)]
+        argv = [str(self.video), "--camera", str(self.camera), "--site", str(self.site)]
         defaults = {f.name: f.default for f in fields(self)}
         for name, (option, kind) in OPTIONS.items():
             value = getattr(self, name)
@@ -125,8 +125,8 @@ class TrackRequest:
             elif kind == "utc":
                 argv += [option, _iso_utc(value)]
             else:
-                argv += [option, f"{value:g}" if kind == "float" else str(value)]
-        return argv
+                argv += [option, str(value)]
+        return argv + ["--out", str(self.out)]
 
 
 LAYOUT_FIELDS = ("video", "camera", "site", "out")
