@@ -137,6 +137,7 @@ def build_fixtures(root: Path) -> Fixtures:
     import cv2
 
     from skygraph.datasets.gps import load_nmea, write_gps_csv
+    from skygraph.pipelines import TrackRequest, run_track
 
     root.mkdir(parents=True, exist_ok=True)
     flight = root / "flight"
@@ -144,10 +145,8 @@ def build_fixtures(root: Path) -> Fixtures:
     if answer.exit_code != 0:
         raise RuntimeError(f"simulate failed: {answer.stderr}")
     tracked = root / "tracked"
-    answer = run_cli(["track", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--site",
-                      str(flight / "site.yaml"), "--out", str(tracked), "--no-report", "--method", "pnp"])
-    if answer.exit_code != 0:
-        raise RuntimeError(f"track failed: {answer.stderr}")
+    run_track(TrackRequest(video=flight / "video.mp4", camera=flight / "camera.yaml", site=flight / "site.yaml",
+                           out=tracked, method="pnp", report=False))
     gps_csv = root / "roller1.csv"
     write_gps_csv(gps_csv, load_nmea(flight / "gps" / "roller1.nmea"))
     avi = root / "flight.avi"
@@ -165,10 +164,8 @@ def build_fixtures(root: Path) -> Fixtures:
     writer.release()
     capture.release()
     tracked_avi = root / "tracked_avi"
-    answer = run_cli(["track", str(avi), "--camera", str(flight / "camera.yaml"), "--site",
-                      str(flight / "site.yaml"), "--out", str(tracked_avi), "--no-report", "--method", "pnp"])
-    if answer.exit_code != 0:
-        raise RuntimeError(f"track of the AVI failed: {answer.stderr}")
+    run_track(TrackRequest(video=avi, camera=flight / "camera.yaml", site=flight / "site.yaml", out=tracked_avi,
+                           method="pnp", report=False))
     return Fixtures(root, flight, tracked, gps_csv, avi, frame_png, tracked_avi)
 
 

@@ -59,13 +59,13 @@ print(json.dumps({"code": done.returncode, "peak_kib": peak_kib, "wall_s": wall,
 sys.stderr.write(done.stderr[-2000:])
 """
 
-#: `skygraph track` in-process, with the resident set's high-water mark (VmHWM,
-#: MiB) read at the end of pass 1, after the solve and after the log: where it grows.
+#: `skygraph track`'s pipeline (run_track) in-process, with the resident set's high-water
+#: mark (VmHWM, MiB) read at the end of pass 1, after the solve and after the log: where it grows.
 _STAGES = """
 import json, re, sys
 from pathlib import Path
 import skygraph.paving.track as track
-from skygraph.cli import main
+from skygraph.pipelines import TrackRequest, run_track
 
 def high_water_mib():
     return int(re.search(r"VmHWM:\\s+(\\d+)", Path("/proc/self/status").read_text()).group(1)) // 1024
@@ -84,9 +84,11 @@ def log_run(*args, **kwargs):
     marks["after_log"] = high_water_mib()
 
 track.solve_run, track.log_run = solve_run, log_run
-code = main(sys.argv[1:])
+video, flight, out, method = sys.argv[1], Path(sys.argv[2]), sys.argv[3], sys.argv[4]
+run_track(TrackRequest(video=video, camera=flight / "camera.yaml", site=flight / "site.yaml", out=out,
+                       method=method, report=False))
 marks["end"] = high_water_mib()
-print(json.dumps(marks) if code == 0 else "")
+print(json.dumps(marks))
 """
 
 
@@ -122,8 +124,7 @@ def make_flights(scratch: Path, short: int, long: int, width: int) -> tuple[Path
 
 
 def track_argv(video: Path, flight: Path, out: Path, method: str) -> list[str]:
-    return [sys.executable, "-c", _STAGES, "track", str(video), "--camera", str(flight / "camera.yaml"), "--site",
-            str(flight / "site.yaml"), "--method", method, "--no-report", "--out", str(out)]
+    return [sys.executable, "-c", _STAGES, str(video), str(flight), str(out), method]
 
 
 def frames_read(out: Path) -> int:
@@ -174,7 +175,7 @@ _TRACE = """
 import json, sys, tracemalloc
 from pathlib import Path
 import skygraph.paving.track as track
-from skygraph.cli import main
+from skygraph.pipelines import TrackRequest, run_track
 
 video, flight, out = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
 taken = {}
@@ -186,8 +187,8 @@ def at_end_of_pass_1(*args, **kwargs):
 
 track.solve_run = at_end_of_pass_1
 tracemalloc.start(1)
-main(["track", video, "--camera", str(flight / "camera.yaml"), "--site", str(flight / "site.yaml"), "--method", "pnp",
-      "--no-report", "--out", out])
+run_track(TrackRequest(video=video, camera=flight / "camera.yaml", site=flight / "site.yaml", out=out, method="pnp",
+                       report=False))
 snapshot = taken["snapshot"].filter_traces([tracemalloc.Filter(False, tracemalloc.__file__)])
 snapshot.dump(out + ".trace")
 """
