@@ -18,6 +18,8 @@ from skygraph.cli import main
 from skygraph.config import save_camera, site_to_yaml
 from skygraph.outputs import read_camera_csv, read_target_csv
 
+pytestmark = pytest.mark.slow
+
 WIDTH, HEIGHT, FPS = 640, 480, 10.0
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 ALTITUDE_M = 8.0
@@ -211,3 +213,41 @@ def test_detector_params_written_by_opencv_are_used(flight, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_with_camera"] == 0
     assert summary["missing"]["camera"] == {"0 feature markers in view, need 4": 2}
+
+
+def test_run_track_writes_the_files_the_command_writes(flight, tmp_path):
+    from skygraph.pipelines import TrackRequest, run_track
+
+    cli, api = tmp_path / "cli", tmp_path / "api"
+    assert _track(flight, cli, "--method", "filter", "--rts", "--no-report") == 0
+    outcome = run_track(TrackRequest(video=flight / "video.mp4", camera=flight / "camera.yaml",
+                                     site=flight / "site.yaml", out=api, method="filter", rts=True, report=False))
+    names = sorted(p.name for p in cli.iterdir())
+    assert sorted(p.name for p in api.iterdir()) == names
+    assert sorted(p.name for p in outcome.written) == names and all(p.parent == api for p in outcome.written)
+    for name in names:
+        if name.endswith((".csv", ".tum")):
+            assert (api / name).read_bytes() == (cli / name).read_bytes(), name
+    assert outcome.summary == json.loads((api / "summary.json").read_text())
+    assert not outcome.partial and outcome.report is None
+    assert outcome.status_line.startswith(f"tracked {N_FRAMES} frames with filter_rts (")
+    # The frame with three feature markers has no camera: the one warning, kept in the outcome.
+    assert outcome.warnings == (f"no camera estimate in 1 of {N_FRAMES} frames: 1 with too few feature markers "
+                                f"in view",)
+
+
+def test_an_interrupted_run_track_returns_its_partial_outcome(flight, tmp_path, monkeypatch):
+    from skygraph.pipelines import TrackRequest, run_track
+
+    real = skygraph.paving.track.estimate_frame
+
+    def interrupt_at_frame_4(detections, *args, **kwargs):
+        if detections.frame == 4:
+            raise KeyboardInterrupt
+        return real(detections, *args, **kwargs)
+
+    monkeypatch.setattr(skygraph.paving.track, "estimate_frame", interrupt_at_frame_4)
+    outcome = run_track(TrackRequest(video=flight / "video.mp4", camera=flight / "camera.yaml",
+                                     site=flight / "site.yaml", out=tmp_path / "partial", method="pnp",
+                                     report=False))
+    assert outcome.partial and outcome.summary["partial"] is True and outcome.summary["frames_read"] == 4
