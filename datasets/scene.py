@@ -12,8 +12,9 @@ the marker image's right and y to its top, z out of the printed face; corner
 (+s/2, -s/2), (-s/2, -s/2). A marker lying flat with yaw 0 has x east and y
 north, so seen from above it looks upright in an image whose top points north.
 
-No frontend/skygraph types here (datasets imports neither); the pixel-centre
-convention is OpenCV's, the same as skygraph.frontend.types.CameraModel.
+No frontend or pipeline types here (datasets imports neither, only the leaf
+skygraph.common); the pixel-centre convention is OpenCV's, the same as
+skygraph.frontend.types.CameraModel.
 """
 
 from __future__ import annotations
@@ -26,15 +27,7 @@ from typing import Callable, Protocol
 import cv2
 import numpy as np
 
-
-def _frozen(value, shape: tuple[int | None, ...], name: str) -> np.ndarray:
-    array = np.array(value, dtype=np.float64)
-    if array.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, array.shape)):
-        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name}: expected finite numbers")
-    array.setflags(write=False)
-    return array
+from skygraph.common import frozen_array
 
 
 # ---------------------------------------------------------------------------
@@ -102,8 +95,8 @@ class PinholeCamera:
     """OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...]."""
 
     def __post_init__(self):
-        object.__setattr__(self, "camera_matrix", _frozen(self.camera_matrix, (3, 3), "camera_matrix"))
-        object.__setattr__(self, "dist_coeffs", _frozen(np.ravel(self.dist_coeffs), (None,), "dist_coeffs"))
+        object.__setattr__(self, "camera_matrix", frozen_array(self.camera_matrix, (3, 3), "camera_matrix"))
+        object.__setattr__(self, "dist_coeffs", frozen_array(np.ravel(self.dist_coeffs), (None,), "dist_coeffs"))
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"image size: expected positive, got {self.width_px}x{self.height_px}")
 
@@ -366,7 +359,7 @@ class Surface:
     """False: not drawn when seen from behind (box sides)."""
 
     def __post_init__(self):
-        object.__setattr__(self, "site_T_plane", _frozen(self.site_T_plane, (4, 4), f"{self.name}.site_T_plane"))
+        object.__setattr__(self, "site_T_plane", frozen_array(self.site_T_plane, (4, 4), f"{self.name}.site_T_plane"))
         if not (self.width_m > 0 and self.height_m > 0):
             raise ValueError(f"{self.name}: expected a positive size, got {self.width_m} x {self.height_m} m")
 

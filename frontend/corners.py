@@ -2,11 +2,10 @@
 
 cv2.cornerSubPix looks at a window around each corner. On a marker that
 window also holds the black border's inner edges and, on small markers, a good
-part of the bits, whose gradients pull the corner towards the marker's centre:
-on rendered flights 0.45 px inwards on 12 px markers, 0.18 on 17 px, 0.05-0.1
-on 25-70 px, more with blur; the markers look 1.5-5 % too small under 20 px,
-and a rigid-size marker model then reads every marker as farther away than
-it is (the smoother's camera 1.2 % too high on 17 px markers).
+part of the bits, whose gradients pull the corner towards the marker's centre,
+the more the smaller the marker and the stronger the blur. The marker then
+looks too small, and a rigid-size marker model reads every marker as farther
+away than it is (docs/methods.md compares the refinements).
 
 Here, as the AprilTag library's refine_edges does, each side is located along
 its middle (the 15 % next to each corner left out, where the other side's edge
@@ -37,8 +36,7 @@ inside as light outside) has centred the bands. Strips that fit much worse
 than the rest of their side (an occluder, a scratch) are dropped.
 
 Lens distortion curves the sides: given the camera, pixel positions are
-undistorted before the lines are fitted and the corners distorted back (on the
-simulator's lens at 960 px, 70 px markers: corner RMS 0.048 -> 0.004 px);
+undistorted before the lines are fitted and the corners distorted back;
 without it the lines are fitted in the image as given, which is exact for the
 small markers the bias matters most for.
 
@@ -50,8 +48,7 @@ Cost: the model and its derivatives are computed per pixel in single
 precision over arrays with the pixels last, their sums in double; only the
 band's pixels are taken from the image (row by row, in a linear stand-in for
 the lens with a bound on its error), and each marker stops iterating once
-settled. On 4K paving frames that is 1.6 ms of CPU a marker where the first
-version of this module took 5.
+settled.
 """
 
 from __future__ import annotations
@@ -76,8 +73,8 @@ MAX_STRIPS = 24
 #: Levenberg-Marquardt iterations at most; strips that fit badly are dropped
 #: before iterations REWEIGHT_AT (twice: once the worst are gone, those they
 #: hid stand out). After the last reweighting a marker whose step moved no
-#: line by more than SETTLED_PX is done (on 4K flights nearly all are after one
-#: step: the last iteration moved corners by under 3e-5 px).
+#: line by more than SETTLED_PX is done (on sharp markers nearly all are after
+#: one step).
 ITERATIONS = 7
 REWEIGHT_AT = (2, 4)
 SETTLED_PX = 1e-3
@@ -125,9 +122,9 @@ def refine_markers_on_edges(gray: np.ndarray, corners_px: Sequence[np.ndarray] |
     convention, good to about a cell; `cells_across`: marker cells across the
     black border's outer edge (bits + 2 border cells, e.g. 8 for 6x6 ArUco);
     `camera`: when given, sides are fitted as straight lines in the
-    undistorted image. All markers of an image are fitted together: a call
-    costs ~3 ms of CPU and ~1.5 ms more per 4K marker, so one call a frame;
-    each marker's corners are its own (within 1e-6 px however they are grouped).
+    undistorted image. All markers of an image are fitted together (a call has
+    a cost of its own besides each marker's, so make one call a frame); each
+    marker's corners are its own (within 1e-6 px however they are grouped).
     """
     image = np.asarray(gray)
     if image.ndim != 2:
@@ -169,8 +166,8 @@ class _Lenses:
     """Undistortion near each of m markers as a cubic polynomial in the pixel
     position, fitted to exactly undistorted points on a 5x5 grid over the
     marker (the distortion is smooth: within 1e-4 px there on the simulator's
-    lens), and exact distortion back. One OpenCV call for all markers: per
-    marker, the calls' own overhead was most of the refinement's lens cost."""
+    lens), and exact distortion back. One OpenCV call for all markers: a call
+    per marker would cost more in overhead than in work."""
 
     def __init__(self, camera: CameraModel, corners: np.ndarray):
         self.K = np.asarray(camera.camera_matrix, dtype=np.float64)

@@ -7,10 +7,8 @@ moving equipment masked out.
 
 A keyframe paired with many frames need not be searched again each time:
 `ground_features(image, mask, config)` once, then `features_a=` (and, for
-SIFT, `features_b=`) in each call. Measured on 2 shared cores, 960x540:
-SIFT detection ~180 ms a frame, a whole SIFT homography 0.35 s (0.2 s with
-one side's features given), KLT 25-40 ms; from 3840x2160 frames 0.16-0.3 s
-(SIFT) and 0.06-0.1 s (KLT), the downscale included.
+SIFT, `features_b=`) in each call. SIFT copes with larger motion between the
+two frames; KLT is several times cheaper and suits neighbouring frames.
 
 A pure function of two images: which frames to pair (keyframes) is the
 pipeline's choice. Steps:
@@ -43,6 +41,7 @@ from typing import Collection, Iterable
 import cv2
 import numpy as np
 
+from skygraph.common import gray_image
 from skygraph.frontend.types import CameraModel, HomographyObservation, MarkerDetection
 from skygraph.frontend.undistort import undistort_px
 
@@ -155,7 +154,7 @@ def ground_features(image: np.ndarray, mask: np.ndarray | None = None,
                     config: HomographyConfig = HomographyConfig()) -> GroundFeatures:
     """A frame's SIFT keypoints and descriptors (or KLT corners) at the working
     resolution, masked as `ground_homography` would."""
-    gray = _gray(image, "image")
+    gray = gray_image(image, "image")
     return _features(gray, _mask(mask, gray.shape, "mask"), config)
 
 
@@ -202,7 +201,7 @@ def ground_homography(
     `ground_features` with the same config and mask, to skip the search (KLT
     uses only frame a's). Bad arguments raise ValueError; too little shared
     ground is a HomographyFailure."""
-    gray_a, gray_b = _gray(image_a, "image_a"), _gray(image_b, "image_b")
+    gray_a, gray_b = gray_image(image_a, "image_a"), gray_image(image_b, "image_b")
     if gray_a.shape != gray_b.shape:
         raise ValueError(f"image_b: expected the size of image_a {gray_a.shape[::-1]}, got {gray_b.shape[::-1]}")
     height, width = gray_a.shape
@@ -391,19 +390,6 @@ def _resize(image: np.ndarray, scale: float, interpolation: int) -> np.ndarray:
         return image
     height, width = image.shape[:2]
     return cv2.resize(image, (max(1, round(width * scale)), max(1, round(height * scale))), interpolation=interpolation)
-
-
-def _gray(image: np.ndarray, name: str) -> np.ndarray:
-    array = np.asarray(image)
-    if array.dtype != np.uint8:
-        raise ValueError(f"{name}: expected 8-bit pixels (uint8), got {array.dtype}")
-    if array.ndim == 3 and array.shape[2] == 1:
-        array = array[:, :, 0]
-    if array.ndim == 2:
-        return np.ascontiguousarray(array)
-    if array.ndim == 3 and array.shape[2] in (3, 4):
-        return cv2.cvtColor(array, cv2.COLOR_BGR2GRAY if array.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    raise ValueError(f"{name}: expected height x width (gray) or height x width x 3 (BGR), got shape {array.shape}")
 
 
 def _mask(mask, shape, name: str) -> np.ndarray | None:

@@ -8,13 +8,12 @@ them:
 
 - `opencv`: cv2.aruco.ArucoDetector, tuned by DetectorParameters names, its
   corners by default from the sides' edges (skygraph.frontend.corners: unbiased where
-  cornerSubPix pulls them 0.1-0.5 px inwards).
+  cornerSubPix pulls them inwards).
 - `apriltag`: the AprilTag 3 C library through pupil-apriltags, the default for
-  the AprilTag families it has (16h5, 25h9, 36h11). On the apriltag library's
-  own regression photos it finds all 47 reference tags, corners within 0.31 px
-  of the reference (RMS 0.04 px), where OpenCV's defaults find 36 with corners
-  1-3 px off and CORNER_REFINE_APRILTAG finds 25. It costs ~0.28 s a 4K frame at
-  full resolution (aprilTagQuadDecimate: 2 trades tags for speed).
+  the AprilTag families it has (16h5, 25h9, 36h11): on the apriltag library's
+  own regression photos it finds every reference tag (tests/test_markers.py),
+  more than OpenCV's decoder of the same families. It runs at full resolution;
+  aprilTagQuadDecimate: 2 trades tags for speed.
 """
 
 from __future__ import annotations
@@ -31,6 +30,7 @@ from typing import Any, Collection, Mapping
 import cv2
 import numpy as np
 
+from skygraph.common import gray_image
 from skygraph.frontend.corners import refine_markers_on_edges
 from skygraph.frontend.dictionaries import apriltag_family, load_dictionary
 from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection
@@ -41,7 +41,7 @@ CORNER_REFINE_EDGES = 100
 
 REFINE_METHODS: dict[str, int] = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
-    # SUBPIX pulls corners 0.1-0.5 px towards the marker centre (see skygraph.frontend.corners).
+    # SUBPIX pulls corners towards the marker centre (see skygraph.frontend.corners).
     "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
     # CONTOUR fits lines to the contour pixels, which lie inside the black
     # border: corners come out ~0.8 px towards the marker centre.
@@ -62,18 +62,12 @@ PARAMETER_TYPES: dict[str, type] = {
 }
 
 #: Where we depart from OpenCV's defaults. Corners from the sides' edges
-#: (skygraph.frontend.corners): on rendered 12-70 px markers, clean or with noise, blur,
-#: motion blur and JPEG, the corners' mean inward offset is within 0.01 px
-#: (0.02 under 1.2 px of lens blur) and their RMS 0.01-0.06 px, where SUBPIX
-#: leaves them 0.05-0.7 px inwards (RMS 0.2-0.9 px); on the five real ChArUco
-#: photos the board-fit residual is 0.40-0.59 px (SUBPIX 0.64-0.76 px); the
-#: smoother on a 960 px paving flight: camera 1.6 cm off instead of 22 cm.
-#: For SUBPIX, when asked for: OpenCV caps its window at 0.3 module widths,
-#: which on markers under ~40 px leaves a window too small to move; 0.75 module
-#: widths gives the lowest board-fit residual on those photos (0.64-0.76 px
-#: vs 0.79-0.96 px at 0.3), at a cost on small tags packed on the apriltag
-#: photos' cubes: median corner error 1.01 -> 0.80 px but the worst
-#: 3.3 -> 4.7 px, as windows reach the next edge.
+#: (skygraph.frontend.corners), not pulled towards the marker's centre as
+#: SUBPIX's and CONTOUR's are (docs/methods.md). For SUBPIX, when asked for: OpenCV
+#: caps its window at 0.3 module widths, which on markers under ~40 px leaves a
+#: window too small to move; 0.75 module widths fits real ChArUco photos best,
+#: at a cost on small tags packed close together, where windows reach the next
+#: edge.
 DEFAULT_OVERRIDES: Mapping[str, Any] = MappingProxyType({
     "cornerRefinementMethod": CORNER_REFINE_EDGES,
     "relativeCornerRefinmentWinSize": 0.75,
@@ -188,7 +182,7 @@ class MarkerDetector:
 
     def decode(self, image: np.ndarray) -> tuple[MarkerDetection, ...]:
         """Every marker decoded in the image, repeated and unknown ids included."""
-        gray = _gray(image)
+        gray = gray_image(image)
         area = float(gray.shape[0] * gray.shape[1])
         found = [MarkerDetection(marker_id, corners) for marker_id, corners in self._impl.find(gray)]
         return tuple(MarkerDetection(m.marker_id, m.corners_px, m.area_px / area) for m in found)
@@ -205,19 +199,6 @@ class MarkerDetector:
         rejected = sorted({m.marker_id for m in decoded} - {m.marker_id for m in accepted})
         accepted.sort(key=lambda m: m.marker_id)
         return FrameDetections(int(frame), int(stamp_ns), tuple(accepted), tuple(rejected))
-
-
-def _gray(image: np.ndarray) -> np.ndarray:
-    array = np.asarray(image)
-    if array.dtype != np.uint8:
-        raise ValueError(f"image: expected 8-bit pixels (uint8), got {array.dtype}")
-    if array.ndim == 3 and array.shape[2] == 1:
-        array = array[:, :, 0]
-    if array.ndim == 2:
-        return np.ascontiguousarray(array)
-    if array.ndim == 3 and array.shape[2] in (3, 4):
-        return cv2.cvtColor(array, cv2.COLOR_BGR2GRAY if array.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    raise ValueError(f"image: expected height x width (gray) or height x width x 3 (BGR), got shape {array.shape}")
 
 
 class _OpenCVBackend:

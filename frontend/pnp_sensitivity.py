@@ -17,8 +17,8 @@ pose). The re-solve is OpenCV's virtual-visual-servoing refinement with a full
 Gauss-Newton step (VVSlambda 1), which lands within 1e-10 rad of the optimum in
 one call; OpenCV's LM refinement stops a few micro-radians short, a per-cent of
 a centimetre step. A Gauss-Newton closed form, -(A'A)^-1 A'B, is no substitute
-either: it leaves out the curvature of the residuals (3 px on a pose seen from
-20 m: 7 % of J on a synthetic frame).
+either: it leaves out the curvature of the residuals, a few pixels on a pose
+seen from 20 m, enough to misstate J.
 
 The same re-solves give the misfit's sensitivity: PnP on M markers leaves 2M - 6
 residual directions no pose can absorb, and the survey's errors show in them
@@ -182,7 +182,7 @@ def pose_survey_sensitivity(
     """How `camera_estimate` (skygraph.frontend.pnp.estimate_camera of this frame) and its
     reprojection misfit move with the surveyed positions of the markers it used,
     and, with `intrinsics`, with the calibration's INTRINSICS (12 more re-solves,
-    each on re-undistorted points: about 8x the cost). Raises ValueError when the
+    each on re-undistorted points: several times the cost). Raises ValueError when the
     estimate is not ok, is another frame's, or a re-solve fails."""
     if not camera_estimate.ok:
         raise ValueError(f"frame {detections.frame}: expected a camera estimate, got {camera_estimate.status}")

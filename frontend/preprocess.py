@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from skygraph.common import gray_image
 from skygraph.frontend.types import CameraModel
 
 THRESHOLDS = ("adaptive", "otsu")
@@ -212,7 +213,7 @@ def preprocess(image: np.ndarray, gsd_m: float, config: PreprocessConfig = Prepr
     (Nx2 working pixels) to mask out, grown by config.exclude_margin_m."""
     if not (gsd_m > 0 and np.isfinite(gsd_m)):
         raise ValueError(f"gsd_m: expected a positive ground sampling distance, got {gsd_m}")
-    gray = _gray(image)
+    gray = gray_image(image)
     height, width = gray.shape
     if valid is None:
         usable = np.full((height, width), 255, np.uint8)
@@ -249,16 +250,3 @@ def preprocess(image: np.ndarray, gsd_m: float, config: PreprocessConfig = Prepr
         binary = np.where(enhanced > level, 255, 0).astype(np.uint8)
     binary = cv2.bitwise_and(binary, usable)
     return Preprocessed(smooth, enhanced, binary, usable, float(gsd_m))
-
-
-def _gray(image: np.ndarray) -> np.ndarray:
-    array = np.asarray(image)
-    if array.dtype != np.uint8:
-        raise ValueError(f"image: expected 8-bit pixels (uint8), got {array.dtype}")
-    if array.ndim == 3 and array.shape[2] == 1:
-        array = array[:, :, 0]
-    if array.ndim == 2:
-        return np.ascontiguousarray(array)
-    if array.ndim == 3 and array.shape[2] in (3, 4):
-        return cv2.cvtColor(array, cv2.COLOR_BGR2GRAY if array.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    raise ValueError(f"image: expected height x width (gray) or height x width x 3 (BGR), got shape {array.shape}")

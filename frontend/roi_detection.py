@@ -44,6 +44,7 @@ from typing import Callable, Collection, Iterable
 import cv2
 import numpy as np
 
+from skygraph.common import gray_image
 from skygraph.frontend.corners import refine_markers_on_edges
 from skygraph.frontend.markers import CORNER_REFINE_EDGES, DetectorConfig, MarkerDetector
 from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection
@@ -209,9 +210,8 @@ class RoiDetector:
         # that a marker on the limit is not lost to the downscale (the full-resolution pass applies it).
         self._coarse_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         self._coarse_params.minMarkerPerimeterRate = params.minMarkerPerimeterRate / 2
-        # The coarse search keeps all of OpenCV's adaptive-threshold windows: one window
-        # (the middle, 13 px) cost 40 % as much on a 4K flight with the same markers, but
-        # lost a 16 px marker of a 640 px flight in every frame until the next search.
+        # The coarse search keeps all of OpenCV's adaptive-threshold windows: a single
+        # window is cheaper, but misses small markers until the next whole-frame search.
         self._tracks: dict[int, list[_Sighting]] = {}
         self._last_search: int | None = None
         self._frames = self._searches = self._on_missing = self._regions = 0
@@ -244,7 +244,7 @@ class RoiDetector:
         known = None if known_ids is None else frozenset(int(i) for i in known_ids)
         if self.full_frame.backend != "opencv":
             return RoiSearch(int(frame), int(stamp_ns), (), known, None,
-                             self.full_frame.detect(_gray(image), frame, stamp_ns, known_ids))
+                             self.full_frame.detect(gray_image(image), frame, stamp_ns, known_ids))
         gray = _GrayPixels(image)
         height, width = gray.shape
         self._frames += 1
@@ -421,10 +421,10 @@ def _area_px(corners: np.ndarray) -> float:
 class _GrayPixels:
     """The grey levels of one frame, converted from BGR only where they are read.
 
-    Between whole-frame searches a frame's regions cover 1-5 % of it: converting only
-    them (and the neighbourhoods of the markers found, for the edge refinement) saves
-    the 4K frame's colour conversion, 4-7 ms of CPU, on four frames of five. A pixel's
-    grey level is the same whichever box it is converted in."""
+    Between whole-frame searches a frame's regions cover a few per cent of it:
+    converting only them (and the neighbourhoods of the markers found, for the edge
+    refinement) saves most of the frame's colour conversion. A pixel's grey level is
+    the same whichever box it is converted in."""
 
     def __init__(self, image: np.ndarray):
         self._source = np.asarray(image)
@@ -443,7 +443,7 @@ class _GrayPixels:
     def whole(self) -> np.ndarray:
         """The whole frame's grey levels."""
         if self._whole is None:
-            self._whole = _gray(self._source)
+            self._whole = gray_image(self._source)
         return self._whole
 
     def crop(self, region: Region) -> np.ndarray:
@@ -451,7 +451,7 @@ class _GrayPixels:
         calls must not overlap."""
         if self._whole is not None:
             return self._whole[region.y0:region.y1, region.x0:region.x1]
-        grey = _gray(self._source[region.y0:region.y1, region.x0:region.x1])
+        grey = gray_image(self._source[region.y0:region.y1, region.x0:region.x1])
         if self._canvas is None:
             self._canvas = np.empty(self.shape, np.uint8)
         self._canvas[region.y0:region.y1, region.x0:region.x1] = grey
@@ -475,16 +475,3 @@ class _GrayPixels:
 
 def _inside(region: Region, other: Region) -> bool:
     return other.x0 <= region.x0 and other.y0 <= region.y0 and region.x1 <= other.x1 and region.y1 <= other.y1
-
-
-def _gray(image: np.ndarray) -> np.ndarray:
-    array = np.asarray(image)
-    if array.dtype != np.uint8:
-        raise ValueError(f"image: expected 8-bit pixels (uint8), got {array.dtype}")
-    if array.ndim == 3 and array.shape[2] == 1:
-        array = array[:, :, 0]
-    if array.ndim == 2:
-        return array
-    if array.ndim == 3 and array.shape[2] in (3, 4):
-        return cv2.cvtColor(array, cv2.COLOR_BGR2GRAY if array.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
-    raise ValueError(f"image: expected height x width (gray) or height x width x 3 (BGR), got shape {array.shape}")
