@@ -7,7 +7,7 @@
    - bearing_range (chosen): GenericProjectionFactorCal3DS2 on a site corner
      point + BearingRangeFactor3D tying it to the marker pose;
    - reference_frame: the same, tied by ReferenceFrameFactorPoint3Pose3 to a
-     shared local-corner variable (what the ticket suggested);
+     shared local-corner variable;
    - planar_projection: PlanarProjectionFactor3 (inverse planar marker pose,
      camera as its offset, calibration variable), one factor per corner;
    - custom: a Python CustomFactor projecting site_T_marker * corner.

@@ -19,8 +19,8 @@ with a 2 % band. The disturbed runs add gusts, hover jitter, altitude wander and
 measurement noise over several seeds; they are measured against the commanded
 value with a 10 % band, as the 2 % band lies inside the jitter.
 
-The thesis's own figures could not be found in the stored sources searched
-(see THESIS_NOTE); they are written as null, never guessed.
+The thesis's own figures are not stored here: the JSON holds null for them
+(see THESIS_NOTE), and docs/papers.md quotes them beside ours.
 
     .venv/bin/python scripts/controller_steps.py [--out results] [--quick]
 """

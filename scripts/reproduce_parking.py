@@ -19,7 +19,8 @@ the judging of every distance row against the truth) and scripts/fit_perimeter_l
   own errors), and for the smoother without any compensation; the Table 3.1 bins
   (MAE, MAE + 1 sigma, RMS, ARE) of all three beside the thesis's.
 - Table 3.2: the controller step responses of results/controller_steps.json
-  (scripts/controller_steps.py) beside the thesis's, which were not found.
+  (scripts/controller_steps.py) beside the thesis's (null here; docs/papers.md
+  quotes them).
 
 Flights and park runs compare_parking already finished (its scratch, the same
 command lines) are read from there, never written; the others are run here.

@@ -28,8 +28,9 @@ Parts:
 - advice: hover against follow (pooled over altitudes), and markers on two axes
   against five on one line (one side of the road) at the top altitude.
 
-The paper's own numbers (its Table 1, figures and regression) were not found in
-the library; PAPER holds null for each with the note saying so.
+The paper's own numbers (its Table 1, figures and regression) are not stored
+here: PAPER holds null for each, with a note; docs/papers.md quotes the
+published Table 1 beside ours.
 
 Writes --out (results/reproduce_paving.json) and PNGs beside it
 (results/reproduce_paving_*.png).
