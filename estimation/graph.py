@@ -349,8 +349,10 @@ def ray_plane(site_T_cam: gtsam.Pose3, ideal_xy: np.ndarray, plane_z_m: float) -
     return origin + s[:, None] * directions
 
 
-def _yaw_from_corners(site_corners: np.ndarray) -> float:
-    """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
+def yaw_from_corners(site_corners: np.ndarray) -> float:
+    """The yaw of a marker from its four corners in the site frame (4x3, OpenCV's
+    corner order): its x axis (corner 0 -> 1, and 3 -> 2) from east,
+    counter-clockwise, radians."""
     x_axis = (site_corners[1] - site_corners[0]) + (site_corners[2] - site_corners[3])
     return float(np.arctan2(x_axis[1], x_axis[0]))
 
@@ -474,7 +476,7 @@ def _feature_yaws(problem: Problem, by_frame, cameras) -> dict[int, float]:
             z = problem.site.feature_markers[o.marker_index].site_t_marker[2]
             corners = ray_plane(cameras[frame], o.ideal_xy, z)
             if corners is not None:
-                samples.setdefault(o.marker_index, []).append(_yaw_from_corners(corners))
+                samples.setdefault(o.marker_index, []).append(yaw_from_corners(corners))
     return {m: _circular_mean(v) for m, v in samples.items()}
 
 
@@ -519,18 +521,19 @@ def _carry_along_homographies(problem: Problem, cameras: dict[int, gtsam.Pose3],
                 continue
             if not (a_known or b_known):
                 continue
-            pose = _resect_from_pairs(pairs, cameras[pairs.frame_a if a_known else pairs.frame_b], a_known, plane_z)
+            pose = resect_from_pairs(pairs, cameras[pairs.frame_a if a_known else pairs.frame_b], a_known, plane_z)
             pending.remove(pairs)
             if pose is not None:
                 cameras[pairs.frame_b if a_known else pairs.frame_a] = pose
                 changed = True
 
 
-def _resect_from_pairs(pairs: ground.GroundPairs, site_T_cam_known: gtsam.Pose3, known_is_a: bool,
+def resect_from_pairs(pairs: ground.GroundPairs, site_T_cam_known: gtsam.Pose3, known_is_a: bool,
                        plane_z: float) -> gtsam.Pose3 | None:
-    """The other frame's camera: the known frame's rays meet the ground, and the
-    plane-to-image homography of those points gives the pose. None when fewer
-    than four rays meet it."""
+    """site_T_cam of the other frame of a ground homography's pairs (frame b when
+    `known_is_a`), from the known frame's camera: its rays meet the ground plane
+    z = plane_z, and the plane-to-image homography of those points in the other
+    frame gives the pose. None when fewer than four rays meet the plane."""
     known, other = (pairs.ideal_a, pairs.ideal_b) if known_is_a else (pairs.ideal_b, pairs.ideal_a)
     hits = [ray_plane(site_T_cam_known, known[j : j + 1], plane_z) for j in range(len(known))]
     ok = [j for j, hit in enumerate(hits) if hit is not None]
@@ -539,9 +542,10 @@ def _resect_from_pairs(pairs: ground.GroundPairs, site_T_cam_known: gtsam.Pose3,
     return _homography_camera(np.array([hits[j][0, :2] for j in ok]), other[ok], plane_z)
 
 
-def _ground_landmark_guesses(pairs: ground.GroundPairs, cameras: Mapping[int, gtsam.Pose3], plane_z: float) -> np.ndarray:
-    """Nx3: frame a's rays meet the ground (frame b's where a's miss, the point
-    below camera a where both do)."""
+def ground_landmark_guesses(pairs: ground.GroundPairs, cameras: Mapping[int, gtsam.Pose3], plane_z: float) -> np.ndarray:
+    """A site point (N x 3) for each of a ground homography's N point pairs: where
+    frame a's ray meets the plane z = plane_z (frame b's where a's misses, the
+    point below camera a where both do); `cameras` holds both frames' site_T_cam."""
     guesses = np.empty((len(pairs.ideal_a), 3))
     for j in range(len(pairs.ideal_a)):
         hit = ray_plane(cameras[pairs.frame_a], pairs.ideal_a[j : j + 1], plane_z)
@@ -600,7 +604,7 @@ def initial_values(problem: Problem, given: Mapping[int, np.ndarray] | None, opt
                     values.insert(keys.target_corner_key(t, o.frame, k), poses[o.frame].transformFrom(corner))
 
     for pairs in problem.ground:
-        for key, point in zip(pairs.landmark_keys(), _ground_landmark_guesses(pairs, cameras, options.ground_plane_z_m)):
+        for key, point in zip(pairs.landmark_keys(), ground_landmark_guesses(pairs, cameras, options.ground_plane_z_m)):
             values.insert(key, point)
     for index, bias in gps.initial_biases(problem.camera_fixes, cameras).items():
         values.insert(keys.camera_gps_bias_key(index), bias)
@@ -619,7 +623,7 @@ def _initial_target_poses(problem: Problem, t: int, frames: Sequence[int], camer
     if seen_by:
         site_T_cam = np.array([cameras[o.frame].matrix() for o in seen_by])
         corners, hit = _rays_on_plane(site_T_cam, np.array([o.ideal_xy for o in seen_by]), target.marker_height_m)
-        # _yaw_from_corners of every sighting at once.
+        # yaw_from_corners of every sighting at once.
         x_axis = (corners[:, 1] - corners[:, 0]) + (corners[:, 2] - corners[:, 3])
         yaw = np.arctan2(x_axis[:, 1], x_axis[:, 0])
         centre = corners.mean(axis=1)

@@ -61,6 +61,7 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
+from skygraph.common import frozen_array
 from skygraph.frontend.types import TARGET_KINDS, CameraModel
 
 MOTION_DIM = 4
@@ -308,12 +309,6 @@ def intrinsics_prior_std(camera: CameraModel) -> tuple[float, ...]:
     order (fx, fy, cx, cy px; k1, k2): 1 % of f, 1 % of the width for the principal
     point, 0.02 for k1 and k2, as the smoother's intrinsics prior (skygraph.estimation.noise)."""
     return (0.01 * camera.fx, 0.01 * camera.fy, 0.01 * camera.width_px, 0.01 * camera.width_px, 0.02, 0.02)
-
-
-def _readonly(value, dtype=np.float64) -> np.ndarray:
-    array = np.array(value, dtype=dtype)
-    array.setflags(write=False)
-    return array
 
 
 @dataclass(frozen=True)
@@ -590,12 +585,17 @@ def _result(kind, frame, t, status, segment, state, state_cov, transition, proce
     cov[:, :2, :2] = state_cov[:, :2, :2]
     cov[:, 2, 2] = z_var
     cov[segment < 0] = np.nan
+
+    # NaN marks what a row does not have (a lost frame's state): read-only, not checked finite.
+    def frozen(value, dtype=np.float64):
+        return frozen_array(value, dtype=dtype, finite=False)
+
     return FilterResult(
-        kind=kind, frame=_readonly(frame, np.int64), t_s=_readonly(t), status=status,
-        segment=_readonly(segment, np.int64), site_t_target=_readonly(position), cov_site_t_target=_readonly(cov),
-        velocity_mps=_readonly(state[:, 2:MOTION_DIM] if m else np.zeros((0, 2))), nis=_readonly(nis),
-        state=_readonly(state), state_cov=_readonly(state_cov), transition=_readonly(transition),
-        process_cov=_readonly(process_cov), z_var_m2=_readonly(z_var), gate_nis=gate_nis,
+        kind=kind, frame=frozen(frame, np.int64), t_s=frozen(t), status=status, segment=frozen(segment, np.int64),
+        site_t_target=frozen(position), cov_site_t_target=frozen(cov),
+        velocity_mps=frozen(state[:, 2:MOTION_DIM] if m else np.zeros((0, 2))), nis=frozen(nis),
+        state=frozen(state), state_cov=frozen(state_cov), transition=frozen(transition),
+        process_cov=frozen(process_cov), z_var_m2=frozen(z_var), gate_nis=gate_nis,
         survey_marker_ids=tuple(survey_ids), misfits_used=misfits_used, smoothed=smoothed,
     )
 

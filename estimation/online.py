@@ -50,7 +50,7 @@ linear factor on cameras a and b per homography, `_ground_marginal`: exact
 with relinearisation off, and no landmark for the solver to marginalise).
 Camera b, when it shows fewer than
 four known feature markers, starts from the homography of those points (graph's
-`_resect_from_pairs`) as well as from the prediction, each refined by
+`resect_from_pairs`) as well as from the prediction, each refined by
 Gauss-Newton on its markers and the pairs, the better kept. A homography whose
 frame a has no camera (nothing detected there, or marginalised) is left out
 and counted (`OnlineResult.homographies_unused`).
@@ -87,7 +87,7 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
-from skygraph.estimation import checks, factors, graph as graphs, keys, lm, noise
+from skygraph.estimation import checks, covariance, factors, graph as graphs, keys, lm, noise
 from skygraph.estimation import homography_factors as ground
 from skygraph.estimation.types import (
     CONVERGED,
@@ -390,7 +390,7 @@ class OnlineSmoother:
                 # is where it stays linearised); camera b's guess only serves the rays of a that miss the plane.
                 at = gtsam.Values()
                 at.insert(keys.camera_key(p.frame_a), pose_a)
-                for key, point in zip(p.landmark_keys(), graphs._ground_landmark_guesses(
+                for key, point in zip(p.landmark_keys(), graphs.ground_landmark_guesses(
                         p, {p.frame_a: pose_a, p.frame_b: starts[0]}, plane_z)):
                     fixed.insert(key, point)
                     at.insert(key, point)
@@ -399,7 +399,7 @@ class OnlineSmoother:
                 ground_graphs.append(_factors_on(landmarks, camera_key))
                 if len(known) < 4:
                     # Few markers: the prediction may be far off after a turn; the ground's own resection is not.
-                    resected = graphs._resect_from_pairs(p, pose_a, True, plane_z)
+                    resected = graphs.resect_from_pairs(p, pose_a, True, plane_z)
                     if resected is not None:
                         starts.append(resected)
                 stamps_s[keys.camera_key(p.frame_a)] = now_s
@@ -435,7 +435,7 @@ class OnlineSmoother:
                 continue
             marker = site.feature_markers[o.marker_index]
             corners = graphs.ray_plane(guess, o.ideal_xy, float(marker.site_t_marker[2]))
-            yaw = _yaw_from_corners(corners) if corners is not None else 0.0
+            yaw = graphs.yaw_from_corners(corners) if corners is not None else 0.0
             pose = factors.planar_pose(marker.site_t_marker, yaw)
             pose_key = keys.feature_key(o.marker_index)
             corner_keys = [keys.feature_corner_key(o.marker_index, k) for k in range(keys.CORNERS)]
@@ -525,7 +525,7 @@ class OnlineSmoother:
             for frame_key in (p.frame_a, p.frame_b):
                 cameras[frame_key] = self._solver.pose(keys.camera_key(frame_key))
                 estimate.insert(keys.camera_key(frame_key), cameras[frame_key])
-            on_a = graphs._ground_landmark_guesses(p, cameras, options.ground_plane_z_m)
+            on_a = graphs.ground_landmark_guesses(p, cameras, options.ground_plane_z_m)
             on_b = graphs.ray_plane(cameras[p.frame_b], p.ideal_b, options.ground_plane_z_m)
             for key, point in zip(p.landmark_keys(), on_a if on_b is None else 0.5 * (on_a + on_b)):
                 estimate.insert(key, point)
@@ -716,7 +716,7 @@ class OnlineSmoother:
             return None
         centre = corners.mean(axis=0)
         centre[2] = height_m
-        return factors.planar_pose(centre, _yaw_from_corners(corners))
+        return factors.planar_pose(centre, graphs.yaw_from_corners(corners))
 
     # ----------------------------------------------------------------------------------
     # Reading estimates back
@@ -762,7 +762,7 @@ class OnlineSmoother:
         key = keys.target_pose_key(t, frame)
         pose = self._solver.pose(key)
         cov6 = self._covariance(key, frame)
-        cov = None if cov6 is None else _translation_cov_site(pose, cov6)
+        cov = None if cov6 is None else covariance.translation_cov_site(pose, cov6)
         observed = any(o.is_target and o.marker_index == t and o.frame == frame for o in observations)
         state = TargetState(frame, stamp_ns, pose.translation(), factors.yaw_of(pose), cov, observed)
         self._tracks[t].states.append(state)
@@ -809,7 +809,7 @@ class OnlineSmoother:
             cov6 = self._covariance(key, self._last[0])
             marker = self.site.feature_markers[m]
             features.append(FeatureState(marker.marker_id, pose.translation(), factors.yaw_of(pose),
-                                         None if cov6 is None else _translation_cov_site(pose, cov6),
+                                         None if cov6 is None else covariance.translation_cov_site(pose, cov6),
                                          marker.site_t_marker, self._feature_frames.get(m, 0)))
         status, reason = CONVERGED, (f"{len(self._camera_states)} cameras, {self._updates} incremental updates "
                                      f"({'fixed lag %g s' % lag if lag is not None else 'full history'})")
@@ -914,17 +914,6 @@ def _factors_on(graph: gtsam.NonlinearFactorGraph, key: int) -> gtsam.NonlinearF
         if factor.keys()[0] == key:
             out.add(factor)
     return out
-
-
-def _yaw_from_corners(site_corners: np.ndarray) -> float:
-    """Marker x axis (corner 0 -> 1, and 3 -> 2) from east, counter-clockwise."""
-    x_axis = (site_corners[1] - site_corners[0]) + (site_corners[2] - site_corners[3])
-    return float(np.arctan2(x_axis[1], x_axis[0]))
-
-
-def _translation_cov_site(pose: gtsam.Pose3, cov6: np.ndarray) -> np.ndarray:
-    R = pose.rotation().matrix()
-    return R @ cov6[3:, 3:] @ R.T
 
 
 def _residual_px(factor, values) -> float:

@@ -70,6 +70,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import S
 
+from skygraph.common import frozen_array
 from skygraph.frontend.types import (
     CameraModel, FrameDetections, FrameSpots, Target, Vehicle, diagonal_intersection,
 )
@@ -209,14 +210,6 @@ def marker_corner_sigma_px(perimeter_px: float, options: ParkingOptions) -> floa
     return max(options.marker_sigma_floor_px, scaled)
 
 
-def _readonly(value, shape, name: str) -> np.ndarray:
-    array = np.array(value, dtype=np.float64)
-    if array.shape != tuple(shape):
-        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {array.shape}")
-    array.setflags(write=False)
-    return array
-
-
 @dataclass(frozen=True)
 class VehicleState:
     """The car in one frame, map frame."""
@@ -234,7 +227,7 @@ class VehicleState:
 
     def __post_init__(self):
         if self.covariance is not None:
-            object.__setattr__(self, "covariance", _readonly(self.covariance, (3, 3), "covariance"))
+            object.__setattr__(self, "covariance", frozen_array(self.covariance, (3, 3), "covariance", finite=False))
 
     @property
     def std(self) -> np.ndarray:
@@ -257,9 +250,9 @@ class SpotCorner:
     frames_seen: int
 
     def __post_init__(self):
-        object.__setattr__(self, "map_xy", _readonly(self.map_xy, (2,), "map_xy"))
+        object.__setattr__(self, "map_xy", frozen_array(self.map_xy, (2,), "map_xy", finite=False))
         if self.covariance is not None:
-            object.__setattr__(self, "covariance", _readonly(self.covariance, (2, 2), "covariance"))
+            object.__setattr__(self, "covariance", frozen_array(self.covariance, (2, 2), "covariance", finite=False))
 
     @property
     def std_m(self) -> np.ndarray:
@@ -309,7 +302,7 @@ class ParkingCamera:
     """RMS residual of every corner (spots and marker) seen in this frame, pixels."""
 
     def __post_init__(self):
-        object.__setattr__(self, "map_T_cam", _readonly(self.map_T_cam, (4, 4), "map_T_cam"))
+        object.__setattr__(self, "map_T_cam", frozen_array(self.map_T_cam, (4, 4), "map_T_cam", finite=False))
 
 
 _EMPTY_DISTANCES = dict(frame=(), stamp_ns=(), spot_id=(), corner=(), distance_m=(), std_m=())

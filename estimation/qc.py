@@ -33,11 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-def _readonly(array: np.ndarray) -> np.ndarray:
-    array = np.array(array)
-    array.setflags(write=False)
-    return array
+from skygraph.common import frozen_array
 
 
 def check_trajectory(t_s, xy) -> tuple[np.ndarray, np.ndarray]:
@@ -131,8 +127,8 @@ class SpeedProfile:
     """Nx2 (east, north), m/s; NaN where the window holds too few samples."""
 
     def __post_init__(self):
-        object.__setattr__(self, "t_s", _readonly(self.t_s))
-        object.__setattr__(self, "velocity_mps", _readonly(self.velocity_mps))
+        object.__setattr__(self, "t_s", frozen_array(self.t_s, dtype=None, finite=False))
+        object.__setattr__(self, "velocity_mps", frozen_array(self.velocity_mps, dtype=None, finite=False))
 
     @property
     def speed_mps(self) -> np.ndarray:
@@ -328,7 +324,7 @@ class PassMap:
     working_width_m: float = float("nan")
 
     def __post_init__(self):
-        object.__setattr__(self, "counts", _readonly(np.asarray(self.counts, dtype=np.int64)))
+        object.__setattr__(self, "counts", frozen_array(self.counts, dtype=np.int64, finite=False))
         if self.counts.ndim != 2:
             raise ValueError(f"counts: expected a 2-D grid, got shape {self.counts.shape}")
 

@@ -20,6 +20,7 @@ from typing import Mapping
 
 import numpy as np
 
+from skygraph.common import frozen_array
 from skygraph.frontend.types import TARGET_KINDS, HomographyObservation
 
 ROBUST_KERNELS = ("huber", "cauchy", "none")
@@ -39,14 +40,6 @@ NO_DATA = "no_data"
 """Nothing to solve: no frames, or no feature marker ever seen."""
 FAILED = "failed"
 """The optimiser stopped on an error (see reason)."""
-
-
-def _readonly(value, shape: tuple[int, ...], name: str) -> np.ndarray:
-    array = np.array(value, dtype=np.float64)
-    if array.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
-    array.setflags(write=False)
-    return array
 
 
 @dataclass(frozen=True)
@@ -287,9 +280,9 @@ class CameraState:
     """RMS corner residual (distorted pixels) of every marker seen in this frame."""
 
     def __post_init__(self):
-        object.__setattr__(self, "site_T_cam", _readonly(self.site_T_cam, (4, 4), "site_T_cam"))
+        object.__setattr__(self, "site_T_cam", frozen_array(self.site_T_cam, (4, 4), "site_T_cam", finite=False))
         if self.covariance is not None:
-            object.__setattr__(self, "covariance", _readonly(self.covariance, (6, 6), "covariance"))
+            object.__setattr__(self, "covariance", frozen_array(self.covariance, (6, 6), "covariance", finite=False))
 
     @property
     def site_t_cam(self) -> np.ndarray:
@@ -324,9 +317,10 @@ class TargetState:
     """The marker was detected in this frame (False: bridged by the motion model)."""
 
     def __post_init__(self):
-        object.__setattr__(self, "site_t_target", _readonly(self.site_t_target, (3,), "site_t_target"))
+        object.__setattr__(self, "site_t_target", frozen_array(self.site_t_target, (3,), "site_t_target", finite=False))
         if self.cov_site_t_target is not None:
-            object.__setattr__(self, "cov_site_t_target", _readonly(self.cov_site_t_target, (3, 3), "cov"))
+            object.__setattr__(self, "cov_site_t_target",
+                               frozen_array(self.cov_site_t_target, (3, 3), "cov", finite=False))
 
     @property
     def std_m(self) -> np.ndarray:
@@ -364,10 +358,12 @@ class FeatureState:
     frames_seen: int
 
     def __post_init__(self):
-        object.__setattr__(self, "site_t_marker", _readonly(self.site_t_marker, (3,), "site_t_marker"))
-        object.__setattr__(self, "survey_site_t_marker", _readonly(self.survey_site_t_marker, (3,), "survey"))
+        object.__setattr__(self, "site_t_marker", frozen_array(self.site_t_marker, (3,), "site_t_marker", finite=False))
+        object.__setattr__(self, "survey_site_t_marker",
+                           frozen_array(self.survey_site_t_marker, (3,), "survey", finite=False))
         if self.cov_site_t_marker is not None:
-            object.__setattr__(self, "cov_site_t_marker", _readonly(self.cov_site_t_marker, (3, 3), "cov"))
+            object.__setattr__(self, "cov_site_t_marker",
+                               frozen_array(self.cov_site_t_marker, (3, 3), "cov", finite=False))
 
     @property
     def std_m(self) -> np.ndarray:

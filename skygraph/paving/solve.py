@@ -28,6 +28,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from skygraph.common import frozen_array
 from skygraph.estimation.kalman import (FilterOptions, SurveyMisfit, SurveyTerms, filter_track, intrinsics_prior_std, pnp_white_std,
                                rts_smooth, white_noise_from_track)
 from skygraph.estimation.types import FeatureState, SmootherAids, SmootherOptions
@@ -38,14 +39,6 @@ from skygraph.frontend.types import CameraModel, FrameDetections, Site, Target
 from skygraph.errors import warn
 
 METHODS = ("pnp", "filter", "smoother")
-
-
-def _readonly(value, shape: tuple[int, ...], name: str) -> np.ndarray:
-    array = np.array(value, dtype=np.float64)
-    if array.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {array.shape}")
-    array.setflags(write=False)
-    return array
 
 
 @dataclass(frozen=True)
@@ -82,9 +75,9 @@ class SolvedCamera:
     axes); None when the method states none."""
 
     def __post_init__(self):
-        object.__setattr__(self, "site_T_cam", _readonly(self.site_T_cam, (4, 4), "site_T_cam"))
+        object.__setattr__(self, "site_T_cam", frozen_array(self.site_T_cam, (4, 4), "site_T_cam", finite=False))
         if self.covariance is not None:
-            object.__setattr__(self, "covariance", _readonly(self.covariance, (6, 6), "covariance"))
+            object.__setattr__(self, "covariance", frozen_array(self.covariance, (6, 6), "covariance", finite=False))
 
     @property
     def site_t_cam(self) -> np.ndarray:
@@ -115,9 +108,9 @@ class SolvedTarget:
     smoother observed/bridged; "" for pnp."""
 
     def __post_init__(self):
-        object.__setattr__(self, "site_t_target", _readonly(self.site_t_target, (3,), "site_t_target"))
+        object.__setattr__(self, "site_t_target", frozen_array(self.site_t_target, (3,), "site_t_target", finite=False))
         if self.std_m is not None:
-            std = _readonly(self.std_m, (3,), "std_m")
+            std = frozen_array(self.std_m, (3,), "std_m", finite=False)
             object.__setattr__(self, "std_m", std if np.all(np.isfinite(std)) and np.all(std >= 0) else None)
 
 
