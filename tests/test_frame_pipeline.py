@@ -155,10 +155,8 @@ def test_a_ctrl_c_in_the_callers_loop_stops_the_threads():
     assert not _skygraph_threads() and source.closed
 
 
-def test_track_through_the_pipeline_writes_what_full_frame_track_writes(tmp_path):
-    flight = tmp_path / "flight"
-    assert main(["simulate", "paving", "--out", str(flight), "--seed", "3", "--frames", "12", "--width", "640",
-                 "--altitude", "12"]) == 0
+def test_track_through_the_pipeline_writes_what_full_frame_track_writes(hover_flight, tmp_path):
+    flight = hover_flight
     outputs = {}
     for name, extra in (("fast", []), ("full", ["--full-frame"])):
         out = tmp_path / name

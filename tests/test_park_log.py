@@ -26,18 +26,9 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("park_log")
-    flight = root / "flight"
-    result = _cli("simulate", "parking", "--out", str(flight), "--width", "960", "--frames", "6")
-    assert result.returncode == 0, result.stderr
-    out = {}
-    for method in ("scale", "smoother"):
-        out[method] = root / method
-        result = _cli("park", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--vehicle",
-                      str(flight / "vehicle.yaml"), "--method", method, "--out", str(out[method]))
-        assert result.returncode == 0, result.stderr
-    return out
+def runs(parked) -> dict[str, Path]:
+    """tests/conftest.py's park runs (scale, smoother) on its 6-frame parking flight."""
+    return parked
 
 
 @pytest.mark.parametrize("method", ["scale", "smoother"])

@@ -22,15 +22,14 @@ SECTION_IDS = ("overview", "site-map", "accuracy", "paving-qc")
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> dict[str, Path]:
-    """A small rendered paving flight, tracked by pnp (with its report) and filter + RTS (without)."""
+def flight(hover_flight, tmp_path_factory) -> dict[str, Path]:
+    """tests/conftest.py's hover flight, tracked by pnp (with its report) and filter + RTS (without)."""
     root = tmp_path_factory.mktemp("report")
-    sim = root / "flight"
-    assert main(["simulate", "paving", "--out", str(sim), "--width", "640", "--frames", "20", "--altitude", "12"]) == 0
-    common = [str(sim / "video.mp4"), "--camera", str(sim / "camera.yaml"), "--site", str(sim / "site.yaml")]
+    common = [str(hover_flight / "video.mp4"), "--camera", str(hover_flight / "camera.yaml"),
+              "--site", str(hover_flight / "site.yaml")]
     assert main(["track", *common, "--method", "pnp", "--out", str(root / "pnp")]) == 0
     assert main(["track", *common, "--method", "filter", "--rts", "--no-report", "--out", str(root / "rts")]) == 0
-    return {"root": root, "flight": sim, "pnp": root / "pnp", "rts": root / "rts"}
+    return {"root": root, "flight": hover_flight, "pnp": root / "pnp", "rts": root / "rts"}
 
 
 def _sections(html: str) -> list[str]:

@@ -26,14 +26,9 @@ FRAMES = 6
 
 
 @pytest.fixture(scope="module")
-def park(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("report_park")
-    flight = root / "flight"
-    assert main(["simulate", "parking", "--out", str(flight), "--width", "960", "--frames", str(FRAMES)]) == 0
-    out = root / "smoother"
-    assert main(["park", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--vehicle",
-                 str(flight / "vehicle.yaml"), "--method", "smoother", "--out", str(out)]) == 0
-    return {"flight": flight, "out": out}
+def park(parking_flight, parked) -> dict[str, Path]:
+    """tests/conftest.py's parking flight (FRAMES frames) and its smoother run, report.html included."""
+    return {"flight": parking_flight, "out": parked["smoother"]}
 
 
 def _sections(html: str) -> list[str]:

@@ -48,8 +48,9 @@ def hover(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def follow(tmp_path_factory) -> Path:
-    return _simulate(tmp_path_factory.mktemp("follow") / "flight", FOLLOW_FRAMES, "--follow")
+def follow(follow_flight) -> Path:
+    """tests/conftest.py's follow flight: FOLLOW_FRAMES frames, as the hover above but following."""
+    return follow_flight
 
 
 def _track(flight: Path, out: Path, *extra: str) -> int:

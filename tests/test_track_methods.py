@@ -43,11 +43,9 @@ GAP = range(12, 16)  # frames whose roller detections a test removes (0.16 s at 
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("flight")
-    assert main(["simulate", "paving", "--out", str(out), "--seed", "3", "--frames", str(FRAMES),
-                 "--width", "640", "--altitude", "12"]) == 0
-    return out
+def flight(hover_flight) -> Path:
+    """tests/conftest.py's hover flight: FRAMES frames, 640 px, 12 m up, seed 3."""
+    return hover_flight
 
 
 def _track(flight: Path, out: Path, *extra: str) -> int:
