@@ -120,7 +120,8 @@ def truth_corners(frames: int, options: dict):
     """{frame: {marker_id: 4x2 true corners}} of the site markers wholly in view."""
     from skygraph.datasets.paving import simulate_paving
     from skygraph.datasets.scene import invert, marker_corners_site
-    from skygraph.paving.simulate import paving_config, parse_noise
+    from skygraph.cli.specs import parse_noise
+    from skygraph.paving.simulate import paving_config
 
     config = paving_config(seed=options["seed"], frames=options["frames"], width_px=options["width"],
                            follow=options["follow"], degradations=parse_noise(options["noise"]))

@@ -64,7 +64,7 @@ def simulate_samples(width_px: int, heights_m: list[float], seed: int) -> tuple[
     from skygraph.datasets.parking import ParkingConfig, simulate_parking
     from skygraph.frontend.markers import DetectorConfig, MarkerDetector
     from skygraph.frontend.vehicle_pose import marker_perimeter_px
-    from skygraph.paving.simulate import camera_model
+    from skygraph.simulation import camera_model
 
     heights, perimeters = [], []
     camera = None

@@ -21,7 +21,7 @@ from skygraph.evaluate import evaluate_parking_dirs
 from skygraph.outputs import read_csv
 from skygraph.parking.park import ParkOptions, park_frames, solve_park
 from skygraph.logs.replay import read_info
-from skygraph.paving.simulate import camera_model
+from skygraph.simulation import camera_model
 from skygraph.parking.simulate import vehicle_of
 
 
@@ -155,6 +155,49 @@ def test_perimeter_law_option_takes_numbers_or_the_fit_scripts_json(flight_dir, 
     result = _cli("park", str(flight_dir / "video.mp4"), "--camera", str(flight_dir / "camera.yaml"),
                   "--vehicle", str(flight_dir / "vehicle.yaml"), "--out", str(tmp_path / "x"), "--perimeter-law", "7,x")
     assert result.returncode == 2 and "--perimeter-law: expected A,B" in result.stderr.splitlines()[-1]
+
+
+# ---------------------------------------------------------------------------
+# the pipeline API: ParkRequest -> run_park -> ParkOutcome
+
+
+@pytest.mark.parametrize("field, value, line", [
+    ("working_width_px", 10, "--working-width: expected at least 64 pixels, got 10"),
+    ("max_frames", 0, "--max-frames: expected a positive number of frames, got 0"),
+    ("spot_size_m", (1.0, 2.0), "--spot-size: spot size: expected 1.5..6 x 3..10 metres, got 1.0 x 2.0"),
+    ("perimeter_law", (0.0, 1.0), "--perimeter-law: a: expected a positive number, got 0.0"),
+    ("method", "pnp", "--method: expected one of scale, smoother, got 'pnp'"),
+    ("log_image_width_px", 3, "--log-image-width: image width: expected at least 16 px, got 3"),
+])
+def test_a_park_request_with_a_bad_field_raises_the_commands_one_line_error(tmp_path, field, value, line):
+    from skygraph.errors import SkygraphError
+    from skygraph.parking.request import ParkRequest
+
+    with pytest.raises(SkygraphError) as raised:
+        ParkRequest(video=tmp_path / "v.mp4", camera=tmp_path / "c.yaml", vehicle=tmp_path / "v.yaml",
+                    out=tmp_path / "out", **{field: value})
+    assert str(raised.value) == line
+
+
+def test_run_park_writes_what_the_command_writes(flight_dir, scale_run, tmp_path):
+    from skygraph.parking.request import ParkRequest
+    from skygraph.parking.run import run_park
+
+    cli_out, result = scale_run
+    outcome = run_park(ParkRequest(video=str(flight_dir / "video.mp4"), camera=flight_dir / "camera.yaml",
+                                   vehicle=flight_dir / "vehicle.yaml", out=tmp_path / "api"))
+    assert not outcome.partial and outcome.method == "scale"
+    assert [p.name for p in outcome.written][-1] == "report.html" and outcome.report == tmp_path / "api" / "report.html"
+    assert {p.name for p in outcome.written} == {p.name for p in cli_out.iterdir()}
+    for name in ("spots.csv", "vehicle.csv", "distances.csv"):
+        assert (tmp_path / "api" / name).read_bytes() == (cli_out / name).read_bytes(), name
+    timing = ("stage_seconds", "timings", "wall_time_s", "frames_per_second_processed")
+    summaries = [json.loads((out / "summary.json").read_text()) for out in (tmp_path / "api", cli_out)]
+    assert [{k: v for k, v in s.items() if k not in timing} for s in summaries] == \
+        [{k: v for k, v in summaries[1].items() if k not in timing}] * 2
+    assert outcome.summary["spots_found"] == summaries[0]["spots_found"]
+    assert outcome.status_line.split(" (")[0] == "parked 30 frames with scale"
+    assert outcome.status_line.split("): ")[1] in result.stderr
 
 
 # ---------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from skygraph.datasets.scene import invert
 from skygraph.datasets.video import probe_video
 from skygraph.config import load_camera, load_vehicle
 from skygraph.outputs import CAMERA_COLUMNS, read_camera_csv, read_csv
-from skygraph.paving.simulate import parse_noise
+from skygraph.cli.specs import parse_noise
 from skygraph.parking.simulate import write_parking_truth
 
 
@@ -309,3 +309,63 @@ def test_noise_degrades_the_frame_and_distractor_markers_ride_on_parked_cars():
     assert found - {clean.vehicle.marker_id} <= set(harsh.stray_marker_ids)
     assert found & set(harsh.stray_marker_ids)  # some stray roof markers are in view and readable
     assert sum(s.name.startswith("debris") for s in harsh.scene.static) == 2  # litter on the lines
+
+
+# ---------------------------------------------------------------------------
+# the pipeline API: ParkingSimulationRequest -> run_parking_simulation
+
+
+def test_the_parking_request_holds_parking_options_only(tmp_path):
+    from skygraph.datasets.paving import PavingConfig
+    from skygraph.parking.simulate import ParkingSimulationRequest, parking_config
+
+    with pytest.raises(TypeError, match="target"):
+        ParkingSimulationRequest(out=tmp_path / "x", target="trolley")
+    with pytest.raises(TypeError, match="target"):
+        parking_config(target="trolley")  # a paving option is no ParkingConfig field
+    with pytest.raises(TypeError, match="expected a ParkingConfig"):
+        ParkingSimulationRequest(out=tmp_path / "x", flight=PavingConfig())
+
+
+@pytest.mark.parametrize("build, line", [
+    (lambda out: _parking_request(out, crf=-1), "--crf: expected 0..51, got -1"),
+    (lambda out: _parking_request(out, flight=ParkingConfig(width_px=962)),
+     "--width: expected a width giving an even 16:9 image (H.264), e.g. 640, 960, 1920, 3840; got 962"),
+    (lambda out: _parking_config(wear=math.nan), "--wear: expected a finite number, got nan"),
+    (lambda out: _parking_config(spot_size_m=(1.0, 3.0)), "--spot-size: expected 2..4 metres, got 1.0"),
+    (lambda out: _parking_config(altitude_m=2.0), "--altitude: expected 4.45..120 metres, got 2.0"),
+])
+def test_a_bad_parking_request_raises_the_commands_one_line_error(tmp_path, build, line):
+    from skygraph.errors import ConfigError
+
+    with pytest.raises(ConfigError) as raised:
+        build(tmp_path / "x")
+    assert str(raised.value) == line
+
+
+def _parking_request(out, **fields):
+    from skygraph.parking.simulate import ParkingSimulationRequest
+
+    return ParkingSimulationRequest(out=out, **fields)
+
+
+def _parking_config(**fields):
+    from skygraph.parking.simulate import parking_config
+
+    return parking_config(**fields)
+
+
+def test_run_parking_simulation_writes_what_the_command_writes(cli_dir, tmp_path):
+    from skygraph.parking.simulate import ParkingSimulationRequest, parking_config, run_parking_simulation
+
+    cli_out, result = cli_dir
+    api_out = tmp_path / "api"
+    outcome = run_parking_simulation(ParkingSimulationRequest(out=api_out, flight=parking_config(
+        seed=5, frames=5, width_px=960)))
+    assert outcome.frames == 5 and f"parks in spot {outcome.target_spot_id}" in result.stdout
+    assert f"{outcome.spots} spots" in result.stdout
+    files = sorted(p.relative_to(cli_out) for p in cli_out.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(api_out) for p in api_out.rglob("*") if p.is_file())
+    for name in files:
+        if name != Path("truth/simulation.json"):  # which holds the seconds per frame
+            assert (api_out / name).read_bytes() == (cli_out / name).read_bytes(), name

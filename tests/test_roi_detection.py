@@ -12,7 +12,9 @@ from skygraph.datasets.paving import simulate_paving
 from skygraph.datasets.scene import invert, marker_corners_site
 from skygraph.frontend.markers import DetectorConfig, MarkerDetector
 from skygraph.frontend.roi_detection import Region, RoiConfig, RoiDetector, merge_regions
-from skygraph.paving.simulate import camera_model, paving_config, parse_noise
+from skygraph.cli.specs import parse_noise
+from skygraph.paving.simulate import paving_config
+from skygraph.simulation import camera_model
 
 DICT = "DICT_6X6_250"
 ARUCO = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)

@@ -18,7 +18,8 @@ from skygraph.datasets.video import iter_frames, probe_video
 from skygraph.datasets.video_writer import VideoWriter
 from skygraph.config import feature_spread, load_camera, load_site
 from skygraph.outputs import read_camera_csv, read_target_csv
-from skygraph.paving.simulate import parse_calibration_error, parse_noise
+from skygraph.cli.specs import parse_calibration_error, parse_noise
+from skygraph.paving.simulate import PavingSimulationRequest, paving_config, run_paving_simulation, sensor_logs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -260,3 +261,42 @@ def test_cli_rejects_bad_options_with_one_line(tmp_path):
         assert result.returncode == 2
         last = result.stderr.strip().splitlines()[-1]
         assert last.startswith(f"skygraph: error: {where}: "), last
+
+
+# ---------------------------------------------------------------------------
+# the pipeline API: PavingSimulationRequest -> run_paving_simulation
+
+
+@pytest.mark.parametrize("build, line", [
+    (lambda out: PavingSimulationRequest(out=out, crf=99), "--crf: expected 0..51, got 99"),
+    (lambda out: PavingSimulationRequest(out=out, flight=PavingConfig(width_px=961)),
+     "--width: expected a width giving an even 16:9 image (H.264), e.g. 640, 960, 1920, 3840; got 961"),
+    (lambda out: paving_config(altitude_m=math.nan), "--altitude: expected a finite number, got nan"),
+    (lambda out: paving_config(frames=0), "--frames: expected at least 1, got 0"),
+    (lambda out: sensor_logs({"format": "csv", "rate_hz": 0.3}, None),
+     "--gps-rate: expected 0.01..100 Hz with a period of whole hundredths of a second (NMEA time), e.g. 1, 2, 5, "
+     "10, 20; got 0.3"),
+])
+def test_a_bad_simulation_request_raises_the_commands_one_line_error(tmp_path, build, line):
+    from skygraph.errors import ConfigError
+
+    with pytest.raises(ConfigError) as raised:
+        build(tmp_path / "x")
+    assert str(raised.value) == line
+
+
+def test_run_paving_simulation_writes_what_the_command_writes(tmp_path):
+    cli_out, api_out = tmp_path / "cli", tmp_path / "api"
+    result = _run_cli("paving", "--out", str(cli_out), "--frames", "3", "--width", "640", "--seed", "2",
+                      "--noise", "mild", "--gps", "csv", "--srt")
+    assert result.returncode == 0, result.stderr
+    request = PavingSimulationRequest(out=api_out, flight=paving_config(seed=2, frames=3, width_px=640,
+                                                                        degradations=parse_noise("mild")),
+                                      logs=sensor_logs({"format": "csv"}, {}))
+    outcome = run_paving_simulation(request)
+    assert outcome.frames == 3 and set(outcome.logs.gps_files) == {"roller1"}
+    files = sorted(p.relative_to(cli_out) for p in cli_out.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(api_out) for p in api_out.rglob("*") if p.is_file())
+    for name in files:
+        if name != Path("truth/simulation.json"):  # which holds the seconds per frame
+            assert (api_out / name).read_bytes() == (cli_out / name).read_bytes(), name

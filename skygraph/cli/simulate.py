@@ -1,4 +1,11 @@
-"""`skygraph simulate`: render a simulated flight with exact ground truth."""
+"""`skygraph simulate`: render a simulated flight with exact ground truth.
+
+One command line for both scenarios, `skygraph simulate {paving,parking} --out
+DIR ...`; its options come in three argument groups (both scenarios, paving
+only, parking only). The tables below say which request field each option sets;
+an option of the other scenario's table is refused. An option not given is left
+out of the request, so every default is the configuration's own.
+"""
 
 from __future__ import annotations
 
@@ -8,13 +15,29 @@ from pathlib import Path
 
 HELP = "render a simulated flight with exact ground truth"
 
-#: Scenarios that exist; parking is written by skygraph.parking.simulate.
+#: Scenarios that exist.
 SCENARIOS = ("paving", "parking")
+
+#: Options of both scenarios: argparse dest -> the configuration field (PavingConfig, ParkingConfig) it sets.
+#: --noise, --calibration-error, --follow-mode, --crf and --out are read apart.
+SHARED_FIELDS = {
+    "seed": "seed", "frames": "frames", "altitude": "altitude_m", "follow": "follow", "width": "width_px",
+    "fps": "fps", "speed": "speed_mps", "supersample": "supersample", "dictionary": "dictionary",
+}
+#: Options of paving alone -> their PavingConfig field (None: a sensor log's option, read by _sensor_logs).
+PAVING_FIELDS = {
+    "target": "target", "pass_length": "pass_length_m", "gimbal_pitch": "gimbal_pitch_deg",
+    "survey_sigma": "survey_sigma_m", "origin": "origin_lla", "gps": None, "gps_rate": None, "gps_sigma": None,
+    "gps_dropout": None, "gps_outage": None, "srt": None, "srt_sigma": None, "srt_altitude_bias": None,
+}
+#: Options of parking alone -> the parking_config argument they set.
+PARKING_FIELDS = {"occupancy": "occupancy", "wear": "wear", "spot_size": "spot_size_m"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from skygraph.paving.simulate import CALIBRATION_HELP, NOISE_HELP
+    from skygraph.cli.specs import CALIBRATION_HELP, NOISE_HELP
 
+    # Defaults stay None here: an option not given is left to the scenario's configuration.
     parser.description = (
         "Render a drone flight over a marker-surveyed site exactly (every surface a plane, real lens "
         "distortion) and write DIR/video.mp4, DIR/camera.yaml, DIR/site.yaml (surveyed, noisy positions) and "
@@ -25,74 +48,98 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", choices=SCENARIOS, help="paving: the paving paper's field test (a roller on an 8 m road); "
                         "parking: the parking thesis's car park (a car with a roof marker parks; DIR/vehicle.yaml, "
                         "truth in the map frame: truth/vehicle.csv, spots.csv, camera.csv, spot_visibility.csv)")
-    parser.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (layout, survey noise, flight, sensor noise); default 0")
-    parser.add_argument("--frames", type=int, default=None,
-                        help="frames to render (default: paving 250, 10 s at 25 fps; parking the whole manoeuvre)")
-    parser.add_argument("--altitude", type=float, default=None, metavar="M",
-                        help="camera height above the ground, metres (default: paving 20, the paper flew 13-27; parking 22)")
-    parser.add_argument("--follow", action="store_true", help="follow the target instead of hovering over the marked section")
-    parser.add_argument("--follow-mode", choices=("pid", "smooth"), default=None,
-                        help="with --follow: pid (default), the parking thesis's decoupled PID follower on the target's "
-                             "marker (dead bands, output limits, virtual-stick lag, gusts, altitude wander up to 1 m; the "
-                             "drone yaws as the controller says, image top kept north; nadir camera only); smooth, an "
-                             "idealised follower with velocity feed-forward at an exact height, kept because it can tilt "
-                             "the gimbal (--gimbal-pitch) and keeps the target centred at cruise")
-    parser.add_argument("--width", type=int, default=3840, metavar="PX",
-                        help="image width; the 4K camera is scaled to it, K included (default 3840; e.g. 960 for quick runs)")
-    parser.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
-    parser.add_argument("--speed", type=float, default=1.5, metavar="M/S", help="target cruising speed, m/s (default 1.5)")
-    parser.add_argument("--target", choices=("roller", "trolley"), default="roller",
+    both = parser.add_argument_group("both scenarios")
+    both.add_argument("--out", metavar="DIR", type=Path, required=True, help="output directory")
+    both.add_argument("--seed", type=int, help="random seed (layout, survey noise, flight, sensor noise); default 0")
+    both.add_argument("--frames", type=int,
+                      help="frames to render (default: paving 250, 10 s at 25 fps; parking the whole manoeuvre)")
+    both.add_argument("--altitude", type=float, metavar="M",
+                      help="camera height above the ground, metres (default: paving 20, the paper flew 13-27; parking 22)")
+    both.add_argument("--follow", action="store_true", default=None,
+                      help="follow the target instead of hovering over the marked section")
+    both.add_argument("--follow-mode", choices=("pid", "smooth"),
+                      help="with --follow: pid (default), the parking thesis's decoupled PID follower on the target's "
+                           "marker (dead bands, output limits, virtual-stick lag, gusts, altitude wander up to 1 m; the "
+                           "drone yaws as the controller says, image top kept north; nadir camera only); smooth, an "
+                           "idealised follower with velocity feed-forward at an exact height, kept because it can tilt "
+                           "the gimbal (--gimbal-pitch) and keeps the target centred at cruise (paving only)")
+    both.add_argument("--width", type=int, metavar="PX",
+                      help="image width; the 4K camera is scaled to it, K included (default 3840; e.g. 960 for quick runs)")
+    both.add_argument("--fps", type=float, help="frame rate (default 25)")
+    both.add_argument("--speed", type=float, metavar="M/S", help="target cruising speed, m/s (default 1.5)")
+    both.add_argument("--calibration-error", default="none", metavar="SPEC", help=CALIBRATION_HELP)
+    both.add_argument("--noise", default="none", metavar="SPEC", help=NOISE_HELP)
+    both.add_argument("--dictionary", help="cv2.aruco predefined dictionary (default DICT_6X6_250)")
+    both.add_argument("--supersample", type=int, metavar="N",
+                      help="sub-samples per pixel per axis on markers (default 4; 2, 4 and 8 are exact on remap's grid)")
+    both.add_argument("--crf", type=int, help="H.264 quality, lower is better (default 18)")
+
+    paving = parser.add_argument_group("paving only")
+    paving.add_argument("--target", choices=("roller", "trolley"),
                         help="roller (marker 1.10 m up, kind roller) or trolley (0.85 m, kind other)")
-    parser.add_argument("--calibration-error", default="none", metavar="SPEC", help=CALIBRATION_HELP)
-    parser.add_argument("--noise", default="none", metavar="SPEC", help=NOISE_HELP)
-    parser.add_argument("--survey-sigma", type=float, default=0.05, metavar="M", help="survey noise 1-sigma per axis, metres (default 0.05)")
-    parser.add_argument("--dictionary", default="DICT_6X6_250", help="cv2.aruco predefined dictionary (default DICT_6X6_250)")
-    parser.add_argument("--pass-length", type=float, default=None, metavar="M", help="length of a pass (default: fits the hover view; 25 m following)")
-    parser.add_argument("--gimbal-pitch", type=float, default=-90.0, metavar="DEG", help="camera pitch, -90 straight down (default)")
-    parser.add_argument("--supersample", type=int, default=4, metavar="N",
-                        help="sub-samples per pixel per axis on markers (default 4; 2, 4 and 8 are exact on remap's grid)")
-    parser.add_argument("--crf", type=int, default=18, help="H.264 quality, lower is better (default 18)")
-    parser.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
+    paving.add_argument("--survey-sigma", type=float, metavar="M",
+                        help="survey noise 1-sigma per axis, metres (default 0.05)")
+    paving.add_argument("--pass-length", type=float, metavar="M",
+                        help="length of a pass (default: fits the hover view; 25 m following)")
+    paving.add_argument("--gimbal-pitch", type=float, metavar="DEG", help="camera pitch, -90 straight down (default)")
+    paving.add_argument("--origin", metavar="LAT,LON,ALT",
                         help="WGS84 origin of the site's ENU frame (degrees, ellipsoidal metres), written into site.yaml "
                              "as origin (frame stays enu; the truth stays in ENU); default 52.23631,6.86102,85.0")
-    parser.add_argument("--gps", choices=("nmea", "csv"), default=None, metavar="FORMAT",
+    paving.add_argument("--gps", choices=("nmea", "csv"), metavar="FORMAT",
                         help="write each target's GNSS rover log to DIR/gps/<target>.nmea or .csv (nmea or csv): the "
                              "antenna at the marker centre, white noise, UTC on whole multiples of the period")
-    parser.add_argument("--gps-rate", type=float, default=None, metavar="HZ", help="with --gps: fixes per second (default 1)")
-    parser.add_argument("--gps-sigma", type=float, default=None, metavar="M",
+    paving.add_argument("--gps-rate", type=float, metavar="HZ", help="with --gps: fixes per second (default 1)")
+    paving.add_argument("--gps-sigma", type=float, metavar="M",
                         help="with --gps: 1-sigma per horizontal axis, metres, vertical twice it (default 0.02, RTK fixed)")
-    parser.add_argument("--gps-dropout", type=float, default=None, metavar="P",
+    paving.add_argument("--gps-dropout", type=float, metavar="P",
                         help="with --gps: probability that an epoch has no fix, 0..0.9 (default 0); outages of random length")
-    parser.add_argument("--gps-outage", type=float, default=None, metavar="S",
+    paving.add_argument("--gps-outage", type=float, metavar="S",
                         help="with --gps: mean length of an outage, seconds (default 3)")
-    parser.add_argument("--srt", action="store_true",
+    paving.add_argument("--srt", action="store_true", default=None,
                         help="write the drone's DJI telemetry to DIR/video.SRT, one entry per frame: its GNSS position "
                              "with a slowly wandering error (1.5 m per axis), altitude above sea level with a drifting "
                              "barometric bias (up to 2 m), camera settings")
-    parser.add_argument("--srt-sigma", type=float, default=None, metavar="M",
+    paving.add_argument("--srt-sigma", type=float, metavar="M",
                         help="with --srt: 1-sigma of the drone's GNSS error per horizontal axis, metres (default 1.5)")
-    parser.add_argument("--srt-altitude-bias", type=float, default=None, metavar="M",
+    paving.add_argument("--srt-altitude-bias", type=float, metavar="M",
                         help="with --srt: largest barometric altitude error, metres (default 2)")
-    parser.add_argument("--occupancy", type=float, default=0.6, metavar="F", help="parking: fraction of spots taken by parked cars (default 0.6)")
-    parser.add_argument("--wear", type=float, default=0.3, metavar="F",
-                        help="parking: paint wear, 0 fresh .. 1 (broken, faded, flecked lines; default 0.3)")
-    parser.add_argument("--spot-size", default=None, metavar="WxD", help="parking: spot width (line centres) x depth, metres (default 2.5x5)")
+
+    parking = parser.add_argument_group("parking only")
+    parking.add_argument("--occupancy", type=float, metavar="F", help="fraction of spots taken by parked cars (default 0.6)")
+    parking.add_argument("--wear", type=float, metavar="F",
+                         help="paint wear, 0 fresh .. 1 (broken, faded, flecked lines; default 0.3)")
+    parking.add_argument("--spot-size", metavar="WxD", help="spot width (line centres) x depth, metres (default 2.5x5)")
 
 
-def _origin(text: str | None) -> dict:
-    """--origin LAT,LON,ALT as PavingConfig's origin_lla (nothing: its default)."""
+def _option(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _given(args: argparse.Namespace, fields: dict[str, str | None]) -> dict[str, object]:
+    """field -> value of the options in `fields` that were given (their dests are not None)."""
+    return {name: getattr(args, dest) for dest, name in fields.items()
+            if name is not None and getattr(args, dest) is not None}
+
+
+def _refuse_options_of(args: argparse.Namespace, scenario: str, fields: dict[str, str | None]) -> None:
     from skygraph.errors import ConfigError
 
-    if text is None:
-        return {}
+    for dest in fields:
+        if getattr(args, dest) is not None:
+            raise ConfigError(_option(dest), f"applies to the {scenario} scenario only")
+
+
+def _origin(text: str) -> tuple[float, float, float]:
+    """--origin LAT,LON,ALT as PavingConfig's origin_lla."""
+    from skygraph.errors import ConfigError
+
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise ConfigError("--origin", f"expected LAT,LON,ALT (degrees, degrees, metres), got {text!r}")
-    return {"origin_lla": values}
+    return values
 
 
 def _sensor_logs(args: argparse.Namespace):
@@ -102,69 +149,119 @@ def _sensor_logs(args: argparse.Namespace):
 
     def given(enabled: bool, needs: str, options: dict[str, str]) -> dict:
         out = {}
-        for option, field_name in options.items():
-            value = getattr(args, option[2:].replace("-", "_"))
+        for dest, field_name in options.items():
+            value = getattr(args, dest)
             if value is None:
                 continue
             if not enabled:
-                raise ConfigError(option, f"needs {needs}")
+                raise ConfigError(_option(dest), f"needs {needs}")
             if not math.isfinite(value):
-                raise ConfigError(option, f"expected a finite number, got {value}")
+                raise ConfigError(_option(dest), f"expected a finite number, got {value}")
             out[field_name] = value
         return out
 
-    gps = given(args.gps is not None, "--gps nmea|csv", {"--gps-rate": "rate_hz", "--gps-sigma": "sigma_m",
-                                                         "--gps-dropout": "dropout", "--gps-outage": "outage_s"})
-    srt = given(args.srt, "--srt", {"--srt-sigma": "sigma_m", "--srt-altitude-bias": "altitude_bias_m"})
+    gps = given(args.gps is not None, "--gps nmea|csv", {"gps_rate": "rate_hz", "gps_sigma": "sigma_m",
+                                                         "gps_dropout": "dropout", "gps_outage": "outage_s"})
+    srt = given(bool(args.srt), "--srt", {"srt_sigma": "sigma_m", "srt_altitude_bias": "altitude_bias_m"})
     return sensor_logs(None if args.gps is None else {"format": args.gps, **gps}, srt if args.srt else None)
 
 
-def run(args: argparse.Namespace) -> int:
+def _image_options(args: argparse.Namespace, width_px: int) -> dict[str, object]:
+    from skygraph.cli.specs import parse_calibration_error, parse_noise
+
+    return {"degradations": parse_noise(args.noise),
+            "calibration_error": parse_calibration_error(args.calibration_error, width_px)}
+
+
+def _crf(args: argparse.Namespace) -> dict[str, int]:
+    return {} if args.crf is None else {"crf": args.crf}
+
+
+def paving_request(args: argparse.Namespace):
+    """The PavingSimulationRequest of `skygraph simulate paving ...`."""
+    from skygraph.datasets.paving import PavingConfig
     from skygraph.errors import ConfigError
-    from skygraph.paving.simulate import parse_calibration_error, parse_noise, paving_config, simulate_and_write
+    from skygraph.paving.simulate import PavingSimulationRequest, paving_config
 
-    if args.scenario == "parking":
-        from skygraph.parking.simulate import run_parking
-
-        return run_parking(args)
-    for option, value, default in (("--occupancy", args.occupancy, 0.6), ("--wear", args.wear, 0.3), ("--spot-size", args.spot_size, None)):
-        if value != default:
-            raise ConfigError(option, "applies to the parking scenario only")
-    args.frames = 250 if args.frames is None else args.frames
-    args.altitude = 20.0 if args.altitude is None else args.altitude
-    for option, value in (("--altitude", args.altitude), ("--fps", args.fps), ("--speed", args.speed)):
-        if not math.isfinite(value):
-            raise ConfigError(option, f"expected a finite number, got {value}")
-    height = round(2160 * args.width / 3840)
-    if args.width % 2 or height % 2:
-        raise ConfigError("--width", f"expected a width giving an even 16:9 image (H.264), e.g. 640, 960, 1920, 3840; got {args.width}")
-    if not 0 <= args.crf <= 51:
-        raise ConfigError("--crf", f"expected 0..51, got {args.crf}")
-    if args.out.exists() and not args.out.is_dir():
-        raise ConfigError(args.out, "exists and is not a directory")
+    _refuse_options_of(args, "parking", PARKING_FIELDS)
     if args.follow_mode is not None and not args.follow:
         raise ConfigError("--follow-mode", "needs --follow")
     logs = _sensor_logs(args)
-    config = paving_config(
-        seed=args.seed, frames=args.frames, fps=args.fps, width_px=args.width, altitude_m=args.altitude,
-        follow=args.follow, target=args.target, speed_mps=args.speed, survey_sigma_m=args.survey_sigma,
-        dictionary=args.dictionary, pass_length_m=args.pass_length, gimbal_pitch_deg=args.gimbal_pitch,
-        supersample=args.supersample, degradations=parse_noise(args.noise),
-        calibration_error=parse_calibration_error(args.calibration_error, args.width),
-        follow_mode=args.follow_mode or "pid", **_origin(args.origin),
-    )
-    report = simulate_and_write(config, args.out, crf=args.crf, logs=logs)
+    fields = {**_given(args, SHARED_FIELDS), **_given(args, PAVING_FIELDS)}
+    if "origin_lla" in fields:
+        fields["origin_lla"] = _origin(fields["origin_lla"])
+    if args.follow_mode is not None:
+        fields["follow_mode"] = args.follow_mode
+    fields.update(_image_options(args, fields.get("width_px", PavingConfig.width_px)))
+    return PavingSimulationRequest(out=args.out, flight=paving_config(**fields), logs=logs, **_crf(args))
+
+
+def parking_request(args: argparse.Namespace):
+    """The ParkingSimulationRequest of `skygraph simulate parking ...`."""
+    from skygraph.cli.specs import parse_spot_size
+    from skygraph.datasets.parking import ParkingConfig
+    from skygraph.errors import ConfigError
+    from skygraph.parking.simulate import ParkingSimulationRequest, parking_config
+
+    _refuse_options_of(args, "paving", PAVING_FIELDS)
+    if args.follow_mode not in (None, "pid"):
+        raise ConfigError("--follow-mode", "parking follows with the PID follower only (pid)")
+    if args.follow_mode is not None and not args.follow:
+        raise ConfigError("--follow-mode", "needs --follow")
+    fields = {**_given(args, SHARED_FIELDS), **_given(args, PARKING_FIELDS)}
+    if "spot_size_m" in fields:
+        fields["spot_size_m"] = parse_spot_size(fields["spot_size_m"])
+    fields.update(_image_options(args, fields.get("width_px", ParkingConfig.width_px)))
+    return ParkingSimulationRequest(out=args.out, flight=parking_config(**fields), **_crf(args))
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.scenario == "parking":
+        return _run_parking(parking_request(args))
+    return _run_paving(paving_request(args))
+
+
+def _run_paving(request) -> int:
+    from skygraph.paving.simulate import run_paving_simulation
+
+    for line in paving_lines(request, run_paving_simulation(request)):
+        print(line)
+    return 0
+
+
+def paving_lines(request, outcome) -> list[str]:
+    """What `skygraph simulate paving` prints of the flight it wrote (skygraph demo prints it too)."""
+    from skygraph.simulation import frame_height_px
+
+    config, logs = request.flight, request.logs
     mode = f"following ({config.follow_mode})" if config.follow else "hovering"
-    print(f"simulated {report.frames} frames ({args.width}x{height} at {config.fps:g} fps, {mode} at {config.altitude_m:g} m): "
-          f"{report.seconds_per_frame:.3f} s per frame")
-    targets = ", ".join(f"{name} {value:.3g}" for name, value in report.target_area_ratio.items())
-    print(f"S_m (marker area / image area) at {config.altitude_m:g} m: feature markers {report.feature_area_ratio:.3g}, {targets}")
-    print(f"wrote {args.out}/ (video.mp4 via {report.video_backend}, camera.yaml, site.yaml, truth/)")
-    for name, path in report.logs.gps_files.items():
-        fixes, epochs = report.logs.gps_fixes[name]
-        print(f"GPS of {name} (antenna at the marker centre): {path} ({fixes} fixes of {epochs} epochs at "
-              f"{logs.gps.rate_hz:g} Hz, sigma {logs.gps.sigma_m:g} m per horizontal axis)")
-    if report.logs.srt_file is not None:
-        print(f"drone telemetry: {report.logs.srt_file} ({report.frames} entries, one per frame; GNSS error "
-              f"{logs.srt.sigma_m:g} m per axis, altitude bias up to {logs.srt.altitude_bias_m:g} m)")
+    lines = [f"simulated {outcome.frames} frames ({config.width_px}x{frame_height_px(config.width_px)} at "
+             f"{config.fps:g} fps, {mode} at {config.altitude_m:g} m): {outcome.seconds_per_frame:.3f} s per frame"]
+    targets = ", ".join(f"{name} {value:.3g}" for name, value in outcome.target_area_ratio.items())
+    lines.append(f"S_m (marker area / image area) at {config.altitude_m:g} m: feature markers "
+                 f"{outcome.feature_area_ratio:.3g}, {targets}")
+    lines.append(f"wrote {request.out}/ (video.mp4 via {outcome.video_backend}, camera.yaml, site.yaml, truth/)")
+    for name, path in outcome.logs.gps_files.items():
+        fixes, epochs = outcome.logs.gps_fixes[name]
+        lines.append(f"GPS of {name} (antenna at the marker centre): {path} ({fixes} fixes of {epochs} epochs at "
+                     f"{logs.gps.rate_hz:g} Hz, sigma {logs.gps.sigma_m:g} m per horizontal axis)")
+    if outcome.logs.srt_file is not None:
+        lines.append(f"drone telemetry: {outcome.logs.srt_file} ({outcome.frames} entries, one per frame; GNSS "
+                     f"error {logs.srt.sigma_m:g} m per axis, altitude bias up to {logs.srt.altitude_bias_m:g} m)")
+    return lines
+
+
+def _run_parking(request) -> int:
+    from skygraph.parking.simulate import run_parking_simulation
+    from skygraph.simulation import frame_height_px
+
+    outcome = run_parking_simulation(request)
+    config = request.flight
+    mode = "following" if config.follow else "hovering"
+    print(f"simulated {outcome.frames} frames ({config.width_px}x{frame_height_px(config.width_px)} at "
+          f"{config.fps:g} fps, {mode} at {config.altitude_m:g} m): {outcome.seconds_per_frame:.3f} s per frame")
+    print(f"roof marker in view in {100 * outcome.marker_in_view:.0f} % of frames, S_m {outcome.marker_area_ratio:.3g}; "
+          f"{outcome.spots} spots, {outcome.corners_visible:.1f} inner corners visible per frame; "
+          f"parks in spot {outcome.target_spot_id}")
+    print(f"wrote {request.out}/ (video.mp4 via {outcome.video_backend}, camera.yaml, vehicle.yaml, truth/)")
     return 0

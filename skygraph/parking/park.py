@@ -44,7 +44,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from typing import Iterable, Protocol
+from typing import Iterable
 
 import numpy as np
 
@@ -58,6 +58,7 @@ from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, Sp
 from skygraph.frontend.vehicle_pose import (
     PerimeterLaw, ScaleFrame, car_box_corners, marker_perimeter_px, scale_car_outline_px, scale_frame,
 )
+from skygraph.frames import Detector, Frame, ImageStore
 from skygraph.outputs import write_csv, write_json
 from skygraph.timing import Stopwatch, Timing
 
@@ -74,22 +75,6 @@ PLACED_MAP = "map"
 PLACED_HOMOGRAPHY = "homography"
 """The ground homography chained from the keyframe."""
 NOT_PLACED = "none"
-
-
-class Detector(Protocol):
-    def detect(self, image: np.ndarray, frame: int, stamp_ns: int, known_ids) -> FrameDetections: ...
-
-
-class Frame(Protocol):
-    frame: int
-    stamp_ns: int
-    image: np.ndarray
-
-
-class ImageStore(Protocol):
-    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool: ...
-
-    def jpeg(self, frame: int) -> bytes | None: ...
 
 
 @dataclass(frozen=True)

@@ -10,16 +10,18 @@ camera.csv (as skygraph track writes it), spot_visibility.csv
 (frame,spot_id,corner,visible: in the image and not hidden by a car, plus
 `in_view`), camera_true.yaml and simulation.json (configuration, target spot,
 figures).
+
+`ParkingSimulationRequest` and `run_parking_simulation` are the pipeline behind
+`skygraph simulate parking`; `parking_config` builds its configuration with
+errors that name the command's options.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +32,8 @@ from skygraph.datasets.scene import invert, marker_area_ratio
 from skygraph.datasets.video_writer import VideoWriter
 from skygraph.frontend.types import Vehicle
 from skygraph.config import save_camera, vehicle_to_yaml
-from skygraph.errors import ConfigError
 from skygraph.outputs import atomic_write_text, write_camera_csv, write_csv, write_json
-from skygraph.paving.simulate import camera_model, parse_calibration_error, parse_noise
+from skygraph.simulation import camera_model, check_crf, check_finite, check_frame_width, check_out_dir, option_error
 
 VEHICLE_TRUTH_COLUMNS = ("t", "frame", "x", "y", "yaw")
 SPOT_COLUMNS = ("spot_id", "corner", "x", "y")
@@ -46,7 +47,9 @@ def vehicle_of(flight: ParkingFlight) -> Vehicle:
 
 
 @dataclass(frozen=True)
-class ParkingReport:
+class ParkingSimulationOutcome:
+    """What a simulated parking flight wrote, and its figures."""
+
     out_dir: Path
     frames: int
     seconds_per_frame: float
@@ -58,6 +61,10 @@ class ParkingReport:
     corners_visible: float
     """Mean spot corners visible per frame (in view, not hidden by a car)."""
     video_backend: str
+    spots: int
+    """Spots painted on the lot."""
+    target_spot_id: int
+    """The spot the car parks in."""
 
 
 def write_parking_truth(flight: ParkingFlight, out_dir: Path) -> None:
@@ -95,7 +102,7 @@ def marker_figures(flight: ParkingFlight) -> tuple[float, float]:
     return (float(ratios[seen].mean()) if seen.any() else float("nan")), float(seen.mean())
 
 
-def write_parking(flight: ParkingFlight, out_dir: str | Path, crf: int = 18) -> ParkingReport:
+def write_parking(flight: ParkingFlight, out_dir: str | Path, crf: int = 18) -> ParkingSimulationOutcome:
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -109,7 +116,8 @@ def write_parking(flight: ParkingFlight, out_dir: str | Path, crf: int = 18) -> 
 
     ratio, in_view = marker_figures(flight)
     visible = float(flight.corner_visibility[1].reshape(flight.frames, -1).sum(axis=1).mean())
-    report = ParkingReport(out_dir, flight.frames, elapsed / flight.frames, ratio, in_view, visible, video.backend)
+    report = ParkingSimulationOutcome(out_dir, flight.frames, elapsed / flight.frames, ratio, in_view, visible,
+                                      video.backend, len(flight.lot.spots), int(flight.target_spot_id))
     write_json(out_dir / "truth" / "simulation.json", {
         "scenario": "parking",
         "config": dataclasses.asdict(flight.config),
@@ -128,99 +136,67 @@ def write_parking(flight: ParkingFlight, out_dir: str | Path, crf: int = 18) -> 
 
 
 # ---------------------------------------------------------------------------
-# the CLI's parking branch
+# the pipeline: request -> files
 
-#: ParkingConfig (and LotLayout) field -> the CLI option that sets it.
+#: ParkingConfig (and LotLayout, EgoVehicle) field -> the `skygraph simulate` option that sets it.
 OPTION_OF_FIELD = {
     "seed": "--seed", "frames": "--frames", "fps": "--fps", "width_px": "--width", "altitude_m": "--altitude",
     "speed_mps": "--speed", "occupancy": "--occupancy", "wear": "--wear", "supersample": "--supersample",
     "dictionary": "--dictionary", "marker_id": "--dictionary", "spot_width_m": "--spot-size",
     "spot_depth_m": "--spot-size", "layout": "--spot-size", "turn_radius_m": "--spot-size",
 }
-DEFAULT_ALTITUDE_M = ParkingConfig.altitude_m
-
-#: Options of paving alone, with their defaults: given to parking, they are an error.
-_PAVING_ONLY = (
-    ("target", "--target", "roller"), ("pass_length", "--pass-length", None), ("gimbal_pitch", "--gimbal-pitch", -90.0),
-    ("survey_sigma", "--survey-sigma", 0.05), ("origin", "--origin", None), ("gps", "--gps", None),
-    ("gps_rate", "--gps-rate", None), ("gps_sigma", "--gps-sigma", None), ("gps_dropout", "--gps-dropout", None),
-    ("gps_outage", "--gps-outage", None), ("srt", "--srt", False), ("srt_sigma", "--srt-sigma", None),
-    ("srt_altitude_bias", "--srt-altitude-bias", None),
-)
+#: Fields refused as NaN or infinite before ParkingConfig's range checks, which would give another reason.
+FINITE_FIELDS = ("altitude_m", "fps", "speed_mps", "occupancy", "wear")
 
 
-def _config_error(exc: ValueError) -> ConfigError:
-    field_name, _, message = str(exc).partition(": ")
-    option = OPTION_OF_FIELD.get(field_name)
-    return ConfigError(option, message) if option else ConfigError("simulate parking", str(exc))
-
-
-def parse_spot_size(text: str) -> tuple[float, float]:
-    """'2.5x5' -> (2.5, 5.0): spot width (separator centre to centre) and depth, metres."""
-    width, sep, depth = text.lower().partition("x")
-    try:
-        values = (float(width), float(depth)) if sep else None
-    except ValueError:
-        values = None
-    if values is None or not all(math.isfinite(v) for v in values):
-        raise ConfigError("--spot-size", f"expected WIDTHxDEPTH in metres, e.g. 2.5x5, got {text!r}")
-    return values
-
-
-def parking_config(**options) -> ParkingConfig:
-    """ParkingConfig from CLI-level options, with ConfigError naming the option."""
+def parking_config(spot_size_m: tuple[float, float] | None = None, dictionary: str | None = None,
+                   **fields) -> ParkingConfig:
+    """ParkingConfig from its fields, the spot size (width, depth, metres) of its LotLayout and the
+    roof marker's dictionary of its EgoVehicle (None: their defaults). A bad value raises ConfigError
+    naming the option that sets it: NaN or infinite numbers first, then a width H.264 cannot
+    encode, then the configuration's own checks."""
     from skygraph.datasets.parking import EgoVehicle
 
-    spot_size = options.pop("spot_size", None)
-    dictionary = options.pop("dictionary", None)
+    check_finite({OPTION_OF_FIELD[name]: fields[name] for name in FINITE_FIELDS if name in fields})
+    check_frame_width(fields.get("width_px", ParkingConfig.width_px))
     try:
-        if spot_size is not None:
-            options["layout"] = LotLayout(spot_width_m=spot_size[0], spot_depth_m=spot_size[1])
+        if spot_size_m is not None:
+            fields["layout"] = LotLayout(spot_width_m=spot_size_m[0], spot_depth_m=spot_size_m[1])
         if dictionary is not None:
-            options["vehicle"] = EgoVehicle(dictionary=dictionary)
-        return ParkingConfig(**options)
+            fields["vehicle"] = EgoVehicle(dictionary=dictionary)
+        return ParkingConfig(**fields)
     except ValueError as exc:
-        raise _config_error(exc) from None
+        raise option_error(exc, OPTION_OF_FIELD, "simulate parking") from None
 
 
-def run_parking(args: argparse.Namespace) -> int:
-    """`skygraph simulate parking`: options already parsed by skygraph.cli.simulate."""
-    for name, option, default in _PAVING_ONLY:
-        if getattr(args, name, default) != default:
-            raise ConfigError(option, "applies to the paving scenario only")
-    if getattr(args, "follow_mode", None) not in (None, "pid"):
-        raise ConfigError("--follow-mode", "parking follows with the PID follower only (pid)")
-    if getattr(args, "follow_mode", None) is not None and not args.follow:
-        raise ConfigError("--follow-mode", "needs --follow")
-    altitude = DEFAULT_ALTITUDE_M if args.altitude is None else args.altitude
-    for option, value in (("--altitude", altitude), ("--fps", args.fps), ("--speed", args.speed),
-                          ("--occupancy", args.occupancy), ("--wear", args.wear)):
-        if not math.isfinite(value):
-            raise ConfigError(option, f"expected a finite number, got {value}")
-    height = round(2160 * args.width / 3840)
-    if args.width % 2 or height % 2:
-        raise ConfigError("--width", f"expected a width giving an even 16:9 image (H.264), e.g. 640, 960, 1920, 3840; got {args.width}")
-    if not 0 <= args.crf <= 51:
-        raise ConfigError("--crf", f"expected 0..51, got {args.crf}")
-    if args.out.exists() and not args.out.is_dir():
-        raise ConfigError(args.out, "exists and is not a directory")
-    config = parking_config(
-        seed=args.seed, frames=args.frames, fps=args.fps, width_px=args.width, altitude_m=altitude,
-        follow=args.follow, speed_mps=args.speed, occupancy=args.occupancy, wear=args.wear,
-        supersample=args.supersample, dictionary=args.dictionary,
-        spot_size=parse_spot_size(args.spot_size) if args.spot_size else None,
-        degradations=parse_noise(args.noise), calibration_error=parse_calibration_error(args.calibration_error, args.width),
-    )
+@dataclass(frozen=True)
+class ParkingSimulationRequest:
+    """A parking flight to render and write in the contract's layout (`skygraph simulate parking`)."""
+
+    out: Path
+    """Output directory, created if missing (a file there is refused): video.mp4, camera.yaml,
+    vehicle.yaml and truth/."""
+    flight: ParkingConfig = field(default_factory=ParkingConfig)
+    """The lot, the car and its manoeuvre, the drone, camera and noise. `parking_config` builds
+    one whose errors name the command's options."""
+    crf: int = 18
+    """H.264 constant rate factor of video.mp4, 0..51, lower is better."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", Path(self.out))
+        if not isinstance(self.flight, ParkingConfig):
+            raise TypeError(f"flight: expected a ParkingConfig (the parking scenario's), got {type(self.flight).__name__}")
+        check_frame_width(self.flight.width_px)
+        check_crf(self.crf)
+
+
+def run_parking_simulation(request: ParkingSimulationRequest) -> ParkingSimulationOutcome:
+    """Simulate the flight and write it. The configuration and truth are written before the
+    first frame is rendered, so a run stopped by Ctrl-C leaves them and a playable video of the
+    frames rendered; the KeyboardInterrupt goes on to the caller."""
+    check_out_dir(request.out)
     try:
-        flight = simulate_parking(config)
+        flight = simulate_parking(request.flight)
     except ValueError as exc:
-        raise _config_error(exc) from None
-    report = write_parking(flight, args.out, crf=args.crf)
-    mode = "following" if config.follow else "hovering"
-    print(f"simulated {report.frames} frames ({args.width}x{height} at {config.fps:g} fps, {mode} at {config.altitude_m:g} m): "
-          f"{report.seconds_per_frame:.3f} s per frame")
-    print(f"roof marker in view in {100 * report.marker_in_view:.0f} % of frames, S_m {report.marker_area_ratio:.3g}; "
-          f"{len(flight.lot.spots)} spots, {report.corners_visible:.1f} inner corners visible per frame; "
-          f"parks in spot {flight.target_spot_id}")
-    print(f"wrote {args.out}/ (video.mp4 via {report.video_backend}, camera.yaml, vehicle.yaml, truth/)")
-    return 0
+        raise option_error(exc, OPTION_OF_FIELD, "simulate parking") from None
+    return write_parking(flight, request.out, crf=request.crf)

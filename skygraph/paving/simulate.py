@@ -10,8 +10,9 @@ Optionally the sensor logs a field crew would bring home: each target's GNSS
 rover log, DIR/gps/<target>.nmea or .csv, and the drone's DJI telemetry,
 DIR/video.SRT (`SensorLogs`).
 
-Also the parsers of the --noise and --calibration-error specs, so the CLI and
-the demo share them.
+`PavingSimulationRequest` and `run_paving_simulation` are the pipeline behind
+`skygraph simulate paving`; `paving_config` and `sensor_logs` build their parts
+with errors that name the command's options.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import datetime as dt
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,117 +33,16 @@ from skygraph.datasets.gps import (
 )
 from skygraph.datasets.paving import PavingConfig, PavingFlight, TargetTruth, simulate_paving
 from skygraph.datasets.render import Degradations
-from skygraph.datasets.scene import CalibrationError, PinholeCamera
+from skygraph.datasets.scene import PinholeCamera
 from skygraph.datasets.srt import DAYLIGHT_CAMERA, CameraSettings, TelemetryEntry, write_srt
 from skygraph.datasets.video_writer import VideoWriter
-from skygraph.frontend.types import CameraModel, FeatureMarker, Site, Target
+from skygraph.frontend.types import FeatureMarker, Site, Target
 from skygraph.config import save_camera, site_to_yaml
-from skygraph.errors import ConfigError
 from skygraph.outputs import TRUTH_TARGET_COLUMNS, atomic_write_text, write_camera_csv, write_csv, write_json
-
-# ---------------------------------------------------------------------------
-# option specs
-
-NOISE_PRESETS: dict[str, Degradations] = {
-    "none": Degradations(),
-    "mild": Degradations(sensor_noise_dn=1.5, exposure_s=1 / 500, gain_variation=0.05, optics_blur_px=0.5, distractors=4),
-    "harsh": Degradations(sensor_noise_dn=4.0, exposure_s=1 / 100, gain_variation=0.15, jpeg_quality=70,
-                          optics_blur_px=0.8, occluders=2, distractors=8),
-}
-_NOISE_KEYS = {
-    "sensor": ("sensor_noise_dn", float), "exposure": ("exposure_s", float), "gain": ("gain_variation", float),
-    "jpeg": ("jpeg_quality", int), "blur": ("optics_blur_px", float), "occluders": ("occluders", int),
-    "distractors": ("distractors", int),
-}
-NOISE_HELP = ("none, mild or harsh, and/or comma-separated KEY=VALUE: sensor=DN (read-noise sigma), "
-              "exposure=S (shutter time, e.g. 1/250: motion blur), gain=F (exposure drift), jpeg=Q, blur=PX "
-              "(lens blur sigma), occluders=N, distractors=N; e.g. 'mild,jpeg=80'")
-
-#: "mild" calibration error at 4K; pixel terms scale with the width.
-_MILD_CALIBRATION_4K = {"f": 0.003, "cx": 4.0, "cy": -3.0, "k1": 0.006}
-CALIBRATION_HELP = ("none, mild, or comma-separated KEY=VALUE of what camera.yaml gets wrong: f=REL (focal, "
-                    "e.g. 0.5%%), cx=PX, cy=PX (principal point, pixels of the written image), k1, k2, p1, p2, k3 "
-                    "(added to the true coefficients)")
-_DIST_KEYS = ("k1", "k2", "p1", "p2", "k3")
-
-
-def _number(option: str, key: str, text: str) -> float:
-    text = text.strip()
-    try:
-        if text.endswith("%"):
-            return float(text[:-1]) / 100.0
-        if "/" in text:
-            numerator, denominator = text.split("/", 1)
-            return float(numerator) / float(denominator)
-        value = float(text)
-    except (ValueError, ZeroDivisionError):
-        raise ConfigError(option, f"{key}: expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise ConfigError(option, f"{key}: expected a finite number, got {text!r}")
-    return value
-
-
-def _items(option: str, spec: str):
-    for item in (part.strip() for part in spec.split(",")):
-        if not item:
-            continue
-        key, sep, value = item.partition("=")
-        yield key.strip().lower(), (value if sep else None)
-
-
-def parse_noise(spec: str) -> Degradations:
-    """A --noise spec as Degradations; ConfigError('--noise', ...) when malformed."""
-    result = Degradations()
-    for key, value in _items("--noise", spec):
-        if value is None:
-            if key not in NOISE_PRESETS:
-                raise ConfigError("--noise", f"expected a preset ({', '.join(NOISE_PRESETS)}) or KEY=VALUE, got {key!r}")
-            result = NOISE_PRESETS[key]
-            continue
-        if key not in _NOISE_KEYS:
-            raise ConfigError("--noise", f"unknown key {key!r} (expected {', '.join(_NOISE_KEYS)})")
-        field_name, kind = _NOISE_KEYS[key]
-        number = _number("--noise", key, value)
-        if kind is int and not float(number).is_integer():
-            raise ConfigError("--noise", f"{key}: expected a whole number, got {value!r}")
-        try:
-            result = dataclasses.replace(result, **{field_name: kind(number)})
-        except ValueError as exc:
-            raise ConfigError("--noise", f"{key}={value}: {exc}") from None
-    return result
-
-
-def parse_calibration_error(spec: str, width_px: int) -> CalibrationError:
-    """A --calibration-error spec; pixel terms are pixels of the written image."""
-    values: dict[str, float] = {}
-    for key, value in _items("--calibration-error", spec):
-        if value is None:
-            if key == "none":
-                values = {}
-            elif key == "mild":
-                scale = width_px / 3840
-                values = {k: (v * scale if k in ("cx", "cy") else v) for k, v in _MILD_CALIBRATION_4K.items()}
-            else:
-                raise ConfigError("--calibration-error", f"expected none, mild or KEY=VALUE, got {key!r}")
-            continue
-        if key not in ("f", "cx", "cy", *_DIST_KEYS):
-            raise ConfigError("--calibration-error", f"unknown key {key!r} (expected f, cx, cy, {', '.join(_DIST_KEYS)})")
-        values[key] = _number("--calibration-error", key, value)
-    dist = [values.get(k, 0.0) for k in _DIST_KEYS]
-    while dist and dist[-1] == 0.0:
-        dist.pop()
-    try:
-        return CalibrationError(values.get("f", 0.0), values.get("cx", 0.0), values.get("cy", 0.0), tuple(dist))
-    except ValueError as exc:
-        raise ConfigError("--calibration-error", str(exc)) from None
-
+from skygraph.simulation import camera_model, check_crf, check_finite, check_frame_width, check_out_dir, option_error
 
 # ---------------------------------------------------------------------------
 # conversion to the contract's types
-
-
-def camera_model(camera: PinholeCamera) -> CameraModel:
-    return CameraModel(camera.width_px, camera.height_px, camera.camera_matrix, camera.dist_coeffs)
 
 
 def site_of(flight: PavingFlight, surveyed: bool = True) -> Site:
@@ -444,7 +344,9 @@ def write_sensor_logs(flight: PavingFlight, out_dir: Path, logs: SensorLogs) -> 
 
 
 @dataclass(frozen=True)
-class SimulationReport:
+class PavingSimulationOutcome:
+    """What a simulated paving flight wrote, and its figures."""
+
     out_dir: Path
     frames: int
     seconds_per_frame: float
@@ -479,7 +381,7 @@ def write_truth(flight: PavingFlight, out_dir: Path) -> None:
         write_csv(truth / f"{target.name}.csv", (*TRUTH_TARGET_COLUMNS, "visible"), rows)
 
 
-def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs: SensorLogs = SensorLogs()) -> SimulationReport:
+def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs: SensorLogs = SensorLogs()) -> PavingSimulationOutcome:
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
@@ -497,7 +399,7 @@ def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs:
         values = [flight.area_ratios(i).get(target.marker_id) for i in range(0, flight.frames, 10)]
         values = [v for v in values if v is not None]
         target_ratios[target.name] = float(np.mean(values)) if values else float("nan")
-    report = SimulationReport(out_dir, flight.frames, elapsed / flight.frames, flight.feature_area_ratio(),
+    report = PavingSimulationOutcome(out_dir, flight.frames, elapsed / flight.frames, flight.feature_area_ratio(),
                               target_ratios, video.backend, written)
     config = dataclasses.asdict(flight.config)
     sensors = {"video_start_utc": logs.video_start_utc.isoformat(), "geoid_separation_m": GEOID_SEPARATION_M}
@@ -521,51 +423,81 @@ def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs:
     return report
 
 
-#: PavingConfig field -> the CLI option that sets it.
+#: PavingConfig field -> the `skygraph simulate` option that sets it.
 OPTION_OF_FIELD = {
     "seed": "--seed", "frames": "--frames", "fps": "--fps", "width_px": "--width", "altitude_m": "--altitude",
     "target": "--target", "speed_mps": "--speed", "survey_sigma_m": "--survey-sigma", "dictionary": "--dictionary",
     "pass_length_m": "--pass-length", "gimbal_pitch_deg": "--gimbal-pitch", "supersample": "--supersample",
     "follow_mode": "--follow-mode", "origin_lla": "--origin",
 }
+#: Fields refused as NaN or infinite before PavingConfig's range checks, which would give another reason.
+FINITE_FIELDS = ("altitude_m", "fps", "speed_mps")
 
 
-def paving_config(**options) -> PavingConfig:
-    """PavingConfig from CLI options, with ConfigError naming the option."""
+def paving_config(**fields) -> PavingConfig:
+    """PavingConfig from its fields, a bad one raising ConfigError that names the option setting
+    it: NaN or infinite numbers first, then a width H.264 cannot encode, then PavingConfig's checks."""
+    check_finite({OPTION_OF_FIELD[name]: fields[name] for name in FINITE_FIELDS if name in fields})
+    check_frame_width(fields.get("width_px", PavingConfig.width_px))
     try:
-        return PavingConfig(**options)
+        return PavingConfig(**fields)
     except ValueError as exc:
-        field_name, _, message = str(exc).partition(": ")
-        option = OPTION_OF_FIELD.get(field_name)
-        raise ConfigError(option, message if option else str(exc)) from None
+        raise option_error(exc, OPTION_OF_FIELD) from None
 
 
-def simulate_and_write(config: PavingConfig, out_dir: str | Path, crf: int = 18,
-                       logs: SensorLogs = SensorLogs()) -> SimulationReport:
-    try:
-        flight = simulate_paving(config)
-    except ValueError as exc:
-        field_name, _, message = str(exc).partition(": ")
-        option = OPTION_OF_FIELD.get(field_name)
-        raise ConfigError(option, message if option else str(exc)) from None
-    return write_paving(flight, out_dir, crf, logs)
-
-
-#: GpsLogConfig / SrtConfig field -> the CLI option that sets it.
+#: GpsLogConfig / SrtConfig field -> the option that sets it.
 GPS_OPTION_OF_FIELD = {"format": "--gps", "rate_hz": "--gps-rate", "sigma_m": "--gps-sigma", "dropout": "--gps-dropout",
                        "outage_s": "--gps-outage"}
 SRT_OPTION_OF_FIELD = {"sigma_m": "--srt-sigma", "altitude_bias_m": "--srt-altitude-bias"}
 
 
 def sensor_logs(gps: dict | None, srt: dict | None) -> SensorLogs:
-    """SensorLogs from CLI options (None: that log is off), with ConfigError naming the option."""
-    def build(kind, options, option_of_field):
+    """SensorLogs from the fields of GpsLogConfig and SrtConfig (None: that log is off), a bad
+    field raising ConfigError that names its option."""
+    def build(kind, fields, option_of_field):
         try:
-            return kind(**options)
+            return kind(**fields)
         except ValueError as exc:
-            field_name, _, message = str(exc).partition(": ")
-            option = option_of_field.get(field_name)
-            raise ConfigError(option, message if option else str(exc)) from None
+            raise option_error(exc, option_of_field) from None
 
     return SensorLogs(None if gps is None else build(GpsLogConfig, gps, GPS_OPTION_OF_FIELD),
                       None if srt is None else build(SrtConfig, srt, SRT_OPTION_OF_FIELD))
+
+
+# ---------------------------------------------------------------------------
+# the pipeline: request -> files
+
+
+@dataclass(frozen=True)
+class PavingSimulationRequest:
+    """A paving flight to render and write in the contract's layout (`skygraph simulate paving`)."""
+
+    out: Path
+    """Output directory, created if missing (a file there is refused): video.mp4, camera.yaml,
+    site.yaml, truth/, and the sensor logs asked for."""
+    flight: PavingConfig = field(default_factory=PavingConfig)
+    """The site, target, flight, camera and noise. `paving_config` builds one whose errors name
+    the command's options."""
+    logs: SensorLogs = field(default_factory=SensorLogs)
+    """The GNSS rover logs (DIR/gps/) and DJI telemetry (DIR/video.SRT) to write; none by default."""
+    crf: int = 18
+    """H.264 constant rate factor of video.mp4, 0..51, lower is better."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", Path(self.out))
+        if not isinstance(self.flight, PavingConfig):
+            raise TypeError(f"flight: expected a PavingConfig (the paving scenario's), got {type(self.flight).__name__}")
+        check_frame_width(self.flight.width_px)
+        check_crf(self.crf)
+
+
+def run_paving_simulation(request: PavingSimulationRequest) -> PavingSimulationOutcome:
+    """Simulate the flight and write it. The configuration and truth are written before the
+    first frame is rendered, so a run stopped by Ctrl-C leaves them and a playable video of the
+    frames rendered; the KeyboardInterrupt goes on to the caller."""
+    check_out_dir(request.out)
+    try:
+        flight = simulate_paving(request.flight)
+    except ValueError as exc:
+        raise option_error(exc, OPTION_OF_FIELD) from None
+    return write_paving(flight, request.out, request.crf, request.logs)
