@@ -196,3 +196,48 @@ def test_merge_refuses_a_single_map(tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip().splitlines()[-1].startswith("skygraph: error:")
     assert "at least two maps" in result.stderr
+
+
+# ---------------------------------------------------------------------------
+# the pipeline API: MergeRequest -> run_merge -> MergeOutcome
+
+
+@pytest.mark.parametrize("fields, line", [
+    ({"maps": ("a",)}, "a: expected at least two maps to merge"),
+    ({"gate_m": 0.0}, "--gate: expected a distance > 0 metres, got 0.0"),
+    ({"hints": ((0.0, 0.0, 0.0), None)}, "--hint: expected at most one per map after the first (1), got 2"),
+])
+def test_a_bad_merge_request_raises_the_commands_one_line_error(tmp_path, fields, line):
+    from skygraph.errors import InputError
+    from skygraph.parking.merge import MergeRequest
+
+    with pytest.raises(InputError) as raised:
+        MergeRequest(**{"maps": ("a", "b"), "out": tmp_path / "m", **fields})
+    assert str(raised.value) == line
+
+
+def _write_spots(path, spot_map: SpotMap) -> None:
+    path.mkdir(parents=True)
+    rows = [f"{int(s)},{int(c)},{float(x)!r},{float(y)!r},{int(f)}"
+            for s, c, (x, y), f in zip(spot_map.spot_id, spot_map.corner, spot_map.xy, spot_map.frames_seen)]
+    (path / "spots.csv").write_text("spot_id,corner,x,y,frames_seen\n" + "\n".join(rows) + "\n")
+
+
+def test_run_merge_writes_what_the_command_writes(lot, rng, tmp_path):
+    from skygraph.parking.merge import MergeRequest, run_merge
+
+    corners, truth_ids = lot
+    rows = len(truth_ids) // 2
+    ids = {i: i for i in range(len(truth_ids))}
+    _write_spots(tmp_path / "a", _map("a", corners, range(rows), ids, np.eye(3), rng, drop=0.0))
+    _write_spots(tmp_path / "b", _map("b", corners, range(rows + 2), ids, planar(1.5, -0.5, 0.2), rng))
+    result = _cli("merge", str(tmp_path / "a"), str(tmp_path / "b"), "--hint=1.5,-0.5,11", "--out",
+                  str(tmp_path / "cli"))
+    assert result.returncode == 0, result.stderr
+    outcome = run_merge(MergeRequest(maps=(tmp_path / "a", tmp_path / "b"), out=tmp_path / "api",
+                                     hints=((1.5, -0.5, 11.0),)))
+    assert outcome.maps_merged == 2 and f"merged 2 of 2 maps: {len(set(outcome.merged.spot_id.tolist()))} spots" \
+        in result.stderr
+    assert [p.name for p in outcome.written] == ["spots.csv", "merge.json"]
+    for name in ("spots.csv", "merge.json"):
+        assert (tmp_path / "api" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name
