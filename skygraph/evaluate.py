@@ -408,3 +408,50 @@ def format_parking_table(evaluation: ParkingEvaluation) -> str:
         lines.append(f"camera: {cam.n_estimated} frames, centre error rms {_cm(cam.position_3d.rms)} cm, "
                      f"rotation p95 {cam.rotation_deg.p95:.3f} deg")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# the pipeline: request -> metrics.json
+
+METRICS_FILE = "metrics.json"
+
+
+@dataclass(frozen=True)
+class EvaluateRequest:
+    """One `skygraph evaluate` run: an output directory against a simulated flight's truth."""
+
+    estimate: Path
+    """The output directory of skygraph track or skygraph park (--estimate); metrics.json goes there."""
+    truth: Path
+    """The output directory of skygraph simulate, or its truth/ (--truth)."""
+    corner_tolerance_m: float = DEFAULT_TOLERANCE_M
+    """Parking: an estimated spot corner within this distance of a truth corner, after aligning the
+    maps, is a match, metres; checked (> 0) when the truth is a parking one (--corner-tolerance)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "estimate", Path(self.estimate))
+        object.__setattr__(self, "truth", Path(self.truth))
+
+
+@dataclass(frozen=True)
+class EvaluateOutcome:
+    """The evaluation and where it was written."""
+
+    evaluation: "Evaluation | ParkingEvaluation"
+    """Paving or parking metrics, as the truth directory says; `format_table` prints them."""
+    metrics: Path
+    """ESTIMATE/metrics.json."""
+    warnings: tuple[str, ...]
+    """The run's warnings, in order: targets without an estimate, ..."""
+
+
+def run_evaluate(request: EvaluateRequest) -> EvaluateOutcome:
+    """Evaluate the estimate against the truth and write ESTIMATE/metrics.json."""
+    from skygraph.errors import collect_warnings
+    from skygraph.outputs import write_json
+
+    with collect_warnings() as warnings:
+        evaluation = evaluate_dirs(request.estimate, request.truth, corner_tolerance_m=request.corner_tolerance_m)
+    path = request.estimate / METRICS_FILE
+    write_json(path, evaluation.to_dict())
+    return EvaluateOutcome(evaluation, path, tuple(warnings))

@@ -103,3 +103,15 @@ def test_evaluate_malformed_truth_csv_names_the_file(flight, capsys):
     assert main(["evaluate", "--estimate", str(est), "--truth", str(sim)]) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert "roller1.csv: missing column(s) z" in last
+
+
+def test_run_evaluate_writes_the_metrics_the_command_writes(flight, tmp_path, capsys):
+    from skygraph.evaluate import EvaluateRequest, format_table, run_evaluate
+
+    sim, est, _ = flight
+    assert main(["evaluate", "--estimate", str(est), "--truth", str(sim)]) == 0
+    printed, written = capsys.readouterr().out, (est / "metrics.json").read_bytes()
+    (est / "metrics.json").unlink()
+    outcome = run_evaluate(EvaluateRequest(estimate=str(est), truth=str(sim)))
+    assert outcome.metrics == est / "metrics.json" and outcome.metrics.read_bytes() == written
+    assert format_table(outcome.evaluation) + "\n" == printed

@@ -26,11 +26,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the maps) is a match (default 0.10)")
 
 
-def run(args: argparse.Namespace) -> int:
-    from skygraph.evaluate import evaluate_dirs, format_table
-    from skygraph.outputs import write_json
+def evaluate_request(args: argparse.Namespace):
+    """The EvaluateRequest of `skygraph evaluate ...`."""
+    from skygraph.evaluate import EvaluateRequest
 
-    evaluation = evaluate_dirs(args.estimate, args.truth, corner_tolerance_m=args.corner_tolerance)
-    print(format_table(evaluation))
-    write_json(args.estimate / "metrics.json", evaluation.to_dict())
+    return EvaluateRequest(estimate=args.estimate, truth=args.truth, corner_tolerance_m=args.corner_tolerance)
+
+
+def run(args: argparse.Namespace) -> int:
+    from skygraph.evaluate import format_table, run_evaluate
+
+    outcome = run_evaluate(evaluate_request(args))
+    print(format_table(outcome.evaluation))
     return 0
