@@ -232,3 +232,29 @@ def test_params_in_filestorage_yaml_xml_and_plain_yaml_agree(tmp_path):
     plain = load_detector_config(tmp_path / "plain.yaml")
     assert plain == {"minMarkerPerimeterRate": 0.01, "adaptiveThreshWinSizeMax": 53, "cornerRefinementMethod": 1}
     assert all(from_yml[k] == pytest.approx(v) for k, v in plain.items())
+
+
+# the pipeline API: DetectRequest -> run_detect -> DetectOutcome
+
+def test_a_detect_request_without_a_dictionary_or_a_site_raises_the_commands_line():
+    from skygraph.detect import DetectRequest
+    from skygraph.errors import SkygraphError
+
+    with pytest.raises(SkygraphError) as raised:
+        DetectRequest(inputs=("photo.jpg",))
+    assert str(raised.value) == "--dictionary NAME is required (or --site, whose dictionary is then used)"
+    with pytest.raises(SkygraphError, match="--refine: expected one of"):
+        DetectRequest(inputs=("photo.jpg",), dictionary="DICT_6X6_250", refine="best")
+
+
+def test_run_detect_writes_what_the_command_writes(realdata, tmp_path, capsys):
+    from skygraph.detect import DetectRequest, run_detect
+
+    images = [_tutorial(realdata, n) for n in ("singlemarkersoriginal.jpg", "choriginal.jpg")]
+    assert main(["detect", *images, "--dictionary", "DICT_6X6_250", "--refine", "subpix",
+                 "--out", str(tmp_path / "cli.jsonl")]) == 0
+    outcome = run_detect(DetectRequest(inputs=tuple(images), dictionary="DICT_6X6_250", refine="subpix",
+                                       out=tmp_path / "api.jsonl"))
+    assert (tmp_path / "api.jsonl").read_bytes() == (tmp_path / "cli.jsonl").read_bytes()
+    assert (outcome.frames, outcome.frames_with_markers, outcome.warnings) == (2, 2, ())
+    assert f"{outcome.markers} markers -> {tmp_path / 'cli.jsonl'}" in capsys.readouterr().err
