@@ -20,8 +20,10 @@ from skygraph.frontend.calibration import (
     describe_view,
     select_views,
 )
+from skygraph.calibrate import CalibrateRequest, run_calibrate
 from skygraph.cli import main
 from skygraph.config import load_camera
+from skygraph.errors import InputError
 
 # OpenCV modules/python/test/test_calibration.py (opencv/opencv): the 13 left
 # images, 9x6 inner corners, square 1.0, flags 0. Its tolerances: rms 0.01,
@@ -393,3 +395,29 @@ def test_cli_missing_required_option_exits_2(capsys):
         main(["calibrate", "--images", "x/*.jpg", "--chessboard", "9x6", "--out", "camera.yaml"])
     assert exit_info.value.code == 2
     assert "--square" in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+# ---------------------------------------------------------------------------
+# the pipeline API: CalibrateRequest -> run_calibrate -> CalibrateOutcome
+
+
+def test_a_calibrate_request_with_a_bad_field_raises_the_commands_one_line_error(tmp_path):
+    board = ChessboardGeometry(9, 6, 0.025)
+    with pytest.raises(InputError) as raised:
+        CalibrateRequest(board=board, out=tmp_path / "camera.yaml", images="*.jpg", max_views=2)
+    assert str(raised.value) == "--max-views: expected at least 3, got 2"
+    with pytest.raises(InputError, match="one of --images GLOB and --video FILE"):
+        CalibrateRequest(board=board, out=tmp_path / "camera.yaml", images="*.jpg", video="board.mp4")
+
+
+def test_run_calibrate_writes_the_camera_the_command_writes(realdata, tmp_path, capsys):
+    images = str(realdata / "chessboard_opencv_left" / "*.jpg")
+    code, stdout, _ = _run(["--images", images, "--chessboard", "9x6", "--square", "0.025", "--max-views", "8",
+                            "--out", str(tmp_path / "cli.yaml")], capsys)
+    assert code == 0
+    outcome = run_calibrate(CalibrateRequest(board=ChessboardGeometry(9, 6, 0.025), out=tmp_path / "api.yaml",
+                                             images=images, max_views=8))
+    assert (tmp_path / "api.yaml").read_bytes() == (tmp_path / "cli.yaml").read_bytes()
+    assert (outcome.kind, outcome.kept) == ("image", 8)
+    assert f"images: {outcome.searched} searched, board in {outcome.usable}, 8 well-spread" in stdout
+    assert f"RMS reprojection error: {outcome.result.rms_px:.3f} px" in stdout

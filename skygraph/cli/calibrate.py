@@ -1,18 +1,19 @@
-"""`skygraph calibrate`: camera intrinsics from chessboard or ChArUco images or a video."""
+"""`skygraph calibrate`: camera intrinsics from chessboard or ChArUco images or a video.
+
+The options become a `CalibrateRequest` (the board parsed from COLSxROWS and
+its sizes); `run_calibrate` (skygraph.calibrate) does the work.
+"""
 
 from __future__ import annotations
 
 import argparse
-import glob
 import math
 import re
-import sys
 from pathlib import Path
 
-HELP = "calibrate a camera from chessboard or ChArUco images or video"
+from skygraph.calibrate import DEFAULT_VIDEO_CANDIDATES, DEFAULT_VIDEO_VIEWS
 
-DEFAULT_VIDEO_VIEWS = 40
-DEFAULT_VIDEO_CANDIDATES = 200
+HELP = "calibrate a camera from chessboard or ChArUco images or video"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,76 +42,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"video: frames, evenly spaced, searched for the board (default {DEFAULT_VIDEO_CANDIDATES})")
 
 
+def calibrate_request(args: argparse.Namespace):
+    """The CalibrateRequest of `skygraph calibrate ...`."""
+    from skygraph.calibrate import CalibrateRequest
+
+    return CalibrateRequest(board=_geometry(args), out=Path(args.out), images=args.images, video=args.video,
+                            model=args.model, fix_k3=args.fix_k3, fix_aspect_ratio=args.fix_aspect_ratio,
+                            max_views=args.max_views, candidates=args.candidates)
+
+
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from skygraph.calibrate import run_calibrate
 
-    from skygraph.frontend.calibration import CalibrationOptions, PatternDetector, board_description, calibrate, select_views
-    from skygraph.config import save_camera
-    from skygraph.errors import InputError
-
-    geometry = _geometry(args)
-    options = CalibrationOptions(rational=args.model == "rational", fix_k3=args.fix_k3, fix_aspect_ratio=args.fix_aspect_ratio)
-    for name, value in (("--max-views", args.max_views), ("--candidates", args.candidates)):
-        if value is not None and value < 3:
-            raise InputError(name, f"expected at least 3, got {value}")
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        raise InputError(out, f"directory {out.parent} does not exist")
-    if out.is_dir():
-        raise InputError(out, "is a directory; expected a file name such as camera.yaml")
-
-    try:
-        detector = PatternDetector(geometry, fast_check=args.video is not None)
-    except ValueError as exc:
-        raise InputError("--dictionary", str(exc)) from None
-
-    if args.images is not None:
-        input_name = args.images
-        detections = _detect_images(args.images, detector, tqdm)
-        kind = "image"
-    else:
-        input_name = args.video
-        detections = _detect_video(args.video, detector, args.candidates, tqdm)
-        kind = "frame"
-
-    usable = [d for d in detections if d.usable]
-    if len(usable) < 3:
-        raise InputError(
-            input_name,
-            f"the {board_description(geometry)} was found in {len(usable)} of {len(detections)} {kind}(s); "
-            "calibration needs at least 3 (check COLSxROWS: inner corners for --chessboard, squares for --charuco)",
-        )
-
-    max_views = args.max_views if args.max_views is not None else (DEFAULT_VIDEO_VIEWS if args.video else None)
-    selected = detections
-    if max_views is not None:
-        keep = set(select_views(detections, max_views=max_views or len(detections)))
-        if len(keep) < 3:
-            raise InputError(
-                input_name,
-                f"only {len(keep)} distinct view(s) of the board among {len(usable)}; move the board "
-                "(or camera) to new positions and tilts",
-            )
-        left_out = len(usable) - len(keep)
-        selected = [d for i, d in enumerate(detections) if i in keep or not d.usable]
-        print(f"{kind}s: {len(detections)} searched, board in {len(usable)}, {len(keep)} well-spread view(s) kept"
-              f" ({left_out} similar or surplus left out)")
-
-    try:
-        result = calibrate(selected, options)
-    except ValueError as exc:
-        raise InputError(input_name, str(exc)) from None
-
+    outcome = run_calibrate(calibrate_request(args))
+    result = outcome.result
+    if outcome.kept is not None:
+        print(f"{outcome.kind}s: {outcome.searched} searched, board in {outcome.usable}, {outcome.kept} well-spread "
+              f"view(s) kept ({outcome.usable - outcome.kept} similar or surplus left out)")
     _print_table(result)
     camera = result.camera
-    comment = (f"skygraph calibrate: {board_description(geometry)}; {len(result.used_sources)} views; "
-               f"model {args.model}; RMS {result.rms_px:.4f} px")
-    save_camera(out, camera, comment)
     sfx, sfy, scx, scy = result.intrinsics_sigma_px
     print(f"fx = {camera.fx:.2f} +- {sfx:.2f}  fy = {camera.fy:.2f} +- {sfy:.2f}  "
           f"cx = {camera.cx:.2f} +- {scx:.2f}  cy = {camera.cy:.2f} +- {scy:.2f} px")
     print("distortion (k1 k2 p1 p2 k3 ...): " + " ".join(f"{c:.6g}" for c in camera.dist_coeffs))
-    print(f"wrote {out}")
+    print(f"wrote {outcome.out}")
     print(f"RMS reprojection error: {result.rms_px:.3f} px")
     return 0
 
@@ -159,61 +114,6 @@ def _geometry(args):
     except ValueError as exc:
         raise ConfigError("--dictionary", str(exc)) from None
     return CharucoGeometry(cols, rows, square, marker, args.dictionary, legacy_pattern=args.legacy_pattern)
-
-
-def _detect_images(pattern: str, detector, tqdm):
-    import cv2
-
-    from skygraph.errors import InputError, warn
-
-    paths = sorted(Path(p) for p in glob.glob(str(Path(pattern).expanduser())))
-    paths = [p for p in paths if p.is_file()]
-    if not paths:
-        raise InputError(pattern, "matches no files")
-    detections, unreadable = [], []
-    first = None
-    for path in tqdm(paths, desc="detecting", unit="image", disable=None, file=sys.stderr):
-        # Grey straight from the decoder, as OpenCV's calibration test reads them.
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            unreadable.append(path.name)
-            continue
-        size = (image.shape[1], image.shape[0])
-        if first is None:
-            first = (path, size)
-        elif size != first[1]:
-            raise InputError(path, f"image is {size[0]}x{size[1]} px, expected {first[1][0]}x{first[1][1]} like "
-                                   f"{first[0].name}; all views must come from the same camera mode")
-        detections.append(detector.detect(image, str(path)))
-    if unreadable:
-        shown = ", ".join(unreadable[:5]) + (" ..." if len(unreadable) > 5 else "")
-        warn(f"{pattern}: skipped {len(unreadable)} unreadable image(s) of {len(paths)}: {shown}")
-    if not detections:
-        raise InputError(pattern, f"none of the {len(paths)} file(s) is an image OpenCV can read")
-    return detections
-
-
-def _detect_video(path: str, detector, candidates: int, tqdm):
-    from skygraph.datasets.video import VideoDamage, iter_frames, probe_video
-    from skygraph.errors import warn
-
-    info = probe_video(path)
-    step = max(1, math.ceil(info.frame_count / candidates)) if info.frame_count else 1
-    total = math.ceil(info.frame_count / step) if info.frame_count else None
-    damage = VideoDamage(Path(path))
-    frames = iter_frames(path, step=step, damage=damage)
-    detections = []
-    for frame in tqdm(frames, desc="detecting", unit="frame", total=total, disable=None, file=sys.stderr):
-        detections.append(detector.detect(frame.image, f"frame {frame.frame}"))
-        if len(detections) >= candidates:
-            break
-    for line in damage.messages():
-        warn(line)
-    if not detections:
-        from skygraph.errors import InputError
-
-        raise InputError(path, "the video has no decodable frames")
-    return detections
 
 
 def _print_table(result) -> None:
