@@ -155,3 +155,16 @@ def test_skygraph_report_rewrites_a_park_directory_with_its_truth(park, tmp_path
     html = (out / "report.html").read_text(encoding="utf-8")
     assert _sections(html) == ["overview", "lot-map", "distances", "table-3-1", "uncertainty"]
     assert main(["report", str(out), "--site", str(out / "spots.csv")]) == 2  # a park run takes no site
+
+
+@pytest.mark.slow
+def test_run_report_writes_a_park_directorys_report_and_refuses_a_site_for_it(park, tmp_path):
+    from skygraph.report.run import ReportRequest, run_report
+
+    outcome = run_report(ReportRequest(directory=park["out"], truth=park["flight"], out=tmp_path / "park.html"))
+    assert (outcome.kind, outcome.path) == ("park", tmp_path / "park.html")
+    assert _sections(outcome.path.read_text(encoding="utf-8")) == ["overview", "lot-map", "distances", "table-3-1",
+                                                                    "uncertainty"]
+    with pytest.raises(InputError) as raised:
+        run_report(ReportRequest(directory=park["out"], site=tmp_path / "site.yaml"))
+    assert str(raised.value) == f"--site: {park['out']} is a park output directory: it takes no site or comparison"

@@ -1,4 +1,7 @@
-"""`skygraph report`: the HTML report of a track output directory, again or with more in it."""
+"""`skygraph report`: the HTML report of a track output directory, again or with more in it.
+
+The options become a `ReportRequest`; `run_report` (skygraph.report.run) does the work.
+"""
 
 from __future__ import annotations
 
@@ -26,21 +29,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="FILE.html", type=Path, help="where to write it (default DIR/report.html)")
 
 
-def _site_path(args: argparse.Namespace) -> Path:
-    from skygraph.errors import ConfigError, InputError
-    from skygraph.report.track_data import read_json_object
-
-    if args.site is not None:
-        return args.site
-    summary = args.directory / "summary.json"
-    if not summary.is_file():
-        raise InputError(args.directory, "no summary.json to name the site: give --site site.yaml")
-    named = (read_json_object(summary).get("sources") or {}).get("site")
-    if not named or not Path(named).is_file():
-        raise ConfigError(summary, f"names the site {named!r}, which is not a file here: give --site site.yaml")
-    return Path(named)
-
-
 def _compare(values: list[str]) -> dict[str, Path]:
     from skygraph.errors import InputError
 
@@ -55,24 +43,19 @@ def _compare(values: list[str]) -> dict[str, Path]:
     return runs
 
 
+def report_request(args: argparse.Namespace):
+    """The ReportRequest of `skygraph report ...`."""
+    from skygraph.report.run import ReportRequest
+
+    compare = _compare(args.compare)  # a usage mistake is told before any file is read
+    return ReportRequest(directory=args.directory, site=args.site, truth=args.truth, compare=compare, out=args.out)
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from skygraph.config import load_site
-    from skygraph.report.track import write_report
+    from skygraph.report.run import run_report
 
-    compare = _compare(args.compare)  # a usage mistake is told before any file is read
-    if (args.directory / "spots.csv").is_file() and (args.directory / "distances.csv").is_file():
-        from skygraph.errors import InputError
-        from skygraph.report.park import write_park_report
-
-        if args.site is not None or compare:
-            raise InputError("--site" if args.site is not None else "--compare",
-                             f"{args.directory} is a park output directory: it takes no site or comparison")
-        path = write_park_report(args.directory, args.truth, path=args.out)
-        print(f"report: {path}", file=sys.stderr)
-        return 0
-    site = load_site(_site_path(args))
-    path = write_report(args.directory, site, args.truth, compare, args.out)
-    print(f"report: {path}", file=sys.stderr)
+    outcome = run_report(report_request(args))
+    print(f"report: {outcome.path}", file=sys.stderr)
     return 0
