@@ -2,56 +2,17 @@
 
     result = smooth_chunked(frames, site, camera, options)   # skygraph.estimation.smoother.smooth dispatches here
 
-Memory of the whole-flight solve grows with the frames (the graph, its Values,
-the Bayes tree; scripts/bench_memory.py measured 138 MiB per 1000 frames), so a
-flight longer than `SmootherOptions.chunk_frames` is cut into chunks of at most
-that many frames, consecutive chunks sharing `chunk_overlap_frames`. Each chunk
-is the whole-flight graph of its frames (skygraph.estimation.graph, the same factors and
-noise), plus one prior carried in from the chunks before it. A chunk reports
-the states of its frames up to the hand-over frame h, where the next chunk
-starts; the overlap after h is its look-ahead.
-
-The carried prior is the marginal, on the variables the next chunk shares, of
-the factors of the frames before h: the flight-wide variables (the four site
-corner points C of every feature marker seen, the calibration K(0) when
-refined) jointly with the states at h (the camera X(h), each target's pose
-E(t, h) and twist V(t, h)), their cross-correlations kept. Corners, not the
-markers' poses: a site point's tangent space does not turn with the
-solution. On poses, the marginal knows the markers' positions relative to
-each other and to the cameras to a tenth of a millimetre and their height
-only to centimetres, in each marker's own axes; a few milliradians of tilt
-between one chunk's solution and the next's leaked the first into the second
-(heights' std up to 12 % below the whole flight's on 6,000 frames in chunks of
-2,200, even with the pose chart's Jacobian of marginal_prior; on corners
-within 0.2 %, the estimates within 0.07 sigma).
-
-The marginal is computed by linearising those factors at the chunk's solution
-and eliminating every other variable (gtsam eliminatePartialMultifrontal), and
-enters the next chunk as one factor (`marginal_prior`: a Gaussian on the
-tangent spaces about that solution, with the Jacobian of the pose charts). For a linear-Gaussian flight this
-is exact: chunk k's solution is the posterior of its states given every
-measurement up to its end, as a filter over chunks would give it. A target's
-motion model runs on across the hand-over from its pose and twist at h, even
-where its marker is out of view there (its variables are the whole flight's:
-from its first to its last sighting).
-
-Information is counted once:
-
-- The factors of the flight-wide variables alone (each marker's survey prior,
-  its lying-flat prior and the rigid ties of its corners to its pose, the
-  intrinsics prior) are in every chunk's graph and left out of the marginal it
-  hands on: so they enter the final answer once, always linearised where the
-  current chunk puts the markers. A marker carried but not seen in a chunk
-  keeps its pose, ties and survey prior there too.
-- The factors of the overlap frames (h and after) are not in the marginal:
-  the next chunk has them again.
-- A target's first-twist prior (zero, its top speed) is dropped where the
-  marginal carries its twist: it starts a track, not a chunk.
-- A factor that spans the hand-over without ending on a carried state (a
-  ground homography between a frame before h and one after it, the drone-GPS
-  bias chain) is left out of the marginal: a little information lost, never
-  counted twice (a homography into h itself is kept: X(h) is carried). The
-  drone-GPS bias is learnt afresh in each chunk for that reason.
+The memory of a whole-flight solve grows with the frames (the graph, its
+Values, the Bayes tree), so a flight longer than `SmootherOptions.chunk_frames`
+is cut into chunks of at most that many frames, consecutive chunks sharing
+`chunk_overlap_frames` (`plan_chunks`). Each chunk is the whole-flight graph of
+its frames (skygraph.estimation.graph, the same factors and noise), solved and
+gated as the whole flight is (skygraph.estimation.gate), plus one prior carried
+in from the chunks before it: the marginal of the past on what the next chunk
+shares (skygraph.estimation.handover). A chunk reports the states of its frames
+up to the hand-over frame h, where the next chunk starts; the overlap after h
+is its look-ahead. A target's variables are the whole flight's (from its first
+to its last sighting), so its motion model runs on across a hand-over.
 
 What a chunk cannot know is the future: a chunk's states see the feature
 markers as the flight up to the chunk's end places them, not as the whole
@@ -70,24 +31,16 @@ Time: the chunks are solved one after another (each needs the marginal of the
 one before), but a chunk's hand-over marginal and its report (covariances of
 the reported keys only, residuals, states) need nothing from the next chunk:
 with a second core they run in a forked child (`_Reports`) while the parent
-builds the next chunk (for the keys the marginal will hold, `_expected_carry`,
-checked when it arrives) and optimises it. GTSAM's Python calls hold the GIL,
-so threads would not overlap. On 15,000 frames (6 chunks, 36 LM iterations;
-scripts/bench_smoother.py, a 2-core machine shared at load 4-7) the parent's
-critical path is 24-29 CPU s, about 15 of them in LM iterations, and it waits
-0.2-1.5 s for the child (9-13 CPU s, copy-on-write faults included); inline on
-one core the same solve costs 30-34 CPU s (41 before this pipeline and the
-build's vectorisation). The results are the same to the bit either way
-(tests/test_chunking.py).
+builds the next chunk (for the keys the marginal will hold,
+handover.expected_carry, checked when it arrives) and optimises it. GTSAM's
+Python calls hold the GIL, so threads would not overlap. The results are the
+same to the bit either way (tests/test_chunking.py).
 
 Memory: one chunk's graph, Values and Bayes tree at a time, plus the states
-reported so far (numpy arrays in frozen dataclasses, about 1.8 kB a frame) and
-the detections the caller holds (scripts/bench_memory.py: on 20,000 frames the
-solve adds 262 MiB in chunks of up to 2,763 frames, where the whole-flight
-solve adds 79 MiB per 1000 frames). With the forked child, two chunks' graphs
-at a time: the child's copy-on-write view of the chunk it reports and the
-parent's next one (the parent keeps the first too, to report it itself should
-the child die); inline, one at a time as before.
+reported so far (numpy arrays in frozen dataclasses) and the detections the
+caller holds. With the forked child, two chunks' graphs at a time: the child's
+copy-on-write view of the chunk it reports and the parent's next one (the
+parent keeps the first too, to report it itself should the child die).
 """
 
 from __future__ import annotations
@@ -108,6 +61,8 @@ from skygraph.frontend.types import CameraModel, FrameDetections, Site
 from skygraph.estimation import checks, covariance, factors, graph as graphs, keys, ordering, states
 from skygraph.estimation import homography_factors as ground
 from skygraph.estimation.gate import Built, gated_optimise
+from skygraph.estimation.handover import (Carry, Marginal, SolvedChunk, carried_markers, expected_carry, past_marginal,
+                                          with_marginal)
 from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
@@ -149,21 +104,6 @@ def plan_chunks(n_frames: int, chunk_frames: int, overlap_frames: int) -> tuple[
         if last:
             break
     return tuple(chunks)
-
-
-@dataclass(frozen=True)
-class _Carry:
-    """What the chunks before the hand-over frame tell the next one."""
-
-    prior: gtsam.NonlinearFactor | None
-    """The marginal of the factors before the hand-over (None: nothing to carry)."""
-    prior_keys: frozenset[int]
-    linearization: gtsam.Values
-    """The prior's linearisation point (the previous chunk's solution of its keys)."""
-    seeds: gtsam.Values
-    """The previous chunk's solution for the feature markers and the overlap's target states."""
-    cameras: dict[int, np.ndarray]
-    """site_T_cam of the overlap's frames in the previous chunk's solution."""
 
 
 @dataclass(frozen=True)
@@ -220,7 +160,7 @@ def smooth_chunked(
     spans = _target_spans(ordered, site, aids.target_gps)
     plan = plan_chunks(len(ordered), options.chunk_frames, options.chunk_overlap_frames)
 
-    def inputs(chunk: Chunk, carry: _Carry | None):
+    def inputs(chunk: Chunk, carry: Carry | None):
         part = ordered[chunk.first:chunk.end]
         inside = {f.frame for f in part}
         given = {f: T for f, T in (initial_site_T_cam or {}).items() if f in inside}
@@ -230,7 +170,7 @@ def smooth_chunked(
                                                   if h.frame_a in inside and h.frame_b in inside])
         return part, given, inside_aids
 
-    carry: _Carry | None = None
+    carry: Carry | None = None
     results: list[tuple[Chunk, _ChunkResult]] = []
     worker = _Reports(_parallel_reports(parallel) and len(plan) > 1)
     hand_over_s: dict[Chunk, float] = {}
@@ -251,14 +191,14 @@ def smooth_chunked(
         if handover is None:
             continue
         started = time.perf_counter()
-        expected = _expected_carry(solved, handover, carry)
+        expected = expected_carry(solved, handover, carry)
         values = solved.values
         del solved  # inline, this chunk's graph goes before the next one's is built
         built_at = time.perf_counter()
         next_part, next_given, next_aids = inputs(plan[index + 1], expected)
         built = _build(next_part, site, camera, options, next_given, expected, spans, next_aids)
         build_s = time.perf_counter() - built_at
-        carry = _with_marginal(expected, worker.marginal(), values)
+        carry = with_marginal(expected, worker.marginal(), values)
         if built[2] is not None and carry.prior is not None and carry.prior_keys == expected.prior_keys:
             built[2].push_back(carry.prior)
             prebuilt = (built, build_s)
@@ -296,7 +236,7 @@ def _target_spans(ordered, site: Site, target_gps: Mapping[str, GpsFixes]) -> di
 # One chunk
 
 
-def _build(part, site, camera, options, given, carry: _Carry | None, spans, aids: SmootherAids):
+def _build(part, site, camera, options, given, carry: Carry | None, spans, aids: SmootherAids):
     """The chunk's problem, initial values, graph (its repeated priors dropped, the
     carried prior appended) and projections (as graph.build_graph returns them)."""
     problem = graphs.index_problem(part, site, camera, options, aids)
@@ -322,7 +262,7 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, aids
     graph, projections = graphs.build_graph(problem, initial, options, carried_twists)
     if carry is not None:
         # A marker carried but not seen here keeps its pose, corner ties and survey prior.
-        for m in _carried_markers(carry) - set(problem.features_seen):
+        for m in carried_markers(carry) - set(problem.features_seen):
             pose_key = keys.feature_key(m)
             corner_keys = [keys.feature_corner_key(m, k) for k in range(keys.CORNERS)]
             graph.push_back(factors.feature_prior(m, site.feature_markers[m], factors.yaw_of(initial.atPose3(pose_key)),
@@ -333,15 +273,10 @@ def _build(part, site, camera, options, given, carry: _Carry | None, spans, aids
     return problem, initial, graph, projections
 
 
-def _carried_markers(carry: _Carry) -> set[int]:
-    """Feature marker indices whose corners the carried marginal holds."""
-    return {keys.feature_corner(k)[0] for k in carry.prior_keys if keys.kind_of(k) == keys.FEATURE_CORNER}
-
-
-def _seed(initial: gtsam.Values, carry: _Carry, problem) -> None:
+def _seed(initial: gtsam.Values, carry: Carry, problem) -> None:
     """Start from where the previous chunk put the markers and the overlap's targets;
     carried variables this chunk does not make (a marker not seen again) are added."""
-    markers = _carried_markers(carry)
+    markers = carried_markers(carry)
     for key in carry.seeds.keys():
         key = int(key)
         kind = keys.kind_of(key)
@@ -371,27 +306,8 @@ def _seed(initial: gtsam.Values, carry: _Carry, problem) -> None:
         initial.insert(carry.linearization.extract(missing))
 
 
-@dataclass(frozen=True)
-class _Solved:
-    """One chunk's problem, graph and optimum: what its report needs."""
-
-    problem: object
-    graph: gtsam.NonlinearFactorGraph
-    values: gtsam.Values
-    projections: list
-    elimination: gtsam.Ordering
-    residuals_px: np.ndarray
-    status: str
-    reason: str
-    iterations: int
-    initial_error: float
-    rejected: tuple[tuple[int, int], ...]
-    span: str
-    timings_s: dict[str, float]
-
-
-def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Carry | None,
-                 spans, aids: SmootherAids, prebuilt=None) -> _Solved | _ChunkResult:
+def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: Carry | None,
+                 spans, aids: SmootherAids, prebuilt=None) -> SolvedChunk | _ChunkResult:
     """smoother.smooth's steps on one chunk up to its optimum (build, optimise,
     gate); a _ChunkResult without states when it cannot be solved. `prebuilt`:
     (what _build returns for these inputs, the seconds it took), built already."""
@@ -423,12 +339,12 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: _Ca
         return _empty(f"{span}: {gated.lm.reason}", gated.lm.status, gated.iterations)
     optimised = time.perf_counter()
     solved = gated.built
-    return _Solved(solved.problem, solved.graph, gated.lm.values, solved.projections, solved.elimination,
+    return SolvedChunk(solved.problem, solved.graph, gated.lm.values, solved.projections, solved.elimination,
                    gated.residuals_px, gated.lm.status, gated.lm.reason, gated.iterations, initial_error,
                    gated.rejected, span, {"build": built - started, "optimise": optimised - built})
 
 
-def _report_chunk(solved: _Solved, options: SmootherOptions, handover: int | None) -> _ChunkResult:
+def _report_chunk(solved: SolvedChunk, options: SmootherOptions, handover: int | None) -> _ChunkResult:
     """A solved chunk's states up to `handover` (None: to the end), with their
     covariances (skygraph.estimation.covariance on the chunk's graph), residuals and checks."""
     started = time.perf_counter()
@@ -516,11 +432,11 @@ class _Reports:
         self.waited_s = 0.0
         """Wall seconds the parent spent blocked on a child."""
 
-    def submit(self, chunk: Chunk, solved: _Solved, options: SmootherOptions, handover: int | None,
-               carried_in: _Carry | None) -> None:
+    def submit(self, chunk: Chunk, solved: SolvedChunk, options: SmootherOptions, handover: int | None,
+               carried_in: Carry | None) -> None:
         if not self.forked or handover is None:
             # At once: the chunk's graph can go before the next chunk's is built.
-            marginal = _past_marginal(solved, handover, carried_in) if handover is not None else None
+            marginal = past_marginal(solved, handover, carried_in) if handover is not None else None
             self._pending.append((chunk, None, None, marginal, _report_chunk(solved, options, handover)))
             return
         context = multiprocessing.get_context("fork")
@@ -530,7 +446,7 @@ class _Reports:
             # Ctrl-C is the parent's to handle: it stops the solve, and the daemon child with it.
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
-                sender.send(("marginal", _past_marginal(solved, handover, carried_in)))
+                sender.send(("marginal", past_marginal(solved, handover, carried_in)))
                 sender.send(("report", _report_chunk(solved, options, handover)))
             except Exception:  # noqa: BLE001 - the parent re-raises it with the traceback
                 sender.send(("error", traceback.format_exc()))
@@ -542,7 +458,7 @@ class _Reports:
         # should the child die.
         self._pending.append((chunk, (solved, options, handover, carried_in), (child, receiver), None, None))
 
-    def marginal(self) -> _Marginal | None:
+    def marginal(self) -> Marginal | None:
         """The hand-over marginal of the chunk submitted last."""
         chunk, job, forked, marginal, _ = self._pending[-1]
         if forked is None:
@@ -551,7 +467,7 @@ class _Reports:
         if received:
             return marginal
         solved, _, handover, carried_in = job
-        return _past_marginal(solved, handover, carried_in)
+        return past_marginal(solved, handover, carried_in)
 
     def collect(self) -> list[tuple[Chunk, _ChunkResult]]:
         """Every report submitted so far, waiting for a child still at work."""
@@ -604,224 +520,6 @@ def _features(problem, values, marginals, feature_keys) -> tuple[FeatureState, .
 
 # --------------------------------------------------------------------------------------
 # The hand-over
-
-_FLIGHT_WIDE_CARRIED = (keys.FEATURE_CORNER, keys.CALIBRATION)
-"""The flight-wide variables a hand-over's marginal holds: the markers' corners
-(not their poses, see the module docstring) and the refined intrinsics."""
-_POSES = (keys.CAMERA, keys.FEATURE, keys.TARGET_POSE)
-"""Kinds of variable that are a Pose3 (a prior's residual is then their Log)."""
-
-
-@dataclass(frozen=True)
-class _Marginal:
-    """A Gaussian on the tangent spaces of `order`'s variables about a solution, as a
-    square root: information R^T R, linear term R^T d (numpy: it crosses processes)."""
-
-    order: tuple[int, ...]
-    R: np.ndarray
-    d: np.ndarray
-
-
-def _shared_keys(problem, handover: int) -> set[int]:
-    """The states at the hand-over the next chunk shares: its first camera and each
-    target's pose and twist at `handover`."""
-    later_cameras = [f for f in problem.camera_frames if f >= handover]
-    shared = set()
-    if later_cameras:
-        shared.add(keys.camera_key(later_cameras[0]))
-    for t, frames in problem.target_frames.items():
-        if handover in frames:
-            shared.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
-    return shared
-
-
-def _past_marginal(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Marginal | None:
-    """The marginal of the factors before `handover` on the flight-wide variables and
-    the states at the hand-over (see the module docstring); None when the past is
-    singular or tells nothing. `carried_in`: the carry this chunk started from (its
-    prior, the graph's last factor, is part of the past)."""
-    graph, values, problem = solved.graph, solved.values, solved.problem
-    shared = _shared_keys(problem, handover)
-    frame_of = ordering.frame_lookup(problem)
-    carried_prior = graph.size() - 1 if carried_in is not None and carried_in.prior is not None else None
-    before = gtsam.NonlinearFactorGraph()
-    # Corner projections (most of the graph) are told apart by their frame alone: on
-    # X(frame) and corners of that frame or flight-wide ones, so in the past exactly
-    # when the frame is before the hand-over (what _before_handover finds for them).
-    projections = solved.projections
-    first_projection = projections[0][1] if projections else graph.size()
-    after_projections = projections[-1][1] + keys.CORNERS if projections else graph.size()
-
-    def past(indices) -> None:
-        for i in indices:
-            factor = graph.at(i)
-            if factor is not None and (i == carried_prior or _before_handover(factor.keys(), frame_of, handover, shared)):
-                before.push_back(factor)
-
-    past(range(first_projection))
-    for observation, first in projections:
-        if observation.frame < handover:
-            for i in range(first, first + keys.CORNERS):
-                before.push_back(graph.at(i))
-    past(range(after_projections, graph.size()))
-
-    involved = {int(k) for k in before.keyVector()}
-    kept = {k for k in involved if k in shared or (frame_of(k) is None and keys.kind_of(k) in _FLIGHT_WIDE_CARRIED)}
-    try:
-        linear = before.linearize(values)
-        full = solved.elimination
-        eliminated = [k for k in (full.at(i) for i in range(full.size())) if k in involved and k not in kept]
-        _, remaining = linear.eliminatePartialMultifrontal(gtsam.Ordering(eliminated))
-        return _square_root(gtsam.HessianFactor(remaining))
-    except RuntimeError:
-        # A singular past (nothing fixes some state): start the next chunk afresh,
-        # its own priors in place; the past's information is lost, not invented.
-        return None
-
-
-def _expected_carry(solved: _Solved, handover: int, carried_in: _Carry | None) -> _Carry:
-    """Everything the next chunk takes from this one except the marginal itself: the
-    seeds of its overlap, its cameras there, and the keys the marginal will hold
-    when it can be computed (the shared states a factor of the past reaches, the
-    corners of every feature marker seen before the hand-over or carried in, the
-    calibration when refined), so that the next chunk can be built while the
-    marginal is computed; `_with_marginal` checks the keys."""
-    values, problem = solved.values, solved.problem
-    frame_of = ordering.frame_lookup(problem)
-    seeds = gtsam.Values()
-    cameras = {}
-    for key in values.keys():
-        key = int(key)
-        frame = frame_of(key)
-        kind = keys.kind_of(key)
-        if frame is None and kind == keys.FEATURE:
-            seeds.insert(key, values.atPose3(key))
-        elif frame is not None and frame >= handover:
-            if kind == keys.CAMERA:
-                cameras[frame] = values.atPose3(key).matrix()
-            elif kind == keys.TARGET_POSE:
-                seeds.insert(key, values.atPose3(key))
-            elif kind == keys.TARGET_VELOCITY:
-                seeds.insert(key, values.atVector(key))
-    expected = set()
-    if any(f < handover for f in problem.camera_frames):  # the camera walk reaches the first camera after
-        expected.update(k for k in _shared_keys(problem, handover) if keys.kind_of(k) == keys.CAMERA)
-    for t, frames in problem.target_frames.items():
-        if handover in frames and frames[0] < handover:  # the motion model runs into h
-            expected.update((keys.target_pose_key(t, handover), keys.target_velocity_key(t, handover)))
-    past_projections = [o for o, _ in solved.projections if o.frame < handover]
-    for m in {o.marker_index for o in past_projections if not o.is_target}:
-        expected.update(keys.feature_corner_key(m, k) for k in range(keys.CORNERS))
-    if carried_in is not None:
-        expected.update(k for k in carried_in.prior_keys if keys.kind_of(k) in _FLIGHT_WIDE_CARRIED)
-    if values.exists(keys.calibration_key()) and (past_projections or keys.calibration_key() in expected):
-        expected.add(keys.calibration_key())
-    expected_keys = frozenset(expected)
-    return _Carry(None, expected_keys, values.extract(sorted(expected_keys)), seeds, cameras)
-
-
-def _with_marginal(expected: _Carry, marginal: _Marginal | None, values: gtsam.Values) -> _Carry:
-    """The carry with its marginal as a prior (None: a singular past, nothing carried);
-    its keys are the marginal's, which the caller compares with the expected ones."""
-    if marginal is None:
-        return replace(expected, prior=None, prior_keys=frozenset(), linearization=gtsam.Values())
-    prior_keys = frozenset(marginal.order)
-    linearization = expected.linearization if prior_keys == expected.prior_keys else values.extract(list(marginal.order))
-    return replace(expected, prior=_prior_from_root(marginal, linearization), prior_keys=prior_keys,
-                   linearization=linearization)
-
-
-def _square_root(marginal: gtsam.HessianFactor) -> _Marginal | None:
-    """The marginal's information and linear term as a square root (None when empty)."""
-    order = tuple(int(k) for k in marginal.keys())
-    if not order:
-        return None
-    augmented = marginal.augmentedInformation()
-    n = augmented.shape[0] - 1
-    information, linear = augmented[:n, :n], augmented[:n, n]
-    # Eigen, not Cholesky: without the survey priors (every chunk has its own) the
-    # past's marginal leaves the site's datum free, a singular information matrix.
-    eigenvalues, vectors = np.linalg.eigh(0.5 * (information + information.T))
-    keep = eigenvalues > 1e-12 * max(float(eigenvalues[-1]), 1e-300)
-    if not np.any(keep):
-        return None
-    root = np.sqrt(eigenvalues[keep])
-    return _Marginal(order, root[:, None] * vectors[:, keep].T, (vectors[:, keep].T @ linear) / root)
-
-
-def marginal_prior(marginal: gtsam.HessianFactor, linearization: gtsam.Values) -> gtsam.CustomFactor | None:
-    """A Gaussian marginal (information G, linear term g, in the tangent spaces at
-    `linearization`) as a factor that stays right away from that point: residual
-    R Log(lin^-1 x) - d with R^T R = G, R^T d = g, and the Jacobian of Log in it.
-
-    gtsam.LinearContainerFactor keeps its Jacobian fixed, as if a pose's tangent
-    space did not turn with the pose; with markers' poses carried that put their
-    height std 7-13 % below the whole-flight solve's (60-90 frames in chunks of
-    35-40), 0-5 % with the Jacobian. The markers now travel as site points (see
-    the module docstring); the camera's and targets' poses at the hand-over keep
-    the Jacobian. None when the marginal is empty."""
-    root = _square_root(marginal)
-    return None if root is None else _prior_from_root(root, linearization)
-
-
-def _prior_from_root(root: _Marginal, linearization: gtsam.Values) -> gtsam.CustomFactor:
-    """marginal_prior's factor from the marginal's square root."""
-    order, R, d = list(root.order), root.R, root.d
-    n = R.shape[1]
-    dims = linearization.dims()
-    columns, start = [], 0
-    for key in order:
-        columns.append(slice(start, start + dims[key]))
-        start += dims[key]
-    kinds = [keys.kind_of(key) for key in order]
-
-    def value_of(values: gtsam.Values, key: int, kind: str):
-        if kind in _POSES:
-            return values.atPose3(key)
-        if kind == keys.CALIBRATION:
-            return values.atCal3DS2(key).vector()
-        return values.atPoint3(key) if kind == keys.FEATURE_CORNER else values.atVector(key)
-
-    points = {key: value_of(linearization, key, kind) for key, kind in zip(order, kinds)}
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list[np.ndarray] | None) -> np.ndarray:
-        delta = np.empty(n)
-        local = []
-        for key, kind, cols in zip(order, kinds, columns):
-            if kind in _POSES:
-                H = np.zeros((6, 6), order="F")
-                delta[cols] = gtsam.Pose3.Logmap(points[key].between(values.atPose3(key)), H)
-                local.append(H)
-            else:
-                delta[cols] = value_of(values, key, kind) - points[key]
-                local.append(None)
-        if jacobians is not None:
-            for i, (cols, H) in enumerate(zip(columns, local)):
-                jacobians[i] = R[:, cols] if H is None else R[:, cols] @ H
-        return R @ delta - d
-
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(R.shape[0]), order, error)
-
-
-def _before_handover(factor_keys, frame_of, handover: int, shared: set[int]) -> bool:
-    """A factor the marginal holds: on frames before the hand-over and, at most, the
-    shared states at it (the motion model and camera walk into h) and flight-wide
-    variables. A factor of h alone belongs to the next chunk; one reaching past h
-    elsewhere is left out; so are the factors on flight-wide variables alone (survey,
-    lying-flat and intrinsics priors, corner ties), which every chunk has. (The
-    carried prior of the chunk before is held by the caller.)"""
-    earlier = False
-    for key in factor_keys:
-        key = int(key)
-        frame = frame_of(key)
-        if frame is None:
-            continue
-        if frame < handover:
-            earlier = True
-        elif key not in shared:
-            return False
-    return earlier
-
 
 # --------------------------------------------------------------------------------------
 # The flight

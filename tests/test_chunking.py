@@ -242,10 +242,10 @@ def test_reports_in_forked_children_equal_the_inline_ones_to_the_bit(surveyed_fl
 @pytest.mark.parametrize("refine", [False, True])
 def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveyed_flight, refine):
     """The next chunk is built while the hand-over marginal is computed, for the keys
-    _expected_carry predicts; a wrong prediction would cost a second build. Checked
+    handover.expected_carry predicts; a wrong prediction would cost a second build. Checked
     on each hand-over of a flight, the calibration refined or not, and with the
     roller unseen across the second hand-over."""
-    from skygraph.estimation import chunking
+    from skygraph.estimation import chunking, handover
 
     options = replace(CHUNKED, refine_intrinsics=refine)
     frames = _without_target(surveyed_flight.frames, 45, 60)
@@ -257,11 +257,11 @@ def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveye
         given = dict(carry.cameras) if carry is not None else {}
         solved = chunking._solve_chunk(part, surveyed_flight.site, CAMERA, options, given, carry, spans,
                                        SmootherAids())
-        handover = frames[chunk.handover].frame
-        expected = chunking._expected_carry(solved, handover, carry)
-        marginal = chunking._past_marginal(solved, handover, carry)
+        handover_frame = frames[chunk.handover].frame
+        expected = handover.expected_carry(solved, handover_frame, carry)
+        marginal = handover.past_marginal(solved, handover_frame, carry)
         assert frozenset(marginal.order) == expected.prior_keys
-        carry = chunking._with_marginal(expected, marginal, solved.values)
+        carry = handover.with_marginal(expected, marginal, solved.values)
         assert carry.prior is not None and carry.linearization is expected.linearization
 
 
