@@ -496,7 +496,8 @@ def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
     if run.partial:
         return scale(f"interrupted after {run.frames_read} frames: the smoother is not run on a partial flight; "
                      "these are the scale method's")
-    from skygraph.estimation.parking import ParkingOptions, smooth_parking
+    from skygraph.estimation.parking import smooth_parking
+    from skygraph.estimation.parking_types import ParkingOptions
 
     keep = confirmed_spots(run, options.min_frames_seen)
     spots = [replace(r.spots, spots=tuple(o for o in r.spots.spots if o.spot_id in keep)) for r in run.records]
