@@ -11,27 +11,77 @@ The names reach everything the paving paper's Appendix A tunes: minimum marker
 size (minMarkerPerimeterRate), thresholding (adaptiveThreshWinSizeMin/Max/Step,
 adaptiveThreshConstant) and corner refinement (cornerRefinementMethod,
 cornerRefinementWinSize, relativeCornerRefinmentWinSize).
+
+The fields are OpenCV's: `DetectorFile` is built from the installed
+DetectorParameters (skygraph.frontend.markers.PARAMETER_TYPES), one field each with its
+type and OpenCV's default; names and types are checked as the detector checks
+them (skygraph.frontend.markers.normalise_overrides), and integers must fit a C int.
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import cv2
+from pydantic import AfterValidator, ConfigDict, Field, WithJsonSchema, create_model
 
-from skygraph.frontend.markers import normalise_overrides
-from skygraph.config import load_yaml_mapping, require_file
+from skygraph.config.files import FileModel, load_yaml_mapping, require_file, rule_error, validate_file
 from skygraph.errors import ConfigError, warn
+from skygraph.frontend.markers import DEFAULT_OVERRIDES, PARAMETER_TYPES, REFINE_METHODS, normalise_overrides
 
 #: Keys in OpenCV's sample detector_params.yml that DetectorParameters no longer
 #: has; readDetectorParameters skips them silently, we say so.
 OPENCV_SAMPLE_EXTRAS = frozenset({"adaptiveThreshWinSize", "minMarkerDistance", "cameraMotionSpeed", "useGlobalThreshold"})
 
 
+def _fits_c_int(value: int) -> int:
+    # DetectorParameters holds C ints: OpenCV would refuse a larger one without naming it.
+    if not -2**31 <= value < 2**31:
+        raise rule_error(f"expected an integer that fits a C int (|value| < 2^31), got {value}")
+    return value
+
+
+#: An integer DetectorParameters field.
+CInt = Annotated[int, AfterValidator(_fits_c_int),
+                 WithJsonSchema({"type": "integer", "minimum": -2**31, "maximum": 2**31 - 1})]
+#: cornerRefinementMethod: by name (subpix, CORNER_REFINE_SUBPIX) or by number.
+RefineMethod = Literal[(*REFINE_METHODS, *(f"CORNER_REFINE_{name.upper()}" for name in REFINE_METHODS),
+                        *sorted(set(REFINE_METHODS.values())))]
+
+
+def _field(name: str, kind: type) -> tuple[Any, Any]:
+    default = getattr(cv2.aruco.DetectorParameters(), name)
+    ours = f"; skygraph's default {DEFAULT_OVERRIDES[name]!r}" if name in DEFAULT_OVERRIDES else ""
+    description = f"cv2.aruco.DetectorParameters.{name} (OpenCV's default {default!r}{ours})."
+    if name == "cornerRefinementMethod":
+        annotation = RefineMethod
+    else:
+        # A true/false field also takes 1/0, as the detector reads it.
+        annotation = {bool: bool | Literal[0, 1], int: CInt}.get(kind, Annotated[float, Field(allow_inf_nan=False)])
+    # Absent unless given; null is no value of a DetectorParameters field.
+    return annotation, Field(None, description=description, json_schema_extra=_without_default)
+
+
+def _without_default(schema: dict) -> None:
+    schema.pop("default", None)
+
+
+class _DetectorFileBase(FileModel):
+    model_config = ConfigDict(title="detector.yaml", extra="forbid")
+
+
+#: detector.yaml: every DetectorParameters field, optional.
+DetectorFile: type[FileModel] = create_model(
+    "DetectorFile", __base__=_DetectorFileBase, __module__=__name__,
+    __doc__="detector.yaml: cv2.aruco.DetectorParameters overrides, by OpenCV's names.",
+    **{name: _field(name, kind) for name, kind in PARAMETER_TYPES.items()},
+)
+
+
 def load_detector_config(path: str | Path) -> dict[str, bool | int | float]:
-    """DetectorParameters overrides from a file, checked by name and type.
+    """DetectorParameters overrides from a file, checked by name and type, in the file's order.
 
     Raises ConfigError naming the file and the bad field.
     """
@@ -46,11 +96,8 @@ def load_detector_config(path: str | Path) -> dict[str, bool | int | float]:
         overrides = normalise_overrides(wanted)
     except ValueError as exc:
         raise ConfigError(path, str(exc)) from None
-    for name, value in overrides.items():
-        # DetectorParameters holds C ints: OpenCV would refuse a larger one without naming it.
-        if isinstance(value, int) and not isinstance(value, bool) and not -2**31 <= value < 2**31:
-            raise ConfigError(path, f"{name}: expected an integer that fits a C int (|value| < 2^31), got {value}")
-    return overrides
+    checked = validate_file(DetectorFile, overrides, path)
+    return {name: getattr(checked, name) for name in overrides}
 
 
 def _is_filestorage(path: Path) -> bool:
@@ -79,7 +126,8 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
     try:
         root = storage.root()
         values: dict[str, Any] = {}
-        for name in root.keys():
+        # A header alone leaves no mapping at the root (FileNode.keys() would assert).
+        for name in root.keys() if root.isMap() else ():
             node = root.getNode(name)
             if node.isInt():
                 values[name] = int(node.real())
