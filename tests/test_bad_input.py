@@ -132,12 +132,17 @@ def _dump(doc) -> str:
         return "{}"
 
 
+#: pydantic's own wording, which a user must never see (the loaders translate its errors).
+PYDANTIC_WORDS = ("Input should", "Field required", "validation error", "Value error", "pydantic", "errors.pydantic.dev")
+
+
 def _only_config_errors(load, path: Path) -> None:
     try:
         loaded = load(path)
     except ConfigError as exc:
         text = str(exc)
         assert text.startswith(f"{path}: ") and "\n" not in text, text
+        assert not any(word in text for word in PYDANTIC_WORDS), text
         return
     return loaded
 
@@ -174,12 +179,16 @@ def test_vehicle_parser_raises_nothing_but_config_error(tmp_path, data):
 @given(params=st.dictionaries(st.sampled_from(["minMarkerPerimeterRate", "adaptiveThreshWinSizeMin",
                                                "adaptiveThreshWinSizeMax", "cornerRefinementMethod",
                                                "detectInvertedMarker", "polygonalApproxAccuracyRate", "typo"]),
-                              _scalars, max_size=4))
-def test_detector_config_parser_raises_nothing_but_config_error(tmp_path, params):
+                              _scalars, max_size=4),
+       filestorage=st.booleans())
+def test_detector_config_parser_raises_nothing_but_config_error(tmp_path, params, filestorage):
     from skygraph.config.detector import load_detector_config
 
     path = tmp_path / "detector.yaml"
-    path.write_text(_dump(params), encoding="utf-8")
+    if filestorage:  # OpenCV's own form, as writeDetectorParameters writes it (a header alone included)
+        path.write_text("%YAML:1.0\n---\n" + "".join(f"{k}: {v!r}\n" for k, v in params.items()), encoding="utf-8")
+    else:
+        path.write_text(_dump(params), encoding="utf-8")
     _only_config_errors(load_detector_config, path)
 
 
