@@ -8,6 +8,7 @@ import io
 import json
 
 import cv2
+import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -16,7 +17,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from skygraph.frontend.pnp import estimate_frame, rvec_tvec_from_site_T_cam
 from skygraph.frontend.types import CameraModel, FeatureMarker, FrameDetections, MarkerDetection, Site, Target
 from skygraph.errors import InputError
-from skygraph.logs.track import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TrackLog
+from skygraph.logs.messages import FrameDiagnostics, json_schema
+from skygraph.logs.track import DIAGNOSTICS_SCHEMA, RUN_METADATA, TrackLog
 from skygraph.estimation.types import FeatureState
 from skygraph.logs.base import END_METADATA, ImageSpool, LogSettings, distortion_model, parse_start_time_ns
 from skygraph.logs.replay import JsonDecoderFactory
@@ -254,13 +256,53 @@ def test_calibration_and_annotations_match_the_downscaled_image(rng):
     assert len(annotations[t0].points) == len(detections.markers)
 
 
-def test_diagnostics_hold_statuses_and_follow_their_json_schema(rng):
-    jsonschema = pytest.importorskip("jsonschema")
+def json_messages_against_embedded_schemas(data: bytes) -> dict[str, int]:
+    """Every JSON message of an MCAP file validated against the JSON Schema its channel
+    carries (2020-12); messages per schema name. Raises jsonschema.ValidationError."""
+    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    counts: dict[str, int] = {}
+    for schema, channel, message in make_reader(io.BytesIO(data)).iter_messages():
+        if channel.message_encoding != "json":
+            continue
+        assert schema.encoding == "jsonschema", channel.topic
+        if schema.id not in validators:
+            embedded = json.loads(schema.data)
+            jsonschema.Draft202012Validator.check_schema(embedded)
+            validators[schema.id] = jsonschema.Draft202012Validator(embedded)
+        validators[schema.id].validate(json.loads(message.data))
+        counts[schema.name] = counts.get(schema.name, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("std", [None, [0.01, 0.02, 0.05]])
+def test_every_json_message_follows_the_schema_its_channel_carries(rng, std):
+    data, _ = _write(rng, std=std)
+    assert json_messages_against_embedded_schemas(data) == {DIAGNOSTICS_SCHEMA: N_FRAMES}
+
+
+def test_the_embedded_diagnostics_schema_is_the_one_generated_from_the_message_definition(rng):
+    data, _ = _write(rng)
+    schemas = {s.name: json.loads(s.data) for s, c, _ in make_reader(io.BytesIO(data)).iter_messages()
+               if c.topic == "/diagnostics/frame"}
+    assert schemas == {DIAGNOSTICS_SCHEMA: json_schema(FrameDiagnostics)}
+    schema = schemas[DIAGNOSTICS_SCHEMA]
+    message = next(json.loads(m.data) for _, c, m in make_reader(io.BytesIO(data)).iter_messages()
+                   if c.topic == "/diagnostics/frame")
+    jsonschema.validate(message, schema)
+    # A key the definition lacks, or one it requires missing, is refused: the schema pins the messages.
+    with pytest.raises(jsonschema.ValidationError, match="Additional properties"):
+        jsonschema.validate({**message, "extra": 1}, schema)
+    with pytest.raises(jsonschema.ValidationError, match="'camera' is a required property"):
+        jsonschema.validate({k: v for k, v in message.items() if k != "camera"}, schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**message, "camera": {**message["camera"], "std_m": [0.1, 0.2]}}, schema)
+
+
+def test_diagnostics_hold_statuses(rng):
     data, frames = _write(rng, std=[0.01, 0.02, 0.05])
     diagnostics = [d for _, c, _, d in _decoded(data) if c.topic == "/diagnostics/frame"]
     assert len(diagnostics) == N_FRAMES
     for record, (detections, estimate) in zip(diagnostics, frames):
-        jsonschema.validate(record, DIAGNOSTICS_JSON_SCHEMA)
         assert record["frame"] == detections.frame and record["stamp_ns"] == detections.stamp_ns
         assert record["camera"]["status"] == estimate.camera.status
         assert record["rejected_ids"] == [33]

@@ -10,12 +10,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from skygraph.outputs import read_csv
-from skygraph.logs.park import DIAGNOSTICS_JSON_SCHEMA, RUN_METADATA, TOPIC_SPOTS, spot_scene
+from skygraph.logs.messages import ParkFrameDiagnostics, json_schema
+from skygraph.logs.park import DIAGNOSTICS_SCHEMA, RUN_METADATA, TOPIC_SPOTS, spot_scene
 from skygraph.logs.replay import decoder_factories, read_info
 
 CSVS = ("spots.csv", "vehicle.csv", "distances.csv")
@@ -60,7 +62,8 @@ def test_every_park_message_decodes_with_the_embedded_schema_and_its_frame_time(
             assert message.publish_time == message.log_time
             if channel.message_encoding == "json":
                 assert schema.encoding == "jsonschema"
-                assert json.loads(schema.data)["required"] == DIAGNOSTICS_JSON_SCHEMA["required"]
+                assert schema.name == DIAGNOSTICS_SCHEMA
+                assert json.loads(schema.data) == json_schema(ParkFrameDiagnostics)
                 diagnostics[message.log_time] = decoded
             elif hasattr(decoded, "timestamp"):
                 assert decoded.timestamp.ToNanoseconds() == message.log_time, channel.topic
@@ -76,6 +79,24 @@ def test_every_park_message_decodes_with_the_embedded_schema_and_its_frame_time(
     kept = diagnostics[first]["distances"]
     assert len(kept) == int((distances["frame"] == diagnostics[first]["frame"]).sum())
     assert all(std is not None and std > 0 for *_, std, _ in kept)
+
+
+@pytest.mark.parametrize("method", ["scale", "smoother"])
+def test_every_json_message_follows_the_schema_its_channel_carries(runs, method):
+    validators: dict[int, jsonschema.Draft202012Validator] = {}
+    checked = 0
+    with open(runs[method] / "run.mcap", "rb") as stream:
+        for schema, channel, message in make_reader(stream).iter_messages():
+            if channel.message_encoding != "json":
+                continue
+            assert schema.encoding == "jsonschema", channel.topic
+            if schema.id not in validators:
+                embedded = json.loads(schema.data)
+                jsonschema.Draft202012Validator.check_schema(embedded)
+                validators[schema.id] = jsonschema.Draft202012Validator(embedded)
+            validators[schema.id].validate(json.loads(message.data))
+            checked += 1
+    assert checked == 6  # every frame's diagnostics
 
 
 def test_replay_lists_the_park_topics_from_the_summary(runs):

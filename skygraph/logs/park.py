@@ -29,8 +29,9 @@ Annotations on the image: each spot's corners (as seen in that frame) with the
 spot id, the car's silhouettes (the mask of the spot detector), the vehicle
 origin, the roof marker.
 
-The writer, its lifecycle, times and pixel conventions are skygraph.logs.base's
-(RunLog).
+/diagnostics/frame's messages are skygraph.logs.messages.ParkFrameDiagnostics,
+whose JSON Schema the file carries. The writer, its lifecycle, times and pixel
+conventions are skygraph.logs.base's (RunLog).
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ from skygraph.logs.base import (
     IDENTITY_XYZW, SITE_FRAME, TOPIC_DIAGNOSTICS, LogSettings, RunLog, add_ellipse_loop, color, finite_or_none,
     horizontal_ellipse, pose, pose_in_frame, stamp, to_log_pixels, transform,
 )
+from skygraph.logs.messages import (
+    ParkFrameDiagnostics, RoofMarker, SpotSeen, VehiclePlacement, json_schema, schema_name, timestamp,
+)
 
 VEHICLE_FRAME = "vehicle"
 TOPIC_TF = "/tf"
@@ -63,7 +67,9 @@ TOPIC_VEHICLE_POSE = "/vehicle/pose"
 TOPIC_VEHICLE_BOX = "/vehicle/box"
 TOPIC_SPOTS = "/map/parking_spots"
 RUN_METADATA = "skygraph.parking.park"
-DIAGNOSTICS_SCHEMA = "skygraph.ParkFrameDiagnostics"
+DIAGNOSTICS_SCHEMA = schema_name(ParkFrameDiagnostics)
+"""/diagnostics/frame's schema name; its messages and JSON Schema are ParkFrameDiagnostics (skygraph.logs.messages)."""
+DIAGNOSTICS_JSON_SCHEMA = json_schema(ParkFrameDiagnostics)
 
 SPOT_COLOR = (0.15, 0.85, 0.95)
 CORNER_COLORS = ((1.0, 0.2, 0.2), (0.2, 1.0, 0.2), (0.3, 0.5, 1.0), (1.0, 0.3, 1.0))
@@ -288,61 +294,30 @@ def image_annotations(t_ns: int, record: FrameRecord, scale: tuple[float, float]
 
 
 def _diagnostics(t_ns: int, method: str, record: FrameRecord, vehicle_xy_yaw, distances, image_logged: bool,
-                 log_ms: float) -> dict:
+                 log_ms: float) -> ParkFrameDiagnostics:
     scale = record.scale
-    return {
-        "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-        "frame": int(record.frame),
-        "stamp_ns": int(record.stamp_ns),
-        "method": method,
-        "image_logged": image_logged,
-        "marker": None if scale is None else {
-            "corners_px": np.asarray(record.markers.markers[0].corners_px, dtype=float).tolist(),
-            "perimeter_px": scale.perimeter_px, "height_above_marker_m": scale.height_m,
-            "ground_px_per_m": scale.px_per_m},
-        "vehicle": None if vehicle_xy_yaw is None else {"x": vehicle_xy_yaw[0], "y": vehicle_xy_yaw[1],
-                                                        "yaw": vehicle_xy_yaw[2]},
-        "placed": record.placed,
-        "map_fit_rms_m": finite_or_none(record.fit_rms_m),
-        "homography": record.homography,
-        "spots": [{"id": o.spot_id, "corners": list(o.corner_index),
-                   "corners_px": np.asarray(o.corners_px, dtype=float).tolist()} for o in record.spots.spots],
-        "distances_seen": sum(1 for *_, seen in record.distances if seen),
-        "distances": [[int(spot), int(corner), float(d), finite_or_none(std), int(seen)]
-                      for spot, corner, d, std, seen in distances],
-        "timings_ms": {**{name: round(s * 1e3, 3) for name, s in record.timings_s}, "log": round(log_ms, 3)},
-    }
-
-
-_NULLABLE_OBJECT = {"type": ["object", "null"]}
-DIAGNOSTICS_JSON_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": DIAGNOSTICS_SCHEMA,
-    "description": "What one video frame of a parking run gave: the roof marker and the scale method's "
-                   "view, where the car was placed and how, the spots seen with their ids, timings.",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "frame": {"type": "integer"},
-        "stamp_ns": {"type": "integer"},
-        "method": {"type": "string"},
-        "image_logged": {"type": "boolean"},
-        "marker": _NULLABLE_OBJECT,
-        "vehicle": _NULLABLE_OBJECT,
-        "placed": {"type": "string", "description": "first, map (rigid fit to mapped corners), homography or none"},
-        "map_fit_rms_m": {"type": ["number", "null"]},
-        "homography": {"type": "string"},
-        "spots": {"type": "array", "items": {"type": "object"}},
-        "distances_seen": {"type": "integer", "description": "corners seen in this frame (pass 1)"},
-        "distances": {"type": "array", "description": "the method's distances.csv rows of the frame: spot id, "
-                      "corner, distance (m), 1-sigma (m, null when the method states none), seen (1/0)",
-                      "items": {"type": "array", "prefixItems": [
-                          {"type": "integer"}, {"type": "integer"}, {"type": "number"}, {"type": ["number", "null"]},
-                          {"type": "integer"}]}},
-        "timings_ms": {"type": "object", "additionalProperties": {"type": "number"}},
-    },
-    "required": ["timestamp", "frame", "stamp_ns", "placed", "spots"],
-}
+    return ParkFrameDiagnostics(
+        timestamp=timestamp(t_ns),
+        frame=int(record.frame),
+        stamp_ns=int(record.stamp_ns),
+        method=method,
+        image_logged=image_logged,
+        marker=None if scale is None else RoofMarker(
+            corners_px=np.asarray(record.markers.markers[0].corners_px, dtype=float).tolist(),
+            perimeter_px=scale.perimeter_px, height_above_marker_m=scale.height_m,
+            ground_px_per_m=scale.px_per_m),
+        vehicle=None if vehicle_xy_yaw is None else VehiclePlacement(x=vehicle_xy_yaw[0], y=vehicle_xy_yaw[1],
+                                                                     yaw=vehicle_xy_yaw[2]),
+        placed=record.placed,
+        map_fit_rms_m=finite_or_none(record.fit_rms_m),
+        homography=record.homography,
+        spots=[SpotSeen(id=o.spot_id, corners=list(o.corner_index),
+                        corners_px=np.asarray(o.corners_px, dtype=float).tolist()) for o in record.spots.spots],
+        distances_seen=sum(1 for *_, seen in record.distances if seen),
+        distances=[(int(spot), int(corner), float(d), finite_or_none(std), int(seen))
+                   for spot, corner, d, std, seen in distances],
+        timings_ms={**{name: round(s * 1e3, 3) for name, s in record.timings_s}, "log": round(log_ms, 3)},
+    )
 
 
 def log_park(log: ParkLog, records, solution: ParkSolution, images=None, interrupted: bool = False,

@@ -40,7 +40,9 @@ Times, pixels, the writer and its lifecycle are skygraph.logs.base's (RunLog).
 
 `/diagnostics/frame` also holds what the viewer schemas have no field for
 (frame index, per-axis 1-sigma, status and reason per estimate), so that
-`skygraph replay --export` can write the CSV outputs again exactly.
+`skygraph replay --export` can write the CSV outputs again exactly. Its
+messages are skygraph.logs.messages.FrameDiagnostics, whose JSON Schema the
+file carries.
 """
 
 from __future__ import annotations
@@ -68,6 +70,9 @@ from skygraph.logs.base import (
 )
 # Re-exported: skygraph track and park take their --log-* options and image spool from here.
 from skygraph.logs.base import ImageSpool, add_log_arguments, log_settings_from_args  # noqa: F401
+from skygraph.logs.messages import (
+    CameraDiagnostics, FrameDiagnostics, MarkerSeen, TargetDiagnostics, json_schema, schema_name, timestamp,
+)
 from skygraph.paving.solve import SolvedFrame, absence_reason
 
 TOPIC_TF_STATIC = "/tf_static"
@@ -76,7 +81,9 @@ TOPIC_CAMERA_POSE = "/camera/pose"
 TOPIC_MAP = "/map/markers"
 RUN_METADATA = "skygraph.run"
 """Metadata record written at the start: method, options, sources, versions, targets."""
-DIAGNOSTICS_SCHEMA = "skygraph.FrameDiagnostics"
+DIAGNOSTICS_SCHEMA = schema_name(FrameDiagnostics)
+"""/diagnostics/frame's schema name; its messages and JSON Schema are FrameDiagnostics (skygraph.logs.messages)."""
+DIAGNOSTICS_JSON_SCHEMA = json_schema(FrameDiagnostics)
 
 
 def marker_frame(marker_id: int) -> str:
@@ -333,78 +340,42 @@ def _std_list(std_m) -> list[float] | None:
 
 
 def _diagnostics(t_ns: int, method: str, detections: FrameDetections, measured: FrameEstimate, solved: SolvedFrame,
-                 feature_ids, target_ids, image_logged: bool, timings_ms: dict[str, float]) -> dict:
+                 feature_ids, target_ids, image_logged: bool, timings_ms: dict[str, float]) -> FrameDiagnostics:
     camera = measured.camera
     status = solved.target_status or ("",) * len(solved.targets)
-    return {
-        "timestamp": {"sec": t_ns // 1_000_000_000, "nsec": t_ns % 1_000_000_000},
-        "frame": int(detections.frame),
-        "stamp_ns": int(detections.stamp_ns),
-        "method": method,
-        "image_logged": image_logged,
-        "detections": [
-            {"id": m.marker_id, "role": _role(m.marker_id, feature_ids, target_ids),
-             "corners_px": np.asarray(m.corners_px, dtype=float).tolist()}
+    return FrameDiagnostics(
+        timestamp=timestamp(t_ns),
+        frame=int(detections.frame),
+        stamp_ns=int(detections.stamp_ns),
+        method=method,
+        image_logged=image_logged,
+        detections=[
+            MarkerSeen(id=m.marker_id, role=_role(m.marker_id, feature_ids, target_ids),
+                       corners_px=np.asarray(m.corners_px, dtype=float).tolist())
             for m in detections.markers
         ],
-        "rejected_ids": [int(i) for i in detections.rejected_ids],
-        "camera": {
-            "status": camera.status,
-            "reason": camera.reason,
-            "marker_ids": [int(i) for i in camera.marker_ids],
-            "reprojection_rms_px": finite_or_none(camera.reprojection_rms_px),
-            "estimated": solved.camera is not None,
-            "std_m": None if solved.camera is None else _std_list(solved.camera.std_site_t_cam_m),
-        },
-        "targets": {
-            t.name: {
-                "status": t.status,
-                "reason": t.reason,
-                "plane_z_m": finite_or_none(t.plane_z_m),
-                "estimated": s is not None,
-                "solve_status": s.status if s is not None else word,
-                "std_m": None if s is None else _std_list(s.std_m),
-            }
+        rejected_ids=[int(i) for i in detections.rejected_ids],
+        camera=CameraDiagnostics(
+            status=camera.status,
+            reason=camera.reason,
+            marker_ids=[int(i) for i in camera.marker_ids],
+            reprojection_rms_px=finite_or_none(camera.reprojection_rms_px),
+            estimated=solved.camera is not None,
+            std_m=None if solved.camera is None else _std_list(solved.camera.std_site_t_cam_m),
+        ),
+        targets={
+            t.name: TargetDiagnostics(
+                status=t.status,
+                reason=t.reason,
+                plane_z_m=finite_or_none(t.plane_z_m),
+                estimated=s is not None,
+                solve_status=s.status if s is not None else word,
+                std_m=None if s is None else _std_list(s.std_m),
+            )
             for t, s, word in zip(measured.targets, solved.targets, status)
         },
-        "timings_ms": timings_ms,
-    }
-
-
-_NUMBER_OR_NULL = {"type": ["number", "null"]}
-_STD = {"description": "1-sigma per site axis x, y, z, metres; null when the method states none",
-        "oneOf": [{"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}, {"type": "null"}]}
-DIAGNOSTICS_JSON_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": DIAGNOSTICS_SCHEMA,
-    "description": "What one video frame gave: detections, the per-frame PnP's status and reason (the "
-                   "measurement), whether the method estimated the camera and each target, its 1-sigma, timings.",
-    "type": "object",
-    "properties": {
-        "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-        "frame": {"type": "integer", "description": "0-based index in the video"},
-        "stamp_ns": {"type": "integer", "description": "frame time, ns from the first frame (log time - base_time_ns)"},
-        "method": {"type": "string", "description": "the method whose estimates the poses show"},
-        "image_logged": {"type": "boolean"},
-        "detections": {"type": "array", "items": {"type": "object", "properties": {
-            "id": {"type": "integer"}, "role": {"type": "string"},
-            "corners_px": {"type": "array", "description": "4 [u, v], OpenCV order and pixels, full-size image",
-                           "items": {"type": "array", "items": {"type": "number"}}}}}},
-        "rejected_ids": {"type": "array", "items": {"type": "integer"}},
-        "camera": {"type": "object", "properties": {
-            "status": {"type": "string", "description": "per-frame PnP"}, "reason": {"type": "string"},
-            "marker_ids": {"type": "array", "items": {"type": "integer"}},
-            "reprojection_rms_px": _NUMBER_OR_NULL, "estimated": {"type": "boolean"}, "std_m": _STD}},
-        "targets": {"type": "object", "additionalProperties": {"type": "object", "properties": {
-            "status": {"type": "string", "description": "per-frame PnP"}, "reason": {"type": "string"},
-            "plane_z_m": _NUMBER_OR_NULL, "estimated": {"type": "boolean"},
-            "solve_status": {"type": "string", "description": "the method's word on the frame, e.g. the filter's "
-                                                              "updated, predicted, rejected or lost"},
-            "std_m": _STD}}},
-        "timings_ms": {"type": "object", "additionalProperties": {"type": "number"}},
-    },
-    "required": ["timestamp", "frame", "stamp_ns", "camera", "targets"],
-}
+        timings_ms=timings_ms,
+    )
 
 
 def _decimate(samples: list, max_count: int) -> list:
