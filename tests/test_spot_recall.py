@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from skygraph.frontend.preprocess import preprocess
-from skygraph.frontend.spots import SpotDetectorConfig, detect_spots
+from skygraph.frontend.spots import SpotDetectorConfig, StripeConfig, detect_spots
 
 GSD_M = 0.025
 """Metres of ground per pixel (a 960 px frame from about 22 m)."""
@@ -234,3 +234,13 @@ def test_entrance_pieces_past_where_a_car_hides_the_back_line_give_their_corners
     gaps = _found_within(lot, lot.detect(rng), [(3 * WIDTH_M - LINE_M / 2, 5.0), (3 * WIDTH_M + LINE_M / 2, 5.0),
                                                 (4 * WIDTH_M - LINE_M / 2, 5.0)], 1.0)
     assert max(gaps) < 1.0, gaps
+
+
+def test_a_stage_reads_its_thresholds_from_its_group_in_the_config():
+    # Lines wider than any painted here: no stripe, so no spot; the same frame gives spots by default.
+    lot = facing_rows()
+    image = lot.render(np.random.default_rng(3))
+    ground = preprocess(image, GSD_M)
+    assert len(detect_spots(ground, SpotDetectorConfig()).spots) >= 3
+    wide = detect_spots(ground, SpotDetectorConfig(stripes=StripeConfig(line_width_range_m=(0.3, 0.5))))
+    assert wide.stripes == 0 and not wide.spots

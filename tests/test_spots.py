@@ -3,6 +3,9 @@ scale (Equation 3.1), ids across frames, the undistorted working view."""
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
 import math
 
 import cv2
@@ -12,9 +15,12 @@ import pytest
 from skygraph.datasets.parking import ParkingConfig, simulate_parking
 from skygraph.datasets.render import Degradations
 from skygraph.frontend.markers import DetectorConfig, MarkerDetector
-from skygraph.frontend.preprocess import PreprocessConfig, WorkingView, polygon_mask, preprocess
+from skygraph.frontend.preprocess import Preprocessed, PreprocessConfig, WorkingView, polygon_mask, preprocess
 from skygraph.frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid
-from skygraph.frontend.spots import DetectedSpot, SpotDetectorConfig, detect_spots
+from skygraph.frontend.spots import (
+    DetectedSpot, EndConfig, LineConfig, RootConfig, SpotDetectorConfig, SpotGeometry, StripeConfig, detect_spots,
+)
+from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.types import CameraModel, MarkerDetection, Vehicle
 from skygraph.frontend.undistort import normalised_rays
 from skygraph.frontend.vehicle_pose import (
@@ -86,6 +92,7 @@ def hover():
     return Frontend(simulate_parking(ParkingConfig(width_px=960)))
 
 
+@pytest.mark.slow
 def test_visible_painted_corners_are_found_to_a_centimetre_in_the_map_frame(hover):
     recall, precision, errors = score(hover)
     assert recall >= 0.95, recall
@@ -93,6 +100,7 @@ def test_visible_painted_corners_are_found_to_a_centimetre_in_the_map_frame(hove
     assert np.median(errors) < 0.01 and np.percentile(errors, 95) < 0.025, (np.median(errors), errors.max())
 
 
+@pytest.mark.slow
 def test_worn_lines_joined_across_breaks_still_give_most_corners():
     worn = Frontend(simulate_parking(ParkingConfig(width_px=960, wear=0.8)))
     # Every frame of FRAMES: on three, one corner decides the threshold (0.03 m car
@@ -103,6 +111,7 @@ def test_worn_lines_joined_across_breaks_still_give_most_corners():
     assert np.median(errors) < 0.015
 
 
+@pytest.mark.slow
 def test_leaves_and_litter_on_the_lines_cost_no_corners():
     littered = Frontend(simulate_parking(ParkingConfig(width_px=960, degradations=Degradations(occluders=40))))
     recall, precision, _ = score(littered, FRAMES[::2])
@@ -110,6 +119,7 @@ def test_leaves_and_litter_on_the_lines_cost_no_corners():
     assert precision >= 0.98, precision
 
 
+@pytest.mark.slow
 def test_spots_cut_by_the_image_border_give_their_visible_corners(hover):
     result, _, _ = hover.frame(0)
     partial = [s for s in result.spots if len(s.corner_index) < 4]
@@ -122,6 +132,7 @@ def test_spots_cut_by_the_image_border_give_their_visible_corners(hover):
         assert spot.outline_px.shape == (4, 2)
 
 
+@pytest.mark.slow
 def test_no_corner_is_reported_under_the_masked_car(hover):
     for f in (300, 600):  # turning over the spot's entrance; parked in it
         result, _, car = hover.frame(f)
@@ -131,6 +142,7 @@ def test_no_corner_is_reported_under_the_masked_car(hover):
                 assert mask[v, u] == 0
 
 
+@pytest.mark.slow
 def test_corner_order_is_the_drivers_view_entrance_left_first(hover):
     result, _, _ = hover.frame(0)
     full = [s for s in result.spots if s.corner_index == (0, 1, 2, 3)]
@@ -292,6 +304,7 @@ def test_working_view_round_trips_pixels_of_the_video(hover):
     assert np.max(np.abs(offsets)) < 0.05
 
 
+@pytest.mark.slow
 def test_corners_beside_a_car_parked_against_the_line_are_found(hover):
     """A car parked close to a separator hides the line's near edge, not its far one:
     the neighbour spot's corners there are found (the car mask grown by 3 cm, not 10:
@@ -317,3 +330,62 @@ def test_corners_beside_a_car_parked_against_the_line_are_found(hover):
             found += any(k == c and np.linalg.norm(p - truth[i, c]) < MATCH_M for k, p in corners)
     assert wanted >= 4
     assert found / wanted >= 0.75, (found, wanted)
+
+
+# ---------------------------------------------------------------------------
+# the detector's configuration
+
+UNIT_SUFFIXES = ("_m", "_px", "_gray", "_deg", "_line_widths", "_spot_widths", "_spacings", "_segments", "_fraction",
+                 "_fractions", "_cos", "_sigmas", "_percentile", "_divisor")
+
+
+def _config_groups(config=SpotDetectorConfig()):
+    """The configuration and every stage group in it (depth first)."""
+    yield config
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _config_groups(value)
+
+
+def test_every_detector_threshold_names_its_unit_and_has_a_docstring():
+    import skygraph.frontend.spots.config as module
+
+    documented = {}  # class name -> fields followed by a docstring
+    for node in ast.parse(inspect.getsource(module)).body:
+        if isinstance(node, ast.ClassDef):
+            body = node.body
+            documented[node.name] = {a.target.id for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign)
+                                     and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+    groups = list(_config_groups())
+    assert len(groups) >= 10, "a group of thresholds per stage"
+    for group in groups:
+        for f in dataclasses.fields(group):
+            value = getattr(group, f.name)
+            if dataclasses.is_dataclass(value) or isinstance(value, (bool, int)):
+                continue  # a stage's group, a switch, a count
+            assert f.name.endswith(UNIT_SUFFIXES), f"{type(group).__name__}.{f.name}: no unit in the name"
+            assert f.name in documented[type(group).__name__], f"{type(group).__name__}.{f.name}: no docstring"
+
+
+@pytest.mark.parametrize("make, field", [
+    (lambda: LineConfig(min_segment_m=0.0), "LineConfig.min_segment_m"),
+    (lambda: StripeConfig(line_width_range_m=(0.2, 0.1)), "StripeConfig.line_width_range_m"),
+    (lambda: RootConfig(flank_px=-1.0), "RootConfig.flank_px"),
+    (lambda: EndConfig(fine_step_px=float("nan")), "EndConfig.fine_step_px"),
+    (lambda: SpotDetectorConfig(size_tolerance_m=0.0), "SpotDetectorConfig.size_tolerance_m"),
+])
+def test_a_bad_threshold_is_an_error_naming_its_group_and_field(make, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        make()
+
+
+def test_the_frame_context_turns_metres_into_the_frames_pixels():
+    size = (60, 80)
+    blank = np.zeros(size, np.uint8)
+    ground = Preprocessed(np.full(size, 90, np.uint8), blank, blank, np.full(size, 255, np.uint8), 0.025)
+    frame = FrameContext.of(ground, SpotDetectorConfig(geometry=SpotGeometry(line_width_m=0.1)))
+    assert frame.px_per_m == pytest.approx(40.0) and frame.px(0.5) == pytest.approx(20.0)
+    assert frame.asphalt_gray == 90.0  # nothing is called paint: every usable pixel is asphalt
+    assert frame.line_width_px == pytest.approx(4.0)  # the nominal width until the frame's lines are measured
+    assert frame.with_line_width(5.5).line_width_px == 5.5 and frame.line_width_px == pytest.approx(4.0)

@@ -58,8 +58,15 @@ ground mirrored (v runs down), so the driver's left of an image direction
 (du, dv) is (dv, -du).
 """
 
-from skygraph.frontend.spots.config import SpotDetectorConfig, SpotGeometry
+from skygraph.frontend.spots.config import (
+    AssemblyConfig, CornerConfig, EdgeFitConfig, EndConfig, FreeEndConfig, LineConfig, LineFitConfig, PieceConfig,
+    RootConfig, RowConfig, SeparatorConfig, SpotDetectorConfig, SpotGeometry, StripeConfig,
+)
 from skygraph.frontend.spots.detect import detect_spots
 from skygraph.frontend.spots.detections import DetectedSpot, SpotDetections
 
-__all__ = ["DetectedSpot", "SpotDetections", "SpotDetectorConfig", "SpotGeometry", "detect_spots"]
+__all__ = [
+    "AssemblyConfig", "CornerConfig", "DetectedSpot", "EdgeFitConfig", "EndConfig", "FreeEndConfig", "LineConfig",
+    "LineFitConfig", "PieceConfig", "RootConfig", "RowConfig", "SeparatorConfig", "SpotDetections",
+    "SpotDetectorConfig", "SpotGeometry", "StripeConfig", "detect_spots",
+]

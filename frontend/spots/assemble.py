@@ -51,10 +51,11 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
             spot = spot_from_separators(frame, [(a, side)], across, refined)
             if spot is not None:
                 spots.append(spot)
-    return _merge_halves(spots, 0.3 * width)
+    c = frame.config.assembly
+    return _merge_halves(spots, c.merge_centre_spot_widths * width, c.merge_same_corner_px)
 
 
-def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float = 2.0) -> list[DetectedSpot]:
+def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float) -> list[DetectedSpot]:
     """Halves of one spot found apart (each beside its own separator, or twice: a
     separator of two back line pieces) as one spot: their completed outlines
     coincide and the corners they share lie within `same_px` of each other."""
@@ -85,11 +86,11 @@ def _row_ends_at_piece(frame: FrameContext, a: Attachment, along: np.ndarray, si
     if a.entrance_stub is None or a.back_reached or a.entrance_t is not None or not np.isfinite(asphalt):
         return False
     end = 0.5 * (a.entrance_stub[0][1] + a.entrance_stub[1][1])
-    t = np.arange(0.0, frame.px(0.3), 1.0)
+    t = np.arange(0.0, frame.px(frame.config.assembly.row_end_probe_m), 1.0)
     points = end[None, :] + side * width_px * along[None, :] + t[:, None] * a.toward_back[None, :]
     if not frame.usable_at(points).all():
         return False
-    return abs(float(np.median(frame.smooth_at(points))) - asphalt) <= 15.0
+    return abs(float(np.median(frame.smooth_at(points))) - asphalt) <= frame.config.assembly.asphalt_tolerance_gray
 
 
 def _lot_ends(frame: FrameContext, back: Stripe, a: Attachment, side: int) -> bool:
@@ -98,18 +99,21 @@ def _lot_ends(frame: FrameContext, back: Stripe, a: Attachment, side: int) -> bo
     frame's asphalt gray level) lies where it would run on. A back line that runs on past it,
     or whose end is not seen (out of view, masked, under a parked car), leaves room
     for a spot."""
+    c = frame.config.assembly
     asphalt = frame.asphalt_gray
     outer = a.position + side * 0.5 * a.separator.width_px
     b_end = back.t1 if side > 0 else back.t0
     beyond = side * (b_end - outer)
     # The line detector often stops a few pixels short of a line's square end.
-    if beyond >= frame.px(0.3) or beyond < -max(2.0, back.width_px + frame.px(0.15)):
+    short_px = max(c.lot_end_short_min_px, back.width_px + frame.px(c.lot_end_short_m))
+    if beyond >= frame.px(c.lot_end_overrun_m) or beyond < -short_px:
         return False
     start = b_end if beyond >= 0 else outer
-    t = start + side * np.arange(max(3.0, frame.px(0.1)), frame.px(0.6), 1.0)
+    t = start + side * frame.beyond_end_px(c.lot_end_probe_to_m)
     after = back.centre_p[None, :] + t[:, None] * back.d[None, :]
     if not frame.usable_at(after).all() or not np.isfinite(asphalt):
         return False
     values = frame.smooth_at(after)
     # Asphalt's grain, not paint (even faded paint stands well clear of it).
-    return abs(float(np.median(values)) - asphalt) <= 15.0 and float(np.percentile(values, 90)) <= asphalt + 30.0
+    return abs(float(np.median(values)) - asphalt) <= c.asphalt_tolerance_gray and \
+        float(np.percentile(values, c.grain_percentile)) <= asphalt + c.grain_above_asphalt_gray

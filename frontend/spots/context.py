@@ -49,6 +49,24 @@ class FrameContext:
         """A length on the ground in working pixels."""
         return metres * self.px_per_m
 
+    @property
+    def view_clearance_px(self) -> float:
+        """How far past a line's end the view must go on for the end to be the paint's, working pixels."""
+        return max(self.config.view_clearance_min_px, self.px(self.config.view_clearance_m))
+
+    def beyond_end_px(self, to_m: float | None = None) -> np.ndarray:
+        """Distances (working pixels, a pixel apart) past a line's end where the asphalt
+        is looked for: from config.beyond_end_from_m (at least its floor in pixels) to
+        `to_m` (default config.beyond_end_to_m)."""
+        c = self.config
+        start = max(c.beyond_end_from_min_px, self.px(c.beyond_end_from_m))
+        return np.arange(start, self.px(c.beyond_end_to_m if to_m is None else to_m), 1.0)
+
+    @property
+    def entrance_consistency_px(self) -> float:
+        """How far a row's entrances may lie off their common line, working pixels."""
+        return max(self.config.entrance_consistency_min_px, self.px(self.config.entrance_consistency_m))
+
     def smooth_at(self, points: np.ndarray) -> np.ndarray:
         """Bilinear samples of the smooth image at Nx2 (u, v) points."""
         return sample(self.ground.smooth, points)

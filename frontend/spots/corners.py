@@ -56,7 +56,8 @@ def _back_corner(frame: FrameContext, edge: Edge, attachment: Attachment, fits: 
     corner = intersect(edge.p, edge.d, inner.p, inner.d)
     if corner is None or not frame.config.refine:
         return corner
-    margin = max(2.0, 1.5 * frame.line_width_px)
+    margin = max(frame.config.corners.fit_margin_min_px,
+                 frame.config.corners.fit_margin_line_widths * frame.line_width_px)
     away = -attachment.toward_back  # along the separator, out of the spot
     fitted = fits.fit_or_parallel(attachment.separator, edge, [(corner + margin * away, away)])
     # The back line's inner edge either side of this separator (no edge where it meets).
@@ -88,10 +89,11 @@ def _entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: Edg
     stripe = attachment.separator
     end = stripe.at(attachment.entrance_t)
     end = edge.at(edge.t_of(end))
-    if not frame.usable_at((end + away * max(3.0, frame.px(0.15)))[None, :])[0]:
+    if not frame.usable_at((end + away * frame.view_clearance_px)[None, :])[0]:
         return None
     if frame.config.refine:
-        margin = max(2.0, 1.5 * frame.line_width_px)
+        margin = max(frame.config.corners.fit_margin_min_px,
+                 frame.config.corners.fit_margin_line_widths * frame.line_width_px)
         rays = [(end - margin * away, -away)]
         fitted = fits.fit_or_parallel(stripe, edge, rays)
         if fitted is None:

@@ -25,7 +25,7 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     segments = find_segments(frame)
     edges, angle = oriented_edges(frame, segments)
     lines = join_edges(frame, edges)
-    stripes = consistent_width(pair_stripes(frame, lines))
+    stripes = consistent_width(frame, pair_stripes(frame, lines))
     widths = [st.width_px for st in stripes if st.b.support_px > 0]
     if widths:
         frame = frame.with_line_width(float(np.median(widths)))

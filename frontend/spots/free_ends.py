@@ -21,24 +21,25 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
     neighbour one width over, or that place out of view (room for a spot)."""
     if not attachments:
         return []  # which way the separators run is known only from a back line
-    g = frame.config.geometry
+    g, c = frame.config.geometry, frame.config.free_ends
     family = attachments[0].separator.family
     used = {id(a.separator) for a in attachments}
     width = frame.px(g.width_m)
     lattice = frame.px(frame.config.size_tolerance_m)
-    min_separator = frame.px(max(frame.config.min_separator_m, 2.0 * frame.config.min_segment_m))
-    out_px = max(3.0, frame.px(0.15))
+    min_separator = frame.px(max(frame.config.separators.min_separator_m,
+                                 c.min_length_segments * frame.config.lines.min_segment_m))
+    out_px = frame.view_clearance_px
     candidates: list[Attachment] = []
     for s in stripes:
         if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
             continue
-        if any(_beside(s, a.separator, 0.5 * width) for a in attachments):
+        if any(_beside(s, a.separator, c.beside_spot_widths * width) for a in attachments):
             continue  # a car's edge along a separator found with its back line
         free_ends = []
         for t_end, sign in ((s.t1, 1.0), (s.t0, -1.0)):
             # Faint paint carries the line on a little (no further: an end that wanders
             # over asphalt could land on any row's line).
-            t_found = line_end(frame, s, t_end, sign, t_end + sign * frame.px(0.3), frame.px(0.1))
+            t_found = line_end(frame, s, t_end, sign, t_end + sign * frame.px(c.end_reach_m), frame.px(c.end_max_gap_m))
             end = s.at(t_found)
             if not frame.usable_at((end + out_px * sign * s.d)[None, :])[0]:
                 continue  # the view stops there, not the paint
@@ -51,7 +52,8 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
         return []
     known = [a for a in attachments if a.entrance_t is not None]
     ends = {id(a): entrance_point(frame, a) for a in candidates + known}
-    consistency = max(1.5, frame.px(frame.config.entrance_consistency_m))
+    consistency = frame.entrance_consistency_px
+    parallel_cos = math.cos(math.radians(c.parallel_max_angle_deg))
     accepted = []
     for a in candidates:
         toward = a.toward_back
@@ -59,20 +61,21 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
         here = ends[id(a)]
         partners = []  # (spot widths along the row, end point)
         for b in candidates + known:
-            if b is a or b.separator is a.separator or b.toward_back @ toward < math.cos(math.radians(5.0)):
+            if b is a or b.separator is a.separator or b.toward_back @ toward < parallel_cos:
                 continue
             along = float((ends[id(b)] - here) @ across)
             k = round(along / width)
             if k != 0 and abs(along - k * width) <= lattice:
                 partners.append((k, ends[id(b)]))
-        if not _on_entrance_line(here, toward, partners, consistency):
+        if not _on_entrance_line(frame, here, toward, partners, consistency):
             continue
         steps = [k for k, _ in partners]
         sides = []
         for side in (-1, 1):
             # Where the neighbour's entrance would be: seen, and no separator found there, is
             # the end of the row.
-            neighbour = here + side * width * across + np.array([[0.0], [frame.px(0.3)]]) * toward[None, :]
+            probe = np.array([[0.0], [frame.px(c.neighbour_probe_m)]]) * toward[None, :]
+            neighbour = here + side * width * across + probe
             if side in steps or not frame.usable_at(neighbour).all():
                 sides.append(side)
         if sides:
@@ -90,43 +93,48 @@ def _beside(a: Stripe, b: Stripe, distance_px: float) -> bool:
     return min(hi, b.t1) - max(lo, b.t0) > 0
 
 
-def _on_entrance_line(end: np.ndarray, toward: np.ndarray, partners, consistency_px: float) -> bool:
+def _on_entrance_line(frame: FrameContext, end: np.ndarray, toward: np.ndarray, partners, consistency_px: float
+                      ) -> bool:
     """Whether a separator's free end lies on the row's entrance line: within
     `consistency_px` of the line through two other separators' ends (perspective
     keeps it straight in the image), or, beside a single neighbour one spot width over,
     at its depth (a pixel of perspective allowed)."""
+    across_sin = math.sin(math.radians(frame.config.rows.entrance_line_max_angle_deg))
     for i, (k_i, p_i) in enumerate(partners):
         for k_j, p_j in partners[i + 1:]:
             if k_i == k_j:
                 continue
             d = (p_j - p_i) / np.linalg.norm(p_j - p_i)
-            if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+            if abs(float(d @ toward)) > across_sin:
                 continue
             if abs(float((end - p_i) @ np.array([-d[1], d[0]]))) <= consistency_px:
                 return True
-    return any(abs(k) == 1 and abs(float((p - end) @ toward)) <= consistency_px + 1.0 for k, p in partners)
+    extra_px = frame.config.free_ends.single_neighbour_extra_px
+    return any(abs(k) == 1 and abs(float((p - end) @ toward)) <= consistency_px + extra_px for k, p in partners)
 
 
-def _on_asphalt(frame: FrameContext, stripe: Stripe, end: np.ndarray, sign: float, tolerance: float = 20.0) -> bool:
+def _on_asphalt(frame: FrameContext, stripe: Stripe, end: np.ndarray, sign: float) -> bool:
     """Whether a line ending at `end` (running on along sign * stripe.d) is paint on
     asphalt: the ground (the frame's asphalt gray level) lies beyond its end, into the aisle, and
     along at least one of its sides; a light line on a parked car's body has the car
     round it."""
-    asphalt = frame.asphalt_gray
+    c = frame.config.free_ends
+    asphalt, tolerance = frame.asphalt_gray, c.asphalt_tolerance_gray
     if not np.isfinite(asphalt):
         return False
-    t = np.arange(max(3.0, frame.px(0.1)), frame.px(0.5), 1.0)
+    t = frame.beyond_end_px()
     beyond = end[None, :] + sign * t[:, None] * stripe.d[None, :]
     usable = frame.usable_at(beyond)
-    if usable.sum() < 0.5 * len(t) or abs(float(np.median(frame.smooth_at(beyond[usable]))) - asphalt) > tolerance:
+    if usable.sum() < c.min_seen_fraction * len(t) or \
+            abs(float(np.median(frame.smooth_at(beyond[usable]))) - asphalt) > tolerance:
         return False
     normal = np.array([-stripe.d[1], stripe.d[0]])
-    along = np.linspace(stripe.t0, stripe.t1, max(5, int((stripe.t1 - stripe.t0) / 2.0)))
+    along = np.linspace(stripe.t0, stripe.t1, max(c.min_side_samples, int((stripe.t1 - stripe.t0) / c.side_spacing_px)))
     base = stripe.centre_p[None, :] + along[:, None] * stripe.d[None, :]
-    off = 0.5 * stripe.width_px + max(3.0, frame.px(0.15))
+    off = 0.5 * stripe.width_px + max(c.aside_min_px, frame.px(c.aside_m))
     sides = [base + side * off * normal[None, :] for side in (-1.0, 1.0)]
     usable = [frame.usable_at(points) for points in sides]
-    if min(u.mean() for u in usable) < 0.5:
+    if min(u.mean() for u in usable) < c.min_seen_fraction:
         return False  # along the border of the view: no telling what it is
-    return any(np.mean(np.abs(frame.smooth_at(points[u]) - asphalt) <= tolerance) >= 0.5
+    return any(np.mean(np.abs(frame.smooth_at(points[u]) - asphalt) <= tolerance) >= c.asphalt_side_fraction
                for points, u in zip(sides, usable))

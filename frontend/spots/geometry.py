@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from skygraph.frontend.spots.config import LineFitConfig
+
 
 @dataclass(eq=False)
 class Edge:
@@ -74,6 +76,10 @@ class Attachment:
     parked car otherwise hides, measured where it ends on the row's entrance line."""
 
 
+MAD_TO_SIGMA = 1.4826
+"""A normal distribution's sigma per median absolute deviation."""
+
+
 def intersect(p1, d1, p2, d2) -> np.ndarray | None:
     A = np.column_stack([d1, -d2])
     if abs(np.linalg.det(A)) < 1e-9:
@@ -89,20 +95,21 @@ def line_through(points: np.ndarray, direction: np.ndarray):
     return p, d, 0.0
 
 
-def robust_line(samples: np.ndarray, start: np.ndarray, direction: np.ndarray):
+def robust_line(samples: np.ndarray, start: np.ndarray, direction: np.ndarray, fit: LineFitConfig):
     """(point, unit direction, residual sigma) of a total-least-squares line through
-    the samples flagged in `start`, refitted without those 3 sigma off (MAD)."""
+    the samples flagged in `start`, refitted without those `fit.inlier_sigmas` off
+    (sigma from the median absolute residual); the direction points along `direction`."""
     keep = start.copy()
     p, d, spread = samples[keep].mean(axis=0), direction, 0.0
-    for _ in range(3):
+    for _ in range(fit.rounds):
         p = samples[keep].mean(axis=0)
         _, _, vt = np.linalg.svd(samples[keep] - p, full_matrices=False)
         d = vt[0] if vt[0] @ direction > 0 else -vt[0]
         o = np.array([-d[1], d[0]])
         residual = (samples - p) @ o
-        spread = 1.4826 * float(np.median(np.abs(residual[keep])))
-        new_keep = start & (np.abs(residual) <= max(0.35, 3.0 * spread))
-        if new_keep.sum() < 5 or np.array_equal(new_keep, keep):
+        spread = MAD_TO_SIGMA * float(np.median(np.abs(residual[keep])))
+        new_keep = start & (np.abs(residual) <= max(fit.inlier_floor_px, fit.inlier_sigmas * spread))
+        if new_keep.sum() < fit.min_inliers or np.array_equal(new_keep, keep):
             break
         keep = new_keep
     return p, d, spread

@@ -12,9 +12,13 @@ from skygraph.frontend.spots.geometry import Edge
 
 
 def find_segments(frame: FrameContext) -> np.ndarray:
-    length = max(8, int(round(frame.px(frame.config.min_segment_m))))
-    low, high = frame.config.canny_thresholds
-    detector = cv2.ximgproc.createFastLineDetector(length, 1.414, float(low), float(high), 3, False)
+    """FastLineDetector's segments (Nx4: u0, v0, u1, v1 working pixels) on the enhanced
+    image, those whose middle lies where the image is usable."""
+    c = frame.config.lines
+    length = max(c.min_segment_px, int(round(frame.px(c.min_segment_m))))
+    low, high = c.canny_thresholds_gray
+    detector = cv2.ximgproc.createFastLineDetector(length, c.fld_distance_px, float(low), float(high),
+                                                   c.canny_aperture_px, False)
     found = detector.detect(frame.ground.enhanced)
     if found is None:
         return np.zeros((0, 4))
@@ -27,18 +31,20 @@ def oriented_edges(frame: FrameContext, segments: np.ndarray):
     """Edges with paint on one side, in the lot's two directions; and that direction (rad, mod pi/2)."""
     if not len(segments):
         return [], None
+    c = frame.config.lines
     p1, p2 = segments[:, :2], segments[:, 2:]
     vec = p2 - p1
     length = np.linalg.norm(vec, axis=1)
     d = vec / length[:, None]
     n = np.column_stack([-d[:, 1], d[:, 0]])
-    off = float(np.clip(frame.px(0.35 * frame.config.geometry.line_width_m), 1.2, 4.0))
-    fractions = np.array([0.25, 0.5, 0.75])
+    off = float(np.clip(frame.px(c.side_offset_line_widths * frame.config.geometry.line_width_m),
+                        c.side_offset_min_px, c.side_offset_max_px))
+    fractions = np.array(c.side_sample_fractions)
     along = p1[:, None, :] + fractions[None, :, None] * vec[:, None, :]
-    plus = frame.smooth_at((along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
-    minus = frame.smooth_at((along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, 3).mean(axis=1)
+    plus = frame.smooth_at((along + off * n[:, None, :]).reshape(-1, 2)).reshape(-1, len(fractions)).mean(axis=1)
+    minus = frame.smooth_at((along - off * n[:, None, :]).reshape(-1, 2)).reshape(-1, len(fractions)).mean(axis=1)
     contrast = np.abs(plus - minus)
-    keep = contrast >= frame.config.min_contrast
+    keep = contrast >= c.min_contrast_gray
     if not keep.any():
         return [], None
     # Paint on the brighter side: the outward normal points to the darker one.
@@ -46,16 +52,16 @@ def oriented_edges(frame: FrameContext, segments: np.ndarray):
 
     phi = np.mod(np.arctan2(d[:, 1], d[:, 0]), math.pi / 2)
     weights = np.where(keep, length * contrast, 0.0)
-    bins = 90
+    bins = c.direction_bins
     histogram = np.bincount(np.floor(phi / (math.pi / 2) * bins).astype(int) % bins, weights=weights, minlength=bins)
     smoothed = histogram + np.roll(histogram, 1) + np.roll(histogram, -1)
     peak = (np.argmax(smoothed) + 0.5) * (math.pi / 2) / bins
     # Circular mean about the peak of the nearby directions (period pi/2).
     delta = np.mod(phi - peak + math.pi / 4, math.pi / 2) - math.pi / 4
-    near = keep & (np.abs(delta) < math.radians(3.0))
+    near = keep & (np.abs(delta) < math.radians(c.direction_window_deg))
     angle = float(peak + np.average(delta[near], weights=weights[near])) if near.any() else float(peak)
 
-    tol = math.radians(frame.config.angle_tolerance_deg)
+    tol = math.radians(c.angle_tolerance_deg)
     direction = np.mod(np.arctan2(d[:, 1], d[:, 0]) - angle, math.pi)  # 0 or pi: family 0; pi/2: family 1
     off0 = np.minimum(direction, math.pi - direction)
     off1 = np.abs(direction - math.pi / 2)
@@ -71,8 +77,9 @@ def oriented_edges(frame: FrameContext, segments: np.ndarray):
 
 def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
     """Collinear edges of one side of paint joined into lines, split where the paint breaks for too long."""
-    tol = max(1.5, frame.px(frame.config.join_offset_m))
-    max_gap = frame.px(frame.config.max_gap_m)
+    c = frame.config.lines
+    tol = max(c.join_offset_min_px, frame.px(c.join_offset_m))
+    max_gap = frame.px(c.max_gap_m)
     lines: list[Edge] = []
     for family in (0, 1):
         members = [e for e in edges if e.family == family]
@@ -87,9 +94,9 @@ def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
                 continue
             p, d, o = ends[seed, 0].copy(), members[seed].d.copy(), members[seed].o.copy()
             group = np.array([seed])
-            for _ in range(3):
+            for _ in range(c.join_refits):
                 dist = np.abs((ends - p[None, None, :]) @ o)  # N x 2
-                same_side = normals @ o > 0.9
+                same_side = normals @ o > c.same_side_cos
                 chosen = np.flatnonzero(free & same_side & (dist.max(axis=1) < tol))
                 if seed not in chosen:
                     chosen = np.append(chosen, seed)
@@ -120,7 +127,7 @@ def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
                 run_contrast.append(members[group[k]].contrast)
             lines.append(Edge(p.copy(), d.copy(), o.copy(), float(run_lo), float(run_hi), run_support,
                                float(np.mean(run_contrast)), family))
-    return [line for line in lines if line.t1 - line.t0 >= frame.px(frame.config.min_segment_m)]
+    return [line for line in lines if line.t1 - line.t0 >= frame.px(c.min_segment_m)]
 
 
 def _gap_hidden(frame: FrameContext, p, d, t_from: float, t_to: float) -> bool:
@@ -128,4 +135,4 @@ def _gap_hidden(frame: FrameContext, p, d, t_from: float, t_to: float) -> bool:
     steps = max(2, int(t_to - t_from))
     t = np.linspace(t_from, t_to, steps)
     points = p[None, :] + t[:, None] * d[None, :]
-    return float(np.mean(~frame.usable_at(points))) >= 0.5
+    return float(np.mean(~frame.usable_at(points))) >= frame.config.lines.hidden_gap_fraction

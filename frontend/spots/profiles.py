@@ -14,13 +14,15 @@ def piece_end(frame: FrameContext, centre: np.ndarray, w: np.ndarray, v: np.ndar
     through the level halfway between the piece's own paint (at most `paint`: worn
     paint is dimmer) and the asphalt, as an offset along w from `centre` (negative:
     past it); None if it does not end within the profile."""
+    c = frame.config.ends
     asphalt = frame.asphalt_gray
-    step = 0.25
-    t = np.arange(length_px, -max(6.0, 3.0 * width_px), -step)
-    lateral = np.array([-0.2, 0.0, 0.2]) * width_px
+    step = c.fine_step_px
+    t = np.arange(length_px, -max(c.piece_past_min_px, c.piece_past_line_widths * width_px), -step)
+    lateral = np.array(c.centre_lateral_line_widths) * width_px
     points = centre[None, None, :] + t[None, :, None] * w[None, None, :] + lateral[:, None, None] * v[None, None, :]
     profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
-    own = float(np.percentile(profile[t >= 1.0], 80)) if np.any(t >= 1.0) else paint
+    inside = t >= c.known_paint_from_px
+    own = float(np.percentile(profile[inside], c.paint_percentile)) if np.any(inside) else paint
     level = asphalt + 0.5 * (min(own, paint) - asphalt)
     above = profile >= level
     falls = np.flatnonzero(above[:-1] & ~above[1:])
@@ -33,7 +35,8 @@ def piece_end(frame: FrameContext, centre: np.ndarray, w: np.ndarray, v: np.ndar
 
 def line_paint(frame: FrameContext, line: Stripe) -> float:
     """A painted line's gray level (smooth image): the median along its centre line where usable."""
-    points = line.centre_p[None, :] + np.linspace(line.t0, line.t1, 64)[:, None] * line.d[None, :]
+    t = np.linspace(line.t0, line.t1, frame.config.ends.line_paint_samples)
+    points = line.centre_p[None, :] + t[:, None] * line.d[None, :]
     usable = frame.usable_at(points)
     return float(np.median(frame.smooth_at(points[usable]))) if usable.any() else float("nan")
 
@@ -52,31 +55,32 @@ def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, sea
     parked car's body over the rest: light paint running on into a light car, or a
     strip of paint narrower than the line against a dark one; the other edge is then
     a line width over."""
+    c = frame.config.roots
     line_px, asphalt = frame.line_width_px, frame.asphalt_gray
     v = np.array([-u[1], u[0]])
-    if not paint - asphalt >= 20.0:
+    if not paint - asphalt >= c.min_contrast_gray:
         return None
-    step = 0.25
-    reach = search_px + 2.0 * line_px + 3.0
+    step = frame.config.ends.fine_step_px
+    reach = search_px + c.reach_line_widths * line_px + c.reach_margin_px
     s = np.arange(-reach, reach + 1e-9, step)
-    rows = np.arange(1.0, max(6.0, 2.5 * line_px) + 1e-9, 1.0)
+    rows = np.arange(c.first_row_px, max(c.rows_min_px, c.rows_line_widths * line_px) + 1e-9, c.row_step_px)
     points = q[None, None, :] + rows[:, None, None] * u[None, None, :] + s[None, :, None] * v[None, None, :]
     profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(rows), len(s))
     usable = frame.usable_at(points.reshape(-1, 2)).reshape(len(rows), len(s))
-    flank = int(round(3.0 / step))
+    flank = int(round(c.flank_px / step))
     half = 0.5 * line_px
     found = []  # (row t, lower edge, upper edge)
     near = np.abs(s) <= search_px + line_px
-    past = int(2.0 / step)  # samples beyond a run's end where a dark car's body is looked for
+    past = int(c.dark_car_past_px / step)  # samples beyond a run's end where a dark car's body is looked for
 
     def dark(r: int, k: int) -> bool:
         k = min(max(k, 0), len(s) - 1)
-        return bool(usable[r, k] and profile[r, k] < asphalt - 20.0)
+        return bool(usable[r, k] and profile[r, k] < asphalt - c.dark_car_below_asphalt_gray)
 
     for r in range(len(rows)):
         # Worn paint is dimmer than the lot's: cut at half its own height, if it stands clear of the grain.
         peak = float(np.max(np.where(usable[r] & near, profile[r], -np.inf)))
-        if peak - asphalt < 0.3 * (paint - asphalt):
+        if peak - asphalt < c.min_peak_fraction * (paint - asphalt):
             continue
         level = asphalt + 0.5 * (min(peak, paint) - asphalt)
         above = (profile[r] >= level) & usable[r]
@@ -96,7 +100,8 @@ def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, sea
                 else s[j] if j is not None else s[-1]
             if lo_seen and hi_seen:
                 centre = 0.5 * (lo + hi)
-                if abs((hi - lo) - line_px) <= max(1.0, 0.3 * line_px) and abs(centre) <= search_px:
+                if abs((hi - lo) - line_px) <= max(c.width_tolerance_min_px, c.width_tolerance_line_widths * line_px) \
+                        and abs(centre) <= search_px:
                     if best is None or abs(centre) < abs(0.5 * (best[0] + best[1])):
                         best = (lo, hi)
                     continue
@@ -104,22 +109,23 @@ def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, sea
                 continue
             run = hi - lo
             # One edge seen: a light car runs on from the paint, or a dark one cuts it short.
-            if lo_seen and abs(lo + half) <= 1.5 and (
-                    run > line_px + 1.5 or (j is not None and 1.0 <= run <= line_px - 1.0 and dark(r, j + past))):
+            light = run > line_px + c.light_car_extra_px
+            cut = c.dark_car_min_run_px <= run <= line_px - c.dark_car_short_px
+            if lo_seen and abs(lo + half) <= c.lattice_edge_px and (
+                    light or (j is not None and cut and dark(r, j + past))):
                 partial = (lo, lo + line_px)
-            elif hi_seen and abs(hi - half) <= 1.5 and (
-                    run > line_px + 1.5 or (1.0 <= run <= line_px - 1.0 and dark(r, i - past))):
+            elif hi_seen and abs(hi - half) <= c.lattice_edge_px and (light or (cut and dark(r, i - past))):
                 partial = (hi - line_px, hi)
         if best is None:
             best = partial
         if best is not None:
             found.append((rows[r], *best))
-    if len(found) < 3 or found[0][0] > 3.0:
+    if len(found) < c.min_rows or found[0][0] > c.first_row_max_px:
         return None  # no paint a line wide leaving the back line
     found = np.array(found)
     centres = 0.5 * (found[:, 1] + found[:, 2])
-    straight = np.abs(centres - np.median(centres)) <= 1.0
-    if straight.sum() < 3:
+    straight = np.abs(centres - np.median(centres)) <= c.straight_px
+    if straight.sum() < c.min_rows:
         return None
     found = found[straight]
     return float(np.median(found[:, 1])), float(np.median(found[:, 2])), float(found[:, 0].max())
@@ -130,30 +136,31 @@ def line_end(frame: FrameContext, stripe: Stripe, t_from: float, sign: float, t_
     """How far paint carries a line on from `t_from` towards `t_limit` (along `sign`):
     runs of paint (at least a third of the way from the asphalt to the line's own
     paint level) chained over gaps up to `max_gap_px`."""
+    c = frame.config.ends
     width = stripe.width_px
-    known = max(4.0, 3.0 * width)
+    known = max(c.inside_min_px, c.inside_line_widths * width)
     span = abs(t_limit - t_from)
-    steps = np.arange(-known, span + 1e-9, 0.5)
+    steps = np.arange(-known, span + 1e-9, c.coarse_step_px)
     t = t_from + sign * steps
-    lateral = np.array([-0.2, 0.0, 0.2]) * width
+    lateral = np.array(c.centre_lateral_line_widths) * width
     normal = np.array([-stripe.d[1], stripe.d[0]])
     base = stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]
     points = base[None, :, :] + lateral[:, None, None] * normal[None, None, :]
     profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
     usable = frame.usable_at(base)
-    paint = np.percentile(profile[steps <= -1.0], 80)
+    paint = np.percentile(profile[steps <= -c.known_paint_from_px], c.paint_percentile)
     # Asphalt beside the line, a few widths off it.
-    aside = frame.smooth_at((base + 3.0 * max(width, 2.0) * normal[None, :]))
+    aside = frame.smooth_at((base + c.aside_line_widths * max(width, c.aside_min_width_px) * normal[None, :]))
     asphalt = np.median(aside)
-    if paint - asphalt < 6.0:
+    if paint - asphalt < c.min_contrast_gray:
         return t_from
-    painted = (profile >= asphalt + (paint - asphalt) / 3.0) & usable
+    painted = (profile >= asphalt + (paint - asphalt) / c.run_level_divisor) & usable
     end, gap = 0.0, 0.0
     for step, is_paint in zip(steps[steps > 0], painted[steps > 0]):
         if is_paint:
             end, gap = step, 0.0
         else:
-            gap += 0.5
+            gap += c.coarse_step_px
             if gap > max_gap_px:
                 break
     return float(t_from + sign * end)
@@ -163,19 +170,20 @@ def refine_end(frame: FrameContext, edge: Edge, t_end: float, sign: float, width
     """Sub-pixel position of a painted line's end along its edge: where the
     intensity just inside the paint last falls through the level halfway between
     paint and asphalt for good (a fleck or a seam inside the paint dips and recovers)."""
-    inside_px = max(4.0, 3.0 * width_px)
-    outside_px = max(6.0, 4.0 * width_px)
-    step = 0.25
+    c = frame.config.ends
+    inside_px = max(c.inside_min_px, c.inside_line_widths * width_px)
+    outside_px = max(c.outside_min_px, c.outside_line_widths * width_px)
+    step = c.fine_step_px
     steps = np.arange(-inside_px, outside_px + 1e-9, step)
-    lateral = np.array([0.2, 0.3, 0.4]) * width_px
+    lateral = np.array(c.edge_lateral_line_widths) * width_px
     t = t_end + sign * steps
     base = edge.p[None, :] + t[:, None] * edge.d[None, :]
     points = base[None, :, :] - lateral[:, None, None] * edge.o[None, None, :]
     profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(lateral), len(t)).mean(axis=0)
-    settle = max(1.5, 0.3 * width_px)
-    paint = np.percentile(profile[steps <= -settle], 80)
-    asphalt = np.median(profile[steps >= 0.6 * outside_px])
-    if paint - asphalt < 6.0:
+    settle = max(c.settle_min_px, c.settle_line_widths * width_px)
+    paint = np.percentile(profile[steps <= -settle], c.paint_percentile)
+    asphalt = np.median(profile[steps >= c.asphalt_outside_fraction * outside_px])
+    if paint - asphalt < c.min_contrast_gray:
         return t_end
     level = 0.5 * (paint + asphalt)
     above = profile >= level

@@ -23,6 +23,7 @@ def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attach
     so is a last piece (its entrance corners, see add_entrance_pieces). A root is paint a
     line wide leaving the back line's inner edge in the separators' direction (see
     root_at)."""
+    c = frame.config.roots
     line_px = frame.line_width_px
     if not frame.config.refine or not attachments or not np.isfinite(frame.asphalt_gray):
         return attachments
@@ -42,8 +43,9 @@ def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attach
                 continue
             u = a.separator.d if a.separator.d @ a.toward_back < 0 else -a.separator.d
             gap = min(a.inner.offset(e) for e in a.separator.ends())
-            if gap <= frame.px(frame.config.junction_gap_m) + 0.25 * width and \
-                    root_at(frame, q, u, paint, max(1.5, 0.5 * line_px)) is not None:
+            reach = frame.px(frame.config.separators.junction_gap_m) + c.junction_gap_extra_spot_widths * width
+            if gap <= reach and root_at(frame, q, u, paint, max(c.own_search_min_px, c.own_search_line_widths * line_px)
+                                        ) is not None:
                 a.back_reached = True
         reached = [a for a in group if a.back_reached]
         added: list[Attachment] = []
@@ -58,17 +60,18 @@ def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attach
         steps = np.round((positions - positions[0]) / width)
         spacing = float(np.polyfit(steps, positions, 1)[0]) if len(set(steps.tolist())) >= 2 else width
         phase = float(np.median(positions - steps * spacing))
-        search = max(3.0, frame.px(0.1))  # the lattice places a separator to half a pixel
+        search = max(c.lattice_search_min_px, frame.px(c.lattice_search_m))
         # Places up to four spot widths past the back line's seen ends too: a car may
         # hide the back line there and leave a separator's entrance piece in view.
-        first, last = math.floor((back.t0 - phase) / spacing) - 4, math.ceil((back.t1 - phase) / spacing) + 4
+        first = math.floor((back.t0 - phase) / spacing) - c.places_past_ends
+        last = math.ceil((back.t1 - phase) / spacing) + c.places_past_ends
         places = range(int(first), int(last) + 1)
-        for k in places if 0.8 * width <= spacing <= 1.2 * width else ():
+        for k in places if c.min_spacing_spot_widths * width <= spacing <= c.max_spacing_spot_widths * width else ():
             place = phase + k * spacing
-            if np.min(np.abs(reached_at - place)) < 0.5 * spacing:
+            if np.min(np.abs(reached_at - place)) < c.same_place_spacings * spacing:
                 continue
             # A separator seen only away from the back line may stand here; its root is still looked for.
-            unreached_here = any(abs(a.position - place) < 0.5 * spacing for a in group)
+            unreached_here = any(abs(a.position - place) < c.same_place_spacings * spacing for a in group)
             near = min(reached, key=lambda a: abs(a.position - place))
             inner = near.inner
             q = inner.at(inner.t_of(back.at(place)))

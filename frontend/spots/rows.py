@@ -11,17 +11,19 @@ from skygraph.frontend.spots.geometry import Attachment, intersect, line_through
 from skygraph.frontend.spots.profiles import refine_end
 
 
-def _on_lattice(group: list[Attachment], width_px: float, tolerance_px: float) -> list[Attachment]:
+def _on_lattice(frame: FrameContext, group: list[Attachment], width_px: float, tolerance_px: float
+                ) -> list[Attachment]:
     """A row's separators stand whole spot widths apart: of the candidates on one back
     line, the best per place on the lattice most of them share (a car's edge beside a
     line, where the line itself is seen too, loses to the line: it is off the lattice,
     or farther from its place), those off it dropped; any that stand closer than half a
     spot width otherwise the best of them."""
+    c = frame.config.rows
     ranked = sorted(group, key=_quality, reverse=True)
-    if len(group) < 3:
+    if len(group) < c.lattice_min_separators:
         chosen: list[Attachment] = []
         for a in ranked:
-            if all(abs(a.position - c.position) >= 0.5 * width_px for c in chosen):
+            if all(abs(a.position - b.position) >= c.same_place_spot_widths * width_px for b in chosen):
                 chosen.append(a)
         return chosen
     positions = np.array([a.position for a in group])
@@ -61,6 +63,8 @@ def _entrance_line(frame: FrameContext, chosen: list[Attachment], consistency_px
     pixels along a row). With three or more, the line most ends lie on, and ends
     farther than `consistency_px` off it lose their entrance (worn paint, not a corner);
     the line (point, unit direction) through two or more ends, else None."""
+    c = frame.config.rows
+    across_sin = math.sin(math.radians(c.entrance_line_max_angle_deg))
     with_entrance = [a for a in chosen if a.entrance_t is not None]
     if len(with_entrance) < 2:
         return None
@@ -75,7 +79,7 @@ def _entrance_line(frame: FrameContext, chosen: list[Attachment], consistency_px
                 d = ends[j] - ends[i]
                 d = d / np.linalg.norm(d)
                 o = np.array([-d[1], d[0]])
-                if abs(float(d @ toward)) > math.sin(math.radians(5.0)):
+                if abs(float(d @ toward)) > across_sin:
                     continue
                 o = o if o @ toward > 0 else -o
                 signed = (ends - ends[i]) @ o  # > 0: short of the line, towards the back
@@ -100,9 +104,10 @@ def _entrance_line(frame: FrameContext, chosen: list[Attachment], consistency_px
             a.entrance_t = None
     if inliers.sum() < 2:
         return None
-    p, d, _ = robust_line(ends, inliers, across) if inliers.sum() >= 5 else line_through(ends[inliers], across)
+    p, d, _ = robust_line(ends, inliers, across, frame.config.line_fit) if inliers.sum() >= c.robust_fit_min_ends \
+        else line_through(ends[inliers], across)
     # The aisle's edge runs across the separators.
-    if abs(float(d @ with_entrance[0].toward_back)) > math.sin(math.radians(5.0)):
+    if abs(float(d @ with_entrance[0].toward_back)) > across_sin:
         return None
     return p, d
 
@@ -111,6 +116,7 @@ def _bridge_entrances(frame: FrameContext, chosen: list[Attachment], line, reach
     """Separators whose paint stops short of the row's entrance line (worn through at
     the end, up to `reach_px`): their entrance is where the line crosses them, when
     that point is in view."""
+    c = frame.config.rows
     p, d = line
     for a in chosen:
         if a.entrance_t is not None:
@@ -122,14 +128,16 @@ def _bridge_entrances(frame: FrameContext, chosen: list[Attachment], line, reach
         ends = [stripe.at(stripe.t0), stripe.at(stripe.t1)]
         far = min(ends, key=lambda e: float((e - cross) @ a.toward_back))  # the end nearer the entrance
         short = float((far - cross) @ a.toward_back)
-        if not (-2.0 <= short <= reach_px):
+        if not (-c.bridge_overshoot_px <= short <= reach_px):
             continue
-        beyond = cross - max(3.0, 0.5 * stripe.width_px) * a.toward_back
+        beyond = cross - max(c.bridge_view_min_px, c.bridge_view_line_widths * stripe.width_px) * a.toward_back
         if frame.usable_at(np.array([cross, beyond])).all():
             a.entrance_line = line
 
 
 def _quality(a: Attachment) -> float:
+    """A separator's rank: 2 for being seen at its back line, 2 for its entrance, and its
+    length in 10,000ths of a pixel to break ties (under 1 in any image: `// 1` drops it)."""
     return 2.0 * a.back_reached + 2.0 * (a.entrance_t is not None) + (a.separator.t1 - a.separator.t0) * 1e-4
 
 
@@ -140,9 +148,9 @@ def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) ->
     from its entrance to the back line."""
     g = frame.config.geometry
     width_px = frame.px(g.width_m)
-    consistency_px = max(1.5, frame.px(frame.config.entrance_consistency_m))
+    consistency_px = frame.entrance_consistency_px
     lattice_px = frame.px(frame.config.size_tolerance_m)
-    bridge_px = frame.px(frame.config.entrance_bridge_m)
+    bridge_px = frame.px(frame.config.rows.entrance_bridge_m)
     kept = []
     # Every separator runs one way, every back line across it: the way most
     # separators run wins (a back line's piece cut off by the border or a car can
@@ -154,7 +162,7 @@ def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) ->
         if a.separator.family == family:
             by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
-        chosen = _on_lattice(group, width_px, lattice_px)
+        chosen = _on_lattice(frame, group, width_px, lattice_px)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
         # worn paint, not a corner, and the corner is where the line crosses the separator.
         line = _entrance_line(frame, chosen, consistency_px)

@@ -16,14 +16,16 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
     spot depth from it; at most one per spot width along a back line, and only on
     back lines that carry two of them (or one seen from end to end)."""
     asphalt = frame.asphalt_gray
-    g = frame.config.geometry
+    g, c = frame.config.geometry, frame.config.separators
     depth = frame.px(g.inner_depth_m)
     entrance_tol = frame.px(frame.config.entrance_tolerance_m)
-    junction_gap = frame.px(frame.config.junction_gap_m) + 1.0
-    reach_tol = frame.px(0.5 * g.width_m)  # a back line may end (worn, out of view) this far short of a separator
-    search = frame.px(frame.config.end_search_m)
+    junction_gap = frame.px(c.junction_gap_m) + c.junction_gap_extra_px
+    reach_tol = frame.px(c.back_reach_spot_widths * g.width_m)
+    search = frame.px(c.end_search_m)
+    max_gap = frame.px(frame.config.lines.max_gap_m)
+    margin = c.end_search_margin_px
     found = []
-    min_separator = frame.px(frame.config.min_separator_m)
+    min_separator = frame.px(c.min_separator_m)
     for s in stripes:
         if s.t1 - s.t0 < min_separator:
             continue
@@ -56,15 +58,17 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
                 # Joined on past the entrance (a stain's or a shadow's edge in line with the
                 # paint's): it is a separator if its paint ends where the entrance belongs.
                 t_near = s.t0 if near == 0 else s.t1
-                t_inside = t_near + sign * (depth - frame.px(0.5) - d_near)
-                t_found = line_end(frame, s, t_inside, sign, t_inside + sign * (frame.px(0.5) + entrance_tol + 2.0),
-                                    frame.px(frame.config.max_gap_m))
+                overlong_px = frame.px(c.overlong_search_m)
+                t_inside = t_near + sign * (depth - overlong_px - d_near)
+                t_found = line_end(frame, s, t_inside, sign, t_inside + sign * (overlong_px + entrance_tol + margin),
+                                   max_gap)
                 if abs(inner.offset(s.at(t_found)) - depth) > entrance_tol:
                     continue
                 # Nothing light past that end (a parked car's body along the line is).
-                t_past = t_found + sign * np.arange(max(3.0, frame.px(0.1)), frame.px(0.5), 1.0)
+                t_past = t_found + sign * frame.beyond_end_px()
                 past = s.centre_p[None, :] + t_past[:, None] * s.d[None, :]
-                if not np.isfinite(asphalt) or float(np.median(frame.smooth_at(past))) > asphalt + 15.0:
+                if not np.isfinite(asphalt) or \
+                        float(np.median(frame.smooth_at(past))) > asphalt + c.overlong_past_above_asphalt_gray:
                     continue
                 overlong = t_found
             back_reached = d_near <= junction_gap and bool(frame.usable_at(cross[None, :])[0])
@@ -74,10 +78,10 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
             elif d_far >= depth - search:
                 # Faint or broken paint may carry the line on to where its end belongs.
                 t_far = s.t1 if far == 1 else s.t0
-                t_found = line_end(frame, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + 2.0),
-                                    frame.px(frame.config.max_gap_m))
+                t_found = line_end(frame, s, t_far, sign, t_far + sign * (depth - d_far + entrance_tol + margin),
+                                   max_gap)
                 end = s.at(t_found)
-                beyond = end + max(3.0, frame.px(0.15)) * sign * s.d
+                beyond = end + frame.view_clearance_px * sign * s.d
                 # An end where the view stops (image border, the car) is no entrance.
                 if abs(inner.offset(end) - depth) <= entrance_tol and frame.usable_at(beyond[None, :])[0]:
                     entrance_t = t_found
@@ -101,11 +105,12 @@ def _merge_back_lines(frame: FrameContext, attachments: list[Attachment]) -> lis
             backs.append(a.back)
     inner_of = {id(a.back): a.inner for a in attachments}
     group = list(range(len(backs)))
-    tol = max(2.0, frame.px(0.05))
+    c = frame.config.separators
+    tol = max(c.back_merge_offset_min_px, frame.px(c.back_merge_offset_m))
     for i, bi in enumerate(backs):
         for j in range(i + 1, len(backs)):
             ei, ej = inner_of[id(bi)], inner_of[id(backs[j])]
-            if abs(ei.d @ ej.d) < math.cos(math.radians(2.0)) or ei.o @ ej.o < 0:
+            if abs(ei.d @ ej.d) < math.cos(math.radians(c.back_merge_angle_deg)) or ei.o @ ej.o < 0:
                 continue
             if max(abs(ei.offset(ej.at(ej.t0))), abs(ei.offset(ej.at(ej.t1)))) <= tol:
                 root_i, root_j = _group_root(group, i), _group_root(group, j)
@@ -133,6 +138,7 @@ def _merge_back_lines(frame: FrameContext, attachments: list[Attachment]) -> lis
 
 
 def _group_root(group: list[int], i: int) -> int:
+    """The representative of member i in a union-find forest."""
     while group[i] != i:
         i = group[i]
     return i

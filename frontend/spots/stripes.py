@@ -9,14 +9,18 @@ from skygraph.frontend.spots.geometry import Edge, Stripe
 
 
 def pair_stripes(frame: FrameContext, lines: list[Edge]) -> list[Stripe]:
-    lo_w, hi_w = (frame.px(w) for w in frame.config.line_width_range_m)
-    lo_w = max(lo_w, 1.0)
+    """Painted lines: each edge line paired with the nearest antiparallel one a line's
+    width away on its paint side (paint between them on the thresholded image); a
+    line whose other edge lies under the masked car gets one a nominal width over."""
+    c = frame.config.stripes
+    lo_w, hi_w = (frame.px(w) for w in c.line_width_range_m)
+    lo_w = max(lo_w, c.min_width_px)
     nominal = frame.px(frame.config.geometry.line_width_m)
     candidates = []
     for i, a in enumerate(lines):
         for j in range(i + 1, len(lines)):
             b = lines[j]
-            if a.family != b.family or a.o @ b.o > -0.95:
+            if a.family != b.family or a.o @ b.o > -c.antiparallel_cos:
                 continue
             # Paint between: each lies on the other's paint side.
             width = -a.offset(b.at((b.t0 + b.t1) / 2))
@@ -26,7 +30,7 @@ def pair_stripes(frame: FrameContext, lines: list[Edge]) -> list[Stripe]:
             b0, b1 = sorted((a.t_of(b.at(b.t0)), a.t_of(b.at(b.t1))))
             overlap = min(a.t1, b1) - max(a.t0, b0)
             shorter = min(a.t1 - a.t0, b1 - b0)
-            if overlap < 0.5 * shorter:
+            if overlap < c.min_overlap_fraction * shorter:
                 continue
             # The nearer antiparallel edge is the paint's other edge: a parked car's edge
             # beyond it may run longer, so a pair wider than the nominal line ranks lower.
@@ -42,7 +46,7 @@ def pair_stripes(frame: FrameContext, lines: list[Edge]) -> list[Stripe]:
         centre = (a.at((a.t0 + a.t1) / 2) + b.at((b.t0 + b.t1) / 2)) / 2
         ts = [((e.at(t) - centre) @ d) for e in (a, b) for t in (e.t0, e.t1)]
         stripe = Stripe(a, b, centre, d, float(min(ts)), float(max(ts)), float(width), a.family)
-        if _paint_fraction(frame, stripe) < frame.config.min_paint_fraction:
+        if _paint_fraction(frame, stripe) < c.min_paint_fraction:
             continue
         taken.update((i, j))
         stripes.append(stripe)
@@ -52,21 +56,23 @@ def pair_stripes(frame: FrameContext, lines: list[Edge]) -> list[Stripe]:
             continue
         b = Edge(a.p - nominal * a.o, a.d.copy(), -a.o, a.t0, a.t1, 0.0, a.contrast, a.family)
         stripe = Stripe(a, b, a.p - 0.5 * nominal * a.o, a.d.copy(), a.t0, a.t1, float(nominal), a.family)
-        probe = Stripe(a, b, a.p - min(0.3 * nominal, 1.5) * a.o, a.d, a.t0, a.t1, float(nominal), a.family)
-        if _paint_fraction(frame, probe) >= frame.config.min_paint_fraction:
+        inside = min(c.probe_line_widths * nominal, c.probe_max_px)
+        probe = Stripe(a, b, a.p - inside * a.o, a.d, a.t0, a.t1, float(nominal), a.family)
+        if _paint_fraction(frame, probe) >= c.min_paint_fraction:
             stripes.append(stripe)
     return stripes
 
 
-def consistent_width(stripes: list[Stripe]) -> list[Stripe]:
+def consistent_width(frame: FrameContext, stripes: list[Stripe]) -> list[Stripe]:
     """The lot's lines share one width: a stripe much wider than the frame's median
     (a car's trim, a window frame, the kerb) is not one of them. Narrower ones stay:
     a parked car's body may cover part of a line's width."""
+    c = frame.config.stripes
     measured = [s.width_px for s in stripes if s.b.support_px > 0]
-    if len(measured) < 3:
+    if len(measured) < c.width_consensus_lines:
         return stripes
     typical = float(np.median(measured))
-    return [s for s in stripes if s.width_px <= typical + max(1.0, 0.3 * typical)]
+    return [s for s in stripes if s.width_px <= typical + max(c.max_wider_px, c.max_wider_fraction * typical)]
 
 
 def _partner_hidden(frame: FrameContext, edge: Edge, nominal_px: float) -> bool:
@@ -74,11 +80,13 @@ def _partner_hidden(frame: FrameContext, edge: Edge, nominal_px: float) -> bool:
     or so close to the border of the view that no edge can be found there (the
     line detector's gradients need a few pixels of picture beyond an edge)."""
     t = np.linspace(edge.t0, edge.t1, max(2, int(edge.t1 - edge.t0)))
-    far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + 3.0) * edge.o[None, :]
-    return float(np.mean(~frame.usable_at(far))) >= 0.5
+    c = frame.config.stripes
+    far = edge.p[None, :] + t[:, None] * edge.d[None, :] - (nominal_px + c.partner_margin_px) * edge.o[None, :]
+    return float(np.mean(~frame.usable_at(far))) >= c.partner_hidden_fraction
 
 
 def _paint_fraction(frame: FrameContext, stripe: Stripe) -> float:
+    """The share of the stripe's centre line (where usable) the threshold calls paint."""
     steps = max(2, int(stripe.t1 - stripe.t0))
     t = np.linspace(stripe.t0, stripe.t1, steps)
     points = np.round(stripe.centre_p[None, :] + t[:, None] * stripe.d[None, :]).astype(int)

@@ -50,6 +50,7 @@ def _spans_of(edge: Edge, rays) -> list[tuple[float, float]]:
     spans = []
     for start, toward in rays:
         t0 = edge.t_of(start)
+        # To the edge's end that way (fit clips every span to the edge).
         spans.append(tuple(sorted((t0, t0 + (1e6 if edge.d @ toward > 0 else -1e6)))))
     return spans
 
@@ -62,43 +63,49 @@ def _refine_edge(frame: FrameContext, edge: Edge, spans) -> Edge | None:
     car's body lies over part of the line, the edge seen is the car's, with the
     car beyond it and less than a line's width of paint. None with fewer than
     five samples (the edge is hidden)."""
+    c = frame.config.edges
     line_px, asphalt = frame.line_width_px, frame.asphalt_gray
     clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
-    t = np.concatenate([np.arange(a, b, 1.0) for a, b in clipped if b - a >= 1.0] or [np.zeros(0)])
-    if len(t) < 5:
+    t = np.concatenate([np.arange(a, b, c.along_step_px) for a, b in clipped if b - a >= c.along_step_px]
+                       or [np.zeros(0)])
+    if len(t) < c.min_samples:
         return None
-    reach = max(2.0, min(0.45 * line_px, 6.0))
-    k = np.arange(-(line_px + reach), reach + 1e-9, 0.5)
+    reach = max(c.reach_min_px, min(c.reach_line_widths * line_px, c.reach_max_px))
+    step = c.across_step_px
+    k = np.arange(-(line_px + reach), reach + 1e-9, step)
     base = edge.p[None, :] + t[:, None] * edge.d[None, :]
     points = base[:, None, :] + k[None, :, None] * edge.o[None, None, :]
     profile = frame.smooth_at(points.reshape(-1, 2)).reshape(len(t), len(k))
     usable = frame.usable_at(base)
-    gradient = np.gradient(profile, 0.5, axis=1)  # along o: falling at this edge, rising at the far one
+    gradient = np.gradient(profile, step, axis=1)  # along o: falling at this edge, rising at the far one
     near = k >= -reach
     steepest = np.argmin(np.where(near[None, :], gradient, np.inf), axis=1)
     interior = (steepest > np.argmax(near)) & (steepest < len(k) - 1) & usable
     drop = -gradient[np.arange(len(t)), steepest]
-    interior &= drop >= 0.25 * max(edge.contrast, 1.0) / max(line_px, 1.0) + 0.5
+    interior &= drop >= \
+        c.min_drop_contrast_fraction * max(edge.contrast, 1.0) / max(line_px, 1.0) + c.min_drop_gray_per_px
     far = k <= -(line_px - reach)
     far_edge = np.argmax(np.where(far[None, :], gradient, -np.inf), axis=1)
     width = k[steepest] - k[far_edge]
     far_seen = frame.usable_at(base - line_px * edge.o[None, :])
-    whole = (np.abs(width - line_px) <= max(1.0, 0.25 * line_px)) | ~far_seen
+    width_tolerance = max(c.width_tolerance_min_px, c.width_tolerance_line_widths * line_px)
+    whole = (np.abs(width - line_px) <= width_tolerance) | ~far_seen
     if np.isfinite(asphalt):
         outer = profile[:, -1]
         paint = np.median(profile[:, np.argmin(np.abs(k + 0.5 * line_px))])
-        whole |= np.abs(outer - asphalt) <= max(0.25 * (paint - asphalt), 15.0)
+        tolerance = max(c.asphalt_contrast_fraction * (paint - asphalt), c.asphalt_tolerance_gray)
+        whole |= np.abs(outer - asphalt) <= tolerance
     interior &= whole
-    if interior.sum() < 5:
+    if interior.sum() < c.min_samples:
         return None
     rows = np.flatnonzero(interior)
     i = steepest[rows]
     g0, g1, g2 = gradient[rows, i - 1], gradient[rows, i], gradient[rows, i + 1]
     denom = g0 - 2 * g1 + g2
     shift = np.where(np.abs(denom) > 1e-9, 0.5 * (g0 - g2) / np.where(np.abs(denom) > 1e-9, denom, 1.0), 0.0)
-    offset = k[i] + 0.5 * np.clip(shift, -1.0, 1.0)
+    offset = k[i] + step * np.clip(shift, -1.0, 1.0)  # the parabola's vertex, within a step
     samples = base[rows] + offset[:, None] * edge.o[None, :]
-    p, d, _ = robust_line(samples, np.ones(len(samples), dtype=bool), edge.d)
+    p, d, _ = robust_line(samples, np.ones(len(samples), dtype=bool), edge.d, frame.config.line_fit)
     o = np.array([-d[1], d[0]])
     if o @ edge.o < 0:
         o = -o
