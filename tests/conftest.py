@@ -5,6 +5,11 @@ makes them, each into its own session temporary directory (video.mp4, camera.yam
 site.yaml or vehicle.yaml, truth/, and the logs its options name). Test files share
 them read-only: at the end of the session each directory is checked unchanged, so a
 test that writes into one fails instead of changing what the tests after it see.
+
+Tests that render, encode or track a flight, or run a pipeline in a subprocess, are
+marked `slow`; `pytest -m "not slow"` is the fast subset. A collection is refused if a
+test uses a canonical flight without the mark or, holding every test file, if the fast
+subset is not most of the suite.
 """
 
 from __future__ import annotations
@@ -35,6 +40,10 @@ markers in every frame, so pass 1 pairs each with ground homographies; the same 
 PARKING_ARGV = ("parking", "--width", "960", "--frames", "6")
 """The first 0.24 s of the parking manoeuvre (960 x 540 px): the car with its roof marker
 standing in the aisle, the lot's painted spots round it."""
+
+FLIGHT_FIXTURES = frozenset({"hover_flight", "follow_flight", "parking_flight", "parked"})
+"""The session fixtures that render or track video: a test that uses one is slow."""
+
 
 @pytest.fixture
 def realdata() -> Path:
@@ -105,3 +114,25 @@ def parked(parking_flight, tmp_path_factory):
                      "--out", str(root / method)]) == 0
     with _kept_unchanged(root):
         yield {"scale": root / "scale", "smoother": root / "smoother"}
+
+
+def _is_slow(item) -> bool:
+    return item.get_closest_marker("slow") is not None
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Refuse a collection in which a test uses a canonical flight without the slow mark
+    or, when it holds every test file, in which the fast subset is not most of the suite."""
+    # tryfirst: before -m deselects anything, so every collected test is judged.
+    unmarked = [item.nodeid for item in items if FLIGHT_FIXTURES & set(getattr(item, "fixturenames", ()))
+                and not _is_slow(item)]
+    if unmarked:
+        raise pytest.UsageError("these tests use a canonical flight (tests/conftest.py) and need "
+                                "@pytest.mark.slow: " + ", ".join(unmarked))
+    files = {Path(item.path) for item in items}
+    if files >= set(Path(__file__).parent.glob("test_*.py")):
+        fast = sum(not _is_slow(item) for item in items)
+        if not len(items) / 2 < fast < len(items):
+            raise pytest.UsageError(f"the fast subset (-m 'not slow') holds {fast} of the {len(items)} tests: "
+                                    "expected most of them, and not all")

@@ -41,6 +41,7 @@ def fixtures(tmp_path_factory):
     return report.build_fixtures(tmp_path_factory.mktemp("bad_input_fixtures"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(CASES))
 def test_bad_input_is_answered_in_one_line_or_recovered_from(name, fixtures, tmp_path):
     case = CASES[name]
@@ -72,6 +73,7 @@ def test_the_committed_record_holds_every_case():
     assert all(r["as_expected"] for r in record["results"] if r["answered"] != "skipped")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["video_corrupt_frame", "site_position_absurd"])
 def test_the_console_script_gives_the_same_answer(name, fixtures, tmp_path):
     """The real process, not skygraph.cli.main in this one: nothing else reaches stderr's last line."""

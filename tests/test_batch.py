@@ -63,6 +63,7 @@ def _record(out: Path) -> dict:
     return json.loads((out / "batch.json").read_text())
 
 
+@pytest.mark.slow
 def test_local_pool_outputs_equal_sequential_track_runs(flights, sequential, tmp_path):
     out = tmp_path / "runs"
     code = main(["batch", str(flights["north"]), str(flights["south"]), "--workers", "2", "--method", "filter",
@@ -85,6 +86,7 @@ def test_local_pool_outputs_equal_sequential_track_runs(flights, sequential, tmp
     assert summary["frames_read"] == 6
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_the_same_outputs(flights, sequential, tmp_path):
     distributed = pytest.importorskip("distributed")
     out = tmp_path / "runs"
@@ -105,6 +107,7 @@ def test_dask_local_cluster_gives_the_same_outputs(flights, sequential, tmp_path
     assert str(flights["south"]) in south_log and str(flights["north"]) not in south_log
 
 
+@pytest.mark.slow
 def test_a_broken_flight_is_reported_and_the_others_finish(flights, sequential, tmp_path, capfd):
     out = tmp_path / "runs"
     code = main(["batch", str(flights["north"]), str(flights["broken"]), str(flights["empty"]),
@@ -131,6 +134,7 @@ def test_a_broken_flight_is_reported_and_the_others_finish(flights, sequential, 
     (["--scheduler", "tcp://127.0.0.1:9", "--connect-timeout", "1"], "--scheduler: cannot reach a Dask scheduler"),
     (["--scheduler", "headnode"], "--scheduler: expected a Dask scheduler address such as tcp://HOST:8786"),
 ])
+@pytest.mark.slow
 def test_bad_arguments_give_one_line_errors(flights, tmp_path, capsys, extra, problem):
     try:
         code = main(["batch", str(flights["north"]), "--out", str(tmp_path / "runs"), *extra])
@@ -143,6 +147,7 @@ def test_bad_arguments_give_one_line_errors(flights, tmp_path, capsys, extra, pr
     assert "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_the_console_script_exits_2_with_one_line_on_bad_arguments(flights, tmp_path):
     import subprocess
 
@@ -159,6 +164,7 @@ def test_the_console_script_exits_2_with_one_line_on_bad_arguments(flights, tmp_
     (["{north}", "{north}"], "given twice"),
     (["{north}", "{twin}"], "two flights named 'north'"),
 ])
+@pytest.mark.slow
 def test_bad_flight_arguments_stop_the_batch_before_it_starts(flights, tmp_path, capsys, flight_args, problem):
     twin = tmp_path / "elsewhere" / "north"
     shutil.copytree(flights["north"], twin)
@@ -171,6 +177,7 @@ def test_bad_flight_arguments_stop_the_batch_before_it_starts(flights, tmp_path,
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_flight_yaml_track_options_are_per_flight_with_paths_relative_to_it(flights, tmp_path):
     flight = tmp_path / "f"
     shutil.copytree(flights["north"], flight)
@@ -198,6 +205,7 @@ def test_flight_yaml_track_options_are_per_flight_with_paths_relative_to_it(flig
     assert job.out_dir == str((tmp_path / "runs" / "f").resolve())
 
 
+@pytest.mark.slow
 def test_the_batch_camera_and_site_serve_flights_without_their_own(flights, tmp_path):
     flight = tmp_path / "bare"
     flight.mkdir()
@@ -221,6 +229,7 @@ def test_the_batch_camera_and_site_serve_flights_without_their_own(flights, tmp_
     ("colour: red\n", "unknown key 'colour'"),
     ("name: a/b\n", "name: expected a directory name"),
 ])
+@pytest.mark.slow
 def test_a_bad_flight_yaml_names_itself(flights, tmp_path, text, problem):
     flight = tmp_path / "f"
     shutil.copytree(flights["north"], flight)
@@ -236,6 +245,7 @@ def _job(flight: Path, out: Path, **options) -> FlightJob:
     return FlightJob(flight.name, str(flight), str(out), request)
 
 
+@pytest.mark.slow
 def test_run_flight_returns_the_flights_error_instead_of_raising(flights, tmp_path):
     flight = tmp_path / "no_camera"
     shutil.copytree(flights["north"], flight)
@@ -248,6 +258,7 @@ def test_run_flight_returns_the_flights_error_instead_of_raising(flights, tmp_pa
         f"skygraph: error: {flight / 'camera.yaml'}: no such file")
 
 
+@pytest.mark.slow
 def test_a_bad_option_in_flight_yaml_fails_that_flight_with_the_tracks_error(flights, tmp_path):
     flight = tmp_path / "f"
     shutil.copytree(flights["north"], flight)
@@ -261,6 +272,7 @@ def test_a_bad_option_in_flight_yaml_fails_that_flight_with_the_tracks_error(fli
     assert by_name["south-lane"]["status"] == "ok"
 
 
+@pytest.mark.slow
 def test_a_bug_in_one_flight_is_a_failed_result_with_its_traceback_logged(flights, tmp_path, monkeypatch):
     import skygraph.paving.run
 
@@ -274,6 +286,7 @@ def test_a_bug_in_one_flight_is_a_failed_result_with_its_traceback_logged(flight
     assert "Traceback" in log and log.strip().splitlines()[-1].startswith("skygraph: error: ")
 
 
+@pytest.mark.slow
 def test_flights_running_side_by_side_keep_their_warnings_in_their_own_logs(flights, tmp_path, capfd):
     """Dask runs flights in threads of one process: each flight's warnings go to its
     track.log and its result, not to another's, and not to the terminal."""
@@ -299,6 +312,7 @@ def test_flights_running_side_by_side_keep_their_warnings_in_their_own_logs(flig
     assert "warning" not in capfd.readouterr().err
 
 
+@pytest.mark.slow
 def test_batch_builds_track_requests_without_argparse(flights, sequential, tmp_path, monkeypatch):
     """run_batch from a BatchRequest: no command line is built or parsed, and the outputs
     are those of skygraph track."""
@@ -330,6 +344,7 @@ def test_argparse_is_only_in_the_cli_layer():
     assert not offenders, offenders
 
 
+@pytest.mark.slow
 def test_run_batch_reports_every_flight_through_its_callbacks(flights, sequential, tmp_path):
     seen, started = [], []
     outcome = run_batch(BatchRequest(flights=(flights["north"], flights["broken"]), out=tmp_path / "runs",

@@ -191,6 +191,7 @@ def test_bad_input_gives_one_line_error_and_exit_2(realdata, tmp_path, capsys, c
     assert not out.exists() and not list(tmp_path.glob(".out.jsonl.tmp*"))
 
 
+@pytest.mark.slow
 def test_console_script_reports_an_unreadable_video_in_one_line(tmp_path):
     video = tmp_path / "flight.mp4"
     video.write_bytes(b"\x00" * 2048)

@@ -43,6 +43,7 @@ def quick(tmp_path_factory):
     return json.loads(out.read_text()), done.stdout, directory
 
 
+@pytest.mark.slow
 def test_quick_run_tracks_one_flight_with_two_methods_within_centimetres(quick):
     data, _, _ = quick
     assert [c["name"] for c in data["cases"]] == ["hover_13m"]
@@ -59,6 +60,7 @@ def test_quick_run_tracks_one_flight_with_two_methods_within_centimetres(quick):
     assert 0 < case["methods"]["smoother"]["targets"]["roller1"]["calibration"]["axis_2sigma"] <= 1
 
 
+@pytest.mark.slow
 def test_coverage_counts_the_truths_in_view_frames(quick):
     data, _, directory = quick
     truth = read_target_csv(directory / "scratch" / "hover_13m" / "flight" / "truth" / "roller1.csv")
@@ -71,6 +73,7 @@ def test_coverage_counts_the_truths_in_view_frames(quick):
     assert roller["update_rate_hz"] == pytest.approx(25.0 * len(estimate) / len(truth), abs=1e-6)
 
 
+@pytest.mark.slow
 def test_targets_are_judged_on_the_pooled_numbers_they_report(quick):
     data, stdout, _ = quick
     hover = data["pooled"]["hover"]
@@ -84,12 +87,14 @@ def test_targets_are_judged_on_the_pooled_numbers_they_report(quick):
     assert "| method | hover p50 (cm) | hover p95 (cm) | hover coverage | hover 1σ |" in stdout
 
 
+@pytest.mark.slow
 def test_plots_are_written_beside_the_json(quick):
     data, _, directory = quick
     for name in data["plots"].values():
         assert (directory / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
 
+@pytest.mark.slow
 def test_survey_errors_are_the_site_files_distances(quick):
     data, _, directory = quick
     flight = directory / "scratch" / "hover_13m" / "flight"
@@ -104,6 +109,7 @@ def test_survey_errors_are_the_site_files_distances(quick):
         assert marker["survey"]["3d_cm"] == pytest.approx(100 * np.linalg.norm(delta), abs=1e-3)
 
 
+@pytest.mark.slow
 def test_smoother_feature_markers_are_compared_when_features_csv_exists(quick, tmp_path):
     _, _, directory = quick
     flight = directory / "scratch" / "hover_13m" / "flight"

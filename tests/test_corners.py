@@ -103,6 +103,7 @@ def _rms(values: np.ndarray) -> float:
 # Rendered flights: bias, RMS and marker size
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("marker_px", [12, 17, 25])
 def test_edge_corners_are_unbiased_where_subpix_pulls_them_inwards(renderer, rng, marker_px):
     frames = [_flight_frame(renderer, rng, marker_px) for _ in range(2)]
@@ -121,6 +122,7 @@ def test_edge_corners_are_unbiased_where_subpix_pulls_them_inwards(renderer, rng
     (Degradations(sensor_noise_dn=2.0, optics_blur_px=0.7), 0.0),
     (Degradations(sensor_noise_dn=2.0, optics_blur_px=0.5, exposure_s=1 / 100, jpeg_quality=75), 3.0),
 ])
+@pytest.mark.slow
 def test_edge_corners_stay_unbiased_through_noise_blur_motion_and_jpeg(renderer, rng, degradations, speed_mps):
     frames = [_flight_frame(renderer, rng, 20, degradations, speed_mps) for _ in range(2)]
     edges, subpix = _errors(_detector("edges"), frames), _errors(_detector("subpix"), frames)
@@ -131,6 +133,7 @@ def test_edge_corners_stay_unbiased_through_noise_blur_motion_and_jpeg(renderer,
     assert subpix["inward"].mean() > 0.15  # blur makes cornerSubPix's pull worse
 
 
+@pytest.mark.slow
 def test_the_camera_takes_the_lens_bend_out_of_large_markers(renderer, camera_model, rng):
     # 70 px markers at 960 px: barrel distortion bows their sides by ~0.1 px.
     frames = [_flight_frame(renderer, rng, 70)]
@@ -140,6 +143,7 @@ def test_the_camera_takes_the_lens_bend_out_of_large_markers(renderer, camera_mo
     assert _rms(plain["distance"]) > 2 * _rms(lens["distance"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("with_lens", [False, True])
 def test_band_pixels_ruled_out_row_by_row_are_only_those_the_exact_test_rejects(renderer, camera_model, rng,
                                                                                 monkeypatch, with_lens):
@@ -166,6 +170,7 @@ def test_band_pixels_ruled_out_row_by_row_are_only_those_the_exact_test_rejects(
         assert np.array_equal(a.refined, b.refined) and np.array_equal(a.corners_px, b.corners_px)
 
 
+@pytest.mark.slow
 def test_markers_refined_together_match_markers_refined_one_by_one(renderer, rng):
     image, truth = _flight_frame(renderer, rng, 17)
     found = _detector("none").detect(image).markers
@@ -314,6 +319,7 @@ def test_edges_is_the_opencv_backends_default_and_can_be_named():
         assert DetectorConfig(DICTIONARY, {"cornerRefinementMethod": name}).overrides["cornerRefinementMethod"] == CORNER_REFINE_EDGES
 
 
+@pytest.mark.slow
 def test_detect_command_takes_refine_edges(renderer, rng, tmp_path):
     from skygraph.cli import main
 

@@ -124,6 +124,7 @@ def test_the_smoother_std_grows_where_the_geometry_is_weak(weak_flight):
             assert np.all(np.abs(error) < 3 * target.std_m), (k, error, target.std_m)
 
 
+@pytest.mark.slow
 def test_markers_a_few_pixels_wide_are_named_as_the_cause(tmp_path):
     flight = tmp_path / "high"
     done = subprocess.run([sys.executable, "-m", "skygraph", "simulate", "paving", "--out", str(flight),

@@ -351,6 +351,7 @@ def test_unsettled_and_unrisen_responses_report_none():
         step_response_metrics(t, np.zeros_like(t))
 
 
+@pytest.mark.slow
 def test_controller_steps_script_writes_figures_and_null_thesis_values(tmp_path):
     run = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "controller_steps.py"), "--quick", "--out", str(tmp_path)],

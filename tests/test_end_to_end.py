@@ -18,6 +18,8 @@ import pytest
 from skygraph.cli import main
 from skygraph.outputs import read_camera_csv, read_csv, read_target_csv
 
+pytestmark = pytest.mark.slow
+
 FRAMES = 12
 
 

@@ -155,6 +155,7 @@ def test_a_ctrl_c_in_the_callers_loop_stops_the_threads():
     assert not _skygraph_threads() and source.closed
 
 
+@pytest.mark.slow
 def test_track_through_the_pipeline_writes_what_full_frame_track_writes(hover_flight, tmp_path):
     flight = hover_flight
     outputs = {}

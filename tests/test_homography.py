@@ -25,6 +25,8 @@ from skygraph.frontend.markers import DetectorConfig, MarkerDetector
 from skygraph.frontend.types import CameraModel, FeatureMarker, HomographyObservation, Site, Target
 from skygraph.frontend.undistort import undistort_px
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def scene():

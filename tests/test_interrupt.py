@@ -102,6 +102,7 @@ def _assert_one_consistent_track_run(out: Path) -> dict:
     return summary
 
 
+@pytest.mark.slow
 def test_sigint_at_a_random_frame_leaves_a_readable_partial_track_run(flight, complete, tmp_path, rng):
     _, pass1_s = complete
     cut = []
@@ -126,6 +127,7 @@ def test_sigint_at_a_random_frame_leaves_a_readable_partial_track_run(flight, co
     assert sum(0 < n < FRAMES for n in cut) >= 2, cut
 
 
+@pytest.mark.slow
 def test_sigterm_takes_the_same_path_as_ctrl_c(flight, complete, tmp_path):
     _, pass1_s = complete
     out = tmp_path / "run"
@@ -136,6 +138,7 @@ def test_sigterm_takes_the_same_path_as_ctrl_c(flight, complete, tmp_path):
     assert summary["partial"] is True and summary["estimates_from"] == "pnp"  # the smoother gave way
 
 
+@pytest.mark.slow
 def test_a_rerun_stopped_at_any_point_leaves_one_consistent_run(flight, complete, tmp_path, rng):
     """Stopped during pass 1, the solve, the log or the moving of the outputs: DIR holds
     either the previous complete run, byte for byte, or the rerun's whole outputs."""
@@ -208,6 +211,7 @@ def parking(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_sigint_during_park_leaves_a_readable_partial_run(parking, tmp_path, rng):
     partial = 0
     delay_s = 3.0  # follows what it sees: the machine's load changes how long park takes

@@ -283,6 +283,7 @@ def test_apriltag_backend_matches_opencv_ids_and_corner_order_at_every_rotation(
             assert np.abs(a[0].corners_px - o[0].corners_px).max() < 0.3
 
 
+@pytest.mark.slow
 def test_many_apriltag_detectors_can_come_and_go_without_corrupting_memory():
     # pupil-apriltags' own destructor frees in the wrong order and aborts the
     # process a few detectors later; run in a child so a crash fails this test only.

@@ -27,6 +27,8 @@ from skygraph.config import load_camera, load_site
 from skygraph.paving.solve import SolveOptions, solve
 from skygraph.paving.track import TrackOptions, rejected_warning, track_frames
 
+pytestmark = pytest.mark.slow
+
 FRAMES = 16
 
 

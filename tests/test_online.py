@@ -243,6 +243,7 @@ def test_median_residual_check_fails_a_wrong_camera_model(rng):
     assert result.status == FAILED and "median corner residual" in result.reason
 
 
+@pytest.mark.slow
 def test_bench_quick_mode_writes_its_report(tmp_path):
     out = tmp_path / "bench.json"
     subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_online.py"), "--quick", "--out", str(out)],

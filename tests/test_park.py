@@ -24,6 +24,8 @@ from skygraph.logs.replay import read_info
 from skygraph.simulation import camera_model
 from skygraph.parking.simulate import vehicle_of
 
+pytestmark = pytest.mark.slow
+
 
 def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "skygraph", *args], capture_output=True, text=True,

@@ -20,6 +20,8 @@ from skygraph.logs.messages import ParkFrameDiagnostics, json_schema
 from skygraph.logs.park import DIAGNOSTICS_SCHEMA, RUN_METADATA, TOPIC_SPOTS, spot_scene
 from skygraph.logs.replay import decoder_factories, read_info
 
+pytestmark = pytest.mark.slow
+
 CSVS = ("spots.csv", "vehicle.csv", "distances.csv")
 
 

@@ -14,6 +14,8 @@ from skygraph.parking.park import ParkOptions, park_frames, solve_park
 from skygraph.paving.simulate import camera_model
 from skygraph.parking.simulate import vehicle_of
 
+pytestmark = pytest.mark.slow
+
 
 def _project(points_map: np.ndarray, map_T_cam: np.ndarray, camera) -> np.ndarray:
     cam_T_map = np.linalg.inv(map_T_cam)

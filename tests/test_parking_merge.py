@@ -123,6 +123,7 @@ def _cli(*args, timeout=400):
                           timeout=timeout)
 
 
+@pytest.mark.slow
 def test_merge_cli_on_two_rendered_flights_with_different_starts(tmp_path):
     from skygraph.outputs import read_csv
     from skygraph.parking.simulate import write_parking
@@ -190,6 +191,7 @@ def test_merge_cli_on_two_rendered_flights_with_different_starts(tmp_path):
     assert all(len(v) == 1 for v in ids_at.values())
 
 
+@pytest.mark.slow
 def test_merge_refuses_a_single_map(tmp_path):
     (tmp_path / "spots.csv").write_text("spot_id,corner,x,y\n1,0,0.0,0.0\n")
     result = _cli("merge", str(tmp_path / "spots.csv"), "--out", str(tmp_path / "m"))
@@ -223,6 +225,7 @@ def _write_spots(path, spot_map: SpotMap) -> None:
     (path / "spots.csv").write_text("spot_id,corner,x,y,frames_seen\n" + "\n".join(rows) + "\n")
 
 
+@pytest.mark.slow
 def test_run_merge_writes_what_the_command_writes(lot, rng, tmp_path):
     from skygraph.parking.merge import MergeRequest, run_merge
 

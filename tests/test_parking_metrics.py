@@ -175,6 +175,7 @@ def _write_estimate(sim, est, rng):
     return np.array(errors), np.array(true)
 
 
+@pytest.mark.slow
 def test_evaluate_prints_table_3_1_beside_the_thesis(parking_sim, tmp_path, rng, capsys):
     est = tmp_path / "est"
     errors, true = _write_estimate(parking_sim, est, rng)
@@ -210,6 +211,7 @@ def test_evaluate_prints_table_3_1_beside_the_thesis(parking_sim, tmp_path, rng,
     assert sum(b["n"] for b in metrics["profile"]) == len(errors)
 
 
+@pytest.mark.slow
 def test_evaluate_parking_needs_the_park_outputs(parking_sim, tmp_path):
     est = tmp_path / "est"
     est.mkdir()
@@ -221,6 +223,7 @@ def test_evaluate_parking_needs_the_park_outputs(parking_sim, tmp_path):
     assert last.startswith("skygraph: error: ") and "distances.csv" in last and "parking truth" in last
 
 
+@pytest.mark.slow
 def test_evaluate_parking_refuses_a_bad_corner_index(parking_sim, tmp_path, rng):
     est = tmp_path / "est"
     _write_estimate(parking_sim, est, rng)

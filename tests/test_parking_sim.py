@@ -20,6 +20,8 @@ from skygraph.outputs import CAMERA_COLUMNS, read_camera_csv, read_csv
 from skygraph.cli.specs import parse_noise
 from skygraph.parking.simulate import write_parking_truth
 
+pytestmark = pytest.mark.slow
+
 
 def _run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "skygraph", "simulate", *args], capture_output=True, text=True,

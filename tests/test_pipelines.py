@@ -40,6 +40,7 @@ def test_a_track_request_with_a_bad_field_raises_the_commands_line(fields, line)
     assert str(caught.value) == line
 
 
+@pytest.mark.slow
 def test_the_command_gives_the_same_line_for_the_same_mistake(tmp_path):
     done = subprocess.run([sys.executable, "-m", "skygraph", "track", "v.mp4", "--camera", "c.yaml", "--site",
                            "s.yaml", "--out", "o", "--max-frames", "0"], capture_output=True, text=True, cwd=tmp_path,

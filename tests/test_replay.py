@@ -100,6 +100,7 @@ def _counts(log: Path) -> dict[str, int]:
     return {t.topic: t.message_count for t in read_info(log).topics}
 
 
+@pytest.mark.slow
 def test_track_writes_run_mcap_with_every_topic(tracked, flight):
     info = read_info(tracked / "run.mcap")
     assert info.indexed and not info.truncated
@@ -124,6 +125,7 @@ def test_track_writes_run_mcap_with_every_topic(tracked, flight):
     assert attached["camera.yaml"] == (flight / "camera.yaml").read_bytes()
 
 
+@pytest.mark.slow
 def test_replay_prints_count_schema_and_time_range_per_topic(tracked, capsys):
     assert main(["replay", str(tracked / "run.mcap")]) == 0
     out = capsys.readouterr().out.splitlines()
@@ -133,6 +135,7 @@ def test_replay_prints_count_schema_and_time_range_per_topic(tracked, capsys):
     assert rows["/diagnostics/frame"] == ["skygraph.FrameDiagnostics", str(N_FRAMES), "0.000000", "0.700000"]
 
 
+@pytest.mark.slow
 def test_replay_export_writes_the_csvs_of_track_again_byte_for_byte(tracked, tmp_path, capsys):
     assert main(["replay", str(tracked / "run.mcap"), "--export", str(tmp_path / "again")]) == 0
     for name in CSVS:
@@ -140,6 +143,7 @@ def test_replay_export_writes_the_csvs_of_track_again_byte_for_byte(tracked, tmp
     assert "wrote 3 files" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_interrupted_track_leaves_a_finished_mcap_that_exports_the_partial_csvs(flight, tmp_path, monkeypatch):
     real = skygraph.datasets.video.iter_frames
 
@@ -162,6 +166,7 @@ def test_interrupted_track_leaves_a_finished_mcap_that_exports_the_partial_csvs(
     assert read_csv(out / "roller1.csv", ["frame"])["frame"].tolist() == [0, 1, 2, 3]
 
 
+@pytest.mark.slow
 def test_a_truncated_log_is_read_up_to_the_cut_with_a_warning(tracked, tmp_path, capsys):
     data = (tracked / "run.mcap").read_bytes()
     reader = make_reader(io.BytesIO(data))
@@ -258,6 +263,7 @@ def test_export_needs_a_skygraph_log(tmp_path, capsys):
     ("--log-image-width", "8", "skygraph: error: --log-image-width: image width: expected at least 16 px, got 8"),
     ("--log-start-time", "2024-05-06 12:00", "skygraph: error: --log-start-time: expected a time zone"),
 ])
+@pytest.mark.slow
 def test_bad_log_options_of_track_are_one_line_errors(flight, tmp_path, capsys, option, value, expected):
     assert _track(flight, tmp_path / "o", option, value) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith(expected)

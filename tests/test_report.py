@@ -45,6 +45,7 @@ def assert_self_contained(html: str) -> None:
     assert "<script" not in html.lower() and "<link" not in html.lower() and "url(" not in html.lower()
 
 
+@pytest.mark.slow
 def test_track_writes_a_self_contained_report_with_its_sections(flight):
     html = (flight["pnp"] / "report.html").read_text(encoding="utf-8")
     assert_self_contained(html)
@@ -55,6 +56,7 @@ def test_track_writes_a_self_contained_report_with_its_sections(flight):
     assert f"{summary['frames_read']} video frames" in html
 
 
+@pytest.mark.slow
 def test_no_report_skips_the_page_but_not_the_qc_files(flight):
     assert not (flight["rts"] / "report.html").exists()
     qc = json.loads((flight["rts"] / "qc.json").read_text())
@@ -62,6 +64,7 @@ def test_no_report_skips_the_page_but_not_the_qc_files(flight):
     assert (flight["rts"] / "roller1_passes.csv").is_file() and (flight["rts"] / "roller1_speed.csv").is_file()
 
 
+@pytest.mark.slow
 def test_report_command_adds_the_truth_and_the_compared_runs(flight, tmp_path):
     out = tmp_path / "both.html"
     assert main(["report", str(flight["pnp"]), "--truth", str(flight["flight"]),
@@ -77,6 +80,7 @@ def test_report_command_adds_the_truth_and_the_compared_runs(flight, tmp_path):
     assert not (flight["pnp"] / "metrics.json").exists()  # the report evaluates in memory, writes nothing else
 
 
+@pytest.mark.slow
 def test_report_finds_the_truth_through_metrics_json_and_the_site_through_summary(flight, tmp_path):
     run = tmp_path / "pnp"
     shutil.copytree(flight["pnp"], run)
@@ -90,6 +94,7 @@ def test_report_finds_the_truth_through_metrics_json_and_the_site_through_summar
     assert f"{p95_cm:.1f} cm" in html  # the same number as skygraph evaluate's
 
 
+@pytest.mark.slow
 def test_estimated_feature_positions_are_tabled_beside_the_survey(flight, tmp_path):
     run = tmp_path / "pnp"
     shutil.copytree(flight["pnp"], run)
@@ -127,6 +132,7 @@ def test_a_run_without_a_single_estimate_still_reports_why(tmp_path):
     assert "0 estimates of roller1: too few for speed, stops or passes" in html
 
 
+@pytest.mark.slow
 def test_comparison_needs_distinct_labels(flight, tmp_path):
     from skygraph.config import load_site
     from skygraph.errors import InputError
@@ -178,6 +184,7 @@ def _render(page: Path, screenshot: Path, profile: Path, height: int = 2000) -> 
     return [line for line in err.splitlines() if "CONSOLE" in line or "Uncaught" in line]
 
 
+@pytest.mark.slow
 def test_chromium_console_check_catches_a_script_error(tmp_path):
     page = tmp_path / "broken.html"
     page.write_text("<html><body><p>x</p><script>no_such_function();</script></body></html>")
@@ -185,6 +192,7 @@ def test_chromium_console_check_catches_a_script_error(tmp_path):
     assert any("Uncaught ReferenceError" in line for line in console)
 
 
+@pytest.mark.slow
 def test_report_renders_in_headless_chromium_without_console_errors(flight, tmp_path):
     from matplotlib.image import imread
 

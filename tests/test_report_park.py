@@ -42,6 +42,7 @@ def _self_contained(html: str) -> None:
     assert "<script" not in html.lower() and "<link" not in html.lower()
 
 
+@pytest.mark.slow
 def test_park_writes_its_report_with_the_lot_map_and_distances(park):
     html = (park["out"] / "report.html").read_text(encoding="utf-8")
     _self_contained(html)
@@ -57,6 +58,7 @@ def test_park_writes_its_report_with_the_lot_map_and_distances(park):
     assert "Bands: the method&#x27;s 1-sigma" in html or "Bands: the method's 1-sigma" in html
 
 
+@pytest.mark.slow
 def test_with_the_truth_the_report_holds_table_3_1_as_evaluate_computes_it(park, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(park["out"], out)
@@ -82,6 +84,7 @@ def test_with_the_truth_the_report_holds_table_3_1_as_evaluate_computes_it(park,
     assert f"{100 * metrics['calibration']['within_1sigma']:.1f} %" in html
 
 
+@pytest.mark.slow
 def test_a_method_without_sigma_says_so_instead_of_a_calibration(park, tmp_path):
     out = tmp_path / "nosigma"
     shutil.copytree(park["out"], out)
@@ -130,6 +133,7 @@ def _render(page: Path, screenshot: Path, profile: Path, height: int) -> list[st
     return [line for line in err.splitlines() if "CONSOLE" in line or "Uncaught" in line]
 
 
+@pytest.mark.slow
 def test_park_report_renders_in_headless_chromium_with_its_plots(park, tmp_path):
     from matplotlib.image import imread
 
@@ -147,6 +151,7 @@ def test_park_report_renders_in_headless_chromium_with_its_plots(park, tmp_path)
     assert blue.sum() > 500 and orange.sum() > 50
 
 
+@pytest.mark.slow
 def test_skygraph_report_rewrites_a_park_directory_with_its_truth(park, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(park["out"], out)

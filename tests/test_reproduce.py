@@ -133,6 +133,7 @@ def test_profile_bins_are_20_cm_over_0_to_10_m():
 # the --quick runs
 
 
+@pytest.mark.slow
 def test_paving_quick_run_writes_each_part_with_the_paper_numbers_null(tmp_path):
     out = tmp_path / "paving.json"
     done = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce_paving.py"), "--quick",
@@ -158,6 +159,7 @@ def test_paving_quick_run_writes_each_part_with_the_paper_numbers_null(tmp_path)
         assert (tmp_path / name).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_parking_quick_run_fits_the_law_and_tables_both_methods(tmp_path):
     out = tmp_path / "parking.json"
     done = subprocess.run([sys.executable, str(ROOT / "scripts" / "reproduce_parking.py"), "--quick",

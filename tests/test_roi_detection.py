@@ -41,6 +41,7 @@ def _truth(flight, frame: int) -> dict[int, np.ndarray]:
     return out
 
 
+@pytest.mark.slow
 def test_regions_find_the_full_frame_markers_with_identical_corners_on_a_follow_flight(follow_flight):
     flight, images = follow_flight
     camera = camera_model(flight.reported_camera)
@@ -69,6 +70,7 @@ def test_regions_find_the_full_frame_markers_with_identical_corners_on_a_follow_
     assert counts.searched_fraction < 0.35 and counts.coarse_searches < len(images)
 
 
+@pytest.mark.slow
 def test_small_markers_of_a_low_resolution_hover_are_found_in_every_frame():
     """16 px markers (640 px, 12 m): the whole-frame search of the first frame must not
     lose one that the full-frame detector finds, or every frame until the next search

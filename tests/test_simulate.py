@@ -42,6 +42,7 @@ def flight():
     return simulate_paving(PavingConfig(seed=4, frames=40, width_px=960, altitude_m=13.0))
 
 
+@pytest.mark.slow
 def test_solvepnp_on_rendered_corners_recovers_the_true_pose(flight):
     """Truth and rendering agree: PnP on the detected feature-marker corners against
     the TRUE marker corners gives back the camera pose the frame was rendered from."""
@@ -63,6 +64,7 @@ def test_solvepnp_on_rendered_corners_recovers_the_true_pose(flight):
         assert _rotation_deg(cam_R_site.T, true[:3, :3]) < 0.1
 
 
+@pytest.mark.slow
 def test_target_marker_is_rendered_where_its_truth_says(flight):
     target = flight.targets[0]
     for frame in (0, 39):
@@ -144,6 +146,7 @@ def test_marker_area_ratio_falls_as_one_over_altitude_squared():
     assert 3e-4 < np.interp(20.0, altitudes, ratios) < 6e-4
 
 
+@pytest.mark.slow
 def test_render_frame_is_deterministic_in_any_order():
     flight = simulate_paving(PavingConfig(seed=3, frames=5, width_px=640, altitude_m=15.0,
                                           degradations=Degradations(sensor_noise_dn=2.0)))
@@ -153,6 +156,7 @@ def test_render_frame_is_deterministic_in_any_order():
     assert not np.array_equal(first, later)
 
 
+@pytest.mark.slow
 def test_degradations_change_the_image_and_detection_still_works():
     base = dict(seed=7, frames=5, width_px=960, altitude_m=13.0)
     clean = simulate_paving(PavingConfig(**base))
@@ -189,6 +193,7 @@ def test_noise_spec_parsing():
     assert spec.exposure_s == pytest.approx(0.004) and spec.jpeg_quality == 80 and spec.sensor_noise_dn > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["ffmpeg", "opencv"])
 def test_video_writer_round_trip_and_interrupted_run(tmp_path, rng, backend):
     frames = [np.clip(rng.normal(120, 30, (90, 160, 3)), 0, 255).astype(np.uint8) for _ in range(6)]
@@ -214,6 +219,7 @@ def _run_cli(*args: str) -> subprocess.CompletedProcess:
                           cwd=ROOT, timeout=300)
 
 
+@pytest.mark.slow
 def test_cli_writes_a_contract_directory(tmp_path):
     out = tmp_path / "flight"
     result = _run_cli("paving", "--out", str(out), "--frames", "6", "--width", "960", "--seed", "3",
@@ -254,6 +260,7 @@ def test_cli_writes_a_contract_directory(tmp_path):
     assert np.linalg.norm(found[0].mean(axis=0) - centre_px.ravel()) < 0.5
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_options_with_one_line(tmp_path):
     for args, where in ((["--width", "961"], "--width"), (["--noise", "fog=3"], "--noise"),
                         (["--altitude", "1"], "--altitude"), (["--calibration-error", "f=abc"], "--calibration-error")):
@@ -285,6 +292,7 @@ def test_a_bad_simulation_request_raises_the_commands_one_line_error(tmp_path, b
     assert str(raised.value) == line
 
 
+@pytest.mark.slow
 def test_run_paving_simulation_writes_what_the_command_writes(tmp_path):
     cli_out, api_out = tmp_path / "cli", tmp_path / "api"
     result = _run_cli("paving", "--out", str(cli_out), "--frames", "3", "--width", "640", "--seed", "2",

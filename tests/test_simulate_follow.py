@@ -84,6 +84,7 @@ def _centre_px(corners: np.ndarray) -> np.ndarray:
     return point[:2] / point[2]
 
 
+@pytest.mark.slow
 def test_truth_camera_csv_is_the_pose_the_follow_frames_were_rendered_from(tmp_path):
     """PnP-free: every marker detected in the video sits, within a fraction of a pixel,
     where truth/camera.csv and truth/camera_true.yaml project its true centre."""
@@ -121,6 +122,7 @@ def test_truth_camera_csv_is_the_pose_the_follow_frames_were_rendered_from(tmp_p
     assert max(errors) < 1.0 and np.median(errors) < 0.3
 
 
+@pytest.mark.slow
 def test_follow_options_are_checked_with_one_line(tmp_path):
     for args, where, what in ((["--follow", "--gimbal-pitch", "-80"], "--gimbal-pitch", "pid follower"),
                               (["--follow-mode", "smooth"], "--follow-mode", "needs --follow"),

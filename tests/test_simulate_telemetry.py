@@ -98,6 +98,7 @@ def cli_flight(tmp_path_factory):
     return out, result.stdout
 
 
+@pytest.mark.slow
 def test_cli_prints_where_the_logs_went(cli_flight):
     out, stdout = cli_flight
     assert "S_m" in stdout
@@ -108,6 +109,7 @@ def test_cli_prints_where_the_logs_went(cli_flight):
     assert info["video_start_utc"] == VIDEO_START_UTC.isoformat()
 
 
+@pytest.mark.slow
 def test_csv_rover_log_matches_the_truth_through_the_configured_origin(cli_flight):
     out, _ = cli_flight
     site = load_site(out / "site.yaml")
@@ -125,6 +127,7 @@ def test_csv_rover_log_matches_the_truth_through_the_configured_origin(cli_fligh
     assert np.all(track.fix_quality == FIX_RTK_FLOAT)
 
 
+@pytest.mark.slow
 def test_srt_has_one_entry_per_frame_with_the_drone_position_and_a_bounded_altitude_bias(cli_flight):
     out, _ = cli_flight
     telemetry = load_srt(out / "video.SRT")
@@ -182,6 +185,7 @@ def test_srt_position_error_is_a_slow_random_walk():
     assert 0.7 < error.std() < 2.3  # 20 minutes hold ~10 correlation times: a loose check of sigma
 
 
+@pytest.mark.slow
 def test_sensor_options_are_checked_with_one_line(tmp_path):
     cases = ((["--gps", "nmea", "--gps-rate", "3"], "--gps-rate", "hundredths"),
              (["--gps", "csv", "--gps-dropout", "0.95"], "--gps-dropout", "0..0.9"),

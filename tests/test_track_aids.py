@@ -32,6 +32,8 @@ from skygraph.estimation.types import SmootherAids
 from skygraph.paving.solve import SolveOptions, solve
 from skygraph.paving.track import TrackOptions, track_frames
 
+pytestmark = pytest.mark.slow
+
 HOVER_FRAMES = 60
 FOLLOW_FRAMES = 40
 

@@ -29,6 +29,8 @@ from skygraph.logs.replay import export_csvs, iter_decoded, read_info
 from skygraph.paving.solve import solve
 from skygraph.paving.track import TrackOptions, track_frames
 
+pytestmark = pytest.mark.slow
+
 FRAMES = 20
 FPS = 25.0
 METHOD_ARGS = {
