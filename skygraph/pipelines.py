@@ -3,20 +3,21 @@
 Every `skygraph` command that runs a pipeline is a thin layer over these
 functions; `batch`, `demo` and the scripts call them too. A request checks its
 fields when it is made and raises `skygraph.errors.SkygraphError` (a one-line
-`FILE: what is wrong`); a run writes the same files the command writes.
+`FILE: what is wrong`, as the command prints it); a run writes the same files
+the command writes. Warnings go to the `skygraph` logger (standard `logging`).
 
 Example::
 
-    from pathlib import Path
-
+    from skygraph.errors import show_warnings
     from skygraph.pipelines import TrackRequest, run_track
 
-    request = TrackRequest(video=Path("flight/video.mp4"), camera=Path("flight/camera.yaml"),
-                           site=Path("flight/site.yaml"), out=Path("out"), method="smoother")
-    outcome = run_track(request)
-    print(outcome.summary["frames_read"], outcome.partial, outcome.warnings)
-    for path in outcome.written:
-        print(path)
+    show_warnings()  # print them as the CLI does: `skygraph: warning: ...` on stderr
+    request = TrackRequest(video="flight/video.mp4", camera="flight/camera.yaml",
+                           site="flight/site.yaml", out="out", method="smoother", report=False)
+    outcome = run_track(request)  # out/<target>.csv, camera.csv, run.mcap, summary.json, ...
+    print(outcome.status_line, len(outcome.warnings), "warnings")
+    if outcome.partial:
+        print("cut short by Ctrl-C after", outcome.summary["frames_read"], "frames")
 
 Names are imported on first use, so `import skygraph.pipelines` stays light.
 """
