@@ -68,8 +68,8 @@ from skygraph.logs.base import (
     CAMERA_FRAME, IDENTITY_XYZW, SITE_FRAME, TOPIC_DIAGNOSTICS, HorizontalEllipse, LogSettings, RunLog,
     add_ellipse_loop, color, finite_or_none, horizontal_ellipse, pose, pose_in_frame, stamp, to_log_pixels, transform,
 )
-# Re-exported: skygraph track and park take their --log-* options and image spool from here.
-from skygraph.logs.base import ImageSpool, add_log_arguments, log_settings_from_args  # noqa: F401
+# Re-exported: skygraph track and park take their image spool from here.
+from skygraph.logs.base import ImageSpool  # noqa: F401
 from skygraph.logs.messages import (
     CameraDiagnostics, FrameDiagnostics, MarkerSeen, TargetDiagnostics, json_schema, schema_name, timestamp,
 )
