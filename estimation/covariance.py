@@ -5,8 +5,8 @@ the Bayes tree: the exact answer of gtsam.Marginals at a fraction of its cost.
 
 gtsam.Marginals answers each key on its own: the clique's separator marginal
 (cached), then an elimination of the clique's marginal down to the key, both
-small factor graphs built and ordered by COLAMD in C++, about 1.6 CPU ms a key
-on a flight's graph whatever its length. Here the cliques holding a
+small factor graphs built and ordered by COLAMD in C++, a fixed cost per key
+whatever the flight's length. Here the cliques holding a
 wanted key and their ancestors are visited once, root first, with dense
 algebra on each clique's square-root conditional R x_F + S x_S = d:
 
@@ -19,10 +19,8 @@ approximation: the result equals gtsam.Marginals to rounding
 (tests/test_covariance.py). Cliques without a wanted key below them (the
 corner points under every camera) are never touched.
 
-With skygraph.estimation.ordering's elimination, linearisation, elimination and
-recursion cost 0.33 CPU ms a frame (a camera and a target pose) at 1,000 and at
-15,000 frames, 10x less than gtsam.Marginals on the same keys; the stds agree
-to 2e-8 (scripts/bench_smoother.py).
+With skygraph.estimation.ordering's elimination the cost per frame is flat in
+the flight's length (scripts/bench_smoother.py compares it with gtsam.Marginals).
 """
 
 from __future__ import annotations

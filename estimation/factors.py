@@ -1,8 +1,8 @@
 """Factor families of the smoother, each a small function returning a small graph,
 and the conversions from skygraph.frontend types to GTSAM's at this boundary.
 
-How a marker corner enters the graph (chosen by measurement, see
-scripts/bench_smoother.py and the module docstring of skygraph.estimation.smoother):
+How a marker corner enters the graph (chosen by measurement against the
+alternatives: scripts/bench_smoother.py):
 
     T        site_T_marker                        (Pose3: L(m) or E(t, frame))
     W        the corner in the site frame         (Point3: C(m, k) or P(t, frame, k))

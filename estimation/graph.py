@@ -181,9 +181,8 @@ def _observations(matched, camera: CameraModel, options: SmootherOptions) -> lis
 
 
 def corner_sigmas_px(corners_px: np.ndarray, options: SmootherOptions) -> np.ndarray:
-    """noise.corner_sigma_px of n detections (n x 4 x 2 corners) at once (tests pin
-    them equal): a property and a function call per detection were a fifth of a
-    flight's build."""
+    """noise.corner_sigma_px of n detections (n x 4 x 2 corners) at once, equal to it
+    detection by detection (tests pin them): it runs on every detection of a flight."""
     perimeter = np.sum(np.linalg.norm(corners_px - np.roll(corners_px, -1, axis=1), axis=2), axis=1)
     return noise.corner_sigma_for_perimeter_px(perimeter, options)
 

@@ -33,9 +33,9 @@ the jumps drag the track. Here d is part of the state:
   2M - 6 marker-centre residuals no camera pose absorbs) as a measurement of d
   and of it, taken only as often as the view changes (skygraph.paving.solve). Both
   are what the first-order model says; what it leaves out is the model's own
-  error, J evaluated at the survey and not at the truth (2-5 % of J d), which
-  varies along a track and is then read as information: the sigma came out
-  optimistic, so they stay off until that error is modelled;
+  error, J evaluated at the survey and not at the truth (a few per cent of J d),
+  which varies along a track and would be read as information, making the
+  sigma optimistic: so they stay off until that error is modelled;
 - it predicts on every frame from the first to the last measurement, so a frame
   whose marker was briefly lost still gets an estimate, with a covariance that
   grows through the gap; after `max_coast_s` without an accepted update the
@@ -138,13 +138,10 @@ class FilterOptions:
     pull it back, until max_coast_s. None disables."""
     model_intrinsics: bool = False
     """Carry the calibration's error (fx, fy, cx, cy, k1, k2) as states, with
-    `intrinsics_prior_std`: it biases every frame's target alike (1 cm from a 0.3 %
-    focal error on the simulated flights, which these states explain to 0.5 mm), and
-    shows in PnP's misfit. Off by default, as measured on scripts/survey_draws.py's
-    flights (2-3 surveys each): with misfits too the stated sigma came out
-    optimistic, 2-sigma holding 80-90 % (filter) and 58-86 % (RTS); alone, the
-    sigma is conservative (2-sigma 94-97 %) but the hover p95 is worse than PnP's
-    (8.5 against 8.3 cm, RTS 9.7): the linear model's own error along a track is
+    `intrinsics_prior_std`: it biases every frame's target alike, and shows in
+    PnP's misfit. Off by default (scripts/survey_draws.py measures why): with misfits
+    too the stated sigma is optimistic; alone, the sigma is conservative but the
+    track is no better than PnP's; the linear model's own error along a track is
     read as information (see the module docstring)."""
     misfit_sigma_px: float | None = None
     """1-sigma per residual direction of what PnP's misfit shows besides the survey

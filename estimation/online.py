@@ -15,28 +15,22 @@ Graph: the batch smoother's (skygraph.estimation.factors: corner projections,
 bearing-range rigid corners, survey and planar priors, WNOA target motion,
 camera random walk), assembled frame by frame. Solvers:
 
-- `lag_s` a number (default): gtsam.IncrementalFixedLagSmoother. Cameras and
-  target states older than the lag are marginalised, so a frame's cost stays
-  flat. The feature markers (and the calibration, when refined) are
-  re-stamped with the current time at every update and so never
-  marginalised: every frame keeps teaching them the survey's errors, the
-  marginalised frames' information staying on them as linear factors. The
-  newest camera and each track's newest state are re-stamped too, so a gap
-  in the detections longer than the lag still finds the state the next
-  factor links to.
-  Relinearisation is off in this mode: with it on, gtsam 4.3's fixed-lag
-  smoother failed after 30 to 150 frames of our flights (an indeterminate
-  system near a twist, a camera or a marker, at lags of 0.3 to 2 s); with
-  it off, none in 15,000 (scripts/bench_online.py). A variable is thus
-  linearised where it enters, so each one enters at its own optimum: the
-  camera resected on the markers already known (`_resect`), markers and
-  targets from its corner rays met with their planes. Marginalising linear
-  factors is exact, so the filtered estimates do not depend on the lag (the
-  same to 1e-11 m at lags of 0.1 and 1 s); a longer lag only costs time: median
-  CPU per frame, covariances included, 6, 12 and 26 ms at lags of 0.1, 0.5
-  and 1 s (scripts/bench_online.py).
+- `lag_s` a number (default): gtsam.IncrementalFixedLagSmoother
+  (skygraph.estimation.incremental). Cameras and target states older than the
+  lag are marginalised, so a frame's cost stays flat. The feature markers (and
+  the calibration, when refined) are re-stamped with the current time at
+  every update and so never marginalised: every frame keeps teaching them the
+  survey's errors, the marginalised frames' information staying on them as
+  linear factors. The newest camera and each track's newest state are
+  re-stamped too, so a gap in the detections longer than the lag still finds
+  the state the next factor links to. Relinearisation is off in this mode: a
+  variable is linearised where it enters, so each one enters at its own
+  optimum: the camera resected on the markers already known
+  (incremental.resect_camera), markers and targets from its corner rays met
+  with their planes. Marginalising linear factors is exact, so the filtered
+  estimates do not depend on the lag; a longer lag only costs time.
 - `lag_s=None`: plain gtsam.ISAM2 over the whole history, relinearising; its
-  cost per frame grows with the flight (scripts/bench_online.py).
+  cost per frame grows with the flight.
 
 Ground homographies (skygraph.estimation.homography_factors; skygraph.paving.aids.GroundPairing
 pairs each frame with fewer than four feature markers to a keyframe before
@@ -46,7 +40,7 @@ a of the last homography used) is re-stamped at every update, as the chain
 heads are, until a homography from a later frame replaces it: a keyframe 10
 frames back is outside a 0.1 s lag. The pairs' landmarks are linearised where
 camera a's current rays meet the ground plane and eliminated at once (one
-linear factor on cameras a and b per homography, `_ground_marginal`: exact
+linear factor on cameras a and b per homography, incremental.ground_marginal: exact
 with relinearisation off, and no landmark for the solver to marginalise).
 Camera b, when it shows fewer than
 four known feature markers, starts from the homography of those points (graph's
@@ -103,6 +97,9 @@ from skygraph.estimation.types import (
     TargetTrack,
 )
 from skygraph.estimation.gate import GATE_ROUNDS
+from skygraph.estimation.incremental import (
+    IncrementalSolver, error_at, factors_on, ground_marginal, residual_px, resect_camera, target_from_rays,
+)
 
 DEFAULT_LAG_S = 0.1
 """Seconds of history the fixed-lag solver keeps (3 frames at 30 fps): the
@@ -112,9 +109,6 @@ _GATE_HISTORY = 2000
 """Corner residuals (the latest) whose median scales the gate (skygraph.estimation.smoother's
 uses the whole flight's)."""
 
-_RESECTION_STEPS = 4
-"""Gauss-Newton steps of a new camera on the known markers (from a PnP or
-extrapolated start, the second step already moves it by micrometres)."""
 
 @dataclass(frozen=True)
 class OnlineResult(SmootherResult):
@@ -154,48 +148,6 @@ class _Track:
     states: list[TargetState] = field(default_factory=list)
 
 
-class _Solver:
-    """iSAM2 with or without a fixed lag, behind one interface."""
-
-    def __init__(self, lag_s: float | None, relinearize: bool):
-        params = gtsam.ISAM2Params()  # relinearisation, when on, at gtsam's defaults (0.1, every 10th update)
-        params.enableRelinearization = relinearize
-        # Marginalised factors leave holes; refill them so the factor array stays bounded.
-        params.findUnusedFactorSlots = True
-        self.lag_s = lag_s
-        if lag_s is None:
-            self._isam = gtsam.ISAM2(params)
-            self._fixed_lag = None
-        else:
-            self._fixed_lag = gtsam.IncrementalFixedLagSmoother(lag_s, params)
-            self._isam = None
-
-    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps_s: Mapping[int, float]) -> None:
-        if self._fixed_lag is not None:
-            self._fixed_lag.update(graph, values, dict(stamps_s))
-        else:
-            self._isam.update(graph, values)
-
-    @property
-    def _backend(self):
-        return self._fixed_lag if self._fixed_lag is not None else self._isam
-
-    def pose(self, key: int) -> gtsam.Pose3:
-        return self._backend.calculateEstimatePose3(key)
-
-    def point(self, key: int) -> np.ndarray:
-        return self._backend.calculateEstimatePoint3(key)
-
-    def vector(self, key: int) -> np.ndarray:
-        return self._backend.calculateEstimateVector(key)
-
-    def calibration(self, key: int) -> gtsam.Cal3DS2:
-        return self._backend.calculateEstimateCal3DS2(key)
-
-    def covariance(self, key: int) -> np.ndarray:
-        return self._backend.marginalCovariance(key)
-
-
 class OnlineSmoother:
     """Feed frames in time order with `add`; read each frame's estimate as it comes
     out, and the whole run with `result`."""
@@ -205,7 +157,7 @@ class OnlineSmoother:
         if lag_s is not None and not (lag_s > 0 and math.isfinite(lag_s)):
             raise ValueError(f"lag_s: expected a finite number of seconds > 0 (or None), got {lag_s}")
         self.site, self.camera, self.options = site, camera, options
-        self._solver = _Solver(lag_s, relinearize=lag_s is None)
+        self._solver = IncrementalSolver(lag_s, relinearize=lag_s is None)
         self._calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
         self._pending: list[tuple[FrameDetections, np.ndarray | None, tuple[HomographyObservation, ...]]] = []
         self._started = False
@@ -365,7 +317,7 @@ class OnlineSmoother:
         site, options = self.site, self.options
 
         # 1. The camera: a random walk from the last one, starting from its resection
-        # on the markers already known and the ground pairs (see `_resect`).
+        # on the markers already known and the ground pairs (see incremental.resect_camera).
         pairs = self._usable_pairs(homographies)
         guess = None
         camera_key = keys.camera_key(frame.frame)
@@ -396,7 +348,7 @@ class OnlineSmoother:
                     at.insert(key, point)
                 landmarks = ground.homography_factors(p, options, self._calibration)
                 ground_linear.append((p, landmarks, at))
-                ground_graphs.append(_factors_on(landmarks, camera_key))
+                ground_graphs.append(factors_on(landmarks, camera_key))
                 if len(known) < 4:
                     # Few markers: the prediction may be far off after a turn; the ground's own resection is not.
                     resected = graphs.resect_from_pairs(p, pose_a, True, plane_z)
@@ -407,8 +359,8 @@ class OnlineSmoother:
             if self.options.refine_intrinsics:
                 fixed.insert(keys.calibration_key(), self._solver.calibration(keys.calibration_key()))
             constraints = [g for _, g in known] + ground_graphs
-            guess = min((self._resect(camera_key, start, constraints, fixed) for start in starts),
-                        key=lambda pose: _error_at(constraints, fixed, camera_key, pose))
+            guess = min((resect_camera(camera_key, start, constraints, fixed) for start in starts),
+                        key=lambda pose: error_at(constraints, fixed, camera_key, pose))
             if gate_rounds > 0 and options.gate_sigma is not None:
                 # Nothing has entered the solver yet: a misread is left out before it can.
                 misread = self._misread(frame.stamp_ns, observations, corner_graphs, fixed, camera_key, guess)
@@ -422,7 +374,7 @@ class OnlineSmoother:
             values.insert(camera_key, guess)
             stamps_s[camera_key] = now_s
             for p, landmarks, at in ground_linear:
-                graph.add(self._ground_marginal(p, landmarks, at, camera_key, guess))
+                graph.add(ground_marginal(p, landmarks, at, camera_key, guess, self._refined_calibration()))
             head_frame, head_stamp, _ = self._cameras[-1]
             graph.push_back(factors.camera_walk([head_frame, frame.frame], [head_stamp, frame.stamp_ns], options))
 
@@ -454,7 +406,7 @@ class OnlineSmoother:
             track = self._tracks.get(t)
             pose_key, twist_key = keys.target_pose_key(t, frame.frame), keys.target_velocity_key(t, frame.frame)
             o = sighted.get(t)
-            seen = self._target_from_rays(guess, o, target.marker_height_m) if o is not None else None
+            seen = target_from_rays(guess, o, target.marker_height_m) if o is not None else None
             if track is None:
                 if seen is None:  # every ray missed the plane: start under the camera
                     below = guess.translation().copy()
@@ -519,7 +471,7 @@ class OnlineSmoother:
             self._cameras = (self._cameras + [(frame.frame, frame.stamp_ns, pose)])[-2:]
             camera = self._camera_state(frame.frame, frame.stamp_ns, graph, initial_values, projections)
         for p in pairs:
-            # The landmarks are not variables of the solver (see `_ground_marginal`): placed again midway
+            # The landmarks are not variables of the solver (see ground_marginal): placed again midway
             # between the updated rays' hits on the ground, they show the pairs' misfit at the per-frame estimates.
             estimate, cameras = gtsam.Values(), {}
             for frame_key in (p.frame_a, p.frame_b):
@@ -568,7 +520,7 @@ class OnlineSmoother:
             history = self._residual_sigmas[-_GATE_HISTORY:]
             scale = max(1.0, float(np.median(history))) if history else 1.0
             for o, g in known:
-                residuals = np.array([_residual_px(g.at(i), values) for i in range(g.size())])
+                residuals = np.array([residual_px(g.at(i), values) for i in range(g.size())])
                 ratio = math.sqrt(float(np.mean(residuals ** 2))) / o.sigma_px / (gate * scale)
                 if ratio > worst_ratio:
                     worst, worst_ratio = o, ratio
@@ -595,7 +547,7 @@ class OnlineSmoother:
         if track is None or not track.states or track.states[-1].cov_site_t_target is None:
             return 0.0
         target = self.site.targets[o.marker_index]
-        seen = self._target_from_rays(guess, o, target.marker_height_m)
+        seen = target_from_rays(guess, o, target.marker_height_m)
         if seen is None:
             return 0.0
         dt_s = (stamp_ns - track.head_stamp_ns) * 1e-9
@@ -634,29 +586,11 @@ class OnlineSmoother:
         self._ground_pairs += sum(len(p.pixels_a) for p in usable)
         return usable
 
-    def _ground_marginal(self, pairs: ground.GroundPairs, landmarks: gtsam.NonlinearFactorGraph, at: gtsam.Values,
-                         camera_key: int, guess: gtsam.Pose3) -> gtsam.LinearContainerFactor:
-        """One homography's landmarks eliminated at once: their factors linearised
-        where the landmarks and camera b enter, the landmarks marginalised out
-        (Schur complement), a linear factor on cameras a and b left. With
-        relinearisation off that is exactly what the landmarks as variables would
-        give, without 30 variables a frame for the fixed-lag solver to marginalise
-        (gtsam 4.3's marginalisation failed on them, "variables ... not unused",
-        after 1,776 frames of scripts/bench_online.py)."""
-        at = gtsam.Values(at)
-        at.insert(camera_key, guess)
-        if self.options.refine_intrinsics:
-            at.insert(keys.calibration_key(), self._solver.calibration(keys.calibration_key()))
-        linear = landmarks.linearize(at)
-        _, rest = linear.eliminatePartialSequential(pairs.landmark_keys())
-        marginal = gtsam.HessianFactor(rest)
-        point = gtsam.Values()
-        for key in marginal.keys():
-            if key == keys.calibration_key():
-                point.insert(key, at.atCal3DS2(key))
-            else:
-                point.insert(key, at.atPose3(key))
-        return gtsam.LinearContainerFactor(marginal, point)
+    def _refined_calibration(self) -> gtsam.Cal3DS2 | None:
+        """The intrinsics as the solver has them now, when they are refined (else None)."""
+        if not self.options.refine_intrinsics:
+            return None
+        return self._solver.calibration(keys.calibration_key())
 
     def _note_stamps(self, stamps_s: Mapping[int, float], now_s: float, frames) -> None:
         """Which cameras the solver still holds after an update (`frames`: those this
@@ -676,47 +610,6 @@ class OnlineSmoother:
     def _outlier_pairs(self, pairs: ground.GroundPairs, values: gtsam.Values) -> int:
         residuals = ground.pair_residuals_px(pairs, values, self.options, self._calibration)
         return int(np.sum(np.any(residuals > self.options.outlier_sigma * self.options.ground_pixel_sigma_px, axis=1)))
-
-    def _resect(self, camera_key: int, guess: gtsam.Pose3, constraints: Sequence[gtsam.NonlinearFactorGraph],
-                fixed: gtsam.Values) -> gtsam.Pose3:
-        """Gauss-Newton on the camera alone, everything else the constraints touch
-        held at `fixed` (the known markers' corners at their current estimates, new
-        ground landmarks on the keyframe's rays). With relinearisation off (see
-        `_Solver`) a variable keeps the point it entered at, and so do its
-        projections' robust weights: starting the camera at its own optimum keeps
-        them the weights of its noise."""
-        if not constraints:
-            return guess
-        values = gtsam.Values(fixed)
-        values.insert(camera_key, guess)
-        start_error = _error_at(constraints, values, camera_key, guess)
-        pose = guess
-        for _ in range(_RESECTION_STEPS):
-            H, g = np.zeros((6, 6)), np.zeros(6)
-            for constraint in constraints:
-                for i in range(constraint.size()):
-                    A, b = constraint.at(i).linearize(values).jacobian()
-                    H += A[:, :6].T @ A[:, :6]
-                    g += A[:, :6].T @ b
-            try:
-                step = np.linalg.solve(H, g)
-            except np.linalg.LinAlgError:
-                return guess
-            pose = pose.retract(step)
-            values.update(camera_key, pose)
-            if np.max(np.abs(step)) < 1e-7:
-                break
-        # Gauss-Newton from a start far off (a long gap) may wander: keep the better pose.
-        return pose if _error_at(constraints, values, camera_key, pose) <= start_error else guess
-
-    @staticmethod
-    def _target_from_rays(camera_pose, observation, height_m: float) -> gtsam.Pose3 | None:
-        corners = graphs.ray_plane(camera_pose, observation.ideal_xy, height_m)
-        if corners is None:
-            return None
-        centre = corners.mean(axis=0)
-        centre[2] = height_m
-        return factors.planar_pose(centre, graphs.yaw_from_corners(corners))
 
     # ----------------------------------------------------------------------------------
     # Reading estimates back
@@ -747,7 +640,7 @@ class OnlineSmoother:
             features += not o.is_target
             for i in range(first, first + keys.CORNERS):
                 factor = graph.at(i)
-                residual = _residual_px(factor, estimate)
+                residual = residual_px(factor, estimate)
                 squared.append(residual * residual)
                 self._residual_sigmas.append(residual / o.sigma_px)
                 self._final_error += factor.error(estimate)
@@ -890,35 +783,3 @@ def smooth_online(
     for frame in ordered:
         smoother.add(frame, given.get(frame.frame), ending.get(frame.frame, ()))
     return smoother.result()
-
-
-# --------------------------------------------------------------------------------------
-# Helpers
-
-
-def _error_at(constraints, values: gtsam.Values, camera_key: int, pose: gtsam.Pose3) -> float:
-    """The constraints' error with the camera at `pose` (values holds the rest)."""
-    trial = gtsam.Values(values)
-    if trial.exists(camera_key):
-        trial.update(camera_key, pose)
-    else:
-        trial.insert(camera_key, pose)
-    return sum(c.error(trial) for c in constraints)
-
-
-def _factors_on(graph: gtsam.NonlinearFactorGraph, key: int) -> gtsam.NonlinearFactorGraph:
-    """The factors of `graph` whose first key is `key` (a camera's projections)."""
-    out = gtsam.NonlinearFactorGraph()
-    for i in range(graph.size()):
-        factor = graph.at(i)
-        if factor.keys()[0] == key:
-            out.add(factor)
-    return out
-
-
-def _residual_px(factor, values) -> float:
-    try:
-        return float(np.linalg.norm(factor.unwhitenedError(values)))
-    except RuntimeError:
-        return float("inf")
-

@@ -11,17 +11,15 @@ few frames' states and the flight-wide variables (feature markers and their
 corners), at most about 130 dimensions whatever the flight's length, and the
 elimination tree is shallow.
 
-Measured against the alternatives (scripts/bench_smoother.py; 1,000, 3,000 and
-15,000 frames, CPU ms per frame for one elimination):
+Against the alternatives (scripts/bench_smoother.py measures all three):
 
-- plain time order: cliques as small (102 dimensions), but 0.18, 0.34, 1.26
-  ms a frame: the tree is one path as long as the flight, and gtsam's
-  EliminationTree constructor walks from each camera to the root for every
-  feature-corner factor (no path compression), quadratic in the flight;
-- COLAMD (gtsam's default): 0.14, 0.19, 0.48 ms a frame, cliques of 234
-  dimensions; an LM iteration 0.19, 0.21, 0.37 ms a frame;
-- nested dissection (chosen): 0.13, 0.13, 0.15 ms a frame, cliques of 126
-  dimensions; an LM iteration 0.19, 0.20, 0.22 ms a frame.
+- plain time order: cliques as small, but the elimination tree is one path
+  as long as the flight, and gtsam's EliminationTree constructor walks from
+  each camera to the root for every feature-corner factor (no path
+  compression): quadratic in the flight;
+- COLAMD (gtsam's default): larger cliques, and a cost per frame that grows
+  with the flight's length;
+- nested dissection (chosen): a cost per frame flat in the flight's length.
 
 Within a frame: the target corner points (leaves), ground landmarks of pairs
 starting there, the camera, each target's pose and twist, then GPS biases.

@@ -99,18 +99,19 @@ class SmootherOptions:
     None: 1 % of f, 1e-3 px skew, 1 % of the width for cx cy, 0.02 k1 k2, 0.002 p1 p2."""
     max_iterations: int = 50
     relative_error_tol: float = 1e-5
-    """LM stops when an iteration lowers the error by less than this fraction: on our
-    flights the states are then within 1e-4 sigma of where 1e-7 would stop them, in
-    one iteration fewer (a third of the time on 15,000 frames)."""
+    """LM stops when an iteration lowers the error by less than this fraction (a
+    tighter tolerance moves the states by a negligible fraction of their sigma, at
+    the cost of more iterations: scripts/bench_smoother.py)."""
     absolute_error_tol: float = 1e-9
     compute_covariance: bool = True
     """Recover marginal covariances (skygraph.estimation.covariance, exact as gtsam.Marginals); off for speed tests."""
     outlier_sigma: float = 5.0
+    """A corner whose final residual exceeds this many sigmas is counted as an outlier."""
     gate_sigma: float | None = 10.0
     """A detection whose corners' RMS residual after the robust solve exceeds this many
     sigmas (and as many times the flight's median) is left out and the flight solved
-    again (a misread id, a marker seen where it is not); None: no gating."""
-    """A corner whose final residual exceeds this many sigmas is counted as an outlier."""
+    again (a misread id, a marker seen where it is not; skygraph.estimation.gate);
+    None: no gating."""
     max_camera_rotation_std_rad: float = 0.1
     """A camera whose rotation std exceeds this marks the solve DEGENERATE."""
     max_median_residual_sigma: float = 3.0

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from skygraph.estimation import online
+from skygraph.estimation import incremental
 from skygraph.estimation.online import OnlineSmoother, smooth_online
 from skygraph.estimation.smoother import smooth
 from skygraph.estimation.types import (CONVERGED, FAILED, NO_DATA, GpsFixes, SmootherAids, SmootherOptions,
@@ -217,7 +217,7 @@ def test_frames_out_of_order_are_rejected(rng):
 
 def test_a_failed_update_is_reported_and_earlier_frames_kept(rng, monkeypatch):
     flight = make_flight(rng, 12, pixel_sigma=0.3)
-    update = online._Solver.update
+    update = incremental.IncrementalSolver.update
     calls = []
 
     def failing(self, graph, values, stamps_s):
@@ -226,7 +226,7 @@ def test_a_failed_update_is_reported_and_earlier_frames_kept(rng, monkeypatch):
             raise RuntimeError("Indeterminate linear system detected while working near variable\n42 (Symbol: x7).")
         return update(self, graph, values, stamps_s)
 
-    monkeypatch.setattr(online._Solver, "update", failing)
+    monkeypatch.setattr(incremental.IncrementalSolver, "update", failing)
     result = smooth_online(flight.frames, flight.site, CAMERA, OPTIONS)
     assert result.status != CONVERGED and not result.ok
     assert "frame 7" in result.reason and "Symbol: x7" in result.reason
