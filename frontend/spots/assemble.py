@@ -1,4 +1,13 @@
-"""Spots from a row's separators (neighbours a spot width apart, or a lone separator), duplicates merged."""
+"""Spots from a row's separators, and duplicates merged: the last stage.
+
+Along a back line, a spot lies between two separators one spot width apart
+(to within `size_tolerance_m`), or beside a lone separator where the row
+does not visibly end (the back line runs on, or its end is not seen: the
+spot's other side is out of view, worn or hidden); a free end's spots lie on
+the sides it came with. Halves of one spot found apart (each beside its own
+separator, or one separator on two pieces of back line) are one spot when
+their completed outlines coincide.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +22,8 @@ from skygraph.frontend.spots.subpixel import EdgeFits
 
 def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: list[tuple[Attachment, tuple[int, ...]]]
                    ) -> list[DetectedSpot]:
+    """Every spot of the frame: along each back line between its separators (or beside
+    a lone one), then beside each free end on its sides; halves of one spot merged."""
     g = frame.config.geometry
     width = frame.px(g.width_m)
     tol = frame.px(frame.config.size_tolerance_m)

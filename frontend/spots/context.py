@@ -39,10 +39,12 @@ class FrameContext:
 
     @staticmethod
     def of(ground: Preprocessed, config: SpotDetectorConfig) -> FrameContext:
+        """The context of a frame before its lines are measured (the nominal line width)."""
         px_per_m = 1.0 / ground.gsd_m
         return FrameContext(ground, config, px_per_m, asphalt_level(ground), config.geometry.line_width_m * px_per_m)
 
     def with_line_width(self, line_width_px: float) -> FrameContext:
+        """The same frame with the lot's line width as measured on it."""
         return dataclasses.replace(self, line_width_px=line_width_px)
 
     def px(self, metres: float) -> float:

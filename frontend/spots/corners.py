@@ -1,4 +1,21 @@
-"""One spot's inner corners, sub-pixel, from its separators and back line."""
+"""A spot's inner corners, sub-pixel, from its separators and back line.
+
+A back corner is where a separator's inner edge meets the back line's inner
+edge (both fitted sub-pixel a margin away from the corner, where neither
+line's paint blurs the other's); an entrance corner is where the separator's
+inner edge ends (the end refined along the edge seen), where it crosses the
+row's entrance line (paint worn short of it), or where its last piece ends. A
+corner is reported only where its lines are seen up to it: at the image
+border, under the car or past a worn end it is left out, and the spot keeps
+its other corners. The outline holds all four, those not seen completed from
+the nominal inner size (for tracking).
+
+Corner numbering (skygraph.frontend.types.SpotObservation): 0 entrance-left,
+1 entrance-right, 2 back-right, 3 back-left, as a driver entering the spot
+sees them. The working image is a nadir view whose (u, v) pixels show the
+ground mirrored (v runs down), so the driver's left of an image direction
+(du, dv) is (dv, -du).
+"""
 
 from __future__ import annotations
 
@@ -12,6 +29,7 @@ from skygraph.frontend.spots.subpixel import EdgeFits
 
 
 def _facing_edge(stripe: Stripe, toward: np.ndarray) -> Edge:
+    """The stripe's edge whose asphalt side faces `toward` (a separator's inner edge, facing its spot)."""
     return stripe.a if stripe.a.o @ toward > 0 else stripe.b
 
 

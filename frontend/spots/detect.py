@@ -1,4 +1,8 @@
-"""The spot detector's entry: every stage in order on one pre-processed frame."""
+"""The spot detector's entry: every stage in order on one pre-processed frame.
+
+Each stage reads the frame through one `FrameContext` (images, config, scale,
+asphalt level, the lot's measured line width).
+"""
 
 from __future__ import annotations
 

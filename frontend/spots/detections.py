@@ -1,4 +1,9 @@
-"""What the spot detector reports for one frame: spots with their visible inner corners."""
+"""What the spot detector reports for one frame: spots with their visible inner corners.
+
+Pixels are the undistorted working image's (skygraph.frontend.preprocess);
+corners are numbered as skygraph.frontend.types.SpotObservation numbers them
+(0 entrance-left, 1 entrance-right, 2 back-right, 3 back-left).
+"""
 
 from __future__ import annotations
 

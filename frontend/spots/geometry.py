@@ -1,4 +1,11 @@
-"""The detector's working types (edges, painted lines, separators) and small plane geometry."""
+"""The detector's working types (edges of paint, painted lines, separators) and small plane geometry.
+
+All coordinates are working-image pixels (u right, v down, OpenCV pixel
+centres). A line is a point and a unit direction; a position along it is the
+signed distance `t` from that point. These types live within one frame's
+detection only: `Attachment` is marked in place by the row stages (an entrance
+found worn, bridged, or seen as a last piece).
+"""
 
 from __future__ import annotations
 
@@ -11,17 +18,25 @@ from skygraph.frontend.spots.config import LineFitConfig
 
 @dataclass(eq=False)
 class Edge:
-    """A straight edge of paint: points p + t d, outward normal o (paint on the -o side)."""
+    """A straight edge of paint: points p + t d for t in [t0, t1], outward normal o (paint on the -o side)."""
 
     p: np.ndarray
     d: np.ndarray
+    """Unit direction."""
     o: np.ndarray
+    """Unit normal towards the asphalt."""
     t0: float
     t1: float
     support_px: float
+    """Length of the line segments seen along it; 0 for an edge assumed a nominal
+    width from its seen partner (under the car), -1 for one moved a line width over
+    from its partner's fit."""
     contrast: float
+    """Gray levels between the paint and the asphalt across it (smooth image)."""
     family: int
+    """Which of the lot's two directions it runs along (0 or 1)."""
     refined: bool = False
+    """Fitted to sub-pixel already."""
 
     def at(self, t: float) -> np.ndarray:
         return self.p + t * self.d
@@ -36,14 +51,20 @@ class Edge:
 
 @dataclass(eq=False)
 class Stripe:
+    """A painted line: its two edges and its centre line centre_p + t d for t in [t0, t1]."""
+
     a: Edge
     b: Edge
+    """The other edge (support_px 0: assumed a nominal width from `a`)."""
     centre_p: np.ndarray
     d: np.ndarray
+    """Unit direction."""
     t0: float
     t1: float
     width_px: float
+    """Between its edges."""
     family: int
+    """Which of the lot's two directions it runs along (0 or 1)."""
 
     def at(self, t: float) -> np.ndarray:
         return self.centre_p + t * self.d
@@ -57,6 +78,9 @@ class Stripe:
 
 @dataclass(eq=False)
 class Attachment:
+    """A separator and what it was found against: its back line (None for a free
+    end seen without one) and the ends seen."""
+
     separator: Stripe
     back: Stripe
     inner: Edge
@@ -64,6 +88,7 @@ class Attachment:
     position: float
     """Where the separator's centre line meets the inner edge, along the back line's direction."""
     back_reached: bool
+    """Its paint meets the back line (its back corners can be measured)."""
     entrance_t: float | None
     """The free end along the separator's direction, when it lies one spot depth out."""
     toward_back: np.ndarray
@@ -81,6 +106,7 @@ MAD_TO_SIGMA = 1.4826
 
 
 def intersect(p1, d1, p2, d2) -> np.ndarray | None:
+    """Where the lines p1 + s d1 and p2 + t d2 cross; None when they are parallel."""
     A = np.column_stack([d1, -d2])
     if abs(np.linalg.det(A)) < 1e-9:
         return None
@@ -89,6 +115,7 @@ def intersect(p1, d1, p2, d2) -> np.ndarray | None:
 
 
 def line_through(points: np.ndarray, direction: np.ndarray):
+    """(point, unit direction along `direction`, 0) of the total-least-squares line through the points."""
     p = points.mean(axis=0)
     _, _, vt = np.linalg.svd(points - p, full_matrices=False)
     d = vt[0] if vt[0] @ direction > 0 else -vt[0]

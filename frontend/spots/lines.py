@@ -1,4 +1,17 @@
-"""Edges of paint: line segments, the lot's two directions, collinear segments joined into lines."""
+"""Edges of paint, the detector's first stages.
+
+1. `find_segments`: OpenCV's FastLineDetector on the enhanced image; segments
+   whose middle lies where the image is usable.
+2. `oriented_edges`: the side a segment's paint is on, read from the smooth
+   image (too faint an edge is dropped); the lot's orientation, the dominant
+   segment direction modulo 90 degrees; segments along it (family 0) or across
+   it (family 1) are kept, the rest (car bodies, grain) dropped.
+3. `join_edges`: collinear edges with their paint on the same side joined into
+   edge lines across breaks in the paint up to `lines.max_gap_m`, and across
+   any gap mostly hidden (the car, the border).
+
+Every Edge's outward normal `o` points from the paint to the asphalt.
+"""
 
 from __future__ import annotations
 

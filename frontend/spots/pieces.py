@@ -1,4 +1,11 @@
-"""Entrance pieces: the last piece of a separator a parked car otherwise hides."""
+"""Entrance pieces: the last piece of a separator a parked car otherwise hides.
+
+On the row's entrance line (through two or more separators' own ends), paint
+a line wide ending there with asphalt beyond, in line with a separator whose
+entrance is not seen, or at a lattice place with nothing at the back line (a
+separator of its own is added for it), gives that separator's entrance
+corners where the piece ends (`Attachment.entrance_stub`).
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,17 @@
-"""Paint read from intensity profiles along and across a painted line: its end, its root, its gray level."""
+"""Paint read from profiles of the smooth image, along a painted line and across it.
+
+- `line_end`: how far paint carries a line on, chained over short gaps;
+- `refine_end`: a line's end along one of its edges, sub-pixel: where the
+  profile last falls through the level halfway between paint and asphalt;
+- `piece_end`: the same for an entrance piece;
+- `root_at`: paint a line wide leaving a point in a direction (a root at the
+  back line, a piece at the entrance line): its edges' offsets, each row across
+  it cut at half the paint's height (an edge's blurred step crosses the
+  halfway level at the edge; worn paint is cut at half its own height);
+- `line_paint`: a painted line's gray level.
+
+Positions are working pixels; offsets along a direction are signed distances.
+"""
 
 from __future__ import annotations
 
@@ -46,12 +59,12 @@ def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, sea
     """Paint a line wide leaving `q` along `u` (a separator's root at its back line, or
     its last piece before its entrance): the offsets (along u's left normal, from q)
     of its two edges and how far along u it is seen; None where no paint a line wide
-    (both its edges seen, darker beyond each) starts within 3 pixels of q and
-    `search_px` of u's line through it. Each row across it is cut at the level
+    (both its edges seen, darker beyond each) starts within `roots.first_row_max_px`
+    of q and `search_px` of u's line through it. Each row across it is cut at the level
     halfway from asphalt to its paint's height (the lot's `paint` at most: worn paint
     is dimmer; an edge's blurred step crosses that level at the edge). With
     `one_sided` (q on the row's lattice, which places a separator to half a pixel), a
-    row may show one edge only, within 1.5 pixels of where the lattice puts it, and a
+    row may show one edge only, within `roots.lattice_edge_px` of where the lattice puts it, and a
     parked car's body over the rest: light paint running on into a light car, or a
     strip of paint narrower than the line against a dark one; the other edge is then
     a line width over."""
@@ -134,8 +147,8 @@ def root_at(frame: FrameContext, q: np.ndarray, u: np.ndarray, paint: float, sea
 def line_end(frame: FrameContext, stripe: Stripe, t_from: float, sign: float, t_limit: float,
               max_gap_px: float) -> float:
     """How far paint carries a line on from `t_from` towards `t_limit` (along `sign`):
-    runs of paint (at least a third of the way from the asphalt to the line's own
-    paint level) chained over gaps up to `max_gap_px`."""
+    runs of paint (samples at least 1 / `ends.run_level_divisor` of the way from the
+    asphalt beside it to the line's own paint level) chained over gaps up to `max_gap_px`."""
     c = frame.config.ends
     width = stripe.width_px
     known = max(c.inside_min_px, c.inside_line_widths * width)

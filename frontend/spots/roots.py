@@ -1,4 +1,17 @@
-"""Roots: separators a parked car hides but for their paint leaving the back line."""
+"""Roots: separators a parked car hides but for their paint leaving the back line.
+
+Per back line: a separator that stops short of it (up to the junction gap
+plus `roots.junction_gap_extra_spot_widths`, the car over the gap) meets it
+when its own root is seen there; and at each place of the row's lattice of
+spot widths (fitted to the separators seen at the back line, up to
+`roots.places_past_ends` places past its seen ends) where none was found, a
+root within `roots.lattice_search_m` of the place is a separator of its own
+(its back corners). The places with nothing at the back line go on to the
+entrance pieces (skygraph.frontend.spots.pieces). A root is paint a line wide
+leaving the back line's inner edge in the separators' direction
+(profiles.root_at); beside a car one edge seen where the lattice puts it is
+enough, the other a line width over. Only with `refine`.
+"""
 
 from __future__ import annotations
 
@@ -13,16 +26,9 @@ from skygraph.frontend.spots.profiles import line_paint, root_at
 
 
 def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
-    """Separators a parked car hides but for their root at the back line or their last
-    piece at the entrance line; their corners are there all the same. Per back line:
-    a separator that stops short of it (up to `junction_gap_m` plus a spot's quarter
-    width, the car over the gap) meets it if its own root is seen there; and at each
-    place on the row's lattice of spot widths (fitted to the separators seen at the
-    back line, up to four places past its seen ends) where none was seen there, a
-    root within 0.1 m of the place is a separator of its own (its back corners), and
-    so is a last piece (its entrance corners, see add_entrance_pieces). A root is paint a
-    line wide leaving the back line's inner edge in the separators' direction (see
-    root_at)."""
+    """`attachments` (those found short of their back line marked `back_reached`
+    where their root is seen) and a separator for each root or entrance piece found
+    at an empty place of a row's lattice (see the module docstring)."""
     c = frame.config.roots
     line_px = frame.line_width_px
     if not frame.config.refine or not attachments or not np.isfinite(frame.asphalt_gray):

@@ -1,4 +1,16 @@
-"""A back line's row: its separators on a lattice of spot widths, and the row's entrance line."""
+"""A back line's row: the separators it keeps, and the row's entrance line.
+
+`choose_row_separators` keeps the separators of the lot's one direction (the
+way most of them run); per back line, the best at each place of the row's
+lattice of spot widths (a car's edge beside a line is off it, or farther from
+its place). A row's entrances lie on one straight line in the image (the
+aisle's edge; perspective changes the spot depth in pixels along a row, not
+the line's straightness): an end short of it is worn paint and loses its
+entrance, and a separator whose paint stops up to `rows.entrance_bridge_m`
+short of it has its entrance where the line crosses it. A back line that no
+separator meets (a kerb, a car's edge), or whose single separator is not seen
+from its entrance to the back line, is dropped.
+"""
 
 from __future__ import annotations
 
@@ -16,8 +28,8 @@ def _on_lattice(frame: FrameContext, group: list[Attachment], width_px: float, t
     """A row's separators stand whole spot widths apart: of the candidates on one back
     line, the best per place on the lattice most of them share (a car's edge beside a
     line, where the line itself is seen too, loses to the line: it is off the lattice,
-    or farther from its place), those off it dropped; any that stand closer than half a
-    spot width otherwise the best of them."""
+    or farther from its place), those off it dropped; with fewer than
+    `rows.lattice_min_separators`, the best of any that stand at one place."""
     c = frame.config.rows
     ranked = sorted(group, key=_quality, reverse=True)
     if len(group) < c.lattice_min_separators:
@@ -143,7 +155,7 @@ def _quality(a: Attachment) -> float:
 
 def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
     """Separators of the lot's one direction; per back line, the best of any that stand
-    closer than half a spot width (a car's edge beside a line), those on the row's
+    closer than `rows.same_place_spot_widths` (a car's edge beside a line), those on the row's
     lattice of spot widths; back lines with a single separator only when it is seen
     from its entrance to the back line."""
     g = frame.config.geometry

@@ -1,4 +1,18 @@
-"""Separators: stripes that meet a perpendicular back line, or end one spot depth from it."""
+"""Separators at back lines: the rectangle filter, in metres.
+
+A separator is a stripe that ends on a perpendicular stripe's inner edge, its
+back line (up to `separators.junction_gap_m` short of it: a worn or faint last
+piece), or whose free end lies one spot depth from it (within
+`entrance_tolerance_m`; faint paint followed on up to
+`separators.end_search_m`). A stripe joined on past its entrance (a stain's or
+a shadow's edge in line with the paint) is one where its paint ends at the
+entrance with asphalt beyond. Each keeps the back line it meets nearest;
+pieces of one back line found apart (a parked car over it) become one line.
+
+A spot's rectangle is built from the joined lines and tested by its size in
+metres: closed contours of the thresholded image would break at a spot's
+open entrance and at every break in worn paint.
+"""
 
 from __future__ import annotations
 

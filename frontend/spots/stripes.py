@@ -1,4 +1,15 @@
-"""Painted lines: antiparallel edge lines a line's width apart with paint between them."""
+"""Painted lines: pairs of antiparallel edge lines a line's width apart with paint between them.
+
+`pair_stripes` pairs each edge line with an antiparallel one on its paint side,
+`stripes.line_width_range_m` away and overlapping along it, with the
+threshold calling the centre line between them paint; each edge line joins one
+stripe at most, the pairs that overlap most and come nearest to the nominal
+width first (a parked car's edge beyond the paint may run longer than the
+paint's other edge). A line whose other edge lies under the masked car or at
+the border of the view gets one a nominal width over (`b.support_px` 0).
+`consistent_width` drops stripes much wider than the frame's median (a car's
+trim, the kerb); narrower ones stay (a car's body may cover part of a line).
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,14 @@
-"""Sub-pixel edges: a line through the gradient peaks across an edge, each fitted once per frame."""
+"""Sub-pixel edges: a line through the gradient peaks across an edge.
+
+Profiles across an edge (along its outward normal) are sampled in the spans
+asked for; in each, the steepest fall of the smooth image is placed to
+sub-pixel by a parabola through the gradient there and at its neighbours.
+Only profiles where the paint meets asphalt or is a whole line wide count (a
+parked car's body over part of a line shows the car's edge there); the line
+is a robust fit through their peaks. `EdgeFits` fits each edge and span once
+per frame, and stands a line's other edge, one line width over, in for an
+edge that is hidden.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +26,7 @@ class EdgeFits:
         self._cache: dict = {}
 
     def fit(self, edge: Edge, spans) -> Edge | None:
+        """`edge` fitted sub-pixel from its profiles in `spans` ((t_from, t_to) pairs); None where it is hidden."""
         if edge.refined:
             return edge  # measured sub-pixel already (a separator's root)
         key = (id(edge), tuple((round(a, 1), round(b, 1)) for a, b in spans))
@@ -25,6 +36,7 @@ class EdgeFits:
 
     @staticmethod
     def partner(stripe: Stripe, edge: Edge) -> Edge:
+        """The stripe's other edge."""
         return stripe.b if edge is stripe.a else stripe.a
 
     def fit_or_parallel(self, stripe: Stripe, edge: Edge, rays, parallel: bool = True) -> Edge | None:
@@ -47,6 +59,7 @@ class EdgeFits:
 
 
 def _spans_of(edge: Edge, rays) -> list[tuple[float, float]]:
+    """(t_from, t_to) along `edge` of each (start point, direction) ray."""
     spans = []
     for start, toward in rays:
         t0 = edge.t_of(start)
@@ -58,11 +71,11 @@ def _spans_of(edge: Edge, rays) -> list[tuple[float, float]]:
 def _refine_edge(frame: FrameContext, edge: Edge, spans) -> Edge | None:
     """The edge as a line through the sub-pixel gradient peaks across it, sampled
     along the edge in the `spans` ((t_from, t_to) pairs) only. A sample counts
-    where the paint meets asphalt (gray level `asphalt`) or is a whole line wide
-    (`line_px`, to the opposite edge; a car may stand beside it): where a parked
+    where the paint meets asphalt (the frame's asphalt level) or is a whole line wide
+    (the frame's line width, to the opposite edge; a car may stand beside it): where a parked
     car's body lies over part of the line, the edge seen is the car's, with the
     car beyond it and less than a line's width of paint. None with fewer than
-    five samples (the edge is hidden)."""
+    `edges.min_samples` samples counting (the edge is hidden)."""
     c = frame.config.edges
     line_px, asphalt = frame.line_width_px, frame.asphalt_gray
     clipped = [(max(a, edge.t0), min(b, edge.t1)) for a, b in spans]
