@@ -185,7 +185,8 @@ class ParkingSimulationRequest:
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
         if not isinstance(self.flight, ParkingConfig):
-            raise TypeError(f"flight: expected a ParkingConfig (the parking scenario's), got {type(self.flight).__name__}")
+            raise TypeError(f"flight: expected a ParkingConfig (the parking scenario's), "
+                            f"got {type(self.flight).__name__}")
         check_frame_width(self.flight.width_px)
         check_crf(self.crf)
 

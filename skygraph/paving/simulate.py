@@ -486,7 +486,8 @@ class PavingSimulationRequest:
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
         if not isinstance(self.flight, PavingConfig):
-            raise TypeError(f"flight: expected a PavingConfig (the paving scenario's), got {type(self.flight).__name__}")
+            raise TypeError(f"flight: expected a PavingConfig (the paving scenario's), "
+                            f"got {type(self.flight).__name__}")
         check_frame_width(self.flight.width_px)
         check_crf(self.crf)
 
