@@ -312,36 +312,33 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: Car
     gate); a _ChunkResult without states when it cannot be solved. `prebuilt`:
     (what _build returns for these inputs, the seconds it took), built already."""
     started = time.perf_counter()
-    build = (site, camera, options)
-    if prebuilt is not None:
-        (problem, initial, graph, projections), build_s = prebuilt
-        started -= build_s
-    else:
-        problem, initial, graph, projections = _build(part, *build, given, carry, spans, aids)
-    span = f"frames {part[0].frame}-{part[-1].frame}"
-    if graph is None:
-        return _empty(f"{span}: no feature marker seen")
-    built = time.perf_counter()
-    initial_error = graph.error(initial)
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    pending, prebuilt_s = prebuilt if prebuilt is not None else (None, 0.0)
 
-    def rebuild(kept, solved) -> Built | None:
-        problem, initial, graph, projections = _build(kept, *build, solved, carry, spans, aids)
+    def build(kept, cameras) -> Built | None:
+        nonlocal pending
+        if pending is not None:  # the first build, done beside the chunk before's hand-over
+            parts, pending = pending, None
+        else:
+            parts = _build(kept, site, camera, options, cameras, carry, spans, aids)
+        problem, initial, graph, projections = parts
         if graph is None:
             return None
         return Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
 
-    first = Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
-    gated = gated_optimise(part, first, rebuild, options, calibration)
+    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    gated = gated_optimise(part, given, build, options, calibration)
+    span = f"frames {part[0].frame}-{part[-1].frame}"
     if gated.built is None:
-        return _empty(f"{span}: no feature marker left after gating")
+        return _empty(f"{span}: no feature marker left after gating" if gated.rejected else
+                      f"{span}: no feature marker seen")
     if gated.lm.values is None:
         return _empty(f"{span}: {gated.lm.reason}", gated.lm.status, gated.iterations)
     optimised = time.perf_counter()
+    build_s = prebuilt_s + gated.build_s
     solved = gated.built
     return SolvedChunk(solved.problem, solved.graph, gated.lm.values, solved.projections, solved.elimination,
-                   gated.residuals_px, gated.lm.status, gated.lm.reason, gated.iterations, initial_error,
-                   gated.rejected, span, {"build": built - started, "optimise": optimised - built})
+                       gated.residuals_px, gated.lm.status, gated.lm.reason, gated.iterations, gated.initial_error,
+                       gated.rejected, span, {"build": build_s, "optimise": optimised - started - gated.build_s})
 
 
 def _report_chunk(solved: SolvedChunk, options: SmootherOptions, handover: int | None) -> _ChunkResult:

@@ -1,18 +1,22 @@
 """The consistency gate of the batch smoother: corner residuals of a solution, and
 the loop that leaves out what the rest of the flight contradicts.
 
-    built = Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
-    outcome = gated_optimise(frames, built, rebuild, options, calibration)
+    outcome = gated_optimise(frames, initial_site_T_cam, build, options, calibration)
+
+`build` makes the graph of a set of frames (skygraph.estimation.graph: problem,
+first guess, factors, elimination ordering, as a `Built`); the loop calls it
+for the first solve and again for every round, letting each solved graph go
+before the next is built.
 
 After a robust solve, the detection of each frame that the solution explains
 worst is left out when its corners' RMS residual is beyond the gate:
 `gate_sigma` sigmas, and `gate_sigma` times the flight's median (so a camera
 model that is off everywhere gates nothing). The flight is then built again
-without those detections (`rebuild`, from the cameras where the solve put
-them) and solved again, up to GATE_ROUNDS times. The robust kernel only bounds
-a misread's pull; leaving it out removes it. Only the worst of a frame goes
-each round: one misread drags its frame's camera, and with it the frame's
-other markers, which come back inside the gate once it is gone.
+without those detections, from the cameras where the solve put them, and
+solved again, up to GATE_ROUNDS times. The robust kernel only bounds a
+misread's pull; leaving it out removes it. Only the worst of a frame goes each
+round: one misread drags its frame's camera, and with it the frame's other
+markers, which come back inside the gate once it is gone.
 
 Corner residuals are projected in numpy from the solution, equal to what the
 projection factors' unwhitenedError gives (tests/test_smoother.py pins them).
@@ -21,6 +25,7 @@ projection factors' unwhitenedError gives (tests/test_smoother.py pins them).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 from typing import Callable, Mapping, Sequence
 
@@ -49,9 +54,9 @@ class Built:
     """The ordering LM eliminates in (skygraph.estimation.ordering.flight_ordering)."""
 
 
-Rebuild = Callable[[Sequence[FrameDetections], Mapping[int, np.ndarray]], "Built | None"]
-"""(the frames without the detections left out, site_T_cam per frame where the last
-solve put it) -> the graph built again, or None when nothing is left to solve."""
+Build = Callable[[Sequence[FrameDetections], "Mapping[int, np.ndarray] | None"], "Built | None"]
+"""(frames, site_T_cam of the cameras known, per frame) -> their graph, or None when
+they leave nothing to solve."""
 
 
 @dataclass(frozen=True)
@@ -59,9 +64,15 @@ class GateOutcome:
     """The last solve of the gate loop."""
 
     built: Built | None
-    """What the last solve ran on; None when a rebuild left nothing to solve."""
-    lm: lm.LmOutcome
-    """The last solve's outcome (its values None when it failed)."""
+    """What the last solve ran on; None when a build left nothing to solve (the
+    first build when `rejected` is empty, else a rebuild)."""
+    lm: lm.LmOutcome | None
+    """The last solve's outcome (its values None when it failed); None when the
+    first build left nothing to solve."""
+    initial_error: float
+    """The first graph's error at its initial values (NaN without one)."""
+    build_s: float
+    """Wall seconds of the first build."""
     iterations: int
     """LM iterations over every round."""
     rejected: tuple[tuple[int, int], ...]
@@ -70,12 +81,19 @@ class GateOutcome:
     """corner_residuals_px of the last solution on `built`; None without one."""
 
 
-def gated_optimise(frames: Sequence[FrameDetections], built: Built, rebuild: Rebuild, options: SmootherOptions,
-                   calibration: gtsam.Cal3DS2 | None) -> GateOutcome:
-    """LM on `built`, then the gate (none when options.gate_sigma is None): while
-    a round finds detections beyond it, leave them out of `frames`, rebuild and
-    solve again, at most GATE_ROUNDS times. `calibration` as graph.build_graph
-    takes it (None: the intrinsics are the variable K(0))."""
+def gated_optimise(frames: Sequence[FrameDetections], given: Mapping[int, np.ndarray] | None, build: Build,
+                   options: SmootherOptions, calibration: gtsam.Cal3DS2 | None) -> GateOutcome:
+    """LM on `build(frames, given)`, then the gate (none when options.gate_sigma
+    is None): while a round finds detections beyond it, leave them out of
+    `frames`, build again from the cameras solved and solve again, at most
+    GATE_ROUNDS times. `calibration` as graph.build_graph takes it (None: the
+    intrinsics are the variable K(0))."""
+    started = time.perf_counter()
+    built = build(frames, given)
+    build_s = time.perf_counter() - started
+    if built is None:
+        return GateOutcome(None, None, float("nan"), build_s, 0, (), None)
+    initial_error = built.graph.error(built.initial)
     outcome = lm.optimise(built.graph, built.initial, options, built.elimination)
     iterations = outcome.iterations
     rejected: tuple[tuple[int, int], ...] = ()
@@ -95,15 +113,16 @@ def gated_optimise(frames: Sequence[FrameDetections], built: Built, rebuild: Reb
         # Again from where the robust solve put the cameras.
         solved = {f: values.atPose3(keys.camera_key(f)).matrix() for f in built.problem.camera_frames
                   if values.exists(keys.camera_key(f))}
-        built = rebuild(frames, solved)
+        built = None  # the solved graph goes before the next one is built
+        built = build(frames, solved)
         if built is None:
-            return GateOutcome(None, outcome, iterations, rejected, None)
+            return GateOutcome(None, outcome, initial_error, build_s, iterations, rejected, None)
         outcome = lm.optimise(built.graph, built.initial, options, built.elimination)
         iterations += outcome.iterations
         residuals_px = None
     if outcome.values is not None and residuals_px is None:
         residuals_px = corner_residuals_px(outcome.values, built.projections, calibration)
-    return GateOutcome(built, outcome, iterations, rejected, residuals_px)
+    return GateOutcome(built, outcome, initial_error, build_s, iterations, rejected, residuals_px)
 
 
 def corner_residuals_px(values: gtsam.Values, projections: Sequence[tuple[Observation, int]],

@@ -74,25 +74,27 @@ def smooth(
     def index(frames: Sequence[FrameDetections]):
         return graphs.index_problem(frames, site, camera, options, aids)
 
-    def build(problem: graphs.Problem, given: Mapping[int, np.ndarray] | None) -> Built:
-        initial = graphs.initial_values(problem, given, options)
-        graph, projections = graphs.build_graph(problem, initial, options)
-        return Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
-
     problem = index(frames)
     if not problem.camera_frames:
         return SmootherResult(NO_DATA, checks.NO_SITE_MARKER, 0, 0.0, 0.0)
     if not problem.features_seen:
         return SmootherResult(NO_DATA, checks.NO_FEATURE_MARKER, 0, 0.0, 0.0)
-    first = build(problem, initial_site_T_cam)
-    built = time.perf_counter()
 
-    initial_error = first.graph.error(first.initial)
+    def build(kept: Sequence[FrameDetections], given: Mapping[int, np.ndarray] | None) -> Built:
+        # The first build's frames are those indexed above.
+        problem_kept = problem if kept is frames else index(kept)
+        initial = graphs.initial_values(problem_kept, given, options)
+        graph, projections = graphs.build_graph(problem_kept, initial, options)
+        return Built(problem_kept, initial, graph, projections, ordering.flight_ordering(problem_kept, initial))
+
     calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
-    gated = gated_optimise(frames, first, lambda kept, given: build(index(kept), given), options, calibration)
+    indexed = time.perf_counter()
+    gated = gated_optimise(frames, initial_site_T_cam, build, options, calibration)
+    built = indexed + gated.build_s
     optimised = time.perf_counter()
     status, reason, values, iterations = gated.lm.status, gated.lm.reason, gated.lm.values, gated.iterations
     problem, graph, projections = gated.built.problem, gated.built.graph, gated.built.projections
+    initial_error = gated.initial_error
     if values is None:
         return SmootherResult(status, reason, iterations, initial_error, float("nan"),
                               corners=4 * len(problem.observations),
