@@ -268,7 +268,7 @@ def ground_homography(
     return HomographyObservation(
         frame_a=frame_a,
         frame_b=frame_b,
-        H_b_from_a=H,
+        b_H_a=H,
         inliers_a_px=pa[chosen],
         inliers_b_px=pb[chosen],
         inlier_ratio=float(ratio),

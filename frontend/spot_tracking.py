@@ -1,7 +1,7 @@
 """Stable ids for parking spots across frames, and the map they build.
 
     tracker = SpotTracker(TrackerConfig(method="homography"))
-    ids = tracker.update(frame, detections, plane_from_image)   # one id per DetectedSpot
+    ids = tracker.update(frame, detections, plane_H_image)   # one id per DetectedSpot
 
 The thesis's two trackers, both matching each detected spot to a known one by
 the distance between their centres (the centre of a partly seen spot completed
@@ -10,7 +10,7 @@ nearest first, within a gate, with the spot's direction (entrance to back)
 agreeing:
 
 - `centre`: centres compared between consecutive frames in the image itself
-  (`plane_from_image` scales working pixels to metres and nothing else). A spot
+  (`plane_H_image` scales working pixels to metres and nothing else). A spot
   unseen for `max_missed_frames` is forgotten; seen again, it is a new spot.
 - `homography`: centres compared in the ground plane of the map, where the
   caller puts each frame through its ground homography (skygraph.frontend.homography,
@@ -20,7 +20,7 @@ agreeing:
 `SpotMap` averages each spot's corners in the map plane over the frames they
 were seen in: the map built progressively.
 
-`plane_from_image`: 3x3, homogeneous working pixels to plane metres (x, y).
+`plane_H_image`: 3x3, homogeneous working pixels to plane metres (x, y).
 Planes are right-handed top views (the map frame: x forward, y left), so a
 spot's direction is comparable between frames.
 """
@@ -60,10 +60,10 @@ class TrackerConfig:
             raise ValueError(f"max_missed_frames: expected >= 0, got {self.max_missed_frames}")
 
 
-def to_plane(plane_from_image: np.ndarray, points_px) -> np.ndarray:
+def to_plane(plane_H_image: np.ndarray, points_px) -> np.ndarray:
     """Nx2 working pixels -> Nx2 plane metres through a 3x3 homography."""
     points = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-    H = np.asarray(plane_from_image, dtype=np.float64)
+    H = np.asarray(plane_H_image, dtype=np.float64)
     homogeneous = np.column_stack([points, np.ones(len(points))]) @ H.T
     return homogeneous[:, :2] / homogeneous[:, 2:3]
 
@@ -97,11 +97,11 @@ class SpotTracker:
         """Ids handed out so far."""
         return self._next_id - 1
 
-    def update(self, frame: int, detections: Sequence[DetectedSpot], plane_from_image: np.ndarray) -> list[int]:
+    def update(self, frame: int, detections: Sequence[DetectedSpot], plane_H_image: np.ndarray) -> list[int]:
         """The id of each detection (in order), new ids for spots not known."""
         config = self.config
-        centres = [to_plane(plane_from_image, d.outline_px).mean(axis=0) for d in detections]
-        directions = [_direction(to_plane(plane_from_image, d.outline_px)) for d in detections]
+        centres = [to_plane(plane_H_image, d.outline_px).mean(axis=0) for d in detections]
+        directions = [_direction(to_plane(plane_H_image, d.outline_px)) for d in detections]
         if config.method == "centre":
             stale = [k for k, t in self._tracks.items() if frame - t.last_frame > config.max_missed_frames]
             for k in stale:

@@ -239,7 +239,7 @@ class HomographyObservation:
     pixels of the ground to frame b's, and a well-spread subset of its inlier
     point pairs (skygraph.frontend.homography.ground_homography makes these).
 
-    Pixel conventions, both full resolution: `H_b_from_a` maps UNDISTORTED pixels
+    Pixel conventions, both full resolution: `b_H_a` maps UNDISTORTED pixels
     (the ideal pinhole camera with the same K; raw pixels when `undistorted` is
     False, no camera model having been given); the point pairs are DISTORTED
     pixels of the images as given, where the features were found (what a
@@ -247,7 +247,7 @@ class HomographyObservation:
 
     frame_a: int
     frame_b: int
-    H_b_from_a: np.ndarray
+    b_H_a: np.ndarray
     """3x3, normalised to H[2, 2] = 1: x_b ~ H x_a in homogeneous pixels."""
     inliers_a_px: np.ndarray
     """Nx2 distorted pixels in frame a of the subset of inlier pairs."""
@@ -269,7 +269,7 @@ class HomographyObservation:
     """sift or klt."""
 
     def __post_init__(self):
-        object.__setattr__(self, "H_b_from_a", _frozen_array(self.H_b_from_a, (3, 3), "H_b_from_a"))
+        object.__setattr__(self, "b_H_a", _frozen_array(self.b_H_a, (3, 3), "b_H_a"))
         a = _frozen_array(np.reshape(self.inliers_a_px, (-1, 2)), (None, 2), "inliers_a_px")
         b = _frozen_array(np.reshape(self.inliers_b_px, (-1, 2)), (None, 2), "inliers_b_px")
         if len(a) != len(b):

@@ -152,7 +152,7 @@ class ScaleFrame:
         return 1.0 / self.px_per_m
 
     @property
-    def vehicle_from_image(self) -> np.ndarray:
+    def vehicle_H_image(self) -> np.ndarray:
         """3x3: homogeneous working pixels -> vehicle frame (x forward, y left), metres."""
         # (u, v) -> top view (u - nu, -(v - nv)) / ppm -> minus origin -> rotated by -heading.
         top = np.array([[1.0, 0.0, -self.nadir_px[0]], [0.0, -1.0, self.nadir_px[1]], [0.0, 0.0, self.px_per_m]])
@@ -167,13 +167,13 @@ class ScaleFrame:
     def to_vehicle(self, points_px) -> np.ndarray:
         """Nx2 working pixels of ground points -> Nx2 vehicle-frame metres."""
         points = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-        homogeneous = np.column_stack([points, np.ones(len(points))]) @ self.vehicle_from_image.T
+        homogeneous = np.column_stack([points, np.ones(len(points))]) @ self.vehicle_H_image.T
         return homogeneous[:, :2] / homogeneous[:, 2:3]
 
     def to_image(self, points_m) -> np.ndarray:
         """Nx2 vehicle-frame metres on the ground -> Nx2 working pixels."""
         points = np.asarray(points_m, dtype=np.float64).reshape(-1, 2)
-        homogeneous = np.column_stack([points, np.ones(len(points))]) @ np.linalg.inv(self.vehicle_from_image).T
+        homogeneous = np.column_stack([points, np.ones(len(points))]) @ np.linalg.inv(self.vehicle_H_image).T
         return homogeneous[:, :2] / homogeneous[:, 2:3]
 
 

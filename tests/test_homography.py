@@ -62,7 +62,7 @@ def _ground_transfer(flight, camera, a: int, b: int, ideal_a: np.ndarray) -> np.
 def _grid_error_px(flight, camera, observation: HomographyObservation) -> np.ndarray:
     u, v = np.meshgrid(np.linspace(0, camera.width_px - 1, 12), np.linspace(0, camera.height_px - 1, 8))
     grid = np.c_[u.ravel(), v.ravel()]
-    homogeneous = np.c_[grid, np.ones(len(grid))] @ observation.H_b_from_a.T
+    homogeneous = np.c_[grid, np.ones(len(grid))] @ observation.b_H_a.T
     mapped = homogeneous[:, :2] / homogeneous[:, 2:]
     return np.linalg.norm(mapped - _ground_transfer(flight, camera, observation.frame_a, observation.frame_b, grid), axis=1)
 
@@ -135,7 +135,7 @@ def test_features_found_at_a_lower_working_resolution_come_back_in_full_resoluti
     # A keyframe's features computed once give the same answer.
     reused = ground_homography(images[0], images[2], masks[0], masks[2], config, frame_a=0, frame_b=2, camera=camera,
                                features_a=ground_features(images[0], masks[0], config))
-    np.testing.assert_allclose(reused.H_b_from_a, found.H_b_from_a)
+    np.testing.assert_allclose(reused.b_H_a, found.b_H_a)
 
 
 def test_frames_without_shared_texture_give_a_failure_with_its_reason(scene):

@@ -179,9 +179,9 @@ class ParkRun:
 class _Keyframe:
     """The homography tracker's reference frame: its image, features and map transform."""
 
-    def __init__(self, frame: int, image: np.ndarray, mask: np.ndarray, features, map_from_working: np.ndarray):
+    def __init__(self, frame: int, image: np.ndarray, mask: np.ndarray, features, map_H_working: np.ndarray):
         self.frame, self.image, self.mask, self.features = frame, image, mask, features
-        self.map_from_working = map_from_working
+        self.map_H_working = map_H_working
 
 
 def car_mask_radius_marker_sizes(vehicle: Vehicle) -> float:
@@ -235,7 +235,7 @@ class _PassState:
         self.tracker = SpotTracker(options.tracker)
         self.map = SpotMap()
         self.key: _Keyframe | None = None
-        self.previous_map_from_working: np.ndarray | None = None
+        self.previous_map_H_working: np.ndarray | None = None
         self.previous_outline: list[np.ndarray] = []
         self.gsd_m: float | None = None
         self.skipped = 0
@@ -244,7 +244,7 @@ class _PassState:
         self.keyframes = 0
         self.started = False
         # Working pixels of the view from undistorted pixels of the video (same K): p_w = W p.
-        self._working_from_ideal = self.view.camera.camera_matrix @ np.linalg.inv(camera.camera_matrix)
+        self._working_H_ideal = self.view.camera.camera_matrix @ np.linalg.inv(camera.camera_matrix)
         self._mask_radius = car_mask_radius_marker_sizes(vehicle)
 
     def map_rows(self) -> tuple[tuple[int, int, float, float, int], ...]:
@@ -278,10 +278,10 @@ class _PassState:
         predicted, homography_status, inliers = self._predict(image, frame, found)
         lap("homography")
         placed, map_T_vehicle, fit_rms = self._place(detections, scale, predicted)
-        map_from_working = predicted if map_T_vehicle is None else map_T_vehicle @ scale.vehicle_from_image
-        ids = self._ids(frame, detections, map_from_working)
+        map_H_working = predicted if map_T_vehicle is None else map_T_vehicle @ scale.vehicle_H_image
+        ids = self._ids(frame, detections, map_H_working)
         lap("track")
-        observations, corners_map = self._observe(ids, detections, map_from_working)
+        observations, corners_map = self._observe(ids, detections, map_H_working)
         vehicle_pose = None
         distances: tuple = ()
         if map_T_vehicle is not None:
@@ -289,7 +289,7 @@ class _PassState:
                             float(math.atan2(map_T_vehicle[1, 0], map_T_vehicle[0, 0])))
             distances = self._distances(ids, detections, scale, vehicle_pose)
             self.placed += 1
-        self._keep_keyframe(image, frame, found, inliers, map_from_working)
+        self._keep_keyframe(image, frame, found, inliers, map_H_working)
         lap("map")
 
         snapshot = ()
@@ -316,7 +316,7 @@ class _PassState:
         return scale, self.previous_outline
 
     def _predict(self, image: np.ndarray, frame: int, found: FrameDetections):
-        """(map_from_working predicted through the ground homography to the keyframe, its
+        """(map_H_working predicted through the ground homography to the keyframe, its
         status, its inlier count); (None, ...) without a keyframe or when it fails."""
         if self.options.tracker.method != "homography" or self.key is None:
             return None, "", None
@@ -327,17 +327,17 @@ class _PassState:
         if isinstance(result, HomographyFailure):
             self.homography_failures += 1
             return None, f"failed: {result.reason}", None
-        W = self._working_from_ideal
-        key_from_frame = W @ np.linalg.inv(result.H_b_from_a) @ np.linalg.inv(W)
-        return self.key.map_from_working @ key_from_frame, "ok", result.inlier_count
+        W = self._working_H_ideal
+        key_H_frame = W @ np.linalg.inv(result.b_H_a) @ np.linalg.inv(W)
+        return self.key.map_H_working @ key_H_frame, "ok", result.inlier_count
 
     def _place(self, detections, scale: ScaleFrame | None, predicted: np.ndarray | None):
         """(how, map_T_vehicle 3x3 or None, the fit's rms m) of the car in this frame."""
         if scale is None:
             return NOT_PLACED, None, float("nan")
-        if self.previous_map_from_working is None and len(self.map) == 0:
+        if self.previous_map_H_working is None and len(self.map) == 0:
             return PLACED_FIRST, np.eye(3), float("nan")
-        guess = predicted if predicted is not None else self.previous_map_from_working
+        guess = predicted if predicted is not None else self.previous_map_H_working
         map_T_vehicle, fit_rms = self._localise(detections, scale, guess)
         if map_T_vehicle is not None:
             return PLACED_MAP, map_T_vehicle, fit_rms
@@ -345,16 +345,16 @@ class _PassState:
             return PLACED_HOMOGRAPHY, _vehicle_through(predicted, scale), float("nan")
         return NOT_PLACED, None, float("nan")
 
-    def _ids(self, frame: int, detections, map_from_working: np.ndarray | None) -> list[int]:
+    def _ids(self, frame: int, detections, map_H_working: np.ndarray | None) -> list[int]:
         """Ids by centre distance: in the map (homography) or in the image between frames (centre)."""
         if self.options.tracker.method == "homography":
-            plane = map_from_working if map_from_working is not None else self.previous_map_from_working
+            plane = map_H_working if map_H_working is not None else self.previous_map_H_working
         else:
             # Working pixels to metres, v flipped: a right-handed top view like the map's.
             plane = np.diag([self.gsd_m, -self.gsd_m, 1.0])
         return self.tracker.update(frame, detections, plane) if plane is not None else []
 
-    def _observe(self, ids, detections, map_from_working: np.ndarray | None):
+    def _observe(self, ids, detections, map_H_working: np.ndarray | None):
         """The frame's SpotObservations (pixels of the video) and, with a map transform,
         its corners added to the map: (observations, {(id, corner): map x, y})."""
         observations, corners_map = [], {}
@@ -362,8 +362,8 @@ class _PassState:
             observations.append(SpotObservation(spot_id, detection.corner_index,
                                                 self.view.to_input(detection.corners_px),
                                                 self.options.corner_sigma_px))
-            if map_from_working is not None:
-                mapped = to_plane(map_from_working, detection.corners_px)
+            if map_H_working is not None:
+                mapped = to_plane(map_H_working, detection.corners_px)
                 self.map.add(spot_id, detection.corner_index, mapped)
                 for c, p in zip(detection.corner_index, mapped):
                     corners_map[(spot_id, c)] = (float(p[0]), float(p[1]))
@@ -385,17 +385,17 @@ class _PassState:
         return tuple(sorted(rows, key=lambda row: (row[0], row[1])))
 
     def _keep_keyframe(self, image, frame: int, found: FrameDetections, inliers: int | None,
-                       map_from_working: np.ndarray | None) -> None:
+                       map_H_working: np.ndarray | None) -> None:
         """The frame becomes the homography keyframe when the old one shares too little ground with it."""
-        if map_from_working is None:
+        if map_H_working is None:
             return
-        self.previous_map_from_working = map_from_working
+        self.previous_map_H_working = map_H_working
         if self.options.tracker.method != "homography":
             return
         if self.key is None or inliers is None or inliers < self.options.keyframe_min_inliers:
             mask = equipment_mask(image.shape, found.markers, (self.vehicle.marker_id,), self._mask_radius)
             self.key = _Keyframe(frame, image.copy(), mask, ground_features(image, mask, self.options.homography),
-                                 map_from_working)
+                                 map_H_working)
             self.keyframes += 1
 
     def _localise(self, detections, scale: ScaleFrame, guess: np.ndarray | None):
@@ -427,12 +427,12 @@ class _PassState:
         return fit.matrix, fit.rms_m
 
 
-def _vehicle_through(map_from_working: np.ndarray, scale: ScaleFrame) -> np.ndarray:
+def _vehicle_through(map_H_working: np.ndarray, scale: ScaleFrame) -> np.ndarray:
     """map_T_vehicle (3x3) of the vehicle origin and heading seen in the image, carried
     into the map by a ground transform."""
-    origin = to_plane(map_from_working, scale.origin_px[None, :])[0]
+    origin = to_plane(map_H_working, scale.origin_px[None, :])[0]
     step = np.array([math.cos(scale.heading_rad), -math.sin(scale.heading_rad)]) * scale.px_per_m
-    ahead = to_plane(map_from_working, (scale.origin_px + step)[None, :])[0]
+    ahead = to_plane(map_H_working, (scale.origin_px + step)[None, :])[0]
     yaw = math.atan2(ahead[1] - origin[1], ahead[0] - origin[0])
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, origin[0]], [s, c, origin[1]], [0.0, 0.0, 1.0]])
