@@ -136,7 +136,8 @@ class Answer:
 def build_fixtures(root: Path) -> Fixtures:
     import cv2
 
-    from skygraph.datasets.gps import load_nmea, write_gps_csv
+    from skygraph.datasets.gps import load_nmea
+    from skygraph.datasets.gps_writers import write_gps_csv
     from skygraph.pipelines import TrackRequest, run_track
 
     root.mkdir(parents=True, exist_ok=True)

@@ -23,9 +23,8 @@ from skygraph.datasets.gps import (
     nmea_checksum,
     parse_gps_csv,
     parse_nmea,
-    write_gps_csv,
-    write_nmea,
 )
+from skygraph.datasets.gps_writers import write_gps_csv, write_nmea
 from skygraph.datasets.timejoin import frame_times_ns, join_to_frames
 
 DATA = Path(__file__).parent / "data" / "gps"

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from skygraph.datasets.gps import (
-    FIX_DGPS, FIX_NONE, FIX_RTK_FIXED, FIX_RTK_FLOAT, FIX_SINGLE, GpsTrack, enu_to_geodetic, make_track, write_gps_csv,
-    write_nmea,
+    FIX_DGPS, FIX_NONE, FIX_RTK_FIXED, FIX_RTK_FLOAT, FIX_SINGLE, GpsTrack, enu_to_geodetic, make_track,
 )
+from skygraph.datasets.gps_writers import write_gps_csv, write_nmea
 from skygraph.datasets.paving import PavingConfig, PavingFlight, TargetTruth, simulate_paving
 from skygraph.datasets.render import Degradations
 from skygraph.datasets.scene import PinholeCamera
