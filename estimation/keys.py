@@ -14,7 +14,7 @@ Symbols (gtsam.symbol_shorthand: a character in the top 8 bits, a 56-bit index):
   site frame), h the homography's position in the list given to the smoother.
 - ``B(k)``: bias of the drone's GPS (Point3, m, site axes) over its k-th fix used.
 - ``S(4 i + k)``: corner k of parking spot i (Point3, map frame; the parking
-  smoother, skygraph.estimation.parking_graph, whose car is target 0).
+  smoother, skygraph.estimation.parking.graph, whose car is target 0).
 
 Keys are made and read here only: `kind_of` tells which variable a key names
 (one of the kind names below, e.g. CAMERA), and one decoder per symbol gives

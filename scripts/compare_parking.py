@@ -16,7 +16,7 @@ so the scale method's height from the perimeter is noisier than the thesis's,
 not better.
 
 Every distance row is judged against the truth as `skygraph evaluate` does
-(spot corners matched after a rigid 2-D alignment, skygraph.estimation.parking_metrics),
+(spot corners matched after a rigid 2-D alignment, skygraph.estimation.parking.metrics),
 pooled over the flights per method, and also split by mode (hover, follow) and
 by the car's state in the frame (standstill: truth speed under 5 cm/s;
 moving). Corner recall is per frame: of the spot corners the truth marks as
@@ -50,7 +50,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from skygraph.estimation.parking_metrics import (  # noqa: E402
+from skygraph.estimation.parking.metrics import (  # noqa: E402
     THESIS_TABLE_3_1, SpotTable, distance_calibration, distance_table, match_corners,
 )
 from skygraph.outputs import read_csv, write_json  # noqa: E402

@@ -4,7 +4,7 @@ Paving: reads every target CSV present in both directories, and camera.csv,
 through `skygraph.outputs`; computes `skygraph.estimation.metrics`. Parking (a truth
 directory with vehicle.csv and spots.csv): reads spots.csv, distances.csv,
 vehicle.csv (and camera.csv) of the estimate, the truth's spots.csv,
-vehicle.csv and spot_visibility.csv; computes `skygraph.estimation.parking_metrics`,
+vehicle.csv and spot_visibility.csv; computes `skygraph.estimation.parking.metrics`,
 the parking thesis's Table 3.1 and more. Either way, formats the table that
 `skygraph evaluate` prints and the dictionary it writes as metrics.json.
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from skygraph.estimation.metrics import CameraMetrics, TargetMetrics, evaluate_camera, evaluate_target
-from skygraph.estimation.parking_metrics import (
+from skygraph.estimation.parking.metrics import (
     DEFAULT_TOLERANCE_M, THESIS_TABLE_3_1, DistanceTable, ParkingMetrics, SpotTable, VehicleTable, VisibilityTable,
     evaluate_parking,
 )

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from skygraph.datasets.parking import ParkingConfig, simulate_parking
-from skygraph.estimation.parking_types import ParkingOptions, marker_corner_sigma_px
+from skygraph.estimation.parking.types import ParkingOptions, marker_corner_sigma_px
 from skygraph.frontend.markers import DetectorConfig, MarkerDetector
 from skygraph.parking.park import ParkOptions, park_frames, solve_park
 from skygraph.paving.simulate import camera_model

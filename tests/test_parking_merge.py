@@ -1,4 +1,4 @@
-"""Merging the spot maps of several flights over one lot (skygraph.estimation.parking_merge,
+"""Merging the spot maps of several flights over one lot (skygraph.estimation.parking.merge,
 `skygraph merge`): registration across the lot's lattice, id reconciliation,
 the joint refinement, and the CLI on two rendered flights with different starts."""
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from skygraph.datasets.parking import ParkingConfig, simulate_parking
-from skygraph.estimation.parking_merge import MergeOptions, SpotMap, apply, fit_rigid_2d, merge_spot_maps, planar
+from skygraph.estimation.parking.merge import MergeOptions, SpotMap, apply, fit_rigid_2d, merge_spot_maps, planar
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Parking metrics (skygraph.estimation.parking_metrics) on arrays with known answers, and
+"""Parking metrics (skygraph.estimation.parking.metrics) on arrays with known answers, and
 `skygraph evaluate` on a parking truth directory from `skygraph simulate parking`."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from skygraph.estimation.parking_metrics import (
+from skygraph.estimation.parking.metrics import (
     DistanceTable, SpotTable, VehicleTable, VisibilityTable, distance_bin, distance_calibration, distance_table,
     evaluate_parking, match_corners, signed_error_profile, vehicle_metrics,
 )

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from skygraph.datasets.parking import ParkingConfig, simulate_parking
-from skygraph.estimation.parking import smooth_parking
-from skygraph.estimation.parking_types import ParkingOptions, marker_corner_sigma_px
-from skygraph.estimation.parking_metrics import rigid_2d
+from skygraph.estimation.parking.smoother import smooth_parking
+from skygraph.estimation.parking.types import ParkingOptions, marker_corner_sigma_px
+from skygraph.estimation.parking.metrics import rigid_2d
 from skygraph.estimation.types import NO_DATA
 from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, MarkerDetection, SpotObservation
 from skygraph.parking.simulate import vehicle_of

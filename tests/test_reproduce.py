@@ -146,7 +146,10 @@ def test_paving_quick_run_writes_each_part_with_the_paper_numbers_null(tmp_path)
     assert row["altitude_m"] == 13.0 and 1e-4 < row["S_m"] < 1e-2
     pnp = row["methods"]["pnp"]
     assert pnp["p50"] <= pnp["p75"] <= pnp["p95"]
-    assert pnp["update_rate_hz"] == pytest.approx(25.0)  # every frame at 13 m hover sees 4+ markers
+    # Most frames: which of the 15 frames decode four feature markers and the roller's at
+    # 640 px is the encoder's rounding (all 15 with Debian's x264 veryfast, 12 with its slow
+    # preset, 13 with OpenCV's mp4v).
+    assert 0.75 * 25.0 <= pnp["update_rate_hz"] <= 25.0
     # The paper's z = 0 plane puts the 1.1 m high target marker off by its parallax: worse than height-correct.
     assert row["methods"]["pnp_paper"]["p50"] > 2 * pnp["p50"]
     density = data["density"]["hover"]["rows"]

@@ -198,10 +198,13 @@ def test_summary_counts_the_methods_estimates_and_times_each_stage(tracked):
     assert filtered["method"] == "filter" and filtered["rts"] is False and filtered["estimates_from"] == "filter"
     assert filtered["pnp"] == pnp["pnp"]  # one pass 1, whatever the method
     n = filtered["frames_with_estimate"]["roller1"]
-    assert n > pnp["frames_with_estimate"]["roller1"] == pnp["pnp"]["frames_with_estimate"]["roller1"]
+    assert n >= pnp["frames_with_estimate"]["roller1"] == pnp["pnp"]["frames_with_estimate"]["roller1"]
     assert filtered["update_rate_hz"]["roller1"] == pytest.approx(n / FRAMES * FPS)  # Equation 5
     counts = filtered["solver"]["targets"]["roller1"]
     assert counts["updated"] + counts["predicted"] + counts["rejected"] == n
+    # The frames it bridges count too: one here (7, where PnP has no camera), none where the
+    # encoder's rounding leaves frame 7's markers decodable (x264's slow preset, OpenCV's mp4v).
+    assert n - pnp["frames_with_estimate"]["roller1"] == counts["predicted"]
     for summary in (pnp, filtered):
         assert set(summary["timings"]) == {"pass1", "solve", "log"}
         assert all(t["wall_s"] >= 0 and t["cpu_s"] >= 0 for t in summary["timings"].values())

@@ -1,6 +1,6 @@
 """`run_merge`: the spot maps of several park runs over one lot as one map (`skygraph merge`).
 
-Reads each run's spots.csv, hands them to skygraph.estimation.parking_merge
+Reads each run's spots.csv, hands them to skygraph.estimation.parking.merge
 (registration to the first map, ids reconciled, poses and corners refined
 together) and writes DIR/spots.csv (`spot_id,corner,x,y,frames_seen,maps_seen`,
 the first map's frame) and DIR/merge.json (each map's pose in the merged frame,
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from skygraph.errors import InputError, collect_warnings, warn
 
 if TYPE_CHECKING:
-    from skygraph.estimation.parking_merge import MergedMap
+    from skygraph.estimation.parking.merge import MergedMap
 
 MERGED_COLUMNS = ("spot_id", "corner", "x", "y", "frames_seen", "maps_seen")
 
@@ -70,10 +70,10 @@ class MergeOutcome:
 
 
 def read_spot_map(path: Path, name: str):
-    """A park run's spots.csv (or its directory) as a skygraph.estimation.parking_merge.SpotMap."""
+    """A park run's spots.csv (or its directory) as a skygraph.estimation.parking.merge.SpotMap."""
     import numpy as np
 
-    from skygraph.estimation.parking_merge import SpotMap
+    from skygraph.estimation.parking.merge import SpotMap
     from skygraph.outputs import read_csv
 
     csv_path = path / "spots.csv" if path.is_dir() else path
@@ -101,7 +101,7 @@ def run_merge(request: MergeRequest) -> MergeOutcome:
 
 
 def _merge(request: MergeRequest):
-    from skygraph.estimation.parking_merge import MergeOptions, merge_spot_maps, planar
+    from skygraph.estimation.parking.merge import MergeOptions, merge_spot_maps, planar
     from skygraph.outputs import write_csv, write_json
 
     if request.out.exists() and not request.out.is_dir():

@@ -18,7 +18,7 @@
    what it has.
 2. `solve_park`: `scale` is what pass 1 measured. `smoother` hands the
    per-frame observations (FrameSpots, FrameDetections) to
-   skygraph.estimation.parking.smooth_parking; a failed solve, an interrupted run or a
+   skygraph.estimation.parking.smoother.smooth_parking; a failed solve, an interrupted run or a
    Ctrl-C during the solve falls back to scale, and says so.
 3. `write_outputs` (spots.csv, vehicle.csv, distances.csv), `summary` and
    skygraph.logs.park (run.mcap) read only the records and the ParkSolution.
@@ -80,7 +80,7 @@ NOT_PLACED = "none"
 @dataclass(frozen=True)
 class ParkOptions:
     method: str = "scale"
-    """scale (the thesis's pixel-per-centimetre method) or smoother (skygraph.estimation.parking)."""
+    """scale (the thesis's pixel-per-centimetre method) or smoother (skygraph.estimation.parking.smoother)."""
     geometry: SpotGeometry = field(default_factory=SpotGeometry)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     detector: SpotDetectorConfig | None = None
@@ -496,8 +496,8 @@ def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
     if run.partial:
         return scale(f"interrupted after {run.frames_read} frames: the smoother is not run on a partial flight; "
                      "these are the scale method's")
-    from skygraph.estimation.parking import smooth_parking
-    from skygraph.estimation.parking_types import ParkingOptions
+    from skygraph.estimation.parking.smoother import smooth_parking
+    from skygraph.estimation.parking.types import ParkingOptions
 
     keep = confirmed_spots(run, options.min_frames_seen)
     spots = [replace(r.spots, spots=tuple(o for o in r.spots.spots if o.spot_id in keep)) for r in run.records]

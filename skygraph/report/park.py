@@ -248,7 +248,7 @@ def distances_section(run: ParkingRun) -> Section | None:
 def table_3_1_section(run: ParkingRun) -> Section | None:
     if run.truth is None:
         return None
-    from skygraph.estimation.parking_metrics import THESIS_TABLE_3_1
+    from skygraph.estimation.parking.metrics import THESIS_TABLE_3_1
 
     m = run.truth.evaluation.metrics
     header = ("true distance", "rows", "MAE (cm)", "MAE + 1σ (cm)", "RMS (cm)", "ARE (%)", "mean e (cm)",

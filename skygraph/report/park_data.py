@@ -3,7 +3,7 @@
 the parking truth of `skygraph simulate parking` (truth/spots.csv, vehicle.csv).
 
 With a truth, every distance row is joined to its true distance the way
-`skygraph evaluate` does (skygraph.estimation.parking_metrics: the map's corners matched
+`skygraph evaluate` does (skygraph.estimation.parking.metrics: the map's corners matched
 to the truth's one to one after a rigid 2-D alignment, the truth vehicle origin
 of the row's frame), so the report's figures and its Table 3.1 agree with
 metrics.json.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from skygraph.estimation.parking_metrics import match_corners
+from skygraph.estimation.parking.metrics import match_corners
 from skygraph.frontend.types import Vehicle
 from skygraph.errors import ConfigError, InputError
 from skygraph.outputs import read_csv
@@ -186,7 +186,7 @@ def _join_truth(directory: Path, truth_dir: Path, spots: SpotMap, rows: Distance
     truth_path = _path(root / VEHICLE_FILE)
     match = match_corners(spots.xy, truth_spots.xy, evaluation.metrics.tolerance_m)
     truth_of = match.truth_of()
-    # The join of skygraph.estimation.parking_metrics.evaluate_parking, row by row.
+    # The join of skygraph.estimation.parking.metrics.evaluate_parking, row by row.
     corner_row = {(int(s), int(c)): i for i, (s, c) in enumerate(zip(spots.spot_id, spots.corner))}
     frame_row = {int(f): i for i, f in enumerate(truth_path.frame)}
     true_m = np.full(len(rows.t_s), np.nan)
@@ -202,7 +202,7 @@ def _join_truth(directory: Path, truth_dir: Path, spots: SpotMap, rows: Distance
 
 def _tolerance(directory: Path) -> float:
     """The corner tolerance metrics.json was made with, else evaluate's default."""
-    from skygraph.estimation.parking_metrics import DEFAULT_TOLERANCE_M
+    from skygraph.estimation.parking.metrics import DEFAULT_TOLERANCE_M
 
     metrics = directory / "metrics.json"
     if metrics.is_file():

@@ -4,9 +4,9 @@ car-to-corner distances with their uncertainty out.
 
     result = smooth_parking(spots, markers, camera, vehicle, ParkingOptions())
 
-The problem, first guess and graph: skygraph.estimation.parking_graph; the
+The problem, first guess and graph: skygraph.estimation.parking.graph; the
 options and results, with the map frame they are in:
-skygraph.estimation.parking_types.
+skygraph.estimation.parking.types.
 
 Solve: Levenberg-Marquardt (skygraph.estimation.lm), then gtsam.Marginals; the
 covariances are read from one joint marginal per `covariance_chunk_frames` car
@@ -34,10 +34,10 @@ import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, Vehicle
 from skygraph.estimation import checks, factors, keys, lm
-from skygraph.estimation.parking_graph import (
+from skygraph.estimation.parking.graph import (
     ParkingProblem, Sighting, build_graph, index_parking, initial_values, vehicle_pose_key,
 )
-from skygraph.estimation.parking_types import (
+from skygraph.estimation.parking.types import (
     CornerDistances, ParkingCamera, ParkingOptions, ParkingResult, SpotCorner, VehicleState,
 )
 from skygraph.estimation.types import DEGENERATE, FAILED, NO_DATA

@@ -1,4 +1,4 @@
-"""The parking smoother's options and results (skygraph.estimation.parking):
+"""The parking smoother's options and results (skygraph.estimation.parking.smoother):
 frozen dataclasses over read-only numpy arrays, no gtsam.
 
 Frames (the contract's map frame): the ground plane z = 0, origin at the

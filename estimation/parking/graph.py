@@ -1,13 +1,13 @@
 """The parking smoother's problem and factor graph: which variables a parking
 flight has, a first guess for every one, and the factors over them
-(skygraph.estimation.parking solves it).
+(skygraph.estimation.parking.smoother solves it).
 
     problem = index_parking(spots, markers, camera, vehicle, options)
     initial = initial_values(problem)
     graph, first_projection, sightings = build_graph(problem, initial, options)
 
 The graph (factor families of skygraph.estimation.factors where they fit; map
-frame as skygraph.estimation.parking_types states it):
+frame as skygraph.estimation.parking.types states it):
 
 - a camera pose X(frame) (Pose3, map_T_cam, OpenCV axes) for every frame with
   a spot corner or the roof marker seen, joined by a random walk
@@ -51,7 +51,7 @@ import numpy as np
 from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, Target, Vehicle, diagonal_intersection
 from skygraph.estimation import factors, keys, noise
 from skygraph.estimation.graph import camera_from_homography, homography_dlt, ray_plane
-from skygraph.estimation.parking_types import ParkingOptions, marker_corner_sigma_px
+from skygraph.estimation.parking.types import ParkingOptions, marker_corner_sigma_px
 
 #: The car's index among "targets" in skygraph.estimation.keys (E, V, P keys).
 _CAR = 0
