@@ -6,7 +6,8 @@ site.yaml or vehicle.yaml, truth/, and the logs its options name). Test files sh
 them read-only: at the end of the session each directory is checked unchanged, so a
 test that writes into one fails instead of changing what the tests after it see.
 
-Tests that render, encode or track a flight, or run a pipeline in a subprocess, are
+Tests that render, encode or track a flight, run other processes, or compute for about
+a second or more on their own (several whole flights solved, a fuzzer's examples) are
 marked `slow`; `pytest -m "not slow"` is the fast subset. A collection is refused if a
 test uses a canonical flight without the mark or, holding every test file, if the fast
 subset is not most of the suite.

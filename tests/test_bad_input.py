@@ -149,6 +149,7 @@ def _only_config_errors(load, path: Path) -> None:
     return loaded
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_site_parser_raises_nothing_but_config_error_and_keeps_numbers_finite(tmp_path, data):
@@ -165,6 +166,7 @@ def test_site_parser_raises_nothing_but_config_error_and_keeps_numbers_finite(tm
             assert math.isfinite(target.marker_height_m) and target.marker_height_m >= 0
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_vehicle_parser_raises_nothing_but_config_error(tmp_path, data):

@@ -145,6 +145,7 @@ def test_feature_marker_seen_only_in_the_first_chunk_is_carried_to_the_end(rng):
     assert np.all(np.abs(early.std_m / reference.std_m - 1) < 0.05)
 
 
+@pytest.mark.slow
 def test_misread_in_a_later_chunk_is_gated_as_in_the_whole_flight(rng):
     """Feature marker 12's id on the roller's corners in frame 70 (the last chunk)."""
     flight = make_flight(rng, 90, pixel_sigma=0.3)
@@ -172,6 +173,7 @@ def test_refined_intrinsics_are_carried_across_chunks(rng):
     np.testing.assert_allclose(chunked.intrinsics[:5], whole.intrinsics[:5], atol=1.0)
 
 
+@pytest.mark.slow
 def test_aids_across_a_handover_homographies_and_drone_gps(rng):
     """Frames 45-60 (across the hand-over at 54; the chunk before it solves to 63)
     show two feature markers and the roller; homographies between consecutive frames and the drone's GPS (2 m
@@ -221,6 +223,7 @@ def test_chunk_without_feature_markers_makes_the_flight_degenerate_and_hands_on_
     assert np.linalg.norm(features[12].site_t_marker - flight.true_markers[12][:3, 3]) < 3 * np.max(features[12].std_m)
 
 
+@pytest.mark.slow
 def test_reports_in_forked_children_equal_the_inline_ones_to_the_bit(surveyed_flight):
     """The hand-over marginals and the chunk reports run in forked children beside the
     next chunk's solve, or inline: the same functions on the same graphs."""
@@ -265,6 +268,7 @@ def test_next_chunk_is_built_for_the_keys_the_marginal_turns_out_to_hold(surveye
         assert carry.prior is not None and carry.linearization is expected.linearization
 
 
+@pytest.mark.slow
 def test_a_worker_killed_midway_leaves_its_work_to_the_parent(surveyed_flight, monkeypatch):
     """A forked worker that dies without a word (killed, out of memory) after sending
     the hand-over marginal: the parent reports that chunk itself, the same answer."""
@@ -295,6 +299,7 @@ def _fork_allowed(queue) -> None:
     queue.put(_parallel_reports(None))
 
 
+@pytest.mark.slow
 def test_a_daemonic_process_reports_inline_as_it_may_not_fork():
     """Dask runs tasks in daemonic worker processes, which may not start children."""
     import multiprocessing

@@ -91,6 +91,7 @@ def test_smoother_std_equal_gtsam_marginals_for_cameras_targets_and_features(rng
         np.testing.assert_allclose(state.std_m, np.sqrt(np.diag(reference)), rtol=0.02)
 
 
+@pytest.mark.slow
 def test_cliques_stay_the_same_size_as_the_flight_grows(rng):
     """The structure alone decides the cliques: the graph at its initial values is enough."""
     sizes = []

@@ -398,6 +398,7 @@ def test_a_change_of_marker_learns_the_difference_of_their_survey_errors():
     assert np.all(result.std_m[:100, 0] > 0.9 * sigma_m)
 
 
+@pytest.mark.slow
 def test_a_changing_marker_set_beats_pnp_and_the_stated_sigma_is_honest(rng):
     """A roller seen through a window of 4 of 12 markers that slides on every 40
     frames: PnP's error is the mean survey error of the window, the filter's is smaller

@@ -45,6 +45,7 @@ def paired():
     return flight, smooth(frames, flight.site, CAMERA, OPTIONS), smooth_online(frames, flight.site, CAMERA, OPTIONS)
 
 
+@pytest.mark.slow
 def test_online_result_has_the_batch_structure(paired):
     _, batch, online_result = paired
     assert isinstance(online_result, SmootherResult)
@@ -61,6 +62,7 @@ def test_online_result_has_the_batch_structure(paired):
     assert all(0 < seconds < 1.0 for _, seconds in online_result.frame_latency_s)
 
 
+@pytest.mark.slow
 def test_online_errors_are_within_one_and_a_half_times_the_batch_p95(paired):
     """Causal estimates know less than the whole flight: the issue allows 1.5x the
     batch smoother's 95th percentile (cameras, and the target where it is seen)."""
@@ -72,6 +74,7 @@ def test_online_errors_are_within_one_and_a_half_times_the_batch_p95(paired):
     assert np.percentile(online_target, 95) < 0.03
 
 
+@pytest.mark.slow
 def test_feature_markers_keep_learning_the_survey_errors(paired):
     """The markers are never marginalised: at the end they beat the 5 cm survey as
     the batch solution does, and their std has shrunk below the survey's."""
@@ -86,6 +89,7 @@ def test_feature_markers_keep_learning_the_survey_errors(paired):
     assert all(np.all(f.std_m[:2] < 0.05) for f in online_result.features)
 
 
+@pytest.mark.slow
 def test_dropout_is_bridged_by_the_motion_model_with_the_std_growing(paired):
     flight, _, online_result = paired
     states = {s.frame: s for s in online_result.target("roller1").states}
@@ -104,6 +108,7 @@ def test_dropout_is_bridged_by_the_motion_model_with_the_std_growing(paired):
     assert states[BLACKOUT[1] + 1].observed
 
 
+@pytest.mark.slow
 def test_per_frame_std_is_honest():
     """Over a few flights, about 68 % of the per-frame normalised errors (cameras,
     the target) and of the final markers' lie within one reported sigma."""
@@ -124,6 +129,7 @@ def test_per_frame_std_is_honest():
     assert np.mean(normalised < 2) > 0.88
 
 
+@pytest.mark.slow
 def test_estimates_do_not_depend_on_the_lag():
     """Relinearisation is off in fixed-lag mode, so marginalising is exact: the lag
     changes the cost, not the answer. Full-history iSAM2 (relinearising) agrees
@@ -311,6 +317,7 @@ def _stretch_errors_m(result, flight):
     return camera, target
 
 
+@pytest.mark.slow
 def test_homographies_carry_the_online_camera_where_the_feature_markers_are_lost(follow):
     """A keyframe up to 10 frames back (far outside the 0.1 s lag) still anchors
     each homography: through the blind stretch the online camera stays within
@@ -327,6 +334,7 @@ def test_homographies_carry_the_online_camera_where_the_feature_markers_are_lost
     assert np.percentile(alone_target, 95) > 1.5 * np.percentile(target, 95)
 
 
+@pytest.mark.slow
 def test_online_with_homographies_stays_within_one_and_a_half_times_the_batch(follow):
     flight, frames, homographies, aided, _ = follow
     batch = smooth(frames, flight.site, CAMERA, replace(OPTIONS, ground_pixel_sigma_px=0.5),
@@ -336,6 +344,7 @@ def test_online_with_homographies_stays_within_one_and_a_half_times_the_batch(fo
     assert np.percentile(online_target, 95) <= 1.5 * np.percentile(batch_target, 95)
 
 
+@pytest.mark.slow
 def test_stated_std_covers_the_error_through_the_stretch(follow):
     flight, _, _, aided, _ = follow
     cameras = aided.camera_by_frame()

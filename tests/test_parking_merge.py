@@ -37,6 +37,7 @@ def _map(name, corners, spots, ids, T, rng, sigma_m=0.004, drop=0.1):
     return SpotMap(name, rows[:, 0], rows[:, 1], rows[:, 2:4], rows[:, 4])
 
 
+@pytest.mark.slow
 def test_two_maps_with_another_start_merge_into_the_first_frame(lot, rng):
     corners, truth_ids = lot
     n = len(truth_ids)

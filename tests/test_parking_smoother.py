@@ -165,6 +165,7 @@ def test_vehicle_trajectory_bridges_missed_marker(scenario, result):
     assert np.all(np.isfinite(std)) and std[17, 0] > 0
 
 
+@pytest.mark.slow
 def test_distance_std_calibrated_over_seeds(scenario):
     """Pooled over four flights (the rows of one flight share its scale and tilt
     errors, so one flight says little). Measured: 0.77 within 1 sigma, 0.98 within

@@ -113,6 +113,7 @@ def test_edges_land_exactly_where_the_projection_puts_them():
     assert np.abs(errors).max() < 0.02 and np.sqrt(np.mean(errors ** 2)) < 0.005
 
 
+@pytest.mark.slow
 def test_coverage_with_distortion_matches_a_point_sampled_reference(camera, renderer):
     """Every pixel's coverage of a tilted, rotated square near the image corner (where
     the distortion is largest) agrees with 40 x 40 point samples per pixel, each

@@ -31,6 +31,7 @@ def _image_up_heading_deg(site_T_cam: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(up[:, 1], up[:, 0]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed, altitude_m, speed_mps", [(5, 20.0, 1.5), (2, 13.0, 1.5), (4, 27.0, 2.0)])
 def test_pid_follower_keeps_the_target_in_view_with_a_bounded_lag(seed, altitude_m, speed_mps):
     """30 s of back-and-forth passes (reversals included): the roller marker is wholly in

@@ -72,6 +72,7 @@ def _same(actual, expected, tol=1e-9):
     return actual is None if expected is None else actual is not None and math.isclose(actual, expected, rel_tol=tol, abs_tol=tol)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(REAL_FILES))
 def test_real_file_entry_count_times_and_first_position(realdata, name):
     count, first_s, last_s, last_end_s, lat, lon, rel_alt, abs_alt = REAL_FILES[name]
