@@ -46,6 +46,15 @@ FLIGHT_FIXTURES = frozenset({"hover_flight", "follow_flight", "parking_flight", 
 """The session fixtures that render or track video: a test that uses one is slow."""
 
 
+@pytest.fixture(scope="session", autouse=True)
+def warnings_as_the_cli_prints_them():
+    """Library calls in tests print warnings as `skygraph: warning: ...` on stderr, as the
+    CLI does, whichever test runs first (without it, only after some test ran main())."""
+    from skygraph.errors import show_warnings
+
+    show_warnings()
+
+
 @pytest.fixture
 def realdata() -> Path:
     if not REALDATA.is_dir():
