@@ -275,3 +275,38 @@ def test_wheel_installs_beside_another_datasets_package(tmp_path):
 
     _run(str(python), "-m", "pip", "uninstall", "-y", "-q", "skygraph", cwd=outside)
     assert "the other datasets" in _run(str(python), "-c", "import datasets; print(datasets.WHO)", cwd=outside)
+
+
+MAX_MODULE_LINES = 800
+
+
+@pytest.mark.parametrize("folder", list(LAYERS))
+def test_no_module_is_over_800_lines(folder):
+    long = [f"{p.relative_to(ROOT)}: {n} lines" for p in _python_files(folder)
+            if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES]
+    assert not long, "split these by what they do:\n" + "\n".join(long)
+
+
+def _shared_prefixes(names: list[str]) -> dict[str, list[str]]:
+    """prefix -> the names that start with it (the prefix alone, or followed by `_`), for prefixes of three or more."""
+    prefixes = {n.split("_")[0] for n in names if "_" in n}
+    groups = {p: sorted(n for n in names if n == p or n.startswith(p + "_")) for p in prefixes}
+    return {p: group for p, group in groups.items() if len(group) >= 3}
+
+
+def test_the_prefix_rule_finds_a_family():
+    assert _shared_prefixes(["report", "report_data", "report_html", "track"]) == {
+        "report": ["report", "report_data", "report_html"]}
+    assert _shared_prefixes(["park", "park_data", "track"]) == {}
+
+
+def test_no_three_siblings_in_the_application_share_a_prefix():
+    """A family of `report_*.py` modules is a sub-package waiting to be born."""
+    offences = []
+    for folder in [ROOT / "skygraph", *(p for p in (ROOT / "skygraph").rglob("*") if p.is_dir())]:
+        if folder.name == "__pycache__":
+            continue
+        names = [p.stem for p in folder.iterdir()
+                 if (p.suffix == ".py" or (p / "__init__.py").exists()) and not p.name.startswith("__")]
+        offences += [f"{folder.relative_to(ROOT)}: {', '.join(group)}" for group in _shared_prefixes(names).values()]
+    assert not offences, "\n".join(offences)
