@@ -94,35 +94,6 @@ class FixLog:
         return len(self.stamp_ns)
 
 
-# ---------------------------------------------------------------------------
-# --gps TARGET=FILE
-
-
-def parse_gps_option(text: str, site: Site) -> tuple[str, Path]:
-    """(target name, path) of one `--gps TARGET=FILE`; InputError naming the
-    site's targets when TARGET is none of them."""
-    name, sep, path = text.partition("=")
-    name = name.strip()
-    if not sep or not name or not path:
-        raise InputError("--gps", f"expected TARGET=FILE (a target of the site and its rover log), got {text!r}")
-    names = [t.name for t in site.targets]
-    if name not in names:
-        raise InputError("--gps", f"expected a target of the site ({', '.join(names) or 'the site has none'}), "
-                                  f"got {name!r}")
-    return name, Path(path)
-
-
-def parse_gps_options(values: Sequence[str] | None, site: Site) -> list[tuple[str, Path]]:
-    """Every `--gps`, at most one log per target."""
-    out: list[tuple[str, Path]] = []
-    for text in values or ():
-        name, path = parse_gps_option(text, site)
-        if any(name == seen for seen, _ in out):
-            raise InputError("--gps", f"expected one log per target, got two for {name!r}")
-        out.append((name, path))
-    return out
-
-
 def _origin(site: Site, site_path: str | Path) -> tuple[float, float, float]:
     if site.origin_lla is None:
         raise ConfigError(site_path, "origin is required to use GPS (add origin: [lat, lon, alt], the WGS84 point "
