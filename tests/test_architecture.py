@@ -218,6 +218,9 @@ def test_datasets_is_ours_not_the_pypi_package():
     assert Path(skygraph.datasets.__file__).resolve().is_relative_to(ROOT / "datasets")
 
 
+#: HuggingFace's package, the one a user is most likely to have beside skygraph.
+HUGGINGFACE_DATASETS = "datasets==5.2.0"
+
 STAND_IN = '''[build-system]
 requires = ["setuptools>=68"]
 build-backend = "setuptools.build_meta"
@@ -238,9 +241,9 @@ def _run(*argv, cwd: Path) -> str:
 
 @pytest.mark.slow
 def test_wheel_installs_beside_another_datasets_package(tmp_path):
-    """The wheel beside a package named `datasets` (a stand-in: HuggingFace's needs pyarrow and
-    more from the network): installing skygraph neither shadows nor overwrites it, uninstalling
-    skygraph leaves it, and both import from outside the repository."""
+    """The wheel beside a package named `datasets`: HuggingFace's when the registry serves it,
+    else a stand-in of that name. Installing skygraph neither shadows nor overwrites it,
+    uninstalling skygraph leaves it, and both import from outside the repository."""
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     stand_in = tmp_path / "stand_in"
@@ -265,16 +268,25 @@ def test_wheel_installs_beside_another_datasets_package(tmp_path):
     ours = [p for p in sys.path if p.endswith("site-packages") and Path(p).is_dir()]
     Path(site, "deps_from_test_env.pth").write_text("\n".join(ours) + "\n")
     pip = (str(python), "-m", "pip", "install", "--no-deps", "--no-index", "-q")
-    _run(*pip, *map(str, wheels.glob("datasets-*.whl")), cwd=outside)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    huggingface = subprocess.run([str(python), "-m", "pip", "install", "-q", HUGGINGFACE_DATASETS], cwd=outside,
+                                 env=env, capture_output=True, text=True, timeout=600).returncode == 0
+    if not huggingface:
+        _run(*pip, *map(str, wheels.glob("datasets-*.whl")), cwd=outside)
     _run(*pip, *map(str, wheels.glob("skygraph-*.whl")), cwd=outside)
 
-    probe = ("import datasets, skygraph.datasets.paving, pathlib; "
-             "print(datasets.WHO); print(pathlib.Path(skygraph.datasets.paving.__file__).parent.parent.name)")
-    assert _run(str(python), "-c", probe, cwd=outside).split() == ["the", "other", "datasets", "skygraph"]
+    # Which `datasets` imports: HuggingFace's has load_dataset, the stand-in says WHO it is.
+    which = ("import datasets, pathlib; "
+             "print(getattr(datasets, 'WHO', 'huggingface' if hasattr(datasets, 'load_dataset') else '?')); "
+             f"print(pathlib.Path(datasets.__file__).is_relative_to({site!r}))")
+    expected = ["huggingface" if huggingface else "the other datasets", "True"]
+    probe = "import skygraph.datasets.paving, pathlib; print(pathlib.Path(skygraph.datasets.paving.__file__).parent.parent.name)"
+    assert _run(str(python), "-c", which, cwd=outside).splitlines() == expected
+    assert _run(str(python), "-c", probe, cwd=outside).strip() == "skygraph"
     assert _run(str(venv / "bin" / "skygraph"), "--version", cwd=outside).strip() == "skygraph 0.1.0"
 
     _run(str(python), "-m", "pip", "uninstall", "-y", "-q", "skygraph", cwd=outside)
-    assert "the other datasets" in _run(str(python), "-c", "import datasets; print(datasets.WHO)", cwd=outside)
+    assert _run(str(python), "-c", which, cwd=outside).splitlines() == expected
 
 
 MAX_MODULE_LINES = 800
