@@ -112,10 +112,13 @@ class MapAlignment:
     corners of `coarse_corners`, the lot's symmetry (a shift along the lattice, a half
     turn of two facing rows) leaves the registration ambiguous: corners alone cannot
     tell a spot not seen from a spot not there."""
+    reference: bool = False
+    """The first map: the merged frame is its own, so it is never registered."""
 
     @property
     def ambiguous(self) -> bool:
-        return self.merged and self.runner_up_corners > self.coarse_corners - 4
+        """Registered, and another pose pairs nearly as many corners (never the reference)."""
+        return self.merged and not self.reference and self.runner_up_corners > self.coarse_corners - 4
 
     @property
     def x_m(self) -> float:
@@ -272,7 +275,7 @@ def merge_spot_maps(maps: Sequence[SpotMap], options: MergeOptions = MergeOption
     poses = [np.eye(3)]
     id_maps = [{int(s): int(s) for s in np.unique(reference.spot_id)}]
     alignments_extra: dict[int, tuple[bool, str]] = {0: (True, "")}
-    runner_up = {0: (0, 0)}
+    runner_up: dict[int, tuple[int, int]] = {}
     next_id = int(merged_spot.max()) + 1
 
     for index, m in enumerate(maps[1:], start=1):
@@ -346,7 +349,7 @@ def merge_spot_maps(maps: Sequence[SpotMap], options: MergeOptions = MergeOption
         residual = np.linalg.norm(apply(T, m.xy[member[has]]) - xy[has], axis=1) if ok and has.any() else np.zeros(0)
         alignments.append(MapAlignment(m.name, T, int(has.sum()),
                                        float(np.sqrt(np.mean(residual ** 2))) if len(residual) else float("nan"),
-                                       id_maps[i], ok, reason, *runner_up.get(i, (0, 0))))
+                                       id_maps[i], ok, reason, *runner_up.get(i, (0, 0)), reference=i == 0))
     order = np.lexsort((merged_corner, merged_spot))
     return MergedMap(merged_spot[order], merged_corner[order], xy[order], frames[order], seen[order], tuple(alignments))
 
