@@ -17,6 +17,16 @@ GPS (a target's rover log, `--gps TARGET=FILE`; the drone's DJI SRT,
    25 fps would make 25 correlated pseudo-fixes of one measurement, and the
    smoother would believe them 5 times too much.
 
+Place and time: a log must be of this site and this flight. `load_target_log` and
+`load_drone_log` refuse a log none of whose fixes lies within SITE_MARGIN_M of the
+site (the bounding box of its surveyed feature markers and its origin), and leave
+out, with a warning and their count, the fixes beyond it (a log recorded thousands
+of kilometres away, or a few stray fixes before the receiver settled).
+`check_log_times`, once the log's offset to video time is known (before the video
+is read), refuses a log none of whose fixes falls within the video's span, and
+warns when it covers only part of the video (or, for the drone's SRT, when entries
+lie outside it).
+
 Time: a log on relative time has its zero at video frame 0; a UTC log needs
 the UTC of frame 0 (`video_start_ns`: --video-start, or the SRT's clock). An
 SRT's entry times are video time already (its timecodes); its clock (the
@@ -63,6 +73,15 @@ of a consumer receiver and barometer)."""
 VELOCITY_SPAN_S = 2.0
 """A fix's velocity is taken from its neighbours within this time (central
 difference); without one, the fix is not moved to its frame's time."""
+SITE_MARGIN_M = 1000.0
+"""A fix farther than this (horizontally) from the bounding box of the site's surveyed
+feature markers and its origin is not of this site. Generous: a rover drives to the
+site, a drone climbs and turns beyond its markers, and a bad origin is off by far more
+(a kilometre is 0.009 degrees of latitude; a slip of one digit is 11 km to 1,100 km)."""
+LOG_TIME_SLACK_S = 2.0
+"""How far beyond the video's span (seconds of video time) a fix still counts as of
+the flight in `check_log_times`: a 1 Hz rover log's first fix can be a second after
+frame 0, and an SRT's last entry may outlast the video by a frame or two."""
 _NS_PER_S = 1_000_000_000
 _NS_PER_DAY = 86_400 * _NS_PER_S
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
@@ -106,6 +125,83 @@ def _warn_all(source: str, warnings: Sequence[str]) -> None:
         warn(f"{source}: {text}")
 
 
+def _site_box_m(site: Site) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) east-north corners, metres, of the site's surveyed feature markers
+    and its ENU origin."""
+    points = [np.zeros(2)] + [np.asarray(m.site_t_marker[:2], dtype=float) for m in site.feature_markers
+                              if np.all(np.isfinite(m.site_t_marker[:2]))]
+    stacked = np.array(points)
+    return stacked.min(axis=0), stacked.max(axis=0)
+
+
+def distance_from_site_m(site: Site, site_t: np.ndarray) -> np.ndarray:
+    """(N,) horizontal metres from each ENU point to the site's box (`_site_box_m`; 0
+    inside it); NaN for a point without a horizontal position."""
+    lower, upper = _site_box_m(site)
+    east_north = np.asarray(site_t, dtype=float)[:, :2]
+    outside = np.maximum(lower - east_north, 0.0) + np.maximum(east_north - upper, 0.0)
+    # Per axis only one of the two terms is non-zero; their hypotenuse is the distance.
+    return np.hypot(outside[:, 0], outside[:, 1])
+
+
+def _distance_text(metres: float) -> str:
+    return f"{metres / 1000:,.0f} km" if metres >= 10_000 else f"{metres / 1000:.1f} km"
+
+
+def _near_site(log: FixLog, site: Site, what: str) -> FixLog:
+    """`log` without its fixes beyond SITE_MARGIN_M of the site (warned, with their count);
+    InputError naming the file when none is within it."""
+    distance = distance_from_site_m(site, log.site_t)
+    located = np.isfinite(distance)
+    far = located & (distance > SITE_MARGIN_M)
+    if not far.any():
+        return log
+    margin = _distance_text(SITE_MARGIN_M)
+    if far.sum() == located.sum():
+        raise InputError(log.source, f"none of its {located.sum()} {what} lies within {margin} of the site's "
+                                     f"surveyed markers (the nearest is {_distance_text(float(distance[far].min()))} "
+                                     f"away): a log of another place, or site.yaml's origin is wrong")
+    warn(f"{log.source}: {far.sum()} of {located.sum()} {what} lie more than {margin} from the site's surveyed "
+         f"markers (up to {_distance_text(float(distance[far].max()))}): left out")
+    keep = ~far
+    return FixLog(log.name, log.source, log.stamp_ns[keep].copy(), log.time_reference, log.site_t[keep].copy(),
+                  log.sigma_m[keep].copy())
+
+
+def check_log_times(log: FixLog, offset_ns: int, video_duration_s: float | None) -> None:
+    """Is the log of this flight's time? `offset_ns`: log_offset_ns's, the log-clock time
+    of video frame 0; `video_duration_s`: the video's span (frames / fps; None when the
+    container does not say, and nothing is checked).
+
+    InputError naming the file when none of its fixes lies within the video's span
+    (LOG_TIME_SLACK_S either side); a warning when the log covers only part of the
+    video, and, for the drone's SRT (one entry per frame), when entries lie outside it."""
+    if video_duration_s is None or not len(log) or not np.isfinite(video_duration_s) or video_duration_s <= 0:
+        return
+    video_s = (log.stamp_ns - np.int64(offset_ns)) * 1e-9
+    slack = LOG_TIME_SLACK_S
+    inside = (video_s >= -slack) & (video_s <= video_duration_s + slack)
+    what = "entries" if log.name == "drone" else "fixes"
+    span = f"the log runs from {video_s.min():.1f} s to {video_s.max():.1f} s of video time"
+    if log.name == "drone":
+        hint = ""  # an SRT's timecodes are video time
+    elif log.time_reference == "video":
+        hint = " (its times are relative: counted from video frame 0)"
+    else:
+        hint = ": check --video-start or --srt-utc-offset"
+    if not inside.any():
+        raise InputError(log.source, f"none of its {len(log)} {what} falls within the video's 0.0 to "
+                                     f"{video_duration_s:.1f} s ({span}): a log of another flight{hint}")
+    first_s, last_s = max(video_s.min(), 0.0), min(video_s.max(), video_duration_s)
+    if first_s > slack or last_s < video_duration_s - slack:
+        uncovered_s = first_s + video_duration_s - last_s
+        warn(f"{log.source}: its {what} cover only {first_s:.1f} s to {last_s:.1f} s of the video's 0.0 to "
+             f"{video_duration_s:.1f} s ({uncovered_s:.1f} s of video without one)")
+    if log.name == "drone" and not inside.all():
+        warn(f"{log.source}: {(~inside).sum()} of {len(log)} entries lie outside the video's 0.0 to "
+             f"{video_duration_s:.1f} s ({span}): an SRT of a longer recording?")
+
+
 def load_target_log(name: str, path: str | Path, site: Site, site_path: str | Path) -> FixLog:
     """A target's rover log (NMEA or CSV) in the site frame. Raises DataFileError
     for an unusable file, ConfigError when a geodetic log meets a site without
@@ -118,7 +214,8 @@ def load_target_log(name: str, path: str | Path, site: Site, site_path: str | Pa
     site_t = track.enu_m(origin)
     sigma = np.column_stack([track.sigma_h_m, track.sigma_h_m, track.sigma_v_m])
     reference = "video" if track.time_reference == "relative" else track.time_reference
-    return FixLog(name, str(path), np.array(track.stamp_ns, dtype=np.int64), reference, site_t, sigma)
+    log = FixLog(name, str(path), np.array(track.stamp_ns, dtype=np.int64), reference, site_t, sigma)
+    return _near_site(log, site, "fixes")
 
 
 @dataclass(frozen=True)
@@ -152,7 +249,8 @@ def load_drone_log(path: str | Path, site: Site, site_path: str | Path, utc_offs
     starts = telemetry.start_ns
     keep = np.flatnonzero(has)
     sigma = np.broadcast_to(np.asarray(white_sigma_m, dtype=float), (len(keep), 3)).copy()
-    fixes = FixLog("drone", str(path), starts[keep].copy(), "video", site_t[keep], sigma)
+    fixes = _near_site(FixLog("drone", str(path), starts[keep].copy(), "video", site_t[keep], sigma), site,
+                       "positions")
     video_start = None
     for entry in telemetry.entries:
         if entry.datetime is not None:
