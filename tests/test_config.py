@@ -100,11 +100,18 @@ def test_site_to_yaml_writes_the_simulators_layout():
         """)
 
 
-def test_null_is_an_absent_field_and_a_repeated_key_takes_its_last_value(tmp_path):
-    text = GOOD_SITE.replace("sigma: 0.02", "sigma: null").replace("marker_size: 0.50", "marker_size: 9\nmarker_size: 0.25")
-    site = load_site(write(tmp_path, text))
+def test_null_is_an_absent_field(tmp_path):
+    site = load_site(write(tmp_path, GOOD_SITE.replace("sigma: 0.02", "sigma: null")))
     assert site.feature_by_id()[103].sigma_m == 0.05
-    assert site.marker_size_m == 0.25 and site.targets[0].marker_size_m == 0.25
+
+
+def test_a_repeated_key_is_refused_with_its_lines_not_silently_last_wins(tmp_path):
+    text = GOOD_SITE.replace("marker_size: 0.50", "marker_size: 9\nmarker_size: 0.25")
+    path = write(tmp_path, text)
+    first = text.splitlines().index("marker_size: 9") + 1
+    with pytest.raises(ConfigError, match=rf"{path}: line {first + 1}: marker_size given twice "
+                                          rf"\(lines {first} and {first + 1}\)"):
+        load_site(path)
 
 
 def test_wgs84_site_is_converted_geodetically_to_enu(tmp_path):
@@ -289,7 +296,7 @@ def test_camera_yaml_round_trip(camera_yaml):
          "camera_matrix: expected a 3x3 matrix, got (2, 2)"),
         (("cols: 5\n   dt: d\n   data: [ -0.1", "cols: 3\n   dt: d\n   data: [ -0.1"),
          "distortion_coefficients: expected an !!opencv-matrix whose rows x cols match its data"),
-        (("data: [ 1000.", "data: [ -1000."), "camera_matrix: expected [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0"),
+        (("data: [ 1000.", "data: [ -1000."), "camera_matrix: fx: expected a focal length of 1 to 1e+06 pixels, got -1000"),
         (("image_width: 1280\nimage_height: 720\n", ""), "missing image_width, image_height"),
     ],
 )

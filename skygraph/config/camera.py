@@ -10,6 +10,7 @@ OpenCV tool may have written (nr_of_frames, ...) are left alone.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -17,9 +18,18 @@ import cv2
 import numpy as np
 from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
-from skygraph.config.files import FileModel, Integer, item_model, require_file, rule_error, validate_file
+from skygraph.config.files import (
+    FileModel, Integer, item_model, refuse_duplicate_keys, require_file, rule_error, validate_file,
+)
 from skygraph.errors import ConfigError
 from skygraph.frontend.types import CameraModel
+
+#: A focal length (fx, fy) a real camera.yaml can hold, pixels: below 1 px a pixel sees
+#: more than 90 degrees; beyond 1e6 px a 4000-pixel image spans 0.2 degrees, a telescope.
+FOCAL_RANGE_PX = (1.0, 1e6)
+#: How far outside the image the principal point (cx, cy) may lie, in image widths
+#: (heights): a crop moves it off-centre, never half an image beyond the edge.
+PRINCIPAL_POINT_MARGIN = 0.5
 
 NOT_FILESTORAGE = "not an OpenCV FileStorage file (expected %YAML:1.0 with camera_matrix)"
 
@@ -74,8 +84,8 @@ class CameraFile(FileModel):
     """3x3 intrinsics K, pixels: [fx, s, cx, 0, fy, cy, 0, 0, 1] (fx, fy > 0)."""
     distortion_coefficients: OpenCvMatrix
     """OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6 ...]], at least 4 (1xN or Nx1)."""
-    rms: Annotated[float, Field(strict=True)] | None = None
-    """Calibration RMS reprojection error, pixels."""
+    rms: Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)] | None = None
+    """Calibration RMS reprojection error, pixels (>= 0)."""
 
     @model_validator(mode="after")
     def _rules(self) -> "CameraFile":
@@ -84,6 +94,19 @@ class CameraFile(FileModel):
             raise rule_error(f"expected a 3x3 matrix, got {shape}", "camera_matrix")
         if len(self.distortion_coefficients.data) < 4:
             raise rule_error("expected at least 4 numbers (k1 k2 p1 p2 [k3 ...])", "distortion_coefficients")
+        for name in ("camera_matrix", "distortion_coefficients"):
+            if not all(math.isfinite(v) for v in getattr(self, name).data):
+                raise rule_error("expected finite numbers, got inf or nan", name)
+        K = self.camera_matrix.array()
+        for name, value in (("fx", K[0, 0]), ("fy", K[1, 1])):
+            if not FOCAL_RANGE_PX[0] <= value <= FOCAL_RANGE_PX[1]:
+                raise rule_error(f"{name}: expected a focal length of {FOCAL_RANGE_PX[0]:g} to {FOCAL_RANGE_PX[1]:g} "
+                                 f"pixels, got {value:g}", "camera_matrix")
+        for name, value, extent in (("cx", K[0, 2], self.image_width), ("cy", K[1, 2], self.image_height)):
+            lower, upper = -PRINCIPAL_POINT_MARGIN * extent, (1 + PRINCIPAL_POINT_MARGIN) * extent
+            if not lower <= value <= upper:
+                raise rule_error(f"{name}: expected a principal point within half an image of the "
+                                 f"{extent}-pixel image ({lower:g} to {upper:g}), got {value:g}", "camera_matrix")
         return self
 
     def to_camera(self) -> CameraModel:
@@ -121,14 +144,17 @@ def read_filestorage_fields(path: Path, model: type[FileModel]) -> dict[str, Any
         if not storage.root().isMap():
             raise ConfigError(path, "expected a mapping of camera fields (image_width, image_height, camera_matrix, "
                                     "distortion_coefficients), got a list or a single value")
+        refuse_duplicate_keys(path, storage.root().keys())
         values = {}
         for name, field in model.model_fields.items():
             node = storage.getNode(name)
             if node.empty():
                 continue
-            if name == "rms":  # informational: read as OpenCV reads a number (0 for text), never refused
+            if name == "rms":  # informational: read as OpenCV reads a number (0 for text)
                 values[name] = node.real()
             elif item_model(field) is OpenCvMatrix:
+                if node.isMap():
+                    refuse_duplicate_keys(path, node.keys(), where=name)
                 values[name] = _matrix(node)
             else:
                 values[name] = _scalar(node)

@@ -27,7 +27,9 @@ from typing import Annotated, Any, Literal
 import cv2
 from pydantic import AfterValidator, ConfigDict, Field, WithJsonSchema, create_model
 
-from skygraph.config.files import FileModel, load_yaml_mapping, require_file, rule_error, validate_file
+from skygraph.config.files import (
+    FileModel, key_line, load_yaml_mapping, quoted_key, refuse_duplicate_keys, require_file, rule_error, validate_file,
+)
 from skygraph.errors import ConfigError, warn
 from skygraph.frontend.markers import DEFAULT_OVERRIDES, PARAMETER_TYPES, REFINE_METHODS, normalise_overrides
 
@@ -91,6 +93,13 @@ def load_detector_config(path: str | Path) -> dict[str, bool | int | float]:
     extras = sorted(str(k) for k in raw if k in OPENCV_SAMPLE_EXTRAS)
     if extras:
         warn(f"{path}: ignoring {', '.join(extras)} (not DetectorParameters fields; OpenCV ignores them too)")
+    for key in raw:
+        if quoted_key(key) != key:
+            # Not a name, so not one of OpenCV's: most likely not a detector file at all.
+            line = key_line(path, key) if isinstance(key, str) else None
+            at = f"line {line}: " if line else ""
+            raise ConfigError(path, f"{at}expected OpenCV DetectorParameters names as keys (e.g. "
+                                    f"minMarkerPerimeterRate), got {quoted_key(key)}: not a detector parameters file?")
     wanted = {str(k): v for k, v in raw.items() if k not in OPENCV_SAMPLE_EXTRAS}
     try:
         overrides = normalise_overrides(wanted)
@@ -126,6 +135,8 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
     try:
         root = storage.root()
         values: dict[str, Any] = {}
+        if root.isMap():
+            refuse_duplicate_keys(path, root.keys())
         # A header alone leaves no mapping at the root (FileNode.keys() would assert).
         for name in root.keys() if root.isMap() else ():
             node = root.getNode(name)
@@ -137,7 +148,7 @@ def _read_filestorage(path: Path) -> dict[str, Any]:
                 values[name] = node.string()
             else:
                 kind = "a list" if node.isSeq() else "a mapping" if node.isMap() else "an empty value"
-                raise ConfigError(path, f"{name}: expected a number, got {kind}")
+                raise ConfigError(path, f"{quoted_key(name)}: expected a number, got {kind}")
     finally:
         storage.release()
     if not values:

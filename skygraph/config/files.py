@@ -17,7 +17,13 @@ share:
   wording (a user never sees pydantic's);
 - `warn_unknown_fields`: `skygraph: warning: FILE: where: ignoring unknown field(s) ...`.
 
-A duplicate YAML key is not an error: the later value is used, as PyYAML reads it.
+A key given twice in one mapping is an error naming the key and both lines (PyYAML
+would silently keep the last value, OpenCV's FileStorage the first).
+
+Messages never quote a file's content beyond a key that is a name (`quoted_key`): a
+wrong file given as a configuration (`--params /etc/shadow`) must not have its lines
+echoed to the terminal or into a run's records. A malformed file is named with its
+line and column and PyYAML's description of the problem, without the text found.
 
 A file of its own reads in three steps, as site.py and vehicle.py do:
 
@@ -30,11 +36,13 @@ and skygraph.config.schemas.json_schema(ThatFile) is its JSON Schema.
 
 from __future__ import annotations
 
+import json
 import math
+import re
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Sequence
 
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
@@ -60,24 +68,136 @@ def require_file(path: Path) -> None:
         raise ConfigError(path, "not a file")
 
 
+#: A key a message may quote: a short name as configuration files use them.
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,63}")
+
+
+def quoted_key(key: Any, quotes: bool = False) -> str:
+    """A mapping key as a message may show it: the key itself when it is a short name
+    (letters, digits, _ . -; in quotes with `quotes`), else only what kind of key it is,
+    so that no other text of a file reaches a message."""
+    if isinstance(key, str) and _NAME.fullmatch(key):
+        return repr(key) if quotes else key
+    return "a key that is not a name" if isinstance(key, str) else f"a {type(key).__name__} key"
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    """A mapping of a YAML file gives one key twice."""
+
+    def __init__(self, key: Any, first_line: int, second_line: int):
+        super().__init__(f"{quoted_key(key)} given twice (lines {first_line} and {second_line})")
+        self.key, self.first_line, self.second_line = key, first_line, second_line
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (DuplicateKeyError)."""
+
+
+def _construct_unique_mapping(loader: UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue  # `<<: *anchor`: its keys may be overridden, as YAML's merge says
+        key = loader.construct_object(key_node, deep=True)
+        line = key_node.start_mark.line + 1
+        try:
+            if key in seen:
+                raise DuplicateKeyError(key, seen[key], line)
+            seen[key] = line
+        except TypeError:
+            continue  # an unhashable key: construct_mapping names it
+    return loader.construct_mapping(node, deep=deep)
+
+
+UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+#: 'text' PyYAML quotes from the file in a problem (an alias, a tag), as opposed to a
+#: token name ('<scalar>'), one character (':') or its escape ('\\t').
+_QUOTED_TEXT = re.compile(r"'(?!<)(?!\\.')[^'\s]{2,}'")
+
+
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """PyYAML's error as `line L, column C: problem`, the text it quotes from the file
+    replaced by '...'."""
+    if isinstance(exc, DuplicateKeyError):
+        return f"line {exc.second_line}: {exc}"
+    mark = getattr(exc, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+    problem = _QUOTED_TEXT.sub("'...'", getattr(exc, "problem", None) or "invalid syntax")
+    return f"malformed YAML{where}: {problem}"
+
+
 def load_yaml_mapping(path: Path) -> dict:
     """The top-level mapping of a YAML file; ConfigError if the file is missing, not
-    text, malformed (with the line and column), empty or not a mapping."""
+    text, malformed (with the line and column), gives a key twice in one mapping,
+    is empty or not a mapping."""
     require_file(path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=UniqueKeyLoader)
     except UnicodeDecodeError:
         raise ConfigError(path, "not a text file (expected YAML)") from None
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or "invalid syntax"
-        raise ConfigError(path, f"malformed YAML{where}: {problem}") from None
+        raise ConfigError(path, yaml_problem(exc)) from None
     if data is None:
         raise ConfigError(path, "empty file (expected a YAML mapping)")
     if not isinstance(data, dict):
         raise ConfigError(path, f"expected a YAML mapping of fields, got {type(data).__name__}")
     return data
+
+
+def load_json_mapping(path: Path) -> dict:
+    """The top-level object of a JSON file, as `load_yaml_mapping` reads YAML: ConfigError
+    if the file is missing, not UTF-8, malformed (line and column, nothing of its text),
+    gives a key twice in one object, or is not an object."""
+    require_file(path)
+
+    def unique(pairs: list[tuple[str, Any]]) -> dict:
+        keys = [k for k, _ in pairs]
+        for i, key in enumerate(keys):
+            if key in keys[:i]:
+                raise ConfigError(path, f"{quoted_key(key)} given twice in one object")
+        return dict(pairs)
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=unique)
+    except UnicodeDecodeError:
+        raise ConfigError(path, "not a text file (expected JSON)") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(path, f"malformed JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, f"expected a JSON object of fields, got {type(data).__name__}")
+    return data
+
+
+def key_line(path: Path, key: str, occurrence: int = 1) -> int | None:
+    """The line (1-based) of the `occurrence`-th line of a text file that starts
+    (after indentation) with `key:`, or None: for messages about files read by a
+    parser that gives no lines (OpenCV's FileStorage)."""
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    pattern = re.compile(rf"\s*{re.escape(key)}\s*:")
+    found = 0
+    for number, line in enumerate(lines, start=1):
+        if pattern.match(line):
+            found += 1
+            if found == occurrence:
+                return number
+    return None
+
+
+def refuse_duplicate_keys(path: Path, keys: Sequence[str], where: str = "") -> None:
+    """ConfigError naming the first key given twice among `keys` (a FileStorage node's
+    keys(), which lists a repeated key twice where getNode() reads only the first)."""
+    seen: set[str] = set()
+    for key in keys:
+        if key in seen:
+            line = key_line(path, key, occurrence=2) if not where else None
+            at = f"line {line}: " if line else ""
+            inside = f"{where}: " if where else ""
+            raise ConfigError(path, f"{at}{inside}{quoted_key(key)} given twice (OpenCV would read the first)")
+        seen.add(key)
 
 
 # ---------------------------------------------------------------------------
@@ -285,5 +405,9 @@ def warn_unknown_fields(model: type[BaseModel], data: Any, path: Path) -> None:
     """A warning per mapping of the file with fields the model does not define
     (misspelt ones most often): they are ignored."""
     for where, names in unknown_fields(model, data):
-        warn(f"{path}: {where or 'file'}: ignoring unknown field(s) {', '.join(names)}")
+        shown = [quoted_key(name) for name in names]
+        named = [name for name, text in zip(names, shown) if name == text]
+        others = len(names) - len(named)
+        listed = ", ".join(named + ([f"{others} key(s) that are not names"] if others else []))
+        warn(f"{path}: {where or 'file'}: ignoring unknown field(s) {listed}")
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from skygraph.config import load_yaml_mapping
+from skygraph.config.files import quoted_key
 from skygraph.errors import ConfigError
 from skygraph.paving.request import CHOICES, LAYOUT_FIELDS, OPTIONS
 
@@ -61,7 +62,7 @@ def load_flight_spec(flight_dir: Path) -> FlightSpec:
     spec = load_yaml_mapping(path)
     unknown = sorted(set(spec) - set(FLIGHT_KEYS))
     if unknown:
-        raise ConfigError(path, f"unknown key {unknown[0]!r}; expected {', '.join(FLIGHT_KEYS)}")
+        raise ConfigError(path, f"unknown key {quoted_key(unknown[0], quotes=True)}; expected {', '.join(FLIGHT_KEYS)}")
     name = spec.get("name")
     if name is not None and (not isinstance(name, str) or not name.strip() or "/" in name or name in (".", "..")):
         raise ConfigError(path, f"name: expected a directory name (no '/'), got {name!r}")
@@ -78,12 +79,12 @@ def _track_fields(track, path: Path, flight_dir: Path) -> dict[str, Any]:
     if track is None:
         return {}
     if not isinstance(track, dict):
-        raise ConfigError(path, f"track: expected a mapping of skygraph track options, got {track!r}")
+        raise ConfigError(path, f"track: expected a mapping of skygraph track options, got {type(track).__name__}")
     fields: dict[str, Any] = {}
     for key, value in track.items():
         name = TRACK_KEYS.get(str(key).replace("_", "-"))
         if name is None:
-            raise ConfigError(path, f"track: unknown option {key!r}; expected one of {', '.join(TRACK_KEYS)}")
+            raise ConfigError(path, f"track: unknown option {quoted_key(key, quotes=True)}; expected one of {', '.join(TRACK_KEYS)}")
         fields[name] = None if value is None else _track_value(name, value, path, flight_dir)
     return fields
 
