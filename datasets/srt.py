@@ -151,17 +151,55 @@ def load_srt(path: str | Path) -> Telemetry:
     return parse_srt(data, source=path)
 
 
+def _decode_lines(data: bytes) -> tuple[list[str], dict[int, int]]:
+    """The lines of an SRT file's bytes, and {1-based line: file offset of its first byte
+    that is not UTF-8}. UTF-8 (a BOM allowed), or UTF-16 when the file starts with its
+    BOM (a subtitle editor's save). Not Latin-1 or another 8-bit code page: DJI writes
+    ASCII (numbers and field names), so a byte that is not UTF-8 is damage (a bad card
+    sector, a binary file), and decoding it as Latin-1 would hide that behind
+    plausible text. Such a line is decoded with U+FFFD in place of the damage."""
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
+        return re.split(r"\r\n|\r|\n", data.decode("utf-16", errors="replace")), {}
+    if data.startswith(b"\xef\xbb\xbf"):
+        data, base = data[3:], 3
+    else:
+        base = 0
+    lines, damaged = [], {}
+    offset = 0
+    for number, match in enumerate(re.finditer(rb"([^\r\n]*)(\r\n|\r|\n|$)", data), start=1):
+        raw = match.group(1)
+        try:
+            lines.append(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            damaged[number] = base + offset + exc.start
+            lines.append(raw.decode("utf-8", errors="replace"))
+        offset = match.end()
+        if not match.group(2):
+            break  # the end of the data
+    return lines, damaged
+
+
 def parse_srt(data: bytes | str, source: str | Path = "<srt>") -> Telemetry:
-    text = data.decode("utf-8-sig", errors="replace") if isinstance(data, bytes) else data.lstrip("\ufeff")
+    """A DJI SRT's entries from its bytes (see `_decode_lines`) or text. A block holding
+    bytes that are not UTF-8 is skipped with a warning naming the byte; DataFileError
+    when no block is usable."""
+    if isinstance(data, bytes):
+        lines, damaged = _decode_lines(data)
+    else:
+        lines, damaged = re.split(r"\r\n|\r|\n", data.lstrip("\ufeff")), {}
+    text = "\n".join(lines)
     if not text.strip():
         raise DataFileError(source, "empty file: expected DJI SRT subtitle blocks (number, timecode, telemetry)")
-    lines = re.split(r"\r\n|\r|\n", text)
     blocks = _split_blocks(lines)
     entries: list[_Parsed] = []
     problems: list[str] = []
     truncation: str | None = None
     for number, (first_line, block) in enumerate(blocks):
         is_last = number == len(blocks) - 1
+        bad = [damaged[n] for n in range(first_line, first_line + len(block)) if n in damaged]
+        if bad:
+            problems.append(f"line {first_line}: not UTF-8 text at byte {bad[0]}")
+            continue
         try:
             parsed = _parse_block(first_line, block)
         except _BlockError as exc:
@@ -175,6 +213,9 @@ def parse_srt(data: bytes | str, source: str | Path = "<srt>") -> Telemetry:
             truncation = f"file ends inside the block at line {first_line} ({len(block)} lines where the one before has {previous})"
             continue
         entries.append(parsed)
+    if not entries and damaged:
+        raise DataFileError(source, f"not UTF-8 text at byte {min(damaged.values())}: expected a DJI SRT "
+                                    f"(subtitle blocks of ASCII text)")
     if not entries:
         reason = problems[0] if problems else "no subtitle block found"
         raise DataFileError(source, f"no usable DJI telemetry entry (expected number, timecode, telemetry): {reason}")
