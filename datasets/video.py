@@ -1,7 +1,14 @@
-"""Reading video files frame by frame, with the container's own frame times."""
+"""Reading video files frame by frame, with the container's own frame times.
+
+libav (OpenCV's FFmpeg backend) prints its own complaints about a damaged file
+straight to stderr, a line per bad packet; we silence it (OPENCV_FFMPEG_LOGLEVEL,
+read when OpenCV first opens a video, unless the user set it) and report the
+damage ourselves, counted, in `VideoDamage.messages`.
+"""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -10,6 +17,9 @@ import cv2
 import numpy as np
 
 from skygraph.datasets.errors import DataFileError
+
+#: libav's AV_LOG_QUIET: OpenCV passes the number to av_log_set_level.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 
 @dataclass(frozen=True)
@@ -75,6 +85,24 @@ class VideoDamage:
     """One past the last frame index decoded."""
     ended: bool = False
     """True once the stream ended by itself (not stopped by `stop` or the caller)."""
+    fps: float = 0.0
+    """The container's nominal frame rate, the one frame times are computed from."""
+    spacings: int = 0
+    """Consecutive frame pairs whose container times were compared (`irregular_spacings`)."""
+    irregular_spacings: int = 0
+    """Of those, pairs whose container times are more than half a period off 1 / fps
+    apart: a variable-frame-rate video, whose frame / fps times are wrong."""
+    largest_gap_s: float = 0.0
+    """The longest container-time step between consecutive frames, seconds."""
+    largest_gap_frame: int = -1
+    """The frame that follows that step."""
+    clock_error_s: float = 0.0
+    """The largest difference between a frame's container time and frame / fps, seconds."""
+
+    @property
+    def variable_frame_rate(self) -> bool:
+        """Some frames are not 1 / fps apart in the container's own times."""
+        return self.irregular_spacings > 0
 
     @property
     def missing_at_end(self) -> int:
@@ -90,6 +118,12 @@ class VideoDamage:
             shown = ", ".join(str(i) for i in self.undecodable[:5]) + (", ..." if len(self.undecodable) > 5 else "")
             lines.append(f"{self.path}: {len(self.undecodable)} corrupt frame(s) could not be decoded and were "
                          f"skipped (frame {shown})")
+        if self.variable_frame_rate:
+            period_ms = 1000.0 / self.fps
+            lines.append(f"{self.path}: variable frame rate: {self.irregular_spacings} of {self.spacings} frame "
+                         f"spacings differ from 1/fps ({period_ms:.1f} ms at {self.fps:.3g} fps) by more than half a "
+                         f"period, the largest a {self.largest_gap_s:.2f} s gap before frame {self.largest_gap_frame}; "
+                         f"frame times (frame / fps) are off the container's by up to {self.clock_error_s:.2f} s")
         if self.missing_at_end:
             lines.append(f"{self.path}: the video ends after frame {self.frames_reached - 1}, but its container "
                          f"claims {self.claimed_frames} frames: {self.missing_at_end} frame(s) missing at the end "
@@ -111,8 +145,10 @@ def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step:
     video with no decodable frame at all raises DataFileError.
     """
     capture, info = open_video(path)
+    clock = _FrameClock(info.fps, damage)
     if damage is not None:
         damage.claimed_frames = info.frame_count
+        damage.fps = info.fps
     try:
         index, yielded, failed, attempted = 0, 0, 0, 0
         first_ms: float | None = None
@@ -129,8 +165,10 @@ def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step:
             if failed:
                 index = _index_after_failure(index, pos_ms, first_ms, info.fps, damage)
                 failed = 0
+                clock.restart()
                 if stop is not None and index >= stop:
                     break
+            clock.add(index, pos_ms)
             wanted = index >= start and (index - start) % step == 0
             if wanted:
                 attempted += 1
@@ -152,6 +190,50 @@ def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step:
             raise DataFileError(path, "the video has no decodable frames")
     finally:
         capture.release()
+
+
+class _FrameClock:
+    """Compares the container time of each frame grabbed with the one before and with
+    frame / fps, into `damage`'s variable-frame-rate fields. Container times that never
+    advance (a backend that reports none) are no evidence, and say nothing."""
+
+    def __init__(self, fps: float, damage: VideoDamage | None):
+        self._period_ms = 1000.0 / fps
+        self._damage = damage
+        self._previous: tuple[int, float] | None = None
+        self._first_ms: float | None = None
+        self._steps: list[tuple[int, float]] = []  # (frame after the step, ms), until times advance
+        self._advanced = False
+
+    def restart(self) -> None:
+        """Frames were lost: the next spacing is not one frame's."""
+        self._previous = None
+
+    def add(self, index: int, pos_ms: float) -> None:
+        if self._damage is None or pos_ms is None or not np.isfinite(pos_ms) or pos_ms < 0:
+            return
+        if self._first_ms is None:
+            self._first_ms = pos_ms - index * self._period_ms
+        if self._previous is not None and self._previous[0] == index - 1:
+            step_ms = pos_ms - self._previous[1]
+            self._advanced = self._advanced or step_ms > 0
+            self._steps.append((index, step_ms))
+            if self._advanced:
+                for frame, step in self._steps:
+                    self._count(frame, step)
+                self._steps.clear()
+        if self._advanced:
+            error_s = abs(pos_ms - self._first_ms - index * self._period_ms) / 1000.0
+            self._damage.clock_error_s = max(self._damage.clock_error_s, error_s)
+        self._previous = (index, pos_ms)
+
+    def _count(self, frame: int, step_ms: float) -> None:
+        damage = self._damage
+        damage.spacings += 1
+        if abs(step_ms - self._period_ms) > 0.5 * self._period_ms:
+            damage.irregular_spacings += 1
+        if step_ms / 1000.0 > damage.largest_gap_s:
+            damage.largest_gap_s, damage.largest_gap_frame = step_ms / 1000.0, frame
 
 
 def _index_after_failure(index: int, pos_ms: float, first_ms: float | None, fps: float,
