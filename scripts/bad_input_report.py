@@ -7,28 +7,41 @@ answer of each, and this script writes results/bad_inputs.json from the same run
     .venv/bin/python scripts/bad_input_report.py [--out results/bad_inputs.json]
 
 A case is a command line built on a tiny simulated flight (8 frames at 640 px,
-with its GNSS rover log and DJI SRT telemetry) and one damaged file or option.
+with its GNSS rover log and DJI SRT telemetry) and one damaged file, option or
+fault (an output folder that holds the inputs, a held lock, a full disk, ...).
 It is answered by an error (exit 2, last stderr line `skygraph: error: FILE: ...`
 naming the file) or, where the input is recoverable, a warning with a count and
 an exit 0. Each command runs in this process through skygraph.cli.main, so any
-exception that escapes it is a traceback, recorded as a crash.
+exception that escapes it is a traceback, recorded as a crash (the few cases
+about what reaches the process's own stderr run `python -m skygraph` instead).
+
+Every case also checksums every file under the fixtures and its own folder
+before and after the run: nothing outside the case's output (--out, --export)
+may change, appear or disappear, an input named on the command line never
+changes even inside --out, and a refused run (an error) leaves the files already
+in its --out as they were.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
+import fcntl
+import hashlib
 import io
 import json
 import os
+import re
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
 import traceback
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, ContextManager
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -92,14 +105,32 @@ class Case:
     build: Callable[[Fixtures, Path], tuple[list[str], str]]
     """(argv after the command, the text the answer must name: the file or option)."""
     expect: str = "error"
-    """error: exit 2 and a one-line error naming the file; warning: exit 0 and a warning."""
+    """error: exit 2 and a one-line error naming the file; warning: exit 0 and a warning;
+    ok: exit 0 (warnings or not); either: an error or a warning, whichever, holding the fragments."""
     fragments: tuple[str, ...] = ()
     """Text the error line (or, for a warning, one warning line) must hold."""
     needs_non_root: bool = False
     """chmod 000 blocks nothing for root: such a case is skipped there."""
     check: Callable[[Fixtures, Path], list[str]] | None = None
-    """For a recoverable input: what is wrong with the result from the rest of it
-    (given the case's directory; empty when it is the right result)."""
+    """What is wrong with the result (given the case's directory; empty when it is right):
+    for a recoverable input the result from the rest of it, for an error what it must
+    not have done first (e.g. read the video)."""
+    one_of: tuple[str, ...] = ()
+    """The error line must hold at least one of these (e.g. any of the inputs an --out holds)."""
+    absent: tuple[str, ...] = ()
+    """Text that must be in neither stderr nor any file the run wrote (a foreign file's content)."""
+    exit_codes: tuple[int, ...] = (2,)
+    """Exit statuses an error may have (1 is a failure after partial output)."""
+    during: Callable[[Fixtures, Path], ContextManager] | None = None
+    """A fault held while the command runs (a lock another run holds, a full disk, ...)."""
+    runner: str = "cli"
+    """cli: skygraph.cli.main in this process; process: `python -m skygraph` (for what reaches
+    the real stderr, libav's lines included); scripts/NAME.py: that script in a process."""
+    only_own_lines: bool = False
+    """stderr must hold only skygraph's own lines: none of libav's (`[h264 @ 0x...] ...`) or
+    OpenCV's log (`[ WARN:0@...`)."""
+    out_options: tuple[str, ...] = ("--out", "--export")
+    """Options whose value is where the run may write (a file or a folder)."""
 
 
 @dataclass(frozen=True)
@@ -109,6 +140,8 @@ class Answer:
     stdout: str
     crashed: bool
     seconds: float
+    touched: tuple[str, ...] = ()
+    """Files outside the run's output that it changed, added or removed (and inputs it changed)."""
 
     @property
     def last_line(self) -> str:
@@ -167,7 +200,19 @@ def build_fixtures(root: Path) -> Fixtures:
     tracked_avi = root / "tracked_avi"
     run_track(TrackRequest(video=avi, camera=flight / "camera.yaml", site=flight / "site.yaml", out=tracked_avi,
                            method="pnp", report=False))
+    # Shared by every case: read-only, so a case that writes into them fails loudly (for
+    # a non-root run; the checksums of run_case catch it for root too). A case that
+    # damages a fixture damages its own copy (copy_tree).
+    for top, _, names in os.walk(root):
+        for name in names:
+            (Path(top) / name).chmod(0o444)
     return Fixtures(root, flight, tracked, gps_csv, avi, frame_png, tracked_avi)
+
+
+def copy_tree(source: Path, target: Path) -> Path:
+    """A writable copy of a fixture folder (the fixtures' files are read-only)."""
+    shutil.copytree(source, target, copy_function=shutil.copyfile)
+    return target
 
 
 # --- running ----------------------------------------------------------------
@@ -191,12 +236,91 @@ def run_cli(argv: list[str]) -> Answer:
     return Answer(int(code or 0), err.getvalue(), out.getvalue(), crashed, time.perf_counter() - started)
 
 
+def run_process(argv: list[str], cwd: Path, script: str | None = None) -> Answer:
+    """`python -m skygraph ARGV` (or `python SCRIPT ARGV`) in a process of its own."""
+    command = [sys.executable, str(ROOT / script)] if script else [sys.executable, "-m", "skygraph"]
+    started = time.perf_counter()
+    done = subprocess.run([*command, *argv], capture_output=True, text=True, errors="replace", cwd=cwd,
+                          timeout=600)
+    return Answer(done.returncode, done.stderr, done.stdout, False, time.perf_counter() - started)
+
+
+def file_checksums(roots: list[Path]) -> dict[str, str]:
+    """sha256 of every file under `roots` (a root may be a file itself), by path."""
+    sums = {}
+    for root in roots:
+        paths = [root] if root.is_file() else [Path(top) / name for top, _, names in os.walk(root)
+                                                for name in names]
+        for path in paths:
+            try:
+                sums[str(path)] = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as exc:  # unreadable on purpose (chmod 000 for a non-root run), a dangling link
+                sums[str(path)] = f"unreadable: {exc.strerror}"
+    return sums
+
+
+def _option_paths(argv: list[str], options: tuple[str, ...]) -> list[Path]:
+    return [Path(argv[i + 1]) for i, a in enumerate(argv[:-1]) if a in options]
+
+
+def output_paths(case: Case, argv: list[str]) -> list[Path]:
+    """Where the run may write: its --out / --export (evaluate: ESTIMATE_DIR/metrics.json)."""
+    outs = _option_paths(argv, case.out_options)
+    if case.command == "evaluate":
+        outs += [p / "metrics.json" for p in _option_paths(argv, ("--estimate",))]
+    return outs
+
+
+def input_files(argv: list[str]) -> list[Path]:
+    """The files named on the command line (`TARGET=FILE` values included) that exist."""
+    found = []
+    for arg in argv:
+        for text in (arg, arg.partition("=")[2]):
+            if text and "\n" not in text and len(text) < 4096:
+                with contextlib.suppress(OSError):
+                    if Path(text).is_file():
+                        found.append(Path(text))
+    return found
+
+
+def _within(path: str, folder: Path) -> bool:
+    return path == str(folder) or path.startswith(str(folder) + os.sep)
+
+
+def touched_files(case: Case, before: dict[str, str], after: dict[str, str], outs: list[Path],
+                  inputs: list[Path]) -> list[str]:
+    """What the run changed that it must not: anything outside `outs`, an input anywhere,
+    and for a refused run (an error) any file already in `outs` before it."""
+    protected = {str(p) for p in inputs}
+    touched = []
+    for path in sorted(set(before) | set(after)):
+        if before.get(path) == after.get(path):
+            continue
+        how = "added" if path not in before else "removed" if path not in after else "changed"
+        in_out = any(_within(path, out) for out in outs)
+        if path in protected or not in_out or (case.expect == "error" and how != "added"):
+            touched.append(f"{path} {how}")
+    return touched
+
+
 def run_case(case: Case, fixtures: Fixtures, work: Path) -> tuple[Answer, str]:
+    """The case built in `work` and run, with the files it touched outside its output."""
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
     argv, named = case.build(fixtures, work)
-    return run_cli([case.command, *argv]), named
+    outs, inputs = output_paths(case, argv), input_files(argv)
+    roots = [fixtures.root, work, *(p for p in inputs if not any(_within(str(p), r) for r in (fixtures.root, work)))]
+    before = file_checksums(roots)
+    with case.during(fixtures, work) if case.during else contextlib.nullcontext():
+        if case.runner == "cli":
+            answer = run_cli([case.command, *argv])
+        elif case.runner == "process":
+            answer = run_process([case.command, *argv], work)
+        else:
+            answer = run_process(argv, work, script=case.runner)
+    touched = touched_files(case, before, file_checksums(roots), outs, inputs)
+    return replace(answer, touched=tuple(touched)), named
 
 
 def judge(case: Case, answer: Answer, named: str, fixtures: Fixtures, work: Path) -> list[str]:
@@ -204,12 +328,27 @@ def judge(case: Case, answer: Answer, named: str, fixtures: Fixtures, work: Path
     problems = []
     if answer.kind == "crash":
         problems.append("traceback")
-    if case.expect == "error":
-        if answer.kind != "error":
-            problems.append(f"expected exit 2 and a one-line error, got {answer.kind}")
+    expect = case.expect
+    if expect == "either":
+        expect = "error" if answer.exit_code != 0 else "warning"
+    if expect == "error":
+        is_error = (answer.exit_code in case.exit_codes and answer.last_line.startswith("skygraph: error: ")
+                    and "Traceback" not in answer.stderr)
+        if not is_error:
+            codes = " or ".join(str(c) for c in case.exit_codes)
+            problems.append(f"expected exit {codes} and a one-line error, got {answer.kind}")
         elif named not in answer.last_line:
             problems.append(f"the error does not name {named!r}")
         problems += [f"the error lacks {f!r}" for f in case.fragments if f not in answer.last_line]
+        if case.one_of and not any(f in answer.last_line for f in case.one_of):
+            problems.append(f"the error names none of {list(case.one_of)}")
+        if case.check is not None and is_error:
+            problems += case.check(fixtures, work)
+    elif expect == "ok":
+        if answer.kind not in ("ok", "warning"):
+            problems.append(f"expected exit 0, got {answer.kind}")
+        elif case.check is not None:
+            problems += case.check(fixtures, work)
     else:
         if answer.kind != "warning":
             problems.append(f"expected exit 0 with a warning, got {answer.kind}")
@@ -218,7 +357,28 @@ def judge(case: Case, answer: Answer, named: str, fixtures: Fixtures, work: Path
                 problems.append(f"no warning holds {fragment!r}")
         if case.check is not None and answer.kind == "warning":
             problems += case.check(fixtures, work)
+    if case.only_own_lines:
+        foreign = [line for line in answer.stderr.splitlines() if LIBRARY_LINE.match(line)]
+        if foreign:
+            problems.append(f"{len(foreign)} stderr line(s) not skygraph's own, the first {foreign[0][:120]!r}")
+    for text in case.absent:
+        if text in answer.stderr:
+            problems.append(f"stderr holds {text!r}")
+        problems += [f"{path} holds {text!r}" for path in _files_holding(work, text)]
+    problems += [f"outside its output: {t}" for t in answer.touched]
     return problems
+
+
+#: A line that a library printed to the process's stderr: libav's `[mov,mp4,m4a @ 0x5581...]`
+#: and OpenCV's `[ WARN:0@0.012] ...` / `[ERROR:0@...]`.
+LIBRARY_LINE = re.compile(r"^\s*\[(\S+ @ 0x[0-9a-f]+|\s*(WARN|ERROR|INFO)\b)")
+
+
+def _files_holding(folder: Path, text: str) -> list[str]:
+    """The files under `folder` that hold `text`, besides the case's own inputs (named *.input)."""
+    data = text.encode()
+    return [str(p) for p in sorted(folder.rglob("*")) if p.is_file() and ".input" not in p.name
+            and data in p.read_bytes()]
 
 
 # --- helpers to build cases --------------------------------------------------
@@ -238,11 +398,11 @@ def _unreadable(path: Path, text: str = "x: 1\n") -> Path:
     return path
 
 
-def _track(fx: Fixtures, d: Path, *, video=None, camera=None, site=None, extra=()) -> list[str]:
+def _track(fx: Fixtures, d: Path, *, video=None, camera=None, site=None, out=None, extra=()) -> list[str]:
     # pnp unless a case asks for more: per-frame, so a damaged video's rows can be
     # compared exactly with the undamaged run's (a later --method in `extra` wins).
     return [str(video or fx.video), "--camera", str(camera or fx.camera), "--site", str(site or fx.site),
-            "--out", str(d / "out"), "--no-report", "--method", "pnp", *extra]
+            "--out", str(out or d / "out"), "--no-report", "--method", "pnp", *extra]
 
 
 def _site_with(fx: Fixtures, d: Path, old: str, new: str, count: int = 1) -> Path:
@@ -404,8 +564,7 @@ def _option_case(name: str, command: str, argv: Callable[[Fixtures, Path], list[
 
 def _estimate_dir(fx: Fixtures, d: Path, name: str, text: str | None) -> Path:
     """A copy of the tracked run with one file replaced (None: removed)."""
-    out = d / "estimate"
-    shutil.copytree(fx.tracked, out)
+    out = copy_tree(fx.tracked, d / "estimate")
     if text is None:
         (out / name).unlink()
     else:
@@ -414,8 +573,7 @@ def _estimate_dir(fx: Fixtures, d: Path, name: str, text: str | None) -> Path:
 
 
 def _truth_dir(fx: Fixtures, d: Path, name: str, text: str) -> Path:
-    out = d / "truth"
-    shutil.copytree(fx.flight / "truth", out)
+    out = copy_tree(fx.flight / "truth", d / "truth")
     _write(out / name, text)
     return out
 
@@ -796,6 +954,8 @@ def _cases() -> list[Case]:
     add(Case("report_dir_is_file", "report", "track output", "DIR names a file",
              lambda fx, d: ([str(_write(d / "x", "x")), "--site", str(fx.site)], str(d / "x"))))
 
+    cases += _output_folder_cases() + _os_error_cases() + _silent_answer_cases()
+
     all_frames = list(range(FLIGHT_FRAMES))
     but_3 = [f for f in all_frames if f != 3]
     fixes = FLIGHT_FRAMES - 1  # the 25 Hz log starts 13 ms after the first frame: one fix per frame after it
@@ -867,6 +1027,436 @@ def _csv_damaged(fx: Fixtures) -> str:
     return _csv_rows(fx, damage)
 
 
+# --- the cases of issue 16: outputs that never touch inputs, OS errors, silent answers ---
+
+
+def _aided_track(fx: Fixtures, d: Path, option: str, value: str, **kwargs) -> list[str]:
+    """track with one log (the simulated logs are in UTC: --video-start puts them on video time)."""
+    return _track(fx, d, extra=["--method", "smoother", "--homography", "off", "--video-start", VIDEO_START,
+                                option, value], **kwargs)
+
+
+def _flight_copy(fx: Fixtures, d: Path) -> Path:
+    return copy_tree(fx.flight, d / "flight")
+
+
+def _flight_inputs(flight: Path) -> dict:
+    return {"video": flight / "video.mp4", "camera": flight / "camera.yaml", "site": flight / "site.yaml"}
+
+
+@contextlib.contextmanager
+def _lock_held(folder: Path):
+    """DIR/.skygraph.lock held by this process, as a run into DIR holds it (flock conflicts
+    between open files, in one process too)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / ".skygraph.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def _disk_full(folder: Path):
+    """Every open for writing under `folder` fails with ENOSPC (builtins.open, io.open, os.open)."""
+    from unittest import mock
+
+    def full(path) -> bool:
+        with contextlib.suppress(TypeError, ValueError):
+            return _within(os.path.abspath(os.fsdecode(path)), folder)
+        return False
+
+    def raise_full(path):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), os.fsdecode(path))
+
+    real_open, real_os_open = io.open, os.open
+
+    def fake_open(file, mode="r", *args, **kwargs):
+        if not isinstance(file, int) and any(c in mode for c in "wax+") and full(file):
+            raise_full(file)
+        return real_open(file, mode, *args, **kwargs)
+
+    def fake_os_open(path, flags, *args, **kwargs):
+        if flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT) and full(path):
+            raise_full(path)
+        return real_os_open(path, flags, *args, **kwargs)
+
+    with mock.patch("builtins.open", fake_open), mock.patch("io.open", fake_open), \
+            mock.patch("os.open", fake_os_open):
+        yield
+
+
+#: Frames grabbed from a video during a case (by its work folder), for the cases that
+#: must be answered before the video is read.
+FRAMES_GRABBED: dict[str, int] = {}
+
+
+@contextlib.contextmanager
+def _count_frames_grabbed(d: Path, interrupt_at: int | None = None):
+    """skygraph.datasets.video's cv2.VideoCapture replaced by one that counts grab() and read()
+    (and raises KeyboardInterrupt, as Ctrl-C does, at grab number `interrupt_at`)."""
+    from unittest import mock
+
+    import cv2
+
+    import skygraph.datasets.video as video_module
+
+    FRAMES_GRABBED[str(d)] = 0
+
+    def count():
+        FRAMES_GRABBED[str(d)] += 1
+        if FRAMES_GRABBED[str(d)] == interrupt_at:
+            raise KeyboardInterrupt
+
+    class CountingCapture:
+        def __init__(self, *args):
+            self._capture = cv2.VideoCapture(*args)
+
+        def grab(self):
+            count()
+            return self._capture.grab()
+
+        def read(self, *args):
+            count()
+            return self._capture.read(*args)
+
+        def __getattr__(self, name):
+            return getattr(self._capture, name)
+
+    class Cv2:
+        VideoCapture = CountingCapture
+
+        def __getattr__(self, name):
+            return getattr(cv2, name)
+
+    with mock.patch.object(video_module, "cv2", Cv2()):
+        yield
+
+
+def _no_frame_grabbed(fx: Fixtures, d: Path) -> list[str]:
+    grabbed = FRAMES_GRABBED.get(str(d), 0)
+    return [f"{grabbed} frame(s) were read before the answer"] if grabbed else []
+
+
+def _renamed_target_rerun(fx: Fixtures, d: Path) -> tuple[list[str], str]:
+    """A first run into d/out, then the site's roller1 renamed compactor1 for the case's run."""
+    first = run_cli(["track", *_track(fx, d)])
+    if first.exit_code != 0:
+        raise RuntimeError(f"the first run failed: {first.stderr}")
+    site = _site_with(fx, d, "name: roller1", "name: compactor1")
+    return _track(fx, d, site=site), str(d / "out")
+
+
+def _stale_target_not_scored(fx: Fixtures, d: Path) -> list[str]:
+    """The earlier run's roller1.* gone or listed stale in manifest.json, and evaluate scores no roller1."""
+    out, problems = d / "out", []
+    left = sorted(p.name for p in out.glob("roller1*"))
+    manifest = out / "manifest.json"
+    stale_text = ""
+    if manifest.is_file():
+        listed = json.loads(manifest.read_text())
+        stale_text = json.dumps({k: v for k, v in listed.items() if "stale" in k} if isinstance(listed, dict) else {})
+    unlisted = [name for name in left if name not in stale_text]
+    if unlisted:
+        problems.append(f"the earlier run's {unlisted} are still in --out and not listed stale in manifest.json")
+    scored = run_cli(["evaluate", "--estimate", str(out), "--truth", str(fx.flight / "truth")])
+    if any(line.split()[:1] == ["roller1"] for line in scored.stdout.splitlines()):
+        problems.append("evaluate scores the earlier run's roller1")
+    return problems
+
+
+def _output_folder_cases() -> list[Case]:
+    cases: list[Case] = []
+    add = cases.append
+
+    def out_holds_gps(fx, d):
+        out = d / "D"
+        out.mkdir()
+        log = _write(out / "roller1.csv", fx.gps_csv.read_bytes())
+        return _aided_track(fx, d, "--gps", f"roller1={log}", out=out), str(out)
+
+    add(Case("out_holds_gps_log", "track", "option", "--out is the folder of the --gps rover log", out_holds_gps,
+             fragments=("roller1.csv",)))
+
+    def out_is_flight(fx, d):
+        flight = _flight_copy(fx, d)
+        return _track(fx, d, **_flight_inputs(flight), out=flight), str(flight)
+
+    add(Case("out_is_flight_with_its_inputs", "track", "option", "--out is the flight folder of video, camera, site",
+             out_is_flight, one_of=("video.mp4", "camera.yaml", "site.yaml")))
+
+    def out_is_other_flight(fx, d):
+        flight = _flight_copy(fx, d)
+        return _track(fx, d, out=flight), str(flight)
+
+    add(Case("out_is_a_flight_with_truth", "track", "option", "--out is a simulated flight's folder (its truth/)",
+             out_is_other_flight))
+
+    def out_is_truth(fx, d):
+        flight = _flight_copy(fx, d)
+        return _track(fx, d, **_flight_inputs(flight), out=flight / "truth"), str(flight / "truth")
+
+    add(Case("out_is_truth", "track", "option", "--out is the flight's truth folder", out_is_truth))
+
+    def park_out_holds_vehicle(fx, d):
+        out = d / "D"
+        out.mkdir()
+        vehicle = _write(out / "vehicle.yaml", GOOD_VEHICLE)
+        return [*_park(fx, d, vehicle=vehicle)[:-2], "--out", str(out)], str(out)
+
+    add(Case("park_out_holds_vehicle", "park", "option", "--out is the folder of vehicle.yaml",
+             park_out_holds_vehicle, fragments=("vehicle.yaml",)))
+
+    add(Case("out_locked_by_another_run", "track", "option", "another run holds --out's lock",
+             lambda fx, d: (_track(fx, d), str(d / "out")), fragments=("another skygraph run",),
+             during=lambda fx, d: _lock_held(d / "out")))
+    add(Case("park_out_locked_by_another_run", "park", "option", "another run holds --out's lock",
+             lambda fx, d: (_park(fx, d), str(d / "out")), fragments=("another skygraph run",),
+             during=lambda fx, d: _lock_held(d / "out")))
+
+    add(_site_case("site_target_names_collide", "targets roller1 and roller1_passes (the pass grid's CSV name)",
+                   lambda fx, d: _write(d / "site.yaml", fx.site.read_text().replace(
+                       "targets:\n", "targets:\n- {name: roller1_passes, marker_id: 5, marker_height: 1.0}\n")),
+                   "roller1_passes"))
+    for reserved in ("features", "camera", "summary", "run", "manifest", "qc", "report"):
+        add(_site_case(f"site_target_named_{reserved}", f"a target named {reserved} (an output's name)",
+                       lambda fx, d, reserved=reserved: _site_with(fx, d, "name: roller1", f"name: {reserved}"),
+                       reserved))
+    add(Case("rerun_with_a_target_renamed", "track", "site.yaml",
+             "a rerun into the same --out after the target was renamed", _renamed_target_rerun, "ok",
+             check=_stale_target_not_scored))
+    return cases
+
+
+def _flipped_mcap(fx: Fixtures, d: Path) -> Path:
+    """run.mcap with 64 bytes inverted at the start of its first chunk's zstd data (a bad
+    sector; inside a JPEG's raw block the flip would decompress without a word)."""
+    from mcap.reader import make_reader
+
+    source = fx.tracked / "run.mcap"
+    with source.open("rb") as stream:
+        chunk = make_reader(stream).get_summary().chunk_indexes[0]
+    data = bytearray(source.read_bytes())
+    at = chunk.chunk_start_offset + 60  # past the chunk record's 53-byte header
+    data[at: at + 64] = bytes(b ^ 0xFF for b in data[at: at + 64])
+    return _write(d / "run.mcap", bytes(data))
+
+
+#: A dictionary file cv2.FileStorage fails on inside its constructor (SystemError).
+MALFORMED_DICTIONARY = "%YAML:1.0\n---\nnMarkers: 2\nmarkerSize: 6\nbytesList: [ [\n"
+
+
+def _os_error_cases() -> list[Case]:
+    cases: list[Case] = []
+    add = cases.append
+    add(Case("track_out_under_a_file", "track", "option", "--out under a regular file",
+             lambda fx, d: (_track(fx, d, out=_write(d / "file", "x") / "out"), str(d / "file"))))
+    add(Case("replay_export_under_a_file", "replay", "option", "--export under a regular file",
+             lambda fx, d: ([str(fx.tracked / "run.mcap"), "--export", str(_write(d / "file", "x") / "x")],
+                            str(d / "file"))))
+    add(Case("simulate_out_under_a_file", "simulate", "option", "--out under a regular file",
+             lambda fx, d: (["paving", "--out", str(_write(d / "file", "x") / "sim"), "--frames", "2", "--width",
+                             "320"], str(d / "file"))))
+
+    def read_only(fx, d):
+        folder = d / "read_only"
+        folder.mkdir()
+        folder.chmod(0o555)
+        return _track(fx, d, out=folder), str(folder)
+
+    add(Case("track_out_read_only", "track", "option", "--out a read-only folder (chmod 555)", read_only,
+             needs_non_root=True))
+    add(Case("track_out_name_too_long", "track", "option", "--out a 300-character folder name",
+             lambda fx, d: (_track(fx, d, out=d / ("x" * 300)), "x" * 300)))
+    add(Case("simulate_out_name_too_long", "simulate", "option", "--out a 300-character folder name",
+             lambda fx, d: (["paving", "--out", str(d / ("x" * 300)), "--frames", "2", "--width", "320"], "x" * 300)))
+
+    def report_out_dir(fx, d):
+        (d / "report_dir").mkdir()
+        return [str(fx.tracked), "--site", str(fx.site), "--out", str(d / "report_dir")], str(d / "report_dir")
+
+    add(Case("report_out_is_a_directory", "report", "option", "--out names a directory", report_out_dir))
+
+    def track_dictionary(fx, d):
+        dictionary = _write(d / "dict.yml", MALFORMED_DICTIONARY)
+        return _track(fx, d, site=_site_with(fx, d, "dictionary: DICT_6X6_250", f"dictionary: {dictionary}")), \
+            str(dictionary)
+
+    add(Case("track_dictionary_file_malformed", "track", "dictionary file", "a malformed custom dictionary file",
+             track_dictionary))
+    add(Case("detect_dictionary_file_malformed", "detect", "dictionary file", "a malformed custom dictionary file",
+             lambda fx, d: ([str(fx.frame_png), "--dictionary", str(_write(d / "dict.yml", MALFORMED_DICTIONARY))],
+                            str(d / "dict.yml"))))
+    add(Case("replay_export_flipped_bits", "replay", "run.mcap", "64 bytes of its zstd data inverted, exported",
+             lambda fx, d: ([str(_flipped_mcap(fx, d)), "--export", str(d / "export")], str(d / "run.mcap"))))
+    add(_option_case("track_log_start_time_overflow", "track",
+                     lambda fx, d: _track(fx, d, extra=["--log-start-time", "18446744073709551000"]),
+                     "--log-start-time", "a start time beyond 64-bit nanoseconds"))
+
+    def reproduce_into_empty_dir(fx, d):
+        (d / "empty").mkdir()
+        return ["--quick", "--out", str(d / "empty"), "--scratch", str(d / "scratch"), "--reuse-from",
+                str(d / "no_reuse")], str(d / "empty")
+
+    add(Case("reproduce_parking_out_empty_dir", "reproduce_parking.py", "option",
+             "--out an existing empty folder (what mktemp -d gives)", reproduce_into_empty_dir,
+             runner="scripts/reproduce_parking.py", out_options=("--out", "--scratch")))
+    add(Case("track_disk_full", "track", "option", "the disk is full (every write under --out: ENOSPC)",
+             lambda fx, d: (_track(fx, d), str(d / "out")), exit_codes=(1, 2),
+             during=lambda fx, d: _disk_full(d / "out")))
+    return cases
+
+
+def _srt_far(fx: Fixtures, d: Path) -> Path:
+    """The SRT moved 30 degrees of latitude north (3,300 km from the site)."""
+    text = re.sub(r"\[latitude: ([-0-9.]+)\]", lambda m: f"[latitude: {float(m.group(1)) + 30.0:.6f}]",
+                  fx.srt.read_text())
+    return _write(d / "video.SRT", text)
+
+
+def _nmea_checksummed(sentence: str) -> str:
+    body = sentence[1:].split("*")[0]
+    checksum = 0
+    for char in body:
+        checksum ^= ord(char)
+    return f"${body}*{checksum:02X}"
+
+
+def _nmea_far(fx: Fixtures, d: Path) -> Path:
+    """The rover log moved from 6.86 E to 74.86 W (Labrador: another continent)."""
+    lines = [_nmea_checksummed(line.replace(",00651.", ",07451.").replace(",E,", ",W,"))
+             for line in fx.nmea.read_text().splitlines()]
+    return _write(d / "roller1.nmea", "\n".join(lines) + "\n")
+
+
+#: The first line of a shadow file (a made-up hash): --params must never echo it.
+SECRET_LINE = "root:$6$q8Tz1Lw0$Xk3v9Q2mN7bR4sY6tH1jK8pL5cV0wE2rT9yU3iO6aS1dF4gH7jK0lZ2xC5vB8nM1qW4eR:19700:0:99999:7:::"
+
+
+def _secret_file(d: Path) -> Path:
+    return _write(d / "shadow.input", SECRET_LINE + "\nbin:*:19700:0:99999:7:::\n")
+
+
+def _srt_not_utf8(fx: Fixtures, d: Path) -> Path:
+    data = fx.srt.read_bytes()
+    at = data.index(b"[iso", len(data) // 2)
+    return _write(d / "video.SRT", data[:at] + b"\xff\xfe\xb0 " + data[at:])
+
+
+def _variable_frame_rate(fx: Fixtures, d: Path) -> Path:
+    """The flight re-encoded with a 1.24 s gap after frame 3 (frame times kept: -fps_mode passthrough)."""
+    path = d / "vfr.mp4"
+    subprocess.run(["ffmpeg", "-v", "error", "-y", "-i", str(fx.video), "-vf", "setpts=PTS+gte(N\\,4)*1.24/TB",
+                    "-fps_mode", "passthrough", "-c:v", "libx264", "-preset", "ultrafast", "-crf", "12", str(path)],
+                   check=True)
+    return path
+
+
+def _two_maps(fx: Fixtures, d: Path) -> tuple[list[str], str]:
+    """Two park maps of one simulated lot: a (the reference) the first row, b overlapping it shifted."""
+    import numpy as np
+
+    from skygraph.datasets.parking import ParkingConfig, simulate_parking
+    from skygraph.estimation.parking.merge import apply, planar
+
+    flight = simulate_parking(ParkingConfig(width_px=960, frames=2))
+    corners, n = flight.spot_corners_map, len(flight.spot_ids)
+    rng = np.random.default_rng(5)
+    maps = {"a": (range(n // 2), np.eye(3)), "b": (range(n // 2 + 2), planar(1.5, -0.5, 0.2))}
+    for name, (spots, lot_T_map) in maps.items():
+        inverse = np.linalg.inv(lot_T_map)
+        rows = [f"{i},{c},{float(x)!r},{float(y)!r},10" for i in spots for c in range(4)
+                for x, y in [apply(inverse, corners[i, c] + rng.normal(0, 0.004, 2))]]
+        (d / name).mkdir()
+        _write(d / name / "spots.csv", "spot_id,corner,x,y,frames_seen\n" + "\n".join(rows) + "\n")
+    return [str(d / "a"), str(d / "b"), "--hint=1.5,-0.5,11", "--out", str(d / "merged")], str(d / "a")
+
+
+#: The AprilTag library's reference run: tags (all id 0) in each of its three test images.
+APRILTAG_REFERENCE = {"33369213973_9d9bb4cc96_c.jpg": 12, "34085369442_304b6bafd9_c.jpg": 25,
+                      "34139872896_defdb2f8d9_c.jpg": 10}
+REALDATA = Path(os.environ.get("SKYGRAPH_REALDATA", "/work/shared/realdata"))
+
+
+def _every_detection(expected: dict[str, int]) -> Callable[[Fixtures, Path], list[str]]:
+    def check(fx, d):
+        found = {}
+        for line in (d / "out.jsonl").read_text().splitlines():
+            record = json.loads(line)
+            found[Path(record["source"]).name] = found.get(Path(record["source"]).name, 0) + len(record["markers"])
+        short = {name: f"{found.get(name, 0)} of {n}" for name, n in expected.items() if found.get(name, 0) < n}
+        return [f"markers reported: {short}"] if short else []
+
+    return check
+
+
+def _silent_answer_cases() -> list[Case]:
+    cases: list[Case] = []
+    add = cases.append
+    add(_log_case("srt_far_from_the_site", "SRT", "recorded 3,300 km from the site", _srt_far,
+                  option="--telemetry"))
+    add(_log_case("nmea_another_continent", "NMEA", "a rover log from another continent", _nmea_far))
+    add(Case("params_foreign_file", "track", "detector.yaml", "--params a shadow-like file",
+             lambda fx, d: (_track(fx, d, extra=["--params", str(_secret_file(d))]), str(d / "shadow.input")),
+             absent=(SECRET_LINE[:40],)))
+    add(Case("batch_params_foreign_file", "batch", "detector.yaml", "--params a shadow-like file",
+             lambda fx, d: (["--out", str(d / "out"), "--workers", "1", "--no-report", "--method", "pnp",
+                             "--params", str(_secret_file(d)), str(fx.flight)], str(d / "shadow.input")),
+             absent=(SECRET_LINE[:40],), exit_codes=(1, 2)))
+    add(_camera_case("camera_focal_tiny", "fx 1e-9",
+                     lambda fx, d: _camera_with(fx, d, "data: [ 407.76271201672699,", "data: [ 1.0e-9,")))
+    add(_camera_case("camera_rms_negative", "rms: -1", lambda fx, d: _write(d / "camera.yaml",
+                                                                          fx.camera.read_text() + "rms: -1\n"), "rms"))
+    add(_site_case("site_duplicate_key", "marker_size given twice",
+                   lambda fx, d: _site_with(fx, d, "marker_size: 0.5", "marker_size: 0.5\nmarker_size: 0.6"),
+                   "marker_size"))
+    add(replace(_log_case("srt_not_utf8", "SRT", "bytes that are not UTF-8 in one block", _srt_not_utf8, "UTF-8",
+                          option="--telemetry"), expect="either", absent=("cut off mid-field",)))
+    add(replace(_video_case("video_truncated_own_lines_only", "truncated mid-stream, in a process of its own",
+                            _cut(0.93), "truncated", expect="warning"), runner="process", only_own_lines=True))
+
+    def batch_truncated(fx, d):
+        flight = _flight_copy(fx, d)
+        _write(flight / "video.mp4", _cut(0.93)(fx, d).read_bytes())
+        return ["--out", str(d / "out"), "--workers", "1", "--no-report", "--method", "pnp", str(flight)], ""
+
+    add(Case("batch_video_truncated_own_lines_only", "batch", "video", "a flight's video truncated, in a process",
+             batch_truncated, "ok", runner="process", only_own_lines=True))
+    add(_video_case("video_variable_frame_rate", "a 1.24 s gap after frame 3 (variable frame rate)",
+                    _variable_frame_rate, "gap", expect="warning"))
+    add(Case("merge_reference_not_ambiguous", "merge", "spots.csv", "two maps: the reference is never 'ambiguous'",
+             _two_maps, "ok", absent=("a: registration ambiguous",),
+             check=lambda fx, d: [] if (d / "merged" / "spots.csv").is_file() else ["merge wrote no spots.csv"]))
+    add(Case("detect_repeated_ids_apriltag", "detect", "image", "the AprilTag reference images (every tag id 0)",
+             lambda fx, d: ([*(str(REALDATA / "apriltag_36h11_nasa" / name) for name in APRILTAG_REFERENCE),
+                             "--dictionary", "DICT_APRILTAG_36h11", "--out", str(d / "out.jsonl")], ""), "ok",
+             check=_every_detection(APRILTAG_REFERENCE)))
+    add(Case("detect_repeated_ids_diamonds", "detect", "image", "three ChArUco diamonds (ids repeated)",
+             lambda fx, d: ([str(REALDATA / "aruco_opencv_tutorial" / "diamondmarkers.png"), "--dictionary",
+                             str(REALDATA / "aruco_opencv_tutorial" / "tutorial_dict.yml"), "--out",
+                             str(d / "out.jsonl")], ""), "ok", check=_every_detection({"diamondmarkers.png": 12})))
+
+    def nothing_to_place(fx, d):
+        text = fx.site.read_text()
+        head, rest = text.split("feature_markers:\n")
+        site = _write(d / "site.yaml", head + "feature_markers: []\ntargets:" + rest.split("targets:", 1)[1])
+        return _track(fx, d, site=site), str(site)
+
+    add(Case("site_nothing_to_place", "track", "site.yaml", "no feature markers and no --gps or --telemetry",
+             nothing_to_place, check=_no_frame_grabbed, during=lambda fx, d: _count_frames_grabbed(d)))
+    add(Case("ctrl_c_at_the_first_frame", "track", "signal", "Ctrl-C as the first frame is read",
+             lambda fx, d: (_track(fx, d), "interrupted"), exit_codes=(130,),
+             during=lambda fx, d: _count_frames_grabbed(d, interrupt_at=1)))
+    add(Case("path_with_a_newline", "track", "camera.yaml", "a --camera path with a newline in it",
+             lambda fx, d: (_track(fx, d, camera=d / "new\nline" / "camera.yaml"), "camera.yaml")))
+    add(Case("replay_export_writes_qc_csvs", "replay", "run.mcap", "--export of a run's log (its QC CSVs too)",
+             lambda fx, d: ([str(fx.tracked / "run.mcap"), "--export", str(d / "export")], ""), "ok",
+             check=lambda fx, d: [f"--export wrote no {name}" for name in ("roller1_speed.csv", "roller1_passes.csv")
+                                  if not (d / "export" / name).is_file()]))
+    return cases
+
+
 CASES: list[Case] = _cases()
 
 
@@ -882,6 +1472,7 @@ def report(fixtures: Fixtures, work: Path) -> dict:
         problems = judge(case, answer, named, fixtures, work / case.name)
         message = answer.last_line if answer.kind in ("error", "crash") else " | ".join(answer.warnings)
         message = message.replace(str(work.parent), "<tmp>")  # the same record on any machine
+        problems = [p.replace(str(work.parent), "<tmp>") for p in problems]
         records.append({"name": case.name, "command": case.command, "file_type": case.file_type,
                         "problem": case.problem, "expected": case.expect, "answered": answer.kind,
                         "exit_code": answer.exit_code, "message": message, "as_expected": not problems,

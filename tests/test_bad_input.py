@@ -1,11 +1,13 @@
-"""Bad input over every command and file type of the contract (the cases of
+"""Bad input and faults over every command and file type of the contract (the cases of
 scripts/bad_input_report.py): a one-line error naming the file, exit 2, or, for a
 recoverable input, a warning with a count and the right result from the rest; no
-traceback anywhere. Plus property-based fuzzing of the config parsers (the log
-parsers are fuzzed in tests/test_gps.py and tests/test_srt.py)."""
+traceback anywhere; nothing outside the run's output changed (checksums of every
+fixture file before and after). Plus property-based fuzzing of the config parsers
+(the log parsers are fuzzed in tests/test_gps.py and tests/test_srt.py)."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import math
@@ -46,7 +48,7 @@ def fixtures(tmp_path_factory):
 def test_bad_input_is_answered_in_one_line_or_recovered_from(name, fixtures, tmp_path):
     case = CASES[name]
     if case.needs_non_root and report.IS_ROOT:
-        pytest.skip("running as root: chmod 000 does not stop root from reading")
+        pytest.skip("running as root: file modes (chmod 000, 555) do not stop root")
     answer, named = report.run_case(case, fixtures, tmp_path / name)
     assert "Traceback" not in answer.stderr, answer.stderr
     problems = report.judge(case, answer, named, fixtures, tmp_path / name)
@@ -55,7 +57,8 @@ def test_bad_input_is_answered_in_one_line_or_recovered_from(name, fixtures, tmp
 
 def test_every_command_and_file_type_of_the_contract_is_tried():
     commands = {case.command for case in CASES.values()}
-    assert commands >= {"calibrate", "detect", "simulate", "track", "evaluate", "replay", "report", "park", "demo"}
+    assert commands >= {"calibrate", "detect", "simulate", "track", "evaluate", "replay", "report", "park", "demo",
+                        "batch", "merge"}
     types = {case.file_type for case in CASES.values()}
     assert types >= {"camera.yaml", "site.yaml", "vehicle.yaml", "detector.yaml", "video", "NMEA", "GNSS CSV", "SRT",
                      "run.mcap", "image"}
@@ -64,6 +67,124 @@ def test_every_command_and_file_type_of_the_contract_is_tried():
     assert {"video_corrupt_frame", "video_truncated", "nmea_broken_lines", "csv_broken_rows",
             "srt_broken_block"} <= recoverable
     assert all(CASES[n].check is not None for n in ("video_corrupt_frame", "video_truncated", "nmea_broken_lines"))
+
+
+#: One case (at least) for each item of issue 16 that a command line can show.
+ISSUE_16_CASES = {
+    # outputs that never touch inputs
+    "out_holds_gps_log", "out_is_flight_with_its_inputs", "out_is_a_flight_with_truth", "out_is_truth",
+    "park_out_holds_vehicle", "out_locked_by_another_run", "park_out_locked_by_another_run",
+    "site_target_names_collide", *(f"site_target_named_{n}" for n in ("features", "camera", "summary", "run",
+                                                                        "manifest", "qc", "report")),
+    "rerun_with_a_target_renamed",
+    # every OS error one line
+    "track_out_under_a_file", "replay_export_under_a_file", "simulate_out_under_a_file", "track_out_read_only",
+    "track_out_name_too_long", "simulate_out_name_too_long", "report_out_is_a_directory",
+    "track_dictionary_file_malformed", "detect_dictionary_file_malformed", "replay_export_flipped_bits",
+    "track_log_start_time_overflow", "reproduce_parking_out_empty_dir", "track_disk_full",
+    # wrong or silent answers
+    "srt_far_from_the_site", "nmea_another_continent", "params_foreign_file", "batch_params_foreign_file",
+    "camera_focal_tiny", "camera_rms_negative", "site_duplicate_key", "srt_not_utf8",
+    "video_truncated_own_lines_only", "batch_video_truncated_own_lines_only", "video_variable_frame_rate",
+    "merge_reference_not_ambiguous", "detect_repeated_ids_apriltag", "detect_repeated_ids_diamonds",
+    "site_nothing_to_place", "path_with_a_newline", "replay_export_writes_qc_csvs", "ctrl_c_at_the_first_frame",
+}
+
+
+def test_every_item_of_issue_16_has_its_case():
+    assert ISSUE_16_CASES <= set(CASES), sorted(ISSUE_16_CASES - set(CASES))
+
+
+# --- the checksums: nothing outside a run's output changes ---------------------
+
+
+@pytest.fixture
+def tiny_fixtures(tmp_path):
+    """Fixtures of one black frame: enough for `detect`, which writes only its --out."""
+    import cv2
+    import numpy as np
+
+    root = tmp_path / "fixtures"
+    root.mkdir()
+    frame = root / "frame0.png"
+    cv2.imwrite(str(frame), np.zeros((48, 64, 3), np.uint8))
+    return report.Fixtures(root, root / "flight", root / "tracked", root / "roller1.csv", root / "flight.avi", frame,
+                           root / "tracked_avi")
+
+
+def _detect_case(name, during, expect="ok", build=None):
+    def detect(fx, d):
+        return [str(fx.frame_png), "--dictionary", "DICT_6X6_250", "--out", str(d / "out" / "found.jsonl")], ""
+
+    return report.Case(name, "detect", "image", "a run and a fault beside it", build or detect, expect,
+                       during=during)
+
+
+@contextlib.contextmanager
+def _writes(path, text="x"):
+    """While the command runs, something else writes `path` (the run's doing, to the checksums)."""
+    yield
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(text)
+
+
+def _judged(case, fixtures, tmp_path):
+    answer, named = report.run_case(case, fixtures, tmp_path / case.name)
+    return answer, report.judge(case, answer, named, fixtures, tmp_path / case.name)
+
+
+def test_a_run_that_writes_only_its_out_touches_nothing(tiny_fixtures, tmp_path):
+    answer, problems = _judged(_detect_case("clean", None), tiny_fixtures, tmp_path)
+    assert answer.exit_code == 0 and answer.touched == () and problems == []
+
+
+@contextlib.contextmanager
+def _removes(path):
+    yield
+    Path(path).unlink()
+
+
+#: Faults beside a clean run, as if the run did them: each must be caught by the checksums.
+_BESIDE = {
+    "added": lambda fx, d: _writes(d / "beside.txt"),
+    "changed": lambda fx, d: _writes(fx.frame_png, "overwritten"),
+    "removed": lambda fx, d: _removes(fx.frame_png),
+}
+
+
+@pytest.mark.parametrize("how", list(_BESIDE))
+def test_a_file_changed_added_or_removed_outside_out_fails_the_case(tiny_fixtures, tmp_path, how):
+    answer, problems = _judged(_detect_case(how, _BESIDE[how]), tiny_fixtures, tmp_path)
+    assert len(answer.touched) == 1 and answer.touched[0].endswith(how), answer.touched
+    assert any(p.startswith("outside its output: ") for p in problems), problems
+
+
+def test_an_input_inside_out_is_protected_and_a_refused_run_leaves_out_as_it_was(tiny_fixtures, tmp_path):
+    def inside_out(fx, d):
+        out = d / "out"
+        out.mkdir()
+        (out / "earlier.csv").write_text("an earlier run's file\n")
+        image = out / "frame.png"
+        image.write_bytes(fx.frame_png.read_bytes())
+        return [str(image), "--dictionary", "DICT_6X6_250", "--out", str(out)], ""
+
+    # A run that writes its outputs may replace an earlier run's file in --out, never an input there.
+    replaced = _detect_case("replaced", lambda fx, d: _writes(d / "out" / "earlier.csv", "new"), build=inside_out)
+    assert _judged(replaced, tiny_fixtures, tmp_path)[0].touched == ()
+    overwritten = _detect_case("overwritten", lambda fx, d: _writes(d / "out" / "frame.png"), build=inside_out)
+    assert [t.rsplit("/", 1)[-1] for t in _judged(overwritten, tiny_fixtures, tmp_path)[0].touched] == \
+        ["frame.png changed"]
+    # A refused run (an error expected) leaves what --out held as it was.
+    refused = _detect_case("refused", lambda fx, d: _writes(d / "out" / "earlier.csv", "new"), "error",
+                           build=inside_out)
+    assert [t.rsplit("/", 1)[-1] for t in _judged(refused, tiny_fixtures, tmp_path)[0].touched] == \
+        ["earlier.csv changed"]
+
+
+@pytest.mark.slow
+def test_the_shared_fixtures_are_read_only(fixtures):
+    files = [p for p in fixtures.root.rglob("*") if p.is_file()]
+    assert files and all(p.stat().st_mode & 0o222 == 0 for p in files)
 
 
 def test_the_committed_record_holds_every_case():
