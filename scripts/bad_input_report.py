@@ -276,10 +276,9 @@ def input_files(argv: list[str]) -> list[Path]:
     found = []
     for arg in argv:
         for text in (arg, arg.partition("=")[2]):
-            if text and "\n" not in text and len(text) < 4096:
-                with contextlib.suppress(OSError):
-                    if Path(text).is_file():
-                        found.append(Path(text))
+            with contextlib.suppress(OSError):  # a name too long for the OS is no file
+                if text and Path(text).is_file():
+                    found.append(Path(text))
     return found
 
 
@@ -972,6 +971,7 @@ def _cases() -> list[Case]:
         "srt_broken_block": _aid_fixes("telemetry", FLIGHT_FRAMES - 1),
         "srt_reordered_blocks": _aid_fixes("telemetry", FLIGHT_FRAMES),
         "srt_duplicated_block": _aid_fixes("telemetry", FLIGHT_FRAMES),
+        "nmea_partly_far": _aid_fixes("gps", fixes - 2),
     }
     unknown = set(checks) - {c.name for c in cases}
     if unknown:
@@ -1223,6 +1223,20 @@ def _output_folder_cases() -> list[Case]:
         add(_site_case(f"site_target_named_{reserved}", f"a target named {reserved} (an output's name)",
                        lambda fx, d, reserved=reserved: _site_with(fx, d, "name: roller1", f"name: {reserved}"),
                        reserved))
+
+    def detect_over_its_image(fx, d):
+        image = _write(d / "frame.png", fx.frame_png.read_bytes())
+        return [str(image), "--dictionary", "DICT_6X6_250", "--out", str(image)], str(image)
+
+    add(Case("detect_out_is_its_image", "detect", "option", "--out FILE.jsonl is the input image itself",
+             detect_over_its_image))
+
+    def report_over_its_summary(fx, d):
+        run = copy_tree(fx.tracked, d / "run")
+        return [str(run), "--site", str(fx.site), "--out", str(run / "summary.json")], str(run / "summary.json")
+
+    add(Case("report_out_is_its_summary", "report", "option", "--out is the run's own summary.json",
+             report_over_its_summary))
     add(Case("rerun_with_a_target_renamed", "track", "site.yaml",
              "a rerun into the same --out after the target was renamed", _renamed_target_rerun, "ok",
              check=_stale_target_not_scored))
@@ -1305,6 +1319,12 @@ def _os_error_cases() -> list[Case]:
     add(Case("track_disk_full", "track", "option", "the disk is full (every write under --out: ENOSPC)",
              lambda fx, d: (_track(fx, d), str(d / "out")), exit_codes=(1, 2),
              during=lambda fx, d: _disk_full(d / "out")))
+    add(Case("simulate_disk_full", "simulate", "option", "the disk is full (every write under --out: ENOSPC)",
+             lambda fx, d: (["paving", "--out", str(d / "sim"), "--frames", "2", "--width", "320"], str(d / "sim")),
+             exit_codes=(1, 2), during=lambda fx, d: _disk_full(d / "sim")))
+    add(Case("replay_export_disk_full", "replay", "option", "the disk is full (every write under --export: ENOSPC)",
+             lambda fx, d: ([str(fx.tracked / "run.mcap"), "--export", str(d / "export")], str(d / "export")),
+             exit_codes=(1, 2), during=lambda fx, d: _disk_full(d / "export")))
     return cases
 
 
@@ -1323,10 +1343,13 @@ def _nmea_checksummed(sentence: str) -> str:
     return f"${body}*{checksum:02X}"
 
 
-def _nmea_far(fx: Fixtures, d: Path) -> Path:
-    """The rover log moved from 6.86 E to 74.86 W (Labrador: another continent)."""
-    lines = [_nmea_checksummed(line.replace(",00651.", ",07451.").replace(",E,", ",W,"))
-             for line in fx.nmea.read_text().splitlines()]
+def _nmea_far(fx: Fixtures, d: Path, sentences: int | None = None) -> Path:
+    """The rover log (its first `sentences` lines; all by default) moved from 6.86 E to
+    74.86 W (Labrador: another continent)."""
+    lines = fx.nmea.read_text().splitlines()
+    moved = len(lines) if sentences is None else sentences
+    lines = [_nmea_checksummed(line.replace(",00651.", ",07451.").replace(",E,", ",W,")) if i < moved else line
+             for i, line in enumerate(lines)]
     return _write(d / "roller1.nmea", "\n".join(lines) + "\n")
 
 
@@ -1397,6 +1420,13 @@ def _silent_answer_cases() -> list[Case]:
     add(_log_case("srt_far_from_the_site", "SRT", "recorded 3,300 km from the site", _srt_far,
                   option="--telemetry"))
     add(_log_case("nmea_another_continent", "NMEA", "a rover log from another continent", _nmea_far))
+    # Its first two epochs (GGA, GST, RMC each) from another continent: left out, with their count.
+    add(_log_case("nmea_partly_far", "NMEA", "two epochs of the log from another continent",
+                  lambda fx, d: _nmea_far(fx, d, sentences=6), "2 of 7", expect="warning"))
+    add(Case("nmea_another_day", "track", "NMEA", "a rover log of the day before the flight",
+             lambda fx, d: (_track(fx, d, extra=["--method", "smoother", "--homography", "off", "--video-start",
+                                                 VIDEO_START.replace("06-12", "06-13"), "--gps",
+                                                 f"roller1={fx.nmea}"]), str(fx.nmea))))
     add(Case("params_foreign_file", "track", "detector.yaml", "--params a shadow-like file",
              lambda fx, d: (_track(fx, d, extra=["--params", str(_secret_file(d))]), str(d / "shadow.input")),
              absent=(SECRET_LINE[:40],)))

@@ -81,9 +81,10 @@ ISSUE_16_CASES = {
     "track_out_under_a_file", "replay_export_under_a_file", "simulate_out_under_a_file", "track_out_read_only",
     "track_out_name_too_long", "simulate_out_name_too_long", "report_out_is_a_directory",
     "track_dictionary_file_malformed", "detect_dictionary_file_malformed", "replay_export_flipped_bits",
-    "track_log_start_time_overflow", "reproduce_parking_out_empty_dir", "track_disk_full",
+    "track_log_start_time_overflow", "reproduce_parking_out_empty_dir", "track_disk_full", "simulate_disk_full",
+    "replay_export_disk_full", "detect_out_is_its_image", "report_out_is_its_summary",
     # wrong or silent answers
-    "srt_far_from_the_site", "nmea_another_continent", "params_foreign_file", "batch_params_foreign_file",
+    "srt_far_from_the_site", "nmea_another_continent", "nmea_partly_far", "nmea_another_day", "params_foreign_file", "batch_params_foreign_file",
     "camera_focal_tiny", "camera_rms_negative", "site_duplicate_key", "srt_not_utf8",
     "video_truncated_own_lines_only", "batch_video_truncated_own_lines_only", "video_variable_frame_rate",
     "merge_reference_not_ambiguous", "detect_repeated_ids_apriltag", "detect_repeated_ids_diamonds",
