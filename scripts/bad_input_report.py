@@ -1467,6 +1467,16 @@ def _silent_answer_cases() -> list[Case]:
                              str(REALDATA / "aruco_opencv_tutorial" / "tutorial_dict.yml"), "--out",
                              str(d / "out.jsonl")], ""), "ok", check=_every_detection({"diamondmarkers.png": 12})))
 
+    def tag_site(fx, d):
+        features = "".join(f"- {{id: {i}, position: [{i % 2}.0, {i // 2}.0, 0.0]}}\n" for i in range(4))
+        site = _write(d / "site.yaml", "dictionary: DICT_APRILTAG_36h11\nmarker_size: 0.1\nframe: enu\n"
+                                       f"feature_markers:\n{features}targets: []\n")
+        image = REALDATA / "apriltag_36h11_nasa" / "34139872896_defdb2f8d9_c.jpg"
+        return [str(image), "--site", str(site), "--out", str(d / "out.jsonl")], str(site)
+
+    add(Case("detect_repeated_ids_with_a_site", "detect", "image", "a site's marker id 0 seen 10 times in one image",
+             tag_site, "warning", ("set aside", "id 0")))
+
     def nothing_to_place(fx, d):
         text = fx.site.read_text()
         head, rest = text.split("feature_markers:\n")

@@ -88,6 +88,7 @@ ISSUE_16_CASES = {
     "camera_focal_tiny", "camera_rms_negative", "site_duplicate_key", "srt_not_utf8",
     "video_truncated_own_lines_only", "batch_video_truncated_own_lines_only", "video_variable_frame_rate",
     "merge_reference_not_ambiguous", "detect_repeated_ids_apriltag", "detect_repeated_ids_diamonds",
+    "detect_repeated_ids_with_a_site",
     "site_nothing_to_place", "path_with_a_newline", "replay_export_writes_qc_csvs", "ctrl_c_at_the_first_frame",
 }
 
