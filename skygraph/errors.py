@@ -2,6 +2,11 @@
 
 The CLI turns a `SkygraphError` into one line, `skygraph: error: FILE: what is
 wrong`, and a non-zero exit; anything else is a bug and keeps its traceback.
+An `OSError` that reaches the CLI (a full disk, a read-only folder, an output
+path under a file) is one line too, `skygraph: error: PATH: what went wrong`
+(`os_error_line`); a command that had already written part of its output when
+one struck raises `OutputError(..., partial=True)` instead, and the CLI exits 1
+rather than 2, so a script can tell "nothing written" from "some written".
 Modules outside `skygraph/` raise `ValueError` on bad input; the pipelines
 re-raise it as `InputError` with the file it came from.
 
@@ -26,14 +31,32 @@ from typing import IO, Iterator
 class SkygraphError(Exception):
     """A problem with the user's input, stated so the user can fix it."""
 
+    exit_status = 2
+    """The CLI's exit status for it."""
+
     def __init__(self, source: str | Path | None, message: str):
         self.source = None if source is None else str(source)
         self.message = message
         super().__init__(self.one_line())
 
     def one_line(self) -> str:
-        text = " ".join(self.message.split())
-        return f"{self.source}: {text}" if self.source else text
+        """`SOURCE: message` on one line: runs of whitespace made one space, other
+        control characters escaped, and a source holding any quoted as Python's repr."""
+        text = printable(" ".join(self.message.split()))
+        return f"{quoted(self.source)}: {text}" if self.source else text
+
+
+def printable(text: str) -> str:
+    """`text` with every non-printable character (newline, escape, NUL, ...) escaped as
+    Python writes it in a string literal (\\n, \\x1b, \\x00); printable text unchanged."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def quoted(path: str | Path) -> str:
+    """A path as an error line names it: as is, or as Python's repr (quoted, escaped)
+    when it holds a character that is not printable, so the line stays one line."""
+    text = str(path)
+    return text if text.isprintable() else repr(text)
 
 
 class ConfigError(SkygraphError):
@@ -42,6 +65,71 @@ class ConfigError(SkygraphError):
 
 class InputError(SkygraphError):
     """A data file (video, image, log) is missing, unreadable or inconsistent."""
+
+
+class OutputError(SkygraphError):
+    """An output could not be written (an OSError, in words). `partial`: files of the
+    run were written before it and are kept; the CLI then exits 1 instead of 2."""
+
+    def __init__(self, source: str | Path | None, message: str, partial: bool = False):
+        self.partial = partial
+        super().__init__(source, message)
+
+    @property
+    def exit_status(self) -> int:
+        return 1 if self.partial else 2
+
+    @classmethod
+    def from_os_error(cls, exc: OSError, partial: bool = False, path: str | Path | None = None,
+                      note: str = "") -> "OutputError":
+        """The OSError in words (see os_error_line), naming `path` when the error names
+        no file; `note` is added after the words (e.g. what was written before)."""
+        source, words = os_error_parts(exc, path)
+        return cls(source, f"{words}{'; ' + note if note else ''}", partial)
+
+
+def os_error_parts(exc: OSError, path: str | Path | None = None) -> tuple[str | None, str]:
+    """(the path an OSError is about, what went wrong in words). The path is the file the
+    error names (for a rename, the destination, with the source in the words), else
+    `path`; the words are the system's message in lower case ("no space left on
+    device", "permission denied", "not a directory", "file name too long")."""
+    import errno
+    import os
+
+    def name(value) -> str | None:
+        return os.fsdecode(value) if isinstance(value, (str, bytes, os.PathLike)) else None
+
+    words = exc.strerror or str(exc) or type(exc).__name__
+    words = words[:1].lower() + words[1:]
+    first, second = name(exc.filename), name(exc.filename2)
+    if exc.errno == errno.EEXIST and first is not None and os.path.lexists(first) and not os.path.isdir(first):
+        words = "exists and is not a directory"  # what mkdir(exist_ok=True) meets: a file in the way
+    if second is not None:
+        return second, f"{words} (moving {quoted(first)} there)" if first is not None else words
+    source = first if first is not None else (None if path is None else str(path))
+    return source, words
+
+
+def os_error_line(exc: OSError, path: str | Path | None = None) -> str:
+    """An OSError as the CLI's one line after `skygraph: error: `: `PATH: words`."""
+    source, words = os_error_parts(exc, path)
+    return SkygraphError(source, words).one_line()
+
+
+def interrupted_by_user(exc: BaseException) -> bool:
+    """A KeyboardInterrupt, or an ImportError raised because one struck while an
+    extension module was initialising (pybind11's "initialization failed", its cause
+    the KeyboardInterrupt): either way the user stopped the run."""
+    if isinstance(exc, KeyboardInterrupt):
+        return True
+    if not isinstance(exc, ImportError):
+        return False
+    cause, seen = exc.__cause__ or exc.__context__, 0
+    while cause is not None and seen < 16:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        cause, seen = cause.__cause__ or cause.__context__, seen + 1
+    return False
 
 
 LOGGER = logging.getLogger("skygraph")

@@ -62,27 +62,59 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     return (SkygraphError, DataFileError)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    command = next((a for a in argv if not a.startswith("-")), None)
-    parser = build_parser(command if command in COMMANDS else None)
-    args = parser.parse_args(argv)
-    module = importlib.import_module(f"skygraph.cli.{args.command}")
-    from skygraph.errors import show_warnings, sigterm_as_interrupt
+def _error(line: str, status: int) -> int:
+    """`skygraph: error: <line>` as the last line on stderr; returns `status`."""
+    print(f"skygraph: error: {line}", file=sys.stderr)
+    return status
 
-    show_warnings()  # `skygraph: warning: ...` lines on stderr, as the contract has them
+
+def _output_path(args: argparse.Namespace | None):
+    """What the command writes (--out, replay's --export), to name when an OSError names no file."""
+    return None if args is None else getattr(args, "out", None) or getattr(args, "export", None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one command; its exit status. Every way a command can fail on the user's side
+    ends in one last stderr line, `skygraph: error: ...`:
+
+    - SkygraphError (and DataFileError): its one line, exit 2 (an OutputError about
+      output already partly written: exit 1);
+    - OSError (a full disk, a read-only or immutable folder, --out under a file, a
+      file name too long): `PATH: what went wrong`, exit 2;
+    - Ctrl-C or SIGTERM at any moment, while the command's modules import too (and
+      the ImportError an extension raises when Ctrl-C cuts its initialisation):
+      `interrupted`, exit 130.
+
+    Any other exception is a bug and keeps its traceback."""
+    from skygraph.errors import (
+        SkygraphError, interrupted_by_user, os_error_line, printable, show_warnings, sigterm_as_interrupt,
+    )
+
+    args = None
     try:
         # A `kill` (or a scheduler's stop) ends every command as Ctrl-C does: with what it has written.
         with sigterm_as_interrupt():
+            argv = list(sys.argv[1:] if argv is None else argv)
+            command = next((a for a in argv if not a.startswith("-")), None)
+            parser = build_parser(command if command in COMMANDS else None)
+            args = parser.parse_args(argv)
+            module = importlib.import_module(f"skygraph.cli.{args.command}")
+            show_warnings()  # `skygraph: warning: ...` lines on stderr, as the contract has them
             return int(module.run(args) or 0)
-    except _known_errors() as exc:
-        print(f"skygraph: error: {str(exc).strip()}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
-        print("skygraph: error: interrupted", file=sys.stderr)
-        return 130
+        return _error("interrupted", 130)
+    except SkygraphError as exc:
+        return _error(exc.one_line(), exc.exit_status)
+    except _known_errors() as exc:
+        return _error(printable(" ".join(str(exc).split())), 2)
     except BrokenPipeError:
         return 0
+    except OSError as exc:
+        return _error(os_error_line(exc, _output_path(args)), 2)
+    except ImportError as exc:
+        if interrupted_by_user(exc):
+            return _error("interrupted", 130)
+        raise
 
 
 if __name__ == "__main__":
