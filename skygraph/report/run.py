@@ -29,7 +29,8 @@ class ReportRequest:
     compare: Mapping[str, Path] = field(default_factory=dict)
     """Label -> another track output directory shown beside DIR (--compare LABEL=DIR)."""
     out: Path | None = None
-    """The HTML file to write; None: DIR/report.html (--out)."""
+    """The HTML file to write; an existing directory: report.html in it; None:
+    DIR/report.html (--out)."""
 
     def __post_init__(self):
         object.__setattr__(self, "directory", Path(self.directory))
@@ -42,6 +43,14 @@ class ReportRequest:
                 raise InputError("--compare", f"expected a label for {directory}")
             compare[label] = Path(directory)
         object.__setattr__(self, "compare", compare)
+
+    @property
+    def out_file(self) -> Path | None:
+        """The HTML file `out` stands for: `out`, or out/report.html when `out` is a
+        directory (as `cp FILE DIR` puts the file in DIR); None: the default, DIR/report.html."""
+        if self.out is not None and self.out.is_dir():
+            return self.out / "report.html"
+        return self.out
 
 
 @dataclass(frozen=True)
@@ -80,9 +89,9 @@ def run_report(request: ReportRequest) -> ReportOutcome:
         if request.site is not None or request.compare:
             raise InputError("--site" if request.site is not None else "--compare",
                              f"{request.directory} is a park output directory: it takes no site or comparison")
-        return ReportOutcome(write_park_report(request.directory, request.truth, path=request.out), "park")
+        return ReportOutcome(write_park_report(request.directory, request.truth, path=request.out_file), "park")
     from skygraph.config import load_site
     from skygraph.report.track import write_report
 
     site = load_site(site_path(request))
-    return ReportOutcome(write_report(request.directory, site, request.truth, request.compare, request.out), "track")
+    return ReportOutcome(write_report(request.directory, site, request.truth, request.compare, request.out_file), "track")
