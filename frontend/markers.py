@@ -192,13 +192,26 @@ class MarkerDetector:
         """Markers of one frame, at most one per id. An id decoded twice is kept
         in neither copy (one of them is a misread, and we cannot tell which);
         ids outside `known_ids` (when given) are rejected too."""
-        decoded = self.decode(image)
-        counts = Counter(m.marker_id for m in decoded)
-        known = None if known_ids is None else frozenset(int(i) for i in known_ids)
-        accepted = [m for m in decoded if counts[m.marker_id] == 1 and (known is None or m.marker_id in known)]
-        rejected = sorted({m.marker_id for m in decoded} - {m.marker_id for m in accepted})
-        accepted.sort(key=lambda m: m.marker_id)
-        return FrameDetections(int(frame), int(stamp_ns), tuple(accepted), tuple(rejected))
+        return unique_detections(self.decode(image), frame, stamp_ns, known_ids)
+
+
+def repeated_ids(decoded: Collection[MarkerDetection]) -> tuple[int, ...]:
+    """The ids decoded more than once among `decoded`, sorted."""
+    counts = Counter(m.marker_id for m in decoded)
+    return tuple(sorted(i for i, n in counts.items() if n > 1))
+
+
+def unique_detections(decoded: Collection[MarkerDetection], frame: int = 0, stamp_ns: int = 0,
+                      known_ids: Collection[int] | None = None) -> FrameDetections:
+    """The frame's detections for tracking: at most one per id, sorted by id. An id
+    decoded twice is kept in neither copy (one of them is a misread, and we cannot
+    tell which); ids outside `known_ids` (when given) are rejected too."""
+    repeated = set(repeated_ids(decoded))
+    known = None if known_ids is None else frozenset(int(i) for i in known_ids)
+    accepted = [m for m in decoded if m.marker_id not in repeated and (known is None or m.marker_id in known)]
+    rejected = sorted({m.marker_id for m in decoded} - {m.marker_id for m in accepted})
+    accepted.sort(key=lambda m: m.marker_id)
+    return FrameDetections(int(frame), int(stamp_ns), tuple(accepted), tuple(rejected))
 
 
 class _OpenCVBackend:

@@ -3,6 +3,11 @@
 One JSON object per image or frame:
 `{"source": path, "frame": i, ["t": s,] "markers": [{"id", "corners", "centre",
 "perimeter_px", "area_ratio"}], "rejected_ids": [...], "image_size": [w, h]}`,
+markers sorted by id. Without a site every marker decoded is reported, an id
+seen several times (the same tag printed twice, a ChArUco diamond) once per
+copy; with a site, as tracking it keeps them: ids outside the site and ids
+decoded more than once in the frame go to `rejected_ids` (a warning lists the
+repeated ones).
 corners in OpenCV's order and pixel convention, in pixels of the image as given
 (not undistorted). `frame` is the 0-based index in the video, or in the list of
 images; `t` (seconds from the first frame) is given for videos only.
@@ -104,24 +109,43 @@ def _detect(request: DetectRequest) -> tuple[int, int, int]:
     if request.out is not None and request.out.is_dir():
         raise InputError(request.out, "is a directory (expected a .jsonl file to write)")
 
+    from skygraph.frontend.markers import repeated_ids, unique_detections
+
     frames = markers = with_markers = 0
+    set_aside: dict[int, int] = {}  # with --site: repeated id -> frames it was set aside in
     with _output(request.out) as handle:
         for source, frame, stamp_ns, image in _frames(list(request.inputs)):
-            detections = detector.detect(image, frame, stamp_ns or 0, known_ids)
-            handle.write(json.dumps(_record(source, detections, image.shape, stamp_ns is not None)) + "\n")
+            decoded = detector.decode(image)
+            if known_ids is None:  # every detection, repeated ids included, by id
+                found, rejected = sorted(decoded, key=lambda m: m.marker_id), ()
+            else:  # a site is tracked by unique ids: as the tracking path keeps them
+                unique = unique_detections(decoded, frame, stamp_ns or 0, known_ids)
+                found, rejected = unique.markers, unique.rejected_ids
+                for marker_id in repeated_ids(decoded):
+                    set_aside[marker_id] = set_aside.get(marker_id, 0) + 1
+            t_s = None if stamp_ns is None else stamp_ns * 1e-9
+            handle.write(json.dumps(_record(source, frame, t_s, found, rejected, image.shape)) + "\n")
             frames += 1
-            markers += len(detections.markers)
-            with_markers += bool(detections.markers)
+            markers += len(found)
+            with_markers += bool(found)
+    if set_aside:
+        listed = ", ".join(f"id {i} in {n} frame{'s' if n > 1 else ''}" for i, n in sorted(set_aside.items()))
+        warn(f"{request.site}: ids decoded more than once in a frame were set aside (tracking a site needs unique "
+             f"ids; they are in rejected_ids): {listed}")
     return frames, with_markers, markers
 
 
 def _dictionary(name: str | None, site, site_path: Path | None) -> tuple[str, Path | None]:
     from skygraph.frontend.dictionaries import load_dictionary
 
+    from skygraph.frontend.dictionaries import DictionaryFileError
+
     if name is None:
         return site.dictionary, site_path.parent
     try:
         load_dictionary(name)
+    except DictionaryFileError as exc:
+        raise ConfigError(exc.path, exc.reason) from None
     except ValueError as exc:
         raise ConfigError("--dictionary", str(exc)) from None
     if site is not None and _same_dictionary(name, None) != _same_dictionary(site.dictionary, site_path.parent):
@@ -225,12 +249,13 @@ def _video_frames(path: Path):
         warn(line)
 
 
-def _record(source: str, detections, shape: tuple[int, ...], timed: bool) -> dict:
+def _record(source: str, frame: int, t_s: float | None, markers, rejected_ids, shape: tuple[int, ...]) -> dict:
+    """One JSON line: `t_s` None for an image (no time)."""
     import numpy as np
 
-    record: dict = {"source": source, "frame": detections.frame}
-    if timed:
-        record["t"] = round(detections.t_s, 6)
+    record: dict = {"source": source, "frame": int(frame)}
+    if t_s is not None:
+        record["t"] = round(t_s, 6)
     record["markers"] = [
         {
             "id": m.marker_id,
@@ -239,9 +264,9 @@ def _record(source: str, detections, shape: tuple[int, ...], timed: bool) -> dic
             "perimeter_px": round(m.perimeter_px, 3),
             "area_ratio": float(f"{m.area_ratio:.6g}"),
         }
-        for m in detections.markers
+        for m in markers
     ]
-    record["rejected_ids"] = list(detections.rejected_ids)
+    record["rejected_ids"] = [int(i) for i in rejected_ids]
     record["image_size"] = [int(shape[1]), int(shape[0])]
     return record
 

@@ -123,7 +123,8 @@ def test_refine_and_backend_options(realdata, tmp_path, capsys):
     for backend in ("auto", "opencv"):
         out = tmp_path / f"{backend}.jsonl"
         assert main(["detect", nasa, "--dictionary", "DICT_APRILTAG_36h11", "--backend", backend, "--out", str(out)]) == 0
-        assert _lines(out)[0]["rejected_ids"] == [0]  # every tag on those cubes is id 0
+        record = _lines(out)[0]  # every tag on those cubes is id 0: without --site each is reported
+        assert record["rejected_ids"] == [] and {m["id"] for m in record["markers"]} == {0}
     capsys.readouterr()
     params = _tutorial(realdata, "detector_params.yml")
     assert main(["detect", nasa, "--dictionary", "DICT_APRILTAG_36h11", "--params", params, "--out", str(tmp_path / "p.jsonl")]) == 0

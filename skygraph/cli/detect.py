@@ -24,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cv2.aruco DetectorParameters overrides: OpenCV's own FileStorage file "
                              "(readDetectorParameters) or plain YAML {name: value}")
     parser.add_argument("--out", type=Path, metavar="FILE.jsonl", help="write JSON lines here (default: stdout)")
-    parser.add_argument("--site", type=Path, metavar="site.yaml", help="reject ids that are not markers of this site")
+    parser.add_argument("--site", type=Path, metavar="site.yaml", help="reject ids that are not markers of this site, and ids decoded more than once in a "
+                             "frame (tracking needs unique ids; a warning lists them); without it every "
+                             "decoded marker is reported, repeated ids included")
     parser.add_argument("--refine", choices=tuple(REFINE_METHODS),
                         help="corner refinement (OpenCV backend; default edges: sides fitted, unbiased; subpix pulls corners 0.05-0.7 px inward, contour ~0.8 px)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
