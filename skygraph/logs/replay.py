@@ -5,6 +5,12 @@ A finished log is read through its summary (statistics, chunk and message
 indexes: nothing is decompressed to list it). A log without a summary, e.g.
 from a run that was killed, is scanned from the start up to where it breaks,
 with a warning saying how much could be read.
+
+Damage (bits changed after the file was written) is found by the CRCs the file
+carries (the summary's, each chunk's) and by records that do not decode; a
+damaged finished log is an InputError naming the file (`damaged MCAP: ...`),
+and `export_csvs` then writes nothing: every message is read before the first
+file is written.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import io
 import json
 import math
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator, Optional
@@ -23,6 +30,7 @@ from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Message, MessageIndex, Metadata, Schema
+from google.protobuf.message import DecodeError
 from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
@@ -43,6 +51,12 @@ from skygraph.logs.park import TOPIC_SPOTS
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 # What a record cut off by the end of the file raises inside the mcap library.
 _TRUNCATION_ERRORS = (McapError, EOFError, struct.error, ValueError, IndexError, zstandard.ZstdError)
+# What damaged bytes raise while records are read and decoded: the above (a CRC mismatch
+# is a ValueError), protobuf's on a damaged message, and from a damaged schema the
+# TypeError of protobuf's descriptor pool or a KeyError of a missing id.
+_DAMAGE_ERRORS = (*_TRUNCATION_ERRORS, DecodeError, TypeError, KeyError)
+FOOTER_BYTES = 1 + 8 + 8 + 8 + 4
+"""The footer record: opcode, length, summary_start, summary_offset_start, summary_crc."""
 
 
 @dataclass(frozen=True)
@@ -120,12 +134,36 @@ def _finished(stream: IO[bytes]) -> bool:
     return stream.read(len(MAGIC)) == MAGIC
 
 
+def _check_summary_crc(path: Path, stream: IO[bytes]) -> None:
+    """InputError when the footer's summary CRC (when the writer computed one) does not
+    match the summary's bytes: the indexes a reader would follow are damaged."""
+    size = stream.seek(0, io.SEEK_END)
+    footer_at = size - len(MAGIC) - FOOTER_BYTES
+    if footer_at < len(MAGIC):
+        return
+    stream.seek(footer_at)
+    footer = stream.read(FOOTER_BYTES)
+    if footer[0] != 0x02:
+        raise InputError(path, f"damaged MCAP: no footer record before the closing magic (opcode {footer[0]:#04x})")
+    summary_start, _offsets, crc = struct.unpack("<QQI", footer[9:])
+    if summary_start == 0 or crc == 0:
+        return
+    if not len(MAGIC) <= summary_start <= footer_at:
+        raise InputError(path, f"damaged MCAP: the footer places the summary at byte {summary_start} of {size}")
+    stream.seek(summary_start)
+    if zlib.crc32(stream.read(size - len(MAGIC) - 4 - summary_start)) != crc:
+        raise InputError(path, "damaged MCAP: the summary's CRC does not match its bytes (changed after it was "
+                               "written)")
+
+
 def _indexed_reader(path: Path, stream: IO[bytes]) -> SeekingReader | None:
-    """A reader over the summary, or None when there is none to use."""
+    """A reader over the summary (checking its CRC and each chunk's), or None when there
+    is none to use."""
     if not _finished(stream):
         return None
+    _check_summary_crc(path, stream)
     stream.seek(0)
-    reader = SeekingReader(stream, decoder_factories=decoder_factories())
+    reader = SeekingReader(stream, validate_crcs=True, decoder_factories=decoder_factories())
     try:
         summary = reader.get_summary()
     except _TRUNCATION_ERRORS as exc:
@@ -192,8 +230,17 @@ def read_info(path: str | Path) -> LogInfo:
     with _open(path) as stream:
         reader = _indexed_reader(path, stream)
         if reader is not None:
-            return _info_from_summary(path, stream, reader)
+            try:
+                return _info_from_summary(path, stream, reader)
+            except _DAMAGE_ERRORS as exc:
+                raise InputError(path, f"damaged MCAP ({_reason(exc)})") from None
         return _info_from_scan(path, stream)
+
+
+def _reason(exc: BaseException) -> str:
+    """A reader's exception in at most a line: its type and the start of its message."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:200]}" if text else type(exc).__name__
 
 
 def _info_from_summary(path: Path, stream: IO[bytes], reader: SeekingReader) -> LogInfo:
@@ -271,13 +318,23 @@ def iter_decoded(path: str | Path, topics: list[str] | None = None,
     with _open(path) as stream:
         reader = _indexed_reader(path, stream)
         if reader is not None:
-            if metadata is not None:
-                metadata.update({m.name: dict(m.metadata) for m in reader.iter_metadata()})
-            for schema, channel, message, decoded in reader.iter_decoded_messages(topics, log_time_order=True):
-                yield DecodedMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                     message.publish_time, decoded)
+            yield from _decoded_from_summary(path, reader, topics, metadata)
             return
         yield from _decoded_from_scan(path, stream, topics, metadata)
+
+
+def _decoded_from_summary(path: Path, reader: SeekingReader, topics, metadata) -> Iterator[DecodedMessage]:
+    """The messages through the summary's indexes; InputError where a record is damaged."""
+    count = 0
+    try:
+        if metadata is not None:
+            metadata.update({m.name: dict(m.metadata) for m in reader.iter_metadata()})
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics, log_time_order=True):
+            count += 1
+            yield DecodedMessage(channel.topic, schema.name if schema else "", message.log_time,
+                                 message.publish_time, decoded)
+    except _DAMAGE_ERRORS as exc:
+        raise InputError(path, f"damaged MCAP after {count} readable messages ({_reason(exc)})") from None
 
 
 def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata) -> Iterator[DecodedMessage]:
@@ -313,7 +370,10 @@ def export_csvs(path: str | Path, out_dir: str | Path) -> list[Path]:
     `skygraph track` (export_track_csvs) or of `skygraph park` (export_park_csvs)."""
     path = Path(path)
     metadata: dict[str, dict[str, str]] = {}
-    messages = list(iter_decoded(path, metadata=metadata))
+    try:
+        messages = list(iter_decoded(path, metadata=metadata))  # all read before anything is written
+    except InputError as exc:
+        raise InputError(exc.source, f"{exc.message}; nothing exported") from None
     if RUN_METADATA in metadata:
         return export_track_csvs(path, messages, metadata, out_dir)
     if PARK_METADATA in metadata:
