@@ -13,13 +13,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "Print each topic of an MCAP log (as skygraph track and park write DIR/run.mcap) with its message "
         "count, schema and log-time range, read from the file's summary (or by scanning a file without one, "
         "e.g. from a killed run). --export writes the run's CSV outputs again from the log alone, equal to "
-        "the files the run wrote: camera.csv, <target>.csv and <target>.tum of track, spots.csv, vehicle.csv "
-        "and distances.csv of park."
+        "the files the run wrote: camera.csv, <target>.csv and <target>.tum of track (with its QC files, "
+        "<target>_passes.csv, <target>_speed.csv and qc.json, computed again from them and the site.yaml the log "
+        "carries), spots.csv, vehicle.csv and distances.csv of park. A damaged log (a CRC that does not match, "
+        "a record that does not decode) is an error, and nothing is exported from it."
     )
     parser.add_argument("log", metavar="run.mcap", type=Path, help="the MCAP log")
     parser.add_argument("--export", metavar="DIR", type=Path,
-                        help="write the run's CSV outputs (track: camera.csv, <target>.csv, <target>.tum; park: "
-                             "spots.csv, vehicle.csv, distances.csv) into DIR (created if missing)")
+                        help="write the run's CSV outputs (track: camera.csv, <target>.csv, <target>.tum and the QC "
+                             "files; park: spots.csv, vehicle.csv, distances.csv) into DIR (created if missing)")
 
 
 def run(args: argparse.Namespace) -> int:

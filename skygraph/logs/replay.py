@@ -35,7 +35,7 @@ from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
-from skygraph.errors import InputError, warn
+from skygraph.errors import InputError, OutputError, warn
 from skygraph.logs.track import (
     RUN_METADATA,
     TOPIC_CAMERA_POSE,
@@ -185,6 +185,7 @@ class _Scan:
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: list[str] = field(default_factory=list)
+    attachment_data: dict[str, bytes] = field(default_factory=dict)
     truncated: bool = False
     bytes_read: int = 0
 
@@ -210,6 +211,7 @@ def _scan(stream: IO[bytes], scan: _Scan) -> Iterator[tuple[Channel, Message]]:
             scan.metadata[record.name] = dict(record.metadata)
         elif isinstance(record, Attachment):
             scan.attachments.append(record.name)
+            scan.attachment_data[record.name] = bytes(record.data)
         elif isinstance(record, Message) and record.channel_id in scan.channels:
             yield scan.channels[record.channel_id], record
 
@@ -311,24 +313,29 @@ class DecodedMessage:
 
 
 def iter_decoded(path: str | Path, topics: list[str] | None = None,
-                 metadata: dict[str, dict[str, str]] | None = None) -> Iterator[DecodedMessage]:
+                 metadata: dict[str, dict[str, str]] | None = None,
+                 attachments: dict[str, bytes] | None = None) -> Iterator[DecodedMessage]:
     """Every message (of `topics`, when given) decoded with the schema stored in the file, in
-    log-time order. `metadata`, when given, receives the file's metadata records."""
+    log-time order. `metadata`, when given, receives the file's metadata records;
+    `attachments`, when given, the attached files (name -> contents)."""
     path = Path(path)
     with _open(path) as stream:
         reader = _indexed_reader(path, stream)
         if reader is not None:
-            yield from _decoded_from_summary(path, reader, topics, metadata)
+            yield from _decoded_from_summary(path, reader, topics, metadata, attachments)
             return
-        yield from _decoded_from_scan(path, stream, topics, metadata)
+        yield from _decoded_from_scan(path, stream, topics, metadata, attachments)
 
 
-def _decoded_from_summary(path: Path, reader: SeekingReader, topics, metadata) -> Iterator[DecodedMessage]:
+def _decoded_from_summary(path: Path, reader: SeekingReader, topics, metadata,
+                          attachments=None) -> Iterator[DecodedMessage]:
     """The messages through the summary's indexes; InputError where a record is damaged."""
     count = 0
     try:
         if metadata is not None:
             metadata.update({m.name: dict(m.metadata) for m in reader.iter_metadata()})
+        if attachments is not None:
+            attachments.update({a.name: bytes(a.data) for a in reader.iter_attachments()})
         for schema, channel, message, decoded in reader.iter_decoded_messages(topics, log_time_order=True):
             count += 1
             yield DecodedMessage(channel.topic, schema.name if schema else "", message.log_time,
@@ -337,7 +344,8 @@ def _decoded_from_summary(path: Path, reader: SeekingReader, topics, metadata) -
         raise InputError(path, f"damaged MCAP after {count} readable messages ({_reason(exc)})") from None
 
 
-def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata) -> Iterator[DecodedMessage]:
+def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata,
+                       attachments=None) -> Iterator[DecodedMessage]:
     scan = _Scan()
     factories = decoder_factories()
     decoders: dict[int, Callable[[bytes], Any]] = {}
@@ -357,6 +365,8 @@ def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata) -> Itera
         _warn_truncated(path, scan, len(decoded))
     if metadata is not None:
         metadata.update(scan.metadata)
+    if attachments is not None:
+        attachments.update(scan.attachment_data)
     decoded.sort(key=lambda m: m.log_time_ns)
     yield from decoded
 
@@ -367,15 +377,48 @@ def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata) -> Itera
 
 def export_csvs(path: str | Path, out_dir: str | Path) -> list[Path]:
     """The CSV outputs of the run that wrote the log, as it wrote them: those of
-    `skygraph track` (export_track_csvs) or of `skygraph park` (export_park_csvs)."""
-    path = Path(path)
-    metadata: dict[str, dict[str, str]] = {}
+    `skygraph track` (export_track_csvs, and its QC files: export_track_qc) or of
+    `skygraph park` (export_park_csvs). An OSError while writing (a full disk, a
+    read-only folder) is an OutputError naming what was written before it
+    (`partial` when anything was)."""
+    out = Path(out_dir)
+    before = _file_identities(out)
     try:
-        messages = list(iter_decoded(path, metadata=metadata))  # all read before anything is written
+        return _export(Path(path), out)
+    except OSError as exc:
+        changed = sorted(name for name, identity in _file_identities(out).items() if before.get(name) != identity)
+        note = f"wrote {', '.join(changed)} before it" if changed else "nothing written"
+        raise OutputError.from_os_error(exc, partial=bool(changed), path=out, note=note) from None
+
+
+def _file_identities(directory: Path) -> dict[str, tuple[int, int, int]]:
+    """name -> (inode, size, mtime ns) of the files in `directory` ({} when it is none):
+    every file written is moved into place under a new inode, so it shows as changed."""
+    try:
+        entries = list(directory.iterdir())
+    except OSError:
+        return {}
+    identities = {}
+    for entry in entries:
+        try:
+            st = entry.stat()
+        except OSError:
+            continue
+        identities[entry.name] = (st.st_ino, st.st_size, st.st_mtime_ns)
+    return identities
+
+
+def _export(path: Path, out_dir: Path) -> list[Path]:
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    try:
+        # Everything is read before the first file is written: a damaged log leaves no files.
+        messages = list(iter_decoded(path, metadata=metadata, attachments=attachments))
     except InputError as exc:
         raise InputError(exc.source, f"{exc.message}; nothing exported") from None
     if RUN_METADATA in metadata:
-        return export_track_csvs(path, messages, metadata, out_dir)
+        written = export_track_csvs(path, messages, metadata, out_dir)
+        return written + export_track_qc(path, attachments, out_dir)
     if PARK_METADATA in metadata:
         return export_park_csvs(path, messages, out_dir)
     raise InputError(path, f"not a skygraph track or park log (no {RUN_METADATA!r} or {PARK_METADATA!r} "
@@ -430,6 +473,54 @@ def export_track_csvs(path: Path, messages: list[DecodedMessage], metadata: dict
         write_csv(out / "features.csv", FEATURE_COLUMNS, features)
         written.append(out / "features.csv")
     return written
+
+
+def export_track_qc(path: Path, attachments: dict[str, bytes], out_dir: str | Path) -> list[Path]:
+    """The run's QC files (<target>_passes.csv, <target>_speed.csv, qc.json) from the
+    <target>.csv files export_track_csvs wrote in `out_dir`, by the run's own
+    skygraph.paving.qc.write_qc with its default options, for the targets of the
+    site.yaml the log carries (their kind and working_width): the run's files again.
+    [] with a warning for a log without site.yaml attached."""
+    from skygraph.paving.qc import QC_FILE, passes_file, speed_file, write_qc
+
+    site_yaml = attachments.get("site.yaml")
+    if site_yaml is None:
+        warn(f"{path}: no site.yaml attached (the targets' kind and working width): no QC files written")
+        return []
+    out = Path(out_dir)
+    written = []
+    for result in write_qc(out, _qc_site(path, site_yaml)):
+        name = result.target.name
+        written += ([out / passes_file(name)] if result.pass_map is not None else []) + (
+            [out / speed_file(name)] if result.speed is not None else [])
+    return written + [out / QC_FILE]
+
+
+def _qc_site(path: Path, site_yaml: bytes):
+    """The Site QC reads (its targets: name, kind, working width) from the attached
+    site.yaml, each target checked as site.yaml's own loader checks it; the feature
+    markers and the dictionary, which QC does not use, are not read."""
+    import yaml
+
+    from skygraph.config.files import validate_file
+    from skygraph.config.site import TargetFile
+    from skygraph.frontend.types import Site, Target
+
+    source = Path(f"{path}:site.yaml")
+    try:
+        data = yaml.safe_load(site_yaml.decode("utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise InputError(source, f"attached site.yaml unreadable ({_reason(exc)})") from None
+    entries = data.get("targets") if isinstance(data, dict) else None
+    size = data.get("marker_size") if isinstance(data, dict) else None
+    if not isinstance(entries, list) or not isinstance(size, (int, float)) or not size > 0:
+        raise InputError(source, "attached site.yaml: expected a mapping with marker_size and a list of targets")
+    targets = []
+    for i, entry in enumerate(entries):
+        t = validate_file(TargetFile, entry, source)
+        targets.append(Target(t.name, t.marker_id, t.marker_height, float(t.marker_size or size), t.kind,
+                              t.working_width))
+    return Site(str(data.get("dictionary")), float(size), (), tuple(targets))
 
 
 def _feature_rows(messages: list[DecodedMessage]) -> list[tuple]:
