@@ -28,8 +28,8 @@ def add_log_options(container, start_time: bool = True) -> None:
     if start_time:
         container.add_argument("--log-start-time", metavar="TIME",
                                help="absolute time of the first video frame, as ns since the Unix epoch or ISO 8601 "
-                                    "with a time zone (2024-05-01T10:00:00Z); default: log times count from the "
-                                    "first frame")
+                                    "with a time zone (2024-05-01T10:00:00Z), before 2262-04-11 (MCAP's log times are "
+                                    "64-bit ns); default: log times count from the first frame")
 
 
 def log_start_time_ns(args: argparse.Namespace) -> int | None:

@@ -90,6 +90,11 @@ class LogSettings:
             raise ValueError(f"JPEG quality: expected 1-100, got {self.jpeg_quality}")
         if self.base_time_ns < 0:
             raise ValueError(f"base time: expected >= 0 ns, got {self.base_time_ns}")
+        # MCAP log times are uint64 ns: below 2**63 (2262-04-11) base time plus any run's
+        # length fits, in int64 ns tools (numpy, pandas) too.
+        if self.base_time_ns >= 2**63:
+            raise ValueError(f"base time: expected a time before 2262-04-11T23:47:16Z ({2**63 - 1} ns since the "
+                             f"Unix epoch; MCAP log times are 64-bit ns), got {self.base_time_ns}")
         if self.trajectory_max_poses < 2:
             raise ValueError(f"trajectory poses: expected at least 2, got {self.trajectory_max_poses}")
 
@@ -549,7 +554,8 @@ def log_settings_from_options(image_rate_hz: float, image_width_px: int, base_ti
     try:
         return LogSettings(image_rate_hz=image_rate_hz, image_width_px=image_width_px, base_time_ns=base_time_ns)
     except ValueError as exc:
-        option = "--log-image-rate" if "rate" in str(exc) else "--log-image-width"
+        option = ("--log-image-rate" if "rate" in str(exc) else
+                  "--log-start-time" if "base time" in str(exc) else "--log-image-width")
         raise InputError(option, str(exc)) from None
 
 
