@@ -390,8 +390,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="compare_parking's scratch, read-only (default results/_scratch/compare_parking)")
     parser.add_argument("--scratch", type=Path, default=ROOT / "results" / "_scratch" / "reproduce_parking")
     parser.add_argument("--controller", type=Path, default=ROOT / "results" / "controller_steps.json")
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "reproduce_parking.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "reproduce_parking.json",
+                        help="the JSON file to write, PNGs beside it; an existing directory gets "
+                             "reproduce_parking.json in it (default results/reproduce_parking.json)")
     args = parser.parse_args(argv)
+    if args.out.is_dir():  # e.g. what `mktemp -d` gives: the files go into it
+        args.out = args.out / "reproduce_parking.json"
     if args.quick:
         args.law_width = args.law_width or 960
         args.law_heights = args.law_heights or [10.0, 14.0, 18.0]
