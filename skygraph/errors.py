@@ -248,5 +248,52 @@ class sigterm_as_interrupt:
             signal.signal(signal.SIGTERM, self._previous)
 
 
+class interrupt_signals:
+    """What the CLI runs every command in. Within it SIGINT and SIGTERM both raise
+    KeyboardInterrupt (a signal the parent set to be ignored stays ignored), and each
+    one received is remembered (`received`), also where Python cannot raise the
+    exception: a KeyboardInterrupt in an import lock's weakref callback or a __del__ is
+    swallowed by Python, and here kept off stderr (no "Exception ignored" traceback)
+    for the caller to act on. Outside the main thread it does nothing."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self._start = len(_signals_received)
+        self._previous: dict = {}
+        self._hook = None
+        if threading.current_thread() is threading.main_thread():
+            for number in (signal.SIGINT, signal.SIGTERM):
+                if signal.getsignal(number) is not signal.SIG_IGN:
+                    self._previous[number] = signal.signal(number, _raise_interrupt)
+            self._hook = sys.unraisablehook
+            sys.unraisablehook = self._unraisable
+        return self
+
+    def _unraisable(self, unraisable) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            return  # the signal handler has remembered it
+        self._hook(unraisable)
+
+    @property
+    def received(self) -> bool:
+        """A SIGINT or SIGTERM came since entering."""
+        return len(_signals_received) > self._start
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for number, previous in self._previous.items():
+            signal.signal(number, previous)
+        if self._hook is not None:
+            sys.unraisablehook = self._hook
+
+
+#: The signals _raise_interrupt has turned into KeyboardInterrupt, in order.
+_signals_received: list[int] = []
+
+
 def _raise_interrupt(signum, frame):
+    _signals_received.append(signum)
     raise KeyboardInterrupt

@@ -138,9 +138,9 @@ def test_replay_prints_count_schema_and_time_range_per_topic(tracked, capsys):
 @pytest.mark.slow
 def test_replay_export_writes_the_csvs_of_track_again_byte_for_byte(tracked, tmp_path, capsys):
     assert main(["replay", str(tracked / "run.mcap"), "--export", str(tmp_path / "again")]) == 0
-    for name in CSVS:
+    for name in (*CSVS, "roller1_passes.csv", "roller1_speed.csv", "qc.json"):  # the QC files too
         assert (tmp_path / "again" / name).read_bytes() == (tracked / name).read_bytes(), name
-    assert "wrote 3 files" in capsys.readouterr().out
+    assert "wrote 6 files" in capsys.readouterr().out
 
 
 @pytest.mark.slow

@@ -68,6 +68,22 @@ def _error(line: str, status: int) -> int:
     return status
 
 
+def _interrupted() -> int:
+    """The interrupt's line and exit status 130, whatever the interpreter remembers.
+
+    CPython flags a KeyboardInterrupt that ends code run through PyRun_String (as
+    pybind11 runs an extension's initialisation, gtsam's) and at exit kills the
+    process with SIGINT even though it was handled here; an empty string run the
+    same way clears the flag, so the exit status is 130 every time."""
+    import ctypes
+
+    try:
+        ctypes.pythonapi.PyRun_SimpleString(b"")
+    except (AttributeError, OSError):  # not CPython: nothing remembered to clear
+        pass
+    return _error("interrupted", 130)
+
+
 def _output_path(args: argparse.Namespace | None):
     """What the command writes (--out, replay's --export), to name when an OSError names no file."""
     return None if args is None else getattr(args, "out", None) or getattr(args, "export", None)
@@ -81,28 +97,39 @@ def main(argv: list[str] | None = None) -> int:
       output already partly written: exit 1);
     - OSError (a full disk, a read-only or immutable folder, --out under a file, a
       file name too long): `PATH: what went wrong`, exit 2;
-    - Ctrl-C or SIGTERM at any moment, while the command's modules import too (and
-      the ImportError an extension raises when Ctrl-C cuts its initialisation):
-      `interrupted`, exit 130.
+    - Ctrl-C or SIGTERM at any moment from here on, while the command's modules
+      import too (also when an extension's initialisation turns it into an
+      ImportError, or Python swallows it in an import's callback): `interrupted`,
+      exit 130.
 
     Any other exception is a bug and keeps its traceback."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # also one that strikes before skygraph.errors is imported
+        return _interrupted()
+
+
+def _main(argv: list[str] | None) -> int:
     from skygraph.errors import (
-        SkygraphError, interrupted_by_user, os_error_line, printable, show_warnings, sigterm_as_interrupt,
+        SkygraphError, interrupt_signals, interrupted_by_user, os_error_line, printable, show_warnings,
     )
 
     args = None
+    signals = interrupt_signals()
     try:
         # A `kill` (or a scheduler's stop) ends every command as Ctrl-C does: with what it has written.
-        with sigterm_as_interrupt():
+        with signals:
             argv = list(sys.argv[1:] if argv is None else argv)
             command = next((a for a in argv if not a.startswith("-")), None)
             parser = build_parser(command if command in COMMANDS else None)
             args = parser.parse_args(argv)
             module = importlib.import_module(f"skygraph.cli.{args.command}")
+            if signals.received:  # a Ctrl-C Python swallowed while the modules imported
+                raise KeyboardInterrupt
             show_warnings()  # `skygraph: warning: ...` lines on stderr, as the contract has them
             return int(module.run(args) or 0)
     except KeyboardInterrupt:
-        return _error("interrupted", 130)
+        return _interrupted()
     except SkygraphError as exc:
         return _error(exc.one_line(), exc.exit_status)
     except _known_errors() as exc:
@@ -112,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         return _error(os_error_line(exc, _output_path(args)), 2)
     except ImportError as exc:
-        if interrupted_by_user(exc):
-            return _error("interrupted", 130)
+        if interrupted_by_user(exc) or signals.received:
+            return _interrupted()
         raise
 
 
