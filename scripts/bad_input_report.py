@@ -1290,7 +1290,10 @@ def _os_error_cases() -> list[Case]:
         (d / "report_dir").mkdir()
         return [str(fx.tracked), "--site", str(fx.site), "--out", str(d / "report_dir")], str(d / "report_dir")
 
-    add(Case("report_out_is_a_directory", "report", "option", "--out names a directory", report_out_dir))
+    # An existing folder as --out is where the user wants the file: the report goes in it.
+    add(Case("report_out_is_a_directory", "report", "option", "--out names a directory", report_out_dir, "ok",
+             check=lambda fx, d: [] if (d / "report_dir" / "report.html").is_file() else
+             ["no report.html in the --out folder"]))
 
     def track_dictionary(fx, d):
         dictionary = _write(d / "dict.yml", MALFORMED_DICTIONARY)
@@ -1313,8 +1316,11 @@ def _os_error_cases() -> list[Case]:
         return ["--quick", "--out", str(d / "empty"), "--scratch", str(d / "scratch"), "--reuse-from",
                 str(d / "no_reuse")], str(d / "empty")
 
+    # What `mktemp -d` gives is where the user wants the results: the JSON and its PNGs go in it.
     add(Case("reproduce_parking_out_empty_dir", "reproduce_parking.py", "option",
-             "--out an existing empty folder (what mktemp -d gives)", reproduce_into_empty_dir,
+             "--out an existing empty folder (what mktemp -d gives)", reproduce_into_empty_dir, "ok",
+             check=lambda fx, d: [] if (d / "empty" / "reproduce_parking.json").is_file() else
+             ["no reproduce_parking.json in the --out folder"],
              runner="scripts/reproduce_parking.py", out_options=("--out", "--scratch")))
     add(Case("track_disk_full", "track", "option", "the disk is full (every write under --out: ENOSPC)",
              lambda fx, d: (_track(fx, d), str(d / "out")), exit_codes=(1, 2),
