@@ -108,6 +108,7 @@ def _detect(request: DetectRequest) -> tuple[int, int, int]:
     known_ids = site.known_ids() if site is not None else None
     if request.out is not None and request.out.is_dir():
         raise InputError(request.out, "is a directory (expected a .jsonl file to write)")
+    _refuse_an_input_as_out(request)
 
     from skygraph.frontend.markers import repeated_ids, unique_detections
 
@@ -133,6 +134,19 @@ def _detect(request: DetectRequest) -> tuple[int, int, int]:
         warn(f"{request.site}: ids decoded more than once in a frame were set aside (tracking a site needs unique "
              f"ids; they are in rejected_ids): {listed}")
     return frames, with_markers, markers
+
+
+def _refuse_an_input_as_out(request: DetectRequest) -> None:
+    """InputError when --out is one of the run's own inputs (an image, the video, the
+    site, the detector settings, a dictionary file): writing would destroy it."""
+    if request.out is None or not request.out.is_file():
+        return
+    inputs = [*request.inputs, request.site, request.detector_params,
+              Path(request.dictionary) if request.dictionary else None]
+    for given in inputs:
+        if given is not None and given.is_file() and os.path.samefile(given, request.out):
+            raise InputError(request.out, f"is an input of this run ({given}): writing the JSON lines there "
+                                          "would destroy it; give another --out")
 
 
 def _dictionary(name: str | None, site, site_path: Path | None) -> tuple[str, Path | None]:

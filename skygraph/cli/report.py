@@ -26,7 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ground truth: a skygraph simulate output directory or its truth/")
     parser.add_argument("--compare", metavar="LABEL=DIR", action="append", default=[],
                         help="another track output directory to show beside DIR, under LABEL (repeatable)")
-    parser.add_argument("--out", metavar="FILE.html", type=Path, help="where to write it; an existing directory gets report.html in it (default DIR/report.html)")
+    parser.add_argument("--out", metavar="FILE.html", type=Path, help="where to write it; an existing directory gets report.html in it; an existing file "
+                             "that is not .html is refused, not overwritten (default DIR/report.html)")
 
 
 def _compare(values: list[str]) -> dict[str, Path]:

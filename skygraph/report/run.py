@@ -81,8 +81,19 @@ def site_path(request: ReportRequest) -> Path:
     return Path(named)
 
 
+def refuse_overwriting_a_non_report(request: ReportRequest) -> None:
+    """InputError when the file --out names exists and is not an HTML page: it may be one
+    the report reads (summary.json, a CSV, site.yaml) or any other file of the user's."""
+    out = request.out_file
+    if out is not None and out.is_file() and out.suffix.lower() not in (".html", ".htm"):
+        raise InputError(out, "exists and is not an HTML report (an input of the report, or another file): "
+                              "refusing to overwrite it; give an .html file or a directory for --out")
+
+
 def run_report(request: ReportRequest) -> ReportOutcome:
-    """Write the report of a park or a track output directory (see the module docstring)."""
+    """Write the report of a park or a track output directory (see the module docstring);
+    never over an existing file that is not an HTML page (refuse_overwriting_a_non_report)."""
+    refuse_overwriting_a_non_report(request)
     if is_park_directory(request.directory):
         from skygraph.report.park import write_park_report
 
