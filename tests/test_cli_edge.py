@@ -228,6 +228,31 @@ def test_an_import_error_an_interrupt_caused_is_the_interrupt_line(monkeypatch, 
     assert last_error_line(capsys) == "skygraph: error: interrupted"
 
 
+def test_a_ctrl_c_python_swallows_while_the_modules_import_still_stops_the_run(monkeypatch, capsys):
+    real = importlib.import_module
+    park = real("skygraph.cli.park")
+
+    class Swallowing:
+        def __del__(self):
+            # The handler's KeyboardInterrupt is raised here, in __del__, where Python
+            # only reports it ("Exception ignored"), as in an import lock's callback.
+            signal.raise_signal(signal.SIGINT)
+
+    def import_module(name, *args, **kwargs):
+        if name == "skygraph.cli.park":
+            Swallowing()  # dropped at once
+        return real(name, *args, **kwargs)
+
+    ran = []
+    monkeypatch.setattr(importlib, "import_module", import_module)
+    monkeypatch.setattr(park, "run", lambda args: ran.append(args) or 0)
+    argv = ["park", "v.mp4", "--camera", "c.yaml", "--vehicle", "v.yaml", "--out", "o"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "Exception ignored" not in err and err.strip().splitlines()[-1] == "skygraph: error: interrupted", err
+    assert not ran
+
+
 def test_an_import_error_of_its_own_keeps_its_traceback(monkeypatch):
     real = importlib.import_module
 

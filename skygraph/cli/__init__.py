@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     from skygraph.errors import (
-        SkygraphError, interrupt_signals, interrupted_by_user, os_error_line, printable, show_warnings,
+        SkygraphError, interrupt_signals, interrupted_by_user, os_error_line, show_warnings,
     )
 
     args = None
@@ -132,8 +132,8 @@ def _main(argv: list[str] | None) -> int:
         return _interrupted()
     except SkygraphError as exc:
         return _error(exc.one_line(), exc.exit_status)
-    except _known_errors() as exc:
-        return _error(printable(" ".join(str(exc).split())), 2)
+    except _known_errors() as exc:  # DataFileError: the same line as a SkygraphError's
+        return _error(SkygraphError(exc.source, exc.message).one_line(), 2)
     except BrokenPipeError:
         return 0
     except OSError as exc:
