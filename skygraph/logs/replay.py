@@ -193,7 +193,8 @@ class _Scan:
 def _scan(stream: IO[bytes], scan: _Scan) -> Iterator[tuple[Channel, Message]]:
     """Messages in file order; fills `scan` as it goes and stops quietly where the file breaks."""
     stream.seek(0)
-    records = StreamReader(stream, skip_magic=False).records
+    # A chunk whose CRC does not match ends the scan as a cut does: nothing damaged is decoded.
+    records = StreamReader(stream, skip_magic=False, validate_crcs=True).records
     while True:
         try:
             record = next(records)
@@ -359,8 +360,13 @@ def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata,
             if decoder is None:
                 raise InputError(path, f"{channel.topic}: no decoder for message encoding {channel.message_encoding!r}")
             decoders[channel.id] = decoder
+        try:
+            message_decoded = decoders[channel.id](message.data)
+        except _DAMAGE_ERRORS as exc:
+            raise InputError(path, f"damaged MCAP: a {channel.topic} message does not decode "
+                                   f"({_reason(exc)})") from None
         decoded.append(DecodedMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                      message.publish_time, decoders[channel.id](message.data)))
+                                      message.publish_time, message_decoded))
     if scan.truncated:
         _warn_truncated(path, scan, len(decoded))
     if metadata is not None:
