@@ -1,5 +1,7 @@
 """Comparing a `track` or `park` output directory with the ground truth of `simulate`.
 
+Only the files of the estimate's last run count: those its manifest.json lists
+(a rerun's leftovers never score as current); a partial run is warned of.
 Paving: reads every target CSV present in both directories, and camera.csv,
 through `skygraph.outputs`; computes `skygraph.estimation.metrics`. Parking (a truth
 directory with vehicle.csv and spots.csv): reads spots.csv, distances.csv,
@@ -27,6 +29,7 @@ from skygraph.estimation.parking.metrics import (
 )
 from skygraph.errors import InputError, warn
 from skygraph.outputs import Table, read_camera_csv, read_csv, read_target_csv
+from skygraph.rundir import MANIFEST, listed_files, read_manifest
 
 CAMERA_FILE = "camera.csv"
 FEATURES_FILE = "features.csv"
@@ -104,7 +107,23 @@ def resolve_truth_dir(path: str | Path) -> Path:
 
 
 def _target_files(directory: Path) -> dict[str, Path]:
-    return {p.stem: p for p in sorted(directory.glob("*.csv")) if p.name not in (CAMERA_FILE, FEATURES_FILE)}
+    return {p.stem: p for p in sorted(directory.glob("*.csv"))
+            if p.name not in (CAMERA_FILE, FEATURES_FILE) and _is_current(directory, p.name)}
+
+
+def _is_current(directory: Path, name: str) -> bool:
+    """Whether DIR/name is the output of DIR's last run: listed in its manifest.json (a
+    folder without a manifest, an older skygraph's or a truth folder, counts whole)."""
+    listed = listed_files(directory)
+    return (directory / name).is_file() and (listed is None or name in listed)
+
+
+def _warn_if_partial(directory: Path) -> None:
+    manifest = read_manifest(directory)
+    if manifest is not None and manifest.get("state") != "complete":
+        why = manifest.get("reason") or "the run had not ended (still running, or killed)"
+        warn(f"{directory}: a partial run ({MANIFEST} says {manifest.get('state')}: {why}); the scores are of the "
+             f"frames it holds")
 
 
 def evaluate_features(features_csv: Path, true_site_yaml: Path) -> FeatureMetrics:
@@ -156,6 +175,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
     if not estimate_dir.is_dir():
         raise InputError(estimate_dir, "no such directory" if not estimate_dir.exists() else "not a directory")
     truth_root = resolve_truth_dir(truth_dir)
+    _warn_if_partial(estimate_dir)
     if is_parking_truth(truth_root):
         return evaluate_parking_dirs(estimate_dir, truth_root, corner_tolerance_m)
 
@@ -163,7 +183,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
     common = [name for name in estimates if name in truths]
     for name in sorted(set(truths) - set(estimates)):
         warn(f"{truth_root / (name + '.csv')}: no estimate {name}.csv in {estimate_dir}; target not evaluated")
-    has_camera = (estimate_dir / CAMERA_FILE).is_file() and (truth_root / CAMERA_FILE).is_file()
+    has_camera = _is_current(estimate_dir, CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file()
     if not common and not has_camera:
         raise InputError(
             estimate_dir,
@@ -200,7 +220,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
         except ValueError as exc:
             raise InputError(f"{estimate_dir / CAMERA_FILE} vs {truth_root / CAMERA_FILE}", str(exc)) from None
     features = None
-    if (estimate_dir / FEATURES_FILE).is_file() and (truth_root / TRUE_SITE_FILE).is_file():
+    if _is_current(estimate_dir, FEATURES_FILE) and (truth_root / TRUE_SITE_FILE).is_file():
         features = evaluate_features(estimate_dir / FEATURES_FILE, truth_root / TRUE_SITE_FILE)
     return Evaluation(estimate_dir, truth_root, targets, camera, features)
 
@@ -340,7 +360,7 @@ def _read_visibility(path: Path) -> VisibilityTable:
 def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
                           corner_tolerance_m: float = DEFAULT_TOLERANCE_M) -> ParkingEvaluation:
     """A `park` output directory against a parking truth directory."""
-    missing = [name for name in PARKING_ESTIMATE_FILES if not (estimate_dir / name).is_file()]
+    missing = [name for name in PARKING_ESTIMATE_FILES if not _is_current(estimate_dir, name)]
     if missing:
         raise InputError(estimate_dir, f"{truth_root} is a parking truth, but the estimate has no "
                          f"{' or '.join(missing)} (expected the output directory of skygraph park)")
@@ -351,7 +371,7 @@ def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
         visibility = _read_visibility(truth_root / VISIBILITY_FILE)
     else:
         warn(f"{truth_root / VISIBILITY_FILE}: missing; recall counts every truth corner as visible in every frame")
-    estimate_vehicle = _read_vehicle(estimate_dir / "vehicle.csv") if (estimate_dir / "vehicle.csv").is_file() else None
+    estimate_vehicle = _read_vehicle(estimate_dir / "vehicle.csv") if _is_current(estimate_dir, "vehicle.csv") else None
     metrics = evaluate_parking(
         _read_spots(estimate_dir / "spots.csv"), _read_distances(estimate_dir / "distances.csv"),
         _read_spots(truth_root / "spots.csv"), _read_vehicle(truth_root / "vehicle.csv"),
@@ -361,7 +381,7 @@ def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
         warn(f"{estimate_dir / 'distances.csv'}: no distance row matched a truth corner and frame "
              f"({metrics.rows_unmatched} rows); no distance figures")
     camera = None
-    if (estimate_dir / CAMERA_FILE).is_file() and (truth_root / CAMERA_FILE).is_file():
+    if _is_current(estimate_dir, CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file():
         est_t, est_frames, est_pose = read_camera_csv(estimate_dir / CAMERA_FILE)
         truth_t, truth_frames, truth_pose = read_camera_csv(truth_root / CAMERA_FILE)
         try:

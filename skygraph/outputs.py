@@ -2,7 +2,12 @@
 
 Estimates (`track`) and ground truth (`simulate`) share these, so the two can
 never disagree on a column. Every file is written to a temporary name and moved
-into place, so an interrupted run never leaves half a file under the real name.
+into place, so an interrupted run never leaves half a file under the real name;
+`GrowingCsv` is the exception, a file appended row by row while a run goes.
+
+A CSV or TUM file that holds only part of a run starts with comment lines,
+`# partial: <why>` (`PARTIAL_PREFIX`); `read_csv` skips lines starting with `#`,
+as pandas (`comment="#"`) and evo's TUM reader do.
 """
 
 from __future__ import annotations
@@ -23,14 +28,40 @@ from skygraph.errors import InputError
 CAMERA_COLUMNS = ("t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw")
 TARGET_COLUMNS = ("t", "frame", "x", "y", "z", "std_x", "std_y", "std_z")
 TRUTH_TARGET_COLUMNS = ("t", "frame", "x", "y", "z")
+PARTIAL_PREFIX = "# partial: "
+"""The first line of a CSV or TUM file that holds only part of a run."""
+
+
+def temporary_name(path: str | Path) -> Path:
+    """The hidden name a file is written under before it is moved over `path`."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp{os.getpid()}")
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    tmp = temporary_name(path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a Ctrl-C leaves no half-written file behind
+        raise
+
+
+def partial_lines(note: str) -> str:
+    """`# partial: <note>` lines (one per line of the note)."""
+    return "".join(f"{PARTIAL_PREFIX}{line}\n" for line in note.splitlines() or [""])
+
+
+def mark_partial(path: str | Path, note: str) -> None:
+    """Put `# partial: <note>` in front of a CSV or TUM file (once: a file marked already is
+    left as it is)."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    if not text.startswith(PARTIAL_PREFIX):
+        atomic_write_text(path, partial_lines(note) + text)
 
 
 def write_json(path: str | Path, data: dict) -> None:
@@ -95,7 +126,7 @@ def read_csv(path: str | Path, required: Sequence[str]) -> Table:
     if not path.is_file():
         raise InputError(path, "no such file")
     with path.open(newline="", encoding="utf-8") as handle:
-        reader = csv.reader(handle)
+        reader = csv.reader(line for line in handle if not line.startswith("#"))
         header = next(reader, None)
         if header is None:
             raise InputError(path, f"empty file (expected a header {','.join(required)})")
@@ -173,11 +204,14 @@ def write_tum(path: str | Path, t_s, site_t_target, site_q_xyzw=None) -> None:
     site_t_target = np.asarray(site_t_target, dtype=float).reshape(-1, 3)
     if site_q_xyzw is None:
         site_q_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (len(site_t_target), 1))
-    lines = [
-        " ".join(f"{v:.9f}" if i == 0 else f"{v:.6f}" for i, v in enumerate((float(t), *p, *q)))
-        for t, p, q in zip(t_s, site_t_target, site_q_xyzw)
-    ]
+    lines = [tum_line(t, p, q) for t, p, q in zip(t_s, site_t_target, site_q_xyzw)]
     atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+def tum_line(t_s: float, site_t_target, site_q_xyzw=(0.0, 0.0, 0.0, 1.0)) -> str:
+    """One line of a TUM file: the time to the nanosecond, the rest to the micrometre."""
+    return " ".join(f"{v:.9f}" if i == 0 else f"{v:.6f}" for i, v in enumerate((float(t_s), *site_t_target,
+                                                                                  *site_q_xyzw)))
 
 
 FEATURE_COLUMNS = ("marker_id", "x", "y", "z", "yaw", "std_x", "std_y", "std_z", "survey_x", "survey_y", "survey_z",
@@ -201,78 +235,42 @@ def read_features_csv(path: str | Path) -> Table:
     return read_csv(path, FEATURE_COLUMNS)
 
 
-# --- one run's outputs, replaced as a set ---------------------------------------
+# --- a CSV written while the run goes ---------------------------------------------
 
 
-class StagedOutputs:
-    """A run's output files written into a hidden staging directory inside DIR, then
-    moved into DIR together by `commit`, with SIGINT and SIGTERM held off meanwhile
-    (taken up after it, as a KeyboardInterrupt).
+class GrowingCsv:
+    """A CSV appended a row at a time and flushed to the OS every `flush_rows` rows, so a
+    run killed at any moment leaves the rows written until shortly before. It starts
+    with `# partial: <note>`: a finished run replaces it with the whole file."""
 
-    So DIR always holds one consistent run: the previous one, until the new one is
-    written whole (partial or not, as its summary.json says), never a mix; a run
-    stopped before its commit leaves the previous outputs as they were. Leaving the
-    context without a commit (an error, a second Ctrl-C) removes the staging
-    directory.
-    """
+    def __init__(self, path: str | Path, columns: Sequence[str], note: str, flush_rows: int = 250,
+                 separator: str = ","):
+        self.path = Path(path)
+        self._handle = self.path.open("w", encoding="utf-8", newline="")
+        self._separator = separator
+        self._flush_rows = flush_rows
+        self._pending = 0
+        self._handle.write(partial_lines(note))
+        if columns:
+            self._handle.write(separator.join(columns) + "\n")
+        self._handle.flush()
 
-    def __init__(self, out_dir: str | Path, last: str = "summary.json"):
-        self.out_dir = Path(out_dir)
-        self.last = last
-        """Moved in last: a reader that finds it finds the rest of the same run."""
-        self.directory = self.out_dir / f".staging-{os.getpid()}"
+    def row(self, values: Sequence) -> None:
+        self._handle.write(self._separator.join(_format(v) for v in values) + "\n")
+        self._pending += 1
+        if self._pending >= self._flush_rows:
+            self.flush()
 
-    def __enter__(self) -> "StagedOutputs":
-        import shutil
+    def line(self, text: str) -> None:
+        self._handle.write(text + "\n")
+        self._pending += 1
+        if self._pending >= self._flush_rows:
+            self.flush()
 
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        for old in self.out_dir.glob(".staging-*"):
-            if old.is_dir() and not _pid_alive(old.name.removeprefix(".staging-")):
-                shutil.rmtree(old, ignore_errors=True)  # left by a killed run (SIGKILL)
-        self.directory.mkdir()
-        return self
+    def flush(self) -> None:
+        self._handle.flush()
+        self._pending = 0
 
-    def __exit__(self, *exc) -> None:
-        import shutil
-
-        shutil.rmtree(self.directory, ignore_errors=True)
-
-    def commit(self, replaced: Iterable[str] = ()) -> list[str]:
-        """Move every staged file into DIR, and remove from DIR the files named in
-        `replaced` that this run did not write (the previous run's, which would
-        otherwise sit beside this one's). Returns the names moved in."""
-        import signal
-        import threading
-
-        # The handlers, not the signal mask: another thread (a decoder's) may take a
-        # process-directed signal, and Python runs its handler in the main thread anyway.
-        caught: list[int] = []
-        holding = threading.current_thread() is threading.main_thread()
-        previous = {}
-        if holding:
-            for signum in (signal.SIGINT, signal.SIGTERM):
-                previous[signum] = signal.signal(signum, lambda number, frame: caught.append(number))
-        try:
-            names = sorted(p.name for p in self.directory.iterdir() if p.is_file())
-            ordered = [n for n in names if n != self.last] + [n for n in names if n == self.last]
-            for name in set(replaced) - set(names):
-                (self.out_dir / name).unlink(missing_ok=True)
-            for name in ordered:
-                os.replace(self.directory / name, self.out_dir / name)
-            self.directory.rmdir()
-        finally:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
-        if caught:
-            raise KeyboardInterrupt  # the signal that came meanwhile, now that the set is in
-        return ordered
-
-
-def _pid_alive(text: str) -> bool:
-    try:
-        os.kill(int(text), 0)
-    except (ValueError, ProcessLookupError):
-        return False
-    except PermissionError:
-        return True
-    return True
+    def close(self) -> None:
+        if not self._handle.closed:
+            self._handle.close()

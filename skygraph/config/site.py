@@ -38,6 +38,11 @@ Vector3 = vector(3)
 MarkerSize = Annotated[Number, Field(gt=0, le=MAX_MARKER_SIZE_M)]
 
 
+#: Names a target cannot take: the run's own files are <name>.csv, .json, .html, .mcap.
+RESERVED_TARGET_NAMES = ("camera", "features", "qc", "report", "run", "summary", "manifest")
+#: What a target's file names add to its name (<name>.csv, <name>_passes.csv, <name>_speed.csv).
+TARGET_FILE_SUFFIXES = ("", "_passes", "_speed")
+
 class FeatureMarkerFile(FileModel):
     """A fixed marker lying flat on the ground, surveyed."""
 
@@ -56,7 +61,9 @@ class TargetFile(FileModel):
     """A marker lying flat on top of moving equipment."""
 
     name: Text
-    """The target's name, also its output files' (DIR/<name>.csv): letters, digits, - and _."""
+    """The target's name, also its output files' (DIR/<name>.csv, <name>_passes.csv, ...): letters,
+    digits, - and _; not camera, features, qc, report, run, summary or manifest, and never another
+    target's name plus _passes or _speed (names compared without case, as some file systems do)."""
     marker_id: Integer
     """Marker id in the site's dictionary."""
     marker_height: Annotated[Number, Field(ge=0, le=MAX_MARKER_HEIGHT_M)]
@@ -73,8 +80,8 @@ class TargetFile(FileModel):
     def _plain_name(cls, name: str) -> str:
         if any(c in name for c in '/\\:*?"<>| ') or name.startswith("."):
             raise rule_error(f"expected a plain name usable as a file name (letters, digits, - and _), got {name!r}")
-        if name == "camera":
-            raise rule_error("'camera' is reserved for the camera's own output file")
+        if name.casefold() in RESERVED_TARGET_NAMES:
+            raise rule_error(f"{name!r} is reserved: a run writes its own {name.casefold()}.* file")
         return name
 
 
@@ -145,9 +152,15 @@ class SiteFile(FileModel):
                 raise rule_error(f"marker id {target.marker_id} is used twice (also by {seen[target.marker_id]})",
                                  f"{where}.marker_id")
             seen[target.marker_id] = where
-            if target.name in names:
+            if target.name.casefold() in names:
                 raise rule_error(f"target name {target.name!r} is used twice", f"{where}.name")
-            names.add(target.name)
+            names.add(target.name.casefold())
+        for i, target in enumerate(self.targets):
+            for suffix in TARGET_FILE_SUFFIXES:
+                stem = target.name.casefold().removesuffix(suffix)
+                if suffix and stem != target.name.casefold() and stem in names:
+                    raise rule_error(f"target name {target.name!r}: its {target.name}.csv would be target "
+                                     f"{stem!r}'s {stem}{suffix}.csv; rename one of them", f"targets[{i}].name")
 
     def to_site(self, path: Path) -> Site:
         """The estimation's Site: positions in ENU metres (converted geodetically about the
