@@ -10,9 +10,10 @@ in code report a bad value with the same line.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
-from typing import Mapping
+from typing import Iterator, Mapping
 
 from skygraph.datasets.scene import PinholeCamera
 from skygraph.errors import ConfigError
@@ -51,6 +52,29 @@ def check_out_dir(out: Path) -> None:
     """The output directory may exist, but not as a file."""
     if out.exists() and not out.is_dir():
         raise ConfigError(out, "exists and is not a directory")
+
+
+@contextlib.contextmanager
+def flight_folder(out: Path) -> Iterator[None]:
+    """DIR for a simulated flight: a skygraph.rundir.RunFolder of `simulate` (refused when it
+    holds another command's files, locked, the previous flight's files removed). Every file
+    written under it is listed in DIR/manifest.json when the writing ends; after Ctrl-C or
+    an error, video.mp4 (the frames rendered until then) is listed partial."""
+    from skygraph.rundir import LOCK, MANIFEST, RunFolder
+
+    def list_files(partial: bool) -> None:
+        for path in sorted(p for p in out.rglob("*") if p.is_file()):
+            name = path.relative_to(out).as_posix()
+            if name not in (LOCK, MANIFEST) and not path.name.startswith("."):
+                folder.wrote(name, partial=partial and name == "video.mp4")
+
+    with RunFolder(out, "simulate") as folder:
+        try:
+            yield
+        except BaseException:
+            list_files(partial=True)
+            raise
+        list_files(partial=False)
 
 
 def option_error(exc: ValueError, option_of_field: Mapping[str, str], fallback: str | None = None) -> ConfigError:

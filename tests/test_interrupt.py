@@ -1,244 +1,189 @@
-"""Interrupted runs lose nothing: `skygraph track` and `park` in a subprocess, stopped by
-SIGINT (or SIGTERM) at a random moment of the run (seeded), leave a run.mcap the mcap
-reader reads completely (summary and chunk indexes present), CSVs that read back, and a
-summary.json that says partial; a rerun stopped at any point leaves DIR holding one
-consistent run, never a mix of two."""
+"""Stopped runs lose nothing: `skygraph track`, `park` and `batch` in a subprocess, stopped by
+SIGINT, SIGTERM or SIGKILL at random moments (seeded), leave a folder whose manifest
+lists files that all read back (run.mcap through mcap's own stream reader to its last
+complete record), marked partial when the run was cut short, and exit 130 when it was
+(scripts/kill_test.py runs many more of these and writes results/kill_test.json)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
-import os
 import signal
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from mcap.reader import make_reader
 
-from skygraph.outputs import StagedOutputs, read_camera_csv, read_csv, read_target_csv
-
-SKYGRAPH = [sys.executable, "-m", "skygraph"]
-FRAMES = 30
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cli(*argv: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([*SKYGRAPH, *argv], capture_output=True, text=True, timeout=timeout)
+def _load_script():
+    spec = importlib.util.spec_from_file_location("kill_test", ROOT / "scripts" / "kill_test.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["kill_test"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("interrupt") / "flight"
-    done = _cli("simulate", "paving", "--out", str(out), "--frames", str(FRAMES), "--width", "640",
-                "--altitude", "13", "--seed", "5")
-    assert done.returncode == 0, done.stderr
-    return out
+kill_test = _load_script()
 
 
 @pytest.fixture(scope="module")
-def complete(flight, tmp_path_factory) -> tuple[Path, float]:
-    """A whole pnp run (DIR, its pass-1 seconds)."""
-    out = tmp_path_factory.mktemp("complete") / "run"
-    done = _cli(*_track_argv(flight, out))
-    assert done.returncode == 0, done.stderr
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["partial"] is False and summary["frames_read"] == FRAMES
-    return out, summary["timings"]["pass1"]["wall_s"]
+def flights(tmp_path_factory) -> dict[str, Path]:
+    flights = kill_test.make_flights(tmp_path_factory.mktemp("kill_flights"))
+    kill_test.prepare_batch_flights(flights)
+    return flights
 
 
-def _track_argv(flight: Path, out: Path, *extra: str) -> list[str]:
-    # pnp unless `extra` names another method (the last --method wins).
-    return ["track", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--site",
-            str(flight / "site.yaml"), "--out", str(out), "--no-report", "--method", "pnp", *extra]
+@pytest.fixture(scope="module")
+def durations(flights, tmp_path_factory) -> dict[str, float]:
+    """A whole run's wall time per command on this machine now (the signals' moments scale with it)."""
+    root = tmp_path_factory.mktemp("whole")
+    return {command: kill_test.whole_run_s(command, flights, root / command) for command in ("track", "park")}
 
 
-def _interrupt(argv: list[str], started: callable, delay_s: float, signum=signal.SIGINT, timeout: float = 120):
-    """Run skygraph, wait until `started()` says its work began, then `delay_s`, then signal it."""
-    # The child gets SIGINT's default action whatever this process inherited: a shell starts
-    # background jobs with SIGINT ignored, which Python would pass on and keep ignoring.
-    process = subprocess.Popen([*SKYGRAPH, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def _stopped(command, flights, tmp_path, signum, delay_s) -> dict:
+    result = kill_test.trial(command, flights, tmp_path / f"{command}_{signum}_{delay_s:.3f}", signum, delay_s)
+    assert not result["problems"], result
+    return result
+
+
+@pytest.mark.slow
+def test_track_stopped_at_random_moments_leaves_a_readable_folder_marked_as_far_as_it_got(flights, durations,
+                                                                                          tmp_path, rng):
+    states = []
+    for signum in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        for _ in range(2):
+            states.append(_stopped("track", flights, tmp_path, signum, rng.uniform(0.3, 1.0) * durations["track"])
+                          ["state"])
+    assert any(state in ("partial", "running") for state in states), states  # some signal came mid-run
+
+
+def _slowed_track(argv: list[str], patch: str) -> list[str]:
+    """`python -c` running skygraph with `patch` applied first: a stage made slow on purpose,
+    so a signal is sure to land in it on any machine."""
+    code = ("import sys, time, runpy\n" + patch + f"sys.argv = ['skygraph', *{argv!r}]\n"
+            "runpy.run_module('skygraph', run_name='__main__')\n")
+    return [sys.executable, "-c", code]
+
+
+#: Each frame's per-frame PnP 0.1 s slower: pass 1 of 30 frames takes 3 s.
+SLOW_PASS1 = ("import skygraph.paving.track as track\n"
+              "real_estimate = track.estimate_frame\n"
+              "def slow_estimate(*a, **k):\n"
+              "    time.sleep(0.1)\n"
+              "    return real_estimate(*a, **k)\n"
+              "track.estimate_frame = slow_estimate\n")
+
+#: The smoother's solve 30 s slower, announced on stderr when it starts.
+SLOW_SOLVE = ("import skygraph.paving.track as track\n"
+              "real_solve = track.solve\n"
+              "def slow_solve(*a, **k):\n"
+              "    print('solving', file=sys.stderr, flush=True)\n"
+              "    time.sleep(30)\n"
+              "    return real_solve(*a, **k)\n"
+              "track.solve = slow_solve\n")
+
+
+@pytest.mark.slow
+def test_a_sigkill_during_pass_1_leaves_the_frames_read_in_run_mcap_and_the_csvs(flights, tmp_path):
+    import subprocess
+    import time
+
+    from skygraph.outputs import PARTIAL_PREFIX, read_camera_csv
+
+    out = tmp_path / "killed"
+    process = subprocess.Popen(_slowed_track(kill_test.command_line("track", flights, out), SLOW_PASS1),
+                               stderr=subprocess.DEVNULL)
+    camera_csv = out / "camera.csv"
+    deadline = time.monotonic() + 120
+    # Pass 1 hands its files to the OS about once a second: kill once some rows are there.
+    while time.monotonic() < deadline and not (camera_csv.is_file() and camera_csv.read_text().count("\n") >= 8):
+        time.sleep(0.02)
+    process.kill()
+    process.wait()
+    state, problems, facts = kill_test.check_folder(out)
+    assert state == "running" and not problems, problems
+    _, frames, _ = read_camera_csv(camera_csv)
+    assert camera_csv.read_text().startswith(PARTIAL_PREFIX)
+    assert 5 <= len(frames) < 30 and list(frames) == list(range(len(frames)))
+    assert facts["mcap_frames"] >= len(frames) - 1  # run.mcap's chunk and the CSVs are handed over together
+    assert json.loads((out / "summary.json").read_text())["partial"] is True
+
+
+@pytest.mark.slow
+def test_sigint_during_the_smoother_solve_exits_130_with_pnp_estimates_marked_partial(flights, tmp_path):
+    import subprocess
+    import time
+
+    out = tmp_path / "solve"
+    process = subprocess.Popen(_slowed_track(kill_test.command_line("track", flights, out), SLOW_SOLVE),
+                               stderr=subprocess.PIPE, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    deadline = time.monotonic() + 60
-    while not started() and process.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(delay_s)
-    if process.poll() is None:
-        process.send_signal(signum)
-    stdout, stderr = process.communicate(timeout=timeout)
-    return process.returncode, stdout, stderr
-
-
-def _staging_exists(out: Path):
-    return lambda: out.is_dir() and any(out.glob(".staging-*"))
-
-
-def _read_mcap_completely(path: Path) -> dict[str, int]:
-    """Messages per topic, read through the summary's chunk indexes (the reader needs them whole)."""
-    with path.open("rb") as stream:
-        reader = make_reader(stream)
-        summary = reader.get_summary()
-        assert summary is not None and summary.chunk_indexes, f"{path}: no summary or chunk index"
-        counts: dict[str, int] = {}
-        for _, channel, _ in reader.iter_messages():
-            counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    assert counts == {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
-    return counts
-
-
-def _assert_one_consistent_track_run(out: Path) -> dict:
-    """Every output of DIR reads back and belongs to the run its summary.json describes."""
-    assert not list(out.glob(".staging-*")) and not list(out.glob(".*.tmp*"))
+    lines = []
+    for line in process.stderr:
+        lines.append(line)
+        if line.startswith("solving"):
+            time.sleep(0.3)
+            process.send_signal(signal.SIGINT)
+            break
+    lines += process.stderr.readlines()
+    process.wait(timeout=120)
+    assert process.returncode == 130 and lines[-1].strip() == "skygraph: error: interrupted", "".join(lines)
     summary = json.loads((out / "summary.json").read_text())
-    counts = _read_mcap_completely(out / "run.mcap")
-    assert counts.get("/diagnostics/frame", 0) == summary["frames_read"]
-    t, frames, site_T_cam = read_camera_csv(out / "camera.csv")
-    assert len(frames) == summary["frames_with_camera"] and np.all(np.isfinite(site_T_cam))
-    assert set(frames) <= set(range(summary["frames_read"]))
-    for name, count in summary["frames_with_estimate"].items():
-        assert len(read_target_csv(out / f"{name}.csv")) == count
-        assert len((out / f"{name}.tum").read_text().splitlines()) == count
-    return summary
+    assert summary["partial"] is True and summary["interrupted"] == "solve" and summary["estimates_from"] == "pnp"
+    assert summary["frames_read"] == 30
+    assert (out / "roller1.csv").read_text().startswith("# partial: interrupted during the smoother solve")
+    state, problems, _ = kill_test.check_folder(out)
+    assert state == "partial" and not problems
 
 
 @pytest.mark.slow
-def test_sigint_at_a_random_frame_leaves_a_readable_partial_track_run(flight, complete, tmp_path, rng):
-    _, pass1_s = complete
-    cut = []
-    scale = 1.0  # the machine's load changes how long pass 1 takes: the delay follows what it sees
-    for attempt in range(8):
-        out = tmp_path / f"run{attempt}"
-        code, _, stderr = _interrupt(_track_argv(flight, out), _staging_exists(out),
-                                     scale * rng.uniform(0.2, 0.9) * pass1_s)
-        assert "Traceback" not in stderr, stderr
-        summary = _assert_one_consistent_track_run(out)
-        if summary["partial"]:
-            assert code == 130 and stderr.strip().splitlines()[-1] == "skygraph: error: interrupted", stderr
-            assert summary["frames_read"] < FRAMES
-            cut.append(summary["frames_read"])
-            scale *= 1.5 if summary["frames_read"] == 0 else 1.0
-        else:
-            assert summary["frames_read"] == FRAMES
-            scale *= 0.5  # the run finished first: signal sooner
-        if sum(0 < n < FRAMES for n in cut) >= 2:
-            break
-    # The signal came within pass 1, after its first frames, in at least two attempts.
-    assert sum(0 < n < FRAMES for n in cut) >= 2, cut
+def test_park_stopped_at_random_moments_leaves_a_readable_folder(flights, durations, tmp_path, rng):
+    for signum in (signal.SIGINT, signal.SIGKILL):
+        _stopped("park", flights, tmp_path, signum, rng.uniform(0.4, 1.0) * durations["park"])
 
 
 @pytest.mark.slow
-def test_sigterm_takes_the_same_path_as_ctrl_c(flight, complete, tmp_path):
-    _, pass1_s = complete
-    out = tmp_path / "run"
-    code, _, stderr = _interrupt(_track_argv(flight, out, "--method", "smoother"), _staging_exists(out),
-                                 0.4 * pass1_s, signal.SIGTERM)
-    assert code == 130 and "Traceback" not in stderr, stderr
-    summary = _assert_one_consistent_track_run(out)
-    assert summary["partial"] is True and summary["estimates_from"] == "pnp"  # the smoother gave way
+def test_batch_stopped_leaves_each_flight_readable_and_its_workers_end_with_it(flights, durations, tmp_path):
+    for signum in (signal.SIGINT, signal.SIGKILL):
+        result = _stopped("batch", flights, tmp_path, signum, 1.5 * durations["track"])
+        assert set(result.get("flights", {})) <= {"paving", "paving_copy"}
 
 
-@pytest.mark.slow
-def test_a_rerun_stopped_at_any_point_leaves_one_consistent_run(flight, complete, tmp_path, rng):
-    """Stopped during pass 1, the solve, the log or the moving of the outputs: DIR holds
-    either the previous complete run, byte for byte, or the rerun's whole outputs."""
-    import shutil
+def test_check_folder_finds_a_file_the_manifest_lists_whole_that_says_partial(tmp_path):
+    from skygraph.outputs import write_csv
+    from skygraph.rundir import RunFolder
 
-    source, pass1_s = complete
-    before = {p.name: p.read_bytes() for p in source.iterdir()}
-    kept = replaced = 0
-    for attempt in range(2):
-        out = tmp_path / f"rerun{attempt}"
-        shutil.copytree(source, out)
-        code, _, stderr = _interrupt(_track_argv(flight, out, "--method", "filter"), _staging_exists(out),
-                                     rng.uniform(0.2, 1.3) * pass1_s)
-        assert "Traceback" not in stderr, stderr
-        summary = _assert_one_consistent_track_run(out)
-        now = {p.name: p.read_bytes() for p in out.iterdir()}
-        if now == before:
-            kept += 1
-        else:
-            replaced += 1
-            assert summary["method"] == "filter"  # the rerun's, whole
-    assert kept + replaced == 2
+    with RunFolder(tmp_path, "track") as folder:
+        write_csv(tmp_path / "camera.csv", ("t",), [(0.0,)])
+        (tmp_path / "camera.csv").write_text("# partial: cut\nt\n0.0\n")
+        folder.wrote("camera.csv")
+    state, problems, _ = kill_test.check_folder(tmp_path)
+    assert state == "complete"
+    assert problems == ["camera.csv: partial in a run the manifest calls complete",
+                        "camera.csv: says it is partial, but the manifest lists it whole"]
 
 
-def test_staged_outputs_hold_signals_off_while_they_move_in(tmp_path, monkeypatch):
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "summary.json").write_text('{"old": true}\n')
-    (out / "features.csv").write_text("old\n")
-    moved: list[str] = []
-    real_replace = os.replace
+def test_check_folder_reads_an_mcap_cut_short_to_its_last_complete_record(tmp_path):
+    from mcap.writer import CompressionType, Writer
 
-    def replace_then_signal(src, dst):
-        real_replace(src, dst)
-        moved.append(Path(dst).name)
-        if len(moved) == 1:
-            os.kill(os.getpid(), signal.SIGINT)  # held until the whole set is in
-
-    with StagedOutputs(out) as staged:
-        for name in ("camera.csv", "roller1.csv", "summary.json"):
-            (staged.directory / name).write_text(f"new {name}\n")
-        monkeypatch.setattr(os, "replace", replace_then_signal)
-        with pytest.raises(KeyboardInterrupt):
-            staged.commit(["features.csv", "summary.json", "camera.csv"])
-    assert moved == ["camera.csv", "roller1.csv", "summary.json"]  # summary.json last
-    assert (out / "summary.json").read_text() == "new summary.json\n"
-    assert not (out / "features.csv").exists()  # the previous run's, not rewritten: removed
-    assert sorted(p.name for p in out.iterdir()) == ["camera.csv", "roller1.csv", "summary.json"]
-
-
-def test_staged_outputs_left_without_a_commit_change_nothing(tmp_path):
-    out = tmp_path / "run"
-    out.mkdir()
-    (out / "summary.json").write_text("old\n")
-    with pytest.raises(KeyboardInterrupt):
-        with StagedOutputs(out) as staged:
-            (staged.directory / "summary.json").write_text("new\n")
-            raise KeyboardInterrupt
-    assert [p.name for p in out.iterdir()] == ["summary.json"] and (out / "summary.json").read_text() == "old\n"
-
-
-# --- park ------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def parking(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("interrupt_park") / "flight"
-    done = _cli("simulate", "parking", "--out", str(out), "--frames", "8", "--width", "960")
-    assert done.returncode == 0, done.stderr
-    return out
-
-
-@pytest.mark.slow
-def test_sigint_during_park_leaves_a_readable_partial_run(parking, tmp_path, rng):
-    partial = 0
-    delay_s = 3.0  # follows what it sees: the machine's load changes how long park takes
-    for attempt in range(8):
-        out = tmp_path / f"park{attempt}"
-        argv = ["park", str(parking / "video.mp4"), "--camera", str(parking / "camera.yaml"), "--vehicle",
-                str(parking / "vehicle.yaml"), "--out", str(out)]
-        # Park's pass 1 opens its image spool in DIR first: DIR appearing is the start.
-        code, _, stderr = _interrupt(argv, out.is_dir, delay_s * rng.uniform(0.7, 1.3))
-        assert "Traceback" not in stderr, stderr
-        if not (out / "summary.json").exists():
-            # Stopped before the roof marker was first seen: nothing estimated, nothing written.
-            assert code == 130 and not [p for p in out.iterdir() if not p.name.startswith(".staging-")], stderr
-            delay_s *= 1.5
-            continue
-        summary = json.loads((out / "summary.json").read_text())
-        counts = _read_mcap_completely(out / "run.mcap")
-        vehicle = read_csv(out / "vehicle.csv", ("t", "frame", "x", "y", "yaw"))
-        read_csv(out / "spots.csv", ("spot_id", "corner", "x", "y"))
-        read_csv(out / "distances.csv", ("t", "frame", "spot_id", "corner", "distance", "std"))
-        assert len(vehicle) == summary["frames_with_vehicle"]
-        assert set(vehicle["frame"].astype(int)) <= set(range(summary["frames_read"]))
-        assert counts
-        if summary["partial"]:
-            partial += 1
-            assert code == 130 and stderr.strip().splitlines()[-1] == "skygraph: error: interrupted", stderr
-            assert summary["frames_read"] < 8
-            break
-        delay_s *= 0.5  # it finished first: signal sooner
-    assert partial >= 1
+    path = tmp_path / "run.mcap"
+    chunk_ends = []
+    with path.open("wb") as stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start()
+        channel = writer.register_channel("/diagnostics/frame", "json", writer.register_schema("x", "jsonschema", b"{}"))
+        for frame in range(10):
+            writer.add_message(channel, frame, b"{}", frame)
+            if frame in (3, 7):
+                writer.flush()  # chunks of frames 0-3 and 4-7
+                chunk_ends.append(stream.tell())
+        writer.finish()
+    data = path.read_bytes()
+    path.write_bytes(data[:(chunk_ends[0] + chunk_ends[1]) // 2])  # killed while the second chunk was written
+    assert kill_test.read_mcap(path) == (4, None)
+    path.write_bytes(data[:chunk_ends[1] + 3])  # killed after it
+    assert kill_test.read_mcap(path) == (8, None)
+    path.write_bytes(data)
+    assert kill_test.read_mcap(path) == (10, None)  # a whole file without skygraph's end record

@@ -222,6 +222,12 @@ class RunLog:
         stamp(message.timestamp, t_ns)
         self.write_proto(TOPIC_LOG, message, t_ns)
 
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything written so far to the OS, so a
+        reader of the file (or what a killed process leaves) has it. Each call ends a
+        chunk: call it seconds apart, not per message, or compression suffers."""
+        self._channels.writer.flush()
+
     def finish(self) -> None:
         """Write the summary, indexes and footer and close the file (if this log opened it)."""
         if self._finished:
@@ -536,6 +542,49 @@ class ImageSpool:
         self._index.clear()
 
     def __enter__(self) -> "ImageSpool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LoggedImages:
+    """The JPEGs of a finished run.mcap's image topic, read back in video order: the
+    ImageStore's `jpeg` side for a log written from another (pass 1's log, whose
+    pictures the final log shows again). `frame_times_ns`: frame -> the log time its
+    image was written at. `jpeg` must be asked in increasing frame order."""
+
+    def __init__(self, path: str | Path, frame_times_ns: Mapping[int, int]):
+        from mcap.reader import make_reader
+
+        self._times = dict(frame_times_ns)
+        self._stream = open(path, "rb")
+        self._messages = make_reader(self._stream).iter_messages(topics=[TOPIC_IMAGE])
+        self._ahead = None
+
+    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool:
+        return False  # its pictures are the ones already logged
+
+    def jpeg(self, frame: int) -> bytes | None:
+        t_ns = self._times.get(frame)
+        if t_ns is None:
+            return None
+        while True:
+            message = self._ahead if self._ahead is not None else next(self._messages, (None, None, None))[2]
+            self._ahead = None
+            if message is None or message.log_time > t_ns:
+                self._ahead = message
+                return None
+            if message.log_time == t_ns:
+                return CompressedImage.FromString(message.data).data
+
+    def __len__(self) -> int:
+        return len(self._times)
+
+    def close(self) -> None:
+        self._stream.close()
+
+    def __enter__(self) -> "LoggedImages":
         return self
 
     def __exit__(self, *exc) -> None:

@@ -195,9 +195,12 @@ def car_mask_radius_marker_sizes(vehicle: Vehicle) -> float:
 def park_frames(frames: Iterable[Frame], detector: Detector, camera: CameraModel, vehicle: Vehicle,
                 options: ParkOptions, frame_rate_hz: float, total_frames: int | None = None,
                 images: ImageStore | None = None) -> ParkRun:
-    """Pass 1 (see the module docstring). Ctrl-C stops it: the run so far comes back with partial=True."""
+    """Pass 1 (see the module docstring). An `images` with a `record` method (a
+    skygraph.parking.journal.ParkJournal) gets every FrameRecord as it is made. Ctrl-C
+    stops it: the run so far comes back with partial=True."""
     from tqdm import tqdm
 
+    journal = getattr(images, "record", None)
     state = _PassState(camera, vehicle, options)
     records: list[FrameRecord] = []
     clock = Stopwatch()
@@ -209,6 +212,8 @@ def park_frames(frames: Iterable[Frame], detector: Detector, camera: CameraModel
             logged = images is not None and images.offer(video_frame.frame, video_frame.stamp_ns, video_frame.image)
             record = state.frame(video_frame, detector, logged)
             if record is not None:
+                if journal is not None:
+                    journal(record)
                 records.append(record)
             progress.update(1)
             if len(records) % 25 == 0:
@@ -458,6 +463,8 @@ class ParkSolution:
     fallback_reason: str = ""
     details: dict = field(default_factory=dict)
     corner_covariances: dict = field(default_factory=dict)
+    interrupted: bool = False
+    """True when Ctrl-C or SIGTERM stopped the smoother's solve (the label is then scale)."""
     """(spot id, corner) -> 2x2 covariance of the mapped corner (map x, y; m^2), where the
     method states one (the smoother; run.mcap draws it as an ellipse)."""
 
@@ -474,13 +481,14 @@ def confirmed_spots(run: ParkRun, min_frames: int) -> set[int]:
     return {s for s, n in frames.items() if n >= min_frames}
 
 
-def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "", min_frames: int = 3) -> ParkSolution:
+def scale_solution(run: ParkRun, requested: str = "scale", reason: str = "", min_frames: int = 3,
+                   interrupted: bool = False) -> ParkSolution:
     keep = confirmed_spots(run, min_frames)
     vehicle = tuple((r.frame, r.stamp_ns, *r.vehicle_xy_yaw) for r in run.records if r.vehicle_xy_yaw is not None)
     spots = tuple(row for row in sorted(run.map_spots) if row[0] in keep)
     distances = tuple((r.frame, r.stamp_ns, s, c, d, float("nan"), int(seen))
                       for r in run.records for s, c, d, seen in r.distances if s in keep)
-    return ParkSolution(requested, "scale", vehicle, spots, distances, reason)
+    return ParkSolution(requested, "scale", vehicle, spots, distances, reason, interrupted=interrupted)
 
 
 def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
@@ -488,23 +496,24 @@ def solve_park(run: ParkRun, camera: CameraModel, vehicle: Vehicle,
     """The method's solution of what pass 1 read (see the module docstring)."""
     clock = Stopwatch()
 
-    def scale(reason: str = "") -> tuple[ParkSolution, Timing]:
-        return scale_solution(run, options.method, reason, options.min_frames_seen), clock.read()
+    def scale(reason: str = "", interrupted: bool = False) -> tuple[ParkSolution, Timing]:
+        return scale_solution(run, options.method, reason, options.min_frames_seen, interrupted), clock.read()
 
     if options.method == "scale":
         return scale()
     if run.partial:
         return scale(f"interrupted after {run.frames_read} frames: the smoother is not run on a partial flight; "
                      "these are the scale method's")
-    from skygraph.estimation.parking.smoother import smooth_parking
-    from skygraph.estimation.parking.types import ParkingOptions
-
     keep = confirmed_spots(run, options.min_frames_seen)
     spots = [replace(r.spots, spots=tuple(o for o in r.spots.spots if o.spot_id in keep)) for r in run.records]
     try:
+        # Imported here, inside the try: a Ctrl-C during gtsam's import is one during the solve.
+        from skygraph.estimation.parking.smoother import smooth_parking
+        from skygraph.estimation.parking.types import ParkingOptions
+
         result = smooth_parking(spots, [r.markers for r in run.records], camera, vehicle, ParkingOptions())
     except KeyboardInterrupt:
-        return scale("interrupted during the smoother's solve; these are the scale method's")
+        return scale("interrupted during the smoother's solve; these are the scale method's", interrupted=True)
     if not result.ok:
         return scale(f"smoother {result.status}: {result.reason}; these are the scale method's")
     seen = {(r.frame, o.spot_id, c) for r in run.records for o in r.spots.spots for c in o.corner_index}

@@ -2,19 +2,21 @@
 
 The orchestration of `skygraph park`: check and read the inputs (naming the
 file that is wrong), stream the video once (skygraph.parking.park.park_frames),
-solve (solve_park), then write spots.csv, vehicle.csv, distances.csv, run.mcap
-and summary.json into a staging directory that replaces DIR's previous outputs
-as one set (skygraph.outputs.StagedOutputs), and report.html last.
+solve (solve_park), then write spots.csv, vehicle.csv, distances.csv, run.mcap,
+summary.json and report.html. DIR is a skygraph.rundir.RunFolder (refused when it
+holds an input or another command's files, locked, its manifest kept), and pass 1
+is written into it as it goes (skygraph.parking.journal: run.mcap and the scale
+method's CSVs, marked partial), so a run stopped at any moment, even by SIGKILL,
+leaves the frames it read.
 
-Ctrl-C (or SIGTERM) during the video or the log ends the run with what it has:
-the files are written, summary.json says `partial`, and the outcome's `partial`
-is True. Ctrl-C before the roof marker was ever seen leaves DIR as it was and
-raises KeyboardInterrupt.
+Ctrl-C (or SIGTERM) during the video, the solve or the log ends the run with what
+it has: the files are written, each marked partial, summary.json says `partial`,
+and the outcome's `partial` is True. Ctrl-C before the roof marker was ever seen
+raises KeyboardInterrupt, with DIR's manifest saying partial.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -65,13 +67,18 @@ def read_perimeter_law(path: Path):
 
     if not path.is_file():
         raise InputError("--perimeter-law", f"expected A,B (two numbers) or a JSON file, got {str(path)!r}")
+    from skygraph.config.files import load_json_mapping
+
+    data = load_json_mapping(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
         return PerimeterLaw(float(data["a"]), float(data["b"]), data.get("r2"), str(path))
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-        detail = f"missing {exc}" if isinstance(exc, KeyError) else str(exc).splitlines()[0]
-        raise ConfigError(path, f"expected JSON with numbers a and b (scripts/fit_perimeter_law.py), "
-                                f"{detail}") from None
+    except KeyError as exc:
+        raise ConfigError(path, f"expected JSON with numbers a and b (scripts/fit_perimeter_law.py), missing "
+                                f"{exc}") from None
+    except (ValueError, TypeError):
+        # The values are not quoted: the file may be anyone's.
+        raise ConfigError(path, "expected JSON with numbers a and b (scripts/fit_perimeter_law.py), got a or b "
+                                "that is not a number") from None
 
 
 def perimeter_law_of(request: ParkRequest, camera, vehicle):
@@ -139,73 +146,112 @@ def _checked_park(request: ParkRequest, warnings: list[str]) -> ParkOutcome:
 
 
 def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, warnings: list[str]) -> ParkOutcome:
+    import os
+
     from skygraph.datasets.video import VideoDamage, iter_frames
-    from skygraph.logs.base import ImageSpool
     from skygraph.logs.park import ParkLog, log_park
-    from skygraph.outputs import StagedOutputs
+    from skygraph.outputs import temporary_name
+    from skygraph.parking.journal import ParkJournal
     from skygraph.parking.park import park_frames, solve_park, summary, write_outputs, write_summary
     from skygraph.report.park import write_park_report
+    from skygraph.rundir import RunFolder, held_interrupts
     from skygraph.timing import Stopwatch
 
     sources = {"video": str(request.video), "camera": str(request.camera), "vehicle": str(request.vehicle)}
+    inputs = {"video": request.video, "camera.yaml": request.camera, "vehicle.yaml": request.vehicle,
+              "detector settings (--params)": request.detector_params,
+              "perimeter law (--perimeter-law)": request.perimeter_law if isinstance(request.perimeter_law, Path)
+              else None}
     max_frames = request.max_frames
     total = video.frame_count if max_frames is None else min(max_frames, video.frame_count or max_frames)
-    request.out.mkdir(parents=True, exist_ok=True)
     log_settings = request.log_settings()
-    # The outputs are staged and replace DIR's as one set (as track's): a rerun stopped
-    # anywhere leaves DIR holding one consistent run.
-    with StagedOutputs(request.out) as staged:
-        staging = staged.directory
-        log_interrupted = False
+    run_config = {"options": options_record(options, law), "sources": sources}
+    attachments = {"camera.yaml": request.camera.read_bytes(), "vehicle.yaml": request.vehicle.read_bytes()}
+    # A previous run's metrics.json (skygraph evaluate's) scored files this run replaces.
+    with RunFolder(request.out, "park", inputs, (*PARK_OUTPUTS, "metrics.json")) as folder:
+        write_summary(request.out, {"partial": True, "state": "pass 1: reading the video",
+                                    "reason": "the run had not ended when this was written (still running, or "
+                                              "killed)"})
+        folder.wrote("summary.json", partial=True)
         damage = VideoDamage(request.video)
-        with ImageSpool(camera, log_settings, video.fps, directory=request.out) as spool:
+        journal = ParkJournal(folder, camera, vehicle, log_settings, video.fps, run_config, attachments)
+        run = None
+        try:
             run = park_frames(iter_frames(request.video, stop=max_frames, damage=damage), detector, camera, vehicle,
-                              options, video.fps, total, spool)
-            for line in damage.messages():
-                warn(line)
-            if not run.records:
-                if run.partial:
-                    raise KeyboardInterrupt
-                raise InputError(request.video, f"roof marker {vehicle.marker_id} ({vehicle.dictionary}) not found in "
-                                                f"any of the {run.frames_read} frames read: check vehicle.yaml's "
-                                                "dictionary and marker_id")
-            if run.skipped_before_marker:
-                warn(f"the roof marker first shows in frame {run.records[0].frame}: the {run.skipped_before_marker} "
-                     "frames before it are left out, and the map frame starts there")
-            if spool.failed:
-                warn(f"JPEG encoding failed for {spool.failed} frames: run.mcap has no image of them")
-            no_marker = sum(r.scale is None for r in run.records)
-            if no_marker:
-                warn(f"roof marker not found in {no_marker} frames after the first: the car is not placed in them")
-            solution, solve_time = solve_park(run, camera, vehicle, options)
-            if solution.fallback_reason:
-                warn(f"--method {solution.requested}: {solution.fallback_reason}")
-            write_outputs(staging, solution)
-            log_clock = Stopwatch()
-            run_config = {"options": options_record(options, law), "sources": sources,
-                          **({"fallback": solution.fallback_reason} if solution.fallback_reason else {})}
-            attachments = {"camera.yaml": request.camera.read_bytes(), "vehicle.yaml": request.vehicle.read_bytes()}
-            try:
-                with ParkLog(staging / "run.mcap", camera, vehicle, solution.label, video.fps, log_settings,
-                             run_config, attachments) as log:
-                    log_park(log, run.records, solution, spool, partial=run.partial)
-            except KeyboardInterrupt:
-                log_interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
-            log_time = log_clock.read()
+                              options, video.fps, total, journal)
+        finally:
+            journal.close(interrupted=run is None or run.partial)
+        for line in damage.messages():
+            warn(line)
+        if not run.records:
+            if run.partial:
+                raise KeyboardInterrupt
+            raise InputError(request.video, f"roof marker {vehicle.marker_id} ({vehicle.dictionary}) not found in "
+                                            f"any of the {run.frames_read} frames read: check vehicle.yaml's "
+                                            "dictionary and marker_id")
+        if run.skipped_before_marker:
+            warn(f"the roof marker first shows in frame {run.records[0].frame}: the {run.skipped_before_marker} "
+                 "frames before it are left out, and the map frame starts there")
+        if journal.failed:
+            warn(f"JPEG encoding failed for {journal.failed} frames: run.mcap has no image of them")
+        no_marker = sum(r.scale is None for r in run.records)
+        if no_marker:
+            warn(f"roof marker not found in {no_marker} frames after the first: the car is not placed in them")
+        solution, solve_time = solve_park(run, camera, vehicle, options)
+        if solution.fallback_reason:
+            warn(f"--method {solution.requested}: {solution.fallback_reason}")
+        partial = run.partial or solution.interrupted
+        note = _partial_note(run, solution) if partial else ""
+        with held_interrupts():  # the CSVs of one solution, never some of them
+            write_outputs(request.out, solution)
+            folder.wrote_present(("spots.csv", "vehicle.csv", "distances.csv"), partial, note)
+        log_clock = Stopwatch()
+        if solution.fallback_reason:
+            run_config = {**run_config, "fallback": solution.fallback_reason}
+        final = folder.path("run.mcap")
+        temporary = temporary_name(final)
+        log_interrupted = False
+        try:
+            with journal.logged_images() as images:
+                try:
+                    with ParkLog(temporary, camera, vehicle, solution.label, video.fps, log_settings, run_config,
+                                 attachments) as log:
+                        log_park(log, run.records, solution, images, partial=partial)
+                except KeyboardInterrupt:
+                    log_interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
+            with held_interrupts():
+                os.replace(temporary, final)
+                folder.wrote("run.mcap", partial or log_interrupted)
+        except BaseException:
+            temporary.unlink(missing_ok=True)
+            raise
+        log_time = log_clock.read()
         timings = {"pass1": run.timing, "solve": solve_time, "log": log_time}
         record = summary(run, solution, options, timings, sources, law)
+        if partial:
+            record["partial"] = True
+            record["interrupted"] = "pass 1" if run.partial else "solve"
         if log_interrupted:
             record["log_interrupted"] = True
         if damage.undecodable or damage.missing_at_end:
             record["video_damage"] = {"corrupt_frames_skipped": list(damage.undecodable),
                                       "frames_missing_at_end": damage.missing_at_end,
                                       "frames_claimed": damage.claimed_frames}
-        write_summary(staging, record)
-        moved = staged.commit(PARK_OUTPUTS)
-        report = write_park_report(request.out, vehicle=vehicle)
-    written = tuple(request.out / name for name in moved) + (Path(report),)
-    return ParkOutcome(request, written, record, solution.label, timings, run.partial or log_interrupted,
-                       tuple(warnings), Path(report))
+        with held_interrupts():
+            write_summary(request.out, record)
+            folder.wrote("summary.json", partial or log_interrupted)
+        report = Path(write_park_report(request.out, vehicle=vehicle))
+        folder.wrote(report.name, partial or log_interrupted)
+        folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
+    written = tuple(request.out / name for name in folder.files if name != report.name) + (report,)
+    return ParkOutcome(request, written, record, solution.label, timings, partial or log_interrupted,
+                       tuple(warnings), report)
+
+
+def _partial_note(run, solution) -> str:
+    if run.partial:
+        return f"interrupted after {len(run.records)} frames of the video; {solution.label} estimates of those"
+    return f"interrupted during the {solution.requested} solve: the scale method's estimates of every frame"
 
 
 def options_record(options, law) -> dict:

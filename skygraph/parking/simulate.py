@@ -33,7 +33,9 @@ from skygraph.datasets.video_writer import VideoWriter
 from skygraph.frontend.types import Vehicle
 from skygraph.config import save_camera, vehicle_to_yaml
 from skygraph.outputs import atomic_write_text, write_camera_csv, write_csv, write_json
-from skygraph.simulation import camera_model, check_crf, check_finite, check_frame_width, check_out_dir, option_error
+from skygraph.simulation import (
+    camera_model, check_crf, check_finite, check_frame_width, check_out_dir, flight_folder, option_error,
+)
 
 VEHICLE_TRUTH_COLUMNS = ("t", "frame", "x", "y", "yaw")
 SPOT_COLUMNS = ("spot_id", "corner", "x", "y")
@@ -200,4 +202,5 @@ def run_parking_simulation(request: ParkingSimulationRequest) -> ParkingSimulati
         flight = simulate_parking(request.flight)
     except ValueError as exc:
         raise option_error(exc, OPTION_OF_FIELD, "simulate parking") from None
-    return write_parking(flight, request.out, crf=request.crf)
+    with flight_folder(request.out):
+        return write_parking(flight, request.out, crf=request.crf)

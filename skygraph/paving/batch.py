@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from skygraph.config.flight import load_flight_spec
 from skygraph.errors import InputError, SkygraphError, collect_warnings, route_warnings
 from skygraph.paving.request import LAYOUT_FIELDS, TrackRequest
+from skygraph.rundir import RunFolder
 from skygraph.timing import Stopwatch
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".mts", ".ts")
@@ -221,28 +222,34 @@ def run_batch(request: BatchRequest, on_start: Callable[[int, str], None] | None
     _check_files(request)
     names, jobs, results = _prepare(request)
     client = connect(request.scheduler, request.connect_timeout_s) if request.scheduler else None
-    request.out.mkdir(parents=True, exist_ok=True)
-    workers = request.worker_count()
-    interrupted = False
-    try:
-        if on_start is not None:
-            on_start(len(names), request.scheduler or f"a local pool of {workers}")
-        for result in results.values():
-            if on_result is not None:
-                on_result(result)
-        stream = dask_results(client, jobs) if client else local_results(jobs, workers)
-        for result in stream:
-            results[result.name] = result
-            if on_result is not None:
-                on_result(result)
-            write_record(request, names, results, clock.read().wall_s)  # a long batch shows its state as it goes
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if client is not None:
-            client.close()
-    wall_s = clock.read().wall_s
-    path = write_record(request, names, results, wall_s)
+    # DIR itself holds batch.json; each flight's folder in it is its own track run's.
+    inputs = {f"flight {name}": path for name, path in zip(names, request.flights)}
+    with RunFolder(request.out, "batch", {**inputs, "camera.yaml": request.camera, "site.yaml": request.site},
+                   (RECORD_FILE,)) as folder:
+        workers = request.worker_count()
+        interrupted = False
+        try:
+            if on_start is not None:
+                on_start(len(names), request.scheduler or f"a local pool of {workers}")
+            for result in results.values():
+                if on_result is not None:
+                    on_result(result)
+            stream = dask_results(client, jobs) if client else local_results(jobs, workers)
+            for result in stream:
+                results[result.name] = result
+                if on_result is not None:
+                    on_result(result)
+                write_record(request, names, results, clock.read().wall_s)  # a long batch shows its state as it goes
+                folder.wrote(RECORD_FILE, partial=True)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if client is not None:
+                client.close()
+        wall_s = clock.read().wall_s
+        path = write_record(request, names, results, wall_s)
+        folder.wrote(RECORD_FILE, partial=interrupted)
+        folder.finish(partial=interrupted, reason="interrupted" if interrupted else "")
     return BatchOutcome(tuple(names), results, path, wall_s, interrupted)
 
 
@@ -325,6 +332,8 @@ _active: dict[int, bool] = {}
 
 
 _in_pool_worker = False
+#: The batch's process, as a pool process saw it at its start.
+_pool_parent: int | None = None
 
 
 def _pool_worker_init() -> None:
@@ -335,6 +344,27 @@ def _pool_worker_init() -> None:
 
     _in_pool_worker = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _end_with_parent()
+
+
+def _end_with_parent() -> None:
+    """SIGTERM to this pool process when the batch's process dies, however it dies (a
+    SIGKILL, the OOM killer): the flight in hand then ends as a stopped track run does,
+    with its outputs marked partial, instead of running on unowned. Linux only (prctl);
+    elsewhere nothing."""
+    import ctypes
+    import signal
+
+    global _pool_parent
+    parent = _pool_parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _begin_flight(thread: int) -> None:
@@ -402,6 +432,8 @@ def run_flight(job: FlightJob) -> FlightResult:
         if error is not None:
             print(f"skygraph: error: {error_file + ': ' if error_file else ''}{error}", file=log)
         log.close()
+        if _in_pool_worker and _pool_parent is not None and os.getppid() != _pool_parent:
+            os._exit(1)  # the batch died (its outputs are written): nobody is left to take the result
     return FlightResult(status=status, wall_s=timing.wall_s, cpu_s=timing.cpu_s, cpu_shared=shared,
                         error_file=error_file, error=error, warnings=_first(warnings, log_path), **base)
 

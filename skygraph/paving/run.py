@@ -2,20 +2,29 @@
 
 1. The inputs are read and checked before the video is: camera.yaml, site.yaml,
    the video's size, the detector settings, the GPS logs and the SRT; a problem
-   raises SkygraphError naming its file.
+   raises SkygraphError naming its file. Then DIR is taken (skygraph.rundir.RunFolder:
+   refused if it holds an input or another command's files, locked, the previous
+   run's files removed, manifest.json kept).
 2. Pass 1 (skygraph.paving.track.track_frames) reads the video once, its frames
    decoded and searched ahead in threads (skygraph.paving.frames) unless
-   `full_frame`; then the method solves (solve_run) with the smoother's aids.
-3. The CSVs, TUMs, run.mcap, summary.json and the QC files are written into a
-   staging directory and moved into DIR together (skygraph.outputs.StagedOutputs),
-   so DIR holds one whole run; report.html is written from them afterwards.
+   `full_frame`, and writes what it finds into DIR as it goes
+   (skygraph.paving.journal: run.mcap and the CSVs of the per-frame pnp estimates,
+   marked partial); then the method solves (solve_run) with the smoother's aids.
+3. The method's CSVs and TUMs replace pass 1's (each moved in whole, the set with
+   Ctrl-C held off), then run.mcap (written beside pass 1's, which it reads its
+   pictures from, and moved over it), the QC files, summary.json and report.html.
 
-Ctrl-C (or SIGTERM) during pass 1 or while run.mcap is written ends the run with
-what it read: every file is written, marked partial, and the outcome says so.
+Ctrl-C (or SIGTERM) at any moment leaves what was done: during pass 1 or the
+solve the run goes on to write the estimates it has (the frames read; pnp's when
+the solve was cut), every file marked partial, and the outcome says so; a second
+one, or one while the files are written, stops at once with pass 1's files (or
+the method's already in place) and DIR/manifest.json saying partial. A SIGKILL
+leaves pass 1's files as far as they were flushed.
 """
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,17 +39,20 @@ from skygraph.estimation.metrics import update_rate_hz
 from skygraph.estimation.types import SmootherAids, SmootherOptions
 from skygraph.frontend.markers import DetectorConfig, MarkerDetector
 from skygraph.frontend.roi_detection import RoiDetector
-from skygraph.logs.track import ImageSpool, open_run_log
-from skygraph.outputs import StagedOutputs
+from skygraph.logs.track import open_run_log
+from skygraph.outputs import temporary_name
 from skygraph.paving import track
 from skygraph.paving.aids import (
-    GroundPairing, PairingConfig, homography_config, join_fixes, load_drone_log, load_target_log, log_offset_ns,
+    GroundPairing, PairingConfig, check_log_times, homography_config, join_fixes, load_drone_log, load_target_log,
+    log_offset_ns,
 )
 from skygraph.paving.frames import FramePipeline
+from skygraph.paving.journal import Pass1Journal
 from skygraph.paving.qc import write_qc
 from skygraph.paving.request import TrackRequest
-from skygraph.paving.solve import SolveOptions
-from skygraph.timing import Stopwatch
+from skygraph.paving.solve import SolveOptions, TrackSolution
+from skygraph.rundir import RunFolder, held_interrupts
+from skygraph.timing import Stopwatch, Timing
 
 #: Feature markers narrower than this (pixels, the median side) give corners too noisy
 #: for centimetres: the drone is too high for the markers' size.
@@ -104,11 +116,15 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
     smoother = SmootherOptions(refine_intrinsics=request.refine_intrinsics)
     options = track.TrackOptions(method=request.method, plane_z0=request.plane_z0,
                                  solve=SolveOptions(rts=request.rts, online=request.online, smoother=smoother))
-    gps_logs, drone = _load_aids(request, site)
+    gps_logs, drone = _load_aids(request, site, video)
     pairing = None
     if request.online and (request.gps or request.telemetry):
         warn("--online: GPS and telemetry are not used by the incremental smoother yet; ignored")
         gps_logs, drone = [], None
+    if not site.feature_markers and not gps_logs and drone is None:
+        raise ConfigError(request.site, "no feature_markers, and no GPS log (--gps) or drone telemetry "
+                                        "(--telemetry) for the smoother: nothing can place the camera or a target; "
+                                        "survey some fixed markers into feature_markers")
     if request.method == "smoother" and request.homography != "off":
         pairing = GroundPairing(site, camera, PairingConfig(homography_config(request.homography)))
     sources = {"video": str(request.video), "camera": str(request.camera), "site": str(request.site),
@@ -116,46 +132,31 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
                **({"telemetry": str(request.telemetry)} if request.telemetry else {})}
     total = (video.frame_count if request.max_frames is None
              else min(request.max_frames, video.frame_count or request.max_frames))
-    out = request.out
-    out.mkdir(parents=True, exist_ok=True)
-
-    log_interrupted = False
-    damage = video_io.VideoDamage(request.video)
-    with StagedOutputs(out) as staged, ImageSpool(camera, log_settings, video.fps, directory=out) as spool:
-        staging = staged.directory
-        frames = video_io.iter_frames(request.video, stop=request.max_frames, damage=damage)
-        if not request.full_frame:
-            frames = FramePipeline(frames, detector, site.known_ids())
-        run = track.track_frames(frames, detector, camera, site, options, video.fps, total, spool, pairing,
-                                 progress=progress)
-        for line in damage.messages():
-            warn(line)
-        if spool.failed:
-            warn(f"JPEG encoding failed for {spool.failed} frames: run.mcap has no image of them")
-        aids, aid_record = _join_aids(run, gps_logs, drone, request)
-        try:
-            solution, solve_time = track.solve_run(run, camera, site, options, aids)
-        except ValueError as exc:
-            raise InputError(request.video, str(exc)) from None
-        if solution.fallback_reason:
-            warn(f"--method {solution.requested}: {solution.fallback_reason}")
-        if track.rejected_warning(solution):
-            warn(track.rejected_warning(solution))
-        track.write_outputs(staging, solution, site)
+    inputs = {"video": request.video, "camera.yaml": request.camera, "site.yaml": request.site,
+              "detector settings (--params)": request.detector_params, "telemetry (--telemetry)": request.telemetry,
+              **{f"GPS log of {name} (--gps)": path for name, path in request.gps}}
+    attachments = {"camera.yaml": request.camera, "site.yaml": request.site}
+    run_config = {"options": track.options_record(options), "sources": sources, "requested_method": options.method}
+    # A previous run's metrics.json (skygraph evaluate's) scored files this run replaces.
+    with RunFolder(request.out, "track", inputs, [*track_output_names(site), "metrics.json"]) as folder:
+        track.write_summary(request.out, {"partial": True, "state": "pass 1: reading the video", **_RUNNING})
+        folder.wrote("summary.json", partial=True)
+        solved = _pass1_and_solve(request, camera, site, detector, options, video, total, pairing, folder,
+                                  log_settings, run_config, attachments, gps_logs, drone, progress)
+        run, solution = solved.run, solved.solution
+        partial = run.partial or solution.interrupted
+        note = _partial_note(run, solution) if partial else ""
+        with held_interrupts():  # the CSVs of one solution, never some of them
+            track.write_outputs(request.out, solution, site)
+            folder.wrote_present(_solution_files(site), partial, note)
         log_clock = Stopwatch()
-        run_config = {"options": track.options_record(options), "sources": sources,
-                      "requested_method": options.method,
-                      **({"fallback": solution.fallback_reason} if solution.fallback_reason else {})}
-        try:
-            # The log's context finishes run.mcap (summary, indexes) however the writing ends.
-            with open_run_log(staging / "run.mcap", camera, site, solution.label, video.fps, log_settings,
-                              run_config, {"camera.yaml": request.camera, "site.yaml": request.site}) as log:
-                track.log_run(log, run, solution, spool, progress=progress)
-        except KeyboardInterrupt:
-            log_interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
+        if solution.fallback_reason:
+            run_config = {**run_config, "fallback": solution.fallback_reason}
+        log_interrupted = _write_log(folder, solved, camera, site, video.fps, log_settings, run_config,
+                                     attachments, progress)
         log_time = log_clock.read()
-        timings = {"pass1": run.timing, "solve": solve_time, "log": log_time}
-        record = track.summary(run, solution, site, options, timings, sources, aid_record)
+        timings = {"pass1": run.timing, "solve": solved.solve_time, "log": log_time}
+        record = track.summary(run, solution, site, options, timings, sources, solved.aid_record)
         if hasattr(detector, "counts"):
             record["frontend"] = {"search": "predicted regions", **detector.counts().as_dict()}
         else:
@@ -165,17 +166,118 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
         record["geometry"] = weak_geometry(run, solution, site)
         for line in geometry_warnings(record["geometry"], run.frames_read, site):
             warn(line)
+        damage = solved.damage
         if damage.undecodable or damage.missing_at_end:
             record["video_damage"] = {"corrupt_frames_skipped": list(damage.undecodable),
                                       "frames_missing_at_end": damage.missing_at_end,
                                       "frames_claimed": damage.claimed_frames}
-        track.write_summary(staging, record)
-        write_qc(staging, site)
-        written = [out / name for name in staged.commit(track_output_names(site))]
-    report = _write_report(out, site) if request.report else None
+        with held_interrupts():
+            write_qc(request.out, site)
+            folder.wrote_present(_qc_files(site), partial, note)
+            track.write_summary(request.out, record)
+            folder.wrote("summary.json", partial or log_interrupted)
+        report = None
+        if request.report:
+            report = _write_report(request.out, site)
+            folder.wrote(report.name, partial or log_interrupted)
+        folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
+    written = [request.out / name for name in folder.files if name != "report.html"]
     return TrackOutcome(request, tuple(written + ([report] if report is not None else [])), record,
-                        run.partial or log_interrupted, tuple(warnings), report,
+                        partial or log_interrupted, tuple(warnings), report,
                         _status_line(run, solution, site, timings))
+
+
+#: summary.json's fields while a run goes (what a killed run leaves).
+_RUNNING = {"reason": "the run had not ended when this was written (still running, or killed)"}
+
+
+@dataclass(frozen=True)
+class _Solved:
+    """Pass 1 and the method's solve, as the outputs need them."""
+
+    run: track.TrackRun
+    solution: TrackSolution
+    solve_time: Timing
+    journal: Pass1Journal
+    """Pass 1's files, closed: the final log shows its pictures again."""
+    damage: video_io.VideoDamage
+    aid_record: dict
+    """The aids' record for summary.json (skygraph.paving.run._join_aids)."""
+
+
+def _pass1_and_solve(request, camera, site, detector, options, video, total, pairing, folder, log_settings,
+                     run_config, attachments, gps_logs, drone, progress) -> _Solved:
+    """Pass 1 with its journal in DIR (closed whatever happens), then the method's solve."""
+    damage = video_io.VideoDamage(request.video)
+    journal = Pass1Journal(folder, camera, site, log_settings, video.fps, run_config, attachments)
+    run = None
+    try:
+        frames = video_io.iter_frames(request.video, stop=request.max_frames, damage=damage)
+        if not request.full_frame:
+            frames = FramePipeline(frames, detector, site.known_ids())
+        run = track.track_frames(frames, detector, camera, site, options, video.fps, total, journal, pairing,
+                                 progress=progress)
+    finally:
+        journal.close(interrupted=run is None or run.partial)
+    track.write_summary(request.out, {"partial": True, "state": f"pass 1 done ({run.frames_read} frames read): "
+                                      f"solving with {options.method}", "frames_read": run.frames_read, **_RUNNING})
+    for line in damage.messages():
+        warn(line)
+    if journal.failed:
+        warn(f"JPEG encoding failed for {journal.failed} frames: run.mcap has no image of them")
+    aids, aid_record = _join_aids(run, gps_logs, drone, request)
+    try:
+        solution, solve_time = track.solve_run(run, camera, site, options, aids)
+    except ValueError as exc:
+        raise InputError(request.video, str(exc)) from None
+    if solution.fallback_reason:
+        warn(f"--method {solution.requested}: {solution.fallback_reason}")
+    if track.rejected_warning(solution):
+        warn(track.rejected_warning(solution))
+    return _Solved(run, solution, solve_time, journal, damage, aid_record)
+
+
+def _write_log(folder, solved: _Solved, camera, site, frame_rate_hz, log_settings, run_config, attachments,
+               progress) -> bool:
+    """The method's run.mcap, written beside pass 1's and moved over it when finished; its
+    pictures read back from pass 1's. True when Ctrl-C cut it short (it is kept, and
+    says so)."""
+    final = folder.path("run.mcap")
+    temporary = temporary_name(final)
+    run, solution = solved.run, solved.solution
+    interrupted = False
+    try:
+        with solved.journal.logged_images() as images:
+            try:
+                # The log's context finishes run.mcap (summary, indexes) however the writing ends.
+                with open_run_log(temporary, camera, site, solution.label, frame_rate_hz, log_settings, run_config,
+                                  attachments) as log:
+                    track.log_run(log, run, solution, images, interrupted=solution.interrupted, progress=progress)
+            except KeyboardInterrupt:
+                interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
+        with held_interrupts():
+            os.replace(temporary, final)
+            folder.wrote("run.mcap", run.partial or solution.interrupted or interrupted)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    return interrupted
+
+
+def _partial_note(run, solution) -> str:
+    if run.partial:
+        return (f"interrupted after {run.frames_read} frames of the video"
+                + (f"; {solution.method} estimates" if solution.method == solution.requested else
+                   f"; per-frame pnp estimates (the {solution.requested} is not run on part of a flight)"))
+    return f"interrupted during the {solution.requested} solve: per-frame pnp estimates of all {run.frames_read} frames"
+
+
+def _solution_files(site) -> list[str]:
+    return ["camera.csv", "features.csv", *(f"{t.name}{suffix}" for t in site.targets for suffix in (".csv", ".tum"))]
+
+
+def _qc_files(site) -> list[str]:
+    return ["qc.json", *(f"{t.name}{suffix}" for t in site.targets for suffix in ("_passes.csv", "_speed.csv"))]
 
 
 def weak_geometry(run, solution, site) -> dict:
@@ -222,7 +324,7 @@ def track_output_names(site) -> list[str]:
     return names
 
 
-def _load_aids(request: TrackRequest, site):
+def _load_aids(request: TrackRequest, site, video):
     """The GPS logs and the drone's telemetry, read and checked before the video is:
     ([skygraph.paving.aids.FixLog per target], DroneLog or None); [] and None for a method
     that does not use them (with a warning)."""
@@ -243,8 +345,12 @@ def _load_aids(request: TrackRequest, site):
     drone = (None if request.telemetry is None
              else load_drone_log(request.telemetry, site, request.site, request.srt_utc_offset_h))
     start = _video_start_ns(request, drone)
+    duration_s = video.frame_count / video.fps if video.frame_count and video.fps > 0 else None
     for log in logs:
-        log_offset_ns(log, start)  # a UTC log without a known video start fails before pass 1
+        # A UTC log without a known video start fails here, before pass 1; so does one of another day.
+        check_log_times(log, log_offset_ns(log, start), duration_s)
+    if drone is not None:
+        check_log_times(drone.fixes, 0, duration_s)
     return logs, drone
 
 

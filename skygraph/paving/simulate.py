@@ -39,7 +39,9 @@ from skygraph.datasets.video_writer import VideoWriter
 from skygraph.frontend.types import FeatureMarker, Site, Target
 from skygraph.config import save_camera, site_to_yaml
 from skygraph.outputs import TRUTH_TARGET_COLUMNS, atomic_write_text, write_camera_csv, write_csv, write_json
-from skygraph.simulation import camera_model, check_crf, check_finite, check_frame_width, check_out_dir, option_error
+from skygraph.simulation import (
+    camera_model, check_crf, check_finite, check_frame_width, check_out_dir, flight_folder, option_error,
+)
 
 # ---------------------------------------------------------------------------
 # conversion to the contract's types
@@ -501,4 +503,5 @@ def run_paving_simulation(request: PavingSimulationRequest) -> PavingSimulationO
         flight = simulate_paving(request.flight)
     except ValueError as exc:
         raise option_error(exc, OPTION_OF_FIELD) from None
-    return write_paving(flight, request.out, request.crf, request.logs)
+    with flight_folder(request.out):
+        return write_paving(flight, request.out, request.crf, request.logs)

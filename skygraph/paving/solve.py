@@ -143,6 +143,8 @@ class TrackSolution:
     target_names: tuple[str, ...]
     fallback_reason: str = ""
     """Why `method` is not `requested` ("" when it is)."""
+    interrupted: bool = False
+    """True when Ctrl-C or SIGTERM stopped the requested method's solve (`method` is then pnp)."""
     details: Mapping[str, Any] = field(default_factory=dict)
     """Method-specific facts for summary.json (JSON-serialisable): filter counts per
     target, the smoother's status, reason, iterations and errors."""
@@ -210,21 +212,23 @@ def solve(
 # pnp
 
 
-def pnp_solution(estimates: Sequence[FrameEstimate], site: Site, requested: str = "pnp",
-                 fallback_reason: str = "") -> TrackSolution:
-    """The per-frame estimates as a solution; `requested` and `fallback_reason` say
-    so when they stand in for another method."""
-    frames = tuple(
-        SolvedFrame(
-            e.frame, e.stamp_ns,
-            SolvedCamera(e.camera.site_T_cam) if e.camera.ok else None,
-            tuple(SolvedTarget(t.site_t_target) if t.ok else None for t in e.targets),
-        )
-        for e in estimates
+def pnp_frame(estimate: FrameEstimate) -> SolvedFrame:
+    """One frame's per-frame PnP estimate as the pnp method's answer."""
+    return SolvedFrame(
+        estimate.frame, estimate.stamp_ns,
+        SolvedCamera(estimate.camera.site_T_cam) if estimate.camera.ok else None,
+        tuple(SolvedTarget(t.site_t_target) if t.ok else None for t in estimate.targets),
     )
+
+
+def pnp_solution(estimates: Sequence[FrameEstimate], site: Site, requested: str = "pnp",
+                 fallback_reason: str = "", interrupted: bool = False) -> TrackSolution:
+    """The per-frame estimates as a solution; `requested` and `fallback_reason` say
+    so when they stand in for another method (`interrupted`: because Ctrl-C stopped it)."""
+    frames = tuple(pnp_frame(e) for e in estimates)
     details = {"fallback": {"from": requested, "reason": fallback_reason}} if fallback_reason else {}
     return TrackSolution(requested, "pnp", "pnp", frames, tuple(t.name for t in site.targets), fallback_reason,
-                         details)
+                         interrupted, details)
 
 
 # ---------------------------------------------------------------------------
@@ -425,7 +429,7 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
         # the per-frame method, with its own acceptance checks, is the honest answer then.
         fallback = pnp_solution(estimates, site, "smoother", f"smoother {result.status}: {result.reason}")
         return TrackSolution("smoother", "pnp", "pnp", fallback.frames, fallback.target_names,
-                             fallback.fallback_reason, {**fallback.details, "smoother": details})
+                             fallback.fallback_reason, details={**fallback.details, "smoother": details})
 
     row_of = {e.frame: i for i, e in enumerate(estimates)}
     cameras: list[SolvedCamera | None] = [None] * len(estimates)

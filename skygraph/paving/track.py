@@ -2,7 +2,7 @@
 
 1. `track_frames` streams the video once: markers, the per-frame PnP estimate
    (the pnp method's answer, the filter's measurement, the smoother's initial
-   guess), the log's downscaled JPEGs into an ImageSpool on disk, and, for the
+   guess), the log's downscaled JPEGs into an ImageStore (pass 1's journal in DIR), and, for the
    smoother, the ground homographies of the frames with few feature markers
    (skygraph.paving.aids.GroundPairing). It keeps every FrameDetections and
    FrameEstimate (a few kB a frame), never a frame (the pairing keeps two).
@@ -130,11 +130,14 @@ def track_frames(
     progress: bool | None = None,
 ) -> TrackRun:
     """Pass 1 over `frames`: detections and per-frame PnP for each, and the frame offered
-    to `images` and to `pairing`. Ctrl-C stops it: the run so far comes back with
-    partial=True. `progress`: a progress bar on stderr (None: when it is a terminal)."""
+    to `images` and to `pairing`; an `images` with a `record` method (a
+    skygraph.paving.journal.Pass1Journal) gets each frame's detections, estimate and
+    stage times as well. Ctrl-C stops it: the run so far comes back with partial=True.
+    `progress`: a progress bar on stderr (None: when it is a terminal)."""
     from tqdm import tqdm
 
     known_ids = site.known_ids()
+    record = getattr(images, "record", None)
     # One append per frame: a Ctrl-C can never leave a frame half recorded.
     rows: list[tuple[FrameDetections, FrameEstimate, tuple[tuple[str, float], ...]]] = []
     clock = Stopwatch()
@@ -158,6 +161,8 @@ def track_frames(
                 stages += (("jpeg", time.perf_counter() - estimated),)
             if pairing is not None:
                 stages += (("homography", pairing.offer(found, video_frame.image)),)
+            if record is not None:
+                record(found, estimate, stages)
             rows.append((found, estimate, stages))
             cameras += estimate.camera.ok
             progress_bar.update(1)
@@ -201,7 +206,8 @@ def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOpti
         solution = solve(options.method, run.detections, run.estimates, camera, site, options.solve, aids)
     except KeyboardInterrupt:
         solution = pnp_solution(run.estimates, site, options.method,
-                                f"interrupted during the {options.method} solve; these are the per-frame pnp estimates")
+                                f"interrupted during the {options.method} solve; these are the per-frame pnp estimates",
+                                interrupted=True)
     return solution, clock.read()
 
 
@@ -277,7 +283,8 @@ def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOp
         "estimates_from": solution.label,
         **({"fallback": solution.fallback_reason} if solution.fallback_reason else {}),
         "plane_z0": options.plane_z0,
-        "partial": run.partial,
+        "partial": run.partial or solution.interrupted,
+        **({"interrupted": "pass 1" if run.partial else "solve"} if run.partial or solution.interrupted else {}),
         **({"sources": sources} if sources else {}),
         "frames_read": run.frames_read,
         "frame_rate_hz": run.frame_rate_hz,
