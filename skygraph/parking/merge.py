@@ -102,7 +102,6 @@ def run_merge(request: MergeRequest) -> MergeOutcome:
 
 def _merge(request: MergeRequest):
     from skygraph.estimation.parking.merge import MergeOptions, merge_spot_maps, planar
-    from skygraph.outputs import write_csv, write_json
 
     if request.out.exists() and not request.out.is_dir():
         raise InputError(request.out, "exists and is not a directory")
@@ -119,7 +118,19 @@ def _merge(request: MergeRequest):
         if a.ambiguous:
             warn(f"{a.name}: registration ambiguous: {a.coarse_corners} corners pair at the chosen pose, "
                  f"{a.runner_up_corners} at another (the lot's lattice or facing rows look alike); check merge.json")
-    request.out.mkdir(parents=True, exist_ok=True)
+    from skygraph.rundir import RunFolder
+
+    inputs = {f"map {i + 1}": path / "spots.csv" if path.is_dir() else path for i, path in enumerate(request.maps)}
+    with RunFolder(request.out, "merge", inputs, ("spots.csv", "merge.json")) as folder:
+        written = _write_merged(request, merged)
+        for path in written:
+            folder.wrote(path.name)
+    return written, merged
+
+
+def _write_merged(request: MergeRequest, merged) -> tuple[Path, Path]:
+    from skygraph.outputs import write_csv, write_json
+
     spots_csv, merge_json = request.out / "spots.csv", request.out / "merge.json"
     write_csv(spots_csv, MERGED_COLUMNS,
               ((int(s), int(c), float(p[0]), float(p[1]), int(f), int(n))
@@ -140,4 +151,4 @@ def _merge(request: MergeRequest):
                       "spot_ids": {str(k): v for k, v in sorted(a.id_map.items())}} if a.merged else {})}
                  for a in merged.alignments],
     })
-    return (spots_csv, merge_json), merged
+    return spots_csv, merge_json
