@@ -47,8 +47,8 @@ class ParkOutcome:
     """True when Ctrl-C or SIGTERM cut the run short: the files hold the frames read until then."""
     warnings: tuple[str, ...]
     """The run's warnings, in order (each printed by the CLI after `skygraph: warning: `)."""
-    report: Path
-    """DIR/report.html."""
+    report: Path | None
+    """DIR/report.html; None when a Ctrl-C while run.mcap was written stopped the run before it."""
 
     @property
     def status_line(self) -> str:
@@ -240,10 +240,13 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
         with held_interrupts():
             write_summary(request.out, record)
             folder.wrote("summary.json", partial or log_interrupted)
-        report = Path(write_park_report(request.out, vehicle=vehicle))
-        folder.wrote(report.name, partial or log_interrupted)
+        report = None
+        if not log_interrupted:  # a second Ctrl-C stops now, without the report
+            report = Path(write_park_report(request.out, vehicle=vehicle))
+            folder.wrote(report.name, partial)
         folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
-    written = tuple(request.out / name for name in folder.files if name != report.name) + (report,)
+    written = tuple(request.out / name for name in folder.files if name != "report.html") + (
+        (report,) if report is not None else ())
     return ParkOutcome(request, written, record, solution.label, timings, partial or log_interrupted,
                        tuple(warnings), report)
 

@@ -177,7 +177,7 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
             track.write_summary(request.out, record)
             folder.wrote("summary.json", partial or log_interrupted)
         report = None
-        if request.report:
+        if request.report and not log_interrupted:  # a second Ctrl-C stops now, without the report
             report = _write_report(request.out, site)
             folder.wrote(report.name, partial or log_interrupted)
         folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
