@@ -116,19 +116,37 @@ def os_error_line(exc: OSError, path: str | Path | None = None) -> str:
     return SkygraphError(source, words).one_line()
 
 
-def interrupted_by_user(exc: BaseException) -> bool:
-    """A KeyboardInterrupt, or an ImportError raised because one struck while an
-    extension module was initialising (pybind11's "initialization failed", its cause
-    the KeyboardInterrupt): either way the user stopped the run."""
+def interrupted_by_user(exc: BaseException, signalled: bool = False) -> bool:
+    """The user stopped the run: a KeyboardInterrupt, or an exception a module's
+    initialisation raised because one struck it: pybind11 turns it into ImportError
+    ("initialization failed"), numpy into an ImportError of its own, pydantic-core
+    into a SchemaError. Such an exception counts when it escaped an import and either
+    carries a KeyboardInterrupt in its chain or `signalled` (a SIGINT or SIGTERM came
+    meanwhile, see interrupt_signals); any other is a bug and not counted."""
     if isinstance(exc, KeyboardInterrupt):
         return True
-    if not isinstance(exc, ImportError):
-        return False
+    return _escaped_an_import(exc) and (signalled or _caused_by_interrupt(exc))
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
     cause, seen = exc.__cause__ or exc.__context__, 0
     while cause is not None and seen < 16:
         if isinstance(cause, KeyboardInterrupt):
             return True
         cause, seen = cause.__cause__ or cause.__context__, seen + 1
+    return False
+
+
+def _escaped_an_import(exc: BaseException) -> bool:
+    """The exception is an ImportError, or came out of a module being imported (its
+    traceback passes through importlib's bootstrap)."""
+    if isinstance(exc, ImportError):
+        return True
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename.startswith("<frozen importlib._bootstrap"):
+            return True
+        tb = tb.tb_next
     return False
 
 

@@ -253,6 +253,39 @@ def test_a_ctrl_c_python_swallows_while_the_modules_import_still_stops_the_run(m
     assert not ran
 
 
+SCHEMA_ERROR_ON_CTRL_C = """
+import signal
+if {signalled}:
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except KeyboardInterrupt:
+        pass  # a library's native code takes it, then fails on its own, with no chain
+raise RuntimeError("Error building 'literal' validator: KeyboardInterrupt")  # as pydantic-core's SchemaError
+"""
+
+
+@pytest.mark.parametrize("signalled, status", [(True, 130), (False, None)], ids=["after_a_ctrl_c", "a_bug"])
+def test_a_module_failing_to_import_after_a_ctrl_c_is_the_interrupt(tmp_path, monkeypatch, capsys, signalled,
+                                                                     status):
+    name = f"edge_schema_{'signalled' if signalled else 'bug'}"
+    (tmp_path / f"{name}.py").write_text(SCHEMA_ERROR_ON_CTRL_C.format(signalled=signalled))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = importlib.import_module
+
+    def import_module(module, *args, **kwargs):
+        if module == "skygraph.cli.park":
+            real(name)
+        return real(module, *args, **kwargs)
+
+    monkeypatch.setattr(importlib, "import_module", import_module)
+    if status is None:  # without a signal it is a bug: its traceback stays
+        with pytest.raises(RuntimeError, match="validator"):
+            main(["park", "video.mp4"])
+        return
+    assert main(["park", "video.mp4"]) == status
+    assert last_error_line(capsys) == "skygraph: error: interrupted"
+
+
 def test_an_import_error_of_its_own_keeps_its_traceback(monkeypatch):
     real = importlib.import_module
 

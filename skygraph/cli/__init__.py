@@ -98,9 +98,9 @@ def main(argv: list[str] | None = None) -> int:
     - OSError (a full disk, a read-only or immutable folder, --out under a file, a
       file name too long): `PATH: what went wrong`, exit 2;
     - Ctrl-C or SIGTERM at any moment from here on, while the command's modules
-      import too (also when an extension's initialisation turns it into an
-      ImportError, or Python swallows it in an import's callback): `interrupted`,
-      exit 130.
+      import too (also when a module's initialisation turns it into another
+      exception, an ImportError or pydantic's SchemaError, or Python swallows it in
+      an import's callback): `interrupted`, exit 130.
 
     Any other exception is a bug and keeps its traceback."""
     try:
@@ -127,7 +127,10 @@ def _main(argv: list[str] | None) -> int:
             if signals.received:  # a Ctrl-C Python swallowed while the modules imported
                 raise KeyboardInterrupt
             show_warnings()  # `skygraph: warning: ...` lines on stderr, as the contract has them
-            return int(module.run(args) or 0)
+            status = int(module.run(args) or 0)
+            if signals.received:  # swallowed where the command imported more: still a stop, never exit 0
+                raise KeyboardInterrupt
+            return status
     except KeyboardInterrupt:
         return _interrupted()
     except SkygraphError as exc:
@@ -138,8 +141,8 @@ def _main(argv: list[str] | None) -> int:
         return 0
     except OSError as exc:
         return _error(os_error_line(exc, _output_path(args)), 2)
-    except ImportError as exc:
-        if interrupted_by_user(exc) or signals.received:
+    except Exception as exc:
+        if interrupted_by_user(exc, signals.received):  # a module's initialisation cut by the interrupt
             return _interrupted()
         raise
 
