@@ -120,7 +120,8 @@ def interrupted_by_user(exc: BaseException, signalled: bool = False) -> bool:
     """The user stopped the run: a KeyboardInterrupt, or an exception a module's
     initialisation raised because one struck it: pybind11 turns it into ImportError
     ("initialization failed"), numpy into an ImportError of its own, pydantic-core
-    into a SchemaError. Such an exception counts when it escaped an import and either
+    into a SchemaError, Python itself (in a class body's __set_name__) into a
+    RuntimeError. Such an exception counts when it escaped an import and either
     carries a KeyboardInterrupt in its chain or `signalled` (a SIGINT or SIGTERM came
     meanwhile, see interrupt_signals); any other is a bug and not counted."""
     if isinstance(exc, KeyboardInterrupt):
@@ -138,13 +139,14 @@ def _caused_by_interrupt(exc: BaseException) -> bool:
 
 
 def _escaped_an_import(exc: BaseException) -> bool:
-    """The exception is an ImportError, or came out of a module being imported (its
-    traceback passes through importlib's bootstrap)."""
+    """The exception is an ImportError, or came out of a module's body as it was imported
+    (its traceback, from where it was caught, passes through a `<module>` frame; the
+    import system's own frames are cut from tracebacks)."""
     if isinstance(exc, ImportError):
         return True
     tb = exc.__traceback__
     while tb is not None:
-        if tb.tb_frame.f_code.co_filename.startswith("<frozen importlib._bootstrap"):
+        if tb.tb_frame.f_code.co_name == "<module>":
             return True
         tb = tb.tb_next
     return False
