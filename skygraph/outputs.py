@@ -45,8 +45,12 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     try:
         tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)  # a full disk leaves no half-written file behind
+        # The error names the file the user asked for, not the hidden name it was written under.
+        raise type(exc)(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)  # a full disk or a Ctrl-C leaves no half-written file behind
+        tmp.unlink(missing_ok=True)  # nor does a Ctrl-C
         raise
 
 
