@@ -104,6 +104,10 @@ def os_error_parts(exc: OSError, path: str | Path | None = None) -> tuple[str | 
     first, second = name(exc.filename), name(exc.filename2)
     if exc.errno == errno.EEXIST and first is not None and os.path.lexists(first) and not os.path.isdir(first):
         words = "exists and is not a directory"  # what mkdir(exist_ok=True) meets: a file in the way
+    if exc.errno == errno.ENOTDIR and first is not None:
+        blocker = next((str(p) for p in Path(first).parents if os.path.lexists(p) and not os.path.isdir(p)), None)
+        if blocker is not None:
+            words = f"{quoted(blocker)} is a file, not a directory"
     if second is not None:
         return second, f"{words} (moving {quoted(first)} there)" if first is not None else words
     source = first if first is not None else (None if path is None else str(path))

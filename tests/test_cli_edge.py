@@ -91,7 +91,8 @@ def test_track_out_under_a_file_is_one_line(hover_flight, blocker, capsys):
 @pytest.mark.slow
 def test_replay_export_under_a_file_is_one_line(tracked, blocker, tmp_path, capsys):
     assert main(["replay", str(tracked / "run.mcap"), "--export", str(blocker / "sub")]) == 2
-    assert last_error_line(capsys) == f"skygraph: error: {blocker / 'sub'}: not a directory; nothing written"
+    assert last_error_line(capsys) == (f"skygraph: error: {blocker / 'sub'}: {blocker} is a file, not a directory; "
+                                       "nothing written")
 
 
 def test_a_folder_name_too_long_is_one_line(tmp_path, capsys):
