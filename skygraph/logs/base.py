@@ -61,7 +61,8 @@ TOPIC_ANNOTATIONS = "/camera/annotations"
 TOPIC_DIAGNOSTICS = "/diagnostics/frame"
 TOPIC_LOG = "/log"
 END_METADATA = "skygraph.end"
-"""Metadata record written at the end: frames logged, whether the run was cut short."""
+"""Metadata record written at the end: frames logged, whether the run was cut short and why
+(`reason`: the note its partial CSVs start with)."""
 IDENTITY_XYZW = (0.0, 0.0, 0.0, 1.0)
 
 
@@ -210,7 +211,8 @@ class RunLog:
         else:
             self.log(t_ns, Log.INFO, f"run finished: {self.frames} frames")
         self._channels.writer.add_metadata(END_METADATA, {"frames": str(self.frames),
-                                                          "partial": json.dumps(bool(partial))})
+                                                          "partial": json.dumps(bool(partial)),
+                                                          **({"reason": reason} if partial else {})})
 
     def warn(self, text: str) -> None:
         """A /log warning at the time of the last frame logged (the start, before any)."""
@@ -486,6 +488,61 @@ def encode_log_image(image: np.ndarray, size: tuple[int, int], jpeg_quality: int
     return jpeg.tobytes() if ok else None
 
 
+class ImageEncoder:
+    """The log's pictures as the video is read: which frames get one (ImageSchedule) and
+    their JPEGs, downscaled to the logged size."""
+
+    def __init__(self, camera: CameraModel, settings: LogSettings, frame_rate_hz: float):
+        self.size = logged_image_size(camera, settings)
+        self._quality = settings.jpeg_quality
+        self._schedule = ImageSchedule(settings.image_rate_hz, frame_rate_hz)
+        self.failed = 0
+        """Frames whose JPEG encoding failed (no image is logged for them)."""
+
+    def encode_due(self, stamp_ns: int, image: np.ndarray) -> bytes | None:
+        """The frame's JPEG if the schedule wants one (None otherwise, or when encoding
+        fails). Call once per frame, in video order."""
+        if not self._schedule.due(stamp_ns):
+            return None
+        jpeg = encode_log_image(image, self.size, self._quality)
+        self.failed += jpeg is None
+        return jpeg
+
+
+class PendingImages(ImageEncoder):
+    """The pictures of a log written as the video is read (pass 1's journal): `offer`
+    encodes a due frame's JPEG and keeps it until `take` hands it to the log with that
+    frame, noting the log time it went in at, so that `logged_images` can read them back
+    from the finished file. Only that index (frame -> log time) stays in memory."""
+
+    def __init__(self, camera: CameraModel, settings: LogSettings, frame_rate_hz: float):
+        super().__init__(camera, settings, frame_rate_hz)
+        self._base_ns = settings.base_time_ns
+        self._pending: tuple[int, bytes] | None = None
+        self._times_ns: dict[int, int] = {}
+
+    def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool:
+        """Encode the frame's picture if the log's schedule wants one; True when it did."""
+        jpeg = self.encode_due(stamp_ns, image)
+        self._pending = None if jpeg is None else (frame, jpeg)
+        return jpeg is not None
+
+    def take(self, frame: int, stamp_ns: int) -> bytes | None:
+        """The JPEG `offer` kept for this frame (None if none), now being logged."""
+        pending, self._pending = self._pending, None
+        if pending is None or pending[0] != frame:
+            return None
+        self._times_ns[frame] = self._base_ns + int(stamp_ns)
+        return pending[1]
+
+    def logged_images(self, path: str | Path) -> "LoggedImages":
+        """The pictures taken so far, read back from the finished log at `path`."""
+        return LoggedImages(path, self._times_ns)
+
+    def __len__(self) -> int:
+        return len(self._times_ns)
+
+
 class ImageSpool:
     """The JPEGs run.mcap will hold, encoded while the video is read and kept in an
     anonymous temporary file until the log is written after the solve. Only an
@@ -496,25 +553,24 @@ class ImageSpool:
 
     def __init__(self, camera: CameraModel, settings: LogSettings, frame_rate_hz: float,
                  directory: str | Path | None = None):
-        self.size = logged_image_size(camera, settings)
-        self._quality = settings.jpeg_quality
-        self._schedule = ImageSchedule(settings.image_rate_hz, frame_rate_hz)
+        self._encoder = ImageEncoder(camera, settings, frame_rate_hz)
+        self.size = self._encoder.size
         self._directory = None if directory is None else str(directory)
         self._file: IO[bytes] | None = None
         self._index: dict[int, tuple[int, int]] = {}
-        self.failed = 0
-        """Frames whose JPEG encoding failed (no image is logged for them)."""
         self.bytes = 0
         """Total size of the JPEGs kept."""
+
+    @property
+    def failed(self) -> int:
+        """Frames whose JPEG encoding failed (no image is logged for them)."""
+        return self._encoder.failed
 
     def offer(self, frame: int, stamp_ns: int, image: np.ndarray) -> bool:
         """Keep the frame's image if the schedule wants one; True when kept. Frames
         must come in video order."""
-        if not self._schedule.due(stamp_ns):
-            return False
-        jpeg = encode_log_image(image, self.size, self._quality)
+        jpeg = self._encoder.encode_due(stamp_ns, image)
         if jpeg is None:
-            self.failed += 1
             return False
         if self._file is None:
             self._file = tempfile.TemporaryFile(dir=self._directory, prefix=".skygraph-images-")
