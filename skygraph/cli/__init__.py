@@ -102,11 +102,33 @@ def main(argv: list[str] | None = None) -> int:
       exception, an ImportError or pydantic's SchemaError, or Python swallows it in
       an import's callback): `interrupted`, exit 130.
 
-    Any other exception is a bug and keeps its traceback."""
+    Any other exception is a bug and keeps its traceback. Run as the program (`argv`
+    None), a Ctrl-C or SIGTERM after the command, while Python shuts down (joining a
+    process pool's threads), ends the process at once with the command's status."""
     try:
-        return _main(argv)
+        status = _main(argv)
     except KeyboardInterrupt:  # also one that strikes before skygraph.errors is imported
-        return _interrupted()
+        status = _interrupted()
+    if argv is None:
+        _exit_on_signal(status)
+    return status
+
+
+def _exit_on_signal(status: int) -> None:
+    """From now on SIGINT and SIGTERM end the process with `status`: the command is done
+    and has said so; a traceback from the interpreter's shutdown would only confuse."""
+    import os
+    import signal
+    import threading
+
+    for stream in (sys.stdout, sys.stderr):  # what the command printed is out before any early exit
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    if threading.current_thread() is threading.main_thread():
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda number, frame: os._exit(status))
 
 
 def _main(argv: list[str] | None) -> int:
