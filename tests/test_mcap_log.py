@@ -323,7 +323,7 @@ def test_an_interrupted_run_still_has_a_summary_and_says_it_was_cut_short(rng):
     summary = reader.get_summary()
     assert summary is not None and summary.chunk_indexes
     metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    assert metadata[END_METADATA] == {"frames": "7", "partial": "true"}
+    assert metadata[END_METADATA] == {"frames": "7", "partial": "true", "reason": "interrupted"}
     decoded = _decoded(data)
     logs = [d.message for _, c, _, d in decoded if c.topic == "/log"]
     assert logs[-1] == "run cut short after 7 frames: interrupted"

@@ -158,7 +158,8 @@ def test_interrupted_track_leaves_a_finished_mcap_that_exports_the_partial_csvs(
     assert _track(flight, out) == 130
     info = read_info(out / "run.mcap")
     assert info.indexed and not info.truncated
-    assert info.metadata[END_METADATA] == {"frames": "4", "partial": "true"}
+    assert info.metadata[END_METADATA] == {"frames": "4", "partial": "true",
+                                              "reason": "interrupted after 4 frames of the video; pnp estimates"}
     assert _counts(out / "run.mcap")["/diagnostics/frame"] == 4
     export_csvs(out / "run.mcap", tmp_path / "again")
     for name in CSVS:

@@ -321,7 +321,8 @@ def test_an_interrupted_filter_run_solves_what_it_read(flight, tmp_path, interru
     assert estimate["frame"].astype(int).tolist() == list(range(10))
     assert np.all(np.isfinite(estimate["std_x"]))
     info = read_info(out / "run.mcap")
-    assert info.indexed and info.metadata["skygraph.end"] == {"frames": "10", "partial": "true"}
+    assert info.indexed and info.metadata["skygraph.end"] == {
+        "frames": "10", "partial": "true", "reason": "interrupted after 10 frames of the video; filter estimates"}
     export_csvs(out / "run.mcap", tmp_path / "again")
     for name in OUTPUTS:
         assert (tmp_path / "again" / name).read_bytes() == (out / name).read_bytes(), name
@@ -337,10 +338,12 @@ def test_an_interrupted_smoother_run_falls_back_to_pnp_and_says_so(flight, tmp_p
     assert summary["partial"] is True and summary["method"] == "smoother" and summary["estimates_from"] == "pnp"
     assert summary["fallback"].startswith("interrupted after 10 frames: the smoother is not run")
     with (out / "roller1.csv").open() as handle:
+        assert handle.readline().startswith("# partial: interrupted after 10 frames")
         assert all(row[5:] == ["", "", ""] for row in list(csv.reader(handle))[1:])
     logs = [m.message.message for m in iter_decoded(out / "run.mcap", ["/log"])]
     assert any(text.startswith("smoother gave no estimates: interrupted after 10 frames") for text in logs)
-    assert logs[-1] == "run cut short after 10 frames: interrupted"
+    assert logs[-1] == ("run cut short after 10 frames: interrupted after 10 frames of the video; per-frame pnp "
+                        "estimates (the smoother is not run on part of a flight)")
     assert read_info(out / "run.mcap").metadata["skygraph.run"]["method"] == "pnp"
     export_csvs(out / "run.mcap", tmp_path / "again")
     for name in OUTPUTS:

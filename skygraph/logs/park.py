@@ -321,8 +321,9 @@ def _diagnostics(t_ns: int, method: str, record: FrameRecord, vehicle_xy_yaw, di
 
 
 def log_park(log: ParkLog, records, solution: ParkSolution, images=None, interrupted: bool = False,
-             partial: bool = False) -> None:
-    """Every record into `log` in video order (the car and map of `solution`), then its end."""
+             partial: bool = False, reason: str = "interrupted") -> None:
+    """Every record into `log` in video order (the car and map of `solution`), then its end
+    (partial, with `reason`, when the run was)."""
     from tqdm import tqdm
     import sys
 
@@ -343,5 +344,5 @@ def log_park(log: ParkLog, records, solution: ParkSolution, images=None, interru
         if first and solution.fallback_reason:
             log.warn(f"{solution.requested} gave no estimates: {solution.fallback_reason}")
         first = False
-    log.end(solution.spots, partial=partial or interrupted, reason="interrupted" if (partial or interrupted) else "",
+    log.end(solution.spots, partial=partial or interrupted, reason=reason if (partial or interrupted) else "",
             corner_covariances=solution.corner_covariances)

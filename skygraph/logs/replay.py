@@ -43,7 +43,8 @@ from skygraph.logs.track import (
     TOPIC_MAP,
     equipment_pose_topic,
 )
-from skygraph.outputs import CAMERA_COLUMNS, FEATURE_COLUMNS, write_csv, write_target_csv, write_tum
+from skygraph.logs.base import END_METADATA
+from skygraph.outputs import CAMERA_COLUMNS, FEATURE_COLUMNS, mark_partial, write_csv, write_target_csv, write_tum
 from skygraph.parking.park import DISTANCE_COLUMNS, SPOT_COLUMNS, VEHICLE_COLUMNS
 from skygraph.logs.park import RUN_METADATA as PARK_METADATA
 from skygraph.logs.park import TOPIC_SPOTS
@@ -424,11 +425,19 @@ def _export(path: Path, out_dir: Path) -> list[Path]:
         raise InputError(exc.source, f"{exc.message}; nothing exported") from None
     if RUN_METADATA in metadata:
         written = export_track_csvs(path, messages, metadata, out_dir)
-        return written + export_track_qc(path, attachments, out_dir)
-    if PARK_METADATA in metadata:
-        return export_park_csvs(path, messages, out_dir)
-    raise InputError(path, f"not a skygraph track or park log (no {RUN_METADATA!r} or {PARK_METADATA!r} "
-                           "metadata record)")
+        written += export_track_qc(path, attachments, out_dir)
+    elif PARK_METADATA in metadata:
+        written = export_park_csvs(path, messages, out_dir)
+    else:
+        raise InputError(path, f"not a skygraph track or park log (no {RUN_METADATA!r} or {PARK_METADATA!r} "
+                               "metadata record)")
+    end = metadata.get(END_METADATA, {})
+    if end.get("partial") == "true":
+        # As the run marked them: `# partial: <why>` first, the why its end record keeps.
+        for file in written:
+            if file.suffix in (".csv", ".tum"):
+                mark_partial(file, end.get("reason") or "interrupted")
+    return written
 
 
 def export_track_csvs(path: Path, messages: list[DecodedMessage], metadata: dict[str, dict[str, str]],

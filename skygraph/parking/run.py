@@ -216,7 +216,8 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
                 try:
                     with ParkLog(temporary, camera, vehicle, solution.label, video.fps, log_settings, run_config,
                                  attachments) as log:
-                        log_park(log, run.records, solution, images, partial=partial)
+                        log_park(log, run.records, solution, images, partial=partial,
+                                 reason=note or "interrupted")
                 except KeyboardInterrupt:
                     log_interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
             with held_interrupts():

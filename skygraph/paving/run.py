@@ -153,7 +153,7 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
         if solution.fallback_reason:
             run_config = {**run_config, "fallback": solution.fallback_reason}
         log_interrupted = _write_log(folder, solved, camera, site, video.fps, log_settings, run_config,
-                                     attachments, progress)
+                                     attachments, progress, note)
         log_time = log_clock.read()
         timings = {"pass1": run.timing, "solve": solved.solve_time, "log": log_time}
         record = track.summary(run, solution, site, options, timings, sources, solved.aid_record)
@@ -238,10 +238,10 @@ def _pass1_and_solve(request, camera, site, detector, options, video, total, pai
 
 
 def _write_log(folder, solved: _Solved, camera, site, frame_rate_hz, log_settings, run_config, attachments,
-               progress) -> bool:
+               progress, note: str) -> bool:
     """The method's run.mcap, written beside pass 1's and moved over it when finished; its
-    pictures read back from pass 1's. True when Ctrl-C cut it short (it is kept, and
-    says so)."""
+    pictures read back from pass 1's; a partial run's end record says why (`note`, as its
+    CSVs do). True when Ctrl-C cut it short (it is kept, and says so)."""
     final = folder.path("run.mcap")
     temporary = temporary_name(final)
     run, solution = solved.run, solved.solution
@@ -252,7 +252,8 @@ def _write_log(folder, solved: _Solved, camera, site, frame_rate_hz, log_setting
                 # The log's context finishes run.mcap (summary, indexes) however the writing ends.
                 with open_run_log(temporary, camera, site, solution.label, frame_rate_hz, log_settings, run_config,
                                   attachments) as log:
-                    track.log_run(log, run, solution, images, interrupted=solution.interrupted, progress=progress)
+                    track.log_run(log, run, solution, images, interrupted=solution.interrupted, progress=progress,
+                                  reason=note or "interrupted")
             except KeyboardInterrupt:
                 interrupted = True  # the CSVs are whole; run.mcap is finished and says it was cut short
         with held_interrupts():

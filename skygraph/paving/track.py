@@ -212,9 +212,10 @@ def solve_run(run: TrackRun, camera: CameraModel, site: Site, options: TrackOpti
 
 
 def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: ImageStore | None = None,
-            interrupted: bool = False, progress: bool | None = None) -> None:
-    """Every frame of the run into `log`, in video (so log-time) order, then its end.
-    `progress`: a progress bar on stderr (None: when it is a terminal)."""
+            interrupted: bool = False, progress: bool | None = None, reason: str = "interrupted") -> None:
+    """Every frame of the run into `log`, in video (so log-time) order, then its end
+    (partial, with `reason`, when the run or its solve was interrupted). `progress`: a
+    progress bar on stderr (None: when it is a terminal)."""
     from tqdm import tqdm
 
     if len(solution.frames) != run.frames_read:
@@ -230,7 +231,7 @@ def log_run(log: FrameLog, run: TrackRun, solution: TrackSolution, images: Image
         if k == 0 and rejected_warning(solution):
             log.warn(rejected_warning(solution))
     if run.partial or interrupted:
-        log.end(partial=True, reason="interrupted", features=solution.features)
+        log.end(partial=True, reason=reason, features=solution.features)
     else:
         log.end(features=solution.features)
 
