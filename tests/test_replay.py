@@ -230,6 +230,7 @@ def test_export_keeps_the_sigmas_a_method_states(tmp_path):
             solved = SolvedFrame(frame, detections.stamp_ns, SolvedCamera(estimate.camera.site_T_cam),
                                  (SolvedTarget(estimate.targets[0].site_t_target, std),))
             log.frame(detections, estimate, solved)
+        log.end()  # a whole run: its export carries no partial line
     export_csvs(tmp_path / "run.mcap", tmp_path / "again")
     lines = (tmp_path / "again" / "roller1.csv").read_text().splitlines()
     assert lines[1].endswith(",0.004000,0.005000,0.012346") and lines[2].endswith(",,,")
