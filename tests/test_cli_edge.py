@@ -91,8 +91,7 @@ def test_track_out_under_a_file_is_one_line(hover_flight, blocker, capsys):
 @pytest.mark.slow
 def test_replay_export_under_a_file_is_one_line(tracked, blocker, tmp_path, capsys):
     assert main(["replay", str(tracked / "run.mcap"), "--export", str(blocker / "sub")]) == 2
-    assert last_error_line(capsys) == (f"skygraph: error: {blocker / 'sub'}: {blocker} is a file, not a directory; "
-                                       "nothing written")
+    assert last_error_line(capsys) == f"skygraph: error: {blocker / 'sub'}: {blocker} is a file, not a directory"
 
 
 def test_a_folder_name_too_long_is_one_line(tmp_path, capsys):
@@ -147,7 +146,10 @@ def test_a_full_disk_after_some_files_says_what_was_written_and_exits_1(tracked,
     line = last_error_line(capsys)
     assert line == (f"skygraph: error: {out / 'roller1.tum'}: no space left on device; wrote camera.csv, "
                     f"roller1.csv before it"), line
-    assert sorted(p.name for p in out.iterdir()) == ["camera.csv", "roller1.csv"]  # kept, as the line says
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [
+        "camera.csv", "manifest.json", "roller1.csv"]  # kept, as the line says
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["state"] == "partial" and "No space left on device" in manifest["reason"]
 
 
 def test_an_os_error_names_the_destination_of_a_rename():

@@ -44,7 +44,9 @@ from skygraph.logs.track import (
     equipment_pose_topic,
 )
 from skygraph.logs.base import END_METADATA
-from skygraph.outputs import CAMERA_COLUMNS, FEATURE_COLUMNS, mark_partial, write_csv, write_target_csv, write_tum
+from skygraph.outputs import (
+    CAMERA_COLUMNS, FEATURE_COLUMNS, PARTIAL_PREFIX, mark_partial, write_csv, write_target_csv, write_tum,
+)
 from skygraph.parking.park import DISTANCE_COLUMNS, SPOT_COLUMNS, VEHICLE_COLUMNS
 from skygraph.logs.park import RUN_METADATA as PARK_METADATA
 from skygraph.logs.park import TOPIC_SPOTS
@@ -383,17 +385,30 @@ def _decoded_from_scan(path: Path, stream: IO[bytes], topics, metadata,
 
 
 def export_csvs(path: str | Path, out_dir: str | Path) -> list[Path]:
-    """The CSV outputs of the run that wrote the log, as it wrote them: those of
+    """The CSV outputs of the run that wrote the log, as it wrote them, in a run folder
+    of `replay` (skygraph.rundir.RunFolder: refused when it holds the log or another
+    command's files; manifest.json lists them): those of
     `skygraph track` (export_track_csvs, and its QC files: export_track_qc) or of
     `skygraph park` (export_park_csvs). An OSError while writing (a full disk, a
     read-only folder) is an OutputError naming what was written before it
     (`partial` when anything was)."""
-    out = Path(out_dir)
+    from skygraph.rundir import LOCK, MANIFEST, RunFolder
+
+    path, out = Path(path), Path(out_dir)
+    # Everything is read before DIR is touched: a damaged log leaves no files.
+    messages, metadata, attachments = _read_whole(path)
     before = _file_identities(out)
     try:
-        return _export(Path(path), out)
+        # DIR is a run folder of its own: never the log's (which it would overwrite), never another run's.
+        with RunFolder(out, "replay", {"log": path}) as folder:
+            written = _export(path, messages, metadata, attachments, out)
+            for file in written:
+                folder.wrote(file.name, partial=file.suffix in (".csv", ".tum")
+                             and file.read_text(encoding="utf-8").startswith(PARTIAL_PREFIX))
+        return written
     except OSError as exc:
-        changed = sorted(name for name, identity in _file_identities(out).items() if before.get(name) != identity)
+        changed = sorted(name for name, identity in _file_identities(out).items()
+                         if before.get(name) != identity and name not in (LOCK, MANIFEST))
         note = f"wrote {', '.join(changed)} before it" if changed else "nothing written"
         raise OutputError.from_os_error(exc, partial=bool(changed), path=out, note=note) from None
 
@@ -415,22 +430,26 @@ def _file_identities(directory: Path) -> dict[str, tuple[int, int, int]]:
     return identities
 
 
-def _export(path: Path, out_dir: Path) -> list[Path]:
+def _read_whole(path: Path):
+    """(messages, metadata, attachments) of the whole log; InputError saying nothing was exported."""
     metadata: dict[str, dict[str, str]] = {}
     attachments: dict[str, bytes] = {}
     try:
-        # Everything is read before the first file is written: a damaged log leaves no files.
         messages = list(iter_decoded(path, metadata=metadata, attachments=attachments))
     except InputError as exc:
         raise InputError(exc.source, f"{exc.message}; nothing exported") from None
+    if RUN_METADATA not in metadata and PARK_METADATA not in metadata:
+        raise InputError(path, f"not a skygraph track or park log (no {RUN_METADATA!r} or {PARK_METADATA!r} "
+                               "metadata record)")
+    return messages, metadata, attachments
+
+
+def _export(path: Path, messages, metadata, attachments, out_dir: Path) -> list[Path]:
     if RUN_METADATA in metadata:
         written = export_track_csvs(path, messages, metadata, out_dir)
         written += export_track_qc(path, attachments, out_dir)
-    elif PARK_METADATA in metadata:
-        written = export_park_csvs(path, messages, out_dir)
     else:
-        raise InputError(path, f"not a skygraph track or park log (no {RUN_METADATA!r} or {PARK_METADATA!r} "
-                               "metadata record)")
+        written = export_park_csvs(path, messages, out_dir)
     end = metadata.get(END_METADATA, {})
     if end.get("partial") == "true":
         # As the run marked them: `# partial: <why>` first, the why its end record keeps.
