@@ -222,8 +222,8 @@ def test_run_track_writes_the_files_the_command_writes(flight, tmp_path):
     assert _track(flight, cli, "--method", "filter", "--rts", "--no-report") == 0
     outcome = run_track(TrackRequest(video=flight / "video.mp4", camera=flight / "camera.yaml",
                                      site=flight / "site.yaml", out=api, method="filter", rts=True, report=False))
-    names = sorted(p.name for p in cli.iterdir())
-    assert sorted(p.name for p in api.iterdir()) == names
+    names = sorted(p.name for p in cli.iterdir() if not p.name.startswith("."))  # not the lock file
+    assert sorted(p.name for p in api.iterdir() if not p.name.startswith(".")) == names
     assert sorted(p.name for p in outcome.written) == names and all(p.parent == api for p in outcome.written)
     for name in names:
         if name.endswith((".csv", ".tum")):

@@ -190,7 +190,7 @@ def test_run_park_writes_what_the_command_writes(flight_dir, scale_run, tmp_path
                                    vehicle=flight_dir / "vehicle.yaml", out=tmp_path / "api"))
     assert not outcome.partial and outcome.method == "scale"
     assert [p.name for p in outcome.written][-1] == "report.html" and outcome.report == tmp_path / "api" / "report.html"
-    assert {p.name for p in outcome.written} == {p.name for p in cli_out.iterdir()}
+    assert {p.name for p in outcome.written} == {p.name for p in cli_out.iterdir() if not p.name.startswith(".")}
     for name in ("spots.csv", "vehicle.csv", "distances.csv"):
         assert (tmp_path / "api" / name).read_bytes() == (cli_out / name).read_bytes(), name
     timing = ("stage_seconds", "timings", "wall_time_s", "frames_per_second_processed")

@@ -306,5 +306,6 @@ def test_run_paving_simulation_writes_what_the_command_writes(tmp_path):
     files = sorted(p.relative_to(cli_out) for p in cli_out.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(api_out) for p in api_out.rglob("*") if p.is_file())
     for name in files:
-        if name != Path("truth/simulation.json"):  # which holds the seconds per frame
+        # simulation.json holds the seconds per frame; manifest.json and the lock, the process and the time.
+        if name not in (Path("truth/simulation.json"), Path("manifest.json"), Path(".skygraph.lock")):
             assert (api_out / name).read_bytes() == (cli_out / name).read_bytes(), name

@@ -220,6 +220,8 @@ def test_run_mcap_replays_to_the_same_csvs(tracked, tmp_path, key):
     written = export_csvs(out / "run.mcap", tmp_path)
     # The smoother's feature markers come back too, from the log's last /map/markers.
     expected = OUTPUTS + (("features.csv",) if key.startswith("smoother") else ())
+    # And the run's QC files, by the run's own QC code from the exported trajectories.
+    expected += tuple(name for name in ("qc.json", "roller1_passes.csv", "roller1_speed.csv") if (out / name).is_file())
     assert sorted(p.name for p in written) == sorted(expected)
     for name in expected:
         assert (tmp_path / name).read_bytes() == (out / name).read_bytes(), name

@@ -36,7 +36,7 @@ class ParkOutcome:
 
     request: ParkRequest
     written: tuple[Path, ...]
-    """Every file the run wrote in the output directory, report.html last."""
+    """Every file the run wrote in the output directory (manifest.json too), report.html last."""
     summary: Mapping[str, Any]
     """The content of DIR/summary.json: frames, spots found, corners mapped, the options, ..."""
     method: str
@@ -154,7 +154,7 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
     from skygraph.parking.journal import ParkJournal
     from skygraph.parking.park import park_frames, solve_park, summary, write_outputs, write_summary
     from skygraph.report.park import write_park_report
-    from skygraph.rundir import RunFolder, held_interrupts
+    from skygraph.rundir import MANIFEST, RunFolder, held_interrupts
     from skygraph.timing import Stopwatch
 
     sources = {"video": str(request.video), "camera": str(request.camera), "vehicle": str(request.vehicle)}
@@ -246,7 +246,7 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
             report = Path(write_park_report(request.out, vehicle=vehicle))
             folder.wrote(report.name, partial)
         folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
-    written = tuple(request.out / name for name in folder.files if name != "report.html") + (
+    written = tuple(request.out / name for name in (*folder.files, MANIFEST) if name != "report.html") + (
         (report,) if report is not None else ())
     return ParkOutcome(request, written, record, solution.label, timings, partial or log_interrupted,
                        tuple(warnings), report)

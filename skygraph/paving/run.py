@@ -51,7 +51,7 @@ from skygraph.paving.journal import Pass1Journal
 from skygraph.paving.qc import write_qc
 from skygraph.paving.request import TrackRequest
 from skygraph.paving.solve import SolveOptions, TrackSolution
-from skygraph.rundir import RunFolder, held_interrupts
+from skygraph.rundir import MANIFEST, RunFolder, held_interrupts
 from skygraph.timing import Stopwatch, Timing
 
 #: Feature markers narrower than this (pixels, the median side) give corners too noisy
@@ -69,7 +69,7 @@ class TrackOutcome:
 
     request: TrackRequest
     written: tuple[Path, ...]
-    """Every file the run wrote in the output directory, report.html last when written."""
+    """Every file the run wrote in the output directory (manifest.json too), report.html last when written."""
     summary: dict
     """The content of DIR/summary.json."""
     partial: bool
@@ -181,7 +181,7 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
             report = _write_report(request.out, site)
             folder.wrote(report.name, partial or log_interrupted)
         folder.finish(partial or log_interrupted, note or ("log interrupted" if log_interrupted else ""))
-    written = [request.out / name for name in folder.files if name != "report.html"]
+    written = [request.out / name for name in (*folder.files, MANIFEST) if name != "report.html"]
     return TrackOutcome(request, tuple(written + ([report] if report is not None else [])), record,
                         partial or log_interrupted, tuple(warnings), report,
                         _status_line(run, solution, site, timings))
