@@ -215,7 +215,7 @@ def read_mcap(path: Path) -> tuple[int, bool | None]:
     mcap's stream reader, records in order with CRCs checked, to the last complete one."""
     from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
+    from mcap.stream_reader import CRCValidationError, StreamReader
 
     frames = 0
     partial = None
@@ -229,10 +229,10 @@ def read_mcap(path: Path) -> tuple[int, bool | None]:
                     frames += 1
                 elif isinstance(record, Metadata) and record.name == "skygraph.end":
                     partial = json.loads(record.metadata["partial"])
-        except (McapError, EOFError, ValueError, struct.error) as exc:
-            if partial is not None:
-                raise  # damage after the end record: not a file cut short
-            del exc  # a file cut short (SIGKILL): read to its last complete record
+        except CRCValidationError:
+            raise  # damage, not a file cut short
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # a file cut short (SIGKILL): read to its last complete record
     return frames, partial
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from skygraph.logs.base import LoggedImages, PendingImages, RunLog
 from skygraph.outputs import GrowingCsv
-from skygraph.rundir import RunFolder
+from skygraph.rundir import RunFolder, held_interrupts
 
 #: Seconds between two hand-overs of pass 1's files to the OS (a chunk of run.mcap each).
 FLUSH_PERIOD_S = 1.0
@@ -70,8 +70,9 @@ class Journal:
             return
         self.closed = True
         try:
-            self._log.end(partial=True, reason="interrupted" if interrupted else reason)
-            self._log.finish()
+            with held_interrupts():  # a Ctrl-C now would leave run.mcap without its summary
+                self._log.end(partial=True, reason="interrupted" if interrupted else reason)
+                self._log.finish()
         finally:
             for growing in self._growing:
                 growing.close()

@@ -245,13 +245,17 @@ class RunLog:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        try:
-            if not self._ended:
-                why = "interrupted" if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) else (
-                    f"{exc_type.__name__}: {exc}" if exc_type is not None else "")
-                self.end(partial=True, reason=why)
-        finally:
-            self.finish()
+        from skygraph.rundir import held_interrupts
+
+        # A Ctrl-C while the end and the summary are written would leave a file without them.
+        with held_interrupts():
+            try:
+                if not self._ended:
+                    why = "interrupted" if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) else (
+                        f"{exc_type.__name__}: {exc}" if exc_type is not None else "")
+                    self.end(partial=True, reason=why)
+            finally:
+                self.finish()
 
 
 class Channels:
