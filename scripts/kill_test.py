@@ -123,7 +123,8 @@ def check_exit(answer: dict, signum: int, state: str | None) -> list[str]:
     if "Traceback" in stderr:
         problems.append("a traceback on stderr")
     if signum == signal.SIGKILL and answer["signalled"]:
-        if code != -signal.SIGKILL:
+        # 0 only when the run ended on its own between the last look and the signal.
+        if code != -signal.SIGKILL and not (code == 0 and state == "complete"):
             problems.append(f"exit {code} after SIGKILL")
         return problems
     # A signal that comes after the files were whole (while Python shuts down) may still end the
