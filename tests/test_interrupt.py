@@ -187,3 +187,24 @@ def test_check_folder_reads_an_mcap_cut_short_to_its_last_complete_record(tmp_pa
     assert kill_test.read_mcap(path) == (8, None)
     path.write_bytes(data)
     assert kill_test.read_mcap(path) == (10, None)  # a whole file without skygraph's end record
+
+
+@pytest.mark.parametrize("busy, expected", [(False, (1, "")), (True, (0, "the flight stops with what it read\n"))])
+def test_a_pool_process_told_its_batch_died_ends_quietly_or_stops_its_flight(busy, expected):
+    """What PR_SET_PDEATHSIG sends a pool process when the batch's process dies: an idle one
+    ends without a traceback (the CLI's handler, inherited through fork, would raise in
+    multiprocessing's loop); one running a flight stops it as Ctrl-C does."""
+    import subprocess
+
+    code = ("import os, signal, sys, time\n"
+            "import skygraph.paving.batch as batch\n"
+            "batch._pool_worker_init()\n"
+            f"if {busy}:\n"
+            "    batch._active[1] = False\n"
+            "try:\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    time.sleep(5)\n"
+            "except KeyboardInterrupt:\n"
+            "    print('the flight stops with what it read')\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout) == expected and done.stderr == ""

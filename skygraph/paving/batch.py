@@ -344,7 +344,17 @@ def _pool_worker_init() -> None:
 
     _in_pool_worker = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _pool_sigterm)  # not the CLI's handler, inherited through fork
     _end_with_parent()
+
+
+def _pool_sigterm(signum, frame) -> None:
+    """SIGTERM in a pool process: a flight running here ends as a stopped track run does
+    (KeyboardInterrupt, its outputs marked partial); an idle process just ends, quietly."""
+    # No lock: the handler runs in the thread that may hold it; a dict's truth is read whole.
+    if _active:
+        raise KeyboardInterrupt
+    os._exit(1)
 
 
 def _end_with_parent() -> None:
