@@ -22,9 +22,14 @@ worn paint, one module per stage (detect.py runs them in order):
    row's lattice puts one.
 6. free_ends: rows whose back line is out of view or under parked cars,
    found by their separators' free ends on one entrance line.
-7. corners and assemble: each spot's inner corners where its lines are seen
-   up to them, sub-pixel (subpixel, profiles), spots between separators a spot
-   width apart or beside a lone one, halves of one spot merged.
+7. entrance_lines: separators whose paint ends in a line across the entrance
+   (closed boxes): that line, and which end is the entrance (the aisle's
+   asphalt lies past it; separators.py asks when a separator meets lines at
+   both ends).
+8. corners and assemble: each spot's inner corners where its lines are seen
+   up to them (at a line across the entrance, on that line's inner edge),
+   sub-pixel (subpixel, profiles), spots between separators a spot width
+   apart or beside a lone one, halves of one spot merged.
 
 Every threshold is in `SpotDetectorConfig` (config.py), with its unit in its
 name; each stage reads one frame's images, scale, asphalt level and line
@@ -39,14 +44,14 @@ the ground mirrored, so the driver's left of an image direction (du, dv) is
 """
 
 from skygraph.frontend.spots.config import (
-    AssemblyConfig, CornerConfig, EdgeFitConfig, EndConfig, FreeEndConfig, LineConfig, LineFitConfig, PieceConfig,
-    RootConfig, RowConfig, SeparatorConfig, SpotDetectorConfig, SpotGeometry, StripeConfig,
+    AssemblyConfig, CornerConfig, EdgeFitConfig, EndConfig, EntranceLineConfig, FreeEndConfig, LineConfig,
+    LineFitConfig, PieceConfig, RootConfig, RowConfig, SeparatorConfig, SpotDetectorConfig, SpotGeometry, StripeConfig,
 )
 from skygraph.frontend.spots.detect import detect_spots
 from skygraph.frontend.spots.detections import DetectedSpot, SpotDetections
 
 __all__ = [
-    "AssemblyConfig", "CornerConfig", "DetectedSpot", "EdgeFitConfig", "EndConfig", "FreeEndConfig", "LineConfig",
-    "LineFitConfig", "PieceConfig", "RootConfig", "RowConfig", "SeparatorConfig", "SpotDetections",
-    "SpotDetectorConfig", "SpotGeometry", "StripeConfig", "detect_spots",
+    "AssemblyConfig", "CornerConfig", "DetectedSpot", "EdgeFitConfig", "EndConfig", "EntranceLineConfig",
+    "FreeEndConfig", "LineConfig", "LineFitConfig", "PieceConfig", "RootConfig", "RowConfig", "SeparatorConfig",
+    "SpotDetections", "SpotDetectorConfig", "SpotGeometry", "StripeConfig", "detect_spots",
 ]

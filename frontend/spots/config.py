@@ -506,6 +506,31 @@ class CornerConfig:
 
 
 @dataclass(frozen=True)
+class EntranceLineConfig:
+    """Lines across a row's entrance (skygraph.frontend.spots.entrance_lines)."""
+
+    slack_line_widths: float = 0.3
+    """A separator's paint ends within an entrance line to within this many line widths..."""
+    slack_min_px: float = 1.5
+    """...or this many pixels (and the line runs across the separator to within it)."""
+    aisle_probe_m: float = 1.5
+    """The aisle past an entrance: the ground out to this far past a line's end..."""
+    asphalt_tolerance_gray: float = 20.0
+    """...within this of the asphalt's level..."""
+    min_seen_fraction: float = 0.5
+    """...where at least this share of it is in view."""
+    min_aisle_margin_fraction: float = 0.25
+    """A separator between two perpendicular lines: the end with this much more
+    asphalt past it than the other is the entrance."""
+
+    def __post_init__(self):
+        _check(self, (
+            ("min_seen_fraction", self.min_seen_fraction <= 1, "0..1"),
+            ("min_aisle_margin_fraction", self.min_aisle_margin_fraction <= 1, "0..1"),
+        ))
+
+
+@dataclass(frozen=True)
 class AssemblyConfig:
     """Spots from separators, duplicates merged (skygraph.frontend.spots.assemble)."""
 
@@ -574,6 +599,7 @@ class SpotDetectorConfig:
     edges: EdgeFitConfig = field(default_factory=EdgeFitConfig)
     line_fit: LineFitConfig = field(default_factory=LineFitConfig)
     corners: CornerConfig = field(default_factory=CornerConfig)
+    entrance_lines: EntranceLineConfig = field(default_factory=EntranceLineConfig)
     assembly: AssemblyConfig = field(default_factory=AssemblyConfig)
 
     def __post_init__(self):

@@ -23,6 +23,7 @@ import numpy as np
 
 from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.detections import DetectedSpot
+from skygraph.frontend.spots.entrance_lines import inner_edge
 from skygraph.frontend.spots.geometry import Attachment, Edge, Stripe, intersect
 from skygraph.frontend.spots.profiles import refine_end
 from skygraph.frontend.spots.subpixel import EdgeFits
@@ -50,7 +51,9 @@ def spot_from_separators(frame: FrameContext, members, back_d: np.ndarray, refin
             if corner is not None and frame.usable_at((corner + frame.px(0.5 * g.line_width_m) * toward_back)[None])[0]:
                 corners[back_index] = corner
         end = None
-        if attachment.entrance_t is not None:
+        if attachment.entrance_t is not None and attachment.across is not None:
+            end = _closed_entrance(frame, coarse, attachment, refined)
+        elif attachment.entrance_t is not None:
             end = _entrance(frame, coarse, attachment, refined)
         elif attachment.entrance_line is not None:
             end = _bridged_entrance(frame, coarse, attachment, refined)
@@ -70,22 +73,44 @@ def _back_corner(frame: FrameContext, edge: Edge, attachment: Attachment, fits: 
     """Where the separator's inner edge meets the back line's inner edge, both fitted
     to sub-pixel (an edge under a parked car's body from its line's other edge, one
     line width over); None where neither edge of a line is seen."""
-    inner = attachment.inner
-    corner = intersect(edge.p, edge.d, inner.p, inner.d)
+    # Along the separator, out of the spot: its inner edge is fitted from the corner on that way.
+    return _edges_meet(frame, edge, attachment.separator, attachment.back, attachment.inner,
+                       -attachment.toward_back, fits)
+
+
+def _closed_entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: EdgeFits) -> np.ndarray | None:
+    """Where the separator's inner edge meets the inner edge of the line across the
+    spot's entrance (skygraph.frontend.spots.entrance_lines); None where the view stops
+    at that line or either edge is not seen."""
+    line = attachment.across
+    corner = _edges_meet(frame, edge, attachment.separator, line, inner_edge(line, attachment.toward_back),
+                         attachment.toward_back, fits)
+    if corner is None:
+        return None
+    # The line's outer edge and the ground past it in view: else the border or the car may cut the paint.
+    outside = corner - (line.width_px + frame.view_clearance_px) * attachment.toward_back
+    return corner if frame.usable_at(outside[None, :])[0] else None
+
+
+def _edges_meet(frame: FrameContext, edge: Edge, separator: Stripe, line: Stripe, line_edge: Edge,
+                along_separator: np.ndarray, fits: EdgeFits) -> np.ndarray | None:
+    """Where a separator's edge `edge` meets `line_edge` of the perpendicular `line`: the
+    separator's edge fitted sub-pixel from a margin off the corner on along
+    `along_separator` (away from the line's paint), the line's edge either side of the
+    separator (it has no edge where they meet); None where neither edge of a line is seen."""
+    corner = intersect(edge.p, edge.d, line_edge.p, line_edge.d)
     if corner is None or not frame.config.refine:
         return corner
     margin = max(frame.config.corners.fit_margin_min_px,
                  frame.config.corners.fit_margin_line_widths * frame.line_width_px)
-    away = -attachment.toward_back  # along the separator, out of the spot
-    fitted = fits.fit_or_parallel(attachment.separator, edge, [(corner + margin * away, away)])
-    # The back line's inner edge either side of this separator (no edge where it meets).
-    keep_off = 0.5 * attachment.separator.width_px + margin
-    along = attachment.back.d
-    fitted_inner = fits.fit_or_parallel(attachment.back, inner, [(corner - keep_off * along, -along),
-                                                                 (corner + keep_off * along, along)])
-    if fitted is None or fitted_inner is None:
+    fitted = fits.fit_or_parallel(separator, edge, [(corner + margin * along_separator, along_separator)])
+    keep_off = 0.5 * separator.width_px + margin
+    along = line.d
+    fitted_line = fits.fit_or_parallel(line, line_edge, [(corner - keep_off * along, -along),
+                                                         (corner + keep_off * along, along)])
+    if fitted is None or fitted_line is None:
         return None
-    return intersect(fitted.p, fitted.d, fitted_inner.p, fitted_inner.d)
+    return intersect(fitted.p, fitted.d, fitted_line.p, fitted_line.d)
 
 
 def _complete(frame: FrameContext, corners: dict[int, np.ndarray], toward_back, left) -> np.ndarray:

@@ -15,6 +15,7 @@ from skygraph.frontend.spots.assemble import assemble_spots
 from skygraph.frontend.spots.config import SpotDetectorConfig
 from skygraph.frontend.spots.context import FrameContext
 from skygraph.frontend.spots.detections import SpotDetections
+from skygraph.frontend.spots.entrance_lines import find_entrance_lines
 from skygraph.frontend.spots.free_ends import free_separators
 from skygraph.frontend.spots.lines import find_segments, join_edges, oriented_edges
 from skygraph.frontend.spots.roots import add_roots
@@ -35,6 +36,7 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
         frame = frame.with_line_width(float(np.median(widths)))
     attachments = add_roots(frame, choose_row_separators(frame, attach_separators(frame, stripes)))
     free = free_separators(frame, stripes, attachments)
+    find_entrance_lines(frame, stripes, attachments + [a for a, _ in free])
     spots = assemble_spots(frame, attachments, free)
     return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
                           None if angle is None else math.degrees(angle),

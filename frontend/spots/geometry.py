@@ -99,6 +99,9 @@ class Attachment:
     entrance_stub: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
     """((outward normal, entrance corner) per edge): the last piece of a separator a
     parked car otherwise hides, measured where it ends on the row's entrance line."""
+    across: Stripe | None = None
+    """The painted line across the spot's entrance (a closed box) that the separator's
+    paint ends in: its entrance corners lie on that line's inner edge."""
 
 
 MAD_TO_SIGMA = 1.4826

@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from skygraph.frontend.spots.context import FrameContext
+from skygraph.frontend.spots.entrance_lines import aisle_share
 from skygraph.frontend.spots.geometry import Attachment, Stripe, intersect
 from skygraph.frontend.spots.profiles import line_end
 
@@ -43,7 +44,7 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
     for s in stripes:
         if s.t1 - s.t0 < min_separator:
             continue
-        best = None
+        candidates: list[tuple[float, Attachment]] = []
         middle = s.at((s.t0 + s.t1) / 2)
         for b in stripes:
             if b.family == s.family:
@@ -101,12 +102,30 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
                     entrance_t = t_found
             if not (back_reached or entrance_t is not None):
                 continue
-            if best is None or abs(d_near) < best[0]:
-                best = (abs(d_near), Attachment(s, b, inner, float(position), bool(back_reached), entrance_t,
-                                                 -inner.o))
-        if best is not None:
-            found.append(best[1])
+            candidates.append((abs(d_near), Attachment(s, b, inner, float(position), bool(back_reached), entrance_t,
+                                                       -inner.o)))
+        if candidates:
+            found.append(_choose_back(frame, candidates))
     return _merge_back_lines(frame, found)
+
+
+def _choose_back(frame: FrameContext, candidates: list[tuple[float, Attachment]]) -> Attachment:
+    """The back line a separator meets nearest; of lines at both its ends (a closed box:
+    a line across the entrance too), the one away from the aisle, where the other end
+    has clearly more plain asphalt past it (entrance_lines.aisle_share)."""
+    nearest = min(candidates, key=lambda c: c[0])[1]
+    opposite = [a for _, a in candidates if a.toward_back @ nearest.toward_back < 0 and a.entrance_t is not None]
+    if nearest.entrance_t is None or not opposite:
+        return nearest
+    other = min(opposite, key=lambda a: abs(a.inner.offset(a.separator.at(a.entrance_t))))
+
+    def aisle(a: Attachment) -> float:
+        sign = 1.0 if a.separator.d @ a.toward_back < 0 else -1.0
+        return aisle_share(frame, a.separator, a.separator.at(a.entrance_t), sign)
+
+    if aisle(other) >= aisle(nearest) + frame.config.entrance_lines.min_aisle_margin_fraction:
+        return other
+    return nearest
 
 
 def _merge_back_lines(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:

@@ -1,0 +1,206 @@
+"""Spot corners at every kind of spot end: a line across the entrance (a closed box),
+no entrance line, a worn entrance line, double separator lines, and rows seen rotated
+and tilted. Each frame is drawn from a lot laid out in metres through a homography
+(4 x 4 sub-samples a pixel, asphalt grain, paint with exact edges), so every inner
+corner, where the inner edges of a spot's lines meet, is known exactly."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from skygraph.frontend.preprocess import preprocess
+from skygraph.frontend.spots import SpotDetectorConfig, detect_spots
+
+PX_PER_M = 50.0
+"""Working pixels per metre of ground (1 px = 2 cm)."""
+LINE_M = 0.11
+HALF_M = LINE_M / 2
+WIDTH_M, DEPTH_M = 2.5, 5.0
+"""Separator centre to centre; the separators' aisle ends to the back line's centre line."""
+SUPER = 4
+SIZE_PX = (640, 600)
+CORNER_TOLERANCE_PX = 1.0
+
+
+class Lot:
+    """Paint rectangles in lot metres (x along the row, y from the aisle towards the back
+    line), seen through `image_T_lot` (3x3, lot metres to image pixels, OpenCV pixel
+    centres), and the spots' true inner corners."""
+
+    def __init__(self, image_T_lot: np.ndarray):
+        self.image_T_lot = image_T_lot
+        self.paint: list[tuple[float, float, float, float, float]] = []
+        self.verges: list[tuple[float, float, float, float, float]] = []
+        self.spots: list[np.ndarray] = []  # 4x2 lot metres: entrance-a, entrance-b, back-b, back-a
+
+    def px(self, xy_m) -> np.ndarray:
+        xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+        h = np.column_stack([xy, np.ones(len(xy))]) @ self.image_T_lot.T
+        return h[:, :2] / h[:, 2:]
+
+    def rect(self, x0, x1, y0, y1, level: float = 1.0) -> None:
+        self.paint.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), level))
+
+    def verge(self, x0, x1, y0, y1) -> None:
+        """Grass behind a row: darker than the asphalt, and coarser."""
+        self.verges.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), 1.0))
+
+    def render(self, rng: np.random.Generator) -> np.ndarray:
+        w, h = SIZE_PX
+        # Sub-samples at (i + 0.5) / SUPER - 0.5 of each pixel, taken back to the lot.
+        u = (np.arange(w * SUPER) + 0.5) / SUPER - 0.5
+        v = (np.arange(h * SUPER) + 0.5) / SUPER - 0.5
+        uu, vv = np.meshgrid(u, v)
+        lot_T_image = np.linalg.inv(self.image_T_lot)
+        hx = lot_T_image[0, 0] * uu + lot_T_image[0, 1] * vv + lot_T_image[0, 2]
+        hy = lot_T_image[1, 0] * uu + lot_T_image[1, 1] * vv + lot_T_image[1, 2]
+        hz = lot_T_image[2, 0] * uu + lot_T_image[2, 1] * vv + lot_T_image[2, 2]
+        x, y = hx / hz, hy / hz
+
+        def coverage(rects) -> np.ndarray:
+            big = np.zeros(uu.shape, np.float32)
+            for x0, x1, y0, y1, level in rects:
+                inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+                big[inside] = np.maximum(big[inside], level)
+            return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+
+        grain = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 1.5)
+        stains = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 25.0)
+        asphalt = 96.0 + 40.0 * grain + 300.0 * stains
+        grass = 55.0 + 60.0 * cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 3.0)
+        green = coverage(self.verges)
+        ground = asphalt + green * (grass - asphalt)
+        paint = coverage(self.paint)
+        image = ground + paint * (212.0 - ground) + rng.normal(0.0, 2.0, (h, w))
+        return np.clip(image, 0, 255).astype(np.uint8)
+
+    def detect(self, rng: np.random.Generator):
+        return detect_spots(preprocess(self.render(rng), 1.0 / PX_PER_M), SpotDetectorConfig())
+
+    def truth_px(self) -> list[dict[int, np.ndarray]]:
+        """Each spot's four inner corners in pixels, numbered as the detector numbers them:
+        0 entrance-left, 1 entrance-right, 2 back-right, 3 back-left, the driver's left of
+        an image direction (du, dv) being (dv, -du) (the working image shows the ground mirrored)."""
+        out = []
+        for corners_m in self.spots:
+            p = self.px(corners_m)
+            into = 0.5 * (p[2] + p[3]) - 0.5 * (p[0] + p[1])
+            left = np.array([into[1], -into[0]])
+            a_is_left = (p[0] - p[1]) @ left > 0
+            entrance_left, entrance_right = (p[0], p[1]) if a_is_left else (p[1], p[0])
+            back_left, back_right = (p[3], p[2]) if a_is_left else (p[2], p[3])
+            out.append({0: entrance_left, 1: entrance_right, 2: back_right, 3: back_left})
+        return out
+
+
+def view(angle_deg: float = 0.0, tilt: float = 0.0, centre_m=(3.75, 2.5)) -> np.ndarray:
+    """image_T_lot: the lot rotated by `angle_deg` in the image, `centre_m` at the image's
+    centre, `PX_PER_M` there; `tilt` > 0 a perspective that makes the far side of the
+    lot (larger lot y) a share `tilt` a metre smaller."""
+    a = math.radians(angle_deg)
+    shift = np.array([[1, 0, -centre_m[0]], [0, 1, -centre_m[1]], [0, 0, 1.0]])
+    perspective = np.array([[1, 0, 0], [0, 1, 0], [0, tilt, 1.0]])
+    rotate = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+    to_px = np.array([[PX_PER_M, 0, SIZE_PX[0] / 2], [0, PX_PER_M, SIZE_PX[1] / 2], [0, 0, 1.0]])
+    return to_px @ rotate @ perspective @ shift
+
+
+def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: float | None = None,
+        entrance_gaps_m=()) -> None:
+    """A row of spots between separators at x = 0, 2.5, ... (each from the aisle, y = 0,
+    to the back line, whose centre line is at y = DEPTH_M, with a grass verge behind it); `entrance` "open" (no line),
+    "line" (a line across the entrance, its outer edge on the aisle, y = 0..LINE_M) or
+    "worn" (that line with the paint missing over each (x0, x1) of `entrance_gaps_m`, and
+    faded); `separator_gap_m`: double separator lines this far apart (inner edges), centred
+    on x = k * 2.5."""
+    x_end = n_spots * WIDTH_M
+    # Each separator place: its lines' centres (one line, or a pair) along x.
+    offsets = [0.0] if separator_gap_m is None else [-(separator_gap_m / 2 + HALF_M), separator_gap_m / 2 + HALF_M]
+    x0, x1 = -max(offsets) - HALF_M, x_end + max(offsets) + HALF_M  # flush with the row's outer separators
+    lot.rect(x0, x1, DEPTH_M - HALF_M, DEPTH_M + HALF_M)
+    for k in range(n_spots + 1):
+        for off in offsets:
+            lot.rect(k * WIDTH_M + off - HALF_M, k * WIDTH_M + off + HALF_M, 0.0, DEPTH_M)
+    # A grass verge behind the back line, past a strip of asphalt.
+    lot.verge(x0 - 1.0, x1 + 1.0, DEPTH_M + HALF_M + 0.3, DEPTH_M + 4.0)
+    if entrance == "line":
+        lot.rect(x0, x1, 0.0, LINE_M)
+    elif entrance == "worn":
+        cuts = sorted(entrance_gaps_m)
+        starts = [x0] + [b for _, b in cuts]
+        ends = [a for a, _ in cuts] + [x1]
+        for a, b in zip(starts, ends):
+            lot.rect(a, b, 0.0, LINE_M, level=0.7)
+    y_entrance = LINE_M if entrance in ("line", "worn") else 0.0
+    y_back = DEPTH_M - HALF_M
+    reach = max(offsets) + HALF_M  # the line nearest the spot: its inner edge
+    for k in range(n_spots):
+        xa, xb = k * WIDTH_M + reach, (k + 1) * WIDTH_M - reach
+        lot.spots.append(np.array([(xa, y_entrance), (xb, y_entrance), (xb, y_back), (xa, y_back)]))
+
+
+def corner_errors(lot: Lot, result) -> tuple[list[float], list[float]]:
+    """(for each true corner, the distance to the nearest detected corner of the same
+    number, inf if none; for each detected corner, the distance to the nearest true
+    corner of its number), pixels."""
+    truth = lot.truth_px()
+    found = [(i, p) for s in result.spots for i, p in zip(s.corner_index, s.corners_px)]
+    missed = [min((float(np.linalg.norm(p - t[i])) for j, p in found if j == i), default=math.inf)
+              for t in truth for i in range(4)]
+    stray = [min(float(np.linalg.norm(p - t[i])) for t in truth) for i, p in found]
+    return missed, stray
+
+
+def assert_every_inner_corner_found(lot: Lot, result, tolerance_px: float = CORNER_TOLERANCE_PX) -> None:
+    missed, stray = corner_errors(lot, result)
+    assert max(missed) < tolerance_px, f"true corners' nearest detections (px): {np.round(missed, 2)}"
+    assert max(stray) < tolerance_px, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+
+
+def test_a_closed_box_spot_has_its_four_inner_corners_where_the_inner_edges_meet(rng):
+    lot = Lot(view())
+    row(lot, entrance="line")
+    assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+def test_an_open_ended_spot_has_its_entrance_corners_at_the_separators_ends(rng):
+    lot = Lot(view())
+    row(lot, entrance="open")
+    assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+def test_a_worn_entrance_line_still_puts_the_entrance_corners_on_its_inner_edge(rng):
+    lot = Lot(view())
+    # Paint gone across separator 2's end (and 25 cm of it beside), and in the middle of spot 0.
+    row(lot, entrance="worn", entrance_gaps_m=[(0.8, 1.1), (2 * WIDTH_M - 0.25, 2 * WIDTH_M + 0.25)])
+    assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+@pytest.mark.xfail(strict=True, reason="the row's lattice keeps one line of each pair: the spot on the other "
+                                        "side gets the far line's edge, the pair's spacing and a line width off")
+def test_double_separator_lines_give_the_inner_edge_of_the_line_nearest_the_spot(rng):
+    lot = Lot(view())
+    row(lot, entrance="open", separator_gap_m=0.15)
+    assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+@pytest.mark.parametrize("angle_deg, tilt", [(30.0, 0.0), (90.0, 0.0), (-30.0, 0.01)])
+def test_a_closed_box_row_seen_rotated_or_tilted_keeps_its_inner_corners(rng, angle_deg, tilt):
+    lot = Lot(view(angle_deg, tilt))
+    row(lot, entrance="line")
+    missed, _ = corner_errors(lot, lot.detect(rng))
+    assert max(missed) < CORNER_TOLERANCE_PX, f"true corners' nearest detections (px): {np.round(missed, 2)}"
+
+
+@pytest.mark.xfail(strict=True, reason="seen this way, assemble._lot_ends does not see the back line end at the "
+                                        "row's last separator: a spot beside it, past the row's end")
+@pytest.mark.parametrize("angle_deg, tilt", [(90.0, 0.0), (-30.0, 0.01)])
+def test_a_row_seen_rotated_gives_no_spot_past_its_end(rng, angle_deg, tilt):
+    lot = Lot(view(angle_deg, tilt))
+    row(lot, entrance="open")
+    _, stray = corner_errors(lot, lot.detect(rng))
+    assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
