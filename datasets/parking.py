@@ -36,6 +36,7 @@ from skygraph.datasets.drone import (
 from skygraph.datasets.parking_lot import (
     CarShape, LotLayout, ParkingLot, build_lot, debris_surfaces, ground_surface, segments_hit, solids_in,
 )
+from skygraph.datasets.parking_manoeuvre import ParkingManoeuvre
 from skygraph.datasets.paving import SmoothNoise
 from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from skygraph.datasets.scene import (
@@ -136,7 +137,14 @@ class ParkingConfig:
     flight does not depend on it."""
     altitude_m: float = 22.0
     follow: bool = False
-    """Follow the roof marker with the thesis's PID follower instead of hovering."""
+    """Follow the roof marker with the thesis's PID follower instead of hovering (its
+    yaw loop turns the drone after the marker's yaw in the image, with a lag)."""
+    follow_yaw: bool = False
+    """With follow: the drone's heading held on the car's at every instant (plus the
+    hover's slow heading wander), so the car stays upright in the image and the lot
+    turns under it; the position is the PID follower's."""
+    reverse: bool = False
+    """The car drives past the spot, stops and backs into it (else it drives in forward)."""
     vehicle: EgoVehicle = field(default_factory=EgoVehicle)
     layout: LotLayout = field(default_factory=LotLayout)
     speed_mps: float = 1.5
@@ -196,124 +204,53 @@ class ParkingConfig:
         for name, ok, expected in checks:
             if not ok:
                 raise ValueError(f"{name}: expected {expected}, got {getattr(self, name)}")
+        if self.follow_yaw and not self.follow:
+            raise ValueError("follow_yaw: expected with follow (a hovering drone holds its heading)")
         L = self.layout
-        if v.width_m + 0.2 > L.spot_width_m - L.line_width_m or v.length_m + 0.3 > L.spot_depth_m:
-            raise ValueError(f"layout: a {L.spot_width_m} x {L.spot_depth_m} m spot is too small for the "
+        inner_width_m = L.spot_width_m - 2 * max(L.separator_offsets_m) - L.line_width_m
+        if v.width_m + 0.2 > inner_width_m or v.length_m + 0.3 > L.spot_depth_m:
+            raise ValueError(f"layout: a {L.spot_width_m} x {L.spot_depth_m} m {L.kind} spot is too small for the "
                              f"{v.length_m} x {v.width_m} m car")
-        # The turn's centre lies 0.3 m short of the row; the lane must stay in the aisle.
-        lane_edge = L.entrance_y_m - 0.3 - self.turn_radius_m - v.width_m / 2
+        # The turn ends 0.3 m short of the row; the lane before it must stay in the aisle.
+        lane_edge = _turn_centre_y(self) - self.turn_radius_m - v.width_m / 2
         if lane_edge < -L.entrance_y_m + 0.2:
-            raise ValueError(f"turn_radius_m: a {self.turn_radius_m} m turn needs a wider aisle than {L.aisle_width_m} m")
+            name = "reverse" if self.reverse else "turn_radius_m"
+            raise ValueError(f"{name}: a {self.turn_radius_m} m {'reversing ' if self.reverse else ''}turn into "
+                             f"{L.kind} spots needs a wider aisle than {L.aisle_width_m} m")
         if _final_rear_axle_y(self) < L.entrance_y_m - 0.3:
             raise ValueError(f"turn_radius_m: the spots are too shallow to finish a {self.turn_radius_m} m turn")
 
 
 def _final_rear_axle_y(config: ParkingConfig) -> float:
-    """Lot y of the parked car's rear axle: front bumper 0.3 m short of the back line."""
+    """Lot y of the parked car's rear axle: the bumper that went in first (the front,
+    or the rear when reversing) with its farther corner 0.3 m short of the back line."""
     L, v = config.layout, config.vehicle
-    return L.back_y_m - L.line_width_m / 2 - 0.3 - (v.length_m - v.rear_overhang_m)
+    entry = L.entry_direction(1)
+    bumper_y = L.back_y_m - L.line_width_m / 2 - 0.3 - v.width_m / 2 * abs(entry[0])
+    return bumper_y - (v.rear_overhang_m if config.reverse else v.length_m - v.rear_overhang_m) * entry[1]
+
+
+def _turn_exit_xy(config: ParkingConfig, x_aisle_m: float) -> np.ndarray:
+    """Where the turn ends, 0.3 m short of the row, on the line into the spot through
+    (x_aisle_m, the aisle edge)."""
+    L = config.layout
+    entry = L.entry_direction(1)
+    return np.array([x_aisle_m, L.entrance_y_m]) - 0.3 / entry[1] * entry
+
+
+def _turn_centre_xy(config: ParkingConfig, exit_xy: np.ndarray) -> np.ndarray:
+    """The turn's centre: on the car's left of the line into the spot, forward; on its right, reversing."""
+    entry = config.layout.entry_direction(1)
+    side = -1.0 if config.reverse else 1.0
+    return exit_xy + side * config.turn_radius_m * np.array([-entry[1], entry[0]])
+
+
+def _turn_centre_y(config: ParkingConfig) -> float:
+    return float(_turn_centre_xy(config, _turn_exit_xy(config, 0.0))[1])
 
 
 # ---------------------------------------------------------------------------
 # the manoeuvre
-
-
-def _leg_profile(length_m: float, v_mps: float, accel_mps2: float) -> tuple[float, float, float]:
-    """(cruise speed, ramp time, duration) of a rest-to-rest drive with raised-cosine
-    speed ramps of peak acceleration `accel_mps2`."""
-    if length_m <= 0:
-        return 0.0, 0.0, 0.0
-    ramp = math.pi * v_mps / (2 * accel_mps2)
-    if v_mps * ramp > length_m:  # too short to reach the speed
-        v_mps = math.sqrt(2 * accel_mps2 * length_m / math.pi)
-        ramp = math.pi * v_mps / (2 * accel_mps2)
-    return v_mps, ramp, length_m / v_mps + ramp
-
-
-def _leg_distance(tau: np.ndarray, length_m: float, profile: tuple[float, float, float]) -> np.ndarray:
-    v, ramp, duration = profile
-    if duration == 0:
-        return np.zeros_like(tau)
-    tau = np.clip(tau, 0.0, duration)
-    back = duration - tau
-    up = 0.5 * v * (tau - ramp / math.pi * np.sin(math.pi * tau / ramp))
-    down = length_m - 0.5 * v * (back - ramp / math.pi * np.sin(math.pi * back / ramp))
-    return np.where(tau < ramp, up, np.where(tau > duration - ramp, down, v * ramp / 2 + v * (tau - ramp)))
-
-
-@dataclass(frozen=True, eq=False)
-class ParkingManoeuvre:
-    """The rear axle's path in the lot frame: straight along the aisle at heading
-    `heading_rad`, a left arc of `radius_m` about `centre_xy` to heading +90 deg,
-    straight into the spot. Timing: standstill, drive to the arc, standstill,
-    drive into the spot, standstill for good. The heading is the path's tangent
-    (rear-axle kinematics)."""
-
-    start_xy: np.ndarray
-    heading_rad: float
-    approach_m: float
-    centre_xy: np.ndarray
-    radius_m: float
-    in_m: float
-    speed_mps: float
-    turn_speed_mps: float
-    accel_mps2: float
-    start_dwell_s: float
-    turn_dwell_s: float
-
-    @property
-    def sweep_rad(self) -> float:
-        return math.pi / 2 - self.heading_rad
-
-    @cached_property
-    def _legs(self):
-        s_turn = self.approach_m
-        s_end = s_turn + self.radius_m * self.sweep_rad + self.in_m
-        first = _leg_profile(s_turn, self.speed_mps, self.accel_mps2)
-        second = _leg_profile(s_end - s_turn, self.turn_speed_mps, self.accel_mps2)
-        t1 = self.start_dwell_s
-        t2 = t1 + first[2] + self.turn_dwell_s
-        return s_turn, s_end, first, second, t1, t2
-
-    @property
-    def end_s(self) -> float:
-        """Time the car comes to rest in the spot, seconds."""
-        _, _, _, second, _, t2 = self._legs
-        return t2 + second[2]
-
-    @property
-    def turn_start_s(self) -> float:
-        """Time the car starts into the turn, seconds."""
-        return self._legs[5]
-
-    def distance(self, t_s) -> np.ndarray:
-        """Path length covered at times t (s), metres."""
-        t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
-        s_turn, s_end, first, second, t1, t2 = self._legs
-        s = _leg_distance(t - t1, s_turn, first)
-        return np.where(t >= t2, s_turn + _leg_distance(t - t2, s_end - s_turn, second), s)
-
-    def pose_at_distance(self, s_m) -> np.ndarray:
-        """Nx3 x, y, yaw (lot frame) of the rear axle after `s_m` metres."""
-        s = np.atleast_1d(np.asarray(s_m, dtype=np.float64))
-        h = self.heading_rad
-        line = self.start_xy[None, :] + s[:, None] * np.array([math.cos(h), math.sin(h)])
-        phi = h + np.clip(s - self.approach_m, 0.0, self.radius_m * self.sweep_rad) / self.radius_m
-        arc = self.centre_xy[None, :] + self.radius_m * np.column_stack([np.sin(phi), -np.cos(phi)])
-        beyond = np.maximum(0.0, s - self.approach_m - self.radius_m * self.sweep_rad)
-        arc[:, 1] += beyond
-        on_line = s <= self.approach_m
-        xy = np.where(on_line[:, None], line, arc)
-        yaw = np.where(on_line, h, phi)
-        return np.column_stack([xy, yaw])
-
-    def state(self, t_s) -> np.ndarray:
-        """Nx3 x, y, yaw (lot frame) of the vehicle origin at times t (s)."""
-        return self.pose_at_distance(self.distance(t_s))
-
-    def lot_T_vehicle(self, t_s: float) -> np.ndarray:
-        x, y, yaw = self.state(t_s)[0]
-        return flat_pose(x, y, 0.0, yaw)
 
 
 def plan_manoeuvre(config: ParkingConfig, approach_m: float, rng: np.random.Generator,
@@ -323,13 +260,16 @@ def plan_manoeuvre(config: ParkingConfig, approach_m: float, rng: np.random.Gene
     unless `heading_rad` is given."""
     L = config.layout
     heading = math.radians(float(rng.uniform(-2.0, 2.0))) if heading_rad is None else heading_rad
-    x_end = 0.5 * L.spot_width_m + float(rng.uniform(-0.12, 0.12))
-    centre = np.array([x_end - config.turn_radius_m, L.entrance_y_m - 0.3])
+    x_end = 0.5 * L.spacing_m + float(rng.uniform(-0.12, 0.12))
+    exit_xy = _turn_exit_xy(config, x_end)
+    centre = _turn_centre_xy(config, exit_xy)
     arc_start = centre + config.turn_radius_m * np.array([math.sin(heading), -math.cos(heading)])
     start = arc_start - approach_m * np.array([math.cos(heading), math.sin(heading)])
-    in_m = _final_rear_axle_y(config) - centre[1]
+    entry = L.entry_direction(1)
+    in_m = (_final_rear_axle_y(config) - exit_xy[1]) / entry[1]
     return ParkingManoeuvre(start, heading, approach_m, centre, config.turn_radius_m, in_m, config.speed_mps,
-                            config.turn_speed_mps, config.accel_mps2, config.start_dwell_s, config.turn_dwell_s)
+                            config.turn_speed_mps, config.accel_mps2, config.start_dwell_s, config.turn_dwell_s,
+                            (float(entry[0]), float(entry[1])), config.reverse)
 
 
 def body_corners(manoeuvre: ParkingManoeuvre, vehicle: EgoVehicle, t_s: np.ndarray) -> np.ndarray:
@@ -429,7 +369,12 @@ def fly_follow(config: ParkingConfig, base: PinholeCamera, manoeuvre: ParkingMan
         noise=MeasurementNoise(),
     )
     result = follow_trajectory(target, t_grid, sim, rng)
-    return FollowFlight(t_grid, result.poses, result.visible, gimbal)
+    poses = result.poses
+    if config.follow_yaw:  # the heading held on the car's, the PID follower's position kept
+        wander = SmoothNoise(math.radians(config.hover_jitter_deg), rng)
+        poses = poses.copy()
+        poses[:, 2] = np.unwrap(state[:, 2]) + wander(t_grid)
+    return FollowFlight(t_grid, poses, result.visible, gimbal)
 
 
 def fly_hover(config: ParkingConfig, base: PinholeCamera, manoeuvre: ParkingManoeuvre, t_end_s: float,

@@ -3,16 +3,30 @@ aisle, worn white lines on asphalt, grass verges behind the rows, parked cars.
 
 Lot frame: the ground plane z = 0, metres; x along the aisle, y across it, z
 up; the aisle's centre line is y = 0. Row +1 lies at y > 0 (left of a car
-driving along +x), row -1 at y < 0. Separator lines (perpendicular to the
-aisle) stand every `spot_width_m` at x = j * spot_width_m, from the aisle edge
-(|y| = aisle_width_m / 2) to the back line, whose centre line is
-`spot_depth_m` further on. Spot (row, k) lies between separators k and k + 1.
+driving along +x), row -1 at y < 0. Separators stand every
+`LotLayout.spacing_m` along the aisle, separator j's centre line starting at
+x = j * spacing_m on the aisle edge (|y| = aisle_width_m / 2) and running to
+the outer edge of the back line, whose centre line is `spot_depth_m` further
+from the aisle. Spot (row, k) lies between separators k and k + 1. The kind
+of spot (`LotLayout.kind`):
 
-A spot's four inner corners are where the inner edges of its lines meet: at
-the back, the separators' inner edges meet the back line's inner edge; at the
-entrance (no line there), each separator's inner edge ends at the separator's
-end. They are numbered counter-clockwise seen from above, starting at the
-entrance corner on the left of a driver entering the spot: 0 entrance-left,
+- open: separators square to the aisle, nothing across the entrance;
+- closed: also a line along the aisle side of every spot, its aisle-side
+  edge on the aisle edge (a closed box);
+- double: each separator a pair of parallel lines `double_gap_m` apart,
+  centre to centre, about the separator's centre line;
+- angled (herringbone): separators at `angle_deg` to the aisle, both rows
+  leaning towards +x, `spot_width_m` apart across them; spots are
+  parallelograms. A separator line is a rectangle, square at its ends.
+
+A spot's four inner corners are where the inner edges of its lines meet (the
+lines nearest the spot: of a double separator, the one on the spot's side):
+at the back, the separators' inner edges meet the back line's inner edge; at
+a closed entrance, the entrance line's inner edge; at an open entrance, each
+separator's inner edge ends at the separator's end (for angled separators
+the two ends of a square end lie w cos(angle) apart across the aisle). They
+are numbered counter-clockwise seen from above, starting at the entrance
+corner on the left of a driver entering the spot: 0 entrance-left,
 1 entrance-right, 2 back-right, 3 back-left.
 
 Lines are made of pieces (broken where worn, each with its own fading and
@@ -53,17 +67,30 @@ CAR_COLOURS = (
 )
 
 
+LOT_KINDS = ("open", "closed", "double", "angled")
+"""Kinds of painted spot: open (no line across the entrance), closed (a line
+along the aisle side too), double (each separator a pair of parallel lines),
+angled (herringbone: separators at `angle_deg` to the aisle)."""
+
+
 @dataclass(frozen=True)
 class LotLayout:
-    """Sizes of the painted layout, metres."""
+    """Sizes of the painted layout, metres, and the kind of spot."""
 
     spot_width_m: float = 2.5
-    """Separator centre to separator centre."""
+    """Separator centre to separator centre, across the separators (for angled spots,
+    along the aisle it is spot_width_m / sin(angle))."""
     spot_depth_m: float = 5.0
-    """From the separators' aisle ends to the back line's centre line."""
+    """From the separators' aisle ends to the back line's centre line, across the aisle."""
     line_width_m: float = 0.11
     aisle_width_m: float = 7.0
     """Between the two rows' separator ends."""
+    kind: str = "open"
+    """One of LOT_KINDS."""
+    double_gap_m: float = 0.3
+    """double: centre to centre of a separator's two lines."""
+    angle_deg: float = 60.0
+    """angled: separators to the aisle, degrees; both rows lean towards +x (a one-way aisle)."""
 
     def __post_init__(self):
         checks = (
@@ -71,6 +98,10 @@ class LotLayout:
             ("spot_depth_m", 4.0 <= self.spot_depth_m <= 7.0, "4..7 metres"),
             ("line_width_m", 0.05 <= self.line_width_m <= 0.2, "0.05..0.2 metres"),
             ("aisle_width_m", 5.0 <= self.aisle_width_m <= 12.0, "5..12 metres"),
+            ("kind", self.kind in LOT_KINDS, " | ".join(LOT_KINDS)),
+            ("double_gap_m", self.line_width_m + 0.05 <= self.double_gap_m <= 0.6,
+             f"{self.line_width_m + 0.05:g}..0.6 metres (line width + 5 cm at least)"),
+            ("angle_deg", 30.0 <= self.angle_deg <= 90.0, "30..90 degrees"),
         )
         for name, ok, expected in checks:
             if not ok:
@@ -78,7 +109,7 @@ class LotLayout:
 
     @property
     def entrance_y_m(self) -> float:
-        """|y| of the separators' aisle ends."""
+        """|y| of the separators' aisle ends (the aisle side of a closed spot's entrance line)."""
         return self.aisle_width_m / 2
 
     @property
@@ -86,17 +117,86 @@ class LotLayout:
         """|y| of the back lines' centre lines."""
         return self.aisle_width_m / 2 + self.spot_depth_m
 
+    @property
+    def angled(self) -> bool:
+        return self.kind == "angled"
+
+    @property
+    def entrance_line(self) -> bool:
+        """A line runs along the aisle side of every spot (closed spots)."""
+        return self.kind == "closed"
+
+    @property
+    def spacing_m(self) -> float:
+        """Along the aisle, from one separator's centre line to the next."""
+        return self.spot_width_m / math.sin(math.radians(self.angle_deg)) if self.angled else self.spot_width_m
+
+    @property
+    def separator_offsets_m(self) -> tuple[float, ...]:
+        """Offsets of a separator's lines from its centre line, across it (towards +x)."""
+        return (-self.double_gap_m / 2, self.double_gap_m / 2) if self.kind == "double" else (0.0,)
+
+    def entry_direction(self, row: int) -> np.ndarray:
+        """Unit 2-vector along the separators of `row`, from the aisle into the spots."""
+        if self.angled:
+            a = math.radians(self.angle_deg)
+            return np.array([math.cos(a), row * math.sin(a)])
+        return np.array([0.0, float(row)])
+
+    def across_direction(self, row: int) -> np.ndarray:
+        """Unit 2-vector across the separators of `row`, towards +x."""
+        u = self.entry_direction(row)
+        return np.array([u[1], -u[0]]) * float(row)
+
+    def separator_start(self, row: int, j: int) -> np.ndarray:
+        """Where separator j's centre line meets the aisle edge, lot frame."""
+        return np.array([j * self.spacing_m, row * self.entrance_y_m])
+
+    def separator_length_m(self) -> float:
+        """Length of a separator line: from the aisle edge to the back line's outer edge
+        (an angled line's square end reaches it with its farther corner)."""
+        w = self.line_width_m
+        if not self.angled:
+            return self.spot_depth_m + w / 2
+        a = math.radians(self.angle_deg)
+        return (self.spot_depth_m + w / 2 - w / 2 * math.cos(a)) / math.sin(a)
+
     def inner_corners(self, row: int, index: int) -> np.ndarray:
-        """4x2 inner corners of spot (row, index) in the lot frame, in the module's order."""
+        """4x2 inner corners of spot (row, index) in the lot frame, in the module's order:
+        where the inner edges of its lines meet (the inner edges of the separator lines
+        nearest the spot with the back line's inner edge, and with the entrance line's
+        inner edge or, open-ended, at the separators' ends)."""
+        if row not in (1, -1):
+            raise ValueError(f"row: expected +1 or -1, got {row}")
+        if self.angled:
+            return self._angled_inner_corners(row, index)
         w2 = self.line_width_m / 2
-        x_lo, x_hi = index * self.spot_width_m + w2, (index + 1) * self.spot_width_m - w2
-        y_in, y_back = self.entrance_y_m, self.back_y_m - w2
+        inset = max(self.separator_offsets_m) + w2
+        x_lo, x_hi = index * self.spot_width_m + inset, (index + 1) * self.spot_width_m - inset
+        y_in = self.entrance_y_m + self.line_width_m if self.entrance_line else self.entrance_y_m
+        y_back = self.back_y_m - w2
         if row == 1:  # entering along +y: the driver's left is -x
             corners = [(x_lo, y_in), (x_hi, y_in), (x_hi, y_back), (x_lo, y_back)]
-        elif row == -1:  # entering along -y: the driver's left is +x
+        else:  # entering along -y: the driver's left is +x
             corners = [(x_hi, -y_in), (x_lo, -y_in), (x_lo, -y_back), (x_hi, -y_back)]
+        return np.array(corners, dtype=np.float64)
+
+    def _angled_inner_corners(self, row: int, index: int) -> np.ndarray:
+        u, n = self.entry_direction(row), self.across_direction(row)
+        inset = self.line_width_m / 2
+        back_inner_y = row * (self.back_y_m - self.line_width_m / 2)
+
+        def edge_ends(j: int, side: float) -> tuple[np.ndarray, np.ndarray]:
+            """(start, crossing of the back line's inner edge) of separator j's long edge on `side`."""
+            start = self.separator_start(row, j) + side * inset * n
+            return start, start + (back_inner_y - start[1]) / u[1] * u
+
+        lo_entrance, lo_back = edge_ends(index, +1.0)  # the edge facing the spot, on the -x side
+        hi_entrance, hi_back = edge_ends(index + 1, -1.0)
+        if row == 1:
+            corners = [lo_entrance, hi_entrance, hi_back, lo_back]
         else:
-            raise ValueError(f"row: expected +1 or -1, got {row}")
+            corners = [hi_entrance, lo_entrance, lo_back, hi_back]
         return np.array(corners, dtype=np.float64)
 
 
@@ -392,65 +492,138 @@ def build_lot(layout: LotLayout, index_range: tuple[int, int], keep_free: set[tu
     k_lo, k_hi = index_range
     if k_hi <= k_lo:
         raise ValueError(f"index_range: expected at least one spot, got {index_range}")
-    p, w, d = layout.spot_width_m, layout.line_width_m, layout.spot_depth_m
-    y_in, y_back = layout.entrance_y_m, layout.back_y_m
-    separator_len = d + w / 2  # over the back line, to its outer edge
-    lines: dict[tuple, PaintedLine] = {}
-    for row in (1, -1):
-        for j in range(k_lo, k_hi + 1):
-            # Junction with the back line's inner edge at s = d - w/2; the entrance end at s = 0.
-            pieces = wear_pieces(separator_len, (0.0, d - w / 2, d), w / 2, wear, rng)
-            lines[("sep", row, j)] = PaintedLine(f"line.r{row:+d}.sep{j}", np.array([j * p, row * y_in]),
-                                                 np.array([0.0, float(row)]), separator_len, w, pieces)
-        x0, x1 = k_lo * p - w / 2, k_hi * p + w / 2
-        junctions = tuple((j * p - x0) for j in range(k_lo, k_hi + 1))
-        pieces = wear_pieces(x1 - x0, junctions, w / 2, wear, rng, worn_start=False)
-        lines[("back", row)] = PaintedLine(f"line.r{row:+d}.back", np.array([x0, row * y_back]),
-                                           np.array([1.0, 0.0]), x1 - x0, w, pieces)
-
+    lines = _painted_lines(layout, k_lo, k_hi, wear, rng)
     spots = []
     spot_id = 1
     for row in (1, -1):
-        back = lines[("back", row)]
         for k in range(k_lo, k_hi):
             corners = layout.inner_corners(row, k)
-            paint = np.empty(4)
-            for c, (x, y) in enumerate(corners):
-                j = k if abs(x - (k * p + w / 2)) < 1e-9 else k + 1  # the separator this corner lies on
-                sep = lines[("sep", row, j)]
-                s_along = abs(y) - y_in
-                value = sep.coverage_near(s_along)
-                if c >= 2:  # back corners: the back line's inner edge too
-                    value = min(value, back.coverage_near(x - back.start_xy[0]))
-                paint[c] = value
-            spots.append(Spot(spot_id, row, k, corners, paint))
+            spots.append(Spot(spot_id, row, k, corners, _corner_paint(layout, lines, row, k, corners)))
             spot_id += 1
-
+    place = _angled_car_pose if layout.angled else _car_pose
     cars = []
-    previous_right = {1: -math.inf, -1: -math.inf}  # x of the last car's +x side in each row
+    previous_right = {1: -math.inf, -1: -math.inf}  # across the row: the last car's +x side in each row
     for spot in spots:
         if (spot.row, spot.index) in keep_free or rng.random() >= occupancy:
             continue
         shape = random_car_shape(rng)
         nose_in = rng.random() < 0.7
-        heading = math.pi / 2 * spot.row * (1 if nose_in else -1)
         skew = math.radians(float(np.clip(rng.normal(0.0, 1.5), -3.0, 3.0)))
-        # At most up to the separators' centre lines (over the paint, never into the
-        # next spot), and a door's gap from the car before it.
-        swing = shape.length_m / 2 * abs(math.sin(skew))
-        reach = (p - shape.width_m) / 2 + w / 2 - swing
-        centre_x = (spot.index + 0.5) * p
-        lateral = float(rng.normal(0.0, 0.2))
-        lateral = max(lateral, previous_right[spot.row] + 0.4 + shape.width_m / 2 + swing - centre_x)
-        lateral = float(np.clip(lateral, -reach, reach))
-        previous_right[spot.row] = centre_x + lateral + shape.width_m / 2 + swing
-        clearance = float(rng.uniform(0.15, 0.6))  # bumper to the back line's inner edge
-        cx = centre_x + lateral
-        cy = spot.row * (y_back - w / 2 - clearance - shape.length_m / 2)
-        yaw = heading + skew
-        cars.append(ParkedCar(f"car{spot.spot_id}", spot.spot_id, shape, flat_pose(cx, cy, 0.0, yaw),
-                              random_car_colour(rng)))
+        lot_T_body, previous_right[spot.row] = place(layout, spot, shape, nose_in, skew, previous_right[spot.row], rng)
+        cars.append(ParkedCar(f"car{spot.spot_id}", spot.spot_id, shape, lot_T_body, random_car_colour(rng)))
     return ParkingLot(layout, tuple(spots), tuple(lines.values()), tuple(cars))
+
+
+def _painted_lines(layout: LotLayout, k_lo: int, k_hi: int, wear: float,
+                   rng: np.random.Generator) -> dict[tuple, PaintedLine]:
+    """The lot's lines, worn: per row its separators ("sep", row, j, line of the pair),
+    its back line ("back", row) and, closed, its entrance line ("entrance", row)."""
+    p, w, d = layout.spot_width_m, layout.line_width_m, layout.spot_depth_m
+    y_in, y_back = layout.entrance_y_m, layout.back_y_m
+    separator_len = layout.separator_length_m()  # over the back line, to its outer edge
+    # Along a separator, where seams keep off: its entrance end, the entrance line's inner
+    # edge (closed), the back line's inner edge and centre line.
+    if layout.angled:
+        sin_a = math.sin(math.radians(layout.angle_deg))
+        junctions = (0.0, (d - w / 2) / sin_a, d / sin_a)
+    elif layout.entrance_line:
+        junctions = (0.0, w, d - w / 2, d)
+    else:
+        junctions = (0.0, d - w / 2, d)
+    offsets = layout.separator_offsets_m
+    lines: dict[tuple, PaintedLine] = {}
+    for row in (1, -1):
+        u, n = layout.entry_direction(row), layout.across_direction(row)
+        for j in range(k_lo, k_hi + 1):
+            for m, offset in enumerate(offsets):
+                pieces = wear_pieces(separator_len, junctions, w / 2, wear, rng)
+                name = f"line.r{row:+d}.sep{j}" + ("ab"[m] if len(offsets) > 1 else "")
+                start = layout.separator_start(row, j) + offset * n if offset else layout.separator_start(row, j)
+                lines[("sep", row, j, m)] = PaintedLine(name, start, u, separator_len, w, pieces)
+        # The back line: from the first separator's crossing to the last one's, over their paint.
+        reach = max(offsets) + w / 2
+        if layout.angled:
+            cross = (y_back - y_in) / math.tan(math.radians(layout.angle_deg))
+            x0, x1 = k_lo * layout.spacing_m + cross - 2 * w, k_hi * layout.spacing_m + cross + 2 * w
+            back_junctions = tuple(j * layout.spacing_m + cross - x0 for j in range(k_lo, k_hi + 1))
+        else:
+            x0, x1 = k_lo * p - reach, k_hi * p + reach
+            back_junctions = tuple((j * p - x0) for j in range(k_lo, k_hi + 1))
+        pieces = wear_pieces(x1 - x0, back_junctions, reach, wear, rng, worn_start=False)
+        lines[("back", row)] = PaintedLine(f"line.r{row:+d}.back", np.array([x0, row * y_back]),
+                                           np.array([1.0, 0.0]), x1 - x0, w, pieces)
+        if layout.entrance_line:  # its aisle-side edge on the aisle edge, the separators' ends
+            x0, x1 = k_lo * p - w / 2, k_hi * p + w / 2
+            pieces = wear_pieces(x1 - x0, tuple(j * p - x0 for j in range(k_lo, k_hi + 1)), w / 2, wear, rng,
+                                 worn_start=False)
+            lines[("entrance", row)] = PaintedLine(f"line.r{row:+d}.entrance", np.array([x0, row * (y_in + w / 2)]),
+                                                   np.array([1.0, 0.0]), x1 - x0, w, pieces)
+    return lines
+
+
+def _along(line: PaintedLine, xy: np.ndarray) -> float:
+    """Position of a point's projection on a line's centre line, metres from its start."""
+    return (xy[0] - line.start_xy[0]) * line.direction[0] + (xy[1] - line.start_xy[1]) * line.direction[1]
+
+
+def _corner_paint(layout: LotLayout, lines: dict[tuple, PaintedLine], row: int, k: int,
+                  corners: np.ndarray) -> np.ndarray:
+    """4 paint coverages at a spot's corners: the least of the lines meeting there."""
+    last = len(layout.separator_offsets_m) - 1
+    # The separator line nearest the spot on its -x side (the pair's +x line) and on its +x side.
+    lo, hi = lines[("sep", row, k, last)], lines[("sep", row, k + 1, 0)]
+    on_lo = (0, 3) if row == 1 else (1, 2)
+    paint = np.empty(4)
+    for c, xy in enumerate(corners):
+        sep = lo if c in on_lo else hi
+        value = sep.coverage_near(_along(sep, xy))
+        cross = lines[("back", row)] if c >= 2 else lines.get(("entrance", row))
+        if cross is not None:
+            value = min(value, cross.coverage_near(_along(cross, xy)))
+        paint[c] = value
+    return paint
+
+
+def _car_pose(layout: LotLayout, spot: Spot, shape: CarShape, nose_in: bool, skew: float, previous_right: float,
+              rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """(lot_T_body, the car's +x side) of a car parked in a spot square to the aisle."""
+    p, w = layout.spot_width_m, layout.line_width_m
+    heading = math.pi / 2 * spot.row * (1 if nose_in else -1)
+    # At most up to the separators' centre lines (over the paint, never into the
+    # next spot), and a door's gap from the car before it.
+    swing = shape.length_m / 2 * abs(math.sin(skew))
+    reach = (p - shape.width_m) / 2 + w / 2 - swing
+    centre_x = (spot.index + 0.5) * p
+    lateral = float(rng.normal(0.0, 0.2))
+    lateral = max(lateral, previous_right + 0.4 + shape.width_m / 2 + swing - centre_x)
+    lateral = float(np.clip(lateral, -reach, reach))
+    right = centre_x + lateral + shape.width_m / 2 + swing
+    clearance = float(rng.uniform(0.15, 0.6))  # bumper to the back line's inner edge
+    cx = centre_x + lateral
+    cy = spot.row * (layout.back_y_m - w / 2 - clearance - shape.length_m / 2)
+    return flat_pose(cx, cy, 0.0, heading + skew), right
+
+
+def _angled_car_pose(layout: LotLayout, spot: Spot, shape: CarShape, nose_in: bool, skew: float,
+                     previous_right: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """(lot_T_body, the car's +x side across the row) of a car parked in an angled spot:
+    along the spot's axis, its bumper's farther corner short of the back line."""
+    p, w = layout.spot_width_m, layout.line_width_m
+    a = math.radians(layout.angle_deg)
+    u, n = layout.entry_direction(spot.row), layout.across_direction(spot.row)
+    heading = math.atan2(u[1], u[0]) + (0.0 if nose_in else math.pi)
+    swing = shape.length_m / 2 * abs(math.sin(skew))
+    reach = (p - shape.width_m) / 2 + w / 2 - swing
+    centre_across = (spot.index + 0.5) * p
+    lateral = float(rng.normal(0.0, 0.2))
+    lateral = max(lateral, previous_right + 0.4 + shape.width_m / 2 + swing - centre_across)
+    lateral = float(np.clip(lateral, -reach, reach))
+    right = centre_across + lateral + shape.width_m / 2 + swing
+    clearance = float(rng.uniform(0.15, 0.6))
+    far_y = layout.back_y_m - w / 2 - clearance - shape.length_m / 2 * math.sin(a) - shape.width_m / 2 * math.cos(a) - swing
+    axis = (layout.separator_start(spot.row, spot.index) + layout.separator_start(spot.row, spot.index + 1)) / 2
+    centre = axis + lateral * n + (far_y - layout.entrance_y_m) / math.sin(a) * u
+    return flat_pose(centre[0], centre[1], 0.0, heading + skew), right
 
 
 # ---------------------------------------------------------------------------

@@ -289,6 +289,7 @@ def test_same_seed_same_flight_and_width_changes_only_the_pixels():
 
 def test_cli_rejects_bad_and_foreign_options_with_one_line(tmp_path):
     for args, option in ((("--target", "trolley"), "--target"), (("--spot-size", "2.5"), "--spot-size"),
+                         (("--follow-yaw",), "--follow-yaw"), (("--lot", "angled", "--reverse"), "--reverse"),
                          (("--wear", "2"), "--wear"), (("--altitude", "2"), "--altitude"),
                          (("--follow-mode", "smooth", "--follow"), "--follow-mode")):
         result = _run_cli("parking", "--out", str(tmp_path / "x"), "--frames", "1", "--width", "640", *args)
@@ -372,3 +373,239 @@ def test_run_parking_simulation_writes_what_the_command_writes(cli_dir, tmp_path
         # simulation.json holds the seconds per frame; manifest.json and the lock, the process and the time.
         if name not in (Path("truth/simulation.json"), Path("manifest.json"), Path(".skygraph.lock")):
             assert (api_out / name).read_bytes() == (cli_out / name).read_bytes(), name
+
+
+# ---------------------------------------------------------------------------
+# kinds of lot, and flights that turn and reverse
+
+LOT_KINDS = ("open", "closed", "double", "angled")
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    """z of the cross product of two 2-vectors (positive: b to the left of a)."""
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _inner_edge(line, towards_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point, direction) of a painted line's long edge on the side of a point."""
+    normal = np.array([-line.direction[1], line.direction[0]])
+    side = math.copysign(1.0, float(normal @ (towards_xy - line.start_xy)))
+    return line.start_xy + side * line.width_m / 2 * normal, line.direction
+
+
+def _meet(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    (p, d), (q, e) = a, b
+    t = np.linalg.solve(np.column_stack([d, -e]), q - p)[0]
+    return p + t * d
+
+
+def _corners_from_paint(lot, spot) -> np.ndarray:
+    """A spot's inner corners from its painted lines alone, in the contract's order:
+    the inner edges of the separator lines nearest it on either side, met by the back
+    line's inner edge and by the entrance line's or, with none, ending where the line does."""
+    centre = spot.corners_lot.mean(axis=0)
+    prefix = f"line.r{spot.row:+d}."
+    row_lines = [line for line in lot.lines if line.name.startswith(prefix)]
+    separators = [line for line in row_lines if ".sep" in line.name]
+    back = next(line for line in row_lines if line.name.endswith(".back"))
+    entrance = next((line for line in row_lines if line.name.endswith(".entrance")), None)
+
+    def across(line) -> float:
+        return _cross(line.direction, centre - line.start_xy)
+
+    nearest = [min((line for line in separators if np.sign(across(line)) == side), key=lambda line: abs(across(line)))
+               for side in (1.0, -1.0)]
+    points = []
+    for line in nearest:
+        edge = _inner_edge(line, centre)
+        points.append(_meet(edge, _inner_edge(entrance, centre)) if entrance is not None else edge[0])
+        points.append(_meet(edge, _inner_edge(back, centre)))
+    (left_in, left_back), (right_in, right_back) = points[:2], points[2:]
+    # `nearest` is (the line with the centre on its left, on its right); a driver entering
+    # along the lines sees the first on the right when entering along their direction.
+    into = (left_back + right_back) / 2 - (left_in + right_in) / 2
+    if _cross(into, right_in - left_in) > 0:
+        (left_in, left_back), (right_in, right_back) = (right_in, right_back), (left_in, left_back)
+    return np.array([left_in, right_in, right_back, left_back])
+
+
+@pytest.mark.parametrize("kind", LOT_KINDS)
+def test_truth_corners_are_where_the_inner_edges_of_the_painted_lines_meet(kind):
+    from skygraph.datasets.parking_lot import LotLayout, build_lot
+
+    lot = build_lot(LotLayout(kind=kind), (-2, 3), set(), 0.5, 0.0, np.random.default_rng(1))
+    assert len(lot.spots) == 10
+    for spot in lot.spots:
+        np.testing.assert_allclose(spot.corners_lot, _corners_from_paint(lot, spot), atol=1e-3, err_msg=f"{kind} {spot.spot_id}")
+
+
+def _in_paint(lot, xy: np.ndarray) -> bool:
+    for line in lot.lines:
+        along = (xy - line.start_xy) @ line.direction
+        across = _cross(line.direction, xy - line.start_xy)
+        if any(p.start_m <= along <= p.end_m for p in line.pieces) and abs(across) <= line.width_m / 2:
+            return True
+    return False
+
+
+@pytest.mark.parametrize("kind", LOT_KINDS)
+def test_a_spots_interior_is_asphalt_and_its_edges_are_paint(kind):
+    """1 mm into the spot from each corner: asphalt; 1 mm across the side's line and (where a
+    line runs across the end) the end's line: paint; at an open entrance, asphalt beyond the end."""
+    from skygraph.datasets.parking_lot import LotLayout, build_lot
+
+    layout = LotLayout(kind=kind)
+    lot = build_lot(layout, (-2, 3), set(), 0.0, 0.0, np.random.default_rng(2))
+    step = 1e-3
+    for spot in lot.spots:
+        q = spot.corners_lot
+        for c in range(4):
+            along_end = (q[c ^ 1] - q[c]) / np.linalg.norm(q[c ^ 1] - q[c])  # to the other corner of its end
+            along_side = (q[3 - c] - q[c]) / np.linalg.norm(q[3 - c] - q[c])  # to the other end, along the side
+            assert not _in_paint(lot, q[c] + step * (along_end + along_side)), (kind, spot.spot_id, c)
+            assert _in_paint(lot, q[c] + step * (-along_end + along_side)), (kind, spot.spot_id, c)
+            end_painted = c >= 2 or layout.entrance_line
+            assert _in_paint(lot, q[c] + step * (along_end - along_side)) == end_painted, (kind, spot.spot_id, c)
+
+
+def test_a_closed_box_spots_four_inner_corners_lie_a_line_width_inside_its_lines():
+    from skygraph.datasets.parking_lot import LotLayout
+
+    closed, open_ = LotLayout(kind="closed"), LotLayout(kind="open")
+    w, aisle_edge, back_centre = 0.11, 3.5, 8.5  # defaults: 2.5 x 5 m spots, 7 m aisle
+    expected = [(w / 2, aisle_edge + w), (2.5 - w / 2, aisle_edge + w), (2.5 - w / 2, back_centre - w / 2),
+                (w / 2, back_centre - w / 2)]
+    np.testing.assert_allclose(closed.inner_corners(1, 0), expected, atol=1e-12)
+    # The open-ended spot's entrance corners are the separators' ends, one line width nearer the aisle.
+    np.testing.assert_allclose(open_.inner_corners(1, 0)[:2], [(w / 2, aisle_edge), (2.5 - w / 2, aisle_edge)], atol=1e-12)
+    np.testing.assert_allclose(open_.inner_corners(1, 0)[2:], closed.inner_corners(1, 0)[2:], atol=1e-12)
+    # Row -1 mirrors it, numbered from the left of a driver entering along -y.
+    np.testing.assert_allclose(closed.inner_corners(-1, 0), [(x, -y) for x, y in expected[1::-1] + expected[:1:-1]],
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["closed", "double", "angled"])
+def test_rendered_lines_of_every_kind_have_their_inner_edges_at_the_truth_corners(kind):
+    """As for the default lot: either side of each well-painted visible corner in a 960 px
+    frame, asphalt 1.5 px into the spot, paint 1.5 px across each line that meets there."""
+    from skygraph.datasets.parking_lot import LotLayout
+
+    flight = simulate_parking(ParkingConfig(seed=3, width_px=960, frames=1, layout=LotLayout(kind=kind)))
+    grey = cv2.cvtColor(flight.render_frame(0), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    _, visible = flight.corner_visibility
+    step = 1.5 * 22.0 / flight.camera.camera_matrix[0, 0]
+    lot_T_map = invert(flight.map_T_lot)
+    solids = [s for car in flight.lot.cars for s in solids_in(car.lot_T_body, car.shape)]
+    solids += solids_in(flight.manoeuvre.lot_T_vehicle(0.0), flight.vehicle.shape)
+    corners = np.concatenate([flight.spot_corners_map, np.zeros((*flight.spot_corners_map.shape[:2], 1))], axis=2)
+    checked = 0
+    for i, spot in enumerate(corners):
+        for c in range(4):
+            if not visible[0, i, c] or flight.spot_paint[i, c] < 0.85:
+                continue
+            u_end = (spot[c ^ 1] - spot[c]) / np.linalg.norm(spot[c ^ 1] - spot[c])
+            u_side = (spot[3 - c] - spot[c]) / np.linalg.norm(spot[3 - c] - spot[c])
+            probes = [spot[c] + step * (u_end + u_side), spot[c] + step * (-u_end + 3 * u_side)]
+            if c >= 2 or flight.lot.layout.entrance_line:
+                probes.append(spot[c] + step * (3 * u_end - u_side))
+            probes = np.array(probes)
+            patches = np.vstack([probes + step * d for d in (0 * u_end, u_end, -u_end, u_side, -u_side)])
+            if segments_hit(flight.site_T_cam[0][:3, 3], patches @ lot_T_map[:3, :3].T + lot_T_map[:3, 3], solids).any():
+                continue
+            values = [_grey_at(grey, uv) for uv in _project(flight.reported_camera, flight.map_T_cam[0], probes)]
+            assert values[0] < 115 and min(values[1:]) > values[0] + 60, (kind, i, c, values)
+            checked += 1
+    assert checked >= 12
+
+
+def test_the_default_flight_is_the_open_lot_with_forward_parking(cli_dir, tmp_path):
+    """Naming today's choices (--lot open, no --reverse, no --follow-yaw) changes nothing:
+    every file the command writes is the same, byte for byte."""
+    from skygraph.datasets.parking_lot import LotLayout
+
+    cli_out, _ = cli_dir
+    out = tmp_path / "named"
+    result = _run_cli("parking", "--out", str(out), "--frames", "5", "--width", "960", "--seed", "5", "--lot", "open")
+    assert result.returncode == 0, result.stderr
+    for path in sorted(p for p in cli_out.rglob("*") if p.is_file()):
+        name = path.relative_to(cli_out)
+        if name not in (Path("truth/simulation.json"), Path("manifest.json"), Path(".skygraph.lock")):
+            assert (out / name).read_bytes() == path.read_bytes(), name
+    default = simulate_parking(ParkingConfig(seed=5, width_px=640, frames=3, follow=True))
+    named = simulate_parking(ParkingConfig(seed=5, width_px=640, frames=3, follow=True, follow_yaw=False, reverse=False,
+                                           layout=LotLayout(kind="open")))
+    assert np.array_equal(default.map_T_cam, named.map_T_cam) and np.array_equal(default.render_frame(2), named.render_frame(2))
+
+
+def _image_up_yaw(flight) -> np.ndarray:
+    up = -flight.map_T_cam[:, :2, 1]  # the image's -v axis on the ground
+    return np.unwrap(np.arctan2(up[:, 1], up[:, 0]))
+
+
+def test_the_yawing_follow_flight_keeps_the_car_upright_as_it_turns():
+    pid = simulate_parking(ParkingConfig(seed=6, width_px=640, fps=5, follow=True))
+    locked = simulate_parking(ParkingConfig(seed=6, width_px=640, fps=5, follow=True, follow_yaw=True))
+    heading = locked.vehicle_xy_yaw[:, 2]
+    assert np.ptp(heading) > math.radians(80)  # the car turns into the spot
+    np.testing.assert_allclose(_image_up_yaw(locked), heading, atol=math.radians(1.5))  # the hover's wander, 0.3 deg RMS
+    lag = np.abs(_image_up_yaw(pid) - pid.vehicle_xy_yaw[:, 2]).max()
+    assert lag > math.radians(3)  # the PID follower's yaw trails the car's in the turn
+    assert _car_in_view(locked).all()
+
+
+def _overlaps_parked_car(flight, t_s: np.ndarray) -> bool:
+    """Whether the ego car's footprint (points on its outline and inside) ever enters a parked car's."""
+    v = flight.vehicle
+    xs = np.linspace(-v.rear_overhang_m, v.length_m - v.rear_overhang_m, 25)
+    ys = np.linspace(-v.width_m / 2, v.width_m / 2, 9)
+    body = np.array([(x, y, 0.0, 1.0) for x in xs for y in ys])
+    for t in t_s:
+        points = body @ flight.manoeuvre.lot_T_vehicle(float(t)).T
+        for car in flight.lot.cars:
+            local = points @ invert(car.lot_T_body).T
+            if np.any((np.abs(local[:, 0]) <= car.shape.length_m / 2) & (np.abs(local[:, 1]) <= car.shape.width_m / 2)):
+                return True
+    return False
+
+
+def test_reversing_the_car_backs_into_its_spot():
+    flight = simulate_parking(ParkingConfig(seed=3, width_px=640, fps=5, reverse=True))
+    m = flight.manoeuvre
+    t = np.linspace(0.0, m.end_s, 400)
+    state = m.state(t)
+    velocity = np.diff(state[:, :2], axis=0)
+    forward = np.column_stack([np.cos(state[:-1, 2]), np.sin(state[:-1, 2])])
+    along = np.einsum("ij,ij->i", velocity, forward)
+    moving = np.linalg.norm(velocity, axis=1) > 1e-6
+    before = t[1:] <= m.turn_start_s  # the step ends before the car backs off
+    assert np.all(along[moving & before] > 0) and np.all(along[moving & ~before] < 0)  # forward, then backwards
+    # ... along its heading's line (rear-axle kinematics, no slip): the velocity has no sideways part.
+    f, d = forward[moving], velocity[moving]
+    sideways = np.abs(f[:, 0] * d[:, 1] - f[:, 1] * d[:, 0]) / np.linalg.norm(d, axis=1)
+    assert sideways.max() < 0.02
+    # Parked rear first: heading out of the spot (-y in the lot), the rear axle inside it.
+    assert state[-1, 2] == pytest.approx(-math.pi / 2, abs=math.radians(0.01))
+    spot = flight.lot.spot(flight.target_spot_id).corners_lot
+    x, y = state[-1, :2]
+    assert spot[:, 0].min() + 0.9 < x < spot[:, 0].max() - 0.9 and spot[:, 1].min() < y < spot[:, 1].max()
+    assert flight.vehicle_xy_yaw[-1, 2] == pytest.approx(-math.pi / 2 - m.heading_rad, abs=1e-6)  # map frame
+    assert not _overlaps_parked_car(flight, t)
+    assert _car_in_view(flight).all()
+
+
+@pytest.mark.parametrize("kind", LOT_KINDS)
+def test_the_car_parks_in_its_spot_of_every_kind_without_touching_a_parked_car(kind):
+    from skygraph.datasets.parking_lot import LotLayout
+
+    flight = simulate_parking(ParkingConfig(seed=3, width_px=640, fps=5, layout=LotLayout(kind=kind), occupancy=1.0))
+    t = np.linspace(0.0, flight.manoeuvre.end_s, 300)
+    assert not _overlaps_parked_car(flight, t)
+    spot = flight.lot.spot(flight.target_spot_id).corners_lot
+    v = flight.vehicle
+    # The front bumper's corners, which went in first (the rear may stand over the entrance).
+    front = np.array([[v.length_m - v.rear_overhang_m, s * v.width_m / 2, 0.0, 1.0] for s in (1, -1)])
+    parked = front @ flight.manoeuvre.lot_T_vehicle(float(t[-1])).T
+    inside = cv2.pointPolygonTest  # the spot's outline (a parallelogram if angled) holds them
+    outline = spot.astype(np.float32).reshape(-1, 1, 2)
+    assert all(inside(outline, (float(x), float(y)), True) > 0.05 for x, y in parked[:, :2]), kind
+    assert _car_in_view(flight).all()

@@ -31,7 +31,8 @@ PAVING_FIELDS = {
     "gps_dropout": None, "gps_outage": None, "srt": None, "srt_sigma": None, "srt_altitude_bias": None,
 }
 #: Options of parking alone -> the parking_config argument they set.
-PARKING_FIELDS = {"occupancy": "occupancy", "wear": "wear", "spot_size": "spot_size_m"}
+PARKING_FIELDS = {"occupancy": "occupancy", "wear": "wear", "spot_size": "spot_size_m", "lot": "lot_kind",
+                  "follow_yaw": "follow_yaw", "reverse": "reverse"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -109,6 +110,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parking.add_argument("--wear", type=float, metavar="F",
                          help="paint wear, 0 fresh .. 1 (broken, faded, flecked lines; default 0.3)")
     parking.add_argument("--spot-size", metavar="WxD", help="spot width (line centres) x depth, metres (default 2.5x5)")
+    parking.add_argument("--lot", choices=("open", "closed", "double", "angled"),
+                         help="kind of spot: open (default; no line across the entrance), closed (a line along the "
+                              "aisle side too), double (each separator two lines 0.3 m apart), angled (herringbone, "
+                              "separators at 60 deg to the aisle)")
+    parking.add_argument("--follow-yaw", action="store_true", default=None,
+                         help="with --follow: the drone's heading held on the car's, so the car stays upright in the "
+                              "image and the lot turns under it (plain --follow yaws after the marker with the PID "
+                              "follower's lag)")
+    parking.add_argument("--reverse", action="store_true", default=None,
+                         help="the car drives past the spot, stops and backs into it")
 
 
 def _option(dest: str) -> str:

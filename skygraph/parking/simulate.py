@@ -146,15 +146,17 @@ OPTION_OF_FIELD = {
     "speed_mps": "--speed", "occupancy": "--occupancy", "wear": "--wear", "supersample": "--supersample",
     "dictionary": "--dictionary", "marker_id": "--dictionary", "spot_width_m": "--spot-size",
     "spot_depth_m": "--spot-size", "layout": "--spot-size", "turn_radius_m": "--spot-size",
+    "kind": "--lot", "double_gap_m": "--lot", "angle_deg": "--lot", "follow_yaw": "--follow-yaw", "reverse": "--reverse",
 }
 #: Fields refused as NaN or infinite before ParkingConfig's range checks, which would give another reason.
 FINITE_FIELDS = ("altitude_m", "fps", "speed_mps", "occupancy", "wear")
 
 
 def parking_config(spot_size_m: tuple[float, float] | None = None, dictionary: str | None = None,
-                   **fields) -> ParkingConfig:
-    """ParkingConfig from its fields, the spot size (width, depth, metres) of its LotLayout and the
-    roof marker's dictionary of its EgoVehicle (None: their defaults). A bad value raises ConfigError
+                   lot_kind: str | None = None, **fields) -> ParkingConfig:
+    """ParkingConfig from its fields, the spot size (width, depth, metres) and kind of spot
+    (skygraph.datasets.parking_lot.LOT_KINDS) of its LotLayout and the roof marker's dictionary
+    of its EgoVehicle (None: their defaults). A bad value raises ConfigError
     naming the option that sets it: NaN or infinite numbers first, then a width H.264 cannot
     encode, then the configuration's own checks."""
     from skygraph.datasets.parking import EgoVehicle
@@ -162,8 +164,13 @@ def parking_config(spot_size_m: tuple[float, float] | None = None, dictionary: s
     check_finite({OPTION_OF_FIELD[name]: fields[name] for name in FINITE_FIELDS if name in fields})
     check_frame_width(fields.get("width_px", ParkingConfig.width_px))
     try:
-        if spot_size_m is not None:
-            fields["layout"] = LotLayout(spot_width_m=spot_size_m[0], spot_depth_m=spot_size_m[1])
+        if spot_size_m is not None or lot_kind is not None:
+            layout = fields.get("layout", LotLayout())
+            if spot_size_m is not None:
+                layout = dataclasses.replace(layout, spot_width_m=spot_size_m[0], spot_depth_m=spot_size_m[1])
+            if lot_kind is not None:
+                layout = dataclasses.replace(layout, kind=lot_kind)
+            fields["layout"] = layout
         if dictionary is not None:
             fields["vehicle"] = EgoVehicle(dictionary=dictionary)
         return ParkingConfig(**fields)
