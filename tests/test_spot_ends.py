@@ -180,11 +180,10 @@ def test_a_worn_entrance_line_still_puts_the_entrance_corners_on_its_inner_edge(
     assert_every_inner_corner_found(lot, lot.detect(rng))
 
 
-@pytest.mark.xfail(strict=True, reason="the row's lattice keeps one line of each pair: the spot on the other "
-                                        "side gets the far line's edge, the pair's spacing and a line width off")
-def test_double_separator_lines_give_the_inner_edge_of_the_line_nearest_the_spot(rng):
+@pytest.mark.parametrize("entrance", ["open", "line"])
+def test_double_separator_lines_give_the_inner_edge_of_the_line_nearest_the_spot(rng, entrance):
     lot = Lot(view())
-    row(lot, entrance="open", separator_gap_m=0.15)
+    row(lot, entrance=entrance, separator_gap_m=0.15)
     assert_every_inner_corner_found(lot, lot.detect(rng))
 
 

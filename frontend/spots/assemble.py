@@ -4,7 +4,8 @@ Along a back line, a spot lies between two separators one spot width apart
 (to within `size_tolerance_m`), or beside a lone separator where the row
 does not visibly end (the back line runs on, or its end is not seen: the
 spot's other side is out of view, worn or hidden); a free end's spots lie on
-the sides it came with. Halves of one spot found apart (each beside its own
+the sides it came with. Of a double separator (two lines at one place), the
+line nearer the spot bounds it. Halves of one spot found apart (each beside its own
 separator, or one separator on two pieces of back line) are one spot when
 their completed outlines coincide.
 """
@@ -34,6 +35,7 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
         by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
         group.sort(key=lambda a: a.position)
+
         back = group[0].back
         positions = np.array([a.position for a in group])
         made: set[tuple[int, int]] = set()
@@ -47,12 +49,13 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
                     if key in made:
                         continue
                     made.add(key)
-                    members = [(a, side), (group[j], -side)]
+                    members = [(_bounding(a, side), side), (_bounding(group[j], -side), -side)]
                 else:
                     # A lone separator: a spot beside it only where the back line runs on along it.
-                    if _lot_ends(frame, back, a, side) or _row_ends_at_piece(frame, a, back.d, side, width):
+                    m = _bounding(a, side)
+                    if _lot_ends(frame, back, m, side) or _row_ends_at_piece(frame, m, back.d, side, width):
                         continue
-                    members = [(a, side)]
+                    members = [(m, side)]
                 spot = spot_from_separators(frame, members, back.d, refined)
                 if spot is not None:
                     spots.append(spot)
@@ -64,6 +67,14 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
                 spots.append(spot)
     c = frame.config.assembly
     return _merge_halves(spots, c.merge_centre_spot_widths * width, c.merge_same_corner_px)
+
+
+def _bounding(a: Attachment, side: int) -> Attachment:
+    """The line of a separator that bounds the spot on its `side`: of a double separator,
+    the line nearer the spot."""
+    if a.twin is None or side * (a.twin.position - a.position) <= 0:
+        return a
+    return a.twin
 
 
 def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float) -> list[DetectedSpot]:

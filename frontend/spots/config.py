@@ -231,6 +231,13 @@ class RowConfig:
     """...when the view goes on past the line by this many of the separator's widths..."""
     bridge_view_min_px: float = 3.0
     """...or at least this many pixels."""
+    twin_max_spacing_m: float = 0.6
+    """A double separator: two lines side by side at one place of the lattice, their
+    centre lines at most this far apart, more than one and a half line widths..."""
+    twin_width_tolerance_px: float = 1.5
+    """...their widths within this of each other, seen alike (back line, entrance)..."""
+    twin_asphalt_tolerance_gray: float = 20.0
+    """...and the ground between them within this of the asphalt's level."""
 
     def __post_init__(self):
         _check(self, (

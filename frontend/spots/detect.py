@@ -36,7 +36,8 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
         frame = frame.with_line_width(float(np.median(widths)))
     attachments = add_roots(frame, choose_row_separators(frame, attach_separators(frame, stripes)))
     free = free_separators(frame, stripes, attachments)
-    find_entrance_lines(frame, stripes, attachments + [a for a, _ in free])
+    twins = [a.twin for a in attachments if a.twin is not None]
+    find_entrance_lines(frame, stripes, attachments + twins + [a for a, _ in free])
     spots = assemble_spots(frame, attachments, free)
     return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
                           None if angle is None else math.degrees(angle),

@@ -99,6 +99,9 @@ class Attachment:
     entrance_stub: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
     """((outward normal, entrance corner) per edge): the last piece of a separator a
     parked car otherwise hides, measured where it ends on the row's entrance line."""
+    twin: Attachment | None = None
+    """The other line of a double separator (two lines side by side at one place of the
+    row's lattice): the spot on its side is bounded by it."""
     across: Stripe | None = None
     """The painted line across the spot's entrance (a closed box) that the separator's
     paint ends in: its entrance corners lie on that line's inner edge."""

@@ -3,7 +3,8 @@
 `choose_row_separators` keeps the separators of the lot's one direction (the
 way most of them run); per back line, the best at each place of the row's
 lattice of spot widths (a car's edge beside a line is off it, or farther from
-its place). A row's entrances lie on one straight line in the image (the
+its place), and of a double separator (two lines side by side with asphalt
+between) the other line as its twin. A row's entrances lie on one straight line in the image (the
 aisle's edge; perspective changes the spot depth in pixels along a row, not
 the line's straightness): an end short of it is worn paint and loses its
 entrance, and a separator whose paint stops up to `rows.entrance_bridge_m`
@@ -147,6 +148,43 @@ def _bridge_entrances(frame: FrameContext, chosen: list[Attachment], line, reach
             a.entrance_line = line
 
 
+def _find_twins(frame: FrameContext, chosen: list[Attachment], group: list[Attachment]) -> None:
+    """Double separators: each chosen separator's twin, a line of the same kind beside it
+    at its place (see RowConfig.twin_max_spacing_m), with plain asphalt between them;
+    a car's edge along a line is not paint on asphalt on both sides."""
+    c = frame.config.rows
+    asphalt = frame.asphalt_gray
+    if not np.isfinite(asphalt):
+        return
+    taken = {id(a) for a in chosen}
+    for a in chosen:
+        best = None
+        for b in group:
+            if id(b) in taken or _quality(b) // 1 != _quality(a) // 1:
+                continue
+            spacing = abs(b.position - a.position)
+            if not (1.5 * max(a.separator.width_px, b.separator.width_px) < spacing <= frame.px(c.twin_max_spacing_m)):
+                continue
+            if abs(a.separator.width_px - b.separator.width_px) > c.twin_width_tolerance_px:
+                continue
+            lo, hi = max(a.separator.t0, a.separator.t_of(b.separator.at(b.separator.t0))), \
+                min(a.separator.t1, a.separator.t_of(b.separator.at(b.separator.t1)))
+            lo, hi = min(lo, hi), max(lo, hi)
+            t = np.linspace(lo, hi, max(2, int(hi - lo)))
+            normal = np.array([-a.separator.d[1], a.separator.d[0]])
+            between = 0.5 * (b.separator.centre_p - a.separator.centre_p) @ normal
+            points = a.separator.centre_p[None, :] + t[:, None] * a.separator.d[None, :] + between * normal[None, :]
+            usable = frame.usable_at(points)
+            if usable.mean() < 0.5 or \
+                    abs(float(np.median(frame.smooth_at(points[usable]))) - asphalt) > c.twin_asphalt_tolerance_gray:
+                continue
+            if best is None or spacing < best[0]:
+                best = (spacing, b)
+        if best is not None:
+            a.twin = best[1]
+            taken.add(id(best[1]))
+
+
 def _quality(a: Attachment) -> float:
     """A separator's rank: 2 for being seen at its back line, 2 for its entrance, and its
     length in 10,000ths of a pixel to break ties (under 1 in any image: `// 1` drops it)."""
@@ -175,6 +213,7 @@ def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) ->
             by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
         chosen = _on_lattice(frame, group, width_px, lattice_px)
+        _find_twins(frame, chosen, group)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
         # worn paint, not a corner, and the corner is where the line crosses the separator.
         line = _entrance_line(frame, chosen, consistency_px)
