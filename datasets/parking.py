@@ -1,15 +1,17 @@
 """The parking thesis's experiment as a simulated flight, with all of its truth.
 
 A car with a 0.40 m roof marker (DICT_6X6_250 id 7, 1.45 m up) stands in the
-aisle of a car park (skygraph.datasets.parking_lot: two rows of 2.5 m x 5 m spots,
-worn white lines, parked cars), drives slowly along the aisle, stops, turns
-left into a free spot and parks, with standstills at the start, before the
-turn and at the end. A 4K camera with a 55 deg horizontal field of view looks
-straight down from about 22 m, its altitude wandering by up to ~1 m as the
-thesis observed; the drone hovers (with jitter) over the manoeuvre or follows
-the roof marker with the thesis's PID follower (skygraph.datasets.drone). As in
-skygraph.datasets.drone, the image top points along the drone's heading, which starts
-along the car's.
+aisle of a car park (skygraph.datasets.parking_lot: two rows of 2.5 m x 5 m spots
+of the layout's kind, worn white lines, parked cars), drives slowly along the
+aisle, stops, turns left into a free spot and parks, or (`reverse`) drives
+past it, stops and backs into it (skygraph.datasets.parking_manoeuvre), with
+standstills at the start, before the turn and at the end. A 4K camera with a
+55 deg horizontal field of view looks straight down from about 22 m, its
+altitude wandering by up to ~1 m as the thesis observed; the drone hovers
+(with jitter) over the manoeuvre or follows the roof marker with the thesis's
+PID follower (skygraph.datasets.drone), its heading either the follower's or
+(`follow_yaw`) held on the car's. As in skygraph.datasets.drone, the image top
+points along the drone's heading, which starts along the car's.
 
 Frames: the renderer's site frame is the lot frame (skygraph.datasets.parking_lot). The
 truth is given in the map frame of the contract: the ground plane, origin at
