@@ -45,9 +45,10 @@ class Lot:
     def rect(self, x0, x1, y0, y1, level: float = 1.0) -> None:
         self.paint.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), level))
 
-    def verge(self, x0, x1, y0, y1) -> None:
-        """Grass behind a row: darker than the asphalt, and coarser."""
-        self.verges.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), 1.0))
+    def verge(self, x0, x1, y0, y1, gray: float = 55.0, texture_gray: float = 60.0) -> None:
+        """Ground other than asphalt behind a row (grass, a kerb): `gray` with a coarse
+        texture of `texture_gray`."""
+        self.verges.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), gray, texture_gray))
 
     def render(self, rng: np.random.Generator) -> np.ndarray:
         w, h = SIZE_PX
@@ -71,9 +72,11 @@ class Lot:
         grain = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 1.5)
         stains = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 25.0)
         asphalt = 96.0 + 40.0 * grain + 300.0 * stains
-        grass = 55.0 + 60.0 * cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 3.0)
-        green = coverage(self.verges)
-        ground = asphalt + green * (grass - asphalt)
+        ground = asphalt
+        for x0, x1, y0, y1, gray, texture_gray in self.verges:
+            texture = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 3.0)
+            share = coverage([(x0, x1, y0, y1, 1.0)])
+            ground = ground + share * (gray + texture_gray * texture - ground)
         paint = coverage(self.paint)
         image = ground + paint * (212.0 - ground) + rng.normal(0.0, 2.0, (h, w))
         return np.clip(image, 0, 255).astype(np.uint8)
@@ -110,9 +113,10 @@ def view(angle_deg: float = 0.0, tilt: float = 0.0, centre_m=(3.75, 2.5)) -> np.
 
 
 def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: float | None = None,
-        entrance_gaps_m=()) -> None:
+        entrance_gaps_m=(), behind: str = "grass") -> None:
     """A row of spots between separators at x = 0, 2.5, ... (each from the aisle, y = 0,
-    to the back line, whose centre line is at y = DEPTH_M, with a grass verge behind it); `entrance` "open" (no line),
+    to the back line, whose centre line is at y = DEPTH_M, with `behind` it "grass" (dark)
+    or "kerb" (a light kerb, then grass as bright as the asphalt)); `entrance` "open" (no line),
     "line" (a line across the entrance, its outer edge on the aisle, y = 0..LINE_M) or
     "worn" (that line with the paint missing over each (x0, x1) of `entrance_gaps_m`, and
     faded); `separator_gap_m`: double separator lines this far apart (inner edges), centred
@@ -125,8 +129,12 @@ def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: flo
     for k in range(n_spots + 1):
         for off in offsets:
             lot.rect(k * WIDTH_M + off - HALF_M, k * WIDTH_M + off + HALF_M, 0.0, DEPTH_M)
-    # A grass verge behind the back line, past a strip of asphalt.
-    lot.verge(x0 - 1.0, x1 + 1.0, DEPTH_M + HALF_M + 0.3, DEPTH_M + 4.0)
+    y_outer = DEPTH_M + HALF_M
+    if behind == "grass":  # dark grass past a strip of asphalt
+        lot.verge(x0 - 1.0, x1 + 1.0, y_outer + 0.3, DEPTH_M + 4.0)
+    else:  # a light concrete kerb 0.4 m behind, then grass about as bright as the asphalt
+        lot.verge(x0 - 1.0, x1 + 1.0, y_outer + 0.4, y_outer + 0.55, gray=150.0, texture_gray=10.0)
+        lot.verge(x0 - 1.0, x1 + 1.0, y_outer + 0.55, DEPTH_M + 4.0, gray=105.0, texture_gray=40.0)
     if entrance == "line":
         lot.rect(x0, x1, 0.0, LINE_M)
     elif entrance == "worn":
@@ -161,9 +169,11 @@ def assert_every_inner_corner_found(lot: Lot, result, tolerance_px: float = CORN
     assert max(stray) < tolerance_px, f"detections' nearest true corners (px): {np.round(stray, 2)}"
 
 
-def test_a_closed_box_spot_has_its_four_inner_corners_where_the_inner_edges_meet(rng):
+@pytest.mark.parametrize("behind", ["grass", "kerb"])
+def test_a_closed_box_spot_has_its_four_inner_corners_where_the_inner_edges_meet(rng, behind):
+    # Lines at both ends of every separator: the entrance is the end on the aisle's asphalt.
     lot = Lot(view())
-    row(lot, entrance="line")
+    row(lot, entrance="line", behind=behind)
     assert_every_inner_corner_found(lot, lot.detect(rng))
 
 

@@ -526,15 +526,9 @@ class EntranceLineConfig:
     """...within this of the asphalt's level..."""
     min_seen_fraction: float = 0.5
     """...where at least this share of it is in view."""
-    min_aisle_margin_fraction: float = 0.25
-    """A separator between two perpendicular lines: the end with this much more
-    asphalt past it than the other is the entrance."""
 
     def __post_init__(self):
-        _check(self, (
-            ("min_seen_fraction", self.min_seen_fraction <= 1, "0..1"),
-            ("min_aisle_margin_fraction", self.min_aisle_margin_fraction <= 1, "0..1"),
-        ))
+        _check(self, (("min_seen_fraction", self.min_seen_fraction <= 1, "0..1"),))
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,9 @@ piece), or whose free end lies one spot depth from it (within
 `entrance_tolerance_m`; faint paint followed on up to
 `separators.end_search_m`). A stripe joined on past its entrance (a stain's or
 a shadow's edge in line with the paint) is one where its paint ends at the
-entrance with asphalt beyond. Each keeps the back line it meets nearest;
+entrance with asphalt beyond. Each keeps the back line it meets nearest; a
+row of separators between two lines (closed boxes: a line across the entrance
+too) keeps the one with less of the aisle's asphalt past it;
 pieces of one back line found apart (a parked car over it) become one line.
 
 A spot's rectangle is built from the joined lines and tested by its size in
@@ -105,27 +107,48 @@ def attach_separators(frame: FrameContext, stripes: list[Stripe]) -> list[Attach
             candidates.append((abs(d_near), Attachment(s, b, inner, float(position), bool(back_reached), entrance_t,
                                                        -inner.o)))
         if candidates:
-            found.append(_choose_back(frame, candidates))
-    return _merge_back_lines(frame, found)
+            found.append(_both_ends(candidates))
+    return _merge_back_lines(frame, _choose_backs(frame, found))
 
 
-def _choose_back(frame: FrameContext, candidates: list[tuple[float, Attachment]]) -> Attachment:
-    """The back line a separator meets nearest; of lines at both its ends (a closed box:
-    a line across the entrance too), the one away from the aisle, where the other end
-    has clearly more plain asphalt past it (entrance_lines.aisle_share)."""
+def _both_ends(candidates: list[tuple[float, Attachment]]) -> tuple[Attachment, Attachment | None]:
+    """The separator against the back line it meets nearest, and, where it meets a line
+    at its other end too with its entrance there (a closed box), against that one."""
     nearest = min(candidates, key=lambda c: c[0])[1]
     opposite = [a for _, a in candidates if a.toward_back @ nearest.toward_back < 0 and a.entrance_t is not None]
     if nearest.entrance_t is None or not opposite:
-        return nearest
-    other = min(opposite, key=lambda a: abs(a.inner.offset(a.separator.at(a.entrance_t))))
+        return nearest, None
+    return nearest, min(opposite, key=lambda a: abs(a.inner.offset(a.separator.at(a.entrance_t))))
 
+
+def _choose_backs(frame: FrameContext, found: list[tuple[Attachment, Attachment | None]]) -> list[Attachment]:
+    """Each separator's back line: the nearest, but of lines at both ends (a closed
+    box: a line across the entrance too) the one away from the aisle, for every
+    separator between the same two lines alike: the way with more plain asphalt past
+    the row's entrances (entrance_lines.aisle_share summed over the row)."""
     def aisle(a: Attachment) -> float:
         sign = 1.0 if a.separator.d @ a.toward_back < 0 else -1.0
         return aisle_share(frame, a.separator, a.separator.at(a.entrance_t), sign)
 
-    if aisle(other) >= aisle(nearest) + frame.config.entrance_lines.min_aisle_margin_fraction:
-        return other
-    return nearest
+    rows: dict[frozenset, list[tuple[Attachment, Attachment]]] = {}
+    for nearest, other in found:
+        if other is not None:
+            rows.setdefault(frozenset((id(nearest.back), id(other.back))), []).append((nearest, other))
+    back_of_row: dict[frozenset, int] = {}
+    for key, pairs in rows.items():
+        score: dict[int, float] = {}
+        for pair in pairs:
+            for a in pair:
+                score[id(a.back)] = score.get(id(a.back), 0.0) + aisle(a)
+        back_of_row[key] = max(score, key=lambda k: score[k])
+    out = []
+    for nearest, other in found:
+        if other is None:
+            out.append(nearest)
+            continue
+        back = back_of_row[frozenset((id(nearest.back), id(other.back)))]
+        out.append(nearest if id(nearest.back) == back else other)
+    return out
 
 
 def _merge_back_lines(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
