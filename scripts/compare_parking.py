@@ -67,16 +67,34 @@ STANDSTILL_MPS = 0.05
 @dataclass(frozen=True)
 class Case:
     mode: str
+    """hover, follow, or follow_yaw (the drone turns with the car: the lot turns in the image)."""
     altitude_m: float
     seed: int
+    lot: str = "open"
+    """The painted spots (skygraph simulate parking --lot): open, closed, double or angled."""
+    reverse: bool = False
+    """The car backs into its spot."""
 
     @property
     def name(self) -> str:
-        return f"{self.mode}_{self.altitude_m:g}m_s{self.seed}"
+        kind = ("" if self.lot == "open" else f"_{self.lot}") + ("_reverse" if self.reverse else "")
+        return f"{self.mode}_{self.altitude_m:g}m_s{self.seed}{kind}"
+
+    def flight_argv(self) -> list[str]:
+        """The case's own `skygraph simulate parking` options."""
+        argv = {"hover": [], "follow": ["--follow"], "follow_yaw": ["--follow", "--follow-yaw"]}[self.mode]
+        argv += [] if self.lot == "open" else ["--lot", self.lot]
+        return argv + (["--reverse"] if self.reverse else [])
 
 
+#: Today's lot (spots open at the entrance) from a hovering and a following drone.
 FULL_CASES = (Case("hover", 20, 1), Case("follow", 20, 2), Case("hover", 24, 3), Case("follow", 24, 4),
               Case("hover", 22, 5), Case("follow", 22, 6))
+#: The lots and flights of issue 17: entrance lines, double lines, angled rows, a drone that turns with a
+#: reversing car (`--kinds`).
+KIND_CASES = (Case("hover", 22, 7, "closed"), Case("follow_yaw", 24, 8, "closed", reverse=True),
+              Case("hover", 22, 9, "double"), Case("follow", 22, 10, "angled"),
+              Case("follow_yaw", 22, 11, "open", reverse=True))
 QUICK_CASES = (Case("hover", 22, 0),)
 
 
@@ -92,7 +110,7 @@ class Settings:
                 "--width", str(self.width_px), "--fps", f"{self.fps:g}"]
         if self.frames is not None:
             argv += ["--frames", str(self.frames)]
-        return argv + (["--follow"] if case.mode == "follow" else [])
+        return argv + case.flight_argv()
 
 
 def park_argv(flight: Path, out: Path, method: str) -> list[str]:
@@ -453,6 +471,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--frames", type=int, default=None, help="frames per flight (default: the whole manoeuvre; "
                                                                  "--quick 10)")
     parser.add_argument("--cases", nargs="*", help="only the cases of these names (e.g. hover_20m_s1)")
+    parser.add_argument("--kinds", action="store_true",
+                        help="the lots and flights of issue 17 as well (entrance lines, double lines, angled rows, a "
+                             "drone turning with a reversing car)")
     return parser.parse_args(argv)
 
 
@@ -469,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
         out_json = args.out or scratch / "compare_parking.json"
     else:
         settings = Settings(args.width or 960, args.fps or 5.0, args.frames)
-        cases = FULL_CASES
+        cases = FULL_CASES + (KIND_CASES if args.kinds else ())
         scratch = args.scratch
         out_json = args.out or ROOT / "results" / "compare_parking.json"
     if args.cases:
@@ -485,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
         if sim["returncode"] != 0:
             failures.append({"case": case.name, "step": "simulate", "message": sim.get("message")})
             continue
-        record = {"mode": case.mode, "altitude_m": case.altitude_m, "seed": case.seed, "simulate": sim, "methods": {}}
+        record = {"mode": case.mode, "altitude_m": case.altitude_m, "seed": case.seed, "lot": case.lot,
+                  "reverse": case.reverse, "simulate": sim, "methods": {}}
         for method in METHODS:
             out = scratch / "park" / f"{case.name}_{method}"
             step = run_step(park_argv(flight, out, method), out, scratch / "logs" / f"{case.name}.{method}.log",
@@ -500,14 +522,16 @@ def main(argv: list[str] | None = None) -> int:
             rec["estimates_from"] = summary.get("estimates_from")
             rec["step"] = step
             record["methods"][method] = rec
-            runs[method].append((rows, rec, case.mode))
+            runs[method].append((rows, rec, case.mode, case.lot))
         per_case[case.name] = record
 
-    pooled = {m: pool([(r, rec) for r, rec, _ in runs[m]]) for m in METHODS}
-    by_mode = {mode: {m: pool([(r, rec) for r, rec, md in runs[m] if md == mode]) for m in METHODS}
+    pooled = {m: pool([(r, rec) for r, rec, _, _ in runs[m]]) for m in METHODS}
+    by_mode = {mode: {m: pool([(r, rec) for r, rec, md, _ in runs[m] if md == mode]) for m in METHODS}
                for mode in sorted({c.mode for c in cases})}
+    by_lot = {lot: {m: pool([(r, rec) for r, rec, _, kind in runs[m] if kind == lot]) for m in METHODS}
+              for lot in sorted({c.lot for c in cases})}
     targets = issue_targets(pooled) if all(runs[m] for m in METHODS) else {}
-    written = plots({m: Rows.concat([r for r, _, _ in runs[m]]) for m in METHODS if runs[m]}, out_json) \
+    written = plots({m: Rows.concat([r for r, _, _, _ in runs[m]]) for m in METHODS if runs[m]}, out_json) \
         if any(runs.values()) else []
     result = {
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -524,6 +548,7 @@ def main(argv: list[str] | None = None) -> int:
                                    "rms_cm": _cm(THESIS_TABLE_3_1["rms_m"]), "are_pct": THESIS_TABLE_3_1["are_pct"]},
         "pooled": pooled,
         "by_mode": by_mode,
+        "by_lot": by_lot,
         "cases": per_case,
         "targets": targets,
         "failures": failures,

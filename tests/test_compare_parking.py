@@ -54,3 +54,24 @@ def test_quick_comparison_writes_table_targets_and_plots_then_resumes(tmp_path):
     assert again.returncode == 0, again.stderr
     assert again.stderr.count("reused") == 3  # simulate and both park runs
     assert json.loads((tmp_path / "compare_parking.json").read_text())["pooled"] == data["pooled"]
+
+
+def test_every_case_of_the_issue_17_lots_is_a_command_line_simulate_takes(tmp_path):
+    import importlib.util
+
+    from skygraph.cli import build_parser
+
+    spec = importlib.util.spec_from_file_location("compare_parking_cases", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["compare_parking_cases"] = module
+    spec.loader.exec_module(module)
+    settings = module.Settings(960, 5.0, None)
+    cases = module.FULL_CASES + module.KIND_CASES
+    assert len({c.name for c in cases}) == len(cases)
+    assert {c.lot for c in module.KIND_CASES} == {"open", "closed", "double", "angled"}
+    assert any(c.reverse and c.mode == "follow_yaw" for c in module.KIND_CASES)
+    for case in cases:
+        args = build_parser("simulate").parse_args(settings.simulate_argv(case, tmp_path / case.name))
+        # Unset options are None (the scenario's default applies): open, no reverse, no yaw.
+        assert (args.lot or "open") == case.lot and bool(args.reverse) == case.reverse
+        assert bool(args.follow) == (case.mode != "hover") and bool(args.follow_yaw) == (case.mode == "follow_yaw")
