@@ -52,7 +52,9 @@ from skygraph.frontend.homography import (
     HomographyConfig, HomographyFailure, equipment_mask, ground_features, ground_homography,
 )
 from skygraph.frontend.preprocess import PreprocessConfig, WorkingView, preprocess
-from skygraph.frontend.spot_tracking import SpotMap, SpotTracker, TrackerConfig, fit_rigid, to_plane
+from skygraph.frontend.spot_tracking import (
+    SpotMap, SpotTracker, TrackerConfig, fit_rigid, match_to_map, merge_same_spot, proper_outline, to_plane,
+)
 from skygraph.frontend.spots import SpotDetectorConfig, SpotGeometry, detect_spots
 from skygraph.frontend.types import CameraModel, FrameDetections, FrameSpots, SpotObservation, Vehicle
 from skygraph.frontend.vehicle_pose import (
@@ -278,13 +280,15 @@ class _PassState:
 
         scale, outline = self._scale(marker)
         ground = preprocess(self.view.undistort(image), self.gsd_m, self.options.preprocess, self.view.valid, outline)
-        detections = detect_spots(ground, self.detector_config).spots
+        # A folded outline (lines of a spot's two ends taken for one) is no spot: kept out of the map.
+        detections = [d for d in detect_spots(ground, self.detector_config).spots if proper_outline(d.outline_px)]
         lap("spots")
         predicted, homography_status, inliers = self._predict(image, frame, found)
         lap("homography")
         placed, map_T_vehicle, fit_rms = self._place(detections, scale, predicted)
         map_H_working = predicted if map_T_vehicle is None else map_T_vehicle @ scale.vehicle_H_image
-        ids = self._ids(frame, detections, map_H_working)
+        # From here on each detection is numbered as the map numbers its spot.
+        ids, detections = self._ids(frame, detections, map_H_working)
         lap("track")
         observations, corners_map = self._observe(ids, detections, map_H_working)
         vehicle_pose = None
@@ -350,14 +354,19 @@ class _PassState:
             return PLACED_HOMOGRAPHY, _vehicle_through(predicted, scale), float("nan")
         return NOT_PLACED, None, float("nan")
 
-    def _ids(self, frame: int, detections, map_H_working: np.ndarray | None) -> list[int]:
-        """Ids by centre distance: in the map (homography) or in the image between frames (centre)."""
+    def _ids(self, frame: int, detections, map_H_working: np.ndarray | None) -> tuple[list[int], list]:
+        """(ids, the detections numbered as the map numbers their spots, one per spot), by where
+        their corners lie: in the map (homography) or in the image between frames (centre);
+        ([], []) without a plane."""
         if self.options.tracker.method == "homography":
             plane = map_H_working if map_H_working is not None else self.previous_map_H_working
         else:
             # Working pixels to metres, v flipped: a right-handed top view like the map's.
             plane = np.diag([self.gsd_m, -self.gsd_m, 1.0])
-        return self.tracker.update(frame, detections, plane) if plane is not None else []
+        if plane is None:
+            return [], []
+        tracked = merge_same_spot(self.tracker.track(frame, detections, plane))
+        return [t.spot_id for t in tracked], [t.spot for t in tracked]
 
     def _observe(self, ids, detections, map_H_working: np.ndarray | None):
         """The frame's SpotObservations (pixels of the video) and, with a map transform,
@@ -417,13 +426,12 @@ class _PassState:
         known_points = np.array([p for _, _, p in known])
         known_corner = np.array([c for _, c, _ in known])
         for detection in detections:
+            # Either end first: the detector may read a spot from its other end in this view.
             predicted = to_plane(guess, detection.corners_px)
             in_vehicle = scale.to_vehicle(detection.corners_px)
-            for c, p_map, p_vehicle in zip(detection.corner_index, predicted, in_vehicle):
-                distance = np.linalg.norm(known_points - p_map, axis=1)
-                distance[known_corner != c] = np.inf
-                k = int(np.argmin(distance))
-                if distance[k] <= 0.5 * tol:
+            rows = match_to_map(predicted, detection.corner_index, known_points, known_corner, 0.5 * tol)
+            for k, p_vehicle in zip(rows, in_vehicle):
+                if k is not None:
                     src.append(p_vehicle)
                     dst.append(known_points[k])
         fit = fit_rigid(src, dst, self.options.localise_outlier_m)
