@@ -148,6 +148,20 @@ class _Track:
         return out
 
 
+def _match(corner_index: Sequence[int], outline_m: np.ndarray, seen_m: np.ndarray, points_m: np.ndarray,
+           cos_turn: float, gate_m: float) -> tuple[float, bool] | None:
+    """(RMS metres of the seen corners from the spot's corners of their numbers, turned round)
+    of a detection against a known spot (`points_m`, 4x2), read the way its axis agrees with
+    the spot's; None when the axes differ more than `cos_turn` allows or the RMS exceeds `gate_m`."""
+    along = float(_direction(outline_m) @ _direction(points_m))
+    if abs(along) < cos_turn:
+        return None
+    turned = along < 0
+    index = list(turned_round(corner_index) if turned else corner_index)
+    rms = float(np.sqrt(np.mean(np.sum((seen_m - points_m[index]) ** 2, axis=1))))
+    return (rms, turned) if rms <= gate_m else None
+
+
 class SpotTracker:
     """Assigns ids; construct once per run, call `track` (or `update`) once per frame in order."""
 
@@ -182,14 +196,9 @@ class SpotTracker:
         pairs = []
         for i, (d, outline, seen) in enumerate(zip(detections, outlines, corners)):
             for spot_id, points in known.items():
-                along = float(_direction(outline) @ _direction(points))
-                if abs(along) < cos_turn:
-                    continue
-                turned = along < 0
-                index = list(turned_round(d.corner_index) if turned else d.corner_index)
-                rms = float(np.sqrt(np.mean(np.sum((seen - points[index]) ** 2, axis=1))))
-                if rms <= gate:
-                    pairs.append((rms, i, spot_id, turned))
+                match = _match(d.corner_index, outline, seen, points, cos_turn, gate)
+                if match is not None:
+                    pairs.append((match[0], i, spot_id, match[1]))
         chosen: list[tuple[int, bool] | None] = [None] * len(detections)
         taken: set[int] = set()
         for _, i, spot_id, turned in sorted(pairs):
@@ -202,11 +211,21 @@ class SpotTracker:
             if chosen[i] is None:
                 chosen[i] = (spot_id, turned)
         out = []
+        new: list[int] = []
         for i, d in enumerate(detections):
             if chosen[i] is None:
-                chosen[i] = (self._next_id, self._faces_against_row(outlines[i], cos_turn))
-                self._tracks[self._next_id] = _Track(self._next_id, frame)
-                self._next_id += 1
+                # A spot new in this frame may be reported twice in it too.
+                matches = [(m, k) for k in new
+                           if (m := _match(d.corner_index, outlines[i], corners[i], self._tracks[k].points(),
+                                           cos_turn, gate)) is not None]
+                if matches:
+                    (_, turned), spot_id = min(matches)
+                    chosen[i] = (spot_id, turned)
+                else:
+                    chosen[i] = (self._next_id, self._faces_against_row(outlines[i], cos_turn))
+                    self._tracks[self._next_id] = _Track(self._next_id, frame)
+                    new.append(self._next_id)
+                    self._next_id += 1
             spot_id, turned = chosen[i]
             spot = turn_round(d) if turned else d
             outline = outlines[i][[2, 3, 0, 1]] if turned else outlines[i]

@@ -175,6 +175,15 @@ def test_a_spot_reported_from_both_ends_in_one_frame_is_one_spot():
     assert tracker.spot_count == 1
 
 
+def test_a_new_spot_reported_twice_in_its_first_frame_is_one_spot():
+    corners = _lot()[0]
+    tracker = SpotTracker(TrackerConfig())
+    tracked = tracker.track(0, [DetectedSpot((0, 1, 2, 3), corners, corners, 2),
+                                DetectedSpot((2, 3), corners[[0, 1]], corners[[2, 3, 0, 1]], 2)], np.eye(3))
+    assert [(t.spot_id, t.turned) for t in tracked] == [(1, False), (1, True)]
+    assert tracker.spot_count == 1
+
+
 def test_a_new_spot_takes_the_numbering_of_its_row():
     lot = _lot()
     tracker = SpotTracker(TrackerConfig())
