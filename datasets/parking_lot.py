@@ -584,20 +584,27 @@ def _corner_paint(layout: LotLayout, lines: dict[tuple, PaintedLine], row: int, 
     return paint
 
 
+def _lateral_place(layout: LotLayout, shape: CarShape, skew: float, centre_m: float, previous_right_m: float,
+                   rng: np.random.Generator) -> tuple[float, float, float]:
+    """(the car's offset across its spot from the spot's centre line, its +x side's
+    reach across the row, the half-length its skew swings out), metres: at most up to
+    the separators' centre lines (over the paint, never into the next spot), and a
+    door's gap from the car before it."""
+    swing = shape.length_m / 2 * abs(math.sin(skew))
+    reach = (layout.spot_width_m - shape.width_m) / 2 + layout.line_width_m / 2 - swing
+    lateral = float(rng.normal(0.0, 0.2))
+    lateral = max(lateral, previous_right_m + 0.4 + shape.width_m / 2 + swing - centre_m)
+    lateral = float(np.clip(lateral, -reach, reach))
+    return lateral, centre_m + lateral + shape.width_m / 2 + swing, swing
+
+
 def _car_pose(layout: LotLayout, spot: Spot, shape: CarShape, nose_in: bool, skew: float, previous_right: float,
               rng: np.random.Generator) -> tuple[np.ndarray, float]:
     """(lot_T_body, the car's +x side) of a car parked in a spot square to the aisle."""
-    p, w = layout.spot_width_m, layout.line_width_m
+    w = layout.line_width_m
     heading = math.pi / 2 * spot.row * (1 if nose_in else -1)
-    # At most up to the separators' centre lines (over the paint, never into the
-    # next spot), and a door's gap from the car before it.
-    swing = shape.length_m / 2 * abs(math.sin(skew))
-    reach = (p - shape.width_m) / 2 + w / 2 - swing
-    centre_x = (spot.index + 0.5) * p
-    lateral = float(rng.normal(0.0, 0.2))
-    lateral = max(lateral, previous_right + 0.4 + shape.width_m / 2 + swing - centre_x)
-    lateral = float(np.clip(lateral, -reach, reach))
-    right = centre_x + lateral + shape.width_m / 2 + swing
+    centre_x = (spot.index + 0.5) * layout.spot_width_m
+    lateral, right, _ = _lateral_place(layout, shape, skew, centre_x, previous_right, rng)
     clearance = float(rng.uniform(0.15, 0.6))  # bumper to the back line's inner edge
     cx = centre_x + lateral
     cy = spot.row * (layout.back_y_m - w / 2 - clearance - shape.length_m / 2)
@@ -608,17 +615,12 @@ def _angled_car_pose(layout: LotLayout, spot: Spot, shape: CarShape, nose_in: bo
                      previous_right: float, rng: np.random.Generator) -> tuple[np.ndarray, float]:
     """(lot_T_body, the car's +x side across the row) of a car parked in an angled spot:
     along the spot's axis, its bumper's farther corner short of the back line."""
-    p, w = layout.spot_width_m, layout.line_width_m
+    w = layout.line_width_m
     a = math.radians(layout.angle_deg)
     u, n = layout.entry_direction(spot.row), layout.across_direction(spot.row)
     heading = math.atan2(u[1], u[0]) + (0.0 if nose_in else math.pi)
-    swing = shape.length_m / 2 * abs(math.sin(skew))
-    reach = (p - shape.width_m) / 2 + w / 2 - swing
-    centre_across = (spot.index + 0.5) * p
-    lateral = float(rng.normal(0.0, 0.2))
-    lateral = max(lateral, previous_right + 0.4 + shape.width_m / 2 + swing - centre_across)
-    lateral = float(np.clip(lateral, -reach, reach))
-    right = centre_across + lateral + shape.width_m / 2 + swing
+    centre_across = (spot.index + 0.5) * layout.spot_width_m
+    lateral, right, swing = _lateral_place(layout, shape, skew, centre_across, previous_right, rng)
     clearance = float(rng.uniform(0.15, 0.6))
     far_y = layout.back_y_m - w / 2 - clearance - shape.length_m / 2 * math.sin(a) - shape.width_m / 2 * math.cos(a) - swing
     axis = (layout.separator_start(spot.row, spot.index) + layout.separator_start(spot.row, spot.index + 1)) / 2
