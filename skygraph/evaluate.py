@@ -107,15 +107,17 @@ def resolve_truth_dir(path: str | Path) -> Path:
 
 
 def _target_files(directory: Path) -> dict[str, Path]:
+    current = _current_files(directory)
     return {p.stem: p for p in sorted(directory.glob("*.csv"))
-            if p.name not in (CAMERA_FILE, FEATURES_FILE) and _is_current(directory, p.name)}
+            if p.name not in (CAMERA_FILE, FEATURES_FILE) and current(p.name)}
 
 
-def _is_current(directory: Path, name: str) -> bool:
-    """Whether DIR/name is the output of DIR's last run: listed in its manifest.json (a
-    folder without a manifest, an older skygraph's or a truth folder, counts whole)."""
+def _current_files(directory: Path):
+    """A test, `current(name)`, of whether DIR/name is the output of DIR's last run: a file
+    its manifest.json lists (read once, here); in a folder without a manifest (an older
+    skygraph's, a truth folder) every file counts."""
     listed = listed_files(directory)
-    return (directory / name).is_file() and (listed is None or name in listed)
+    return lambda name: (directory / name).is_file() and (listed is None or name in listed)
 
 
 def _warn_if_partial(directory: Path) -> None:
@@ -176,6 +178,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
         raise InputError(estimate_dir, "no such directory" if not estimate_dir.exists() else "not a directory")
     truth_root = resolve_truth_dir(truth_dir)
     _warn_if_partial(estimate_dir)
+    current = _current_files(estimate_dir)
     if is_parking_truth(truth_root):
         return evaluate_parking_dirs(estimate_dir, truth_root, corner_tolerance_m)
 
@@ -183,7 +186,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
     common = [name for name in estimates if name in truths]
     for name in sorted(set(truths) - set(estimates)):
         warn(f"{truth_root / (name + '.csv')}: no estimate {name}.csv in {estimate_dir}; target not evaluated")
-    has_camera = _is_current(estimate_dir, CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file()
+    has_camera = current(CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file()
     if not common and not has_camera:
         raise InputError(
             estimate_dir,
@@ -220,7 +223,7 @@ def evaluate_dirs(estimate_dir: str | Path, truth_dir: str | Path,
         except ValueError as exc:
             raise InputError(f"{estimate_dir / CAMERA_FILE} vs {truth_root / CAMERA_FILE}", str(exc)) from None
     features = None
-    if _is_current(estimate_dir, FEATURES_FILE) and (truth_root / TRUE_SITE_FILE).is_file():
+    if current(FEATURES_FILE) and (truth_root / TRUE_SITE_FILE).is_file():
         features = evaluate_features(estimate_dir / FEATURES_FILE, truth_root / TRUE_SITE_FILE)
     return Evaluation(estimate_dir, truth_root, targets, camera, features)
 
@@ -360,7 +363,8 @@ def _read_visibility(path: Path) -> VisibilityTable:
 def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
                           corner_tolerance_m: float = DEFAULT_TOLERANCE_M) -> ParkingEvaluation:
     """A `park` output directory against a parking truth directory."""
-    missing = [name for name in PARKING_ESTIMATE_FILES if not _is_current(estimate_dir, name)]
+    current = _current_files(estimate_dir)
+    missing = [name for name in PARKING_ESTIMATE_FILES if not current(name)]
     if missing:
         raise InputError(estimate_dir, f"{truth_root} is a parking truth, but the estimate has no "
                          f"{' or '.join(missing)} (expected the output directory of skygraph park)")
@@ -371,7 +375,7 @@ def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
         visibility = _read_visibility(truth_root / VISIBILITY_FILE)
     else:
         warn(f"{truth_root / VISIBILITY_FILE}: missing; recall counts every truth corner as visible in every frame")
-    estimate_vehicle = _read_vehicle(estimate_dir / "vehicle.csv") if _is_current(estimate_dir, "vehicle.csv") else None
+    estimate_vehicle = _read_vehicle(estimate_dir / "vehicle.csv") if current("vehicle.csv") else None
     metrics = evaluate_parking(
         _read_spots(estimate_dir / "spots.csv"), _read_distances(estimate_dir / "distances.csv"),
         _read_spots(truth_root / "spots.csv"), _read_vehicle(truth_root / "vehicle.csv"),
@@ -381,7 +385,7 @@ def evaluate_parking_dirs(estimate_dir: Path, truth_root: Path,
         warn(f"{estimate_dir / 'distances.csv'}: no distance row matched a truth corner and frame "
              f"({metrics.rows_unmatched} rows); no distance figures")
     camera = None
-    if _is_current(estimate_dir, CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file():
+    if current(CAMERA_FILE) and (truth_root / CAMERA_FILE).is_file():
         est_t, est_frames, est_pose = read_camera_csv(estimate_dir / CAMERA_FILE)
         truth_t, truth_frames, truth_pose = read_camera_csv(truth_root / CAMERA_FILE)
         try:

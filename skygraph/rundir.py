@@ -34,6 +34,8 @@ from skygraph.errors import InputError
 
 MANIFEST = "manifest.json"
 LOCK = ".skygraph.lock"
+RUNNING_REASON = "the run had not ended when this was written (still running, or killed)"
+"""The `reason` of what a run writes while it goes: what a killed run leaves."""
 MANIFEST_FORMAT = "skygraph.run-folder/1"
 """`format` of every manifest.json: what tells a skygraph manifest from another file of that name."""
 

@@ -154,7 +154,7 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
     from skygraph.parking.journal import ParkJournal
     from skygraph.parking.park import park_frames, solve_park, summary, write_outputs, write_summary
     from skygraph.report.park import write_park_report
-    from skygraph.rundir import MANIFEST, RunFolder, held_interrupts
+    from skygraph.rundir import MANIFEST, RUNNING_REASON, RunFolder, held_interrupts
     from skygraph.timing import Stopwatch
 
     sources = {"video": str(request.video), "camera": str(request.camera), "vehicle": str(request.vehicle)}
@@ -170,8 +170,7 @@ def _park(request: ParkRequest, camera, vehicle, law, video, detector, options, 
     # A previous run's metrics.json (skygraph evaluate's) scored files this run replaces.
     with RunFolder(request.out, "park", inputs, (*PARK_OUTPUTS, "metrics.json")) as folder:
         write_summary(request.out, {"partial": True, "state": "pass 1: reading the video",
-                                    "reason": "the run had not ended when this was written (still running, or "
-                                              "killed)"})
+                                    "reason": RUNNING_REASON})
         folder.wrote("summary.json", partial=True)
         damage = VideoDamage(request.video)
         journal = ParkJournal(folder, camera, vehicle, log_settings, video.fps, run_config, attachments)

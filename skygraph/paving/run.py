@@ -51,7 +51,7 @@ from skygraph.paving.journal import Pass1Journal
 from skygraph.paving.qc import write_qc
 from skygraph.paving.request import TrackRequest
 from skygraph.paving.solve import SolveOptions, TrackSolution
-from skygraph.rundir import MANIFEST, RunFolder, held_interrupts
+from skygraph.rundir import MANIFEST, RUNNING_REASON, RunFolder, held_interrupts
 from skygraph.timing import Stopwatch, Timing
 
 #: Feature markers narrower than this (pixels, the median side) give corners too noisy
@@ -139,7 +139,7 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
     run_config = {"options": track.options_record(options), "sources": sources, "requested_method": options.method}
     # A previous run's metrics.json (skygraph evaluate's) scored files this run replaces.
     with RunFolder(request.out, "track", inputs, [*track_output_names(site), "metrics.json"]) as folder:
-        track.write_summary(request.out, {"partial": True, "state": "pass 1: reading the video", **_RUNNING})
+        track.write_summary(request.out, {"partial": True, "state": "pass 1: reading the video", "reason": RUNNING_REASON})
         folder.wrote("summary.json", partial=True)
         solved = _pass1_and_solve(request, camera, site, detector, options, video, total, pairing, folder,
                                   log_settings, run_config, attachments, gps_logs, drone, progress)
@@ -187,10 +187,6 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
                         _status_line(run, solution, site, timings))
 
 
-#: summary.json's fields while a run goes (what a killed run leaves).
-_RUNNING = {"reason": "the run had not ended when this was written (still running, or killed)"}
-
-
 @dataclass(frozen=True)
 class _Solved:
     """Pass 1 and the method's solve, as the outputs need them."""
@@ -220,7 +216,7 @@ def _pass1_and_solve(request, camera, site, detector, options, video, total, pai
     finally:
         journal.close(interrupted=run is None or run.partial)
     track.write_summary(request.out, {"partial": True, "state": f"pass 1 done ({run.frames_read} frames read): "
-                                      f"solving with {options.method}", "frames_read": run.frames_read, **_RUNNING})
+                                      f"solving with {options.method}", "frames_read": run.frames_read, "reason": RUNNING_REASON})
     for line in damage.messages():
         warn(line)
     if journal.failed:
