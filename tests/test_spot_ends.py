@@ -1,6 +1,6 @@
 """Spot corners at every kind of spot end: a line across the entrance (a closed box),
-no entrance line, a worn entrance line, double separator lines, and rows seen rotated
-and tilted. Each frame is drawn from a lot laid out in metres through a homography
+no entrance line, a worn entrance line, double separator lines, angled (herringbone)
+rows leaning either way, and rows seen rotated and tilted. Each frame is drawn from a lot laid out in metres through a homography
 (4 x 4 sub-samples a pixel, asphalt grain, paint with exact edges), so every inner
 corner, where the inner edges of a spot's lines meet, is known exactly."""
 
@@ -31,9 +31,11 @@ class Lot:
     line), seen through `image_T_lot` (3x3, lot metres to image pixels, OpenCV pixel
     centres), and the spots' true inner corners."""
 
-    def __init__(self, image_T_lot: np.ndarray):
+    def __init__(self, image_T_lot: np.ndarray, px_per_m: float = PX_PER_M):
         self.image_T_lot = image_T_lot
+        self.px_per_m = px_per_m
         self.paint: list[tuple[float, float, float, float, float]] = []
+        self.quads: list[tuple[np.ndarray, float]] = []  # convex 4x2 lot metres, counter-clockwise
         self.verges: list[tuple[float, float, float, float, float]] = []
         self.spots: list[np.ndarray] = []  # 4x2 lot metres: entrance-a, entrance-b, back-b, back-a
 
@@ -44,6 +46,17 @@ class Lot:
 
     def rect(self, x0, x1, y0, y1, level: float = 1.0) -> None:
         self.paint.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), level))
+
+    def strip(self, start_m, direction, length_m: float, level: float = 1.0) -> None:
+        """Paint LINE_M wide along a centre line from `start_m` (a square end there) `length_m` along `direction`."""
+        u = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+        n = np.array([-u[1], u[0]]) * HALF_M
+        a = np.asarray(start_m, dtype=float)
+        quad = np.array([a - n, a - n + length_m * u, a + n + length_m * u, a + n])
+        e1, e2 = quad[1] - quad[0], quad[2] - quad[1]
+        if e1[0] * e2[1] - e1[1] * e2[0] < 0:
+            quad = quad[::-1]
+        self.quads.append((quad, level))
 
     def verge(self, x0, x1, y0, y1, gray: float = 55.0, texture_gray: float = 60.0) -> None:
         """Ground other than asphalt behind a row (grass, a kerb): `gray` with a coarse
@@ -62,10 +75,15 @@ class Lot:
         hz = lot_T_image[2, 0] * uu + lot_T_image[2, 1] * vv + lot_T_image[2, 2]
         x, y = hx / hz, hy / hz
 
-        def coverage(rects) -> np.ndarray:
+        def coverage(rects, quads=()) -> np.ndarray:
             big = np.zeros(uu.shape, np.float32)
             for x0, x1, y0, y1, level in rects:
                 inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+                big[inside] = np.maximum(big[inside], level)
+            for quad, level in quads:
+                inside = np.ones(uu.shape, dtype=bool)
+                for a, b in zip(quad, np.roll(quad, -1, axis=0)):
+                    inside &= (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0]) >= 0
                 big[inside] = np.maximum(big[inside], level)
             return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
 
@@ -77,12 +95,12 @@ class Lot:
             texture = cv2.GaussianBlur(rng.normal(0.0, 1.0, (h, w)).astype(np.float32), (0, 0), 3.0)
             share = coverage([(x0, x1, y0, y1, 1.0)])
             ground = ground + share * (gray + texture_gray * texture - ground)
-        paint = coverage(self.paint)
+        paint = coverage(self.paint, self.quads)
         image = ground + paint * (212.0 - ground) + rng.normal(0.0, 2.0, (h, w))
         return np.clip(image, 0, 255).astype(np.uint8)
 
     def detect(self, rng: np.random.Generator):
-        return detect_spots(preprocess(self.render(rng), 1.0 / PX_PER_M), SpotDetectorConfig())
+        return detect_spots(preprocess(self.render(rng), 1.0 / self.px_per_m), SpotDetectorConfig())
 
     def truth_px(self) -> list[dict[int, np.ndarray]]:
         """Each spot's four inner corners in pixels, numbered as the detector numbers them:
@@ -100,15 +118,16 @@ class Lot:
         return out
 
 
-def view(angle_deg: float = 0.0, tilt: float = 0.0, centre_m=(3.75, 2.5)) -> np.ndarray:
+def view(angle_deg: float = 0.0, tilt: float = 0.0, centre_m=(3.75, 2.5), px_per_m: float = PX_PER_M
+         ) -> np.ndarray:
     """image_T_lot: the lot rotated by `angle_deg` in the image, `centre_m` at the image's
-    centre, `PX_PER_M` there; `tilt` > 0 a perspective that makes the far side of the
+    centre, `px_per_m` there; `tilt` > 0 a perspective that makes the far side of the
     lot (larger lot y) a share `tilt` a metre smaller."""
     a = math.radians(angle_deg)
     shift = np.array([[1, 0, -centre_m[0]], [0, 1, -centre_m[1]], [0, 0, 1.0]])
     perspective = np.array([[1, 0, 0], [0, 1, 0], [0, tilt, 1.0]])
     rotate = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
-    to_px = np.array([[PX_PER_M, 0, SIZE_PX[0] / 2], [0, PX_PER_M, SIZE_PX[1] / 2], [0, 0, 1.0]])
+    to_px = np.array([[px_per_m, 0, SIZE_PX[0] / 2], [0, px_per_m, SIZE_PX[1] / 2], [0, 0, 1.0]])
     return to_px @ rotate @ perspective @ shift
 
 
@@ -149,6 +168,38 @@ def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: flo
     for k in range(n_spots):
         xa, xb = k * WIDTH_M + reach, (k + 1) * WIDTH_M - reach
         lot.spots.append(np.array([(xa, y_entrance), (xb, y_entrance), (xb, y_back), (xa, y_back)]))
+
+
+def angled_row(lot: Lot, lean_deg: float, n_spots: int = 2, side: int = 1, y0_m: float = 0.0) -> None:
+    """A row of open-ended spots whose separators lean at `lean_deg` to the aisle edge
+    (y = y0_m), WIDTH_M apart across them, each square-ended on the aisle edge and running
+    under the back line (its centre line DEPTH_M from the aisle edge, on the `side` (+1,
+    -1) of lot y), which ends flush with the outer separators; corners where the inner
+    edges meet, the entrance ones at the separators' inner edges' ends."""
+    a = math.radians(lean_deg)
+    u = np.array([math.cos(a), side * math.sin(a)])  # along a separator, from the aisle
+    n = np.array([math.sin(a), -side * math.cos(a)])  # across it, towards +x
+    spacing = WIDTH_M / math.sin(a)
+    y_back_centre = y0_m + side * DEPTH_M
+    under = (DEPTH_M + HALF_M) / math.sin(a)  # to the back line's outer edge along the separator
+    outer = [np.array([k * spacing, y0_m]) + under * u + sign * HALF_M * n for k, sign in ((0, -1), (n_spots, 1))]
+    lot.rect(outer[0][0], outer[1][0], y_back_centre - HALF_M, y_back_centre + HALF_M)
+    for k in range(n_spots + 1):
+        lot.strip((k * spacing, y0_m), u, under)
+    y_back_inner = y_back_centre - side * HALF_M
+    for k in range(n_spots):
+        lo = np.array([k * spacing, y0_m]) + HALF_M * n
+        hi = np.array([(k + 1) * spacing, y0_m]) - HALF_M * n
+        lot.spots.append(np.array([lo, hi, hi + (y_back_inner - hi[1]) / u[1] * u,
+                                   lo + (y_back_inner - lo[1]) / u[1] * u]))
+
+
+def angled_row_centre_m(lean_deg: float, n_spots: int = 2) -> tuple[float, float]:
+    """The middle of `angled_row`'s paint (side +1, y0_m 0), to centre a view on."""
+    a = math.radians(lean_deg)
+    xs = [0.0, n_spots * WIDTH_M / math.sin(a), DEPTH_M / math.tan(a), n_spots * WIDTH_M / math.sin(a) +
+          DEPTH_M / math.tan(a)]
+    return (0.5 * (min(xs) + max(xs)), 0.5 * DEPTH_M)
 
 
 def corner_errors(lot: Lot, result) -> tuple[list[float], list[float]]:
@@ -213,3 +264,20 @@ def test_a_row_seen_rotated_gives_no_spot_past_its_end(rng, angle_deg, tilt):
     row(lot, entrance="open")
     _, stray = corner_errors(lot, lot.detect(rng))
     assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+
+
+@pytest.mark.parametrize("lean_deg", [60.0, 120.0, 45.0])
+def test_an_angled_row_has_each_spots_inner_corners_where_its_leaning_edges_meet(rng, lean_deg):
+    # A parallelogram: its entrance corners are where the separators' inner edges end
+    # (a square end: the two edges of a leaning line end at different depths).
+    lot = Lot(view(centre_m=angled_row_centre_m(lean_deg), px_per_m=40.0), px_per_m=40.0)
+    angled_row(lot, lean_deg)
+    assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+def test_herringbone_rows_either_side_of_an_aisle_lean_opposite_ways_in_one_view(rng):
+    # Three directions in one image: the back lines', and each row's separators'.
+    lot = Lot(view(90.0, centre_m=(4.3, 0.0), px_per_m=30.0), px_per_m=30.0)
+    angled_row(lot, 60.0, side=1, y0_m=3.5)
+    angled_row(lot, 60.0, side=-1, y0_m=-3.5)
+    assert_every_inner_corner_found(lot, lot.detect(rng))

@@ -7,7 +7,8 @@ The parking thesis's chain, its contour stage replaced by lines joined across
 worn paint, one module per stage (detect.py runs them in order):
 
 1. lines: line segments (FastLineDetector on the enhanced image), the side
-   their paint is on, the lot's two directions, collinear segments joined into
+   their paint is on, the lot's directions (two at right angles, or an angled
+   lot's back lines and leaning separators), collinear segments joined into
    edge lines across breaks in the paint.
 2. stripes: painted lines, pairs of antiparallel edge lines a line's width
    apart with paint between them.

@@ -25,8 +25,7 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
                    ) -> list[DetectedSpot]:
     """Every spot of the frame: along each back line between its separators (or beside
     a lone one), then beside each free end on its sides; halves of one spot merged."""
-    g = frame.config.geometry
-    width = frame.px(g.width_m)
+    width = frame.px(frame.config.geometry.width_m)
     tol = frame.px(frame.config.size_tolerance_m)
     refined = EdgeFits(frame)
     spots = []
@@ -37,11 +36,12 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
         group.sort(key=lambda a: a.position)
 
         back = group[0].back
+        spacing = frame.spot_spacing_px(group[0].separator.family, back.family)
         positions = np.array([a.position for a in group])
         made: set[tuple[int, int]] = set()
         for k, a in enumerate(group):
             for side in (-1, 1):
-                target = a.position + side * width
+                target = a.position + side * spacing
                 neighbours = np.flatnonzero(np.abs(positions - target) <= tol)
                 if neighbours.size:
                     j = int(neighbours[np.argmin(np.abs(positions[neighbours] - target))])
@@ -53,7 +53,7 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
                 else:
                     # A lone separator: a spot beside it only where the back line runs on along it.
                     m = _bounding(a, side)
-                    if _lot_ends(frame, back, m, side) or _row_ends_at_piece(frame, m, back.d, side, width):
+                    if _lot_ends(frame, back, m, side) or _row_ends_at_piece(frame, m, back.d, side, spacing):
                         continue
                     members = [(m, side)]
                 spot = spot_from_separators(frame, members, back.d, refined)

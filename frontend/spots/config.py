@@ -96,6 +96,17 @@ class LineConfig:
     """The lot's direction: the weighted mean of the directions this close to the histogram's peak."""
     angle_tolerance_deg: float = 3.0
     """Segments this far off the lot's two directions are not lines of the lot."""
+    angled_min_fraction: float = 0.2
+    """An angled lot (separators not square to their back line): the segments off the
+    two square directions carry at least this share of the kept segments' weight
+    (length x contrast)..."""
+    angled_min_peak_fraction: float = 0.1
+    """...and each of its directions (up to `angled_max_directions`: the back lines, and
+    the separators of rows leaning either way) at least this share."""
+    angled_max_directions: int = 3
+    """Directions of an angled lot: its back lines' and one per lean of its rows' separators."""
+    angled_min_separation_deg: float = 25.0
+    """An angled lot's directions lie at least this far apart (modulo 180 degrees)."""
     join_offset_m: float = 0.04
     """Collinear segments: both endpoints within this of the joined line..."""
     join_offset_min_px: float = 1.5
@@ -120,6 +131,11 @@ class LineConfig:
              and all(f <= 1 for f in self.side_sample_fractions), "fractions 0..1"),
             ("direction_bins", self.direction_bins >= 3, ">= 3"),
             ("angle_tolerance_deg", 0 < self.angle_tolerance_deg < 20, "0..20 degrees"),
+            ("angled_min_fraction", 0 < self.angled_min_fraction <= 1, "0..1"),
+            ("angled_min_peak_fraction", 0 < self.angled_min_peak_fraction <= 1, "0..1"),
+            ("angled_max_directions", 2 <= self.angled_max_directions <= 4, "2..4"),
+            ("angled_min_separation_deg", 2 * self.angle_tolerance_deg < self.angled_min_separation_deg < 90,
+             "between twice angle_tolerance_deg and 90 degrees"),
             ("join_offset_m", self.join_offset_m > 0, "> 0"),
             ("join_refits", self.join_refits >= 1, ">= 1"),
             ("same_side_cos", self.same_side_cos <= 1, "0..1"),

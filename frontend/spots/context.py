@@ -1,9 +1,9 @@
 """What every stage of the spot detector reads of one frame: `FrameContext`.
 
 The context holds the pre-processed images, the detector's configuration, the
-frame's scale (working pixels per metre, from the roof marker) and two levels
-measured once per frame: the asphalt's gray level and the lot's painted line
-width. Thresholds the configuration gives in metres become pixels through
+frame's scale (working pixels per metre, from the roof marker), two levels
+measured once per frame (the asphalt's gray level and the lot's painted line
+width) and the directions its lines run. Thresholds the configuration gives in metres become pixels through
 `FrameContext.px` and nowhere else.
 
 Pixels are working-image (u, v) coordinates with OpenCV's convention: integer
@@ -20,6 +20,7 @@ import numpy as np
 
 from skygraph.frontend.preprocess import Preprocessed
 from skygraph.frontend.spots.config import SpotDetectorConfig
+from skygraph.frontend.spots.geometry import LotDirections
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +37,8 @@ class FrameContext:
     line_width_px: float
     """The lot's painted line width in working pixels: the nominal width until
     `with_line_width` gives the median of the frame's measured lines."""
+    lot: LotDirections | None = None
+    """The directions the lot's lines run (`with_lot`, once its edges are found)."""
 
     @staticmethod
     def of(ground: Preprocessed, config: SpotDetectorConfig) -> FrameContext:
@@ -46,6 +49,27 @@ class FrameContext:
     def with_line_width(self, line_width_px: float) -> FrameContext:
         """The same frame with the lot's line width as measured on it."""
         return dataclasses.replace(self, line_width_px=line_width_px)
+
+    def with_lot(self, lot: LotDirections | None) -> FrameContext:
+        """The same frame with the directions its lines run."""
+        return dataclasses.replace(self, lot=lot)
+
+    def lean_sin(self, separator_family: int, back_family: int) -> float:
+        """|sin| of the angle separators of one family make with back lines of another:
+        exactly 1 in a square lot."""
+        return 1.0 if self.lot is None else max(self.lot.sin_between(separator_family, back_family), 0.1)
+
+    def spot_spacing_px(self, separator_family: int, back_family: int) -> float:
+        """From one separator to the next along their back line, working pixels: a
+        spot width, over the sine of the separators' lean in an angled lot."""
+        return self.px(self.config.geometry.width_m) / self.lean_sin(separator_family, back_family)
+
+    def into_spot(self, separator_d: np.ndarray, toward_back: np.ndarray) -> np.ndarray:
+        """The unit image direction from a spot's entrance to its back line along its
+        separators: `toward_back` (square to the back line) in a square lot."""
+        if self.lot is None or self.lot.square:
+            return toward_back
+        return separator_d if separator_d @ toward_back > 0 else -separator_d
 
     def px(self, metres: float) -> float:
         """A length on the ground in working pixels."""

@@ -65,7 +65,10 @@ def spot_from_separators(frame: FrameContext, members, back_d: np.ndarray, refin
         return None
     index = tuple(sorted(corners))
     observed = np.array([corners[i] for i in index])
-    outline = _complete(frame, corners, toward_back, left)
+    # Along the separators, into the spot, and their lean's sine (an angled row's spot is a parallelogram).
+    into = frame.into_spot(first.separator.d, toward_back)
+    lean = 1.0 if first.back is None else frame.lean_sin(first.separator.family, first.back.family)
+    outline = _complete(frame, corners, left, into, lean)
     return DetectedSpot(index, observed, outline, len(members))
 
 
@@ -113,13 +116,15 @@ def _edges_meet(frame: FrameContext, edge: Edge, separator: Stripe, line: Stripe
     return intersect(fitted.p, fitted.d, fitted_line.p, fitted_line.d)
 
 
-def _complete(frame: FrameContext, corners: dict[int, np.ndarray], toward_back, left) -> np.ndarray:
-    """All four corners: the seen ones, the others from the nominal inner size."""
+def _complete(frame: FrameContext, corners: dict[int, np.ndarray], left, into, lean: float) -> np.ndarray:
+    """All four corners: the seen ones, the others from the nominal inner size (a
+    parallelogram whose sides run along the back line, `left`, and along the
+    separators, `into`, leaning at |sin| `lean`)."""
     g = frame.config.geometry
-    half = frame.px(0.5 * g.inner_width_m)
-    depth = frame.px(g.inner_depth_m)
-    offsets = {0: half * left, 1: -half * left, 2: -half * left + depth * toward_back,
-               3: half * left + depth * toward_back}
+    half = frame.px(0.5 * g.inner_width_m) / lean
+    depth = frame.px(g.inner_depth_m) / lean
+    offsets = {0: half * left, 1: -half * left, 2: -half * left + depth * into,
+               3: half * left + depth * into}
     entrance_centre = np.mean([corners[i] - offsets[i] for i in corners], axis=0)
     return np.array([corners.get(i, entrance_centre + offsets[i]) for i in range(4)])
 
@@ -156,8 +161,9 @@ def _entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: Edg
 
 
 def _bridged_entrance(frame: FrameContext, edge: Edge, attachment: Attachment, fits: EdgeFits) -> np.ndarray | None:
-    """Where the separator's inner edge, fitted where its paint is seen, crosses the
-    row's entrance line."""
+    """Where the separator's inner edge, fitted where its paint is seen, ends on the
+    row's entrance line (square to the separator across its centre line's crossing:
+    the paint's end is square to the line)."""
     away = -attachment.toward_back
     start = attachment.separator.at(attachment.separator.t0 if attachment.separator.d @ away > 0
                                     else attachment.separator.t1)
@@ -165,4 +171,9 @@ def _bridged_entrance(frame: FrameContext, edge: Edge, attachment: Attachment, f
     if fitted is None:
         return None
     p, d = attachment.entrance_line
-    return intersect(fitted.p, fitted.d, p, d)
+    if frame.lot is None or frame.lot.square:
+        return intersect(fitted.p, fitted.d, p, d)
+    # The line's square end crosses the entrance line at its centre: a leaning line's
+    # edges end either side of that line, level with its centre's end.
+    centre = intersect(attachment.separator.centre_p, attachment.separator.d, p, d)
+    return None if centre is None else fitted.at(fitted.t_of(centre))

@@ -28,7 +28,8 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     """Every spot whose corners can be seen in a pre-processed working image (see the package docstring)."""
     frame = FrameContext.of(ground, config)
     segments = find_segments(frame)
-    edges, angle = oriented_edges(frame, segments)
+    edges, lot = oriented_edges(frame, segments)
+    frame = frame.with_lot(lot)
     lines = join_edges(frame, edges)
     stripes = consistent_width(frame, pair_stripes(frame, lines))
     widths = [st.width_px for st in stripes if st.b.support_px > 0]
@@ -40,5 +41,5 @@ def detect_spots(ground: Preprocessed, config: SpotDetectorConfig = SpotDetector
     find_entrance_lines(frame, stripes, attachments + twins + [a for a, _ in free])
     spots = assemble_spots(frame, attachments, free)
     return SpotDetections(tuple(spots), len(segments), len(lines), len(stripes), len(attachments) + len(free),
-                          None if angle is None else math.degrees(angle),
+                          None if lot is None else math.degrees(lot.directions_rad[0]),
                           tuple(np.array(s.ends()) for s in stripes))

@@ -40,6 +40,7 @@ class SpotDetections:
     stripes: int
     separators: int
     lot_angle_deg: float | None
-    """The lot's direction in the image (mod 90 degrees), None when no line was found."""
+    """The lot's direction in the image (mod 90 degrees; an angled lot's strongest,
+    mod 180), None when no line was found."""
     stripe_lines_px: tuple[np.ndarray, ...] = ()
     """Each painted line's centre segment (2x2 working pixels), for annotation."""

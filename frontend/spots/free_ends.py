@@ -30,7 +30,7 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
     if not attachments:
         return []  # which way the separators run is known only from a back line
     g, c = frame.config.geometry, frame.config.free_ends
-    family = attachments[0].separator.family
+    families = {a.separator.family for a in attachments}  # one per lean of an angled lot's rows
     used = {id(a.separator) for a in attachments}
     width = frame.px(g.width_m)
     lattice = frame.px(frame.config.size_tolerance_m)
@@ -39,7 +39,7 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
     out_px = frame.view_clearance_px
     candidates: list[Attachment] = []
     for s in stripes:
-        if s.family != family or id(s) in used or s.t1 - s.t0 < min_separator:
+        if s.family not in families or id(s) in used or s.t1 - s.t0 < min_separator:
             continue
         if any(_beside(s, a.separator, c.beside_spot_widths * width) for a in attachments):
             continue  # a car's edge along a separator found with its back line

@@ -9,11 +9,29 @@ found worn, bridged, or seen as a last piece).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from skygraph.frontend.spots.config import LineFitConfig
+
+
+@dataclass(frozen=True)
+class LotDirections:
+    """The directions the lot's lines run in one frame (rad, image angles modulo pi):
+    an Edge's or Stripe's `family` indexes them."""
+
+    directions_rad: tuple[float, ...]
+    square: bool
+    """Two directions at right angles (separators square to their back lines); else an
+    angled lot: back lines, and the separators of each lean."""
+
+    def sin_between(self, family_a: int, family_b: int) -> float:
+        """|sin| of the angle between two families' directions (exactly 1 in a square lot)."""
+        if self.square:
+            return 1.0
+        return abs(math.sin(self.directions_rad[family_a] - self.directions_rad[family_b]))
 
 
 @dataclass(eq=False)
@@ -34,7 +52,7 @@ class Edge:
     contrast: float
     """Gray levels between the paint and the asphalt across it (smooth image)."""
     family: int
-    """Which of the lot's two directions it runs along (0 or 1)."""
+    """Which of the lot's directions it runs along (skygraph.frontend.spots.geometry.LotDirections)."""
     refined: bool = False
     """Fitted to sub-pixel already."""
 
@@ -64,7 +82,7 @@ class Stripe:
     width_px: float
     """Between its edges."""
     family: int
-    """Which of the lot's two directions it runs along (0 or 1)."""
+    """Which of the lot's directions it runs along (skygraph.frontend.spots.geometry.LotDirections)."""
 
     def at(self, t: float) -> np.ndarray:
         return self.centre_p + t * self.d

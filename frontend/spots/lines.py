@@ -5,7 +5,11 @@
 2. `oriented_edges`: the side a segment's paint is on, read from the smooth
    image (too faint an edge is dropped); the lot's orientation, the dominant
    segment direction modulo 90 degrees; segments along it (family 0) or across
-   it (family 1) are kept, the rest (car bodies, grain) dropped.
+   it (family 1) are kept, the rest (car bodies, grain) dropped. When much of
+   the paint runs neither way (an angled lot: separators leaning on their back
+   lines), the lot's directions are the peaks of the directions over 180
+   degrees instead (the back lines', and one per lean of the rows), a family
+   each.
 3. `join_edges`: collinear edges with their paint on the same side joined into
    edge lines across breaks in the paint up to `lines.max_gap_m`, and across
    any gap mostly hidden (the car, the border).
@@ -21,7 +25,7 @@ import cv2
 import numpy as np
 
 from skygraph.frontend.spots.context import FrameContext
-from skygraph.frontend.spots.geometry import Edge
+from skygraph.frontend.spots.geometry import Edge, LotDirections
 
 
 def find_segments(frame: FrameContext) -> np.ndarray:
@@ -40,8 +44,9 @@ def find_segments(frame: FrameContext) -> np.ndarray:
     return segments[frame.usable_at(middle)]
 
 
-def oriented_edges(frame: FrameContext, segments: np.ndarray):
-    """Edges with paint on one side, in the lot's two directions; and that direction (rad, mod pi/2)."""
+def oriented_edges(frame: FrameContext, segments: np.ndarray) -> tuple[list[Edge], LotDirections | None]:
+    """Edges with paint on one side in the lot's directions (each edge's `family`
+    indexes them), and those directions (None without a segment of paint)."""
     if not len(segments):
         return [], None
     c = frame.config.lines
@@ -78,14 +83,53 @@ def oriented_edges(frame: FrameContext, segments: np.ndarray):
     direction = np.mod(np.arctan2(d[:, 1], d[:, 0]) - angle, math.pi)  # 0 or pi: family 0; pi/2: family 1
     off0 = np.minimum(direction, math.pi - direction)
     off1 = np.abs(direction - math.pi / 2)
+    family = np.where(off0 < tol, 0, np.where(off1 < tol, 1, -1))
+    directions = (angle, angle + math.pi / 2)
+    square = True
+    if weights[keep & (family < 0)].sum() >= c.angled_min_fraction * weights.sum():
+        heading = np.mod(np.arctan2(d[:, 1], d[:, 0]), math.pi)
+        angled = _angled_directions(frame, heading, weights)
+        if angled is not None:
+            directions, square = angled, False
+            off = np.abs(np.mod(heading[:, None] - np.array(angled)[None, :] + math.pi / 2, math.pi) - math.pi / 2)
+            family = np.where(off.min(axis=1) < tol, np.argmin(off, axis=1), -1)
     edges = []
-    for k in np.flatnonzero(keep):
-        family = 0 if off0[k] < tol else 1 if off1[k] < tol else -1
-        if family < 0:
-            continue
+    for k in np.flatnonzero(keep & (family >= 0)):
         edges.append(Edge(p1[k].copy(), d[k].copy(), o[k].copy(), 0.0, float(length[k]), float(length[k]),
-                           float(contrast[k]), family))
-    return edges, angle
+                           float(contrast[k]), int(family[k])))
+    return edges, LotDirections(tuple(float(a) for a in directions), square)
+
+
+def _angled_directions(frame: FrameContext, heading: np.ndarray, weights: np.ndarray) -> tuple[float, ...] | None:
+    """An angled lot's directions (rad, modulo pi, strongest first): the peaks of the
+    segments' direction histogram over 180 degrees, each carrying
+    `angled_min_peak_fraction` of the weight, `angled_min_separation_deg` apart; None
+    unless two or more are found that are not a square pair."""
+    c = frame.config.lines
+    total = float(weights.sum())
+    bins = 2 * c.direction_bins
+    histogram = np.bincount(np.floor(heading / math.pi * bins).astype(int) % bins, weights=weights, minlength=bins)
+    smoothed = histogram + np.roll(histogram, 1) + np.roll(histogram, -1)
+    window, tol = math.radians(c.direction_window_deg), math.radians(c.angle_tolerance_deg)
+    separation = math.radians(c.angled_min_separation_deg)
+    centres = (np.arange(bins) + 0.5) * math.pi / bins
+    found: list[float] = []
+    while len(found) < c.angled_max_directions and smoothed.max() > 0:
+        peak = (np.argmax(smoothed) + 0.5) * math.pi / bins
+        delta = np.mod(heading - peak + math.pi / 2, math.pi) - math.pi / 2
+        near = np.abs(delta) < window
+        direction = float(np.mod(peak + np.average(delta[near], weights=weights[near]), math.pi)) \
+            if weights[near].sum() > 0 else peak
+        off = np.abs(np.mod(heading - direction + math.pi / 2, math.pi) - math.pi / 2)
+        if weights[off < tol].sum() < c.angled_min_peak_fraction * total:
+            break
+        found.append(direction)
+        gone = np.abs(np.mod(centres - direction + math.pi / 2, math.pi) - math.pi / 2) < separation
+        smoothed = np.where(gone, 0.0, smoothed)
+    if len(found) < 2:
+        return None
+    square_pair = abs(abs(np.mod(found[1] - found[0], math.pi)) - math.pi / 2) < tol
+    return None if len(found) == 2 and square_pair else tuple(found)
 
 
 def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
@@ -94,7 +138,7 @@ def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:
     tol = max(c.join_offset_min_px, frame.px(c.join_offset_m))
     max_gap = frame.px(c.max_gap_m)
     lines: list[Edge] = []
-    for family in (0, 1):
+    for family in range(max((e.family for e in edges), default=-1) + 1):
         members = [e for e in edges if e.family == family]
         if not members:
             continue

@@ -36,7 +36,7 @@ def add_entrance_pieces(frame: FrameContext, group: list[Attachment], added: lis
     line = line_through(np.array([entrance_point(frame, a) for a in with_end]), across)[:2]
     if abs(float(line[1] @ toward)) > math.sin(math.radians(frame.config.rows.entrance_line_max_angle_deg)):
         return
-    width = frame.px(frame.config.geometry.width_m)
+    width = frame.spot_spacing_px(group[0].separator.family, group[0].back.family)
     for a in group + added:
         if any(abs(b.position - a.position) < c.same_place_spot_widths * width
                and (b.entrance_t is not None or b.entrance_line is not None) for b in group):

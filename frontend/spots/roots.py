@@ -33,13 +33,13 @@ def add_roots(frame: FrameContext, attachments: list[Attachment]) -> list[Attach
     line_px = frame.line_width_px
     if not frame.config.refine or not attachments or not np.isfinite(frame.asphalt_gray):
         return attachments
-    width = frame.px(frame.config.geometry.width_m)
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
         by_back.setdefault(id(a.back), []).append(a)
     out = list(attachments)
     for group in by_back.values():
         back = group[0].back
+        width = frame.spot_spacing_px(group[0].separator.family, back.family)
         paint = line_paint(frame, back)
         for a in group:
             if a.back_reached:

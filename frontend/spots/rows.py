@@ -1,6 +1,6 @@
 """A back line's row: the separators it keeps, and the row's entrance line.
 
-`choose_row_separators` keeps the separators of the lot's one direction (the
+`choose_row_separators` keeps the back lines of the lot's one direction (the
 way most of them run); per back line, the best at each place of the row's
 lattice of spot widths (a car's edge beside a line is off it, or farther from
 its place), and of a double separator (two lines side by side with asphalt
@@ -192,26 +192,28 @@ def _quality(a: Attachment) -> float:
 
 
 def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
-    """Separators of the lot's one direction; per back line, the best of any that stand
+    """Separators on back lines of the lot's one direction; per back line, the best of any that stand
     closer than `rows.same_place_spot_widths` (a car's edge beside a line), those on the row's
     lattice of spot widths; back lines with a single separator only when it is seen
     from its entrance to the back line."""
-    g = frame.config.geometry
-    width_px = frame.px(g.width_m)
     consistency_px = frame.entrance_consistency_px
     lattice_px = frame.px(frame.config.size_tolerance_m)
     bridge_px = frame.px(frame.config.rows.entrance_bridge_m)
     kept = []
-    # Every separator runs one way, every back line across it: the way most
-    # separators run wins (a back line's piece cut off by the border or a car can
-    # pass for a separator ending on one).
-    votes = np.bincount([a.separator.family for a in attachments], minlength=2)
-    family = int(np.argmax(votes))
+    # Every back line runs one way, its separators across it (one way per lean in an
+    # angled lot): the way most back lines run wins (a back line's piece cut off by
+    # the border or a car can pass for a separator ending on one). Ties go to the
+    # later family.
+    if not attachments:
+        return []
+    votes = np.bincount([a.back.family for a in attachments])
+    family = len(votes) - 1 - int(np.argmax(votes[::-1]))
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
-        if a.separator.family == family:
+        if a.back.family == family:
             by_back.setdefault(id(a.back), []).append(a)
     for group in by_back.values():
+        width_px = frame.spot_spacing_px(group[0].separator.family, family)
         chosen = _on_lattice(frame, group, width_px, lattice_px)
         _find_twins(frame, chosen, group)
         # A row's entrances lie on one line (the aisle's edge); an end short of it is
