@@ -132,22 +132,24 @@ def view(angle_deg: float = 0.0, tilt: float = 0.0, centre_m=(3.75, 2.5), px_per
 
 
 def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: float | None = None,
-        entrance_gaps_m=(), behind: str = "grass") -> None:
+        entrance_gaps_m=(), behind: str = "grass", missing_lines=()) -> None:
     """A row of spots between separators at x = 0, 2.5, ... (each from the aisle, y = 0,
     to the back line, whose centre line is at y = DEPTH_M, with `behind` it "grass" (dark)
     or "kerb" (a light kerb, then grass as bright as the asphalt)); `entrance` "open" (no line),
     "line" (a line across the entrance, its outer edge on the aisle, y = 0..LINE_M) or
     "worn" (that line with the paint missing over each (x0, x1) of `entrance_gaps_m`, and
     faded); `separator_gap_m`: double separator lines this far apart (inner edges), centred
-    on x = k * 2.5."""
+    on x = k * 2.5; `missing_lines`: (k, i) pairs of separator k's line i (0: at lower x) left
+    unpainted (worn away, or under a car)."""
     x_end = n_spots * WIDTH_M
     # Each separator place: its lines' centres (one line, or a pair) along x.
     offsets = [0.0] if separator_gap_m is None else [-(separator_gap_m / 2 + HALF_M), separator_gap_m / 2 + HALF_M]
     x0, x1 = -max(offsets) - HALF_M, x_end + max(offsets) + HALF_M  # flush with the row's outer separators
     lot.rect(x0, x1, DEPTH_M - HALF_M, DEPTH_M + HALF_M)
     for k in range(n_spots + 1):
-        for off in offsets:
-            lot.rect(k * WIDTH_M + off - HALF_M, k * WIDTH_M + off + HALF_M, 0.0, DEPTH_M)
+        for i, off in enumerate(offsets):
+            if (k, i) not in missing_lines:
+                lot.rect(k * WIDTH_M + off - HALF_M, k * WIDTH_M + off + HALF_M, 0.0, DEPTH_M)
     y_outer = DEPTH_M + HALF_M
     if behind == "grass":  # dark grass past a strip of asphalt
         lot.verge(x0 - 1.0, x1 + 1.0, y_outer + 0.3, DEPTH_M + 4.0)
@@ -246,6 +248,20 @@ def test_double_separator_lines_give_the_inner_edge_of_the_line_nearest_the_spot
     lot = Lot(view())
     row(lot, entrance=entrance, separator_gap_m=0.15)
     assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+@pytest.mark.parametrize("missing", [(1, 0), (1, 1), (2, 0)])
+def test_a_double_separator_seen_as_one_line_bounds_only_the_spot_it_faces(rng, missing):
+    # One line of a pair gone: the other is never taken for it (it stands 26 cm off the
+    # missing line's inner edge); the row's other pairs tell which line of its pair it is.
+    lot = Lot(view(centre_m=(3.75, 2.5)))
+    row(lot, entrance="open", separator_gap_m=0.15, missing_lines=[missing])
+    missed, stray = corner_errors(lot, lot.detect(rng))
+    assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+    k, i = missing
+    faced = k - 1 if i == 0 else k  # the spot whose nearer line is the missing one
+    kept = [m for n, m in enumerate(missed) if n // 4 != faced]
+    assert max(kept) < CORNER_TOLERANCE_PX, f"true corners' nearest detections (px): {np.round(missed, 2)}"
 
 
 @pytest.mark.parametrize("angle_deg, tilt", [(30.0, 0.0), (90.0, 0.0), (-30.0, 0.01)])

@@ -7,7 +7,9 @@ spot's other side is out of view, worn or hidden); a free end's spots lie on
 the sides it came with. Of a double separator (two lines at one place), the
 line nearer the spot bounds it. Halves of one spot found apart (each beside its own
 separator, or one separator on two pieces of back line) are one spot when
-their completed outlines coincide.
+their completed outlines coincide. In a lot of double separators, a line seen
+without its twin bounds only the spot it faces, when the row's pairs tell
+which line of its pair it is (it is never taken for the other one).
 """
 
 from __future__ import annotations
@@ -32,12 +34,14 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
         by_back.setdefault(id(a.back), []).append(a)
+    double_lot = any(a.twin is not None for a in attachments)
     for group in by_back.values():
         group.sort(key=lambda a: a.position)
 
         back = group[0].back
         spacing = frame.spot_spacing_px(group[0].separator.family, back.family)
         positions = np.array([a.position for a in group])
+        pair_side = _pair_sides(frame, group, spacing) if double_lot else {}
         made: set[tuple[int, int]] = set()
         for k, a in enumerate(group):
             for side in (-1, 1):
@@ -49,11 +53,15 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
                     if key in made:
                         continue
                     made.add(key)
-                    members = [(_bounding(a, side), side), (_bounding(group[j], -side), -side)]
+                    members = [(m, s) for m, s in ((_bounding(a, side, pair_side), side),
+                                                   (_bounding(group[j], -side, pair_side), -side)) if m is not None]
+                    if not members:
+                        continue
                 else:
                     # A lone separator: a spot beside it only where the back line runs on along it.
-                    m = _bounding(a, side)
-                    if _lot_ends(frame, back, m, side) or _row_ends_at_piece(frame, m, back.d, side, spacing):
+                    m = _bounding(a, side, pair_side)
+                    if m is None or _lot_ends(frame, back, m, side) or \
+                            _row_ends_at_piece(frame, m, back.d, side, spacing):
                         continue
                     members = [(m, side)]
                 spot = spot_from_separators(frame, members, back.d, refined)
@@ -69,12 +77,40 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
     return _merge_halves(spots, c.merge_centre_spot_widths * width, c.merge_same_corner_px)
 
 
-def _bounding(a: Attachment, side: int) -> Attachment:
+def _bounding(a: Attachment, side: int, pair_side: dict[int, int]) -> Attachment | None:
     """The line of a separator that bounds the spot on its `side`: of a double separator,
-    the line nearer the spot."""
-    if a.twin is None or side * (a.twin.position - a.position) <= 0:
+    the line nearer the spot; of a lone line in a lot of double separators (its pair's
+    other line hidden or worn away), itself on the side it faces (`pair_side`, see
+    `_pair_sides`) and None on the other side or when that is unknown."""
+    if a.twin is not None:
+        return a if side * (a.twin.position - a.position) <= 0 else a.twin
+    if id(a) not in pair_side:
         return a
-    return a.twin
+    return a if pair_side[id(a)] == side else None
+
+
+def _pair_sides(frame: FrameContext, group: list[Attachment], spacing_px: float) -> dict[int, int]:
+    """In a lot of double separators, which line of its pair each lone line of a row is
+    (id -> +1: the one on the +position side, facing that way's spot; 0: unknown):
+    the row's pairs (a line with its twin) put the lattice of pair centres, and a lone
+    line lies half a pair's spacing to one side of its place. A row without a pair
+    in view tells nothing (every lone line 0)."""
+    pairs = [a for a in group if a.twin is not None]
+    lone = [a for a in group if a.twin is None]
+    if not lone:
+        return {}
+    if not pairs:
+        return {id(a): 0 for a in lone}
+    centres = np.array([0.5 * (a.position + a.twin.position) for a in pairs])
+    half = 0.5 * float(np.median([abs(a.twin.position - a.position) for a in pairs]))
+    steps = np.round((centres - centres[0]) / spacing_px)
+    phase = centres[0] + float(np.median(centres - centres[0] - steps * spacing_px))
+    tolerance = frame.config.assembly.pair_side_tolerance_fraction * half
+    out = {}
+    for a in lone:
+        offset = a.position - phase - round((a.position - phase) / spacing_px) * spacing_px
+        out[id(a)] = int(np.sign(offset)) if abs(abs(offset) - half) <= tolerance else 0
+    return out
 
 
 def _merge_halves(spots: list[DetectedSpot], tolerance_px: float, same_px: float) -> list[DetectedSpot]:

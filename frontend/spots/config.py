@@ -568,13 +568,18 @@ class AssemblyConfig:
     row_end_probe_m: float = 0.3
     """A row ends at a separator seen only as its entrance piece where, a spot width
     along, this far from the entrance towards the back line shows plain asphalt."""
+    pair_side_tolerance_fraction: float = 0.5
+    """A lone line of a double separator lies half its pair's spacing off the row's
+    lattice of pair centres, to within this share of that half spacing (else which
+    line it is stays unknown and it bounds no spot)."""
     merge_centre_spot_widths: float = 0.3
     """Two halves of one spot found apart: completed outlines' centres within this many spot widths..."""
     merge_same_corner_px: float = 2.0
     """...and the corners they share within this many pixels."""
 
     def __post_init__(self):
-        _check(self, (("grain_percentile", self.grain_percentile <= 100, "0..100"),))
+        _check(self, (("grain_percentile", self.grain_percentile <= 100, "0..100"),
+                      ("pair_side_tolerance_fraction", 0 < self.pair_side_tolerance_fraction <= 1, "0..1")))
 
 
 @dataclass(frozen=True)

@@ -160,7 +160,7 @@ def _find_twins(frame: FrameContext, chosen: list[Attachment], group: list[Attac
     for a in chosen:
         best = None
         for b in group:
-            if id(b) in taken or _quality(b) // 1 != _quality(a) // 1:
+            if id(b) in taken or _quality(b) // 1 < 2:
                 continue
             spacing = abs(b.position - a.position)
             if not (1.5 * max(a.separator.width_px, b.separator.width_px) < spacing <= frame.px(c.twin_max_spacing_m)):
