@@ -36,6 +36,7 @@ class Lot:
         self.px_per_m = px_per_m
         self.paint: list[tuple[float, float, float, float, float]] = []
         self.quads: list[tuple[np.ndarray, float]] = []  # convex 4x2 lot metres, counter-clockwise
+        self.covers: list[tuple[float, float, float, float, float]] = []
         self.verges: list[tuple[float, float, float, float, float]] = []
         self.spots: list[np.ndarray] = []  # 4x2 lot metres: entrance-a, entrance-b, back-b, back-a
 
@@ -57,6 +58,10 @@ class Lot:
         if e1[0] * e2[1] - e1[1] * e2[0] < 0:
             quad = quad[::-1]
         self.quads.append((quad, level))
+
+    def cover(self, x0, x1, y0, y1, gray: float = 45.0) -> None:
+        """Something standing over the paint (a parked car's body), flat `gray`."""
+        self.covers.append((min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1), gray))
 
     def verge(self, x0, x1, y0, y1, gray: float = 55.0, texture_gray: float = 60.0) -> None:
         """Ground other than asphalt behind a row (grass, a kerb): `gray` with a coarse
@@ -96,7 +101,11 @@ class Lot:
             share = coverage([(x0, x1, y0, y1, 1.0)])
             ground = ground + share * (gray + texture_gray * texture - ground)
         paint = coverage(self.paint, self.quads)
-        image = ground + paint * (212.0 - ground) + rng.normal(0.0, 2.0, (h, w))
+        image = ground + paint * (212.0 - ground)
+        for x0, x1, y0, y1, gray in self.covers:
+            share = coverage([(x0, x1, y0, y1, 1.0)])
+            image = image + share * (gray - image)
+        image = image + rng.normal(0.0, 2.0, (h, w))
         return np.clip(image, 0, 255).astype(np.uint8)
 
     def detect(self, rng: np.random.Generator):
@@ -248,6 +257,22 @@ def test_double_separator_lines_give_the_inner_edge_of_the_line_nearest_the_spot
     lot = Lot(view())
     row(lot, entrance=entrance, separator_gap_m=0.15)
     assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+def test_a_closed_box_whose_piece_of_the_entrance_line_is_hidden_keeps_its_corners_on_the_inner_edge(rng):
+    # Parked cars stand over the entrance line either side of separator 2's end: too
+    # little of it shows there to be found, but the row's other separators end in it.
+    lot = Lot(view())
+    row(lot, entrance="line")
+    lot.cover(2 * WIDTH_M - 1.0, 2 * WIDTH_M - 0.12, -0.3, 1.5)
+    lot.cover(2 * WIDTH_M + 0.12, 2 * WIDTH_M + 1.0, -0.3, 1.5)
+    result = lot.detect(rng)
+    _, stray = corner_errors(lot, result)
+    assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+    # Either side of separator 2, on the entrance line's inner edge.
+    found = np.array([p for spot in result.spots for p in spot.corners_px])
+    for corner in lot.px([(2 * WIDTH_M - HALF_M, LINE_M), (2 * WIDTH_M + HALF_M, LINE_M)]):
+        assert np.min(np.linalg.norm(found - corner, axis=1)) < CORNER_TOLERANCE_PX
 
 
 @pytest.mark.parametrize("missing", [(1, 0), (1, 1), (2, 0)])

@@ -12,7 +12,8 @@ perpendicular painted line at its entrance (the line's inner edge short of
 the end, its outer edge at or past it) with that line (`Attachment.across`):
 its entrance corners are where its inner edges meet the line's inner edge,
 the edge facing the spot (corners.py), not where its paint ends (the line's
-outer edge).
+outer edge). A separator of such a row whose own piece of the line is hidden
+takes the piece seen at the row's nearest closed separator.
 """
 
 from __future__ import annotations
@@ -75,3 +76,35 @@ def find_entrance_lines(frame: FrameContext, stripes: list[Stripe], attachments:
                 best = (abs(past - line.width_px), line)
         if best is not None:
             a.across = best[1]
+    _row_entrance_lines(frame, attachments, slack_px)
+
+
+def _row_entrance_lines(frame: FrameContext, attachments: list[Attachment], slack_px: float) -> None:
+    """A row of closed boxes has one line across all its entrances: a separator of the
+    row whose own piece of it is not seen (a parked car over it, too short a piece
+    at the view's edge), but whose paint ends within that line where it is seen at
+    the row's other separators, ends in it too (it takes the nearest piece, run on
+    along the line to reach it). Its corner is then on the line's inner edge, not
+    where its paint ends, one line width out."""
+    by_back: dict[int, list[Attachment]] = {}
+    for a in attachments:
+        if a.back is not None and a.entrance_t is not None:
+            by_back.setdefault(id(a.back), []).append(a)
+    for group in by_back.values():
+        closed = [a for a in group if a.across is not None]
+        for a in group:
+            if a.across is not None or not closed:
+                continue
+            sep = a.separator
+            end = sep.at(a.entrance_t)
+            nearest = min(closed, key=lambda b: abs(b.position - a.position)).across
+            inner = inner_edge(nearest, a.toward_back)
+            past = -inner.offset(end)
+            if not (-slack_px <= past <= nearest.width_px + slack_px):
+                continue
+            cross = intersect(sep.centre_p, sep.d, nearest.centre_p, nearest.d)
+            if cross is None:
+                continue
+            along = nearest.t_of(cross)
+            a.across = Stripe(nearest.a, nearest.b, nearest.centre_p, nearest.d, min(nearest.t0, along),
+                              max(nearest.t1, along), nearest.width_px, nearest.family)
