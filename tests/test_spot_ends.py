@@ -275,6 +275,17 @@ def test_a_closed_box_whose_piece_of_the_entrance_line_is_hidden_keeps_its_corne
         assert np.min(np.linalg.norm(found - corner, axis=1)) < CORNER_TOLERANCE_PX
 
 
+def test_one_line_beside_a_separator_does_not_make_the_lot_one_of_double_separators(rng):
+    # A car's light edge 38 cm beside separator 1, a line wide, as long as it: one twin,
+    # with no other agreeing on its spacing, so the row's lone lines bound both spots.
+    lot = Lot(view())
+    row(lot, entrance="open")
+    lot.rect(WIDTH_M + 0.38 - HALF_M, WIDTH_M + 0.38 + HALF_M, 0.0, DEPTH_M - HALF_M)
+    missed, _ = corner_errors(lot, lot.detect(rng))
+    away_from_it = missed[8:12]  # spot 2, between separators 2 and 3
+    assert max(away_from_it) < CORNER_TOLERANCE_PX, f"(px): {np.round(missed, 2)}"
+
+
 @pytest.mark.parametrize("missing", [(1, 0), (1, 1), (2, 0)])
 def test_a_double_separator_seen_as_one_line_bounds_only_the_spot_it_faces(rng, missing):
     # One line of a pair gone: the other is never taken for it (it stands 26 cm off the

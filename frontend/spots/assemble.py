@@ -7,8 +7,9 @@ spot's other side is out of view, worn or hidden); a free end's spots lie on
 the sides it came with. Of a double separator (two lines at one place), the
 line nearer the spot bounds it. Halves of one spot found apart (each beside its own
 separator, or one separator on two pieces of back line) are one spot when
-their completed outlines coincide. In a lot of double separators, a line seen
-without its twin bounds only the spot it faces, when the row's pairs tell
+their completed outlines coincide. A lot of double separators is one where
+several twins agree on their pairs' spacing (a lone twin is a car's edge); a
+line seen there without its twin bounds only the spot it faces, when the row's pairs tell
 which line of its pair it is (it is never taken for the other one).
 """
 
@@ -34,7 +35,7 @@ def assemble_spots(frame: FrameContext, attachments: list[Attachment], free: lis
     by_back: dict[int, list[Attachment]] = {}
     for a in attachments:
         by_back.setdefault(id(a.back), []).append(a)
-    double_lot = any(a.twin is not None for a in attachments)
+    double_lot = _confirm_twins(frame, attachments)
     for group in by_back.values():
         group.sort(key=lambda a: a.position)
 
@@ -87,6 +88,24 @@ def _bounding(a: Attachment, side: int, pair_side: dict[int, int]) -> Attachment
     if id(a) not in pair_side:
         return a
     return a if pair_side[id(a)] == side else None
+
+
+def _confirm_twins(frame: FrameContext, attachments: list[Attachment]) -> bool:
+    """Whether the frame shows a lot of double separators: at least
+    `assembly.min_confirmed_twins` twins (rows.py) whose pairs' spacings agree to within
+    `assembly.twin_spacing_tolerance_m`. Twins that do not agree (a car's edge beside
+    a line, a moving car's), and every twin when too few agree, are let go."""
+    c = frame.config.assembly
+    twinned = [a for a in attachments if a.twin is not None]
+    if not twinned:
+        return False
+    spacing = np.array([abs(a.twin.position - a.position) for a in twinned]) / frame.px_per_m
+    agree = np.abs(spacing - np.median(spacing)) <= c.twin_spacing_tolerance_m
+    confirmed = int(agree.sum()) >= c.min_confirmed_twins
+    for a, ok in zip(twinned, agree):
+        if not (confirmed and ok):
+            a.twin = None
+    return confirmed
 
 
 def _pair_sides(frame: FrameContext, group: list[Attachment], spacing_px: float) -> dict[int, int]:

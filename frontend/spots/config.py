@@ -299,6 +299,9 @@ class FreeEndConfig:
     """...every this many pixels along it..."""
     min_side_samples: int = 5
     """...and at least this many times."""
+    min_without_back_line: int = 3
+    """With no back line in the frame, free ends count only when at least this many are
+    found along entrance lines (one or two lines ending on asphalt may be a car's trim)."""
 
     def __post_init__(self):
         _check(self, (
@@ -568,6 +571,11 @@ class AssemblyConfig:
     row_end_probe_m: float = 0.3
     """A row ends at a separator seen only as its entrance piece where, a spot width
     along, this far from the entrance towards the back line shows plain asphalt."""
+    min_confirmed_twins: int = 2
+    """A frame shows double separators when at least this many twins agree on their
+    pairs' spacing..."""
+    twin_spacing_tolerance_m: float = 0.05
+    """...to within this of their median (along the back line)."""
     pair_side_tolerance_fraction: float = 0.5
     """A lone line of a double separator lies half its pair's spacing off the row's
     lattice of pair centres, to within this share of that half spacing (else which

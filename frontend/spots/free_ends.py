@@ -1,7 +1,7 @@
 """Separators of a row whose back line is not seen (out of view, under parked cars).
 
 A stripe of the separators' direction (known from the rows found at their
-back lines) whose end is paint stopping on asphalt in view, on the line
+back lines; with no back line in view, the direction that gives the most) whose end is paint stopping on asphalt in view, on the line
 through two other separators' ends or at the depth of one a spot width over,
 gives its entrance corners without a back line. Each comes with the sides of
 it (+1, -1 along the row) that hold a spot: a neighbour one width over, or
@@ -28,9 +28,20 @@ def free_separators(frame: FrameContext, stripes: list[Stripe], attachments: lis
     along it. Each comes with the sides (+1, -1 along the row) that have a spot: a
     neighbour one width over, or that place out of view (room for a spot)."""
     if not attachments:
-        return []  # which way the separators run is known only from a back line
+        # No back line in view (a drone turned across the rows): which way the separators
+        # run is then the way that gives the most free ends on entrance lines.
+        tried = [_free_separators(frame, stripes, [], {family})
+                 for family in sorted({s.family for s in stripes})]
+        best = max(tried, key=len, default=[])
+        return best if len(best) >= frame.config.free_ends.min_without_back_line else []
+    # One family per lean of an angled lot's rows.
+    return _free_separators(frame, stripes, attachments, {a.separator.family for a in attachments})
+
+
+def _free_separators(frame: FrameContext, stripes: list[Stripe], attachments: list[Attachment], families: set[int]
+                     ) -> list[tuple[Attachment, tuple[int, ...]]]:
+    """free_separators among the stripes of `families`."""
     g, c = frame.config.geometry, frame.config.free_ends
-    families = {a.separator.family for a in attachments}  # one per lean of an angled lot's rows
     used = {id(a.separator) for a in attachments}
     width = frame.px(g.width_m)
     lattice = frame.px(frame.config.size_tolerance_m)
