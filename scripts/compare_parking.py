@@ -25,9 +25,10 @@ in view and not hidden by a car, the share with a row *seen* in that frame
 corner matched a truth corner.
 
 Writes --out (results/compare_parking.json): settings, per case and method the
-Table 3.1 bins, recall, precision, map corner error, calibration; pooled; the
-thesis's own figures; and `targets`, each with `met` and the numbers it was
-judged on. Plots beside it: results/compare_parking_cdf.png (|error| CDFs),
+Table 3.1 bins, recall, precision, map corner error, calibration; pooled (and by
+mode and by lot); the thesis's own figures; `targets` (the pooled ones), each with
+`met` and the numbers it was judged on; and `case_targets`, issue 17's judged on
+every flight. Plots beside it: results/compare_parking_cdf.png (|error| CDFs),
 compare_parking_calibration.png (share of errors within k sigma against the
 Gaussian), compare_parking_profile.png (signed error against distance).
 """
@@ -247,7 +248,9 @@ def judge_run(estimate: Path, truth: Path, tolerance_m: float = 0.10) -> tuple[R
         "precision": float(np.mean(truth_row[seen] >= 0)) if np.any(seen) else None,
         "map": {"corners": len(est_spots), "matched": int(len(match.estimate_index)),
                 "error_rms_cm": _cm(np.sqrt(np.mean(map_error ** 2))) if len(map_error) else None,
-                "aligned_error_rms_cm": _cm(np.sqrt(np.mean(match.distance_m ** 2))) if len(map_error) else None},
+                "error_max_cm": _cm(np.max(map_error)) if len(map_error) else None,
+                "aligned_error_rms_cm": _cm(np.sqrt(np.mean(match.distance_m ** 2))) if len(map_error) else None,
+                "aligned_error_max_cm": _cm(np.max(match.distance_m)) if len(map_error) else None},
         "rows_unmatched": int(np.sum(~usable)),
         "misses_by_cause": causes,
     }
@@ -363,6 +366,51 @@ def issue_targets(pooled: dict) -> dict:
         "smoother_1sigma_in_60_76pct": judged(within is not None and 0.60 <= within <= 0.76, within_1sigma=within,
                                               within_2sigma=cal.get("within_2sigma")),
     }
+
+
+def case_targets(per_case: dict) -> dict:
+    """Issue 17's targets judged on every flight (each lot kind and flight kind): the
+    smoother's 0-10 m distance RMS <= 1 cm and <= 0.5x the scale method's, ARE <= 0.2 %;
+    per-frame precision >= 99 % (the smoother's seen rows) and recall >= 95 % (the lower
+    method's); every map corner within 2 cm of its true inner corner and their RMS
+    <= 1 cm (after the rigid 2-D alignment: the map frame's gauge is the car's first
+    pose); 1 sigma holding 60-76 % of the distance errors, 2 sigma >= 90 %."""
+    out = {}
+    for name, case in per_case.items():
+        smoother, scale = case["methods"].get("smoother"), case["methods"].get("scale")
+        if not smoother or not scale:
+            continue
+        s_bin, c_bin = smoother["table"]["0-10 m"], scale["table"]["0-10 m"]
+        cal = smoother["calibration"] or {}
+        recall = min(r for r in (smoother["recall"], scale["recall"]) if r is not None) \
+            if smoother["recall"] is not None or scale["recall"] is not None else None
+        numbers = {"distance_rms_cm": s_bin["rms_cm"], "scale_rms_cm": c_bin["rms_cm"], "are_pct": s_bin["are_pct"],
+                   "precision": smoother["precision"], "recall": recall,
+                   "map_corner_max_cm": smoother["map"].get("aligned_error_max_cm"),
+                   "map_corner_rms_cm": smoother["map"].get("aligned_error_rms_cm"),
+                   "within_1sigma": cal.get("within_1sigma"), "within_2sigma": cal.get("within_2sigma")}
+
+        def at_most(value, limit):
+            return value is not None and value <= limit
+
+        checks = {
+            "distance_rms_le_1cm": at_most(numbers["distance_rms_cm"], 1.0),
+            "distance_rms_le_half_scale": numbers["scale_rms_cm"] is not None and
+            at_most(numbers["distance_rms_cm"], 0.5 * numbers["scale_rms_cm"]),
+            "are_le_0.2pct": at_most(numbers["are_pct"], 0.2),
+            "precision_ge_99pct": numbers["precision"] is not None and numbers["precision"] >= 0.99,
+            "recall_ge_95pct": recall is not None and recall >= 0.95,
+            "map_corners_within_2cm": at_most(numbers["map_corner_max_cm"], 2.0),
+            "map_corner_rms_le_1cm": at_most(numbers["map_corner_rms_cm"], 1.0),
+            "sigma_1_in_60_76pct": numbers["within_1sigma"] is not None and 0.60 <= numbers["within_1sigma"] <= 0.76,
+            "sigma_2_ge_90pct": numbers["within_2sigma"] is not None and numbers["within_2sigma"] >= 0.90,
+        }
+        out[name] = {"lot": case["lot"], "mode": case["mode"], "reverse": case["reverse"],
+                     "met": all(checks.values()), "checks": checks, **numbers}
+    per_check = {k: sum(c["checks"][k] for c in out.values()) for k in next(iter(out.values()))["checks"]} \
+        if out else {}
+    return {"all_met": bool(out) and all(c["met"] for c in out.values()), "flights": len(out),
+            "flights_meeting_each": per_check, "cases": out}
 
 
 def pool(runs: list[tuple[Rows, dict]]) -> dict:
@@ -551,6 +599,7 @@ def main(argv: list[str] | None = None) -> int:
         "by_lot": by_lot,
         "cases": per_case,
         "targets": targets,
+        "case_targets": case_targets(per_case),
         "failures": failures,
         "plots": written,
         "wall_s": round(time.perf_counter() - started, 1),
@@ -559,6 +608,9 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out_json, result)
     for name, t in targets.items():
         print(f"{name}: {'met' if t['met'] else 'NOT met'} {t}", file=sys.stderr)
+    for name, t in result["case_targets"]["cases"].items():
+        missed = [k for k, ok in t["checks"].items() if not ok]
+        print(f"{name}: {'every target met' if t['met'] else 'NOT met: ' + ', '.join(missed)}", file=sys.stderr)
     print(f"wrote {out_json}", file=sys.stderr)
     return 1 if failures else 0
 
