@@ -91,17 +91,21 @@ def _bounding(a: Attachment, side: int, pair_side: dict[int, int]) -> Attachment
 
 
 def _confirm_twins(frame: FrameContext, attachments: list[Attachment]) -> bool:
-    """Whether the frame shows a lot of double separators: at least
-    `assembly.min_confirmed_twins` twins (rows.py) whose pairs' spacings agree to within
-    `assembly.twin_spacing_tolerance_m`. Twins that do not agree (a car's edge beside
-    a line, a moving car's), and every twin when too few agree, are let go."""
+    """Whether the frame shows a lot of double separators: in one row (one back line), at
+    least `assembly.min_confirmed_twins` twins (rows.py) whose pairs' spacings agree
+    with the frame's median to within `assembly.twin_spacing_tolerance_m` (cars' edges
+    beside lines in different rows may agree by chance; a row's pairs are painted
+    alike). Twins that do not agree, and every twin when no row confirms, are let go."""
     c = frame.config.assembly
     twinned = [a for a in attachments if a.twin is not None]
     if not twinned:
         return False
     spacing = np.array([abs(a.twin.position - a.position) for a in twinned]) / frame.px_per_m
     agree = np.abs(spacing - np.median(spacing)) <= c.twin_spacing_tolerance_m
-    confirmed = int(agree.sum()) >= c.min_confirmed_twins
+    per_row: dict[int, int] = {}
+    for a, ok in zip(twinned, agree):
+        per_row[id(a.back)] = per_row.get(id(a.back), 0) + int(ok)
+    confirmed = max(per_row.values()) >= c.min_confirmed_twins
     for a, ok in zip(twinned, agree):
         if not (confirmed and ok):
             a.twin = None
