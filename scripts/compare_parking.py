@@ -27,8 +27,9 @@ corner matched a truth corner.
 Writes --out (results/compare_parking.json): settings, per case and method the
 Table 3.1 bins, recall, precision, map corner error, calibration; pooled (and by
 mode and by lot); the thesis's own figures; `targets` (the pooled ones), each with
-`met` and the numbers it was judged on; and `case_targets`, issue 17's judged on
-every flight. Plots beside it: results/compare_parking_cdf.png (|error| CDFs),
+`met` and the numbers it was judged on; `kind_targets`, issue 17's judged on
+every lot kind and every flight kind (pooled over their flights); and
+`case_targets`, the same on every flight. Plots beside it: results/compare_parking_cdf.png (|error| CDFs),
 compare_parking_calibration.png (share of errors within k sigma against the
 Gaussian), compare_parking_profile.png (signed error against distance).
 """
@@ -368,6 +369,60 @@ def issue_targets(pooled: dict) -> dict:
     }
 
 
+def _checks(numbers: dict) -> dict:
+    """Issue 17's targets on one set of figures (a flight's, or a kind's pooled)."""
+    def at_most(value, limit):
+        return value is not None and value <= limit
+
+    return {
+        "distance_rms_le_1cm": at_most(numbers["distance_rms_cm"], 1.0),
+        "distance_rms_le_half_scale": numbers["scale_rms_cm"] is not None and
+        at_most(numbers["distance_rms_cm"], 0.5 * numbers["scale_rms_cm"]),
+        "are_le_0.2pct": at_most(numbers["are_pct"], 0.2),
+        "precision_ge_99pct": numbers["precision"] is not None and numbers["precision"] >= 0.99,
+        "recall_ge_95pct": numbers["recall"] is not None and numbers["recall"] >= 0.95,
+        "map_corners_within_2cm": at_most(numbers["map_corner_max_cm"], 2.0),
+        "map_corner_rms_le_1cm": at_most(numbers["map_corner_rms_cm"], 1.0),
+        "sigma_1_in_60_76pct": numbers["within_1sigma"] is not None and 0.60 <= numbers["within_1sigma"] <= 0.76,
+        "sigma_2_ge_90pct": numbers["within_2sigma"] is not None and numbers["within_2sigma"] >= 0.90,
+    }
+
+
+def kind_targets(per_case: dict, by_lot: dict, by_mode: dict) -> dict:
+    """Issue 17's targets on every lot kind and every flight kind, each pooled over its
+    flights: distances, calibration, recall (the lower method's) and precision (the
+    lowest flight's) from the pools; map corners: the largest error of any of its
+    flights and the RMS over all their matched corners (after each flight's rigid
+    alignment)."""
+    out = {}
+    for axis, pools, key in (("lot", by_lot, "lot"), ("flight", by_mode, "mode")):
+        for kind, pool_ in pools.items():
+            cases = [c for c in per_case.values() if c[key] == kind and "smoother" in c["methods"]]
+            if not cases or not pool_.get("smoother") or not pool_.get("scale"):
+                continue
+            smoother, scale = pool_["smoother"], pool_["scale"]
+            maps = [c["methods"]["smoother"]["map"] for c in cases]
+            matched = sum(m["matched"] for m in maps)
+            rms = math.sqrt(sum(m["matched"] * m["aligned_error_rms_cm"] ** 2 for m in maps
+                                if m.get("aligned_error_rms_cm") is not None) / matched) if matched else None
+            recalls = [r for r in (smoother["recall"], scale["recall"]) if r is not None]
+            cal = smoother["calibration"] or {}
+            numbers = {"flights": len(cases), "distance_rms_cm": smoother["table"]["0-10 m"]["rms_cm"],
+                       "scale_rms_cm": scale["table"]["0-10 m"]["rms_cm"],
+                       "are_pct": smoother["table"]["0-10 m"]["are_pct"], "precision": smoother.get("precision_min"),
+                       "recall": min(recalls) if recalls else None,
+                       "map_corner_max_cm": max((m["aligned_error_max_cm"] for m in maps
+                                                 if m.get("aligned_error_max_cm") is not None), default=None),
+                       "map_corner_rms_cm": round(rms, 3) if rms is not None else None,
+                       "within_1sigma": cal.get("within_1sigma"), "within_2sigma": cal.get("within_2sigma")}
+            checks = _checks(numbers)
+            out[f"{axis}:{kind}"] = {"met": all(checks.values()), "checks": checks, **numbers}
+    per_check = {k: sum(c["checks"][k] for c in out.values()) for k in next(iter(out.values()))["checks"]} \
+        if out else {}
+    return {"all_met": bool(out) and all(c["met"] for c in out.values()), "kinds": len(out),
+            "kinds_meeting_each": per_check, "kinds_judged": out}
+
+
 def case_targets(per_case: dict) -> dict:
     """Issue 17's targets judged on every flight (each lot kind and flight kind): the
     smoother's 0-10 m distance RMS <= 1 cm and <= 0.5x the scale method's, ARE <= 0.2 %;
@@ -389,22 +444,7 @@ def case_targets(per_case: dict) -> dict:
                    "map_corner_max_cm": smoother["map"].get("aligned_error_max_cm"),
                    "map_corner_rms_cm": smoother["map"].get("aligned_error_rms_cm"),
                    "within_1sigma": cal.get("within_1sigma"), "within_2sigma": cal.get("within_2sigma")}
-
-        def at_most(value, limit):
-            return value is not None and value <= limit
-
-        checks = {
-            "distance_rms_le_1cm": at_most(numbers["distance_rms_cm"], 1.0),
-            "distance_rms_le_half_scale": numbers["scale_rms_cm"] is not None and
-            at_most(numbers["distance_rms_cm"], 0.5 * numbers["scale_rms_cm"]),
-            "are_le_0.2pct": at_most(numbers["are_pct"], 0.2),
-            "precision_ge_99pct": numbers["precision"] is not None and numbers["precision"] >= 0.99,
-            "recall_ge_95pct": recall is not None and recall >= 0.95,
-            "map_corners_within_2cm": at_most(numbers["map_corner_max_cm"], 2.0),
-            "map_corner_rms_le_1cm": at_most(numbers["map_corner_rms_cm"], 1.0),
-            "sigma_1_in_60_76pct": numbers["within_1sigma"] is not None and 0.60 <= numbers["within_1sigma"] <= 0.76,
-            "sigma_2_ge_90pct": numbers["within_2sigma"] is not None and numbers["within_2sigma"] >= 0.90,
-        }
+        checks = _checks(numbers)
         out[name] = {"lot": case["lot"], "mode": case["mode"], "reverse": case["reverse"],
                      "met": all(checks.values()), "checks": checks, **numbers}
     per_check = {k: sum(c["checks"][k] for c in out.values()) for k in next(iter(out.values()))["checks"]} \
@@ -600,6 +640,7 @@ def main(argv: list[str] | None = None) -> int:
         "cases": per_case,
         "targets": targets,
         "case_targets": case_targets(per_case),
+        "kind_targets": kind_targets(per_case, by_lot, by_mode),
         "failures": failures,
         "plots": written,
         "wall_s": round(time.perf_counter() - started, 1),
@@ -608,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out_json, result)
     for name, t in targets.items():
         print(f"{name}: {'met' if t['met'] else 'NOT met'} {t}", file=sys.stderr)
-    for name, t in result["case_targets"]["cases"].items():
+    for name, t in {**result["kind_targets"]["kinds_judged"], **result["case_targets"]["cases"]}.items():
         missed = [k for k, ok in t["checks"].items() if not ok]
         print(f"{name}: {'every target met' if t['met'] else 'NOT met: ' + ', '.join(missed)}", file=sys.stderr)
     print(f"wrote {out_json}", file=sys.stderr)
