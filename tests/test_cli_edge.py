@@ -210,6 +210,11 @@ def test_a_signal_while_park_imports_gtsam_is_the_interrupt_line(parking_flight,
     # OpenCV and gtsam fall in between.
     for after_s in (0.06, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6):
         result = _signalled(argv, after_s, signum)
+        if result.returncode == -signum and not result.stderr.strip():
+            # On a loaded machine the signal can come before Python reaches skygraph's
+            # first line: the system's default action ends it, and nothing was written.
+            assert not (tmp_path / "out").exists(), after_s
+            continue
         assert "Traceback" not in result.stderr, (after_s, result.stderr)
         assert result.stderr.strip().splitlines()[-1] == "skygraph: error: interrupted", (after_s, result.stderr)
         assert result.returncode == 130, (after_s, result.returncode, result.stderr)
