@@ -181,12 +181,14 @@ def row(lot: Lot, n_spots: int = 3, entrance: str = "open", separator_gap_m: flo
         lot.spots.append(np.array([(xa, y_entrance), (xb, y_entrance), (xb, y_back), (xa, y_back)]))
 
 
-def angled_row(lot: Lot, lean_deg: float, n_spots: int = 2, side: int = 1, y0_m: float = 0.0) -> None:
+def angled_row(lot: Lot, lean_deg: float, n_spots: int = 2, side: int = 1, y0_m: float = 0.0,
+               short_m: dict[int, float] | None = None) -> None:
     """A row of open-ended spots whose separators lean at `lean_deg` to the aisle edge
     (y = y0_m), WIDTH_M apart across them, each square-ended on the aisle edge and running
     under the back line (its centre line DEPTH_M from the aisle edge, on the `side` (+1,
     -1) of lot y), which ends flush with the outer separators; corners where the inner
-    edges meet, the entrance ones at the separators' inner edges' ends."""
+    edges meet, the entrance ones at the separators' inner edges' ends (where they
+    would end: `short_m` {k: metres} wears separator k's paint that much short of it)."""
     a = math.radians(lean_deg)
     u = np.array([math.cos(a), side * math.sin(a)])  # along a separator, from the aisle
     n = np.array([math.sin(a), -side * math.cos(a)])  # across it, towards +x
@@ -196,7 +198,8 @@ def angled_row(lot: Lot, lean_deg: float, n_spots: int = 2, side: int = 1, y0_m:
     outer = [np.array([k * spacing, y0_m]) + under * u + sign * HALF_M * n for k, sign in ((0, -1), (n_spots, 1))]
     lot.rect(outer[0][0], outer[1][0], y_back_centre - HALF_M, y_back_centre + HALF_M)
     for k in range(n_spots + 1):
-        lot.strip((k * spacing, y0_m), u, under)
+        worn = (short_m or {}).get(k, 0.0)
+        lot.strip(np.array([k * spacing, y0_m]) + worn * u, u, under - worn)
     y_back_inner = y_back_centre - side * HALF_M
     for k in range(n_spots):
         lo = np.array([k * spacing, y0_m]) + HALF_M * n
@@ -333,3 +336,27 @@ def test_herringbone_rows_either_side_of_an_aisle_lean_opposite_ways_in_one_view
     angled_row(lot, 60.0, side=1, y0_m=3.5)
     angled_row(lot, 60.0, side=-1, y0_m=-3.5)
     assert_every_inner_corner_found(lot, lot.detect(rng))
+
+
+def test_an_angled_separator_worn_short_of_the_aisle_ends_where_the_rows_entrance_line_says(rng):
+    # Separator 1's paint stops 20 cm short: its corners are where its inner edges would
+    # end on the line through the other separators' ends, square to the line's end.
+    lot = Lot(view(centre_m=angled_row_centre_m(60.0, 3), px_per_m=40.0), px_per_m=40.0)
+    angled_row(lot, 60.0, n_spots=3, short_m={1: 0.2})
+    missed, stray = corner_errors(lot, lot.detect(rng))
+    assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+    assert max(missed) < CORNER_TOLERANCE_PX, f"true corners' nearest detections (px): {np.round(missed, 2)}"
+
+
+def test_a_row_seen_without_its_back_line_gives_its_entrance_corners_from_the_free_ends(rng):
+    # The view stops short of the back line (a drone turned across the rows): the
+    # separators' free ends on their entrance line alone give the entrance corners.
+    lot = Lot(view(centre_m=(3.75, -2.5)))
+    row(lot, n_spots=3, entrance="open")
+    result = lot.detect(rng)
+    found = [(i, p) for s in result.spots for i, p in zip(s.corner_index, s.corners_px)]
+    assert found and all(i in (0, 1) for i, _ in found)
+    _, stray = corner_errors(lot, result)
+    assert max(stray) < CORNER_TOLERANCE_PX, f"detections' nearest true corners (px): {np.round(stray, 2)}"
+    entrances = [t[i] for t in lot.truth_px() for i in (0, 1)]
+    assert all(min(np.linalg.norm(p - e) for _, p in found) < CORNER_TOLERANCE_PX for e in entrances)

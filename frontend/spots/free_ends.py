@@ -1,9 +1,10 @@
 """Separators of a row whose back line is not seen (out of view, under parked cars).
 
 A stripe of the separators' direction (known from the rows found at their
-back lines; with no back line in view, the direction that gives the most) whose end is paint stopping on asphalt in view, on the line
-through two other separators' ends or at the depth of one a spot width over,
-gives its entrance corners without a back line. Each comes with the sides of
+back lines; with no back line in view, the direction that gives the most)
+whose end is paint stopping on asphalt in view, on the line through two other
+separators' ends or at the depth of one a spot width over, gives its entrance
+corners without a back line. Each comes with the sides of
 it (+1, -1 along the row) that hold a spot: a neighbour one width over, or
 that place out of view.
 """
