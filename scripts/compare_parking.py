@@ -437,8 +437,8 @@ def case_targets(per_case: dict) -> dict:
             continue
         s_bin, c_bin = smoother["table"]["0-10 m"], scale["table"]["0-10 m"]
         cal = smoother["calibration"] or {}
-        recall = min(r for r in (smoother["recall"], scale["recall"]) if r is not None) \
-            if smoother["recall"] is not None or scale["recall"] is not None else None
+        recalls = [r for r in (smoother["recall"], scale["recall"]) if r is not None]
+        recall = min(recalls) if recalls else None
         numbers = {"distance_rms_cm": s_bin["rms_cm"], "scale_rms_cm": c_bin["rms_cm"], "are_pct": s_bin["are_pct"],
                    "precision": smoother["precision"], "recall": recall,
                    "map_corner_max_cm": smoother["map"].get("aligned_error_max_cm"),

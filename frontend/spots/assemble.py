@@ -8,9 +8,9 @@ the sides it came with. Of a double separator (two lines at one place), the
 line nearer the spot bounds it. Halves of one spot found apart (each beside its own
 separator, or one separator on two pieces of back line) are one spot when
 their completed outlines coincide. A lot of double separators is one where
-several twins agree on their pairs' spacing (a lone twin is a car's edge); a
-line seen there without its twin bounds only the spot it faces, when the row's pairs tell
-which line of its pair it is (it is never taken for the other one).
+two twins of a row agree on their pairs' spacing (a lone twin is a car's edge);
+a line seen there without its twin bounds only the spot it faces, when the
+row's pairs tell which line of its pair it is (it is never taken for the other).
 """
 
 from __future__ import annotations

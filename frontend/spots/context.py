@@ -3,8 +3,8 @@
 The context holds the pre-processed images, the detector's configuration, the
 frame's scale (working pixels per metre, from the roof marker), two levels
 measured once per frame (the asphalt's gray level and the lot's painted line
-width) and the directions its lines run. Thresholds the configuration gives in metres become pixels through
-`FrameContext.px` and nowhere else.
+width) and the directions its lines run. Thresholds the configuration gives in
+metres become pixels through `FrameContext.px` and nowhere else.
 
 Pixels are working-image (u, v) coordinates with OpenCV's convention: integer
 coordinates at pixel centres, u to the right, v down.

@@ -91,7 +91,7 @@ def oriented_edges(frame: FrameContext, segments: np.ndarray) -> tuple[list[Edge
         angled = _angled_directions(frame, heading, weights)
         if angled is not None:
             directions, square = angled, False
-            off = np.abs(np.mod(heading[:, None] - np.array(angled)[None, :] + math.pi / 2, math.pi) - math.pi / 2)
+            off = np.abs(_half_turn(heading[:, None] - np.array(angled)[None, :]))
             family = np.where(off.min(axis=1) < tol, np.argmin(off, axis=1), -1)
     edges = []
     for k in np.flatnonzero(keep & (family >= 0)):
@@ -116,20 +116,25 @@ def _angled_directions(frame: FrameContext, heading: np.ndarray, weights: np.nda
     found: list[float] = []
     while len(found) < c.angled_max_directions and smoothed.max() > 0:
         peak = (np.argmax(smoothed) + 0.5) * math.pi / bins
-        delta = np.mod(heading - peak + math.pi / 2, math.pi) - math.pi / 2
+        delta = _half_turn(heading - peak)
         near = np.abs(delta) < window
         direction = float(np.mod(peak + np.average(delta[near], weights=weights[near]), math.pi)) \
             if weights[near].sum() > 0 else peak
-        off = np.abs(np.mod(heading - direction + math.pi / 2, math.pi) - math.pi / 2)
+        off = np.abs(_half_turn(heading - direction))
         if weights[off < tol].sum() < c.angled_min_peak_fraction * total:
             break
         found.append(direction)
-        gone = np.abs(np.mod(centres - direction + math.pi / 2, math.pi) - math.pi / 2) < separation
+        gone = np.abs(_half_turn(centres - direction)) < separation
         smoothed = np.where(gone, 0.0, smoothed)
     if len(found) < 2:
         return None
     square_pair = abs(abs(np.mod(found[1] - found[0], math.pi)) - math.pi / 2) < tol
     return None if len(found) == 2 and square_pair else tuple(found)
+
+
+def _half_turn(angle_rad):
+    """A difference of line directions (which have no sign) in [-pi/2, pi/2)."""
+    return np.mod(angle_rad + math.pi / 2, math.pi) - math.pi / 2
 
 
 def join_edges(frame: FrameContext, edges: list[Edge]) -> list[Edge]:

@@ -149,9 +149,10 @@ def _bridge_entrances(frame: FrameContext, chosen: list[Attachment], line, reach
 
 
 def _find_twins(frame: FrameContext, chosen: list[Attachment], group: list[Attachment]) -> None:
-    """Double separators: each chosen separator's twin, a line of the same kind beside it
-    at its place (see RowConfig.twin_max_spacing_m), with plain asphalt between them;
-    a car's edge along a line is not paint on asphalt on both sides."""
+    """Double separators: each chosen separator's twin, a line seen at its back line or
+    its entrance beside it at its place (see RowConfig.twin_max_spacing_m), with plain
+    asphalt between them; a car's edge along a line is not paint on asphalt on both
+    sides (assemble.py lets go of twins no other pair of the row agrees with)."""
     c = frame.config.rows
     asphalt = frame.asphalt_gray
     if not np.isfinite(asphalt):
@@ -192,10 +193,10 @@ def _quality(a: Attachment) -> float:
 
 
 def choose_row_separators(frame: FrameContext, attachments: list[Attachment]) -> list[Attachment]:
-    """Separators on back lines of the lot's one direction; per back line, the best of any that stand
-    closer than `rows.same_place_spot_widths` (a car's edge beside a line), those on the row's
-    lattice of spot widths; back lines with a single separator only when it is seen
-    from its entrance to the back line."""
+    """Separators on back lines of the lot's one direction; per back line, the best of
+    any that stand closer than `rows.same_place_spot_widths` (a car's edge beside a
+    line), those on the row's lattice of spot spacings; back lines with a single
+    separator only when it is seen from its entrance to the back line."""
     consistency_px = frame.entrance_consistency_px
     lattice_px = frame.px(frame.config.size_tolerance_m)
     bridge_px = frame.px(frame.config.rows.entrance_bridge_m)
