@@ -10,6 +10,8 @@ v down, integer coordinates at pixel centres (pixel (0, 0) covers
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +41,10 @@ class CameraModel:
     """Distortion in OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...], at least 5."""
     rms_px: float | None = None
     """Calibration RMS reprojection error in pixels, when known."""
+    readout_time_s: float = 0.0
+    """Rolling-shutter readout, seconds: row r (0 at the top) is exposed
+    r / height_px x readout_time_s after row 0, whose exposure is the frame's
+    time. 0 for a global shutter. (Kalibr's line delay is readout / height.)"""
 
     def __post_init__(self):
         object.__setattr__(self, "camera_matrix", _frozen_array(self.camera_matrix, (3, 3), "camera_matrix"))
@@ -48,9 +54,16 @@ class CameraModel:
         object.__setattr__(self, "dist_coeffs", _frozen_array(dist, (None,), "distortion_coefficients"))
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"image size: expected positive, got {self.width_px}x{self.height_px}")
+        if not (math.isfinite(self.readout_time_s) and 0.0 <= self.readout_time_s < 1.0):
+            raise ValueError(f"readout_time_s: expected 0 to 1 second, got {self.readout_time_s}")
         K = self.camera_matrix
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or K[1, 0] or K[2, 0] or K[2, 1]:
             raise ValueError(f"camera_matrix: expected [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}")
+
+    def row_delay_s(self, v_px) -> np.ndarray:
+        """Seconds after the frame's time at which image row v_px (pixel centres at
+        whole numbers, 0 the top row) was exposed: v / height x readout."""
+        return np.asarray(v_px, dtype=np.float64) * (self.readout_time_s / self.height_px)
 
     @property
     def fx(self) -> float:

@@ -86,6 +86,11 @@ class CameraFile(FileModel):
     """OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6 ...]], at least 4 (1xN or Nx1)."""
     rms: Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)] | None = None
     """Calibration RMS reprojection error, pixels (>= 0)."""
+    readout_time_s: Annotated[float, Field(strict=True, ge=0, lt=1, allow_inf_nan=False)] = 0.0
+    """Rolling-shutter readout, seconds (0 to 1; 0, the default, is a global shutter):
+    the time from the exposure of the image's first row to its last, row r exposed
+    r / image_height x readout_time_s after the frame's time. Kalibr's `line_delay`
+    is readout_time_s / image_height."""
 
     @model_validator(mode="after")
     def _rules(self) -> "CameraFile":
@@ -112,7 +117,7 @@ class CameraFile(FileModel):
     def to_camera(self) -> CameraModel:
         """The estimation's CameraModel (ValueError if K is not a camera matrix or not finite)."""
         return CameraModel(self.image_width, self.image_height, self.camera_matrix.array(),
-                           self.distortion_coefficients.array().ravel(), self.rms)
+                           self.distortion_coefficients.array().ravel(), self.rms, self.readout_time_s)
 
 
 def load_camera(path: str | Path) -> CameraModel:
@@ -199,5 +204,7 @@ def save_camera(path: str | Path, camera: CameraModel, comment: str | None = Non
     storage.write("distortion_coefficients", np.asarray(camera.dist_coeffs, dtype=np.float64).reshape(1, -1))
     if camera.rms_px is not None:
         storage.write("rms", float(camera.rms_px))
+    if camera.readout_time_s:
+        storage.write("readout_time_s", float(camera.readout_time_s))
     storage.release()
     tmp.replace(path)
