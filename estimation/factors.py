@@ -130,7 +130,7 @@ def _pixels_to_distorted_normalised(camera: CameraModel, points_px: np.ndarray) 
     return np.stack([x, y], axis=1)
 
 
-def _normalised_to_pixels(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
+def normalised_to_pixels(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
     K = camera.camera_matrix
     return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2], K[1, 1] * xy[:, 1] + K[1, 2]], axis=1)
 
@@ -168,7 +168,7 @@ def cal3ds2_pixels(camera: CameraModel, points_px) -> np.ndarray:
         return points.copy()
     ideal = undistort_normalised(camera, points)
     truncated = np.concatenate([dist[:_CAL3DS2_COEFFS], np.zeros(_MAX_COEFFS - _CAL3DS2_COEFFS)])
-    return _normalised_to_pixels(camera, distort_normalised(ideal, truncated))
+    return normalised_to_pixels(camera, distort_normalised(ideal, truncated))
 
 
 # --------------------------------------------------------------------------------------

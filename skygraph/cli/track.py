@@ -74,6 +74,11 @@ def add_method_arguments(container) -> None:
                            help="smoother: estimate the intrinsics (f, principal point, k1 k2 p1 p2) with "
                                 "camera.yaml as their prior; pays off when the drone moves over the site (follow), "
                                 "little in a hover, where the intrinsics trade off against the markers' poses")
+    container.add_argument("--refine-readout", action="store_true",
+                           help="smoother, batch: estimate the rolling shutter's readout time from the flight "
+                                "(camera.yaml's readout_time_s, or 0, as its prior, 1-sigma 20 ms); it is reported "
+                                "with its sigma in summary.json. Without it, camera.yaml's readout_time_s is used "
+                                "as given")
     container.add_argument("--plane-z0", action="store_true",
                            help="with --method pnp: intersect target rays with the ground plane z = 0 instead of the "
                                 "marker's height, as the paving paper did (biased for raised markers)")
@@ -154,6 +159,7 @@ def batch_wide_fields(args: argparse.Namespace) -> dict:
 def _batch_wide_values(args: argparse.Namespace) -> dict:
     return {
         "method": args.method, "rts": args.rts, "online": args.online, "refine_intrinsics": args.refine_intrinsics,
+        "refine_readout": args.refine_readout,
         "plane_z0": args.plane_z0, "detector_params": args.params, "detector_backend": args.backend,
         "full_frame": args.full_frame, "max_frames": args.max_frames, "srt_utc_offset_h": args.srt_utc_offset,
         "homography": args.homography, "log_image_rate_hz": args.log_image_rate,

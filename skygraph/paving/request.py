@@ -42,6 +42,9 @@ class TrackRequest:
     """smoother only: the incremental fixed-lag smoother, causal estimates (--online)."""
     refine_intrinsics: bool = False
     """smoother only: estimate the intrinsics with camera.yaml as their prior (--refine-intrinsics)."""
+    refine_readout: bool = False
+    """smoother only, batch: estimate the rolling shutter's readout from the flight, camera.yaml's
+    readout_time_s (0 when absent) its prior (--refine-readout)."""
     plane_z0: bool = False
     """pnp only: intersect target rays with z = 0, as the paving paper did (--plane-z0)."""
     detector_params: Path | None = None
@@ -90,6 +93,10 @@ class TrackRequest:
         if self.plane_z0 and self.method != "pnp":
             raise InputError("--plane-z0", f"expected --method pnp (the paper's z = 0 plane would bias the "
                                            f"{self.method}'s measurements), got --method {self.method}")
+        if self.refine_readout and (self.method != "smoother" or self.online):
+            raise InputError("--refine-readout", "expected --method smoother without --online (the batch "
+                                                 f"smoother estimates the readout), got --method {self.method}"
+                                                 + (" --online" if self.online else ""))
         if self.refine_intrinsics and self.method != "smoother":
             raise InputError("--refine-intrinsics", f"expected --method smoother (only the factor graph refines "
                                                     f"the intrinsics), got --method {self.method}")
@@ -145,6 +152,7 @@ OPTIONS: dict[str, tuple[str, str]] = {
     "rts": ("--rts", "flag"),
     "online": ("--online", "flag"),
     "refine_intrinsics": ("--refine-intrinsics", "flag"),
+    "refine_readout": ("--refine-readout", "flag"),
     "plane_z0": ("--plane-z0", "flag"),
     "detector_params": ("--params", "path"),
     "detector_backend": ("--backend", "choice"),

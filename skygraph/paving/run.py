@@ -115,7 +115,8 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
     detector = _detector(request, site, camera)
     smoother = SmootherOptions(refine_intrinsics=request.refine_intrinsics)
     options = track.TrackOptions(method=request.method, plane_z0=request.plane_z0,
-                                 solve=SolveOptions(rts=request.rts, online=request.online, smoother=smoother))
+                                 solve=SolveOptions(rts=request.rts, online=request.online, smoother=smoother,
+                                                   refine_readout=request.refine_readout))
     gps_logs, drone = _load_aids(request, site, video)
     pairing = None
     if request.online and (request.gps or request.telemetry):

@@ -22,7 +22,7 @@ TrackSolution, so no output depends on which method made it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any, Mapping, Sequence
 
@@ -31,6 +31,7 @@ import numpy as np
 from skygraph.common import frozen_array
 from skygraph.estimation.kalman import (FilterOptions, SurveyMisfit, SurveyTerms, filter_track, intrinsics_prior_std, pnp_white_std,
                                rts_smooth, white_noise_from_track)
+from skygraph.estimation.row_time import frame_time_positions
 from skygraph.estimation.types import FeatureState, SmootherAids, SmootherOptions
 from skygraph.frontend.pnp import FrameEstimate, ideal_centre_px
 from skygraph.frontend.pnp_sensitivity import (PoseSurveySensitivity, TargetSurveySensitivity, pose_survey_sensitivity,
@@ -58,6 +59,13 @@ class SolveOptions:
     site's ENU plane already follows)."""
     filter: FilterOptions = field(default_factory=FilterOptions)
     smoother: SmootherOptions = field(default_factory=SmootherOptions)
+    refine_readout: bool = False
+    """smoother, batch: estimate the rolling shutter's readout from the flight
+    (skygraph.estimation.rolling_shutter.refine_readout), the camera's readout its prior."""
+    readout_prior_sigma_s: float = 0.02
+    """1-sigma of that prior, seconds: a sensor's readout is 5 to 40 ms, so 20 ms about a
+    given one leaves the flight to decide and keeps a flight that cannot (a hover)
+    near it."""
 
     def __post_init__(self):
         if not (math.isfinite(self.marker_height_sigma_m) and self.marker_height_sigma_m > 0):
@@ -202,14 +210,38 @@ def solve(
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     _check(detections, pnp_estimates)
     if method == "pnp":
-        return pnp_solution(pnp_estimates, site)
+        return pnp_solution(targets_at_frame_times(detections, pnp_estimates, camera, site), site)
     if method == "filter":
-        return _filter_solution(detections, pnp_estimates, camera, site, options)
+        return _filter_solution(detections, targets_at_frame_times(detections, pnp_estimates, camera, site),
+                                camera, site, options)
     return _smoother_solution(detections, pnp_estimates, camera, site, options, aids)
 
 
 # ---------------------------------------------------------------------------
 # pnp
+
+
+def targets_at_frame_times(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
+                           camera: CameraModel, site: Site) -> tuple[FrameEstimate, ...]:
+    """The per-frame targets moved from their marker centres' row times to their frames'
+    (a rolling shutter: skygraph.estimation.row_time), by each track's own velocity;
+    the estimates as they are for a global shutter."""
+    if camera.readout_time_s == 0.0 or not site.targets:
+        return tuple(estimates)
+    t_s = np.array([e.stamp_ns for e in estimates], dtype=np.float64) * 1e-9
+    moved_targets = [list(e.targets) for e in estimates]
+    for k, target in enumerate(site.targets):
+        site_t = np.full((len(estimates), 3), np.nan)
+        delays = np.zeros(len(estimates))
+        for i, (d, e) in enumerate(zip(detections, estimates)):
+            seen = d.by_id().get(target.marker_id)
+            if e.targets[k].ok and seen is not None:
+                site_t[i] = e.targets[k].site_t_target
+                delays[i] = float(camera.row_delay_s(seen.centre_px[1]))
+        moved = frame_time_positions(t_s, site_t, delays)
+        for i in np.flatnonzero(np.all(np.isfinite(site_t), axis=1)):
+            moved_targets[i][k] = replace(estimates[i].targets[k], site_t_target=moved[i])
+    return tuple(replace(e, targets=tuple(ts)) for e, ts in zip(estimates, moved_targets))
 
 
 def pnp_frame(estimate: FrameEstimate) -> SolvedFrame:
@@ -387,15 +419,32 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
                        aids: SmootherAids = SmootherAids()) -> TrackSolution:
     # gtsam is imported only when the smoother runs: pnp and filter runs do without it.
     from skygraph.estimation.online import smooth_online
+    from skygraph.estimation.rolling_shutter import refine_readout, smooth_rolling_shutter
     from skygraph.estimation.smoother import smooth
 
+    def solve_flight(frames, seed):
+        return smooth(frames, site, camera, options.smoother, seed, aids=aids)
+
     initial = {e.frame: e.camera.site_T_cam for e in estimates if e.camera.ok}
+    rolling: dict = {}
     if options.online:
+        if camera.readout_time_s > 0:
+            warn("--online: the incremental smoother does not model the rolling shutter yet (camera.yaml "
+                 f"readout_time_s {camera.readout_time_s:g} s); its corners are taken at the frame's time")
         # The incremental smoother takes no GPS yet (the CLI says so): the homographies only.
         result = smooth_online(detections, site, camera, options.smoother, initial,
                                aids=SmootherAids(homographies=aids.homographies))
+    elif options.refine_readout:
+        found = refine_readout(detections, site, camera, solve_flight, camera.readout_time_s,
+                               options.readout_prior_sigma_s, initial)
+        result = found.result
+        rolling = {"readout_time_s": round(found.readout_time_s, 6), "readout_sigma_s": round(found.sigma_s, 6),
+                   "refined": True, "prior_s": found.prior_s, "prior_sigma_s": found.prior_sigma_s}
+    elif camera.readout_time_s > 0:
+        result = smooth_rolling_shutter(detections, site, camera, solve_flight, initial)
+        rolling = {"readout_time_s": camera.readout_time_s, "refined": False}
     else:
-        result = smooth(detections, site, camera, options.smoother, initial, aids=aids)
+        result = solve_flight(detections, initial)
     label = "smoother_online" if options.online else "smoother"
     details = {
         "status": result.status, "reason": result.reason, "iterations": result.iterations,
@@ -409,6 +458,7 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
         **({"rejected": [{"frame": f, "marker_id": m} for f, m in result.rejected_detections[:100]]}
            if result.rejected_detections else {}),
         "timings_s": {name: round(seconds, 3) for name, seconds in result.timings_s},
+        **({"rolling_shutter": rolling} if rolling else {}),
     }
     latency_s = [seconds for _, seconds in getattr(result, "frame_latency_s", ())]
     if latency_s:
