@@ -1,25 +1,31 @@
 """Reading video files frame by frame, with the container's own frame times.
 
-libav (OpenCV's FFmpeg backend) prints its own complaints about a damaged file
-straight to stderr, a line per bad packet; we silence it (OPENCV_FFMPEG_LOGLEVEL,
-read when OpenCV first opens a video, unless the user set it) and report the
-damage ourselves, counted, in `VideoDamage.messages`.
+Decoding is PyAV's (FFmpeg's libavformat and libavcodec: H.264, H.265/HEVC and
+whatever else FFmpeg reads), threaded (`thread_type = "AUTO"`). A frame's time is
+its presentation timestamp: `(pts - first pts) * time_base`, exact in integer
+nanoseconds, so variable frame rates, dropped frames and rates such as 30000/1001
+need no guess. The decoder gives frames in presentation order (B-frames
+reordered).
+
+PyAV leaves FFmpeg's own log quiet (its default level); the damage a file has is
+reported by us instead, counted, in `VideoDamage.messages`.
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
-import cv2
+import av
 import numpy as np
 
 from skygraph.datasets.errors import DataFileError
 
-#: libav's AV_LOG_QUIET: OpenCV passes the number to av_log_set_level.
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+#: The rate assumed when the container states none: the common DJI rate (the
+#: callers state the rate they used in summary.json).
+_FALLBACK_FPS = 25.0
 
 
 @dataclass(frozen=True)
@@ -28,46 +34,69 @@ class VideoInfo:
     width_px: int
     height_px: int
     fps: float
-    """Nominal frame rate from the container (frames per second)."""
+    """Nominal frame rate from the container (frames per second): its average rate,
+    else FFmpeg's guess. Frame times never come from it (see `VideoFrame.stamp_ns`)."""
     frame_count: int
-    """Frames the container claims; a truncated file may hold fewer."""
+    """Frames the container claims (else duration x fps); a truncated file may hold fewer."""
 
 
 @dataclass(frozen=True)
 class VideoFrame:
     frame: int
-    """0-based index of the frame in the video."""
+    """0-based index of the frame in the video (its place in presentation order)."""
     stamp_ns: int
-    """Presentation time from the container, nanoseconds from the first frame
-    (frame / fps when the container has no usable timestamps)."""
+    """Presentation time from the container, nanoseconds from the first frame:
+    (pts - first pts) x time_base, rounded once to the nanosecond. A frame without a
+    pts takes FFmpeg's best-effort timestamp, else the time of the last frame that had
+    one plus 1 / fps a frame since (a raw H.264 stream: k / fps)."""
     image: np.ndarray
     """BGR uint8, height x width x 3."""
 
 
-def open_video(path: str | Path) -> tuple[cv2.VideoCapture, VideoInfo]:
+def open_video(path: str | Path) -> tuple[av.container.InputContainer, VideoInfo]:
+    """The opened container (its first video stream is the one read) and its info;
+    the caller closes the container."""
     path = Path(path)
     if not path.exists():
         raise DataFileError(path, "no such file")
     if not path.is_file():
         raise DataFileError(path, "not a file")
-    capture = cv2.VideoCapture(str(path))
-    if not capture.isOpened():
-        raise DataFileError(path, "not a video OpenCV can read")
-    width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
-    height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
-    fps = float(capture.get(cv2.CAP_PROP_FPS))
-    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
-    if width <= 0 or height <= 0:
-        capture.release()
-        raise DataFileError(path, "the video has no readable frames")
-    if not (fps > 0 and np.isfinite(fps)):
-        fps = 25.0  # containers without a rate: the common DJI rate, stated in summary.json by the caller
-    return capture, VideoInfo(path, width, height, fps, max(count, 0))
+    try:
+        container = av.open(str(path), metadata_errors="ignore")
+    except PermissionError:
+        raise DataFileError(path, "permission denied") from None
+    except (av.FFmpegError, OSError, UnicodeDecodeError, ValueError):
+        raise DataFileError(path, "not a video FFmpeg can read") from None
+    try:
+        if not container.streams.video:
+            raise DataFileError(path, "no video stream in the file")
+        stream = container.streams.video[0]
+        width, height = stream.codec_context.width, stream.codec_context.height
+        if width <= 0 or height <= 0:
+            raise DataFileError(path, "the video has no readable frames")
+        # A stream without timestamps (raw H.264) has a made-up average: its codec's rate is the one.
+        rate = (stream.average_rate if stream.start_time is not None else None) or stream.guessed_rate
+        fps = float(rate) if rate else _FALLBACK_FPS
+        return container, VideoInfo(path, width, height, fps, _claimed_frames(container, stream, fps))
+    except BaseException:
+        container.close()
+        raise
+
+
+def _claimed_frames(container, stream, fps: float) -> int:
+    if stream.frames > 0:
+        return int(stream.frames)
+    # Matroska and raw streams state no count: estimate it from the duration, as FFmpeg's tools do.
+    if stream.duration is not None and stream.time_base is not None:
+        return max(int(round(float(stream.duration * stream.time_base) * fps)), 0)
+    if container.duration is not None:
+        return max(int(round(container.duration / av.time_base * fps)), 0)
+    return 0
 
 
 def probe_video(path: str | Path) -> VideoInfo:
-    capture, info = open_video(path)
-    capture.release()
+    container, info = open_video(path)
+    container.close()
     return info
 
 
@@ -80,24 +109,32 @@ class VideoDamage:
     claimed_frames: int = 0
     """Frames the container claims (0 when it does not say)."""
     undecodable: list[int] = field(default_factory=list)
-    """Frame indices the decoder failed on and skipped (a corrupt frame mid-stream)."""
+    """Frame indices the decoder failed on and skipped (a corrupt frame mid-stream).
+    A failed packet takes the next index in decode order, which is the frame's own in
+    intra-only video (MJPEG) and may be a neighbour's across reordered B-frames."""
     frames_reached: int = 0
     """One past the last frame index decoded."""
     ended: bool = False
     """True once the stream ended by itself (not stopped by `stop` or the caller)."""
     fps: float = 0.0
-    """The container's nominal frame rate, the one frame times are computed from."""
+    """The rate spacings are compared with: the stream's base rate (FFmpeg's guessed
+    rate), which a file with gaps or dropped frames averages below."""
     spacings: int = 0
     """Consecutive frame pairs whose container times were compared (`irregular_spacings`)."""
     irregular_spacings: int = 0
     """Of those, pairs whose container times are more than half a period off 1 / fps
-    apart: a variable-frame-rate video, whose frame / fps times are wrong."""
+    apart: a variable-frame-rate video (or dropped frames)."""
     largest_gap_s: float = 0.0
     """The longest container-time step between consecutive frames, seconds."""
     largest_gap_frame: int = -1
     """The frame that follows that step."""
     clock_error_s: float = 0.0
-    """The largest difference between a frame's container time and frame / fps, seconds."""
+    """The largest difference between a frame's container time and frame / fps,
+    seconds: how far a clock counting frames would be off (frame times are the
+    container's, so none of ours is)."""
+    times_out_of_order: int = 0
+    """Frames whose container time is before the previous frame's (a broken muxer):
+    each is given the previous frame's time, so times never go back."""
 
     @property
     def variable_frame_rate(self) -> bool:
@@ -123,7 +160,11 @@ class VideoDamage:
             lines.append(f"{self.path}: variable frame rate: {self.irregular_spacings} of {self.spacings} frame "
                          f"spacings differ from 1/fps ({period_ms:.1f} ms at {self.fps:.3g} fps) by more than half a "
                          f"period, the largest a {self.largest_gap_s:.2f} s gap before frame {self.largest_gap_frame}; "
-                         f"frame times (frame / fps) are off the container's by up to {self.clock_error_s:.2f} s")
+                         f"frame times are the container's (frame / fps would be off by up to "
+                         f"{self.clock_error_s:.2f} s)")
+        if self.times_out_of_order:
+            lines.append(f"{self.path}: {self.times_out_of_order} frame(s) have a container time before the "
+                         f"previous frame's; each was given the previous frame's time")
         if self.missing_at_end:
             lines.append(f"{self.path}: the video ends after frame {self.frames_reached - 1}, but its container "
                          f"claims {self.claimed_frames} frames: {self.missing_at_end} frame(s) missing at the end "
@@ -131,130 +172,126 @@ class VideoDamage:
         return lines
 
 
-#: Failed reads in a row after which the stream is taken to have ended. A corrupt
-#: frame fails once and the decoder resumes at the next one; the end fails for ever.
-_MAX_FAILED_READS = 12
-
-
 def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step: int = 1,
                 damage: VideoDamage | None = None) -> Iterator[VideoFrame]:
-    """Frames [start, stop) every `step`, decoded in order (grab() skips cheaply).
+    """Frames [start, stop) every `step`, in presentation order (every frame is
+    decoded; only the wanted ones are converted to BGR).
 
     A frame the decoder fails on is skipped, and reading goes on with the next one;
-    a file that ends early just ends. Both are recorded in `damage` when given. A
-    video with no decodable frame at all raises DataFileError.
+    a file that ends early (or whose demuxer fails mid-file) just ends. Both are
+    recorded in `damage` when given. A video with no decodable frame at all raises
+    DataFileError.
     """
-    capture, info = open_video(path)
-    clock = _FrameClock(info.fps, damage)
-    if damage is not None:
-        damage.claimed_frames = info.frame_count
-        damage.fps = info.fps
+    container, info = open_video(path)
+    damage = damage if damage is not None else VideoDamage(info.path)
+    damage.claimed_frames = info.frame_count
+    stream = container.streams.video[0]
+    stream.thread_type = "AUTO"  # frame and slice threads
+    # Spacings are compared with the stream's base rate (FFmpeg's guess, its r_frame_rate
+    # mostly), not the average, which dropped frames and gaps pull below it.
+    rate = Fraction(stream.guessed_rate) if stream.guessed_rate else Fraction(info.fps).limit_denominator(100_000)
+    damage.fps = float(rate)
+    clock = _FrameClock(stream.time_base, rate, damage)
     try:
-        index, yielded, failed, attempted = 0, 0, 0, 0
-        first_ms: float | None = None
-        while stop is None or index < stop:
-            ok = capture.grab()
-            if not ok:
-                failed += 1
-                if failed >= _MAX_FAILED_READS:
-                    if damage is not None:
-                        damage.ended = True
-                    break
-                continue
-            pos_ms = capture.get(cv2.CAP_PROP_POS_MSEC)
-            if failed:
-                index = _index_after_failure(index, pos_ms, first_ms, info.fps, damage)
-                failed = 0
-                clock.restart()
-                if stop is not None and index >= stop:
-                    break
-            clock.add(index, pos_ms)
+        index, yielded, attempted, ended = 0, 0, 0, True
+        frames = _decoded_frames(container, stream) if stop is None or stop > 0 else iter(())
+        for decoded in frames:
             wanted = index >= start and (index - start) % step == 0
-            if wanted:
-                attempted += 1
-                ok, image = capture.retrieve()
-                if ok and image is not None:
-                    stamp_ns = _stamp_ns(index, info.fps, pos_ms, first_ms)
-                    if first_ms is None and pos_ms is not None and pos_ms >= 0:
-                        first_ms = pos_ms - index * 1000.0 / info.fps
-                    yielded += 1
-                    if damage is not None:
-                        damage.frames_reached = index + 1
-                    yield VideoFrame(index, stamp_ns, image)
-                elif damage is not None:
-                    damage.undecodable.append(index)
-            elif damage is not None:
+            attempted += wanted
+            if decoded is None:
+                damage.undecodable.append(index)
+            else:
+                stamp_ns = clock.stamp_ns(index, decoded)
                 damage.frames_reached = index + 1
+                image = _bgr(decoded) if wanted else None
+                if wanted and image is None:
+                    damage.undecodable.append(index)
+                elif wanted:
+                    yielded += 1
+                    yield VideoFrame(index, stamp_ns, image)
             index += 1
+            if stop is not None and index >= stop:
+                ended = False
+                break
+        damage.ended = ended
         if index == 0 or (attempted and not yielded):
             raise DataFileError(path, "the video has no decodable frames")
     finally:
-        capture.release()
+        container.close()
+
+
+def _decoded_frames(container, stream) -> Iterator[av.VideoFrame | None]:
+    """The stream's frames in presentation order, None for a packet the decoder
+    rejected; ends quietly where the demuxer fails (a truncated or damaged file),
+    after flushing the frames the decoder still holds."""
+    packets = container.demux(stream)
+    flushed = False
+    while True:
+        try:
+            packet = next(packets)
+        except StopIteration:
+            break
+        except (av.FFmpegError, OSError):
+            break
+        flushed = packet.size == 0  # the demuxer's last packet of a stream flushes the decoder
+        try:
+            frames = packet.decode()
+        except (av.FFmpegError, OSError):
+            yield None
+            continue
+        yield from frames
+    if not flushed:
+        try:
+            yield from stream.codec_context.decode(None)
+        except (av.FFmpegError, OSError):
+            pass
+
+
+def _bgr(frame: av.VideoFrame) -> np.ndarray | None:
+    """The frame as BGR, C-contiguous (a width whose rows FFmpeg pads comes strided;
+    OpenCV's in-place drawing wants it whole)."""
+    try:
+        return np.ascontiguousarray(frame.to_ndarray(format="bgr24"))
+    except (av.FFmpegError, ValueError):
+        return None
 
 
 class _FrameClock:
-    """Compares the container time of each frame grabbed with the one before and with
-    frame / fps, into `damage`'s variable-frame-rate fields. Container times that never
-    advance (a backend that reports none) are no evidence, and say nothing."""
+    """Frame times from pts and time base, and the spacing checks of `damage`: each
+    pair of consecutive frames is compared with 1 / rate."""
 
-    def __init__(self, fps: float, damage: VideoDamage | None):
-        self._period_ms = 1000.0 / fps
+    def __init__(self, time_base: Fraction | None, rate: Fraction, damage: VideoDamage):
+        self._time_base_ns = Fraction(time_base or Fraction(1, 90_000)) * 1_000_000_000
+        self._period_ns = Fraction(1_000_000_000) / rate
         self._damage = damage
-        self._previous: tuple[int, float] | None = None
-        self._first_ms: float | None = None
-        self._steps: list[tuple[int, float]] = []  # (frame after the step, ms), until times advance
-        self._advanced = False
+        self._first_pts: int | None = None
+        self._anchor = (0, 0)  # (index, stamp_ns) of the last frame with a timestamp
+        self._previous: tuple[int, int] | None = None  # (index, stamp_ns)
 
-    def restart(self) -> None:
-        """Frames were lost: the next spacing is not one frame's."""
-        self._previous = None
+    def stamp_ns(self, index: int, frame: av.VideoFrame) -> int:
+        pts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
+        if pts is None:
+            stamp = self._anchor[1] + round((index - self._anchor[0]) * self._period_ns)
+        else:
+            if self._first_pts is None:
+                self._first_pts = int(pts)
+            stamp = round((int(pts) - self._first_pts) * self._time_base_ns)
+            self._anchor = (index, stamp)
+        if self._previous is not None and stamp < self._previous[1]:
+            self._damage.times_out_of_order += 1
+            stamp = self._previous[1]
+        self._count(index, stamp)
+        self._previous = (index, stamp)
+        return stamp
 
-    def add(self, index: int, pos_ms: float) -> None:
-        if self._damage is None or pos_ms is None or not np.isfinite(pos_ms) or pos_ms < 0:
-            return
-        if self._first_ms is None:
-            self._first_ms = pos_ms - index * self._period_ms
-        if self._previous is not None and self._previous[0] == index - 1:
-            step_ms = pos_ms - self._previous[1]
-            self._advanced = self._advanced or step_ms > 0
-            self._steps.append((index, step_ms))
-            if self._advanced:
-                for frame, step in self._steps:
-                    self._count(frame, step)
-                self._steps.clear()
-        if self._advanced:
-            error_s = abs(pos_ms - self._first_ms - index * self._period_ms) / 1000.0
-            self._damage.clock_error_s = max(self._damage.clock_error_s, error_s)
-        self._previous = (index, pos_ms)
-
-    def _count(self, frame: int, step_ms: float) -> None:
-        damage = self._damage
+    def _count(self, index: int, stamp: int) -> None:
+        damage, period_ns = self._damage, float(self._period_ns)
+        damage.clock_error_s = max(damage.clock_error_s, abs(stamp - index * period_ns) * 1e-9)
+        if self._previous is None or self._previous[0] != index - 1:
+            return  # the first frame, or frames lost between: no one-frame spacing
+        step_ns = stamp - self._previous[1]
         damage.spacings += 1
-        if abs(step_ms - self._period_ms) > 0.5 * self._period_ms:
+        if abs(step_ns - period_ns) > 0.5 * period_ns:
             damage.irregular_spacings += 1
-        if step_ms / 1000.0 > damage.largest_gap_s:
-            damage.largest_gap_s, damage.largest_gap_frame = step_ms / 1000.0, frame
-
-
-def _index_after_failure(index: int, pos_ms: float, first_ms: float | None, fps: float,
-                         damage: VideoDamage | None) -> int:
-    """The index of the frame just grabbed after failed reads: from its container time
-    when that is usable (the failures may have swallowed frames), else the next one."""
-    if pos_ms is not None and np.isfinite(pos_ms) and pos_ms >= 0 and first_ms is not None:
-        by_time = int(round((pos_ms - first_ms) * fps / 1000.0))
-        if by_time > index:
-            if damage is not None:
-                damage.undecodable.extend(range(index, by_time))
-            return by_time
-    return index
-
-
-def _stamp_ns(index: int, fps: float, pos_ms: float, first_ms: float | None) -> int:
-    nominal_ns = round(index * 1e9 / fps)
-    if pos_ms is None or not np.isfinite(pos_ms) or pos_ms < 0:
-        return nominal_ns
-    base = first_ms if first_ms is not None else pos_ms - index * 1000.0 / fps
-    stamp_ns = round((pos_ms - base) * 1e6)
-    # Trust the container only where it is consistent with the frame rate (some
-    # backends report the time of the *next* frame, or zero throughout).
-    return stamp_ns if abs(stamp_ns - nominal_ns) < 0.5e9 / fps else nominal_ns
+        if step_ns * 1e-9 > damage.largest_gap_s:
+            damage.largest_gap_s, damage.largest_gap_frame = step_ns * 1e-9, index

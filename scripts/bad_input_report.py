@@ -1094,43 +1094,24 @@ FRAMES_GRABBED: dict[str, int] = {}
 
 @contextlib.contextmanager
 def _count_frames_grabbed(d: Path, interrupt_at: int | None = None):
-    """skygraph.datasets.video's cv2.VideoCapture replaced by one that counts grab() and read()
-    (and raises KeyboardInterrupt, as Ctrl-C does, at grab number `interrupt_at`)."""
+    """skygraph.datasets.video.iter_frames's frames counted as they are read (and
+    KeyboardInterrupt raised, as Ctrl-C does, as frame number `interrupt_at` is read).
+    Every command looks iter_frames up in the module when it runs, so the patch reaches all."""
     from unittest import mock
-
-    import cv2
 
     import skygraph.datasets.video as video_module
 
     FRAMES_GRABBED[str(d)] = 0
+    iter_frames = video_module.iter_frames
 
-    def count():
-        FRAMES_GRABBED[str(d)] += 1
-        if FRAMES_GRABBED[str(d)] == interrupt_at:
-            raise KeyboardInterrupt
+    def counted(*args, **kwargs):
+        for frame in iter_frames(*args, **kwargs):
+            FRAMES_GRABBED[str(d)] += 1
+            if FRAMES_GRABBED[str(d)] == interrupt_at:
+                raise KeyboardInterrupt
+            yield frame
 
-    class CountingCapture:
-        def __init__(self, *args):
-            self._capture = cv2.VideoCapture(*args)
-
-        def grab(self):
-            count()
-            return self._capture.grab()
-
-        def read(self, *args):
-            count()
-            return self._capture.read(*args)
-
-        def __getattr__(self, name):
-            return getattr(self._capture, name)
-
-    class Cv2:
-        VideoCapture = CountingCapture
-
-        def __getattr__(self, name):
-            return getattr(cv2, name)
-
-    with mock.patch.object(video_module, "cv2", Cv2()):
+    with mock.patch.object(video_module, "iter_frames", counted):
         yield
 
 
