@@ -4,9 +4,11 @@ and a track's positions brought from their rows' times to their frames'.
 Row v of a rolling-shutter frame is exposed CameraModel.row_delay_s(v) after the
 frame's time. A position measured from a marker seen on row v is where the
 marker was then; `frame_time_positions` moves it back by the track's own
-velocity (a quadratic fitted on the track within MOTION_WINDOW_S), which is
-what the per-frame methods (pnp, the filter) do about the rolling shutter; the
-smoother models it corner by corner (skygraph.estimation.rolling_shutter).
+velocity (a quadratic fitted on the track within MOTION_WINDOW_S), and
+`track_velocities` gives such velocities for other corrections (the per-frame
+methods, pnp and the filter, also undo the camera's own row time with it); the
+smoother models the rolling shutter corner by corner
+(skygraph.estimation.rolling_shutter).
 """
 
 from __future__ import annotations
@@ -50,6 +52,19 @@ def rate_and_acceleration(offsets_s: np.ndarray, deltas: np.ndarray) -> np.ndarr
     elif len(s) == 2:
         rates[0] = (deltas[1] - deltas[0]) / (s[1] - s[0])
     return rates
+
+
+def track_velocities(t_s: np.ndarray, site_t: np.ndarray) -> np.ndarray:
+    """Nx3 velocity of a track of Nx3 positions at times t_s (rows of NaN are not measured
+    and get NaN), from the quadratic fitted on the measured ones within MOTION_WINDOW_S."""
+    t_s = np.asarray(t_s, dtype=np.float64)
+    site_t = np.asarray(site_t, dtype=np.float64)
+    ok = np.flatnonzero(np.all(np.isfinite(site_t), axis=1))
+    velocity = np.full(site_t.shape, np.nan)
+    for k, i in enumerate(ok):
+        near = window(k, t_s[ok])
+        velocity[i] = rate_and_acceleration(t_s[ok][near] - t_s[i], site_t[ok[near]] - site_t[i])[0]
+    return velocity
 
 
 def frame_time_positions(t_s: np.ndarray, site_t: np.ndarray, delays_s: np.ndarray) -> np.ndarray:

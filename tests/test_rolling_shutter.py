@@ -4,6 +4,7 @@ smoother solving on them as well as a global shutter lets it."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import cv2
@@ -201,3 +202,35 @@ def test_a_track_measured_at_row_times_is_moved_to_its_frame_times():
     ok = np.arange(40) != 7
     assert np.abs(measured[ok] - at(t)[ok]).max() > 0.02
     np.testing.assert_allclose(moved[ok], at(t)[ok], atol=1e-9)
+
+
+@pytest.mark.slow
+def test_track_models_the_readout_camera_yaml_gives_and_refines_it_on_request(tmp_path, capsys):
+    """From the CLI: a rolling-shutter render's camera.yaml carries its readout, which
+    `track` uses as given; with --refine-readout and the readout left out of camera.yaml
+    summary.json reports the estimate with a sigma that covers the truth."""
+    from skygraph.cli import main
+
+    flight = tmp_path / "flight"
+    assert main(["simulate", "paving", "--out", str(flight), "--follow", "--width", "960", "--frames", "60",
+                 "--speed", "4", "--readout", "0.03", "--seed", "2"]) == 0
+    assert "readout_time_s" in (flight / "camera.yaml").read_text()
+    assert main(["track", str(flight / "video.mp4"), "--camera", str(flight / "camera.yaml"), "--site",
+                 str(flight / "site.yaml"), "--out", str(tmp_path / "given"), "--no-report"]) == 0
+    given = json.loads((tmp_path / "given" / "summary.json").read_text())["solver"]["rolling_shutter"]
+    assert given == {"readout_time_s": 0.03, "refined": False}
+
+    unknown = tmp_path / "camera_without_readout.yaml"
+    unknown.write_text("".join(line for line in (flight / "camera.yaml").read_text().splitlines(keepends=True)
+                               if not line.startswith("readout_time_s")))
+    assert main(["track", str(flight / "video.mp4"), "--camera", str(unknown), "--site", str(flight / "site.yaml"),
+                 "--out", str(tmp_path / "refined"), "--refine-readout", "--no-report"]) == 0
+    refined = json.loads((tmp_path / "refined" / "summary.json").read_text())["solver"]["rolling_shutter"]
+    assert refined["refined"] and refined["prior_s"] == 0.0
+    assert 0 < refined["readout_sigma_s"] < 0.02  # the flight tells more than the prior
+    assert abs(refined["readout_time_s"] - 0.03) < 3 * refined["readout_sigma_s"]
+
+    capsys.readouterr()
+    assert main(["track", str(flight / "video.mp4"), "--camera", str(unknown), "--site", str(flight / "site.yaml"),
+                 "--out", str(tmp_path / "pnp"), "--method", "pnp", "--refine-readout"]) != 0
+    assert capsys.readouterr().err.strip().startswith("skygraph: error: --refine-readout: expected --method smoother")

@@ -31,7 +31,7 @@ import numpy as np
 from skygraph.common import frozen_array
 from skygraph.estimation.kalman import (FilterOptions, SurveyMisfit, SurveyTerms, filter_track, intrinsics_prior_std, pnp_white_std,
                                rts_smooth, white_noise_from_track)
-from skygraph.estimation.row_time import frame_time_positions
+from skygraph.estimation.row_time import frame_time_positions, track_velocities
 from skygraph.estimation.types import FeatureState, SmootherAids, SmootherOptions
 from skygraph.frontend.pnp import FrameEstimate, ideal_centre_px
 from skygraph.frontend.pnp_sensitivity import (PoseSurveySensitivity, TargetSurveySensitivity, pose_survey_sensitivity,
@@ -223,21 +223,40 @@ def solve(
 
 def targets_at_frame_times(detections: Sequence[FrameDetections], estimates: Sequence[FrameEstimate],
                            camera: CameraModel, site: Site) -> tuple[FrameEstimate, ...]:
-    """The per-frame targets moved from their marker centres' row times to their frames'
-    (a rolling shutter: skygraph.estimation.row_time), by each track's own velocity;
-    the estimates as they are for a global shutter."""
+    """The per-frame targets brought to their frames' times under a rolling shutter
+    (skygraph.estimation.row_time); the estimates as they are for a global shutter.
+
+    A PnP camera is fitted to feature markers on many rows, so it stands about where
+    the camera was at their mean row time d_f; the target's ray leaves it through
+    the target's pixel, seen at its own row time d_t. The intersection is then the
+    target at d_t moved by the camera's travel between d_t and d_f, so
+
+        target(frame) = measured - v_target d_t - v_camera (d_f - d_t)
+
+    with each velocity from its own track. The camera's turning over that time is
+    left out (an attitude rate of 0.1 rad/s over 10 ms tilts the ray by 1 mrad,
+    2 cm at 20 m): the smoother models it, corner by corner."""
     if camera.readout_time_s == 0.0 or not site.targets:
         return tuple(estimates)
     t_s = np.array([e.stamp_ns for e in estimates], dtype=np.float64) * 1e-9
+    cameras = np.full((len(estimates), 3), np.nan)
+    camera_delays = np.zeros(len(estimates))
+    for i, (d, e) in enumerate(zip(detections, estimates)):
+        if e.camera.ok:
+            cameras[i] = e.camera.site_T_cam[:3, 3]
+            seen = d.by_id()
+            rows = [seen[m].centre_px[1] for m in e.camera.marker_ids if m in seen]
+            camera_delays[i] = float(np.mean(camera.row_delay_s(rows))) if rows else 0.0
+    camera_velocity = track_velocities(t_s + camera_delays, cameras)
     moved_targets = [list(e.targets) for e in estimates]
     for k, target in enumerate(site.targets):
         site_t = np.full((len(estimates), 3), np.nan)
         delays = np.zeros(len(estimates))
         for i, (d, e) in enumerate(zip(detections, estimates)):
             seen = d.by_id().get(target.marker_id)
-            if e.targets[k].ok and seen is not None:
-                site_t[i] = e.targets[k].site_t_target
+            if e.targets[k].ok and seen is not None and np.all(np.isfinite(camera_velocity[i])):
                 delays[i] = float(camera.row_delay_s(seen.centre_px[1]))
+                site_t[i] = e.targets[k].site_t_target - camera_velocity[i] * (camera_delays[i] - delays[i])
         moved = frame_time_positions(t_s, site_t, delays)
         for i in np.flatnonzero(np.all(np.isfinite(site_t), axis=1)):
             moved_targets[i][k] = replace(estimates[i].targets[k], site_t_target=moved[i])
