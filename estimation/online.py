@@ -83,6 +83,7 @@ import numpy as np
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from skygraph.estimation import checks, covariance, factors, graph as graphs, keys, lm, noise
 from skygraph.estimation import homography_factors as ground
+from skygraph.estimation import rolling_shutter
 from skygraph.estimation.types import (
     CONVERGED,
     DEGENERATE,
@@ -213,6 +214,8 @@ class OnlineSmoother:
         self._last = (frame.frame, frame.stamp_ns)
         if self._failure is not None:
             return ()
+        if self.camera.readout_time_s > 0 and self._camera_states:
+            frame = self._at_frame_time(frame, site_T_cam)
         problem = graphs.index_problem([frame], self.site, self.camera, self.options)
         self._unknown += problem.ignored_detections
         self._seen_any |= bool(problem.observations)
@@ -559,6 +562,14 @@ class OnlineSmoother:
         accel_psd = float(noise.wnoa_psd(target, self.options)[3])
         variance = head_var + twist_var * dt_s ** 2 + accel_psd * dt_s ** 3 / 3 + (o.sigma_px * ground_px_m) ** 2
         return miss_m / math.sqrt(variance)
+
+    def _at_frame_time(self, frame: FrameDetections, site_T_cam: np.ndarray | None) -> FrameDetections:
+        """A rolling-shutter frame's corners moved to the frame's time by the motion the
+        estimates so far carry on to it (skygraph.estimation.rolling_shutter.causal_motion)."""
+        predicted = site_T_cam if site_T_cam is not None else self._predict_camera(frame.stamp_ns).matrix()
+        tracks = {self.site.targets[t].marker_id: track.states for t, track in self._tracks.items()}
+        motion = rolling_shutter.causal_motion(frame, self.site, self.camera, predicted, self._camera_states, tracks)
+        return rolling_shutter.frame_time_corners([frame], self.site, self.camera, motion)[0]
 
     # ----------------------------------------------------------------------------------
     # Guesses

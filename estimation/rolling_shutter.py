@@ -45,10 +45,16 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
-from skygraph.estimation.factors import normalised_to_pixels, distort_normalised, marker_corners_local
+from skygraph.estimation.factors import distort_normalised, marker_corners_local, normalised_to_pixels, undistort_normalised
 from skygraph.estimation.row_time import rate_and_acceleration, window
-from skygraph.estimation.types import CameraState, SmootherResult, TargetTrack
+from skygraph.estimation.types import CameraState, SmootherResult, TargetState, TargetTrack
 
+#: The online smoother's window of past estimates, seconds, and the fewest it fits a
+#: rate on: a line carried forward from a few filtered estimates 33 ms apart would
+#: move corners by their noise (a centimetre over 33 ms is 0.3 m/s); with fewer,
+#: the frame's corners stay as measured.
+CAUSAL_WINDOW_S = 0.5
+CAUSAL_MIN_STATES = 6
 #: Solves of the flight in `smooth_rolling_shutter`: the first at the measured
 #: corners, then one per correction pass.
 DEFAULT_PASSES = 2
@@ -69,7 +75,7 @@ class Motion:
     """(marker id, frame) -> (x, y, z, yaw) of the marker centre at the frame's time, and
     its 2x4 rate and acceleration (m/s, rad/s; per second squared)."""
     features: Mapping[int, np.ndarray]
-    """marker id -> 4x4 site_T_marker (flat at the estimated yaw)."""
+    """feature marker id -> its 4x3 corners in the site frame (they do not move)."""
 
 
 def camera_motion(cameras: Sequence[CameraState]) -> dict[int, np.ndarray]:
@@ -113,8 +119,64 @@ def motion_of(result: SmootherResult, site: Site) -> Motion:
     targets: dict = {}
     for track in result.targets:
         targets.update(target_motion(track, ids[track.name]))
-    features = {f.marker_id: _flat(f.site_t_marker, f.yaw_rad) for f in result.features}
+    features = {}
+    for f in result.features:
+        T = _flat(f.site_t_marker, f.yaw_rad)
+        features[f.marker_id] = (T[:3, :3] @ marker_corners_local(site.marker_size_for(f.marker_id)).T).T + T[:3, 3]
     return Motion(camera_motion(result.cameras), {c.frame: c.site_T_cam for c in result.cameras}, targets, features)
+
+
+def _fit_now(offsets_s: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """3xD (value, rate, acceleration) at offset 0 of the line fitted by least squares to
+    deltas at earlier offsets (a constant from one point). A line, not a quadratic:
+    carried forward past its last point, a quadratic's noise grows with the square of
+    the distance, while a drone's acceleration over a quarter second costs a line only
+    millimetres over a readout."""
+    s = np.asarray(offsets_s, dtype=np.float64)
+    deltas = np.asarray(deltas, dtype=np.float64)
+    degree = min(len(s), 2)
+    fitted = np.zeros((3, deltas.shape[1]))
+    fitted[:degree] = np.linalg.lstsq(np.c_[np.ones_like(s), s][:, :degree], deltas, rcond=None)[0]
+    return fitted
+
+
+def causal_motion(frame: FrameDetections, site: Site, camera: CameraModel, site_T_cam: np.ndarray,
+                  cameras: Sequence[CameraState], tracks: Mapping[int, Sequence[TargetState]]) -> Motion:
+    """A new frame's motion from the estimates before it only (the online smoother):
+    the camera's rate, and each target's pose and rate, from the line fitted on the
+    last CAUSAL_WINDOW_S of estimates (at least CAUSAL_MIN_STATES of them, else
+    nothing moves) and carried on to the frame's time. `site_T_cam` is the frame's camera as predicted (the move
+    depends on it only through the depth of what it sees); the feature markers'
+    corners are their measured rays met with the plane at their survey's height;
+    `tracks`: marker id -> its states so far."""
+    now_s = frame.stamp_ns * 1e-9
+    surveyed = site.feature_by_id()
+    features = {}
+    for m in frame.markers:
+        if m.marker_id in surveyed:
+            rays = np.c_[undistort_normalised(camera, m.corners_px), np.ones(4)] @ site_T_cam[:3, :3].T
+            height = surveyed[m.marker_id].site_t_marker[2] - site_T_cam[2, 3]
+            if np.all(rays[:, 2] * height > 0):
+                features[m.marker_id] = site_T_cam[:3, 3] + rays * (height / rays[:, 2])[:, None]
+    recent = [c for c in cameras if 0 < now_s - c.stamp_ns * 1e-9 <= CAUSAL_WINDOW_S]
+    camera_rates = np.zeros((2, 6))
+    if len(recent) >= CAUSAL_MIN_STATES:
+        reference = gtsam.Pose3(site_T_cam)
+        offsets = np.array([c.stamp_ns * 1e-9 - now_s for c in recent])
+        deltas = np.array([gtsam.Pose3.Logmap(reference.between(gtsam.Pose3(c.site_T_cam))) for c in recent])
+        camera_rates = _fit_now(offsets, deltas)[1:]
+    targets = {}
+    for marker_id, states in tracks.items():
+        recent_states = [s for s in states if 0 < now_s - s.stamp_ns * 1e-9 <= CAUSAL_WINDOW_S]
+        if len(recent_states) < CAUSAL_MIN_STATES:
+            continue
+        pose = np.array([[*s.site_t_target, s.yaw_rad] for s in recent_states])
+        deltas = pose - pose[-1]
+        deltas[:, 3] = np.arctan2(np.sin(deltas[:, 3]), np.cos(deltas[:, 3]))
+        fitted = _fit_now(np.array([s.stamp_ns * 1e-9 - now_s for s in recent_states]), deltas)
+        targets[(marker_id, frame.frame)] = (pose[-1] + fitted[0], fitted[1:])
+    return Motion({frame.frame: camera_rates}, {frame.frame: np.asarray(site_T_cam, dtype=np.float64)}, targets,
+                  features)
 
 
 def _project(camera: CameraModel, cam_points: np.ndarray) -> np.ndarray:
@@ -129,8 +191,7 @@ def _site_corners(marker_id: int, frame: int, size_m: float, delays_s: np.ndarra
     None when the solve has no state for this marker in this frame."""
     local = marker_corners_local(size_m)
     if marker_id in motion.features:
-        T = motion.features[marker_id]
-        corners = (T[:3, :3] @ local.T).T + T[:3, 3]
+        corners = motion.features[marker_id]
         return corners, corners
     state = motion.targets.get((marker_id, frame))
     if state is None:

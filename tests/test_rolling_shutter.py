@@ -143,7 +143,8 @@ def test_corners_moved_with_the_true_motion_are_the_global_shutter_corners():
         TargetState(i, int(round(i / FPS * 1e9)), target_at(i / FPS)[:3, 3],
                     float(np.arctan2(target_at(i / FPS)[1, 0], target_at(i / FPS)[0, 0])), None, True)
         for i in range(20)))
-    motion = Motion(camera_motion(states), {s.frame: s.site_T_cam for s in states}, target_motion(track, 100), FEATURES)
+    corners = {i: (T[:3, :3] @ factors.marker_corners_local(0.5).T).T + T[:3, 3] for i, T in FEATURES.items()}
+    motion = Motion(camera_motion(states), {s.frame: s.site_T_cam for s in states}, target_motion(track, 100), corners)
     moved = frame_time_corners(rolling, SITE, CAMERA, motion)
     before, after = [], []
     for r, m, g in zip(rolling, moved, glob):
@@ -234,3 +235,20 @@ def test_track_models_the_readout_camera_yaml_gives_and_refines_it_on_request(tm
     assert main(["track", str(flight / "video.mp4"), "--camera", str(unknown), "--site", str(flight / "site.yaml"),
                  "--out", str(tmp_path / "pnp"), "--method", "pnp", "--refine-readout"]) != 0
     assert capsys.readouterr().err.strip().startswith("skygraph: error: --refine-readout: expected --method smoother")
+
+
+def test_the_online_smoother_moves_each_new_frames_corners_by_the_motion_before_it():
+    from skygraph.estimation.online import smooth_online
+
+    rolling = flight(CAMERA)
+    glob = flight(replace(CAMERA, readout_time_s=0.0))
+    aware = smooth_online(rolling, SITE, CAMERA, OPTIONS)
+    unaware = smooth_online(rolling, SITE, replace(CAMERA, readout_time_s=0.0), OPTIONS)
+    reference = smooth_online(glob, SITE, replace(CAMERA, readout_time_s=0.0), OPTIONS)
+    # The first half second has too little history to carry a rate from.
+    settled = slice(int(0.5 * FPS), None)
+    car_a, car_u, car_g = (_errors_m(r)[1][settled] for r in (aware, unaware, reference))
+    assert np.percentile(car_u, 95) > 5 * np.percentile(car_g, 95)
+    # Causal rates lag the motion and carry the filtered estimates' noise: a third of
+    # the unaware smoother's error is left, not yet the global shutter's.
+    assert np.percentile(car_a, 95) < 0.4 * np.percentile(car_u, 95)

@@ -447,12 +447,11 @@ def _smoother_solution(detections: Sequence[FrameDetections], estimates: Sequenc
     initial = {e.frame: e.camera.site_T_cam for e in estimates if e.camera.ok}
     rolling: dict = {}
     if options.online:
-        if camera.readout_time_s > 0:
-            warn("--online: the incremental smoother does not model the rolling shutter yet (camera.yaml "
-                 f"readout_time_s {camera.readout_time_s:g} s); its corners are taken at the frame's time")
         # The incremental smoother takes no GPS yet (the CLI says so): the homographies only.
         result = smooth_online(detections, site, camera, options.smoother, initial,
                                aids=SmootherAids(homographies=aids.homographies))
+        if camera.readout_time_s > 0:
+            rolling = {"readout_time_s": camera.readout_time_s, "refined": False}
     elif options.refine_readout:
         found = refine_readout(detections, site, camera, solve_flight, camera.readout_time_s,
                                options.readout_prior_sigma_s, initial)
