@@ -59,8 +59,11 @@ def render(case: str, shutter: str, args) -> Path:
     """The case's flight with a global or a rolling shutter (rendered once, then reused)."""
     mode, height = case.split("_")
     out = args.scratch / f"{case}_w{args.width}_f{args.frames}_s{args.seed}" / shutter
-    if (out / "video.mp4").exists() and (out / "truth").is_dir():
+    manifest = out / "manifest.json"
+    if manifest.exists() and json.loads(manifest.read_text()).get("state") == "complete":
         return out
+    if out.exists():  # a render stopped part way: rendered again, in a folder of its own
+        out.rename(out.with_name(f"{out.name}.stopped-{time.strftime('%Y%m%dT%H%M%S')}"))
     command = [sys.executable, "-m", "skygraph", "simulate", "paving", "--out", str(out), "--seed", str(args.seed),
                "--frames", str(args.frames), "--width", str(args.width), "--altitude", height.rstrip("m")]
     if mode == "follow":
