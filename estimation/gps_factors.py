@@ -1,10 +1,16 @@
 """GPS fixes as factors: a target's rover on its marker pose, the drone's on the camera.
 
-Target (an RTK rover on the machine, its antenna taken at the marker centre):
-``gtsam.GPSFactor(E(t, frame), site_t, Diagonal(sigma))``, Huber; the built-in
-factor's error is the pose's translation minus the fix. An RTK fix is
-centimetres and, its base being the site's survey reference, unbiased; each
-fix is an independent measurement (the contract's sigma per fix).
+Target (an RTK rover on the machine): ``gtsam.GPSFactor(E(t, frame), site_t,
+Diagonal(sigma))``, Huber, whose error is the pose's translation minus the fix,
+when the antenna is at the marker centre; ``gtsam.GPSFactorArm(E, site_t,
+lever_arm, ...)`` when it is not (error: the antenna, E * lever_arm with the
+lever arm in the marker's frame, minus the fix). Both are GTSAM's own C++
+factors: a rover gives 1-10 fixes a second, too many for Python callbacks. An
+antenna 0.3 m from the marker on a machine that turns moves 0.3 m about the
+marker as it turns; taken at the marker, its fixes would pull the marker that
+far (tests/test_clock_offsets.py pins both). An RTK fix is centimetres and, its
+base being the site's survey reference, unbiased; each fix is an independent
+measurement (the contract's sigma per fix).
 
 Drone (its receiver and barometer, e.g. a DJI SRT): metre-level, and not
 white: a consumer receiver's error wanders over minutes, and the altitude it
@@ -12,7 +18,11 @@ reports is barometric with an unknown zero. Treated as independent fixes at
 video rate, 300 fixes of 1.5 m would claim 9 cm; so each fix used (at most one
 per `camera_gps_interval_s`) is
 
-    site_t(fix) = t(X(frame)) + b_k + white noise (the fix's sigma)
+    site_t(fix) = t(X(frame)) + R(X(frame)) l + b_k + white noise (the fix's sigma)
+
+(l the receiver's lever arm in the camera's axes, GpsFixes.lever_arm_m; zero
+by default: a small drone's antenna is centimetres from its camera, well
+below its metre-level fixes, but a larger one's is not)
 
 with b_k = B(k) a bias that random-walks between fixes
 (`camera_gps_bias_walk_m_sqrt_s`) under a prior of `camera_gps_bias_sigma_m`
@@ -28,7 +38,7 @@ per second of video per iteration.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from typing import Collection, Mapping, Sequence
 
@@ -48,6 +58,8 @@ class CameraFix:
     stamp_ns: int
     site_t: np.ndarray
     sigma_m: np.ndarray
+    lever_arm_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """The receiver in the camera's axes, metres."""
 
 
 def _fix_noise(sigma_m: np.ndarray, z_known: bool, options: SmootherOptions) -> gtsam.noiseModel.Base:
@@ -72,8 +84,11 @@ def target_gps_factors(target_index: int, fixes: GpsFixes, frames: Collection[in
         if int(frame) not in span:
             continue
         measured, z_known = _measured(site_t)
-        graph.add(gtsam.GPSFactor(keys.target_pose_key(target_index, int(frame)), measured,
-                                  _fix_noise(sigma, z_known, options)))
+        key, model = keys.target_pose_key(target_index, int(frame)), _fix_noise(sigma, z_known, options)
+        if fixes.has_lever_arm:
+            graph.add(gtsam.GPSFactorArm(key, measured, np.array(fixes.lever_arm_m), model))
+        else:
+            graph.add(gtsam.GPSFactor(key, measured, model))
     return graph
 
 
@@ -92,22 +107,29 @@ def camera_fixes_used(fixes: GpsFixes, camera_frames: Collection[int], stamps_ns
         stamp = int(stamps_ns[frame])
         if last_ns is not None and stamp - last_ns < interval_s * 1e9 * 0.98:
             continue
-        used.append(CameraFix(len(used), frame, stamp, np.array(site_t, float), np.array(sigma, float)))
+        used.append(CameraFix(len(used), frame, stamp, np.array(site_t, float), np.array(sigma, float),
+                              np.array(fixes.lever_arm_m, float)))
         last_ns = stamp
     return tuple(used)
 
 
 def camera_gps_error(measured: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
-                     jacobians: list[np.ndarray] | None) -> np.ndarray:
-    """t(X) + b - fix, with X's Jacobian [0 R] for GTSAM's right perturbation
-    X Exp(xi) (rotation first) and the identity for b."""
+                     jacobians: list[np.ndarray] | None, lever_arm_m: np.ndarray = np.zeros(3)) -> np.ndarray:
+    """t(X) + R(X) l + b - fix, with X's Jacobian [-R [l]x, R] for GTSAM's right
+    perturbation X Exp(xi) (rotation first) and the identity for b (l the receiver's
+    lever arm in the camera's axes)."""
     camera_key, bias_key = this.keys()
     pose = values.atPose3(camera_key)
     bias = values.atPoint3(bias_key)
+    R = pose.rotation().matrix()
     if jacobians is not None:
-        jacobians[0] = np.hstack([np.zeros((3, 3)), pose.rotation().matrix()])
+        jacobians[0] = np.hstack([-R @ _skew(lever_arm_m), R])
         jacobians[1] = np.eye(3)
-    return pose.translation() + bias - measured
+    return pose.translation() + R @ lever_arm_m + bias - measured
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def camera_gps_factors(used: Sequence[CameraFix], options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
@@ -128,7 +150,7 @@ def camera_gps_factors(used: Sequence[CameraFix], options: SmootherOptions) -> g
         measured, z_known = _measured(fix.site_t)
         graph.add(gtsam.CustomFactor(_fix_noise(fix.sigma_m, z_known, options),
                                      [keys.camera_key(fix.frame), keys.camera_gps_bias_key(fix.bias_index)],
-                                     partial(camera_gps_error, measured)))
+                                     partial(camera_gps_error, measured, lever_arm_m=np.array(fix.lever_arm_m, float))))
     return graph
 
 
@@ -139,7 +161,7 @@ def initial_biases(used: Sequence[CameraFix], cameras: Mapping[int, gtsam.Pose3]
         return {}
     offsets = []
     for fix in used:
-        offset = fix.site_t - cameras[fix.frame].translation()
+        offset = fix.site_t - cameras[fix.frame].transformFrom(np.array(fix.lever_arm_m, float))
         offsets.append(np.where(np.isfinite(offset), offset, 0.0))
     median = np.median(np.array(offsets), axis=0)
     return {fix.bias_index: median for fix in used}

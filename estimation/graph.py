@@ -162,7 +162,7 @@ def _target_fixes(site: Site, target_gps: Mapping[str, GpsFixes], given: set[int
                              f"got {name!r}")
         keep = np.isin(fixes.frames, list(given))
         if np.any(keep):
-            out[index[name]] = GpsFixes(fixes.frames[keep], fixes.site_t[keep], fixes.sigma_m[keep])
+            out[index[name]] = fixes.subset(keep)
     return out
 
 

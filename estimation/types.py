@@ -192,10 +192,12 @@ class GpsFixes:
     """Position fixes of one antenna, joined to video frames (skygraph.datasets.timejoin),
     in the site frame (ENU, metres). Arrays are read-only.
 
-    A target's fixes: its rover's antenna, taken to sit at the marker centre.
-    The drone's: the camera centre (the lever arm from its receiver, a few
-    centimetres, is far below a consumer fix's metre), with z the altitude the
-    drone reports (barometric; its unknown zero is the z of the GPS bias)."""
+    A target's fixes: its rover's antenna, at `lever_arm_m` in the marker's own
+    frame (x right, y to the marker's top, z up out of it; zero: the marker
+    centre). The drone's: its receiver at `lever_arm_m` in the camera's axes
+    (x right, y down, z along the optical axis; zero: the camera centre), with
+    z the altitude the drone reports (barometric; its unknown zero is the z of
+    the GPS bias)."""
 
     frames: np.ndarray
     """(N,) int, video frame of each fix, increasing."""
@@ -203,8 +205,15 @@ class GpsFixes:
     """(N, 3) positions; a NaN z means no height (that axis is left free)."""
     sigma_m: np.ndarray
     """(N, 3) per-axis 1-sigma (east, north, up), metres."""
+    lever_arm_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    """(3,) the antenna in the body frame (the marker's, or the camera's), metres."""
 
     def __post_init__(self):
+        lever = np.array(self.lever_arm_m, dtype=np.float64).reshape(-1)
+        if lever.shape != (3,) or not np.all(np.isfinite(lever)):
+            raise ValueError(f"GPS fixes: expected a finite lever arm of 3 metres, got {self.lever_arm_m}")
+        lever.setflags(write=False)
+        object.__setattr__(self, "lever_arm_m", lever)
         frames = np.array(self.frames, dtype=np.int64).reshape(-1)
         site_t = np.array(self.site_t, dtype=np.float64).reshape(-1, 3)
         sigma = np.array(self.sigma_m, dtype=np.float64).reshape(-1, 3)
@@ -232,6 +241,14 @@ class GpsFixes:
         v = np.broadcast_to(np.asarray(sigma_v_m, dtype=np.float64), (len(site_t),))
         keep = np.all(np.isfinite(site_t[:, :2]), axis=1) & np.isfinite(h)
         return cls(frames[keep], site_t[keep], np.column_stack([h, h, v])[keep])
+
+    def subset(self, keep: np.ndarray) -> "GpsFixes":
+        """The fixes where `keep` (a boolean mask or indices), the lever arm kept."""
+        return GpsFixes(self.frames[keep], self.site_t[keep], self.sigma_m[keep], self.lever_arm_m)
+
+    @property
+    def has_lever_arm(self) -> bool:
+        return bool(np.any(self.lever_arm_m != 0))
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -190,8 +190,14 @@ class Target:
     """roller, paver, vehicle or other: sets the motion limits."""
     working_width_m: float | None = None
     """Drum or screed width, metres, for pass-count maps."""
+    gps_antenna_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The GNSS rover's antenna in the marker's frame (x right, y to the marker's top, z up
+    out of it), metres: where a `--gps` log's fixes are; zero at the marker centre."""
 
     def __post_init__(self):
+        object.__setattr__(self, "gps_antenna_m", tuple(float(v) for v in self.gps_antenna_m))
+        if len(self.gps_antenna_m) != 3 or not all(math.isfinite(v) for v in self.gps_antenna_m):
+            raise ValueError(f"gps_antenna: expected 3 finite metres (x, y, z), got {self.gps_antenna_m}")
         if self.kind not in TARGET_KINDS:
             raise ValueError(f"kind: expected one of {', '.join(TARGET_KINDS)}, got {self.kind!r}")
         if self.marker_height_m < 0:

@@ -102,12 +102,25 @@ def add_flight_aid_arguments(container) -> None:
     """The aids that name one flight's files or clock: --gps, --telemetry, --video-start."""
     container.add_argument("--gps", metavar="TARGET=FILE", action="append",
                            help="a target's GNSS rover log, NMEA or CSV (repeatable, one per target): its antenna "
-                                "taken at the marker centre, converted to the site frame through site.yaml's "
+                                "at the marker centre (or at site.yaml's gps_antenna), converted to the site frame "
+                                "through site.yaml's "
                                 "origin; each fix goes to the frame nearest in time (within half a frame period), "
                                 "moved to that frame's time along the log's velocity")
     container.add_argument("--telemetry", metavar="FILE.SRT", type=Path,
                            help="the drone's DJI SRT file: its GNSS position and abs_alt per frame as loose camera "
                                 "fixes (0.5 m white noise on a learnt, wandering offset; needs site.yaml's origin)")
+    container.add_argument("--gps-offset", metavar="TARGET=S[+-SIGMA]", action="append",
+                           help="the clock offset of a target's rover log, seconds (video time = log time + S: a "
+                                "log whose clock runs 0.3 s behind the video's has S = 0.3): S alone is known and "
+                                "used as it is; S+-SIGMA is a prior the flight refines (estimated with its 1-sigma, "
+                                "reported in summary.json). Default for every --gps log: 0+-1, unknown within a "
+                                "second")
+    container.add_argument("--telemetry-offset", metavar="S[+-SIGMA]",
+                           help="the same for the SRT's positions (video time = SRT time + S); default 0+-1")
+    container.add_argument("--telemetry-antenna", metavar="X,Y,Z",
+                           help="the drone's GNSS antenna from the camera, metres, in the camera's axes (x right, "
+                                "y down, z along the optical axis: 0,0,-0.15 is 15 cm above a nadir camera); "
+                                "default 0,0,0. A target's antenna is site.yaml's targets[].gps_antenna")
     container.add_argument("--video-start", metavar="UTC-ISO",
                            help="UTC of the first video frame (ISO 8601, e.g. 2024-06-12T09:30:00.387Z), to put UTC "
                                 "GPS logs on video time; default: from the SRT's clock when --telemetry is given")
@@ -137,10 +150,16 @@ def request_from_args(args: argparse.Namespace) -> TrackRequest:
     --video-start or --log-start-time, or options that do not go together."""
     from skygraph.cli.log_options import log_start_time_ns
     from skygraph.paving.aids import parse_video_start
+    from skygraph.paving.request import gps_offset, parse_antenna, parse_offset
 
     return TrackRequest(
         video=args.video, camera=args.camera, site=args.site, out=args.out,
         gps=tuple(gps_pair(text) for text in args.gps or ()), telemetry=args.telemetry,
+        gps_offsets=tuple(gps_offset(text) for text in args.gps_offset or ()),
+        telemetry_offset=(None if args.telemetry_offset is None
+                          else parse_offset("--telemetry-offset", args.telemetry_offset)),
+        telemetry_antenna_m=(None if args.telemetry_antenna is None
+                             else parse_antenna("--telemetry-antenna", args.telemetry_antenna)),
         video_start_utc_ns=None if args.video_start is None else parse_video_start(args.video_start),
         log_start_time_ns=log_start_time_ns(args), **_batch_wide_values(args),
     )

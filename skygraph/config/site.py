@@ -30,6 +30,7 @@ MAX_MARKER_SIZE_M = 10.0
 MAX_MARKER_HEIGHT_M = 100.0
 MAX_WORKING_WIDTH_M = 50.0
 MAX_SURVEY_SIGMA_M = 100.0
+MAX_ANTENNA_OFFSET_M = 10.0
 #: Farthest a marker may lie from the ENU origin (m): a site is local, and a WGS84
 #: position typed in metres (or swapped latitude and longitude) lands thousands of km away.
 MAX_SITE_EXTENT_M = 100_000.0
@@ -74,6 +75,19 @@ class TargetFile(FileModel):
     """What the equipment is: sets its motion limits."""
     working_width: Annotated[Number, Field(gt=0, le=MAX_WORKING_WIDTH_M)] | None = None
     """Drum or screed width, metres, for pass-count maps."""
+    gps_antenna: Vector3 | None = None
+    """Where the target's GNSS rover antenna sits, in the marker's own frame, metres: x to
+    the marker's right, y to its top (as printed), z up out of its face; e.g. [0, -0.3,
+    0.1] is 30 cm below the marker's bottom edge as printed and 10 cm above its face.
+    Absent: at the marker centre. A `--gps` log's fixes are this point."""
+
+    @field_validator("gps_antenna")
+    @classmethod
+    def _near_marker(cls, antenna: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if antenna is not None and not all(abs(v) <= MAX_ANTENNA_OFFSET_M for v in antenna):
+            raise rule_error(f"expected each of x, y, z within {MAX_ANTENNA_OFFSET_M:g} m of the marker centre "
+                             f"(metres, not millimetres), got {list(antenna)}")
+        return antenna
 
     @field_validator("name")
     @classmethod
@@ -179,7 +193,7 @@ class SiteFile(FileModel):
             features.append(FeatureMarker(marker.id, site_t_marker, marker.sigma))
         targets = tuple(
             Target(t.name, t.marker_id, t.marker_height, self.marker_size if t.marker_size is None else t.marker_size,
-                   t.kind, t.working_width)
+                   t.kind, t.working_width, tuple(t.gps_antenna) if t.gps_antenna is not None else (0.0, 0.0, 0.0))
             for t in self.targets
         )
         return Site(self.dictionary, self.marker_size, tuple(features), targets, self.origin)
@@ -199,7 +213,8 @@ class SiteFile(FileModel):
             ],
             targets=[
                 TargetFile.model_construct(name=t.name, marker_id=t.marker_id, marker_height=t.marker_height_m,
-                                           marker_size=t.marker_size_m, kind=t.kind, working_width=t.working_width_m)
+                                           marker_size=t.marker_size_m, kind=t.kind, working_width=t.working_width_m,
+                                           gps_antenna=(tuple(t.gps_antenna_m) if any(t.gps_antenna_m) else None))
                 for t in site.targets
             ],
             origin=None if site.origin_lla is None else tuple(site.origin_lla),

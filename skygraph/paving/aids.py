@@ -313,21 +313,29 @@ class JoinReport:
 
 
 def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], frame_rate_hz: float,
-               offset_ns: int = 0) -> tuple[GpsFixes, JoinReport]:
+               offset_ns: int = 0, clock_offset_s: float = 0.0, assign_at_s: float | None = None,
+               lever_arm_m: Sequence[float] = (0.0, 0.0, 0.0)) -> tuple[GpsFixes, JoinReport]:
     """The log's fixes on the frames read (see the module docstring): nearest frame
     within half a frame period, each fix once, moved to the frame's time along
-    the log's velocity."""
+    the log's velocity. `offset_ns`: the log-clock time of frame 0 (log_offset_ns);
+    `clock_offset_s`: the log's clock offset (video time = log time + offset,
+    skygraph.estimation.clock_offset); `assign_at_s`: the offset at which each fix
+    picks its frame (None: `clock_offset_s`), so that the fixes of a profile's nearby
+    offsets stay on the same frames and only move along their velocity;
+    `lever_arm_m`: the antenna in the body frame, carried by the fixes."""
     from skygraph.datasets.timejoin import join_to_frames
 
     frames = np.asarray(frames, dtype=np.int64)
     frame_ns = np.asarray(frame_ns, dtype=np.int64)
-    video_ns = log.stamp_ns - np.int64(offset_ns)
+    video_ns = log.stamp_ns - np.int64(offset_ns) + np.int64(round(clock_offset_s * 1e9))
+    assign_ns = video_ns if assign_at_s is None else (
+        log.stamp_ns - np.int64(offset_ns) + np.int64(round(assign_at_s * 1e9)))
     span = (float(video_ns[0]) / 1e9, float(video_ns[-1]) / 1e9) if len(log) else None
-    empty = GpsFixes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)))
+    empty = GpsFixes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), lever_arm_m)
     if not len(log) or not len(frames):
         return empty, JoinReport(len(log), 0, span)
     half_frame_ns = int(0.5e9 / frame_rate_hz)
-    joined = join_to_frames(video_ns, np.arange(len(log), dtype=float), frame_ns, tolerance_ns=half_frame_ns)
+    joined = join_to_frames(assign_ns, np.arange(len(log), dtype=float), frame_ns, tolerance_ns=half_frame_ns)
     rows = np.flatnonzero(joined.mask)
     samples = joined.sample_index[rows]
     usable = np.all(np.isfinite(log.site_t[samples, :2]), axis=1)
@@ -341,7 +349,7 @@ def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], fram
     dt_s = (frame_ns[rows] - video_ns[samples]) * 1e-9
     site_t = log.site_t[samples] + np.where(np.isfinite(velocity), velocity, 0.0) * dt_s[:, None]
     order = np.argsort(frames[rows], kind="stable")
-    fixes = GpsFixes(frames[rows][order], site_t[order], log.sigma_m[samples][order])
+    fixes = GpsFixes(frames[rows][order], site_t[order], log.sigma_m[samples][order], lever_arm_m)
     return fixes, JoinReport(len(log), len(fixes), span)
 
 

@@ -59,6 +59,15 @@ class TrackRequest:
     """(target name, rover log: NMEA or CSV) pairs, at most one per target; smoother only (--gps)."""
     telemetry: Path | None = None
     """The drone's DJI SRT file; smoother only (--telemetry)."""
+    gps_offsets: tuple[tuple[str, float, float], ...] = ()
+    """(target name, offset s, its 1-sigma s) of a rover log's clock (video time = log time +
+    offset; sigma 0: known, not estimated); a log not named has the default prior, 0 +- 1 s
+    (--gps-offset TARGET=S[+-SIGMA])."""
+    telemetry_offset: tuple[float, float] | None = None
+    """(offset s, 1-sigma s) of the SRT's clock; None: the default prior (--telemetry-offset)."""
+    telemetry_antenna_m: tuple[float, float, float] | None = None
+    """The drone's GNSS antenna in the camera's axes (x right, y down, z along the optical
+    axis), metres; None: at the camera centre (--telemetry-antenna)."""
     video_start_utc_ns: int | None = None
     """UTC of the first video frame, ns since the Unix epoch; None: from the SRT's clock (--video-start)."""
     srt_utc_offset_h: float = 0.0
@@ -82,6 +91,15 @@ class TrackRequest:
             if kind == "choice" and value not in CHOICES[name]:
                 raise InputError(option, f"expected one of {', '.join(CHOICES[name])}, got {value!r}")
         object.__setattr__(self, "gps", _gps_pairs(self.gps))
+        object.__setattr__(self, "gps_offsets", _gps_offsets(self.gps_offsets, self.gps))
+        if self.telemetry_offset is not None:
+            object.__setattr__(self, "telemetry_offset", _offset("--telemetry-offset", *self.telemetry_offset))
+        if self.telemetry_antenna_m is not None:
+            object.__setattr__(self, "telemetry_antenna_m", _antenna("--telemetry-antenna", self.telemetry_antenna_m))
+        for option, value in (("--telemetry-offset", self.telemetry_offset),
+                              ("--telemetry-antenna", self.telemetry_antenna_m)):
+            if value is not None and self.telemetry is None:
+                raise InputError(option, "needs --telemetry (the drone's SRT it describes)")
         if self.max_frames is not None and self.max_frames < 1:
             raise InputError("--max-frames", f"expected a positive number of frames, got {self.max_frames}")
         if self.rts and self.method != "filter":
@@ -129,6 +147,13 @@ class TrackRequest:
                 argv.append(option)
             elif kind == "gps":
                 argv += [token for target, path in value for token in (option, f"{target}={path}")]
+            elif kind == "gps_offset":
+                argv += [token for target, mean, sigma in value
+                         for token in (option, f"{target}={offset_text(mean, sigma)}")]
+            elif kind == "offset":
+                argv += [option, offset_text(*value)]
+            elif kind == "vector":
+                argv += [option, ",".join(f"{v:g}" for v in value)]
             elif kind == "utc":
                 argv += [option, _iso_utc(value)]
             else:
@@ -143,7 +168,8 @@ LAYOUT_FIELDS = ("video", "camera", "site", "out")
 #: of `skygraph track --help`. Kinds: path; flag; no-flag (the option sets the field
 #: False); choice (one of CHOICES); int; float; utc (--video-start: ISO 8601, UTC when
 #: it has no zone); time (--log-start-time: ns since the Unix epoch or ISO 8601 with a
-#: zone); gps (TARGET=FILE, once per target).
+#: zone); gps (TARGET=FILE, once per target); gps_offset (TARGET=S[+-SIGMA], once per
+#: target); offset (S[+-SIGMA]); vector (X,Y,Z).
 OPTIONS: dict[str, tuple[str, str]] = {
     "video": ("VIDEO", "path"),
     "camera": ("--camera", "path"),
@@ -160,6 +186,9 @@ OPTIONS: dict[str, tuple[str, str]] = {
     "max_frames": ("--max-frames", "int"),
     "gps": ("--gps", "gps"),
     "telemetry": ("--telemetry", "path"),
+    "gps_offsets": ("--gps-offset", "gps_offset"),
+    "telemetry_offset": ("--telemetry-offset", "offset"),
+    "telemetry_antenna_m": ("--telemetry-antenna", "vector"),
     "video_start_utc_ns": ("--video-start", "utc"),
     "srt_utc_offset_h": ("--srt-utc-offset", "float"),
     "homography": ("--homography", "choice"),
@@ -196,6 +225,83 @@ def _gps_pairs(value: Iterable[tuple[str, str | Path]] | Mapping[str, str | Path
             raise InputError("--gps", f"expected one log per target, got two for {name!r}")
         out.append((name, path))
     return tuple(out)
+
+
+MAX_OFFSET_S = 3600.0
+"""A clock offset beyond an hour is a time zone or a wrong day, not an offset (see --video-start)."""
+MAX_OFFSET_SIGMA_S = 60.0
+MAX_ANTENNA_M = 10.0
+"""An antenna farther than this from its marker or camera is a unit mistake (millimetres for metres)."""
+
+
+def offset_text(mean_s: float, sigma_s: float) -> str:
+    """S+-SIGMA as --gps-offset and --telemetry-offset read it."""
+    return f"{mean_s:g}+-{sigma_s:g}"
+
+
+def parse_offset(option: str, text: str) -> tuple[float, float]:
+    """(offset s, 1-sigma s) of S (a known offset: sigma 0) or S+-SIGMA (a prior to estimate from)."""
+    mean, sep, sigma = text.strip().partition("+-")
+    try:
+        values = (float(mean), float(sigma) if sep else 0.0)
+    except ValueError:
+        raise InputError(option, f"expected S or S+-SIGMA in seconds (video time = log time + S), e.g. 0.3 or "
+                                 f"0+-0.5, got {text!r}") from None
+    return _offset(option, *values)
+
+
+def _offset(option: str, mean_s: float, sigma_s: float) -> tuple[float, float]:
+    import math
+
+    mean_s, sigma_s = float(mean_s), float(sigma_s)
+    if not (math.isfinite(mean_s) and abs(mean_s) <= MAX_OFFSET_S):
+        raise InputError(option, f"expected an offset within {MAX_OFFSET_S:g} s, got {mean_s:g}")
+    if not (math.isfinite(sigma_s) and 0 <= sigma_s <= MAX_OFFSET_SIGMA_S):
+        raise InputError(option, f"expected a sigma of 0 (known) to {MAX_OFFSET_SIGMA_S:g} s, got {sigma_s:g}")
+    return mean_s, sigma_s
+
+
+def gps_offset(text: str) -> tuple[str, float, float]:
+    """(target name, offset s, sigma s) of one `--gps-offset TARGET=S[+-SIGMA]`."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip() or not value.strip():
+        raise InputError("--gps-offset", f"expected TARGET=S or TARGET=S+-SIGMA (seconds), got {text!r}")
+    return (name.strip(), *parse_offset("--gps-offset", value))
+
+
+def _gps_offsets(value, gps: tuple[tuple[str, Path], ...]) -> tuple[tuple[str, float, float], ...]:
+    out: list[tuple[str, float, float]] = []
+    for item in value:
+        if isinstance(item, str):
+            item = gps_offset(item)
+        name, mean, sigma = item
+        if any(name == seen for seen, _, _ in out):
+            raise InputError("--gps-offset", f"expected one offset per target, got two for {name!r}")
+        if name not in {target for target, _ in gps}:
+            raise InputError("--gps-offset", f"expected a target given a log with --gps "
+                                             f"({', '.join(t for t, _ in gps) or 'none is'}), got {name!r}")
+        out.append((name, *_offset("--gps-offset", mean, sigma)))
+    return tuple(out)
+
+
+def parse_antenna(option: str, text: str) -> tuple[float, float, float]:
+    """X,Y,Z metres."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3:
+        raise InputError(option, f"expected X,Y,Z in metres, e.g. 0,0,-0.15, got {text!r}")
+    return _antenna(option, values)
+
+
+def _antenna(option: str, values) -> tuple[float, float, float]:
+    import math
+
+    values = tuple(float(v) for v in values)
+    if len(values) != 3 or not all(math.isfinite(v) and abs(v) <= MAX_ANTENNA_M for v in values):
+        raise InputError(option, f"expected X,Y,Z in metres, each within {MAX_ANTENNA_M:g} m, got {values}")
+    return values
 
 
 def _iso_utc(stamp_ns: int) -> str:

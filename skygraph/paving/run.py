@@ -36,18 +36,19 @@ from skygraph.config.detector import load_detector_config
 from skygraph.datasets import video as video_io
 from skygraph.errors import ConfigError, InputError, collect_warnings, sigterm_as_interrupt, warn
 from skygraph.estimation.metrics import update_rate_hz
-from skygraph.estimation.types import SmootherAids, SmootherOptions
+from skygraph.estimation.types import SmootherOptions
 from skygraph.frontend.markers import DetectorConfig, MarkerDetector
 from skygraph.frontend.roi_detection import RoiDetector
 from skygraph.logs.track import open_run_log
 from skygraph.outputs import temporary_name
 from skygraph.paving import track
 from skygraph.paving.aids import (
-    GroundPairing, PairingConfig, check_log_times, homography_config, join_fixes, load_drone_log, load_target_log,
-    log_offset_ns,
+    GroundPairing, PairingConfig, check_log_times, homography_config, load_drone_log, load_target_log, log_offset_ns,
 )
 from skygraph.paving.frames import FramePipeline
+from skygraph.estimation.clock_offset import OffsetPrior
 from skygraph.paving.journal import Pass1Journal
+from skygraph.paving.offsets import ClockedLog, solve_with_offsets
 from skygraph.paving.qc import write_qc
 from skygraph.paving.request import TrackRequest
 from skygraph.paving.solve import SolveOptions, TrackSolution
@@ -222,11 +223,13 @@ def _pass1_and_solve(request, camera, site, detector, options, video, total, pai
         warn(line)
     if journal.failed:
         warn(f"JPEG encoding failed for {journal.failed} frames: run.mcap has no image of them")
-    aids, aid_record = _join_aids(run, gps_logs, drone, request)
+    clocked = _clocked_logs(gps_logs, drone, request, site)
     try:
-        solution, solve_time = track.solve_run(run, camera, site, options, aids)
+        solved = solve_with_offsets(run, camera, site, options, clocked)
     except ValueError as exc:
         raise InputError(request.video, str(exc)) from None
+    solution, solve_time = solved.solution, solved.timing
+    aid_record = _aid_record(run, clocked, solved, request, drone)
     if solution.fallback_reason:
         warn(f"--method {solution.requested}: {solution.fallback_reason}")
     if track.rejected_warning(solution):
@@ -344,11 +347,12 @@ def _load_aids(request: TrackRequest, site, video):
              else load_drone_log(request.telemetry, site, request.site, request.srt_utc_offset_h))
     start = _video_start_ns(request, drone)
     duration_s = video.frame_count / video.fps if video.frame_count and video.fps > 0 else None
+    means_ns = {name: round(mean * 1e9) for name, mean, _ in request.gps_offsets}
     for log in logs:
         # A UTC log without a known video start fails here, before pass 1; so does one of another day.
-        check_log_times(log, log_offset_ns(log, start), duration_s)
+        check_log_times(log, log_offset_ns(log, start) - means_ns.get(log.name, 0), duration_s)
     if drone is not None:
-        check_log_times(drone.fixes, 0, duration_s)
+        check_log_times(drone.fixes, -round((request.telemetry_offset or (0.0,))[0] * 1e9), duration_s)
     return logs, drone
 
 
@@ -358,36 +362,49 @@ def _video_start_ns(request: TrackRequest, drone) -> int | None:
     return None if drone is None else drone.video_start_ns
 
 
-def _join_aids(run, gps_logs, drone, request: TrackRequest):
-    """(SmootherAids, their record for summary.json) on the frames pass 1 read."""
-    frames = [e.frame for e in run.estimates]
-    stamps = [e.stamp_ns for e in run.estimates]
+def _clocked_logs(gps_logs, drone, request: TrackRequest, site) -> list[ClockedLog]:
+    """Each log with its clock (its offset's prior: --gps-offset, --telemetry-offset, else
+    0 +- 1 s) and its antenna (site.yaml's gps_antenna, --telemetry-antenna)."""
+    start = _video_start_ns(request, drone)
+    priors = {name: OffsetPrior(mean, sigma) for name, mean, sigma in request.gps_offsets}
+    antennas = {t.name: t.gps_antenna_m for t in site.targets}
+    clocked = [ClockedLog(log, log_offset_ns(log, start), priors.get(log.name, OffsetPrior()), antennas[log.name])
+               for log in gps_logs]
+    if drone is not None:
+        prior = OffsetPrior() if request.telemetry_offset is None else OffsetPrior(*request.telemetry_offset)
+        clocked.append(ClockedLog(drone.fixes, 0, prior, request.telemetry_antenna_m or (0.0, 0.0, 0.0), drone=True))
+    return clocked
+
+
+def _aid_record(run, clocked: list[ClockedLog], solved, request: TrackRequest, drone) -> dict:
+    """summary.json's record of the GNSS logs: how each met the frames read, its clock
+    offset (estimated with its sigma, or as given) and its antenna; warnings for a log
+    that met none."""
+    frames = len(run.estimates)
     start = _video_start_ns(request, drone)
     record: dict = {}
-    target_gps = {}
-    for log in gps_logs:
-        fixes, report = join_fixes(log, frames, stamps, run.frame_rate_hz, log_offset_ns(log, start))
-        target_gps[log.name] = fixes
-        record.setdefault("gps", {})[log.name] = {"file": log.source, "time_reference": log.time_reference,
-                                                  **report.as_dict()}
+    for c in clocked:
+        fixes, report = solved.joins[c.log.name]
+        clock = {"clock_offset": solved.estimates[c.log.name].as_dict(), "antenna_m": list(c.lever_arm_m)}
+        if c.drone:
+            record["telemetry"] = {"file": c.log.source, "white_sigma_m": list(c.log.sigma_m[0]),
+                                   **report.as_dict(), **clock}
+            if not report.joined:
+                warn(f"{c.log.source}: no entry falls on a frame read: the drone's GPS is not used")
+            continue
+        record.setdefault("gps", {})[c.log.name] = {"file": c.log.source, "time_reference": c.log.time_reference,
+                                                    **report.as_dict(), **clock}
         if report.fixes and not report.joined:
             span = report.log_span_s
-            warn(f"{log.source}: none of its {report.fixes} fixes falls within the {len(frames)} frames read "
-                 f"(the log runs from {span[0]:.1f} s to {span[1]:.1f} s of video time): check --video-start "
-                 f"or --srt-utc-offset")
-    camera_gps = None
-    if drone is not None:
-        camera_gps, report = join_fixes(drone.fixes, frames, stamps, run.frame_rate_hz)
-        record["telemetry"] = {"file": drone.fixes.source, "white_sigma_m": list(drone.fixes.sigma_m[0]),
-                               **report.as_dict()}
-        if not report.joined:
-            warn(f"{drone.fixes.source}: no entry falls on a frame read: the drone's GPS is not used")
-            camera_gps = None
-    if start is not None and (gps_logs or drone is not None):
+            warn(f"{c.log.source}: none of its {report.fixes} fixes falls within the {frames} frames read "
+                 f"(the log runs from {span[0]:.1f} s to {span[1]:.1f} s of video time): check --video-start, "
+                 f"--srt-utc-offset or --gps-offset")
+    if start is not None and clocked:
         record["video_start_utc_ns"] = int(start)
-    if gps_logs or drone is not None:
+    if clocked:
         record["gps_join"] = "nearest frame within half a frame period, each fix once, moved to the frame time"
-    return SmootherAids(target_gps=target_gps, camera_gps=camera_gps), record
+        record["clock_offset_convention"] = "video time = log time + offset"
+    return record
 
 
 def _detector(request: TrackRequest, site, camera):
