@@ -29,6 +29,7 @@ PAVING_FIELDS = {
     "target": "target", "pass_length": "pass_length_m", "gimbal_pitch": "gimbal_pitch_deg",
     "survey_sigma": "survey_sigma_m", "origin": "origin_lla", "gps": None, "gps_rate": None, "gps_sigma": None,
     "gps_dropout": None, "gps_outage": None, "srt": None, "srt_sigma": None, "srt_altitude_bias": None,
+    "gps_offset": None, "gps_lever_arm": None, "srt_offset": None, "srt_lever_arm": None,
 }
 #: Options of parking alone -> the parking_config argument they set.
 PARKING_FIELDS = {"occupancy": "occupancy", "wear": "wear", "spot_size": "spot_size_m", "lot": "lot_kind",
@@ -96,6 +97,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --gps: probability that an epoch has no fix, 0..0.9 (default 0); outages of random length")
     paving.add_argument("--gps-outage", type=float, metavar="S",
                         help="with --gps: mean length of an outage, seconds (default 3)")
+    paving.add_argument("--gps-offset", type=float, metavar="S",
+                        help="with --gps: the rover's clock offset, seconds (video time = log time + S: the fix the "
+                             "log stamps t was taken at video time t + S); default 0. skygraph track estimates it")
+    paving.add_argument("--gps-lever-arm", metavar="X,Y,Z",
+                        help="with --gps: the rover's antenna in the marker's frame, metres (x right, y to the "
+                             "marker's top, z up out of it), turning with the machine; written into site.yaml as "
+                             "targets[].gps_antenna; default 0,0,0 (the marker centre)")
     paving.add_argument("--srt", action="store_true", default=None,
                         help="write the drone's DJI telemetry to DIR/video.SRT, one entry per frame: its GNSS position "
                              "with a slowly wandering error (1.5 m per axis), altitude above sea level with a drifting "
@@ -104,6 +112,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --srt: 1-sigma of the drone's GNSS error per horizontal axis, metres (default 1.5)")
     paving.add_argument("--srt-altitude-bias", type=float, metavar="M",
                         help="with --srt: largest barometric altitude error, metres (default 2)")
+    paving.add_argument("--srt-offset", type=float, metavar="S",
+                        help="with --srt: the positions' clock offset, seconds (entry k, on screen from k/fps, holds "
+                             "the drone at k/fps + S); default 0")
+    paving.add_argument("--srt-lever-arm", metavar="X,Y,Z",
+                        help="with --srt: the drone's GNSS antenna in the camera's axes, metres (x right, y down, z "
+                             "along the optical axis; give skygraph track the same as --telemetry-antenna); default "
+                             "0,0,0")
 
     parking = parser.add_argument_group("parking only")
     parking.add_argument("--occupancy", type=float, metavar="F", help="fraction of spots taken by parked cars (default 0.6)")
@@ -153,6 +168,19 @@ def _origin(text: str) -> tuple[float, float, float]:
     return values
 
 
+def _vector3(option: str, text: str) -> tuple[float, float, float]:
+    """X,Y,Z (metres) of a lever-arm option."""
+    from skygraph.errors import ConfigError
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(option, f"expected X,Y,Z in metres, e.g. 0,-0.3,0.1, got {text!r}")
+    return values
+
+
 def _sensor_logs(args: argparse.Namespace):
     """--gps*/--srt* as SensorLogs; a --gps-* or --srt-* option without its log is an error, not ignored."""
     from skygraph.errors import ConfigError
@@ -172,8 +200,18 @@ def _sensor_logs(args: argparse.Namespace):
         return out
 
     gps = given(args.gps is not None, "--gps nmea|csv", {"gps_rate": "rate_hz", "gps_sigma": "sigma_m",
-                                                         "gps_dropout": "dropout", "gps_outage": "outage_s"})
-    srt = given(bool(args.srt), "--srt", {"srt_sigma": "sigma_m", "srt_altitude_bias": "altitude_bias_m"})
+                                                         "gps_dropout": "dropout", "gps_outage": "outage_s",
+                                                         "gps_offset": "offset_s"})
+    srt = given(bool(args.srt), "--srt", {"srt_sigma": "sigma_m", "srt_altitude_bias": "altitude_bias_m",
+                                          "srt_offset": "offset_s"})
+    for dest, enabled, needs, fields in (("gps_lever_arm", args.gps is not None, "--gps nmea|csv", gps),
+                                         ("srt_lever_arm", bool(args.srt), "--srt", srt)):
+        text = getattr(args, dest)
+        if text is None:
+            continue
+        if not enabled:
+            raise ConfigError(_option(dest), f"needs {needs}")
+        fields["lever_arm_m"] = _vector3(_option(dest), text)
     return sensor_logs(None if args.gps is None else {"format": args.gps, **gps}, srt if args.srt else None)
 
 
@@ -254,7 +292,10 @@ def paving_lines(request, outcome) -> list[str]:
     lines.append(f"wrote {request.out}/ (video.mp4 via {outcome.video_backend}, camera.yaml, site.yaml, truth/)")
     for name, path in outcome.logs.gps_files.items():
         fixes, epochs = outcome.logs.gps_fixes[name]
-        lines.append(f"GPS of {name} (antenna at the marker centre): {path} ({fixes} fixes of {epochs} epochs at "
+        antenna = ("at the marker centre" if not any(logs.gps.lever_arm_m) else
+                   "at " + ",".join(f"{v:g}" for v in logs.gps.lever_arm_m) + " m in the marker's frame")
+        clock = f", clock offset {logs.gps.offset_s:g} s" if logs.gps.offset_s else ""
+        lines.append(f"GPS of {name} (antenna {antenna}{clock}): {path} ({fixes} fixes of {epochs} epochs at "
                      f"{logs.gps.rate_hz:g} Hz, sigma {logs.gps.sigma_m:g} m per horizontal axis)")
     if outcome.logs.srt_file is not None:
         lines.append(f"drone telemetry: {outcome.logs.srt_file} ({outcome.frames} entries, one per frame; GNSS "

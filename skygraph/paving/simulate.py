@@ -47,14 +47,17 @@ from skygraph.simulation import (
 # conversion to the contract's types
 
 
-def site_of(flight: PavingFlight, surveyed: bool = True) -> Site:
-    """The site as the survey has it (noisy positions), or as it truly is."""
+def site_of(flight: PavingFlight, surveyed: bool = True,
+            gps_antenna_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Site:
+    """The site as the survey has it (noisy positions), or as it truly is; each target's
+    rover antenna at `gps_antenna_m` (its marker's frame), as the crew measured it."""
     features = tuple(
         FeatureMarker(m.marker_id, m.surveyed_site_t_marker if surveyed else m.site_t_marker, m.sigma_m)
         for m in flight.markers
     )
     targets = tuple(
-        Target(t.name, t.marker_id, t.marker_height_m, t.marker_size_m, t.kind, t.working_width_m) for t in flight.targets
+        Target(t.name, t.marker_id, t.marker_height_m, t.marker_size_m, t.kind, t.working_width_m, gps_antenna_m)
+        for t in flight.targets
     )
     return Site(flight.config.dictionary, flight.config.marker_size_m, features, targets,
                 tuple(float(v) for v in flight.config.origin_lla))
@@ -84,10 +87,18 @@ def _fix_quality_for(sigma_m: float) -> int:
     return FIX_SINGLE
 
 
+def _check_clock_and_antenna(offset_s: float, lever_arm_m) -> None:
+    if not (math.isfinite(offset_s) and abs(offset_s) <= 10):
+        raise ValueError(f"offset_s: expected a clock offset within 10 seconds, got {offset_s}")
+    if len(lever_arm_m) != 3 or not all(math.isfinite(v) and abs(v) <= 10 for v in lever_arm_m):
+        raise ValueError(f"lever_arm_m: expected X,Y,Z within 10 metres, got {tuple(lever_arm_m)}")
+
+
 @dataclass(frozen=True)
 class GpsLogConfig:
     """A target's GNSS rover log. The antenna sits at the marker centre (on top
-    of the marker board), so a fix is the marker centre plus noise."""
+    of the marker board) unless `lever_arm_m` says otherwise, so a fix is that
+    point plus noise, stamped `offset_s` early."""
 
     format: str = "nmea"
     """nmea (GGA + GST + RMC) or csv (time,lat,lon,alt,std_h,std_v,fix)."""
@@ -102,8 +113,16 @@ class GpsLogConfig:
     """Fraction of epochs without a fix (0..0.9): outages of random length."""
     outage_s: float = 3.0
     """Mean length of an outage, seconds (geometric: many one-epoch drops, some long gaps)."""
+    offset_s: float = 0.0
+    """The rover's clock offset (skygraph.estimation.clock_offset's convention: video time
+    = log time + offset): the fix the log stamps t was taken at video time t + offset_s."""
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The antenna in the marker's frame (x right, y to its top, z up out of it), metres;
+    site.yaml's targets[].gps_antenna is written with it."""
 
     def __post_init__(self):
+        object.__setattr__(self, "lever_arm_m", tuple(float(v) for v in self.lever_arm_m))
+        _check_clock_and_antenna(self.offset_s, self.lever_arm_m)
         if self.format not in ("nmea", "csv"):
             raise ValueError(f"format: expected nmea or csv, got {self.format!r}")
         hundredths = 100.0 / self.rate_hz if self.rate_hz > 0 else math.nan
@@ -129,8 +148,8 @@ class GpsLogConfig:
 @dataclass(frozen=True)
 class SrtConfig:
     """The drone's own telemetry, one SRT entry per frame, as DJI writes it. The
-    drone's GNSS antenna is taken at the camera centre (centimetres apart on a
-    small drone, far below its error)."""
+    drone's GNSS antenna is at the camera centre (centimetres apart on a small
+    drone, far below its error) unless `lever_arm_m` says otherwise."""
 
     sigma_m: float = 1.5
     """1-sigma of the drone's GNSS error on each horizontal axis, metres: a
@@ -141,8 +160,15 @@ class SrtConfig:
     altitude_bias_m: float = 2.0
     """Largest error of the (barometric) altitude, metres: a random offset of up
     to 3/4 of it plus a slow drift (periods of 2 to 20 minutes) of up to 1/4."""
+    offset_s: float = 0.0
+    """The positions' clock offset: entry k (on screen from k / fps) holds the drone's
+    position at video time k / fps + offset_s (video time = SRT time + offset)."""
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The receiver in the camera's axes (x right, y down, z along the optical axis), metres."""
 
     def __post_init__(self):
+        object.__setattr__(self, "lever_arm_m", tuple(float(v) for v in self.lever_arm_m))
+        _check_clock_and_antenna(self.offset_s, self.lever_arm_m)
         if not 0 <= self.sigma_m <= 100:
             raise ValueError(f"sigma_m: expected 0..100 metres, got {self.sigma_m}")
         if not self.correlation_s > 0:
@@ -204,7 +230,8 @@ class RoverLog:
     t_s: np.ndarray
     """(N,) video time of each epoch, seconds from frame 0."""
     site_t_antenna: np.ndarray
-    """(N, 3) true antenna position (the marker centre), site ENU metres."""
+    """(N, 3) true antenna position (the marker centre, or its lever arm), site ENU metres,
+    when the fix was taken (video time t_s + the config's offset_s)."""
     site_t_measured: np.ndarray
     """(N, 3) what the receiver reported, site ENU metres (NaN without a fix)."""
 
@@ -212,12 +239,14 @@ class RoverLog:
 def rover_log(target: TargetTruth, t_end_s: float, origin_lla, config: GpsLogConfig, rng: np.random.Generator,
               start_ns: int = _epoch_ns(VIDEO_START_UTC)) -> RoverLog:
     """The target's receiver from video time 0 to t_end_s: one epoch per period
-    on UTC's grid, the marker centre plus white noise, outages per `outage_mask`."""
+    on UTC's grid, the antenna (the marker centre, or its lever arm turned with the
+    marker's yaw) plus white noise, outages per `outage_mask`; each epoch's position is
+    the antenna's `config.offset_s` after its stamp (a clock behind the video's)."""
     period = config.period_ns
     first = -(-start_ns // period) * period
     stamps = np.arange(first, start_ns + round(t_end_s * 1e9) + 1, period, dtype=np.int64)
     t_s = (stamps - start_ns) / 1e9
-    truth = target.path.site_t_marker(t_s) if len(t_s) else np.zeros((0, 3))
+    truth = antenna_positions(target, t_s + config.offset_s, config.lever_arm_m)
     sigma = np.array([config.sigma_m, config.sigma_m, 2 * config.sigma_m])
     measured = truth + rng.normal(0.0, 1.0, truth.shape) * sigma
     lost = outage_mask(len(stamps), config.dropout, config.outage_s * config.rate_hz, rng)
@@ -231,6 +260,24 @@ def rover_log(target: TargetTruth, t_end_s: float, origin_lla, config: GpsLogCon
         source=f"simulated rover of {target.name}",
     )
     return RoverLog(track, t_s, truth, measured)
+
+
+def antenna_positions(target: TargetTruth, t_s: np.ndarray, lever_arm_m) -> np.ndarray:
+    """(N, 3) site ENU of a point fixed in the target marker's frame at video times t_s:
+    the marker centre plus its lever arm turned by the marker's yaw (it lies flat)."""
+    if not len(t_s):
+        return np.zeros((0, 3))
+    centre = target.path.site_t_marker(t_s)
+    _, yaw, _ = target.path.pattern.state(t_s)
+    x, y, z = (float(v) for v in lever_arm_m)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return centre + np.column_stack([c * x - s * y, s * x + c * y, np.full(len(yaw), z)])
+
+
+def camera_antenna_positions(flight: PavingFlight, t_s: np.ndarray, lever_arm_m) -> np.ndarray:
+    """(N, 3) site ENU of a point fixed in the camera's axes at video times t_s."""
+    point = np.array([*(float(v) for v in lever_arm_m), 1.0])
+    return np.array([(flight.camera_path(float(t)) @ point)[:3] for t in t_s]).reshape(-1, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,7 +381,10 @@ def write_sensor_logs(flight: PavingFlight, out_dir: Path, logs: SensorLogs) -> 
     if logs.srt is not None:
         rng = np.random.default_rng([flight.config.seed, 0x5127])
         camera = camera_settings_of(flight.camera, flight.config.degradations)
-        telemetry = drone_telemetry(flight.t_s, flight.site_T_cam[:, :3, 3], origin, logs.srt, rng, flight.config.fps,
+        moved = logs.srt.offset_s != 0 or any(logs.srt.lever_arm_m)
+        site_t_drone = (camera_antenna_positions(flight, flight.t_s + logs.srt.offset_s, logs.srt.lever_arm_m)
+                        if moved else flight.site_T_cam[:, :3, 3])
+        telemetry = drone_telemetry(flight.t_s, site_t_drone, origin, logs.srt, rng, flight.config.fps,
                                     camera, logs.video_start_utc)
         srt_file = out_dir / "video.SRT"
         write_srt(srt_file, telemetry.entries)
@@ -362,9 +412,10 @@ class PavingSimulationOutcome:
     """The sensor logs written, if any."""
 
 
-def write_truth(flight: PavingFlight, out_dir: Path) -> None:
+def write_truth(flight: PavingFlight, out_dir: Path, logs: SensorLogs = SensorLogs()) -> None:
     """Everything but the video: known before a single frame is rendered, so an
-    interrupted run still leaves consistent configuration and truth."""
+    interrupted run still leaves consistent configuration and truth. The rover's
+    antenna (`logs`), when off the marker centre, is in site.yaml as the crew measured it."""
     truth = out_dir / "truth"
     truth.mkdir(parents=True, exist_ok=True)
     reported = camera_model(flight.reported_camera)
@@ -373,8 +424,9 @@ def write_truth(flight: PavingFlight, out_dir: Path) -> None:
         note += "; deliberately wrong calibration, see truth/camera_true.yaml"
     save_camera(out_dir / "camera.yaml", reported, note)
     save_camera(truth / "camera_true.yaml", camera_model(flight.camera), "the camera the frames were rendered with")
-    atomic_write_text(out_dir / "site.yaml", site_to_yaml(site_of(flight, surveyed=True)))
-    atomic_write_text(truth / "site_true.yaml", site_to_yaml(site_of(flight, surveyed=False)))
+    antenna = logs.gps.lever_arm_m if logs.gps is not None else (0.0, 0.0, 0.0)
+    atomic_write_text(out_dir / "site.yaml", site_to_yaml(site_of(flight, True, antenna)))
+    atomic_write_text(truth / "site_true.yaml", site_to_yaml(site_of(flight, False, antenna)))
     frames = np.arange(flight.frames)
     write_camera_csv(truth / "camera.csv", flight.t_s, frames, flight.site_T_cam)
     for target in flight.targets:
@@ -387,7 +439,7 @@ def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs:
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    write_truth(flight, out_dir)
+    write_truth(flight, out_dir, logs)
     written = write_sensor_logs(flight, out_dir, logs)
     camera = flight.camera
     started = time.perf_counter()
@@ -406,11 +458,15 @@ def write_paving(flight: PavingFlight, out_dir: str | Path, crf: int = 18, logs:
     config = dataclasses.asdict(flight.config)
     sensors = {"video_start_utc": logs.video_start_utc.isoformat(), "geoid_separation_m": GEOID_SEPARATION_M}
     if logs.gps is not None:
-        sensors["gps"] = {**dataclasses.asdict(logs.gps), "antenna": "marker centre", "fix_quality": logs.gps.fix_quality,
+        antenna = "marker centre" if not any(logs.gps.lever_arm_m) else "lever_arm_m in the marker's frame"
+        sensors["gps"] = {**dataclasses.asdict(logs.gps), "antenna": antenna, "fix_quality": logs.gps.fix_quality,
+                          "clock": "video time = log time + offset_s",
                           "files": {name: str(path.relative_to(out_dir)) for name, path in written.gps_files.items()},
                           "fixes": {name: {"fixes": n, "epochs": m} for name, (n, m) in written.gps_fixes.items()}}
     if logs.srt is not None:
-        sensors["srt"] = {**dataclasses.asdict(logs.srt), "antenna": "camera centre", "file": "video.SRT"}
+        antenna = "camera centre" if not any(logs.srt.lever_arm_m) else "lever_arm_m in the camera's axes"
+        sensors["srt"] = {**dataclasses.asdict(logs.srt), "antenna": antenna, "file": "video.SRT",
+                          "clock": "video time = SRT time + offset_s"}
     write_json(out_dir / "truth" / "simulation.json", {
         "scenario": "paving",
         "config": config,
@@ -449,8 +505,9 @@ def paving_config(**fields) -> PavingConfig:
 
 #: GpsLogConfig / SrtConfig field -> the option that sets it.
 GPS_OPTION_OF_FIELD = {"format": "--gps", "rate_hz": "--gps-rate", "sigma_m": "--gps-sigma", "dropout": "--gps-dropout",
-                       "outage_s": "--gps-outage"}
-SRT_OPTION_OF_FIELD = {"sigma_m": "--srt-sigma", "altitude_bias_m": "--srt-altitude-bias"}
+                       "outage_s": "--gps-outage", "offset_s": "--gps-offset", "lever_arm_m": "--gps-lever-arm"}
+SRT_OPTION_OF_FIELD = {"sigma_m": "--srt-sigma", "altitude_bias_m": "--srt-altitude-bias", "offset_s": "--srt-offset",
+                       "lever_arm_m": "--srt-lever-arm"}
 
 
 def sensor_logs(gps: dict | None, srt: dict | None) -> SensorLogs:
