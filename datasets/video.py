@@ -5,7 +5,7 @@ whatever else FFmpeg reads), threaded (`thread_type = "AUTO"`). A frame's time i
 its presentation timestamp: `(pts - first pts) * time_base`, exact in integer
 nanoseconds, so variable frame rates, dropped frames and rates such as 30000/1001
 need no guess. The decoder gives frames in presentation order (B-frames
-reordered).
+reordered). Images are BGR as OpenCV's were (see `_bgr`).
 
 PyAV leaves FFmpeg's own log quiet (its default level); the damage a file has is
 reported by us instead, counted, in `VideoDamage.messages`.
@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Iterator
 
 import av
+import cv2
 import numpy as np
 
 from skygraph.datasets.errors import DataFileError
@@ -247,12 +248,25 @@ def _decoded_frames(container, stream) -> Iterator[av.VideoFrame | None]:
             pass
 
 
+#: AVColorRange's full ("JPEG") range: FFmpeg's own conversion handles it.
+_FULL_RANGE = 2
+
+
 def _bgr(frame: av.VideoFrame) -> np.ndarray | None:
-    """The frame as BGR, C-contiguous (a width whose rows FFmpeg pads comes strided;
-    OpenCV's in-place drawing wants it whole)."""
+    """The frame as BGR uint8, C-contiguous.
+
+    8-bit 4:2:0 video-range frames (H.264 and HEVC as drones record them) go through
+    OpenCV's I420 conversion, BT.601 as cv2.VideoCapture's was, into an array numpy
+    owns: to_ndarray("bgr24") gives a view of a new FFmpeg buffer every frame, whose
+    page faults cost a fifth more CPU than decoding with OpenCV did
+    (scripts/bench_decode.py). Every other format (10-bit, full range, odd sizes)
+    takes FFmpeg's conversion, copied whole where FFmpeg pads its rows.
+    """
     try:
+        if frame.format.name == "yuv420p" and frame.color_range != _FULL_RANGE and not (frame.width | frame.height) & 1:
+            return cv2.cvtColor(frame.to_ndarray(), cv2.COLOR_YUV2BGR_I420)
         return np.ascontiguousarray(frame.to_ndarray(format="bgr24"))
-    except (av.FFmpegError, ValueError):
+    except (av.FFmpegError, ValueError, cv2.error):
         return None
 
 

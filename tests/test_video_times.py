@@ -179,3 +179,14 @@ def test_images_are_bgr_and_whole_at_a_width_ffmpeg_pads(tmp_path):
         # OpenCV's own reader (BGR) and ours differ by no more than the colour conversion's rounding.
         assert np.abs(frame.image.astype(int) - expected.astype(int)).mean() < 2.0
     capture.release()
+
+
+def test_a_10_bit_hevc_frame_has_the_colour_of_its_8_bit_twin(tmp_path):
+    # DJI's D-Log and HLG modes record 10-bit HEVC; FFmpeg's own conversion takes those.
+    images = []
+    for pix_fmt in ("yuv420p", "yuv420p10le"):
+        video = tmp_path / f"{pix_fmt}.mp4"
+        _ffmpeg("-f", "lavfi", "-i", "color=c=0x3366CC:size=64x48:rate=25", "-frames:v", "2", "-pix_fmt", pix_fmt,
+                "-c:v", "libx265", "-x265-params", "lossless=1:log-level=error", str(video))
+        images.append(next(iter_frames(video)).image.astype(int))
+    assert np.abs(images[0] - [204, 102, 51]).max() <= 3 and np.abs(images[1] - images[0]).max() <= 3
