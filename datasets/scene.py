@@ -62,6 +62,17 @@ def flat_pose(x_m: float, y_m: float, z_m: float, yaw_rad: float) -> np.ndarray:
     return pose(rot_z(yaw_rad), (x_m, y_m, z_m))
 
 
+def flat_poses(x_m, y_m, z_m, yaw_rad) -> np.ndarray:
+    """(n, 4, 4) flat_pose of each of n positions and headings (arrays, or scalars broadcast)."""
+    x, y, z, yaw = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64).ravel() for v in (x_m, y_m, z_m, yaw_rad)))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.zeros((len(yaw), 4, 4))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 2, 2] = T[:, 3, 3] = 1.0
+    T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = x, y, z
+    return T
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 (or a stack of them)."""
     T = np.asarray(T, dtype=np.float64)
@@ -93,16 +104,27 @@ class PinholeCamera:
     """3x3 K in pixels; integer coordinates at pixel centres (OpenCV)."""
     dist_coeffs: np.ndarray
     """OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...]."""
+    readout_time_s: float = 0.0
+    """Rolling-shutter readout, seconds: row r (pixel centres at v = r) is exposed
+    r / height_px x readout_time_s after row 0, whose exposure is the frame's time.
+    0 for a global shutter (CameraModel's readout_time_s)."""
 
     def __post_init__(self):
         object.__setattr__(self, "camera_matrix", frozen_array(self.camera_matrix, (3, 3), "camera_matrix"))
         object.__setattr__(self, "dist_coeffs", frozen_array(np.ravel(self.dist_coeffs), (None,), "dist_coeffs"))
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"image size: expected positive, got {self.width_px}x{self.height_px}")
+        if not (math.isfinite(self.readout_time_s) and 0.0 <= self.readout_time_s < 1.0):
+            raise ValueError(f"readout_time_s: expected 0 to 1 second, got {self.readout_time_s}")
 
     @property
     def focal_px(self) -> float:
         return float(max(self.camera_matrix[0, 0], self.camera_matrix[1, 1]))
+
+    def row_delay_s(self, v_px) -> np.ndarray:
+        """Seconds after the frame's time at which image row v_px (distorted pixels,
+        0 the top row's centres) is exposed: v / height x readout."""
+        return np.asarray(v_px, dtype=np.float64) * (self.readout_time_s / self.height_px)
 
     def scaled(self, factor: float) -> "PinholeCamera":
         """The same optics on a sensor resampled by `factor`: u' + 0.5 = factor (u + 0.5).
@@ -113,7 +135,8 @@ class PinholeCamera:
         K[0, 1] *= factor
         K[0, 2] = factor * (K[0, 2] + 0.5) - 0.5
         K[1, 2] = factor * (K[1, 2] + 0.5) - 0.5
-        return PinholeCamera(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs)
+        return PinholeCamera(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs,
+                             self.readout_time_s)
 
     def project(self, site_points: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
         """Nx2 distorted pixels of Nx3 site points (cv2.projectPoints, the reference)."""
@@ -162,7 +185,7 @@ class CalibrationError:
         if dist.size < 5:
             dist = np.concatenate([dist, np.zeros(5 - dist.size)])
         dist[: len(self.dist_delta)] += self.dist_delta
-        return PinholeCamera(camera.width_px, camera.height_px, K, dist)
+        return PinholeCamera(camera.width_px, camera.height_px, K, dist, camera.readout_time_s)
 
 
 def marker_area_ratio(camera: PinholeCamera, cam_T_site: np.ndarray, corners_site: np.ndarray) -> float:
@@ -426,6 +449,9 @@ class Rig:
     """Posed in the body frame (their site_T_plane is body_T_plane)."""
     site_T_body: Callable[[float], np.ndarray]
     """Time in seconds -> 4x4 pose of the body in the site."""
+    site_T_bodies: Callable[[np.ndarray], np.ndarray] | None = None
+    """The same at n instants at once, (n,) seconds -> (n, 4, 4); optional, a speed-up
+    for a rolling shutter (one pose per image row). None: site_T_body at each."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -440,3 +466,18 @@ class Scene:
     def surfaces_at(self, t_s: float) -> tuple[Surface, ...]:
         moving = [s.posed(rig.site_T_body(t_s)) for rig in self.rigs for s in rig.body_surfaces]
         return (*self.static, *moving)
+
+    def surfaces_over(self, t_s: np.ndarray) -> tuple[tuple[Surface, np.ndarray], ...]:
+        """What surfaces_at gives at each of n instants, without making n scenes (a
+        rolling shutter's rows), in surfaces_at's order: each surface with its
+        site_T_plane, 4x4 for a fixed one (its own), (n, 4, 4) for one on a rig (the
+        surface as the rig holds it, posed at each instant)."""
+        t_s = np.asarray(t_s, dtype=np.float64).ravel()
+        out = [(s, s.site_T_plane) for s in self.static]
+        for rig in self.rigs:
+            if rig.site_T_bodies is not None:
+                site_T_body = np.asarray(rig.site_T_bodies(t_s), dtype=np.float64).reshape(-1, 4, 4)
+            else:
+                site_T_body = np.array([rig.site_T_body(float(t)) for t in t_s]).reshape(-1, 4, 4)
+            out += [(s, site_T_body @ s.site_T_plane) for s in rig.body_surfaces]
+        return tuple(out)
