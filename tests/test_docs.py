@@ -149,10 +149,16 @@ def test_every_skygraph_command_in_the_readme_parses_with_the_cli():
 def test_readme_and_formats_yaml_examples_load(tmp_path):
     from skygraph.config import load_camera, load_site, load_vehicle
 
-    readme = _code_blocks(README.read_text(encoding="utf-8"), "yaml")
+    blocks = _code_blocks(README.read_text(encoding="utf-8"), "yaml")
+    # Whole files name their dictionary; a camera.yaml line (the readout) is a fragment
+    # of the camera example in formats.md and is loaded as part of it.
+    readme = [b for b in blocks if "dictionary:" in b]
+    camera_lines = [b for b in blocks if b.lstrip().startswith("readout_time_s:")]
     formats = _code_blocks((DOCS / "formats.md").read_text(encoding="utf-8"), "yaml")
+    assert camera_lines and len(readme) + len(camera_lines) == len(blocks)
     examples = [(load_site, readme[0]), (load_vehicle, readme[1]),
-                (load_camera, formats[0]), (load_site, formats[1]), (load_vehicle, formats[2])]
+                (load_camera, formats[0]), (load_site, formats[1]), (load_vehicle, formats[2]),
+                *((load_camera, formats[0].rstrip("\n") + "\n" + line) for line in camera_lines)]
     for i, (load, text) in enumerate(examples):
         path = tmp_path / f"example{i}.yaml"
         path.write_text(text, encoding="utf-8")
