@@ -42,7 +42,7 @@ from skygraph.datasets.parking_manoeuvre import ParkingManoeuvre
 from skygraph.datasets.paving import SmoothNoise
 from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from skygraph.datasets.scene import (
-    CalibrationError, MarkerTexture, PinholeCamera, Rig, Scene, Surface, aruco_dictionary, flat_pose, invert,
+    CalibrationError, MarkerTexture, PinholeCamera, Rig, Scene, Surface, aruco_dictionary, flat_pose, flat_poses, invert,
     marker_corners_site, marker_surface, pose, rot_x, rot_y, rot_z,
 )
 
@@ -137,6 +137,10 @@ class ParkingConfig:
     width_px: int = 3840
     """Image width; the 4K camera is scaled to it (K scaled, distortion kept). The
     flight does not depend on it."""
+    readout_time_s: float = 0.0
+    """Rolling-shutter readout, seconds (0: a global shutter): image row r is exposed
+    r / height x readout after the frame's time, rendered exactly row by row; under
+    1 / fps. The truth stays at each frame's time (row 0)."""
     altitude_m: float = 22.0
     follow: bool = False
     """Follow the roof marker with the thesis's PID follower instead of hovering (its
@@ -187,6 +191,8 @@ class ParkingConfig:
             ("frames", self.frames is None or self.frames >= 1, "at least 1"),
             ("fps", 1 <= self.fps <= 240, "1..240 frames per second"),
             ("width_px", 64 <= self.width_px <= 7680, "64..7680 pixels"),
+            ("readout_time_s", 0 <= self.readout_time_s and self.readout_time_s * self.fps < 1,
+             f"0 <= readout < the frame interval ({1 / max(self.fps, 1):.4g} s at {self.fps:g} fps)"),
             ("altitude_m", v.marker_height_m + 3 <= self.altitude_m <= 120, f"{v.marker_height_m + 3:g}..120 metres"),
             ("speed_mps", 0.2 <= self.speed_mps <= 5, "0.2..5 m/s"),
             ("turn_speed_mps", 0.1 <= self.turn_speed_mps <= 3, "0.1..3 m/s"),
@@ -486,6 +492,11 @@ class InViewScene:
             moving = [s for s, k in zip(moving, keep) if k]
         return (*static, *moving)
 
+    def surfaces_over(self, t_s: np.ndarray) -> tuple[tuple[Surface, np.ndarray], ...]:
+        """The scene's surfaces over many instants (a rolling shutter's rows), none left
+        out: the renderer skips, per row, what that row does not see."""
+        return self.scene.surfaces_over(t_s)
+
 
 # ---------------------------------------------------------------------------
 # the flight and its truth
@@ -614,7 +625,7 @@ def simulate_parking(config: ParkingConfig) -> ParkingFlight:
     rng = np.random.default_rng(config.seed)
     rng_motion, rng_flight, rng_lot, rng_ground, rng_scene = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 5))
     base = parking_4k_camera()
-    camera = base.scaled(config.width_px / 3840)
+    camera = replace(base.scaled(config.width_px / 3840), readout_time_s=config.readout_time_s)
     reported = config.calibration_error.apply(camera)
     vehicle = config.vehicle
 
@@ -668,7 +679,13 @@ def simulate_parking(config: ParkingConfig) -> ParkingFlight:
     ego_surfaces = [_with_supersample(s, 2) for s in vehicle.shape.surfaces("ego", EGO_BGR)]
     ego_surfaces.append(marker_surface("ego.marker", vehicle.dictionary, vehicle.marker_id, vehicle.marker_size_m,
                                        vehicle.vehicle_T_marker, layer=6))
-    scene = Scene(tuple(static), (Rig("ego", tuple(ego_surfaces), manoeuvre.lot_T_vehicle),), background_bgr=(70.0, 96.0, 62.0))
+
+    def lot_T_vehicles(t_s: np.ndarray) -> np.ndarray:  # many at once: a rolling shutter's rows
+        x, y, yaw = manoeuvre.state(t_s).T
+        return flat_poses(x, y, 0.0, yaw)
+
+    scene = Scene(tuple(static), (Rig("ego", tuple(ego_surfaces), manoeuvre.lot_T_vehicle, lot_T_vehicles),),
+                  background_bgr=(70.0, 96.0, 62.0))
     map_T_lot = invert(manoeuvre.lot_T_vehicle(float(t_s[0])))
     gain = SmoothNoise(d.gain_variation, rng_scene, 0.05, 0.4)
     return ParkingFlight(config, camera, reported, lot, manoeuvre, t_s, site_T_cam, map_T_lot, scene, camera_path,

@@ -17,7 +17,7 @@ same geometry the renderer uses, so they cannot disagree.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Callable
 
@@ -30,7 +30,7 @@ from skygraph.datasets.drone import (
 from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from skygraph.datasets.scene import (
     NADIR_R, CalibrationError, ImageTexture, PinholeCamera, Rig, Scene, Surface, UniformTexture, aruco_dictionary,
-    box_surfaces, flat_pose, fractal_noise, invert, marker_area_ratio, marker_corners_site, marker_surface,
+    box_surfaces, flat_pose, flat_poses, fractal_noise, invert, marker_area_ratio, marker_corners_site, marker_surface,
     polygon_texture, pose, rot_x, rot_y, rot_z,
 )
 
@@ -93,6 +93,10 @@ class PavingConfig:
     fps: float = 25.0
     width_px: int = 3840
     """Image width; the 4K camera is scaled to it (K scaled, distortion kept)."""
+    readout_time_s: float = 0.0
+    """Rolling-shutter readout, seconds (0: a global shutter): image row r is exposed
+    r / height x readout after the frame's time, rendered exactly row by row; under
+    1 / fps. The truth stays at each frame's time (row 0)."""
     altitude_m: float = 20.0
     """Camera height above the road."""
     follow: bool = False
@@ -132,6 +136,8 @@ class PavingConfig:
         checks = (
             ("frames", self.frames >= 1, "at least 1"), ("fps", 1 <= self.fps <= 240, "1..240 frames per second"),
             ("width_px", 64 <= self.width_px <= 7680, "64..7680 pixels"),
+            ("readout_time_s", 0 <= self.readout_time_s and self.readout_time_s * self.fps < 1,
+             f"0 <= readout < the frame interval ({1 / max(self.fps, 1):.4g} s at {self.fps:g} fps)"),
             ("altitude_m", 3 <= self.altitude_m <= 150, "3..150 metres"),
             ("speed_mps", 0.1 <= self.speed_mps <= 6, "0.1..6 m/s"),
             ("survey_sigma_m", self.survey_sigma_m > 0, "> 0 metres"),
@@ -293,6 +299,11 @@ class TargetPath:
         """Body frame: origin on the ground below the marker centre, x forward, z up."""
         xy, yaw, _ = self.pattern.state(t_s)
         return flat_pose(xy[0, 0], xy[0, 1], 0.0, yaw[0])
+
+    def site_T_bodies(self, t_s: np.ndarray) -> np.ndarray:
+        """(n, 4, 4) site_T_body at n times at once (a rolling shutter's rows)."""
+        xy, yaw, _ = self.pattern.state(t_s)
+        return flat_poses(xy[:, 0], xy[:, 1], 0.0, yaw)
 
     def site_t_marker(self, t_s) -> np.ndarray:
         xy, _, _ = self.pattern.state(t_s)
@@ -528,7 +539,7 @@ def simulate_paving(config: PavingConfig,
     """
     rng = np.random.default_rng(config.seed)
     rng_layout, rng_survey, rng_motion, rng_scene = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 4))
-    camera = dji_4k_camera().scaled(config.width_px / 3840)
+    camera = replace(dji_4k_camera().scaled(config.width_px / 3840), readout_time_s=config.readout_time_s)
     reported = config.calibration_error.apply(camera)
     preset = config.preset
     n_ids = len(aruco_dictionary(config.dictionary).bytesList)
@@ -577,7 +588,7 @@ def simulate_paving(config: PavingConfig,
     extras, distractor_ids = _clutter(config, markers, ground, rng_scene, n_ids, first_feature_id + config.marker_count)
     static = (ground, *(marker_surface(f"marker{m.marker_id}", config.dictionary, m.marker_id, m.size_m, m.site_T_marker)
                         for m in markers), *extras)
-    rig = Rig(target.name, _equipment_surfaces(config, target_id), target_path.site_T_body)
+    rig = Rig(target.name, _equipment_surfaces(config, target_id), target_path.site_T_body, target_path.site_T_bodies)
     scene = Scene(static, (rig,))
     gain = SmoothNoise(config.degradations.gain_variation, rng_scene, 0.05, 0.4)
     return PavingFlight(config, camera, reported, markers, (target,), t_s, site_T_cam, scene, camera_path,

@@ -86,5 +86,7 @@ def option_error(exc: ValueError, option_of_field: Mapping[str, str], fallback: 
 
 
 def camera_model(camera: PinholeCamera) -> CameraModel:
-    """The simulator's pinhole camera as the contract's CameraModel (what camera.yaml holds)."""
-    return CameraModel(camera.width_px, camera.height_px, camera.camera_matrix, camera.dist_coeffs)
+    """The simulator's pinhole camera as the contract's CameraModel (what camera.yaml holds,
+    its rolling-shutter readout included)."""
+    return CameraModel(camera.width_px, camera.height_px, camera.camera_matrix, camera.dist_coeffs,
+                       readout_time_s=camera.readout_time_s)
