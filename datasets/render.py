@@ -120,16 +120,18 @@ class PlanarRenderer:
         n = len(cam_T_site)
         R, t = cam_T_site[:, :3, :3], cam_T_site[:, :3, 3:4]
         seen = np.ones(len(tracks), dtype=bool)
+        def corners(surface, site_T_plane):  # (3, 4) site corners, or (n, 3, 4) on a rig
+            plane = np.column_stack([surface.corners_plane(), np.zeros(4)]).T
+            return site_T_plane[..., :3, :3] @ plane + site_T_plane[..., :3, 3:4]
+
         fixed = [i for i, (_, site_T_plane) in enumerate(tracks) if site_T_plane.ndim == 2]
         if fixed:
-            corners = np.concatenate([tracks[i][0].corners_site() for i in fixed])  # (4 k, 3)
-            cam = np.swapaxes(R @ corners.T + t, 1, 2).reshape(n, len(fixed), 4, 3)
+            site = np.concatenate([corners(*tracks[i]) for i in fixed], axis=1)  # (3, 4 k)
+            cam = np.swapaxes(R @ site + t, 1, 2).reshape(n, len(fixed), 4, 3)
             seen[fixed] = ~self._beyond_the_image(cam)
-        for i, (surface, site_T_plane) in enumerate(tracks):
-            if site_T_plane.ndim == 3:
-                plane = np.column_stack([surface.corners_plane(), np.zeros(4)]).T  # (3, 4)
-                site = site_T_plane[:, :3, :3] @ plane + site_T_plane[:, :3, 3:4]
-                seen[i] = not self._beyond_the_image(np.swapaxes(R @ site + t, 1, 2)[:, None])[0]
+        for i, track in enumerate(tracks):
+            if track[1].ndim == 3:
+                seen[i] = not self._beyond_the_image(np.swapaxes(R @ corners(*track) + t, 1, 2)[:, None])[0]
         return seen
 
     def _beyond_the_image(self, cam: np.ndarray) -> np.ndarray:
