@@ -198,6 +198,8 @@ class PlanarRenderer:
         rays = self._rays_in(x0, y0, x1, y1, S)
 
         drawn = drawn[y0:y1]
+        if not drawn.any():  # the rows that face the plane lie outside the box its image needs
+            return
         plane_to_ray = plane_to_ray[y0:y1].copy()
         plane_to_ray[~drawn] = np.eye(3)  # rows that do not see the plane: any invertible matrix, masked below
         ray_to_plane = np.linalg.inv(plane_to_ray)
