@@ -134,9 +134,15 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", default="1,2,3")
+    parser.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES_HZ),
+                        help="rover fixes per second, comma-separated (default 1,5,10)")
+    parser.add_argument("--frames", type=int, default=FLIGHT["frames"],
+                        help="frames per flight at 25 fps (default 300: 12 s; a 1 Hz rover needs longer)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "clock_offsets.json")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
+    rates = [float(r) for r in args.rates.split(",")]
+    FLIGHT["frames"] = args.frames
     started = time.perf_counter()
     offsets, levers = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -146,7 +152,7 @@ def main(argv=None) -> int:
             simulate(flight, seed)
             run, camera, site = pass1(flight)
             truth = truth_xy(flight)
-            for rate in RATES_HZ:
+            for rate in rates:
                 for offset in OFFSETS_S:
                     path = rover_file(tmp, seed, rate, offset, (0.0, 0.0, 0.0))
                     solved, seconds = solve(run, camera, site, flight / "site.yaml", path, OffsetPrior(), (0, 0, 0))
@@ -184,7 +190,7 @@ def main(argv=None) -> int:
                 "coverage_1_sigma": round(float(np.mean([r["within_1_sigma"] for r in rows])), 3),
                 "coverage_2_sigma": round(float(np.mean([r["within_2_sigma"] for r in rows])), 3)}
 
-    by_rate = {f"{rate:g}_hz": summary([r for r in offsets if r["rate_hz"] == rate]) for rate in RATES_HZ}
+    by_rate = {f"{rate:g}_hz": summary([r for r in offsets if r["rate_hz"] == rate]) for rate in rates}
     lever_summary = {
         "with_model_bias_m_max": max(r["bias_m"] for r in levers if r["modelled"] and r["lever_arm_m"][1]),
         "without_model_bias_m_min": min(r["bias_m"] for r in levers if not r["modelled"]),

@@ -44,11 +44,11 @@ sys.path.insert(0, str(ROOT))
 from skygraph.config import load_camera, load_site  # noqa: E402
 from skygraph.estimation.metrics import calibration  # noqa: E402
 from skygraph.frontend.pnp import estimate_frame  # noqa: E402
-from skygraph.frontend.types import FeatureMarker, Site  # noqa: E402
 from skygraph.estimation.types import SmootherAids  # noqa: E402
 from skygraph.outputs import read_target_csv  # noqa: E402
 from skygraph.paving.solve import SolveOptions, solve  # noqa: E402
 from skygraph.paving.track import TrackOptions, track_frames  # noqa: E402
+from scripts.survey_draws import drawn_site, evaluate  # noqa: E402  (the same survey draws and errors)
 
 SCRATCH = ROOT / "results" / "_scratch" / "compare_rolling_shutter"
 CASES = ("hover_13m", "follow_13m", "hover_20m", "follow_20m", "hover_27m", "follow_27m")
@@ -88,25 +88,6 @@ def pass1(flight: Path):
                         video.fps, video.frame_count, None, pairing)
 
 
-def drawn_site(true_site: Site, rng: np.random.Generator) -> Site:
-    markers = tuple(FeatureMarker(m.marker_id, m.site_t_marker + rng.normal(0.0, m.sigma_m, 3), m.sigma_m)
-                    for m in true_site.feature_markers)
-    return replace(true_site, feature_markers=markers)
-
-
-def errors(solution, truth) -> tuple[np.ndarray, np.ndarray]:
-    frames, xyz = truth
-    row = {int(f): k for k, f in enumerate(frames)}
-    e, s = [], []
-    for frame in solution.frames:
-        target = frame.targets[0]
-        if target is None or frame.frame not in row:
-            continue
-        e.append(target.site_t_target - xyz[row[frame.frame]])
-        s.append(np.full(3, np.nan) if target.std_m is None else target.std_m)
-    return np.array(e).reshape(-1, 3), np.array(s).reshape(-1, 3)
-
-
 def run_case(case: str, args, seed: int) -> dict:
     flights = {shutter: render(case, shutter, args) for shutter in ("global", "rolling")}
     runs = {shutter: pass1(path) for shutter, path in flights.items()}
@@ -137,8 +118,9 @@ def run_case(case: str, args, seed: int) -> dict:
             started = time.process_time()
             solution = solve(method, run.detections, estimates, cam, site, SolveOptions(),
                              SmootherAids(homographies=run.homographies))
-            e, s = errors(solution, truth[shutter])
-            record[name] = {"errors": e.tolist(), "std": s.tolist(), "cpu_s": time.process_time() - started}
+            found = evaluate(solution, truth[shutter])
+            record[name] = {"errors": found["errors"].tolist(), "std": found["std"].tolist(),
+                            "cpu_s": time.process_time() - started}
         draws.append(record)
         print(f"compare_rolling_shutter: {case} draw {draw}: " + ", ".join(
             f"{n} p95 {_p95_cm(r['errors']):.2f}" for n, r in record.items()), file=sys.stderr, flush=True)
