@@ -13,6 +13,7 @@ as pandas (`comment="#"`) and evo's TUM reader do.
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import io
 import json
 import os
@@ -94,6 +95,26 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
+#: Columns of our CSVs that hold text, not numbers: `read_csv` leaves them out.
+TEXT_COLUMNS = ("utc",)
+
+
+def utc_text(utc_ns: int) -> str:
+    """ISO 8601 in UTC to the microsecond, e.g. 2024-06-12T09:30:00.387000Z (RFC 3339)."""
+    seconds, ns = divmod(int(utc_ns), 1_000_000_000)
+    moment = dt.datetime.fromtimestamp(seconds, tz=dt.timezone.utc).replace(microsecond=ns // 1000)
+    return moment.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+
+
+def _with_utc(columns: Sequence[str], rows: Iterable[Sequence], t_s, video_start_utc_ns: int | None):
+    """The columns and rows with a trailing `utc` (each row's t after the video's UTC
+    start) when that start is known; as they are otherwise."""
+    if video_start_utc_ns is None:
+        return columns, rows
+    stamps = [video_start_utc_ns + round(float(t) * 1e9) for t in t_s]
+    return (*columns, "utc"), ((*row, utc_text(ns)) for row, ns in zip(rows, stamps))
+
+
 def write_csv(path: str | Path, columns: Sequence[str], rows: Iterable[Sequence]) -> None:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
@@ -104,6 +125,8 @@ def write_csv(path: str | Path, columns: Sequence[str], rows: Iterable[Sequence]
 
 
 def _format(value) -> str:
+    if isinstance(value, str):
+        return value
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     if value is None or (isinstance(value, float) and np.isnan(value)):
@@ -126,6 +149,8 @@ class Table:
 
 
 def read_csv(path: str | Path, required: Sequence[str]) -> Table:
+    """A CSV of numbers with a header naming at least `required`; TEXT_COLUMNS (utc) are
+    read past. InputError `FILE: what is wrong` for a missing file, column or number."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such file")
@@ -138,6 +163,7 @@ def read_csv(path: str | Path, required: Sequence[str]) -> Table:
         missing = [c for c in required if c not in header]
         if missing:
             raise InputError(path, f"missing column(s) {', '.join(missing)} (header is {','.join(header)})")
+        numeric = [i for i, name in enumerate(header) if name not in TEXT_COLUMNS]
         values: list[list[float]] = []
         for line_no, row in enumerate(reader, start=2):
             if not row:
@@ -145,11 +171,11 @@ def read_csv(path: str | Path, required: Sequence[str]) -> Table:
             if len(row) != len(header):
                 raise InputError(path, f"line {line_no}: expected {len(header)} values, got {len(row)}")
             try:
-                values.append([float(v) if v.strip() else np.nan for v in row])
+                values.append([float(row[i]) if row[i].strip() else np.nan for i in numeric])
             except ValueError:
                 raise InputError(path, f"line {line_no}: expected numbers, got {','.join(row)}") from None
-    array = np.array(values, dtype=float).reshape(-1, len(header))
-    return Table(path, {name: array[:, i] for i, name in enumerate(header)})
+    array = np.array(values, dtype=float).reshape(-1, len(numeric))
+    return Table(path, {header[i]: array[:, k] for k, i in enumerate(numeric)})
 
 
 # --- poses -----------------------------------------------------------------
@@ -164,16 +190,18 @@ def rotation_from_xyzw(q: np.ndarray) -> np.ndarray:
     return Rotation.from_quat(q).as_matrix()
 
 
-def write_camera_csv(path: str | Path, t_s: np.ndarray, frames: np.ndarray, site_T_cam: np.ndarray) -> None:
+def write_camera_csv(path: str | Path, t_s: np.ndarray, frames: np.ndarray, site_T_cam: np.ndarray,
+                     video_start_utc_ns: int | None = None) -> None:
     """camera.csv: the camera centre in the site frame and the rotation taking
-    OpenCV camera axes (x right, y down, z forward) to site axes."""
+    OpenCV camera axes (x right, y down, z forward) to site axes; a `utc` column
+    when the video's UTC start is known."""
     site_T_cam = np.asarray(site_T_cam).reshape(-1, 4, 4)
     quats = quaternion_xyzw(site_T_cam[:, :3, :3]) if len(site_T_cam) else np.zeros((0, 4))
     rows = (
         (float(t), int(f), *site_T_cam[i, :3, 3], *quats[i])
         for i, (t, f) in enumerate(zip(t_s, frames))
     )
-    write_csv(path, CAMERA_COLUMNS, rows)
+    write_csv(path, *_with_utc(CAMERA_COLUMNS, rows, t_s, video_start_utc_ns))
 
 
 def read_camera_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -187,15 +215,18 @@ def read_camera_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return table["t"], table["frame"].astype(int), site_T_cam
 
 
-def write_target_csv(path: str | Path, t_s, frames, site_t_target, std_m=None) -> None:
+def write_target_csv(path: str | Path, t_s, frames, site_t_target, std_m=None,
+                     video_start_utc_ns: int | None = None) -> None:
     """<name>.csv: the target marker centre in the site frame, with 1-sigma per axis
-    (empty when unknown). Truth files leave out the std columns."""
+    (empty when unknown), and a `utc` column when the video's UTC start is known.
+    Truth files leave out the std columns."""
     site_t_target = np.asarray(site_t_target, dtype=float).reshape(-1, 3)
     if std_m is None:
         write_csv(path, TRUTH_TARGET_COLUMNS, ((float(t), int(f), *p) for t, f, p in zip(t_s, frames, site_t_target)))
         return
     std_m = np.asarray(std_m, dtype=float).reshape(-1, 3)
-    write_csv(path, TARGET_COLUMNS, ((float(t), int(f), *p, *s) for t, f, p, s in zip(t_s, frames, site_t_target, std_m)))
+    rows = ((float(t), int(f), *p, *s) for t, f, p, s in zip(t_s, frames, site_t_target, std_m))
+    write_csv(path, *_with_utc(TARGET_COLUMNS, rows, t_s, video_start_utc_ns))
 
 
 def read_target_csv(path: str | Path) -> Table:

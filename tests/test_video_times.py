@@ -6,6 +6,7 @@ files; and `skygraph track`'s `t` on a re-timed copy of a simulated flight."""
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import subprocess
@@ -190,3 +191,27 @@ def test_a_10_bit_hevc_frame_has_the_colour_of_its_8_bit_twin(tmp_path):
                 "-c:v", "libx265", "-x265-params", "lossless=1:log-level=error", str(video))
         images.append(next(iter_frames(video)).image.astype(int))
     assert np.abs(images[0] - [204, 102, 51]).max() <= 3 and np.abs(images[1] - images[0]).max() <= 3
+
+
+@pytest.mark.slow
+def test_with_the_videos_utc_start_outputs_carry_utc_and_the_log_runs_on_utc(hover_flight, tmp_path):
+    from mcap.reader import make_reader
+
+    from skygraph.outputs import utc_text
+
+    out = tmp_path / "out"
+    assert main(["track", str(hover_flight / "video.mp4"), "--camera", str(hover_flight / "camera.yaml"), "--site",
+                 str(hover_flight / "site.yaml"), "--method", "pnp", "--no-report", "--max-frames", "10",
+                 "--video-start", "2024-06-12T09:30:00.387Z", "--out", str(out)]) == 0
+    start_ns = 1718184600_387_000_000
+    for name in ("camera.csv", "roller1.csv"):
+        with (out / name).open() as handle:
+            rows = list(csv.DictReader(handle))
+        assert rows and list(rows[0])[-1] == "utc"
+        for row in rows:
+            assert row["utc"] == utc_text(start_ns + round(float(row["t"]) * 1e9))
+    assert rows[0]["utc"].startswith("2024-06-12T09:30:00.")
+    t_s, frames, _ = read_camera_csv(out / "camera.csv")  # our own reader reads past the text column
+    with (out / "run.mcap").open("rb") as handle:
+        times = {m.log_time for _, _, m in make_reader(handle).iter_messages()}
+    assert min(times) >= start_ns and {start_ns + round(t * 1e9) for t in t_s} <= times

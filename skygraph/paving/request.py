@@ -125,13 +125,14 @@ class TrackRequest:
             raise InputError("--log-start-time", f"expected a time after 1970, got {self.log_start_time_ns} ns")
         self.log_settings()  # the --log-* values' own ranges
 
-    def log_settings(self):
-        """skygraph.logs.base.LogSettings of the --log-* fields."""
+    def log_settings(self, video_start_utc_ns: int | None = None):
+        """skygraph.logs.base.LogSettings of the --log-* fields; the log's first frame at
+        --log-start-time, else at the video's UTC start when known, else at 0."""
         # Imported here: the log writer pulls in MCAP and OpenCV, which making a request does not need.
         from skygraph.logs.base import log_settings_from_options
 
-        return log_settings_from_options(self.log_image_rate_hz, self.log_image_width_px,
-                                         self.log_start_time_ns or 0)
+        start = self.log_start_time_ns if self.log_start_time_ns is not None else video_start_utc_ns
+        return log_settings_from_options(self.log_image_rate_hz, self.log_image_width_px, start or 0)
 
     def command_line(self) -> list[str]:
         """The `skygraph track` arguments of this request: the files, the method, and the

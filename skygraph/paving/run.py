@@ -112,7 +112,6 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
             f"image size {camera.width_px}x{camera.height_px} does not match the video's "
             f"{video.width_px}x{video.height_px} ({request.video}); calibrate at the video's resolution",
         )
-    log_settings = request.log_settings()
     detector = _detector(request, site, camera)
     smoother = SmootherOptions(refine_intrinsics=request.refine_intrinsics)
     options = track.TrackOptions(method=request.method, plane_z0=request.plane_z0,
@@ -123,6 +122,9 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
     if request.online and (request.gps or request.telemetry):
         warn("--online: GPS and telemetry are not used by the incremental smoother yet; ignored")
         gps_logs, drone = [], None
+    # Outputs carry UTC (a `utc` column, run.mcap's log times) when the video's start is known.
+    video_start_utc_ns = _video_start_ns(request, drone)
+    log_settings = request.log_settings(video_start_utc_ns)
     if not site.feature_markers and not gps_logs and drone is None:
         raise ConfigError(request.site, "no feature_markers, and no GPS log (--gps) or drone telemetry "
                                         "(--telemetry) for the smoother: nothing can place the camera or a target; "
@@ -149,7 +151,7 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
         partial = run.partial or solution.interrupted
         note = _partial_note(run, solution) if partial else ""
         with held_interrupts():  # the CSVs of one solution, never some of them
-            track.write_outputs(request.out, solution, site)
+            track.write_outputs(request.out, solution, site, video_start_utc_ns)
             folder.wrote_present(_solution_files(site), partial, note)
         log_clock = Stopwatch()
         if solution.fallback_reason:

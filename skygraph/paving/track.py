@@ -310,11 +310,13 @@ def summary(run: TrackRun, solution: TrackSolution, site: Site, options: TrackOp
     }
 
 
-def write_outputs(out_dir: str | Path, solution: TrackSolution, site: Site) -> None:
+def write_outputs(out_dir: str | Path, solution: TrackSolution, site: Site,
+                  video_start_utc_ns: int | None = None) -> None:
     """DIR/<target>.csv and .tum for every target (header only when never estimated),
     DIR/camera.csv, and DIR/features.csv when the method estimated the feature markers
     (the smoother), from the solution. Frames without an estimate are left out; a std
-    cell is empty where the method states no 1-sigma."""
+    cell is empty where the method states no 1-sigma. With the video's UTC start
+    (nanoseconds since the Unix epoch), the CSVs end with a `utc` column."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cameras = [f for f in solution.frames if f.camera is not None]
@@ -323,6 +325,7 @@ def write_outputs(out_dir: str | Path, solution: TrackSolution, site: Site) -> N
         np.array([f.stamp_ns * 1e-9 for f in cameras]),
         np.array([f.frame for f in cameras], dtype=int),
         np.array([f.camera.site_T_cam for f in cameras]).reshape(-1, 4, 4),
+        video_start_utc_ns,
     )
     no_std = np.full(3, np.nan)
     for index, target in enumerate(site.targets):
@@ -330,7 +333,8 @@ def write_outputs(out_dir: str | Path, solution: TrackSolution, site: Site) -> N
         t_s = np.array([f.stamp_ns * 1e-9 for f in found])
         position = np.array([f.targets[index].site_t_target for f in found]).reshape(-1, 3)
         std = np.array([no_std if f.targets[index].std_m is None else f.targets[index].std_m for f in found])
-        write_target_csv(out / f"{target.name}.csv", t_s, [f.frame for f in found], position, std.reshape(-1, 3))
+        write_target_csv(out / f"{target.name}.csv", t_s, [f.frame for f in found], position, std.reshape(-1, 3),
+                         video_start_utc_ns)
         write_tum(out / f"{target.name}.tum", t_s, position)
     if solution.features:
         write_features_csv(out / "features.csv", solution.features)
