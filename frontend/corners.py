@@ -56,9 +56,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-import cv2
 import numpy as np
 
+from skygraph.frontend import lens as lens_model
 from skygraph.frontend.types import CameraModel
 
 #: Fraction of a side next to each corner left out.
@@ -88,7 +88,6 @@ MIN_CONTRAST = 8.0
 #: means the input was not this marker's corner or the lines are not its sides.
 MAX_SHIFT_CELLS = 1.5
 _SQRT_2_OVER_PI = float(np.sqrt(2.0 / np.pi))
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-9)
 
 
 @dataclass(frozen=True)
@@ -138,7 +137,7 @@ def refine_markers_on_edges(gray: np.ndarray, corners_px: Sequence[np.ndarray] |
         raise ValueError(f"cells_across: expected an integer of at least 3 (bits plus two border cells), got {cells_across}")
     cells_across = int(cells_across)
     count = len(start)
-    distorted = camera is not None and bool(np.any(camera.dist_coeffs))
+    distorted = camera is not None and lens_model.has_distortion(camera)
     lens = _Lenses(camera, start) if distorted else None
     # Centre the bands on rough lines first: a band off-centre by the start's
     # error (OpenCV's unrefined corners lie 0.5-1 px inside) sees too little of
@@ -170,8 +169,8 @@ class _Lenses:
     per marker would cost more in overhead than in work."""
 
     def __init__(self, camera: CameraModel, corners: np.ndarray):
+        self.camera = camera
         self.K = np.asarray(camera.camera_matrix, dtype=np.float64)
-        self.dist = np.asarray(camera.dist_coeffs, dtype=np.float64)
         m = len(corners)
         lo, hi = corners.min(axis=1) - 8.0, corners.max(axis=1) + 8.0
         self.centre, self.half_size = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
@@ -179,8 +178,7 @@ class _Lenses:
         gx = lo[:, None, 0] + (hi - lo)[:, None, 0] * np.tile(steps, 5)[None]
         gy = lo[:, None, 1] + (hi - lo)[:, None, 1] * np.repeat(steps, 5)[None]
         grid = np.stack([gx, gy], axis=-1)  # m x 25 x 2
-        ideal = cv2.undistortPoints(grid.reshape(-1, 1, 2), self.K, self.dist, P=self.K,
-                                    criteria=_UNDISTORT_CRITERIA).reshape(m, 25, 2)
+        ideal = lens_model.undistort_points(camera, grid.reshape(-1, 2), P=self.K).reshape(m, 25, 2)
         owner = np.repeat(np.arange(m), 25)
         basis = self._basis(grid.reshape(-1, 2), owner).reshape(m, 25, 10)
         self.coefficients = np.stack([np.linalg.lstsq(basis[k], ideal[k] - grid[k], rcond=None)[0] for k in range(m)])
@@ -209,9 +207,7 @@ class _Lenses:
         return points_px + moved
 
     def distort(self, ideal_px: np.ndarray) -> np.ndarray:
-        rays = np.linalg.solve(self.K, np.column_stack([ideal_px, np.ones(len(ideal_px))]).T).T
-        uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.K, self.dist)
-        return uv.reshape(-1, 2)
+        return lens_model.distort_ideal_px(self.camera, ideal_px)
 
 
 @dataclass

@@ -8,8 +8,10 @@ Steps, in the thesis's order:
 1. Undistortion (`WorkingView`): the frame downscaled to a working width by
    area averaging (a 4K frame holds 2 cm lines as 20 px stripes; half of that is
    plenty, at a quarter of the cost), then remapped through the lens model to
-   an ideal pinhole image (cv2.initUndistortRectifyMap + cv2.remap). The ideal
-   camera is OpenCV's getOptimalNewCameraMatrix with alpha = 1: every input
+   an ideal pinhole image (cv2.initUndistortRectifyMap + cv2.remap, or their
+   cv2.fisheye counterparts for a fisheye: skygraph.frontend.lens). The ideal
+   camera is OpenCV's getOptimalNewCameraMatrix with alpha = 1 (a fisheye's:
+   estimateNewCameraMatrixForUndistortRectify, balance 1): every input
    pixel is kept (barrel distortion would otherwise push the image's corners
    out of view), at the cost of a thin invalid border, which `valid` masks.
    Painted lines are straight only in this image.
@@ -38,12 +40,10 @@ import cv2
 import numpy as np
 
 from skygraph.common import gray_image
+from skygraph.frontend import lens
 from skygraph.frontend.types import CameraModel
 
 THRESHOLDS = ("adaptive", "otsu")
-
-# undistortPoints' default of 5 iterations leaves visible errors at the image corners.
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-9)
 
 
 @dataclass(frozen=True)
@@ -114,18 +114,13 @@ class WorkingView:
         small = camera.scaled(self.scale) if self.scale < 1.0 else camera
         self._small = small
         size = (small.width_px, small.height_px)
-        K, dist = np.asarray(small.camera_matrix), np.asarray(small.dist_coeffs)
-        if np.any(dist):
-            K_ideal, _ = cv2.getOptimalNewCameraMatrix(K, dist, size, 1.0, size)
-            K_ideal[0, 1] = K_ideal[1, 0] = K_ideal[2, 0] = K_ideal[2, 1] = 0.0
-            K_ideal[2, 2] = 1.0
-        else:
-            K_ideal = K.copy()
+        distorted = lens.has_distortion(small)
+        K_ideal = lens.ideal_camera_matrix(small, 1.0) if distorted else np.array(small.camera_matrix)
         self.camera = CameraModel(small.width_px, small.height_px, K_ideal, np.zeros(5))
         """The ideal (distortion-free) pinhole camera of the working image."""
         self._maps = None
-        if np.any(dist):
-            self._maps = cv2.initUndistortRectifyMap(K, dist, None, K_ideal, size, cv2.CV_16SC2)
+        if distorted:
+            self._maps = lens.undistort_rectify_map(small, K_ideal, cv2.CV_16SC2)
         ones = np.full((small.height_px, small.width_px), 255, np.uint8)
         valid = self._remap(ones, cv2.INTER_NEAREST)
         # A pixel of the border blends in the black outside the image.
@@ -161,20 +156,15 @@ class WorkingView:
         if not len(points):
             return points
         small = (points + 0.5) * self.scale - 0.5
-        out = cv2.undistortPoints(small.reshape(-1, 1, 2), np.asarray(self._small.camera_matrix),
-                                  np.asarray(self._small.dist_coeffs), P=np.asarray(self.camera.camera_matrix),
-                                  criteria=_CRITERIA)
-        return out.reshape(-1, 2)
+        return lens.undistort_points(self._small, small, P=self.camera.camera_matrix)
 
     def to_input(self, points_px) -> np.ndarray:
         """Nx2 working pixels -> Nx2 pixels of the image as given (distorted, full resolution)."""
         points = _points(points_px)
         if not len(points):
             return points
-        rays = np.column_stack([points, np.ones(len(points))]) @ np.linalg.inv(self.camera.camera_matrix).T
-        projected, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                                         np.asarray(self._small.camera_matrix), np.asarray(self._small.dist_coeffs))
-        return (projected.reshape(-1, 2) + 0.5) / self.scale - 0.5
+        projected = lens.distort_ideal_px(self._small, points, P=self.camera.camera_matrix)
+        return (projected + 0.5) / self.scale - 0.5
 
     def working_per_input_px(self) -> float:
         """Working pixels per (undistorted) pixel of the image as given, at the centre."""

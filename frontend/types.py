@@ -27,9 +27,17 @@ def _frozen_array(value, shape: tuple[int | None, ...], name: str) -> np.ndarray
     return array
 
 
+#: Lens models, by the names ROS's camera_info and Kalibr give them: plumb_bob is
+#: OpenCV's radial-tangential model (cv2.projectPoints: k1 k2 p1 p2 [k3 ...]);
+#: equidistant is OpenCV's fisheye model (cv2.fisheye: theta_d = theta (1 + k1
+#: theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8), r = theta_d on the plane z = 1).
+DISTORTION_MODELS = ("plumb_bob", "equidistant")
+
+
 @dataclass(frozen=True)
 class CameraModel:
-    """A calibrated pinhole camera with OpenCV's distortion model."""
+    """A calibrated camera: K and OpenCV's radial-tangential distortion (plumb_bob)
+    or OpenCV's fisheye model (equidistant)."""
 
     width_px: int
     """Image width in pixels."""
@@ -38,19 +46,32 @@ class CameraModel:
     camera_matrix: np.ndarray
     """3x3 intrinsics K, pixels: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
     dist_coeffs: np.ndarray = field(default_factory=lambda: np.zeros(5))
-    """Distortion in OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...], at least 5."""
+    """Distortion in OpenCV order: plumb_bob k1 k2 p1 p2 k3 [k4 k5 k6 ...], at least 5;
+    equidistant k1 k2 k3 k4, exactly 4 (cv2.fisheye's D)."""
     rms_px: float | None = None
     """Calibration RMS reprojection error in pixels, when known."""
     readout_time_s: float = 0.0
     """Rolling-shutter readout, seconds: row r (0 at the top) is exposed
     r / height_px x readout_time_s after row 0, whose exposure is the frame's
     time. 0 for a global shutter. (Kalibr's line delay is readout / height.)"""
+    distortion_model: str = "plumb_bob"
+    """The lens model, one of DISTORTION_MODELS: plumb_bob (OpenCV's default) or
+    equidistant (OpenCV's fisheye)."""
 
     def __post_init__(self):
         object.__setattr__(self, "camera_matrix", _frozen_array(self.camera_matrix, (3, 3), "camera_matrix"))
+        if self.distortion_model not in DISTORTION_MODELS:
+            raise ValueError(f"distortion_model: expected one of {', '.join(DISTORTION_MODELS)}, "
+                             f"got {self.distortion_model!r}")
         dist = np.array(self.dist_coeffs, dtype=np.float64).ravel()
-        if dist.size < 5:
-            dist = np.concatenate([dist, np.zeros(5 - dist.size)])
+        size = 4 if self.is_fisheye else 5
+        if self.is_fisheye and dist.size > 4:
+            if np.any(dist[4:]):  # trailing zeros (the default's fifth) say nothing
+                raise ValueError(f"distortion_coefficients: expected 4 numbers (k1 k2 k3 k4) for the equidistant "
+                                 f"model, got {dist.size}")
+            dist = dist[:4]
+        if dist.size < size:
+            dist = np.concatenate([dist, np.zeros(size - dist.size)])
         object.__setattr__(self, "dist_coeffs", _frozen_array(dist, (None,), "distortion_coefficients"))
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"image size: expected positive, got {self.width_px}x{self.height_px}")
@@ -64,6 +85,11 @@ class CameraModel:
         """Seconds after the frame's time at which image row v_px (pixel centres at
         whole numbers, 0 the top row) was exposed: v / height x readout."""
         return np.asarray(v_px, dtype=np.float64) * (self.readout_time_s / self.height_px)
+
+    @property
+    def is_fisheye(self) -> bool:
+        """True for the equidistant (OpenCV fisheye) model."""
+        return self.distortion_model == "equidistant"
 
     @property
     def fx(self) -> float:
@@ -90,7 +116,8 @@ class CameraModel:
         # Pixel centres: u' + 0.5 = factor * (u + 0.5).
         K[0, 2] = factor * (K[0, 2] + 0.5) - 0.5
         K[1, 2] = factor * (K[1, 2] + 0.5) - 0.5
-        return CameraModel(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs, self.rms_px)
+        return CameraModel(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs, self.rms_px,
+                           distortion_model=self.distortion_model)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Removing lens distortion from pixel points.
+"""Removing lens distortion from pixel points (either lens model: skygraph.frontend.lens).
 
 Two outputs: pixels of the ideal pinhole camera with the same K (so pixel
 errors keep their meaning, and solvePnP can be given zero distortion), and
@@ -8,14 +8,10 @@ rays on the normalised image plane z = 1 of the OpenCV camera frame
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
+from skygraph.frontend import lens
 from skygraph.frontend.types import CameraModel
-
-# OpenCV's default runs a fixed 5 iterations without checking convergence,
-# which leaves a visible error towards the image corners with strong distortion.
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-9)
 
 
 def _as_points(points_px) -> np.ndarray:
@@ -35,11 +31,9 @@ def undistort_px(camera: CameraModel, points_px) -> np.ndarray:
     points = _as_points(points_px)
     if len(points) == 0:
         return np.zeros((0, 2))
-    if not np.any(camera.dist_coeffs):
+    if not lens.has_distortion(camera):
         return points.copy()
-    K = np.asarray(camera.camera_matrix)
-    out = cv2.undistortPoints(points.reshape(-1, 1, 2), K, np.asarray(camera.dist_coeffs), P=K, criteria=_CRITERIA)
-    return out.reshape(-1, 2)
+    return lens.undistort_points(camera, points, P=camera.camera_matrix)
 
 
 def normalised_rays(camera: CameraModel, points_px) -> np.ndarray:

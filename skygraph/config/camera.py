@@ -44,6 +44,23 @@ def _positive_integer(value: Any) -> int:
 #: A whole number of pixels > 0.
 PixelCount = Annotated[int, Field(gt=0), BeforeValidator(_positive_integer)]
 
+#: camera.yaml's names of the lens models (as ROS's camera_info, Kalibr and OpenCV
+#: call them) -> CameraModel.distortion_model.
+DISTORTION_MODEL_NAMES = {"plumb_bob": "plumb_bob", "radtan": "plumb_bob",
+                          "equidistant": "equidistant", "fisheye": "equidistant"}
+
+
+def _distortion_model(value: Any) -> str:
+    name = value.strip().lower() if isinstance(value, str) else value
+    if name not in DISTORTION_MODEL_NAMES:
+        raise rule_error(f"expected one of {', '.join(DISTORTION_MODEL_NAMES)}, got {value!r}")
+    return DISTORTION_MODEL_NAMES[name]
+
+
+#: A lens model's name, as CameraModel.distortion_model (plumb_bob or equidistant).
+DistortionModel = Annotated[str, BeforeValidator(_distortion_model),
+                            Field(json_schema_extra={"enum": list(DISTORTION_MODEL_NAMES)})]
+
 
 class OpenCvMatrix(FileModel):
     """An `!!opencv-matrix`: rows x cols numbers, row by row."""
@@ -83,7 +100,12 @@ class CameraFile(FileModel):
     camera_matrix: OpenCvMatrix
     """3x3 intrinsics K, pixels: [fx, s, cx, 0, fy, cy, 0, 0, 1] (fx, fy > 0)."""
     distortion_coefficients: OpenCvMatrix
-    """OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6 ...]], at least 4 (1xN or Nx1)."""
+    """OpenCV order k1 k2 p1 p2 [k3 [k4 k5 k6 ...]], at least 4 (1xN or Nx1); for
+    distortion_model equidistant, cv2.fisheye's k1 k2 k3 k4, exactly 4."""
+    distortion_model: DistortionModel = "plumb_bob"
+    """The lens model: plumb_bob (the default; also radtan), OpenCV's radial-tangential
+    model of cv2.calibrateCamera; equidistant (also fisheye), OpenCV's fisheye model of
+    cv2.fisheye.calibrate (Kalibr's pinhole-equi, ROS's equidistant)."""
     rms: Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)] | None = None
     """Calibration RMS reprojection error, pixels (>= 0)."""
     readout_time_s: Annotated[float, Field(strict=True, ge=0, lt=1, allow_inf_nan=False)] = 0.0
@@ -97,6 +119,9 @@ class CameraFile(FileModel):
         shape = (self.camera_matrix.rows, self.camera_matrix.cols)
         if shape != (3, 3):
             raise rule_error(f"expected a 3x3 matrix, got {shape}", "camera_matrix")
+        if self.distortion_model == "equidistant" and len(self.distortion_coefficients.data) != 4:
+            raise rule_error(f"expected 4 numbers (k1 k2 k3 k4) for distortion_model equidistant, got "
+                             f"{len(self.distortion_coefficients.data)}", "distortion_coefficients")
         if len(self.distortion_coefficients.data) < 4:
             raise rule_error("expected at least 4 numbers (k1 k2 p1 p2 [k3 ...])", "distortion_coefficients")
         for name in ("camera_matrix", "distortion_coefficients"):
@@ -117,7 +142,8 @@ class CameraFile(FileModel):
     def to_camera(self) -> CameraModel:
         """The estimation's CameraModel (ValueError if K is not a camera matrix or not finite)."""
         return CameraModel(self.image_width, self.image_height, self.camera_matrix.array(),
-                           self.distortion_coefficients.array().ravel(), self.rms, self.readout_time_s)
+                           self.distortion_coefficients.array().ravel(), self.rms, self.readout_time_s,
+                           distortion_model=self.distortion_model)
 
 
 def load_camera(path: str | Path) -> CameraModel:
@@ -206,5 +232,7 @@ def save_camera(path: str | Path, camera: CameraModel, comment: str | None = Non
         storage.write("rms", float(camera.rms_px))
     if camera.readout_time_s:
         storage.write("readout_time_s", float(camera.readout_time_s))
+    if camera.is_fisheye:  # plumb_bob, the default, is left unsaid (files as OpenCV's samples write them)
+        storage.write("distortion_model", "equidistant")
     storage.release()
     tmp.replace(path)

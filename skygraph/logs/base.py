@@ -409,7 +409,9 @@ def calibration_template(camera: CameraModel, width: int, height: int) -> Camera
     K[1, 1] *= sy
     K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
     K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
-    model, D = distortion_model(camera.dist_coeffs)
+    # Foxglove's name for OpenCV's fisheye (equidistant) model, D = k1 k2 k3 k4.
+    model, D = (("kannala_brandt", np.asarray(camera.dist_coeffs, dtype=float)) if camera.is_fisheye
+                else distortion_model(camera.dist_coeffs))
     P = np.hstack([K, np.zeros((3, 1))])
     return CameraCalibration(frame_id=CAMERA_FRAME, width=width, height=height, distortion_model=model,
                              D=D.tolist(), K=K.ravel().tolist(), R=np.eye(3).ravel().tolist(), P=P.ravel().tolist())
