@@ -325,7 +325,7 @@ def _solve_chunk(part, site, camera, options: SmootherOptions, given, carry: Car
             return None
         return Built(problem, initial, graph, projections, ordering.flight_ordering(problem, initial))
 
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    calibration = None if options.refine_intrinsics else factors.calibration(camera)
     gated = gated_optimise(part, given, build, options, calibration)
     span = f"frames {part[0].frame}-{part[-1].frame}"
     if gated.built is None:
@@ -372,7 +372,7 @@ def _report_chunk(solved: SolvedChunk, options: SmootherOptions, handover: int |
                                              f"after {solved.iterations} iterations")
     if failure is not None:
         status, reason = FAILED, failure
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(problem.camera)
+    calibration = None if options.refine_intrinsics else factors.calibration(problem.camera)
     pairs = [p for p in problem.ground if p.frame_a < report_end]
     ground_outliers = sum(
         int(np.sum(np.any(ground.pair_residuals_px(p, values, options, calibration)

@@ -25,6 +25,13 @@ OpenCV's rational / thin-prism terms), each measured pixel is remapped, once,
 to the pixel Cal3DS2 predicts for the same ray (`cal3ds2_pixels`): exact
 geometry; the pixel noise is stretched by the local Jacobian of the remap,
 which is 1 + O(k3 r^6), well below a percent in the image.
+
+A fisheye (CameraModel.distortion_model equidistant, OpenCV's cv2.fisheye) is
+gtsam.Cal3Fisheye (fx fy s u0 v0 k1 k2 k3 k4: the same model, theta_d =
+theta (1 + k1 theta^2 + ... + k4 theta^8)) with GenericProjectionFactorCal3Fisheye;
+its pixels are used as measured. `calibration(camera)` picks the one the camera
+needs; refining a fisheye's intrinsics is not supported (GTSAM has the factor,
+the noise and bookkeeping of K(0) are Cal3DS2's).
 """
 
 from __future__ import annotations
@@ -87,23 +94,53 @@ def _check_distortion(camera: CameraModel) -> np.ndarray:
     return np.concatenate([dist, np.zeros(max(0, _MAX_COEFFS - dist.size))])[:_MAX_COEFFS]
 
 
+#: Either GTSAM calibration the graph uses.
+Calibration = gtsam.Cal3DS2 | gtsam.Cal3Fisheye
+
+FISHEYE_REFINE_INTRINSICS = "refining intrinsics is not supported for a fisheye (equidistant) camera"
+
+
+def calibration(camera: CameraModel) -> Calibration:
+    """The camera's fixed calibration in the graph: gtsam.Cal3Fisheye for an
+    equidistant lens, else `cal3ds2` (measured pixels through `cal3ds2_pixels`)."""
+    if camera.is_fisheye:
+        return cal3fisheye(camera)
+    return cal3ds2(camera)
+
+
+def cal3fisheye(camera: CameraModel) -> gtsam.Cal3Fisheye:
+    """An equidistant camera's K and k1..k4 as gtsam.Cal3Fisheye (the model of cv2.fisheye)."""
+    if not camera.is_fisheye:
+        raise ValueError(f"distortion_model: expected equidistant for Cal3Fisheye, got {camera.distortion_model}")
+    k1, k2, k3, k4 = np.asarray(camera.dist_coeffs, dtype=np.float64)
+    K = camera.camera_matrix
+    return gtsam.Cal3Fisheye(camera.fx, camera.fy, float(K[0, 1]), camera.cx, camera.cy, k1, k2, k3, k4)
+
+
 def cal3ds2(camera: CameraModel) -> gtsam.Cal3DS2:
     """The camera's K and k1 k2 p1 p2 as a gtsam.Cal3DS2 (the rest: `cal3ds2_pixels`)."""
+    if camera.is_fisheye:
+        raise ValueError("distortion_model: a fisheye (equidistant) camera has no Cal3DS2; use calibration()")
     k1, k2, p1, p2 = _check_distortion(camera)[:_CAL3DS2_COEFFS]
     K = camera.camera_matrix
     return gtsam.Cal3DS2(camera.fx, camera.fy, float(K[0, 1]), camera.cx, camera.cy, k1, k2, p1, p2)
 
 
-def project_cal3ds2(calibration: gtsam.Cal3DS2, cam_t_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_cal3ds2(calibration: Calibration, cam_t_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nx2 pixels of Nx3 points in the OpenCV camera frame through gtsam.Cal3DS2's
-    model (Cal3DS2_Base::uncalibrate: k1 k2 radial, p1 p2 tangential, skew), and
-    which points lie in front of the camera (z > 0, where PinholeCamera projects;
-    the pixels of the others are not meaningful)."""
-    fx, fy, skew, u0, v0, k1, k2, p1, p2 = calibration.vector()
+    model (Cal3DS2_Base::uncalibrate: k1 k2 radial, p1 p2 tangential, skew), or
+    gtsam.Cal3Fisheye's, and which points lie in front of the camera (z > 0, where
+    PinholeCamera projects; the pixels of the others are not meaningful)."""
     z = cam_t_points[:, 2]
     ahead = z > 0
     safe_z = np.where(ahead, z, 1.0)
     x, y = cam_t_points[:, 0] / safe_z, cam_t_points[:, 1] / safe_z
+    if isinstance(calibration, gtsam.Cal3Fisheye):
+        xd, yd = distort_equidistant(np.stack([x, y], axis=1), [calibration.k1(), calibration.k2(),
+                                                                  calibration.k3(), calibration.k4()]).T
+        return np.stack([calibration.fx() * xd + calibration.skew() * yd + calibration.px(),
+                         calibration.fy() * yd + calibration.py()], axis=1), ahead
+    fx, fy, skew, u0, v0, k1, k2, p1, p2 = calibration.vector()
     rr = x * x + y * y
     g = 1.0 + k1 * rr + k2 * rr * rr
     xd = g * x + 2.0 * p1 * x * y + p2 * (rr + 2.0 * x * x)
@@ -123,6 +160,45 @@ def distort_normalised(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return np.stack([xd, yd], axis=1)
 
 
+def distort_equidistant(xy: np.ndarray, dist) -> np.ndarray:
+    """OpenCV's fisheye distortion (k1 k2 k3 k4) of Nx2 points on the normalised
+    image plane z = 1: at angle theta = atan(r) from the axis, the distorted point
+    lies at radius theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)."""
+    k1, k2, k3, k4 = np.asarray(dist, dtype=np.float64).ravel()[:4]
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    theta = np.arctan(r)
+    t2 = theta * theta
+    theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    # theta_d / r -> 1 at the centre (theta / r = 1 + O(r^2)).
+    scale = np.where(r > 1e-12, theta_d / np.where(r > 1e-12, r, 1.0), 1.0)
+    return xy * scale[:, None]
+
+
+def undistort_equidistant(xy_distorted: np.ndarray, dist) -> np.ndarray:
+    """The inverse of `distort_equidistant`: theta from theta_d by Newton's method
+    (to 1e-15 rad), then the point at tan(theta) along the same direction."""
+    k1, k2, k3, k4 = np.asarray(dist, dtype=np.float64).ravel()[:4]
+    theta_d = np.hypot(xy_distorted[:, 0], xy_distorted[:, 1])
+    theta = theta_d.copy()
+    for _ in range(30):
+        t2 = theta * theta
+        f = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - theta_d
+        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        step = f / df
+        theta -= step
+        if np.max(np.abs(step), initial=0.0) < 1e-15:
+            break
+    scale = np.where(theta_d > 1e-12, np.tan(theta) / np.where(theta_d > 1e-12, theta_d, 1.0), 1.0)
+    return xy_distorted * scale[:, None]
+
+
+def distort(camera: CameraModel, xy: np.ndarray) -> np.ndarray:
+    """The camera's own distortion (either model) of Nx2 points on the plane z = 1."""
+    if camera.is_fisheye:
+        return distort_equidistant(xy, camera.dist_coeffs)
+    return distort_normalised(xy, _check_distortion(camera))
+
+
 def _pixels_to_distorted_normalised(camera: CameraModel, points_px: np.ndarray) -> np.ndarray:
     K = camera.camera_matrix
     y = (points_px[:, 1] - K[1, 2]) / K[1, 1]
@@ -140,6 +216,8 @@ def undistort_normalised(camera: CameraModel, points_px) -> np.ndarray:
     the OpenCV camera frame (the inverse of `distort_normalised`, by Newton's
     method with a numerical Jacobian, to 1e-12)."""
     points = np.atleast_2d(np.asarray(points_px, dtype=np.float64))
+    if camera.is_fisheye:
+        return undistort_equidistant(_pixels_to_distorted_normalised(camera, points), camera.dist_coeffs)
     dist = _check_distortion(camera)
     target = _pixels_to_distorted_normalised(camera, points)
     if not np.any(dist):
@@ -161,8 +239,11 @@ def undistort_normalised(camera: CameraModel, points_px) -> np.ndarray:
 
 def cal3ds2_pixels(camera: CameraModel, points_px) -> np.ndarray:
     """Measured pixels as gtsam.Cal3DS2 of `cal3ds2(camera)` would see the same rays:
-    unchanged unless the camera has coefficients beyond k1 k2 p1 p2."""
+    unchanged unless the camera has coefficients beyond k1 k2 p1 p2 (a fisheye's,
+    which gtsam.Cal3Fisheye models whole, are unchanged)."""
     points = np.atleast_2d(np.asarray(points_px, dtype=np.float64))
+    if camera.is_fisheye:
+        return points.copy()
     dist = _check_distortion(camera)
     if not np.any(dist[_CAL3DS2_COEFFS:]):
         return points.copy()
@@ -200,18 +281,25 @@ def corner_projections(
     site_corner_keys: Sequence[int],
     corners_px: np.ndarray,
     model: gtsam.noiseModel.Base,
-    calibration: gtsam.Cal3DS2 | None,
+    calibration: Calibration | None,
 ) -> gtsam.NonlinearFactorGraph:
     """Four corner pixels (already `cal3ds2_pixels`) of one detection. With a
     calibration the intrinsics are fixed; with None they are the variable K(0)."""
     graph = gtsam.NonlinearFactorGraph()
     for site_key, uv in zip(site_corner_keys, np.asarray(corners_px, dtype=np.float64)):
-        if calibration is None:
-            factor = gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, site_key, keys.calibration_key())
-        else:
-            factor = gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, site_key, calibration)
-        graph.add(factor)
+        graph.add(projection_factor(uv, model, camera_key, site_key, calibration))
     return graph
+
+
+def projection_factor(uv: np.ndarray, model: gtsam.noiseModel.Base, camera_key: int, site_key: int,
+                      calibration: Calibration | None) -> gtsam.NonlinearFactor:
+    """A pixel of site point `site_key` seen from camera pose `camera_key`: through a
+    fixed Cal3DS2 or Cal3Fisheye, or (calibration None) the Cal3DS2 variable K(0)."""
+    if calibration is None:
+        return gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, site_key, keys.calibration_key())
+    if isinstance(calibration, gtsam.Cal3Fisheye):
+        return gtsam.GenericProjectionFactorCal3Fisheye(uv, model, camera_key, site_key, calibration)
+    return gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, site_key, calibration)
 
 
 def observation_projections(
@@ -220,7 +308,7 @@ def observation_projections(
     corners_px: Sequence[np.ndarray],
     sigmas_px: Sequence[float],
     options: SmootherOptions,
-    calibration: gtsam.Cal3DS2 | None,
+    calibration: Calibration | None,
 ) -> gtsam.NonlinearFactorGraph:
     """`corner_projections` of many detections, in order (4 factors each): one
     noise model per distinct sigma shared by its detections (models are
@@ -228,6 +316,7 @@ def observation_projections(
     graph = gtsam.NonlinearFactorGraph()
     models: dict[float, gtsam.noiseModel.Base] = {}
     calibration_key = keys.calibration_key()
+    fisheye = isinstance(calibration, gtsam.Cal3Fisheye)
     for camera_key, site_keys, uvs, sigma in zip(camera_keys, site_corner_keys, corners_px, sigmas_px):
         model = models.get(sigma)
         if model is None:
@@ -235,6 +324,8 @@ def observation_projections(
         for site_key, uv in zip(site_keys, uvs):
             if calibration is None:
                 graph.add(gtsam.GeneralSFMFactor2Cal3DS2(uv, model, camera_key, site_key, calibration_key))
+            elif fisheye:
+                graph.add(gtsam.GenericProjectionFactorCal3Fisheye(uv, model, camera_key, site_key, calibration))
             else:
                 graph.add(gtsam.GenericProjectionFactorCal3DS2(uv, model, camera_key, site_key, calibration))
     return graph
@@ -294,6 +385,8 @@ def camera_walk(frames: Sequence[int], stamps_ns: Sequence[int], options: Smooth
 
 
 def intrinsics_prior(camera: CameraModel, options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
+    if camera.is_fisheye:
+        raise ValueError(FISHEYE_REFINE_INTRINSICS)
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorCal3DS2(keys.calibration_key(), cal3ds2(camera), noise.intrinsics_noise(camera, options)))
     return graph

@@ -82,7 +82,7 @@ class GateOutcome:
 
 
 def gated_optimise(frames: Sequence[FrameDetections], given: Mapping[int, np.ndarray] | None, build: Build,
-                   options: SmootherOptions, calibration: gtsam.Cal3DS2 | None) -> GateOutcome:
+                   options: SmootherOptions, calibration: factors.Calibration | None) -> GateOutcome:
     """LM on `build(frames, given)`, then the gate (none when options.gate_sigma
     is None): while a round finds detections beyond it, leave them out of
     `frames`, build again from the cameras solved and solve again, at most
@@ -126,7 +126,7 @@ def gated_optimise(frames: Sequence[FrameDetections], given: Mapping[int, np.nda
 
 
 def corner_residuals_px(values: gtsam.Values, projections: Sequence[tuple[Observation, int]],
-                        calibration: gtsam.Cal3DS2 | None) -> np.ndarray:
+                        calibration: factors.Calibration | None) -> np.ndarray:
     """Per projected observation (rows, in `projections`' order), its four corners'
     reprojection errors in pixels: what each projection factor's unwhitenedError
     gives, computed for all corners at once. Infinite where the corner falls

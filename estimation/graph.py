@@ -211,7 +211,7 @@ def build_graph(problem: Problem, initial: gtsam.Values, options: SmootherOption
     the planar priors are centred. A target whose first twist key is in
     `known_twists` gets no first-twist prior (a chunk carries it in)."""
     site, camera = problem.site, problem.camera
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    calibration = None if options.refine_intrinsics else factors.calibration(camera)
     graph = gtsam.NonlinearFactorGraph()
 
     # Feature markers: survey prior, rigid corners.

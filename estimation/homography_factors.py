@@ -83,7 +83,7 @@ def plane_noise(options: SmootherOptions) -> gtsam.noiseModel.Base:
 
 
 def homography_factors(
-    pairs: GroundPairs, options: SmootherOptions, calibration: gtsam.Cal3DS2 | None
+    pairs: GroundPairs, options: SmootherOptions, calibration: factors.Calibration | None
 ) -> gtsam.NonlinearFactorGraph:
     """The landmarks' plane priors, then each pair's two projections (a, b)
     consecutively. With calibration None the intrinsics are the variable K(0)."""
@@ -101,7 +101,7 @@ def homography_factors(
 
 
 def pair_residuals_px(pairs: GroundPairs, values: gtsam.Values, options: SmootherOptions,
-                      calibration: gtsam.Cal3DS2 | None) -> np.ndarray:
+                      calibration: factors.Calibration | None) -> np.ndarray:
     """(N, 2) reprojection errors (pixels) in frames a and b of each pair; inf for
     a point behind its camera."""
     graph = homography_factors(pairs, options, calibration)

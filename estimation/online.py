@@ -159,7 +159,7 @@ class OnlineSmoother:
             raise ValueError(f"lag_s: expected a finite number of seconds > 0 (or None), got {lag_s}")
         self.site, self.camera, self.options = site, camera, options
         self._solver = IncrementalSolver(lag_s, relinearize=lag_s is None)
-        self._calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+        self._calibration = None if options.refine_intrinsics else factors.calibration(camera)
         self._pending: list[tuple[FrameDetections, np.ndarray | None, tuple[HomographyObservation, ...]]] = []
         self._started = False
         self._last: tuple[int, int] | None = None  # (frame, stamp_ns) of the last frame added

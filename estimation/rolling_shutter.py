@@ -45,7 +45,7 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
-from skygraph.estimation.factors import distort_normalised, marker_corners_local, normalised_to_pixels, undistort_normalised
+from skygraph.estimation.factors import distort, marker_corners_local, normalised_to_pixels, undistort_normalised
 from skygraph.estimation.row_time import rate_and_acceleration, window
 from skygraph.estimation.types import CameraState, SmootherResult, TargetState, TargetTrack
 
@@ -182,7 +182,7 @@ def causal_motion(frame: FrameDetections, site: Site, camera: CameraModel, site_
 def _project(camera: CameraModel, cam_points: np.ndarray) -> np.ndarray:
     """Nx2 distorted pixels of Nx3 points in camera coordinates (OpenCV's full model)."""
     xy = cam_points[:, :2] / cam_points[:, 2:3]
-    return normalised_to_pixels(camera, distort_normalised(xy, camera.dist_coeffs))
+    return normalised_to_pixels(camera, distort(camera, xy))
 
 
 def _site_corners(marker_id: int, frame: int, size_m: float, delays_s: np.ndarray,

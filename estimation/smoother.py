@@ -87,7 +87,7 @@ def smooth(
         graph, projections = graphs.build_graph(problem_kept, initial, options)
         return Built(problem_kept, initial, graph, projections, ordering.flight_ordering(problem_kept, initial))
 
-    calibration = None if options.refine_intrinsics else factors.cal3ds2(camera)
+    calibration = None if options.refine_intrinsics else factors.calibration(camera)
     indexed = time.perf_counter()
     gated = gated_optimise(frames, initial_site_T_cam, build, options, calibration)
     built = indexed + gated.build_s

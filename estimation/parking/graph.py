@@ -402,14 +402,14 @@ def _projections(problem: ParkingProblem,
                  options: ParkingOptions) -> tuple[gtsam.NonlinearFactorGraph, list[Sighting]]:
     """Every corner sighting through the lens; the sightings in factor order."""
     graph = gtsam.NonlinearFactorGraph()
-    calibration = factors.cal3ds2(problem.camera)
+    calibration = factors.calibration(problem.camera)
     smoother_options = options.smoother_options()
     models: dict[float, gtsam.noiseModel.Base] = {}
     for s in problem.sightings:
         model = models.get(s.sigma_px)
         if model is None:
             model = models[s.sigma_px] = noise.corner_noise(s.sigma_px, smoother_options)
-        graph.add(gtsam.GenericProjectionFactorCal3DS2(s.pixel, model, keys.camera_key(s.frame), s.key, calibration))
+        graph.add(factors.projection_factor(s.pixel, model, keys.camera_key(s.frame), s.key, calibration))
     return graph, list(problem.sightings)
 
 

@@ -112,6 +112,9 @@ def _track(request: TrackRequest, progress: bool | None, warnings: list[str]) ->
             f"image size {camera.width_px}x{camera.height_px} does not match the video's "
             f"{video.width_px}x{video.height_px} ({request.video}); calibrate at the video's resolution",
         )
+    if request.refine_intrinsics and camera.is_fisheye:
+        raise InputError("--refine-intrinsics", f"not supported for a fisheye camera ({request.camera}: "
+                                                "distortion_model equidistant); calibrate it instead")
     detector = _detector(request, site, camera)
     smoother = SmootherOptions(refine_intrinsics=request.refine_intrinsics)
     options = track.TrackOptions(method=request.method, plane_z0=request.plane_z0,
