@@ -42,8 +42,8 @@ from skygraph.datasets.parking_manoeuvre import ParkingManoeuvre
 from skygraph.datasets.paving import SmoothNoise
 from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from skygraph.datasets.scene import (
-    CalibrationError, MarkerTexture, PinholeCamera, Rig, Scene, Surface, aruco_dictionary, flat_pose, flat_poses, invert,
-    marker_corners_site, marker_surface, pose, rot_x, rot_y, rot_z,
+    LENSES, CalibrationError, MarkerTexture, PinholeCamera, Rig, Scene, Surface, aruco_dictionary, flat_pose, flat_poses, invert,
+    fisheye_4k_camera, marker_corners_site, marker_surface, pose, rot_x, rot_y, rot_z,
 )
 
 #: (time s) -> site_T_cam, 4x4 (OpenCV camera axes to lot axes).
@@ -137,6 +137,9 @@ class ParkingConfig:
     width_px: int = 3840
     """Image width; the 4K camera is scaled to it (K scaled, distortion kept). The
     flight does not depend on it."""
+    lens: str = "pinhole"
+    """pinhole: parking_4k_camera (55 deg across, radial-tangential distortion); fisheye:
+    scene.fisheye_4k_camera (100 deg across, OpenCV's equidistant model)."""
     readout_time_s: float = 0.0
     """Rolling-shutter readout, seconds (0: a global shutter): image row r is exposed
     r / height x readout after the frame's time, rendered exactly row by row; under
@@ -191,6 +194,7 @@ class ParkingConfig:
             ("frames", self.frames is None or self.frames >= 1, "at least 1"),
             ("fps", 1 <= self.fps <= 240, "1..240 frames per second"),
             ("width_px", 64 <= self.width_px <= 7680, "64..7680 pixels"),
+            ("lens", self.lens in LENSES, " or ".join(LENSES)),
             ("readout_time_s", 0 <= self.readout_time_s and self.readout_time_s * self.fps < 1,
              f"0 <= readout < the frame interval ({1 / max(self.fps, 1):.4g} s at {self.fps:g} fps)"),
             ("altitude_m", v.marker_height_m + 3 <= self.altitude_m <= 120, f"{v.marker_height_m + 3:g}..120 metres"),
@@ -624,7 +628,7 @@ def simulate_parking(config: ParkingConfig) -> ParkingFlight:
     """Plan the manoeuvre, fly the drone, lay out the lot under what it sees, build the scene."""
     rng = np.random.default_rng(config.seed)
     rng_motion, rng_flight, rng_lot, rng_ground, rng_scene = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 5))
-    base = parking_4k_camera()
+    base = fisheye_4k_camera() if config.lens == "fisheye" else parking_4k_camera()
     camera = replace(base.scaled(config.width_px / 3840), readout_time_s=config.readout_time_s)
     reported = config.calibration_error.apply(camera)
     vehicle = config.vehicle

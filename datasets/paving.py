@@ -29,9 +29,9 @@ from skygraph.datasets.drone import (
 )
 from skygraph.datasets.render import Degradations, PlanarRenderer, finish_image, render_exposure, undistorted_rays
 from skygraph.datasets.scene import (
-    NADIR_R, CalibrationError, ImageTexture, PinholeCamera, Rig, Scene, Surface, UniformTexture, aruco_dictionary,
+    LENSES, NADIR_R, CalibrationError, ImageTexture, PinholeCamera, Rig, Scene, Surface, UniformTexture, aruco_dictionary,
     box_surfaces, flat_pose, flat_poses, fractal_noise, invert, marker_area_ratio, marker_corners_site, marker_surface,
-    polygon_texture, pose, rot_x, rot_y, rot_z,
+    fisheye_4k_camera, polygon_texture, pose, rot_x, rot_y, rot_z,
 )
 
 #: (time s) -> site_T_cam, 4x4 (OpenCV camera axes to site axes).
@@ -55,6 +55,12 @@ def dji_4k_camera() -> PinholeCamera:
     focal = (math.hypot(width, height) / 2) / math.tan(math.radians(84.0 / 2))
     K = np.array([[focal, 0.0, (width - 1) / 2 + 6.3], [0.0, focal, (height - 1) / 2 - 4.1], [0.0, 0.0, 1.0]])
     return PinholeCamera(width, height, K, np.array([-0.102, 0.052, 0.00021, -0.00034, -0.011]))
+
+
+def paving_camera(config: "PavingConfig") -> PinholeCamera:
+    """The config's lens (dji_4k_camera or the fisheye) scaled to its width_px (global shutter)."""
+    base = fisheye_4k_camera() if config.lens == "fisheye" else dji_4k_camera()
+    return base.scaled(config.width_px / 3840)
 
 
 # ---------------------------------------------------------------------------
@@ -93,6 +99,9 @@ class PavingConfig:
     fps: float = 25.0
     width_px: int = 3840
     """Image width; the 4K camera is scaled to it (K scaled, distortion kept)."""
+    lens: str = "pinhole"
+    """pinhole: dji_4k_camera (84 deg diagonal, radial-tangential distortion); fisheye:
+    scene.fisheye_4k_camera (100 deg across, OpenCV's equidistant model)."""
     readout_time_s: float = 0.0
     """Rolling-shutter readout, seconds (0: a global shutter): image row r is exposed
     r / height x readout after the frame's time, rendered exactly row by row; under
@@ -136,6 +145,7 @@ class PavingConfig:
         checks = (
             ("frames", self.frames >= 1, "at least 1"), ("fps", 1 <= self.fps <= 240, "1..240 frames per second"),
             ("width_px", 64 <= self.width_px <= 7680, "64..7680 pixels"),
+            ("lens", self.lens in LENSES, " or ".join(LENSES)),
             ("readout_time_s", 0 <= self.readout_time_s and self.readout_time_s * self.fps < 1,
              f"0 <= readout < the frame interval ({1 / max(self.fps, 1):.4g} s at {self.fps:g} fps)"),
             ("altitude_m", 3 <= self.altitude_m <= 150, "3..150 metres"),
@@ -407,7 +417,7 @@ def pid_follow_path(target: TargetPath, config: PavingConfig, rng: np.random.Gen
     pre-roll and a second's margin for exposures). `camera` (default: the
     config's) sets the follower's focal length and image size; the follower holds
     config.altitude_m above the ground."""
-    camera = camera or dji_4k_camera().scaled(config.width_px / 3840)
+    camera = camera or paving_camera(config)
     fx = float(camera.camera_matrix[0, 0])
     sim = SimulationConfig(
         camera=FollowCamera(fx, camera.width_px, camera.height_px),
@@ -539,7 +549,7 @@ def simulate_paving(config: PavingConfig,
     """
     rng = np.random.default_rng(config.seed)
     rng_layout, rng_survey, rng_motion, rng_scene = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 4))
-    camera = replace(dji_4k_camera().scaled(config.width_px / 3840), readout_time_s=config.readout_time_s)
+    camera = replace(paving_camera(config), readout_time_s=config.readout_time_s)
     reported = config.calibration_error.apply(camera)
     preset = config.preset
     n_ids = len(aruco_dictionary(config.dictionary).bytesList)

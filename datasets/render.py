@@ -41,10 +41,16 @@ _NEAR_M = 1e-3
 
 def undistorted_rays(camera: PinholeCamera, uv_px: np.ndarray) -> np.ndarray:
     """Nx2 normalised undistorted coordinates (x/z, y/z) of distorted pixels: the
-    exact inverse of cv2.projectPoints (iterated until the reprojection is within 1e-7 px)."""
+    exact inverse of cv2.projectPoints (iterated until the reprojection is within
+    1e-7 px), or of cv2.fisheye.projectPoints for a fisheye."""
     uv = np.ascontiguousarray(np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2))
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-7)
-    xy = cv2.undistortPoints(uv, camera.camera_matrix, camera.dist_coeffs, criteria=criteria)
+    if camera.is_fisheye:
+        # Newton on theta (the eps is its step, radians): converged to ~1e-12 px over the image.
+        xy = cv2.fisheye.undistortPoints(uv, camera.camera_matrix, camera.dist_coeffs.reshape(4, 1), R=np.eye(3),
+                                         P=np.eye(3), criteria=(criteria[0], 60, 1e-12))
+    else:
+        xy = cv2.undistortPoints(uv, camera.camera_matrix, camera.dist_coeffs, criteria=criteria)
     return xy.reshape(-1, 2)
 
 

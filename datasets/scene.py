@@ -94,28 +94,45 @@ NADIR_R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
 # camera
 
 
+#: Lens models (as CameraModel names them): OpenCV's radial-tangential (plumb_bob) and fisheye (equidistant).
+LENS_MODELS = ("plumb_bob", "equidistant")
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
-    """A pinhole camera with OpenCV's distortion model (the true one, in the simulator)."""
+    """A central camera with one of OpenCV's distortion models (the true one, in the
+    simulator): radial-tangential (cv2.projectPoints) or fisheye (cv2.fisheye)."""
 
     width_px: int
     height_px: int
     camera_matrix: np.ndarray
     """3x3 K in pixels; integer coordinates at pixel centres (OpenCV)."""
     dist_coeffs: np.ndarray
-    """OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...]."""
+    """OpenCV order k1 k2 p1 p2 k3 [k4 k5 k6 ...]; equidistant: k1 k2 k3 k4."""
     readout_time_s: float = 0.0
     """Rolling-shutter readout, seconds: row r (pixel centres at v = r) is exposed
     r / height_px x readout_time_s after row 0, whose exposure is the frame's time.
     0 for a global shutter (CameraModel's readout_time_s)."""
+    distortion_model: str = "plumb_bob"
+    """plumb_bob (OpenCV's radial-tangential) or equidistant (OpenCV's fisheye: the
+    ray at angle theta from the axis lands at radius theta (1 + k1 theta^2 + ... +
+    k4 theta^8) on the plane z = 1)."""
 
     def __post_init__(self):
         object.__setattr__(self, "camera_matrix", frozen_array(self.camera_matrix, (3, 3), "camera_matrix"))
         object.__setattr__(self, "dist_coeffs", frozen_array(np.ravel(self.dist_coeffs), (None,), "dist_coeffs"))
+        if self.distortion_model not in LENS_MODELS:
+            raise ValueError(f"distortion_model: expected one of {', '.join(LENS_MODELS)}, got {self.distortion_model!r}")
+        if self.is_fisheye and self.dist_coeffs.size != 4:
+            raise ValueError(f"dist_coeffs: expected 4 (k1 k2 k3 k4) for the equidistant model, got {self.dist_coeffs.size}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError(f"image size: expected positive, got {self.width_px}x{self.height_px}")
         if not (math.isfinite(self.readout_time_s) and 0.0 <= self.readout_time_s < 1.0):
             raise ValueError(f"readout_time_s: expected 0 to 1 second, got {self.readout_time_s}")
+
+    @property
+    def is_fisheye(self) -> bool:
+        return self.distortion_model == "equidistant"
 
     @property
     def focal_px(self) -> float:
@@ -136,20 +153,50 @@ class PinholeCamera:
         K[0, 2] = factor * (K[0, 2] + 0.5) - 0.5
         K[1, 2] = factor * (K[1, 2] + 0.5) - 0.5
         return PinholeCamera(round(self.width_px * factor), round(self.height_px * factor), K, self.dist_coeffs,
-                             self.readout_time_s)
+                             self.readout_time_s, self.distortion_model)
 
     def project(self, site_points: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
         """Nx2 distorted pixels of Nx3 site points (cv2.projectPoints, the reference)."""
         points = np.asarray(site_points, dtype=np.float64).reshape(-1, 3)
         rvec, _ = cv2.Rodrigues(np.asarray(cam_T_site[:3, :3], dtype=np.float64))
-        uv, _ = cv2.projectPoints(points, rvec, np.asarray(cam_T_site[:3, 3], dtype=np.float64),
-                                  self.camera_matrix, self.dist_coeffs)
+        tvec = np.asarray(cam_T_site[:3, 3], dtype=np.float64)
+        if self.is_fisheye:
+            uv, _ = cv2.fisheye.projectPoints(np.ascontiguousarray(points.reshape(-1, 1, 3)), rvec,
+                                              np.ascontiguousarray(tvec.reshape(3, 1)), self.camera_matrix,
+                                              self.dist_coeffs.reshape(4, 1))
+        else:
+            uv, _ = cv2.projectPoints(points, rvec, tvec, self.camera_matrix, self.dist_coeffs)
         return uv.reshape(-1, 2)
 
     def depth(self, site_points: np.ndarray, cam_T_site: np.ndarray) -> np.ndarray:
         """Camera-frame z (metres along the optical axis) of Nx3 site points."""
         points = np.asarray(site_points, dtype=np.float64).reshape(-1, 3)
         return points @ cam_T_site[2, :3] + cam_T_site[2, 3]
+
+
+#: The simulated fisheye's k1 k2 k3 k4 (cv2.fisheye's D), of the order of OpenCV's
+#: and Kalibr's sample calibrations of wide lenses; theta_d rises monotonically
+#: well beyond the image's corners.
+FISHEYE_DIST = (-0.0132, 0.0211, -0.0118, 0.0021)
+#: The simulated fisheye's horizontal field of view, degrees (~115 across the diagonal).
+FISHEYE_HFOV_DEG = 100.0
+
+#: Lenses the simulator has: its scenario's own (a pinhole with OpenCV's radial-tangential
+#: distortion) or a fisheye (`fisheye_4k_camera`).
+LENSES = ("pinhole", "fisheye")
+
+
+def fisheye_4k_camera() -> PinholeCamera:
+    """A wide DJI-like fisheye, 3840x2160: 100 deg across the width (about 115 across
+    the diagonal), OpenCV's equidistant model with FISHEYE_DIST, principal point a
+    few pixels off centre."""
+    width, height = 3840, 2160
+    k1, k2, k3, k4 = FISHEYE_DIST
+    theta = math.radians(FISHEYE_HFOV_DEG / 2)
+    t2 = theta * theta
+    focal = (width / 2) / (theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))))
+    K = np.array([[focal, 0.0, (width - 1) / 2 + 5.2], [0.0, focal, (height - 1) / 2 - 3.7], [0.0, 0.0, 1.0]])
+    return PinholeCamera(width, height, K, np.array(FISHEYE_DIST), distortion_model="equidistant")
 
 
 @dataclass(frozen=True)
@@ -182,10 +229,13 @@ class CalibrationError:
         K[0, 2] += self.cx_px
         K[1, 2] += self.cy_px
         dist = np.array(camera.dist_coeffs, dtype=np.float64)
-        if dist.size < 5:
-            dist = np.concatenate([dist, np.zeros(5 - dist.size)])
+        size = 4 if camera.is_fisheye else 5  # a fisheye's k1 k2 k3 k4
+        if len(self.dist_delta) > size:
+            raise ValueError(f"distortion error: expected at most {size} coefficients, got {len(self.dist_delta)}")
+        if dist.size < size:
+            dist = np.concatenate([dist, np.zeros(size - dist.size)])
         dist[: len(self.dist_delta)] += self.dist_delta
-        return PinholeCamera(camera.width_px, camera.height_px, K, dist, camera.readout_time_s)
+        return PinholeCamera(camera.width_px, camera.height_px, K, dist, camera.readout_time_s, camera.distortion_model)
 
 
 def marker_area_ratio(camera: PinholeCamera, cam_T_site: np.ndarray, corners_site: np.ndarray) -> float:

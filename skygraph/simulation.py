@@ -89,4 +89,4 @@ def camera_model(camera: PinholeCamera) -> CameraModel:
     """The simulator's pinhole camera as the contract's CameraModel (what camera.yaml holds,
     its rolling-shutter readout included)."""
     return CameraModel(camera.width_px, camera.height_px, camera.camera_matrix, camera.dist_coeffs,
-                       readout_time_s=camera.readout_time_s)
+                       readout_time_s=camera.readout_time_s, distortion_model=camera.distortion_model)

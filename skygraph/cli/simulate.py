@@ -23,7 +23,7 @@ SCENARIOS = ("paving", "parking")
 SHARED_FIELDS = {
     "seed": "seed", "frames": "frames", "altitude": "altitude_m", "follow": "follow", "width": "width_px",
     "fps": "fps", "speed": "speed_mps", "supersample": "supersample", "dictionary": "dictionary",
-    "readout": "readout_time_s",
+    "readout": "readout_time_s", "lens": "lens",
 }
 #: Options of paving alone -> their PavingConfig field (None: a sensor log's option, read by _sensor_logs).
 PAVING_FIELDS = {
@@ -73,6 +73,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="rolling shutter: the frame's readout, seconds (row r of H exposed r/H x S after row 0, "
                            "rendered exactly at that time; 0 <= S < 1/fps; default 0, a global shutter); "
                            "camera.yaml carries it as readout_time_s, the truth stays at each frame's time (row 0)")
+    both.add_argument("--lens", choices=("pinhole", "fisheye"),
+                      help="pinhole (default): the scenario's camera, OpenCV's radial-tangential distortion; fisheye: "
+                           "a wide DJI-like lens, 100 deg across the width (about 115 diagonally), OpenCV's "
+                           "equidistant model (cv2.fisheye), camera.yaml with distortion_model: equidistant")
     both.add_argument("--speed", type=float, metavar="M/S", help="target cruising speed, m/s (default 1.5)")
     both.add_argument("--calibration-error", default="none", metavar="SPEC", help=CALIBRATION_HELP)
     both.add_argument("--noise", default="none", metavar="SPEC", help=NOISE_HELP)

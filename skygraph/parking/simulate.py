@@ -147,7 +147,7 @@ OPTION_OF_FIELD = {
     "dictionary": "--dictionary", "marker_id": "--dictionary", "spot_width_m": "--spot-size",
     "spot_depth_m": "--spot-size", "layout": "--spot-size", "turn_radius_m": "--spot-size",
     "kind": "--lot", "double_gap_m": "--lot", "angle_deg": "--lot", "follow_yaw": "--follow-yaw", "reverse": "--reverse",
-    "readout_time_s": "--readout",
+    "readout_time_s": "--readout", "lens": "--lens",
 }
 #: Fields refused as NaN or infinite before ParkingConfig's range checks, which would give another reason.
 FINITE_FIELDS = ("altitude_m", "fps", "speed_mps", "occupancy", "wear", "readout_time_s")

@@ -486,7 +486,7 @@ OPTION_OF_FIELD = {
     "seed": "--seed", "frames": "--frames", "fps": "--fps", "width_px": "--width", "altitude_m": "--altitude",
     "target": "--target", "speed_mps": "--speed", "survey_sigma_m": "--survey-sigma", "dictionary": "--dictionary",
     "pass_length_m": "--pass-length", "gimbal_pitch_deg": "--gimbal-pitch", "supersample": "--supersample",
-    "follow_mode": "--follow-mode", "origin_lla": "--origin", "readout_time_s": "--readout",
+    "follow_mode": "--follow-mode", "origin_lla": "--origin", "readout_time_s": "--readout", "lens": "--lens",
 }
 #: Fields refused as NaN or infinite before PavingConfig's range checks, which would give another reason.
 FINITE_FIELDS = ("altitude_m", "fps", "speed_mps", "readout_time_s")
