@@ -256,12 +256,22 @@ class CalibrationOptions:
     """Force fx = fy (square pixels)."""
     zero_tangent: bool = False
     """Hold p1 = p2 = 0."""
+    fisheye: bool = False
+    """Fit OpenCV's fisheye (equidistant) model, k1..k4, with cv2.fisheye.calibrate
+    (skew fixed at 0); fix_k3 then holds the fisheye's k3 at zero."""
+
+    def __post_init__(self):
+        if self.fisheye and (self.rational or self.fix_aspect_ratio or self.zero_tangent):
+            raise ValueError("the fisheye model has no rational or tangential terms and cannot force fx = fy")
 
     @property
     def coefficient_count(self) -> int:
-        return 8 if self.rational else 5
+        return 4 if self.fisheye else 8 if self.rational else 5
 
     def cv_flags(self) -> int:
+        if self.fisheye:
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            return flags | (cv2.fisheye.CALIB_FIX_K3 if self.fix_k3 else 0)
         flags = 0
         if self.rational:
             flags |= cv2.CALIB_RATIONAL_MODEL
@@ -309,6 +319,8 @@ def calibrate(detections: Sequence[PatternDetection], options: CalibrationOption
                 f"{d.source}: image is {d.image_size_px[0]}x{d.image_size_px[1]} px, "
                 f"expected {size[0]}x{size[1]} like {used[0].source}"
             )
+    if options.fisheye:
+        return _calibrate_fisheye(used, rejected, size, options)
     object_points = [d.object_points_m.astype(np.float32) for d in used]
     image_points = [d.image_points_px.astype(np.float32) for d in used]
     # With CALIB_FIX_ASPECT_RATIO OpenCV reads fx/fy from the initial matrix: 1.
@@ -332,6 +344,64 @@ def calibrate(detections: Sequence[PatternDetection], options: CalibrationOption
         rms_px=float(rms),
         used_sources=tuple(d.source for d in used),
         per_view_rms_px=tuple(float(e) for e in np.asarray(per_view).ravel()),
+        point_counts=tuple(len(d.image_points_px) for d in used),
+        rejected=rejected,
+        intrinsics_sigma_px=tuple(float(s) for s in sigma),
+    )
+
+
+#: cv2.fisheye.calibrate's stopping rule (its default stops after 100 iterations at 2e-16).
+FISHEYE_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+
+
+def _calibrate_fisheye(used: Sequence[PatternDetection], rejected, size: tuple[int, int],
+                       options: CalibrationOptions) -> CalibrationResult:
+    """cv2.fisheye.calibrate on the usable views (flags: CalibrationOptions.cv_flags;
+    CALIB_CHECK_COND first, without it when OpenCV finds a view ill-conditioned),
+    per-view RMS and fx fy cx cy sigmas from the fit's Jacobian."""
+    object_points = [np.ascontiguousarray(d.object_points_m, dtype=np.float64).reshape(-1, 1, 3) for d in used]
+    image_points = [np.ascontiguousarray(d.image_points_px, dtype=np.float64).reshape(-1, 1, 2) for d in used]
+    fit = None
+    for flags in (options.cv_flags() | cv2.fisheye.CALIB_CHECK_COND, options.cv_flags()):
+        try:
+            fit = cv2.fisheye.calibrate(object_points, image_points, size, np.eye(3), np.zeros((4, 1)),
+                                        flags=flags, criteria=FISHEYE_CRITERIA)
+            break
+        except cv2.error as exc:
+            failure = exc
+    if fit is None:
+        raise ValueError(f"calibration failed in OpenCV: {' '.join(str(failure).split())[-160:]}")
+    rms, K, D, rvecs, tvecs = fit
+    if not (np.isfinite(rms) and np.all(np.isfinite(K)) and np.all(np.isfinite(D))):
+        raise ValueError("calibration diverged (non-finite result); the views may be too similar or too few")
+    K = np.array(K, dtype=np.float64)
+    K[0, 1] = 0.0
+    camera = CameraModel(size[0], size[1], K, np.ravel(D), float(rms), distortion_model="equidistant")
+    per_view, normal, cross = [], np.zeros((8, 8)), []
+    for obj, img, rvec, tvec in zip(object_points, image_points, rvecs, tvecs):
+        projected, jacobian = cv2.fisheye.projectPoints(obj, np.ascontiguousarray(rvec), np.ascontiguousarray(tvec),
+                                                        K, np.ascontiguousarray(D))
+        per_view.append(float(np.sqrt(np.mean(np.sum((projected - img).reshape(-1, 2) ** 2, axis=1)))))
+        # Columns: fx fy, cx cy, k1..k4, rvec (3), tvec (3), skew (held at 0).
+        A, B = jacobian[:, :8], jacobian[:, 8:14]
+        if options.fix_k3:
+            A = A.copy()
+            A[:, 6] = 0.0
+        BtB = B.T @ B
+        normal += A.T @ A - A.T @ B @ np.linalg.solve(BtB, B.T @ A)
+    # Reduced normal equations of the intrinsics (each view's pose eliminated), scaled by the
+    # residual variance per coordinate: the fit's covariance, as calibrateCameraExtended gives it.
+    count = sum(len(o) for o in object_points)
+    variance = 2 * count * float(rms) ** 2 / max(1, 2 * count - 8 - 6 * len(used))
+    kept = np.flatnonzero(np.diag(normal) > 0)
+    covariance = np.zeros((8, 8))
+    covariance[np.ix_(kept, kept)] = np.linalg.pinv(normal[np.ix_(kept, kept)]) * variance
+    sigma = np.sqrt(np.maximum(np.diag(covariance)[:4], 0.0))
+    return CalibrationResult(
+        camera=camera,
+        rms_px=float(rms),
+        used_sources=tuple(d.source for d in used),
+        per_view_rms_px=tuple(per_view),
         point_counts=tuple(len(d.image_points_px) for d in used),
         rejected=rejected,
         intrinsics_sigma_px=tuple(float(s) for s in sigma),

@@ -2,7 +2,7 @@
 
 Finds the board in every image (or in evenly spaced frames of the video), keeps
 well-spread views when asked (skygraph.frontend.calibration.select_views), fits
-the OpenCV pinhole model and writes camera.yaml (OpenCV FileStorage, the RMS in
+the OpenCV pinhole model (or, with --model fisheye, OpenCV's fisheye model) and writes camera.yaml (OpenCV FileStorage, the RMS in
 its comment). Unreadable images and damaged frames are skipped with a warning.
 """
 
@@ -20,7 +20,7 @@ from skygraph.errors import InputError, collect_warnings, warn
 if TYPE_CHECKING:
     from skygraph.frontend.calibration import CalibrationResult, CharucoGeometry, ChessboardGeometry
 
-MODELS = ("standard", "rational")
+MODELS = ("standard", "rational", "fisheye")
 DEFAULT_VIDEO_VIEWS = 40
 """Views kept from a video when max_views is None."""
 DEFAULT_VIDEO_CANDIDATES = 200
@@ -39,7 +39,9 @@ class CalibrateRequest:
     video: str | Path | None = None
     """A video of the board, named as given (errors quote it so); well-spread frames are chosen (--video)."""
     model: str = "standard"
-    """standard (k1 k2 p1 p2 k3) or rational (8 coefficients, wide lenses) (--model)."""
+    """standard (k1 k2 p1 p2 k3), rational (8 coefficients, wide lenses) or fisheye (OpenCV's
+    equidistant model, k1..k4: cv2.fisheye.calibrate; camera.yaml says distortion_model:
+    equidistant) (--model)."""
     fix_k3: bool = False
     """Hold k3 at zero (--fix-k3)."""
     fix_aspect_ratio: bool = False
@@ -56,6 +58,8 @@ class CalibrateRequest:
             raise InputError(None, "expected one of --images GLOB and --video FILE")
         if self.model not in MODELS:
             raise InputError("--model", f"expected one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.model == "fisheye" and self.fix_aspect_ratio:
+            raise InputError("--fix-aspect-ratio", "not available with --model fisheye (cv2.fisheye fits fx and fy)")
         for name, value in (("--max-views", self.max_views), ("--candidates", self.candidates)):
             if value is not None and value < 3:
                 raise InputError(name, f"expected at least 3, got {value}")
@@ -97,7 +101,7 @@ def _calibrate(request: CalibrateRequest):
     )
 
     options = CalibrationOptions(rational=request.model == "rational", fix_k3=request.fix_k3,
-                                 fix_aspect_ratio=request.fix_aspect_ratio)
+                                 fix_aspect_ratio=request.fix_aspect_ratio, fisheye=request.model == "fisheye")
     out = request.out
     if not out.parent.is_dir():
         raise InputError(out, f"directory {out.parent} does not exist")

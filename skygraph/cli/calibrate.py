@@ -32,8 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--legacy-pattern", action="store_true", help="ChArUco board made before OpenCV 4.6 (matters for an even number of rows)")
     parser.add_argument("--square", metavar="M", type=float, required=True, help="side of one chessboard square, metres")
     parser.add_argument("--out", metavar="camera.yaml", required=True, help="output camera file (OpenCV FileStorage YAML)")
-    parser.add_argument("--model", choices=("standard", "rational"), default="standard",
-                        help="distortion model: standard (k1 k2 p1 p2 k3, default) or rational (8 coefficients, wide lenses)")
+    parser.add_argument("--model", choices=("standard", "rational", "fisheye"), default="standard",
+                        help="distortion model: standard (k1 k2 p1 p2 k3, default), rational (8 coefficients, wide "
+                             "lenses) or fisheye (OpenCV's equidistant model k1 k2 k3 k4, cv2.fisheye.calibrate; "
+                             "camera.yaml gets distortion_model: equidistant)")
     parser.add_argument("--fix-k3", action="store_true", help="hold k3 at zero (advised with few views or a narrow lens)")
     parser.add_argument("--fix-aspect-ratio", action="store_true", help="force fx = fy")
     parser.add_argument("--max-views", metavar="N", type=int,
@@ -64,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     sfx, sfy, scx, scy = result.intrinsics_sigma_px
     print(f"fx = {camera.fx:.2f} +- {sfx:.2f}  fy = {camera.fy:.2f} +- {sfy:.2f}  "
           f"cx = {camera.cx:.2f} +- {scx:.2f}  cy = {camera.cy:.2f} +- {scy:.2f} px")
-    print("distortion (k1 k2 p1 p2 k3 ...): " + " ".join(f"{c:.6g}" for c in camera.dist_coeffs))
+    names = "k1 k2 k3 k4, equidistant" if camera.is_fisheye else "k1 k2 p1 p2 k3 ..."
+    print(f"distortion ({names}): " + " ".join(f"{c:.6g}" for c in camera.dist_coeffs))
     print(f"wrote {outcome.out}")
     print(f"RMS reprojection error: {result.rms_px:.3f} px")
     return 0
