@@ -22,6 +22,17 @@ firmware. The variants read here, all from real files:
   `[rel_alt: -2.400 abs_alt: 0.401]`.
 - An early Mavic 2 firmware without timecode lines: entry times then come from
   the date-time lines, relative to the first entry (a warning says so).
+- RTK drones (Phantom 4 RTK, Matrice 30/300/350 RTK, Mavic 3E/3M with their RTK
+  module): the per-record RTK state under the names DJI documents for its
+  photos' XMP (the Mavic 3E/3M and Matrice 4 manuals' `RtkFlag`: 0 no position,
+  16 single point, 32-49 float, 50 fixed; `RtkStdLon`, `RtkStdLat`, `RtkStdHgt`,
+  the solution's 1-sigma in metres), read where they appear among the bracketed
+  fields (`[RtkFlag: 50] [RtkStdLon: 0.021] [RtkStdLat: 0.019] [RtkStdHgt: 0.034]`,
+  any case, `rtk_flag` and `rtk_std_lon` too). None of the real samples here
+  carries them: the real p4_rtk.SRT has the Phantom 4 layout above and no fix
+  flag, so it reads as a consumer drone's. In a record with an RTK flag the
+  altitude (`abs_alt`, `altitude`) is the RTK solution's height above the
+  ellipsoid, not a barometric one (`TelemetryEntry.height_is_rtk`).
 
 Units after parsing: seconds, metres, degrees. Integer-coded values of the
 bracketed style are rescaled: `[fnum : 280]` is f/2.8, `[focal_len : 280]` is
@@ -103,6 +114,45 @@ class TelemetryEntry:
     """Gimbal pitch, roll, yaw in degrees (`G.PRY`)."""
     frame_count: int | None = None
     """The camera's own frame counter (`FrameCnt`, `SrtCnt`)."""
+    rtk_flag: int | None = None
+    """DJI's RTK state code (`RtkFlag`): 0 no position, 16 single point, 32-49 float,
+    50 fixed; None when the record carries none (a drone without RTK)."""
+    rtk_std_m: tuple[float, float, float] | None = None
+    """The RTK solution's 1-sigma (east, north, up), metres (`RtkStdLon`, `RtkStdLat`,
+    `RtkStdHgt`); None when not given."""
+    position_decimals: int | None = None
+    """Decimal places written in the bracketed latitude and longitude (the fewer of the
+    two; None for the other styles): 6 decimals of a degree are 0.11 m of latitude,
+    coarser than an RTK fix."""
+
+    @property
+    def fix_quality(self) -> str | None:
+        """fixed, float, single or none from `rtk_flag` (see FIX_QUALITIES); None without one."""
+        return None if self.rtk_flag is None else fix_quality_of(self.rtk_flag)
+
+    @property
+    def height_is_rtk(self) -> bool:
+        """The altitude is the RTK solution's (ellipsoidal, centimetres when fixed), not the barometer's."""
+        return self.fix_quality in ("fixed", "float")
+
+
+FIX_QUALITIES = ("fixed", "float", "single", "none")
+RTK_FLAG_FIXED = 50
+RTK_FLAG_FLOAT = 34
+RTK_FLAG_SINGLE = 16
+RTK_FLAG_NONE = 0
+
+
+def fix_quality_of(rtk_flag: int) -> str:
+    """DJI's RtkFlag as a fix quality: 50 fixed, 32-49 float, 0 none; 16 (single point)
+    and any code DJI does not document, single (a consumer fix, metres)."""
+    if rtk_flag == RTK_FLAG_FIXED:
+        return "fixed"
+    if 32 <= rtk_flag <= 49:
+        return "float"
+    if rtk_flag == RTK_FLAG_NONE:
+        return "none"
+    return "single"
 
 
 @dataclass(frozen=True)
@@ -416,6 +466,15 @@ def _bracket_fields(b: dict, out: dict) -> None:
             out[name] = _float(b[key])
     if "latitude" in b and "lat_deg" not in out:
         out["position_unreadable"] = True
+    if "lat_deg" in out and "lon_deg" in out:
+        texts = [b["latitude"], b.get("longitude", b.get("longtitude", ""))]
+        out["position_decimals"] = min(len(t.partition(".")[2]) if "." in t else 0 for t in texts)
+    flag = b.get("rtkflag", b.get("rtk_flag"))
+    if flag is not None and re.fullmatch(r"\d{1,3}", flag):
+        out["rtk_flag"] = int(flag)
+    stds = [_float(b.get(f"rtkstd{axis}", b.get(f"rtk_std_{axis}"))) for axis in ("lon", "lat", "hgt")]
+    if None not in stds and all(v > 0 for v in stds):
+        out["rtk_std_m"] = tuple(stds)
     camera = {}
     if (iso := _float(b.get("iso"))) is not None:
         camera["iso"] = iso
@@ -559,7 +618,8 @@ def write_srt(path: str | Path, entries: Sequence[TelemetryEntry], font_size: in
     """Write entries exactly as a DJI Air 2 does (`mavic_air2.srt` in the real samples).
 
     Each entry needs `datetime`, `abs_alt_m` and complete camera settings (see
-    `DAYLIGHT_CAMERA`). An entry without a position is written as the drone
+    `DAYLIGHT_CAMERA`). An entry with an RTK state gets DJI's RTK fields after the
+    altitude (`[RtkFlag: 50] [RtkStdLon: ..] [RtkStdLat: ..] [RtkStdHgt: ..]`). An entry without a position is written as the drone
     writes one without a fix, latitude and longitude 0.000000, which
     `load_srt` reads back as no position.
     """
@@ -572,6 +632,7 @@ def write_srt(path: str | Path, entries: Sequence[TelemetryEntry], font_size: in
         c = e.camera
         lat = 0.0 if e.lat_deg is None else e.lat_deg
         lon = 0.0 if e.lon_deg is None else e.lon_deg
+        places = 6 if e.rtk_flag is None else 9  # an RTK position's millimetres need 8 or more
         stamp = e.datetime
         diff_ms = round((e.end_ns - e.start_ns) / 1e6)
         blocks.append(
@@ -581,10 +642,21 @@ def write_srt(path: str | Path, entries: Sequence[TelemetryEntry], font_size: in
             f"{stamp:%Y-%m-%d %H:%M:%S},{stamp.microsecond // 1000:03d},{stamp.microsecond % 1000:03d}\n"
             f"[iso : {round(c.iso)}] [shutter : 1/{1.0 / c.shutter_s:.1f}] [fnum : {round(c.f_number * 100)}] "
             f"[ev : {_format_ev(c.ev)}] [ct : {round(c.color_temp_k)}] [color_md : default] "
-            f"[focal_len : {round(c.focal_len_mm * 10)}] [latitude: {lat:.6f}] [longitude: {lon:.6f}] "
-            f"[altitude: {e.abs_alt_m:.6f}] </font>\n"
+            f"[focal_len : {round(c.focal_len_mm * 10)}] [latitude: {lat:.{places}f}] [longitude: {lon:.{places}f}] "
+            f"[altitude: {e.abs_alt_m:.6f}]{_rtk_fields(e)} </font>\n"
         )
     Path(path).write_text("\n".join(blocks), encoding="utf-8")
+
+
+def _rtk_fields(e: TelemetryEntry) -> str:
+    """` [RtkFlag: 50] [RtkStdLon: 0.020] ...` of an entry with an RTK state, else empty."""
+    if e.rtk_flag is None:
+        return ""
+    text = f" [RtkFlag: {e.rtk_flag}]"
+    if e.rtk_std_m is not None:
+        lon, lat, hgt = e.rtk_std_m
+        text += f" [RtkStdLon: {lon:.3f}] [RtkStdLat: {lat:.3f}] [RtkStdHgt: {hgt:.3f}]"
+    return text
 
 
 def _format_timecode(stamp_ns: int) -> str:
