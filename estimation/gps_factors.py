@@ -33,6 +33,28 @@ camera is as good as the bias and the fix, metres, honestly. The factor is a
 gtsam.CustomFactor (no built-in one adds a site-frame offset to a pose's
 translation); at one fix per second its Python cost is a few microseconds
 per second of video per iteration.
+
+Drone with RTK (GpsFixes.absolute: a DJI RTK record, fixed or float): its
+position is centimetres and absolute, its height ellipsoidal (no barometer),
+and it does not wander like a consumer fix; what is not known to centimetres
+is where its antenna sits. So each such fix used (at most one per
+RTK_INTERVAL_S) is
+
+    site_t(fix) = t(X(frame)) + R(X(frame)) (l + a) + white noise (the fix's sigma)
+
+with a = B(n) one flight-wide correction of the lever arm l, in the camera's
+axes, under a prior of GpsFixes.lever_arm_sigma_m per axis (a tight 0.1 mm
+when the lever arm is known), n the index after the consumer fixes' biases.
+No bias, no random walk: the survey's common offset is then held by a
+measurement from outside the survey (the markers' priors and the RTK fixes
+meet in the cameras). A lever arm shifts the fixes by R (l + a): while the
+camera's attitude is steady (a hover) a is the same as a constant offset of
+the camera, so its prior bounds what RTK can add; turns make it observable.
+A file that switches (fixed to single to none) gives each record its own
+kind: the fixed and float ones here, the single ones into the bias chain,
+the none ones nowhere. The RTK fixes come first in `camera_fixes_used`'s
+tuple, the consumer ones after (so the last fix's bias is the consumer chain's
+last when there is one).
 """
 
 from __future__ import annotations
@@ -48,6 +70,12 @@ import numpy as np
 from skygraph.estimation import keys, noise
 from skygraph.estimation.types import GpsFixes, SmootherOptions
 
+RTK_INTERVAL_S = 0.2
+"""At most one absolute (RTK) drone fix per this interval is used: DJI's RTK modules
+solve at 5 Hz, and the SRT's video-rate copies of one solution are not independent."""
+KNOWN_LEVER_ARM_SIGMA_M = 1e-4
+"""The antenna correction's prior 1-sigma when the lever arm is known (sigma 0)."""
+
 
 @dataclass(frozen=True)
 class CameraFix:
@@ -60,6 +88,10 @@ class CameraFix:
     sigma_m: np.ndarray
     lever_arm_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """The receiver in the camera's axes, metres."""
+    absolute: bool = False
+    """An RTK fix (see the module docstring): bias_index is then the antenna correction's."""
+    lever_arm_sigma_m: float = 0.0
+    """The antenna correction's prior 1-sigma per axis (absolute fixes), metres."""
 
 
 def _fix_noise(sigma_m: np.ndarray, z_known: bool, options: SmootherOptions) -> gtsam.noiseModel.Base:
@@ -95,22 +127,30 @@ def target_gps_factors(target_index: int, fixes: GpsFixes, frames: Collection[in
 def camera_fixes_used(fixes: GpsFixes, camera_frames: Collection[int], stamps_ns: Mapping[int, int],
                       interval_s: float) -> tuple[CameraFix, ...]:
     """The drone fixes on frames with a camera, thinned to one per `interval_s`
-    (the first of each interval; half a frame's slack so that a 1 s interval of
-    a 30 fps join keeps every 30th frame)."""
+    (consumer fixes) or RTK_INTERVAL_S (absolute ones): the first of each interval,
+    with half a frame's slack so that a 1 s interval of a 30 fps join keeps every
+    30th frame. The absolute fixes first, all with the antenna correction's bias
+    index (after the consumer ones'), then the consumer fixes, each its own."""
     cameras = set(camera_frames)
-    used: list[CameraFix] = []
-    last_ns = None
-    for frame, site_t, sigma in zip(fixes.frames, fixes.site_t, fixes.sigma_m):
-        frame = int(frame)
+    kept: dict[bool, list[tuple[int, int, np.ndarray, np.ndarray]]] = {True: [], False: []}
+    last_ns: dict[bool, int | None] = {True: None, False: None}
+    for frame, site_t, sigma, absolute in zip(fixes.frames, fixes.site_t, fixes.sigma_m, fixes.absolute):
+        frame, absolute = int(frame), bool(absolute)
         if frame not in cameras:
             continue
         stamp = int(stamps_ns[frame])
-        if last_ns is not None and stamp - last_ns < interval_s * 1e9 * 0.98:
+        spacing_s = RTK_INTERVAL_S if absolute else interval_s
+        if last_ns[absolute] is not None and stamp - last_ns[absolute] < spacing_s * 1e9 * 0.98:
             continue
-        used.append(CameraFix(len(used), frame, stamp, np.array(site_t, float), np.array(sigma, float),
-                              np.array(fixes.lever_arm_m, float)))
-        last_ns = stamp
-    return tuple(used)
+        kept[absolute].append((frame, stamp, np.array(site_t, float), np.array(sigma, float)))
+        last_ns[absolute] = stamp
+    lever = np.array(fixes.lever_arm_m, float)
+    antenna = len(kept[False])
+    rtk = [CameraFix(antenna, frame, stamp, site_t, sigma, lever, True, fixes.lever_arm_sigma_m)
+           for frame, stamp, site_t, sigma in kept[True]]
+    consumer = [CameraFix(i, frame, stamp, site_t, sigma, lever) for i, (frame, stamp, site_t, sigma)
+                in enumerate(kept[False])]
+    return tuple(rtk + consumer)
 
 
 def camera_gps_error(measured: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
@@ -132,36 +172,64 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def camera_rtk_error(measured: np.ndarray, lever_arm_m: np.ndarray, this: gtsam.CustomFactor, values: gtsam.Values,
+                     jacobians: list[np.ndarray] | None) -> np.ndarray:
+    """t(X) + R(X) (l + a) - fix, a the antenna correction (a Point3, camera axes): X's
+    Jacobian [-R [l + a]x, R] (GTSAM's right perturbation, rotation first), a's R."""
+    camera_key, antenna_key = this.keys()
+    pose = values.atPose3(camera_key)
+    arm = lever_arm_m + values.atPoint3(antenna_key)
+    R = pose.rotation().matrix()
+    if jacobians is not None:
+        jacobians[0] = np.hstack([-R @ _skew(arm), R])
+        jacobians[1] = R
+    return pose.translation() + R @ arm - measured
+
+
 def camera_gps_factors(used: Sequence[CameraFix], options: SmootherOptions) -> gtsam.NonlinearFactorGraph:
-    """The drone's fixes with their bias chain: a prior on the first bias, a random
-    walk between consecutive ones, and one fix factor each."""
+    """The drone's fixes: the consumer ones with their bias chain (a prior on the first
+    bias, a random walk between consecutive ones, one fix factor each), the absolute
+    ones with the antenna correction's prior and one white fix factor each."""
     graph = gtsam.NonlinearFactorGraph()
-    if not used:
-        return graph
-    graph.add(gtsam.PriorFactorPoint3(keys.camera_gps_bias_key(0), np.zeros(3),
-                                      gtsam.noiseModel.Diagonal.Sigmas(np.array(options.camera_gps_bias_sigma_m))))
+    consumer = [fix for fix in used if not fix.absolute]
+    rtk = [fix for fix in used if fix.absolute]
+    if consumer:
+        graph.add(gtsam.PriorFactorPoint3(keys.camera_gps_bias_key(consumer[0].bias_index), np.zeros(3),
+                                          gtsam.noiseModel.Diagonal.Sigmas(np.array(options.camera_gps_bias_sigma_m))))
     walk = np.array(options.camera_gps_bias_walk_m_sqrt_s)
-    for before, after in zip(used, used[1:]):
+    for before, after in zip(consumer, consumer[1:]):
         root = math.sqrt(max((after.stamp_ns - before.stamp_ns) * 1e-9, 1e-6))
         graph.add(gtsam.BetweenFactorPoint3(keys.camera_gps_bias_key(before.bias_index),
                                             keys.camera_gps_bias_key(after.bias_index), np.zeros(3),
                                             gtsam.noiseModel.Diagonal.Sigmas(walk * root)))
-    for fix in used:
+    for fix in consumer:
         measured, z_known = _measured(fix.site_t)
         graph.add(gtsam.CustomFactor(_fix_noise(fix.sigma_m, z_known, options),
                                      [keys.camera_key(fix.frame), keys.camera_gps_bias_key(fix.bias_index)],
                                      partial(camera_gps_error, measured, lever_arm_m=np.array(fix.lever_arm_m, float))))
+    if rtk:
+        antenna = keys.camera_gps_bias_key(rtk[0].bias_index)
+        sigma = max(rtk[0].lever_arm_sigma_m, KNOWN_LEVER_ARM_SIGMA_M)
+        graph.add(gtsam.PriorFactorPoint3(antenna, np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+    for fix in rtk:
+        measured, z_known = _measured(fix.site_t)
+        graph.add(gtsam.CustomFactor(_fix_noise(fix.sigma_m, z_known, options),
+                                     [keys.camera_key(fix.frame), keys.camera_gps_bias_key(fix.bias_index)],
+                                     partial(camera_rtk_error, measured, np.array(fix.lever_arm_m, float))))
     return graph
 
 
 def initial_biases(used: Sequence[CameraFix], cameras: Mapping[int, gtsam.Pose3]) -> dict[int, np.ndarray]:
-    """A first guess of every bias: the median of fix minus camera guess over all
-    fixes (the factors are linear in the bias, so one LM step refines it)."""
-    if not used:
-        return {}
+    """A first guess of every bias: the median of fix minus camera guess over the
+    consumer fixes (the factors are linear in the bias, so one LM step refines it);
+    zero for the antenna correction of the absolute fixes."""
+    consumer = [fix for fix in used if not fix.absolute]
+    out = {fix.bias_index: np.zeros(3) for fix in used if fix.absolute}
+    if not consumer:
+        return out
     offsets = []
-    for fix in used:
+    for fix in consumer:
         offset = fix.site_t - cameras[fix.frame].transformFrom(np.array(fix.lever_arm_m, float))
         offsets.append(np.where(np.isfinite(offset), offset, 0.0))
     median = np.median(np.array(offsets), axis=0)
-    return {fix.bias_index: median for fix in used}
+    return {**out, **{fix.bias_index: median for fix in consumer}}

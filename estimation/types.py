@@ -207,6 +207,14 @@ class GpsFixes:
     """(N, 3) per-axis 1-sigma (east, north, up), metres."""
     lever_arm_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """(3,) the antenna in the body frame (the marker's, or the camera's), metres."""
+    absolute: np.ndarray | None = None
+    """(N,) bool, the drone's only: True for a fix that is absolute to centimetres (an RTK
+    fixed or float solution, its height ellipsoidal): white noise at its sigma, no
+    wandering bias (skygraph.estimation.gps_factors). None: all False (a consumer
+    receiver and barometer)."""
+    lever_arm_sigma_m: float = 0.0
+    """1-sigma per axis of `lever_arm_m` as a prior, metres, for the absolute fixes (the
+    antenna's offset is then estimated); 0: the lever arm is known."""
 
     def __post_init__(self):
         lever = np.array(self.lever_arm_m, dtype=np.float64).reshape(-1)
@@ -214,12 +222,18 @@ class GpsFixes:
             raise ValueError(f"GPS fixes: expected a finite lever arm of 3 metres, got {self.lever_arm_m}")
         lever.setflags(write=False)
         object.__setattr__(self, "lever_arm_m", lever)
+        if not (np.isfinite(self.lever_arm_sigma_m) and 0 <= self.lever_arm_sigma_m <= 10):
+            raise ValueError(f"GPS fixes: expected a lever arm sigma of 0 to 10 metres, got {self.lever_arm_sigma_m}")
         frames = np.array(self.frames, dtype=np.int64).reshape(-1)
         site_t = np.array(self.site_t, dtype=np.float64).reshape(-1, 3)
         sigma = np.array(self.sigma_m, dtype=np.float64).reshape(-1, 3)
-        if not len(frames) == len(site_t) == len(sigma):
-            raise ValueError(f"GPS fixes: expected as many frames, positions and sigmas, got "
-                             f"{len(frames)}, {len(site_t)} and {len(sigma)}")
+        absolute = (np.zeros(len(frames), dtype=bool) if self.absolute is None
+                    else np.array(self.absolute, dtype=bool).reshape(-1))
+        if not len(frames) == len(site_t) == len(sigma) == len(absolute):
+            raise ValueError(f"GPS fixes: expected as many frames, positions, sigmas and absolute flags, got "
+                             f"{len(frames)}, {len(site_t)}, {len(sigma)} and {len(absolute)}")
+        absolute.setflags(write=False)
+        object.__setattr__(self, "absolute", absolute)
         if np.any(np.diff(frames) <= 0):
             raise ValueError("GPS fixes: expected frames in increasing order, each once")
         if not np.all(np.isfinite(site_t[:, :2])):
@@ -244,7 +258,8 @@ class GpsFixes:
 
     def subset(self, keep: np.ndarray) -> "GpsFixes":
         """The fixes where `keep` (a boolean mask or indices), the lever arm kept."""
-        return GpsFixes(self.frames[keep], self.site_t[keep], self.sigma_m[keep], self.lever_arm_m)
+        return GpsFixes(self.frames[keep], self.site_t[keep], self.sigma_m[keep], self.lever_arm_m,
+                        self.absolute[keep], self.lever_arm_sigma_m)
 
     @property
     def has_lever_arm(self) -> bool:

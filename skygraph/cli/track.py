@@ -108,7 +108,9 @@ def add_flight_aid_arguments(container) -> None:
                                 "moved to that frame's time along the log's velocity")
     container.add_argument("--telemetry", metavar="FILE.SRT", type=Path,
                            help="the drone's DJI SRT file: its GNSS position and abs_alt per frame as loose camera "
-                                "fixes (0.5 m white noise on a learnt, wandering offset; needs site.yaml's origin)")
+                                "fixes (0.5 m white noise on a learnt, wandering offset; needs site.yaml's origin); "
+                                "RTK records (RtkFlag fixed or float) as centimetre camera positions with the "
+                                "antenna's lever arm")
     container.add_argument("--gps-offset", metavar="TARGET=S[+-SIGMA]", action="append",
                            help="the clock offset of a target's rover log, seconds (video time = log time + S: a "
                                 "log whose clock runs 0.3 s behind the video's has S = 0.3): S alone is known and "
@@ -121,6 +123,10 @@ def add_flight_aid_arguments(container) -> None:
                            help="the drone's GNSS antenna from the camera, metres, in the camera's axes (x right, "
                                 "y down, z along the optical axis: 0,0,-0.15 is 15 cm above a nadir camera); "
                                 "default 0,0,0. A target's antenna is site.yaml's targets[].gps_antenna")
+    container.add_argument("--telemetry-antenna-sigma", metavar="M", type=float,
+                           help="1-sigma per axis of --telemetry-antenna, metres, for the SRT's RTK records (the "
+                                "antenna is then estimated about it; in a hover it bounds what RTK adds); default "
+                                "0 (known) with --telemetry-antenna, 0.15 without")
     container.add_argument("--video-start", metavar="UTC-ISO",
                            help="UTC of the first video frame (ISO 8601, e.g. 2024-06-12T09:30:00.387Z), to put UTC "
                                 "GPS logs on video time; default: from the SRT's clock when --telemetry is given")
@@ -160,6 +166,7 @@ def request_from_args(args: argparse.Namespace) -> TrackRequest:
                           else parse_offset("--telemetry-offset", args.telemetry_offset)),
         telemetry_antenna_m=(None if args.telemetry_antenna is None
                              else parse_antenna("--telemetry-antenna", args.telemetry_antenna)),
+        telemetry_antenna_sigma_m=args.telemetry_antenna_sigma,
         video_start_utc_ns=None if args.video_start is None else parse_video_start(args.video_start),
         log_start_time_ns=log_start_time_ns(args), **_batch_wide_values(args),
     )

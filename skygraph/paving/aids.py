@@ -37,7 +37,10 @@ Heights: GPS heights are ellipsoidal, as site.yaml's origin is; the SRT's
 `abs_alt` is above sea level (geoid) and barometric, so the drone's z is off
 by the geoid height and a drift: the smoother learns that offset (its drone
 GPS bias, tens of metres of prior in z), which is why the drone's white sigma
-stays small (`DRONE_WHITE_SIGMA_M`).
+stays small (`DRONE_WHITE_SIGMA_M`). An RTK record (fixed or float) is another
+matter: its height is the RTK solution's, above the ellipsoid as the origin is,
+and its position absolute to centimetres (`RTK_FIXED_SIGMA_M`): no bias is
+learnt for it (skygraph.estimation.gps_factors).
 
 Homographies: `GroundPairing` is offered every frame of pass 1 and pairs only
 the frames that need it (fewer than `min_feature_markers` feature markers
@@ -66,6 +69,15 @@ from skygraph.frontend.homography import (
 from skygraph.frontend.types import CameraModel, FrameDetections, HomographyObservation, Site
 from skygraph.errors import ConfigError, InputError, warn
 
+RTK_FIXED_SIGMA_M = (0.02, 0.02, 0.035)
+"""1-sigma (east, north, up) of a DJI RTK fixed solution whose record gives no
+RtkStd fields (DJI states 1 cm + 1 ppm horizontally, 1.5 cm + 1 ppm vertically
+for its RTK drones; twice that here, for the base's own survey and multipath)."""
+RTK_FLOAT_SIGMA_M = (0.3, 0.3, 0.5)
+"""The same for a float solution (DJI: decimetres to a metre)."""
+RTK_MIN_SIGMA_M = 0.01
+"""A record's RtkStd values below this are taken as this (a receiver's formal
+sigma is optimistic; a centimetre is what a fixed solution holds)."""
 DRONE_WHITE_SIGMA_M = (0.5, 0.5, 0.3)
 """White 1-sigma (east, north, up) of a drone fix about its slowly wandering
 bias (skygraph.estimation.gps_factors learns the bias; this is the frame-to-frame noise
@@ -104,10 +116,21 @@ class FixLog:
     """(N, 3) ENU metres; NaN z where the log has no height."""
     sigma_m: np.ndarray
     """(N, 3) per-axis 1-sigma (east, north, up), metres."""
+    absolute: np.ndarray | None = None
+    """(N,) bool: the fix is an RTK solution (fixed or float; its height ellipsoidal, no
+    barometer), absolute to its sigma; None: all False (a rover log's fixes, or a
+    consumer drone's)."""
 
     def __post_init__(self):
-        for name in ("stamp_ns", "site_t", "sigma_m"):
+        if self.absolute is None:
+            object.__setattr__(self, "absolute", np.zeros(len(self.stamp_ns), dtype=bool))
+        for name in ("stamp_ns", "site_t", "sigma_m", "absolute"):
             getattr(self, name).setflags(write=False)
+
+    def subset(self, keep: np.ndarray) -> "FixLog":
+        """The fixes where `keep` (a boolean mask or indices)."""
+        return FixLog(self.name, self.source, self.stamp_ns[keep].copy(), self.time_reference,
+                      self.site_t[keep].copy(), self.sigma_m[keep].copy(), self.absolute[keep].copy())
 
     def __len__(self) -> int:
         return len(self.stamp_ns)
@@ -163,9 +186,7 @@ def _near_site(log: FixLog, site: Site, what: str) -> FixLog:
                                      f"away): a log of another place, or site.yaml's origin is wrong")
     warn(f"{log.source}: {far.sum()} of {located.sum()} {what} lie more than {margin} from the site's surveyed "
          f"markers (up to {_distance_text(float(distance[far].max()))}): left out")
-    keep = ~far
-    return FixLog(log.name, log.source, log.stamp_ns[keep].copy(), log.time_reference, log.site_t[keep].copy(),
-                  log.sigma_m[keep].copy())
+    return log.subset(~far)
 
 
 def check_log_times(log: FixLog, offset_ns: int, video_duration_s: float | None) -> None:
@@ -232,15 +253,32 @@ def load_drone_log(path: str | Path, site: Site, site_path: str | Path, utc_offs
                    white_sigma_m: Sequence[float] = DRONE_WHITE_SIGMA_M) -> DroneLog:
     """A DJI SRT as drone fixes (lat, lon, abs_alt through the site origin; an entry
     without a position is left out, one without abs_alt has no z). `utc_offset_h`:
-    the drone clock's offset from UTC (local = UTC + offset)."""
+    the drone clock's offset from UTC (local = UTC + offset).
+
+    Each record by its RTK state (skygraph.datasets.srt's `fix_quality`): fixed and
+    float records are absolute fixes at their RtkStd sigmas (at least RTK_MIN_SIGMA_M;
+    RTK_FIXED_SIGMA_M, RTK_FLOAT_SIGMA_M when not given), their height ellipsoidal as
+    site.yaml's origin is; single records, and every record of a file without RTK
+    fields, are consumer fixes (`white_sigma_m` about a wandering bias, the height
+    above sea level and barometric); a record whose RTK state is none is left out."""
     from skygraph.datasets.gps import geodetic_to_enu
     from skygraph.datasets.srt import load_srt
 
-    origin = _origin(site, site_path)
     telemetry = load_srt(path)
+    quality = [e.fix_quality for e in telemetry.entries]
+    rtk = any(q in ("fixed", "float") for q in quality)
+    if site.origin_lla is None and rtk:
+        raise ConfigError(site_path, f"origin is required to use {path}'s RTK positions: they are WGS84 and mean "
+                                     f"nothing in a local frame (add origin: [lat, lon, alt], the WGS84 point of "
+                                     f"the site's ENU origin, ellipsoidal height)")
+    origin = _origin(site, site_path)
     _warn_all(str(path), telemetry.warnings)
     lat, lon, alt = (telemetry.column(c) for c in ("lat_deg", "lon_deg", "abs_alt_m"))
     has = np.isfinite(lat) & np.isfinite(lon)
+    none = np.array([q == "none" for q in quality], dtype=bool)
+    if np.any(none & has):
+        warn(f"{path}: {int(np.sum(none & has))} of {len(telemetry)} entries say RtkFlag 0 (no position): left out")
+    has &= ~none
     if not np.any(has):
         raise InputError(path, "no entry with a GPS position: nothing to use as drone fixes")
     site_t = np.full((len(telemetry), 3), np.nan)
@@ -248,8 +286,22 @@ def load_drone_log(path: str | Path, site: Site, site_path: str | Path, utc_offs
     site_t[~np.isfinite(alt), 2] = np.nan
     starts = telemetry.start_ns
     keep = np.flatnonzero(has)
-    sigma = np.broadcast_to(np.asarray(white_sigma_m, dtype=float), (len(keep), 3)).copy()
-    fixes = _near_site(FixLog("drone", str(path), starts[keep].copy(), "video", site_t[keep], sigma), site,
+    sigma = np.empty((len(keep), 3))
+    absolute = np.zeros(len(keep), dtype=bool)
+    for row, k in enumerate(keep):
+        entry = telemetry.entries[k]
+        if entry.fix_quality in ("fixed", "float"):
+            default = RTK_FIXED_SIGMA_M if entry.fix_quality == "fixed" else RTK_FLOAT_SIGMA_M
+            stated = np.maximum(np.asarray(default if entry.rtk_std_m is None else entry.rtk_std_m, float),
+                                RTK_MIN_SIGMA_M)
+            # The digits written round the position: a uniform error of one step, step^2 / 12.
+            step_m = _degree_step_m(entry.position_decimals, float(lat[k]))
+            stated[:2] = np.hypot(stated[:2], step_m / np.sqrt(12.0))
+            sigma[row] = stated
+            absolute[row] = True
+        else:
+            sigma[row] = white_sigma_m
+    fixes = _near_site(FixLog("drone", str(path), starts[keep].copy(), "video", site_t[keep], sigma, absolute), site,
                        "positions")
     video_start = None
     for entry in telemetry.entries:
@@ -258,6 +310,46 @@ def load_drone_log(path: str | Path, site: Site, site_path: str | Path, utc_offs
             video_start = epoch_ns(local) - entry.start_ns
             break
     return DroneLog(fixes, video_start)
+
+
+def _degree_step_m(decimals: int | None, lat_deg: float) -> np.ndarray:
+    """(east, north) metres of one unit in the last decimal place of a position written
+    with `decimals` places (zero when not known: the value is taken as exact)."""
+    if decimals is None:
+        return np.zeros(2)
+    north = 111_320.0 * 10.0 ** -decimals
+    return np.array([north * np.cos(np.radians(lat_deg)), north])
+
+
+RTK_TIE_WARN_M = 1.0
+"""RTK camera positions whose median distance from the cameras the markers give
+exceeds this say that site.yaml's origin does not tie the survey's frame to WGS84."""
+
+
+def check_rtk_tie(log: FixLog, stamps_ns: Sequence[int], site_t_cameras: np.ndarray, source: str) -> float | None:
+    """The median horizontal distance, metres, from the log's absolute fixes to the
+    per-frame camera centres (pass 1's PnP, `site_t_cameras` (F, 3) NaN where none)
+    at their nearest frames within 0.1 s; a warning when beyond RTK_TIE_WARN_M (the
+    site's ENU frame is not where its origin says, or the survey is not in WGS84).
+    None without an absolute fix beside a camera."""
+    if not np.any(log.absolute) or not len(stamps_ns):
+        return None
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    fix_ns = log.stamp_ns[log.absolute]
+    nearest = np.clip(np.searchsorted(stamps, fix_ns), 0, len(stamps) - 1)
+    before = np.clip(nearest - 1, 0, len(stamps) - 1)
+    nearest = np.where(np.abs(stamps[before] - fix_ns) < np.abs(stamps[nearest] - fix_ns), before, nearest)
+    close = np.abs(stamps[nearest] - fix_ns) <= 100_000_000
+    cameras = np.asarray(site_t_cameras, dtype=float)[nearest]
+    usable = close & np.all(np.isfinite(cameras[:, :2]), axis=1)
+    if not usable.any():
+        return None
+    distance = float(np.median(np.hypot(*(log.site_t[log.absolute][usable, :2] - cameras[usable, :2]).T)))
+    if distance > RTK_TIE_WARN_M:
+        warn(f"{source}: its RTK positions lie {distance:.3g} m (median) from the cameras the markers give: "
+             f"site.yaml's origin does not tie the survey's frame to WGS84, or "
+             f"the survey is in another datum; the RTK fixes will pull the flight towards their frame")
+    return distance
 
 
 def epoch_ns(moment: dt.datetime) -> int:
@@ -314,7 +406,8 @@ class JoinReport:
 
 def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], frame_rate_hz: float,
                offset_ns: int = 0, clock_offset_s: float = 0.0, assign_at_s: float | None = None,
-               lever_arm_m: Sequence[float] = (0.0, 0.0, 0.0)) -> tuple[GpsFixes, JoinReport]:
+               lever_arm_m: Sequence[float] = (0.0, 0.0, 0.0),
+               lever_arm_sigma_m: float = 0.0) -> tuple[GpsFixes, JoinReport]:
     """The log's fixes on the frames read (see the module docstring): nearest frame
     within half a frame period, each fix once, moved to the frame's time along
     the log's velocity. `offset_ns`: the log-clock time of frame 0 (log_offset_ns);
@@ -322,7 +415,8 @@ def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], fram
     skygraph.estimation.clock_offset); `assign_at_s`: the offset at which each fix
     picks its frame (None: `clock_offset_s`), so that the fixes of a profile's nearby
     offsets stay on the same frames and only move along their velocity;
-    `lever_arm_m`: the antenna in the body frame, carried by the fixes."""
+    `lever_arm_m`: the antenna in the body frame, carried by the fixes with its prior
+    1-sigma `lever_arm_sigma_m` (0: known) and each fix's `absolute` flag."""
     from skygraph.datasets.timejoin import join_to_frames
 
     frames = np.asarray(frames, dtype=np.int64)
@@ -331,7 +425,7 @@ def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], fram
     assign_ns = video_ns if assign_at_s is None else (
         log.stamp_ns - np.int64(offset_ns) + np.int64(round(assign_at_s * 1e9)))
     span = (float(video_ns[0]) / 1e9, float(video_ns[-1]) / 1e9) if len(log) else None
-    empty = GpsFixes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), lever_arm_m)
+    empty = GpsFixes(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)), lever_arm_m, None, lever_arm_sigma_m)
     if not len(log) or not len(frames):
         return empty, JoinReport(len(log), 0, span)
     half_frame_ns = int(0.5e9 / frame_rate_hz)
@@ -349,7 +443,8 @@ def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], fram
     dt_s = (frame_ns[rows] - video_ns[samples]) * 1e-9
     site_t = log.site_t[samples] + np.where(np.isfinite(velocity), velocity, 0.0) * dt_s[:, None]
     order = np.argsort(frames[rows], kind="stable")
-    fixes = GpsFixes(frames[rows][order], site_t[order], log.sigma_m[samples][order], lever_arm_m)
+    fixes = GpsFixes(frames[rows][order], site_t[order], log.sigma_m[samples][order], lever_arm_m,
+                     log.absolute[samples][order], lever_arm_sigma_m)
     return fixes, JoinReport(len(log), len(fixes), span)
 
 

@@ -28,6 +28,7 @@ from skygraph.estimation.clock_offset import (
     MIN_INFORMATION_GAIN, OffsetEstimate, OffsetPrior, ProfileSettings, coarse_offset, known_estimate,
     offset_information, profile_offset,
 )
+from skygraph.estimation.gps_factors import RTK_INTERVAL_S
 from skygraph.estimation.types import GpsFixes, SmootherAids
 from skygraph.paving.aids import FixLog, JoinReport, join_fixes
 from skygraph.timing import Stopwatch, Timing
@@ -54,6 +55,9 @@ class ClockedLog:
     """The antenna in the body frame: the target marker's (a rover), the camera's (the drone)."""
     drone: bool = False
     """The drone's SRT (its fixes hold the cameras), else a target's rover (log.name)."""
+    lever_arm_sigma_m: float = 0.0
+    """The antenna's prior 1-sigma per axis about lever_arm_m, metres, for the log's RTK
+    fixes (the drone's: estimated about it); 0: known."""
 
 
 @dataclass(frozen=True)
@@ -75,7 +79,7 @@ def join_all(logs: Sequence[ClockedLog], frames, stamps, frame_rate_hz: float, o
     """Every log's fixes at its offset (`offsets` by log name)."""
     assign_at = assign_at or {}
     return {c.log.name: join_fixes(c.log, frames, stamps, frame_rate_hz, c.base_offset_ns, offsets[c.log.name],
-                                   assign_at.get(c.log.name), c.lever_arm_m) for c in logs}
+                                   assign_at.get(c.log.name), c.lever_arm_m, c.lever_arm_sigma_m) for c in logs}
 
 
 def aids_of(logs: Sequence[ClockedLog], joins: dict[str, tuple[GpsFixes, JoinReport]]) -> SmootherAids:
@@ -123,6 +127,8 @@ def _estimate(run, camera, site, options, logs: Sequence[ClockedLog], clocked: C
     located = np.all(np.isfinite(log.site_t[:, :2]), axis=1)
     log_t = (log.stamp_ns[located] - clocked.base_offset_ns) * 1e-9 + prior.mean_s
     spacing = options.solve.smoother.camera_gps_interval_s if clocked.drone else 0.0
+    if clocked.drone and np.any(log.absolute):
+        spacing = RTK_INTERVAL_S  # the RTK fixes are used at their own rate
     information = offset_information(log_t, log.sigma_m[located, 0], track_t, track_xy, spacing)
     if information < MIN_INFORMATION_GAIN / prior.sigma_s ** 2:
         return known_estimate(prior, f"the video's {'camera' if clocked.drone else 'target'} moves too little "

@@ -68,6 +68,10 @@ class TrackRequest:
     telemetry_antenna_m: tuple[float, float, float] | None = None
     """The drone's GNSS antenna in the camera's axes (x right, y down, z along the optical
     axis), metres; None: at the camera centre (--telemetry-antenna)."""
+    telemetry_antenna_sigma_m: float | None = None
+    """1-sigma per axis of that antenna position for the SRT's RTK records, metres (the
+    antenna is then estimated about it); None: 0 (known) when telemetry_antenna_m is given,
+    DEFAULT_RTK_ANTENNA_SIGMA_M when not (--telemetry-antenna-sigma)."""
     video_start_utc_ns: int | None = None
     """UTC of the first video frame, ns since the Unix epoch; None: from the SRT's clock (--video-start)."""
     srt_utc_offset_h: float = 0.0
@@ -96,8 +100,15 @@ class TrackRequest:
             object.__setattr__(self, "telemetry_offset", _offset("--telemetry-offset", *self.telemetry_offset))
         if self.telemetry_antenna_m is not None:
             object.__setattr__(self, "telemetry_antenna_m", _antenna("--telemetry-antenna", self.telemetry_antenna_m))
+        if self.telemetry_antenna_sigma_m is not None:
+            sigma = float(self.telemetry_antenna_sigma_m)
+            if not (0 <= sigma <= MAX_ANTENNA_M):
+                raise InputError("--telemetry-antenna-sigma", f"expected 0 (known) to {MAX_ANTENNA_M:g} metres, "
+                                                              f"got {sigma:g}")
+            object.__setattr__(self, "telemetry_antenna_sigma_m", sigma)
         for option, value in (("--telemetry-offset", self.telemetry_offset),
-                              ("--telemetry-antenna", self.telemetry_antenna_m)):
+                              ("--telemetry-antenna", self.telemetry_antenna_m),
+                              ("--telemetry-antenna-sigma", self.telemetry_antenna_sigma_m)):
             if value is not None and self.telemetry is None:
                 raise InputError(option, "needs --telemetry (the drone's SRT it describes)")
         if self.max_frames is not None and self.max_frames < 1:
@@ -190,6 +201,7 @@ OPTIONS: dict[str, tuple[str, str]] = {
     "gps_offsets": ("--gps-offset", "gps_offset"),
     "telemetry_offset": ("--telemetry-offset", "offset"),
     "telemetry_antenna_m": ("--telemetry-antenna", "vector"),
+    "telemetry_antenna_sigma_m": ("--telemetry-antenna-sigma", "float"),
     "video_start_utc_ns": ("--video-start", "utc"),
     "srt_utc_offset_h": ("--srt-utc-offset", "float"),
     "homography": ("--homography", "choice"),
@@ -233,6 +245,16 @@ MAX_OFFSET_S = 3600.0
 MAX_OFFSET_SIGMA_S = 60.0
 MAX_ANTENNA_M = 10.0
 """An antenna farther than this from its marker or camera is a unit mistake (millimetres for metres)."""
+DEFAULT_RTK_ANTENNA_SIGMA_M = 0.15
+"""The drone antenna's prior 1-sigma per axis for RTK records when --telemetry-antenna is
+not given: a drone's antenna sits within a few decimetres of its camera."""
+
+
+def telemetry_antenna_sigma(request: "TrackRequest") -> float:
+    """The drone antenna's prior 1-sigma per axis (TrackRequest.telemetry_antenna_sigma_m's rule)."""
+    if request.telemetry_antenna_sigma_m is not None:
+        return request.telemetry_antenna_sigma_m
+    return 0.0 if request.telemetry_antenna_m is not None else DEFAULT_RTK_ANTENNA_SIGMA_M
 
 
 def offset_text(mean_s: float, sigma_s: float) -> str:

@@ -43,14 +43,15 @@ from skygraph.logs.track import open_run_log
 from skygraph.outputs import temporary_name
 from skygraph.paving import track
 from skygraph.paving.aids import (
-    GroundPairing, PairingConfig, check_log_times, homography_config, load_drone_log, load_target_log, log_offset_ns,
+    GroundPairing, PairingConfig, check_log_times, check_rtk_tie, homography_config, load_drone_log, load_target_log,
+    log_offset_ns,
 )
 from skygraph.paving.frames import FramePipeline
 from skygraph.estimation.clock_offset import OffsetPrior
 from skygraph.paving.journal import Pass1Journal
 from skygraph.paving.offsets import ClockedLog, solve_with_offsets
 from skygraph.paving.qc import write_qc
-from skygraph.paving.request import TrackRequest
+from skygraph.paving.request import TrackRequest, telemetry_antenna_sigma
 from skygraph.paving.solve import SolveOptions, TrackSolution
 from skygraph.rundir import MANIFEST, RUNNING_REASON, RunFolder, held_interrupts
 from skygraph.timing import Stopwatch, Timing
@@ -229,6 +230,14 @@ def _pass1_and_solve(request, camera, site, detector, options, video, total, pai
     if journal.failed:
         warn(f"JPEG encoding failed for {journal.failed} frames: run.mcap has no image of them")
     clocked = _clocked_logs(gps_logs, drone, request, site)
+    if drone is not None:
+        check_rtk_tie(drone.fixes, [e.stamp_ns for e in run.estimates],
+                      np.array([e.camera.site_T_cam[:3, 3] if e.camera.ok else np.full(3, np.nan)
+                                for e in run.estimates]).reshape(-1, 3), str(request.telemetry))
+        if drone.fixes.absolute.any() and not request.refine_intrinsics and not camera.is_fisheye:
+            warn(f"{request.telemetry}: RTK camera heights meet camera.yaml's focal length as it is: a calibration "
+                 f"error of 0.3 % is 4 cm at 13 m, which the markers then carry to the target; "
+                 f"--refine-intrinsics lets the RTK heights correct it (results/rtk.json)")
     try:
         solved = solve_with_offsets(run, camera, site, options, clocked)
     except ValueError as exc:
@@ -377,7 +386,8 @@ def _clocked_logs(gps_logs, drone, request: TrackRequest, site) -> list[ClockedL
                for log in gps_logs]
     if drone is not None:
         prior = OffsetPrior() if request.telemetry_offset is None else OffsetPrior(*request.telemetry_offset)
-        clocked.append(ClockedLog(drone.fixes, 0, prior, request.telemetry_antenna_m or (0.0, 0.0, 0.0), drone=True))
+        clocked.append(ClockedLog(drone.fixes, 0, prior, request.telemetry_antenna_m or (0.0, 0.0, 0.0), drone=True,
+                                  lever_arm_sigma_m=telemetry_antenna_sigma(request)))
     return clocked
 
 
@@ -392,7 +402,14 @@ def _aid_record(run, clocked: list[ClockedLog], solved, request: TrackRequest, d
         fixes, report = solved.joins[c.log.name]
         clock = {"clock_offset": solved.estimates[c.log.name].as_dict(), "antenna_m": list(c.lever_arm_m)}
         if c.drone:
-            record["telemetry"] = {"file": c.log.source, "white_sigma_m": list(c.log.sigma_m[0]),
+            consumer = ~c.log.absolute
+            record["telemetry"] = {"file": c.log.source,
+                                   "white_sigma_m": list(c.log.sigma_m[consumer][0]) if consumer.any() else None,
+                                   "rtk_entries": int(c.log.absolute.sum()),
+                                   **({"rtk_sigma_m_median": [round(float(v), 4) for v in
+                                                              np.median(c.log.sigma_m[c.log.absolute], axis=0)],
+                                       "rtk_joined": int(fixes.absolute.sum()),
+                                       "antenna_sigma_m": c.lever_arm_sigma_m} if c.log.absolute.any() else {}),
                                    **report.as_dict(), **clock}
             if not report.joined:
                 warn(f"{c.log.source}: no entry falls on a frame read: the drone's GPS is not used")
