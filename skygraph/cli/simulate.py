@@ -30,7 +30,7 @@ PAVING_FIELDS = {
     "target": "target", "pass_length": "pass_length_m", "gimbal_pitch": "gimbal_pitch_deg",
     "survey_sigma": "survey_sigma_m", "origin": "origin_lla", "gps": None, "gps_rate": None, "gps_sigma": None,
     "gps_dropout": None, "gps_outage": None, "srt": None, "srt_sigma": None, "srt_altitude_bias": None,
-    "gps_offset": None, "gps_lever_arm": None, "srt_offset": None, "srt_lever_arm": None,
+    "gps_offset": None, "gps_lever_arm": None, "srt_offset": None, "srt_lever_arm": None, "srt_rtk": None,
 }
 #: Options of parking alone -> the parking_config argument they set.
 PARKING_FIELDS = {"occupancy": "occupancy", "wear": "wear", "spot_size": "spot_size_m", "lot": "lot_kind",
@@ -117,8 +117,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the drone's DJI telemetry to DIR/video.SRT, one entry per frame: its GNSS position "
                              "with a slowly wandering error (1.5 m per axis), altitude above sea level with a drifting "
                              "barometric bias (up to 2 m), camera settings")
+    paving.add_argument("--srt-rtk", action="store_true", default=None,
+                        help="with --srt: an RTK drone's telemetry (Phantom 4 RTK, Matrice RTK): every entry a fixed "
+                             "solution ([RtkFlag: 50] with its RtkStd sigmas), white noise of --srt-sigma (default "
+                             "0.02 m; 1.75 times it in height), heights above the ellipsoid, no barometer")
     paving.add_argument("--srt-sigma", type=float, metavar="M",
-                        help="with --srt: 1-sigma of the drone's GNSS error per horizontal axis, metres (default 1.5)")
+                        help="with --srt: 1-sigma of the drone's GNSS error per horizontal axis, metres (default 1.5; "
+                             "0.02 with --srt-rtk)")
     paving.add_argument("--srt-altitude-bias", type=float, metavar="M",
                         help="with --srt: largest barometric altitude error, metres (default 2)")
     paving.add_argument("--srt-offset", type=float, metavar="S",
@@ -221,6 +226,10 @@ def _sensor_logs(args: argparse.Namespace):
         if not enabled:
             raise ConfigError(_option(dest), f"needs {needs}")
         fields["lever_arm_m"] = _vector3(_option(dest), text)
+    if args.srt_rtk:
+        if not args.srt:
+            raise ConfigError(_option("srt_rtk"), "needs --srt")
+        srt["rtk"] = True
     return sensor_logs(None if args.gps is None else {"format": args.gps, **gps}, srt if args.srt else None)
 
 
@@ -307,8 +316,12 @@ def paving_lines(request, outcome) -> list[str]:
         lines.append(f"GPS of {name} (antenna {antenna}{clock}): {path} ({fixes} fixes of {epochs} epochs at "
                      f"{logs.gps.rate_hz:g} Hz, sigma {logs.gps.sigma_m:g} m per horizontal axis)")
     if outcome.logs.srt_file is not None:
-        lines.append(f"drone telemetry: {outcome.logs.srt_file} ({outcome.frames} entries, one per frame; GNSS "
-                     f"error {logs.srt.sigma_m:g} m per axis, altitude bias up to {logs.srt.altitude_bias_m:g} m)")
+        if logs.srt.rtk:
+            lines.append(f"drone telemetry: {outcome.logs.srt_file} ({outcome.frames} entries, one per frame; RTK "
+                         f"fixed, white error {logs.srt.sigma_m:g} m per horizontal axis, ellipsoidal heights)")
+        else:
+            lines.append(f"drone telemetry: {outcome.logs.srt_file} ({outcome.frames} entries, one per frame; GNSS "
+                         f"error {logs.srt.sigma_m:g} m per axis, altitude bias up to {logs.srt.altitude_bias_m:g} m)")
     return lines
 
 

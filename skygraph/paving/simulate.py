@@ -34,7 +34,7 @@ from skygraph.datasets.gps_writers import write_gps_csv, write_nmea
 from skygraph.datasets.paving import PavingConfig, PavingFlight, TargetTruth, simulate_paving
 from skygraph.datasets.render import Degradations
 from skygraph.datasets.scene import PinholeCamera
-from skygraph.datasets.srt import DAYLIGHT_CAMERA, CameraSettings, TelemetryEntry, write_srt
+from skygraph.datasets.srt import RTK_FLAG_FIXED, DAYLIGHT_CAMERA, CameraSettings, TelemetryEntry, write_srt
 from skygraph.datasets.video_writer import VideoWriter
 from skygraph.frontend.types import FeatureMarker, Site, Target
 from skygraph.config import save_camera, site_to_yaml
@@ -145,16 +145,23 @@ class GpsLogConfig:
         return _fix_quality_for(self.sigma_m)
 
 
+RTK_SIGMA_M = 0.02
+"""An RTK drone's fixed solution, 1-sigma per horizontal axis (DJI: 1 cm + 1 ppm)."""
+RTK_VERTICAL_RATIO = 1.75
+"""Its vertical sigma over the horizontal (DJI: 1.5 cm + 1 ppm against 1 cm + 1 ppm)."""
+
+
 @dataclass(frozen=True)
 class SrtConfig:
     """The drone's own telemetry, one SRT entry per frame, as DJI writes it. The
     drone's GNSS antenna is at the camera centre (centimetres apart on a small
     drone, far below its error) unless `lever_arm_m` says otherwise."""
 
-    sigma_m: float = 1.5
+    sigma_m: float | None = None
     """1-sigma of the drone's GNSS error on each horizontal axis, metres: a
     first-order Gauss-Markov process (a random walk pulled back to zero), so the
-    error wanders slowly instead of jumping from frame to frame."""
+    error wanders slowly instead of jumping from frame to frame; with `rtk`, white
+    per entry (1.75 times it in height). None: 1.5, or RTK_SIGMA_M with `rtk`."""
     correlation_s: float = 60.0
     """Correlation time of that error, seconds."""
     altitude_bias_m: float = 2.0
@@ -165,9 +172,15 @@ class SrtConfig:
     position at video time k / fps + offset_s (video time = SRT time + offset)."""
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """The receiver in the camera's axes (x right, y down, z along the optical axis), metres."""
+    rtk: bool = False
+    """An RTK drone: every entry a fixed solution (`[RtkFlag: 50]` with its RtkStd
+    sigmas), its position the antenna's plus white noise, its height above the
+    ellipsoid (no geoid, no barometer): skygraph.datasets.srt's RTK fields."""
 
     def __post_init__(self):
         object.__setattr__(self, "lever_arm_m", tuple(float(v) for v in self.lever_arm_m))
+        if self.sigma_m is None:
+            object.__setattr__(self, "sigma_m", RTK_SIGMA_M if self.rtk else 1.5)
         _check_clock_and_antenna(self.offset_s, self.lever_arm_m)
         if not 0 <= self.sigma_m <= 100:
             raise ValueError(f"sigma_m: expected 0..100 metres, got {self.sigma_m}")
@@ -333,12 +346,20 @@ def drone_telemetry(t_s: np.ndarray, site_t_drone: np.ndarray, origin_lla, confi
     origin, and its altitude above the geoid with a barometric bias."""
     t_s = np.asarray(t_s, dtype=np.float64)
     site_t_drone = np.asarray(site_t_drone, dtype=np.float64).reshape(-1, 3)
-    horizontal = _gauss_markov(t_s, config.sigma_m, config.correlation_s, rng, 2)
-    bias = _baro_bias(t_s, config.altitude_bias_m, rng)
+    if config.rtk:
+        horizontal = rng.normal(0.0, config.sigma_m, (len(t_s), 2))
+        bias = rng.normal(0.0, RTK_VERTICAL_RATIO * config.sigma_m, len(t_s))
+        geoid = 0.0  # an RTK height is above the ellipsoid, as site.yaml's origin is
+        rtk_flag = RTK_FLAG_FIXED
+        rtk_std = (config.sigma_m, config.sigma_m, RTK_VERTICAL_RATIO * config.sigma_m)
+    else:
+        horizontal = _gauss_markov(t_s, config.sigma_m, config.correlation_s, rng, 2)
+        bias = _baro_bias(t_s, config.altitude_bias_m, rng)
+        geoid, rtk_flag, rtk_std = GEOID_SEPARATION_M, None, None
     reported = site_t_drone.copy()
     reported[:, :2] += horizontal
     lat, lon, _ = enu_to_geodetic(reported, origin_lla)
-    altitude = float(origin_lla[2]) - GEOID_SEPARATION_M + site_t_drone[:, 2] + bias
+    altitude = float(origin_lla[2]) - geoid + site_t_drone[:, 2] + bias
     naive_start = video_start_utc.astimezone(dt.timezone.utc).replace(tzinfo=None)
     entries = []
     for k in range(len(t_s)):
@@ -347,6 +368,7 @@ def drone_telemetry(t_s: np.ndarray, site_t_drone: np.ndarray, origin_lla, confi
             index=k + 1, line=6 * k + 1, start_ns=start_ns, end_ns=end_ns,
             datetime=naive_start + dt.timedelta(microseconds=round(start_ns / 1000)),
             lat_deg=float(lat[k]), lon_deg=float(lon[k]), abs_alt_m=float(altitude[k]), camera=camera, frame_count=k + 1,
+            rtk_flag=rtk_flag, rtk_std_m=rtk_std,
         ))
     return DroneTelemetry(tuple(entries), horizontal, bias)
 
@@ -507,7 +529,7 @@ def paving_config(**fields) -> PavingConfig:
 GPS_OPTION_OF_FIELD = {"format": "--gps", "rate_hz": "--gps-rate", "sigma_m": "--gps-sigma", "dropout": "--gps-dropout",
                        "outage_s": "--gps-outage", "offset_s": "--gps-offset", "lever_arm_m": "--gps-lever-arm"}
 SRT_OPTION_OF_FIELD = {"sigma_m": "--srt-sigma", "altitude_bias_m": "--srt-altitude-bias", "offset_s": "--srt-offset",
-                       "lever_arm_m": "--srt-lever-arm"}
+                       "lever_arm_m": "--srt-lever-arm", "rtk": "--srt-rtk"}
 
 
 def sensor_logs(gps: dict | None, srt: dict | None) -> SensorLogs:
