@@ -398,7 +398,7 @@ def _report_chunk(solved: SolvedChunk, options: SmootherOptions, handover: int |
         timings_s={**solved.timings_s, "covariance": finished - started},
         ground_pairs=sum(len(p.pixels_a) for p in pairs), ground_outlier_pairs=ground_outliers, gps_fixes=gps_fixes,
         camera_gps_bias_m=(values.atPoint3(keys.camera_gps_bias_key(problem.camera_fixes[-1].bias_index))
-                           if problem.camera_fixes else None),
+                           if problem.camera_fixes and not problem.camera_fixes[-1].absolute else None),
     )
 
 

@@ -141,5 +141,5 @@ def smooth(
         ground_outlier_pairs=ground_outliers,
         gps_fixes=sum(len(f) for f in problem.target_fixes.values()) + len(problem.camera_fixes),
         camera_gps_bias_m=(values.atPoint3(keys.camera_gps_bias_key(problem.camera_fixes[-1].bias_index))
-                           if problem.camera_fixes else None),
+                           if problem.camera_fixes and not problem.camera_fixes[-1].absolute else None),
     )

@@ -443,7 +443,7 @@ class SmootherResult:
     """GPS fixes in the graph, targets' and the drone's."""
     camera_gps_bias_m: np.ndarray | None = None
     """The drone GPS's offset from the site frame at its last fix used (east,
-    north, up, metres), when drone fixes were given."""
+    north, up, metres), when consumer drone fixes were given (RTK fixes have none)."""
 
     @property
     def ok(self) -> bool:
