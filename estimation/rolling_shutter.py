@@ -55,6 +55,12 @@ from skygraph.estimation.types import CameraState, SmootherResult, TargetState, 
 #: the frame's corners stay as measured.
 CAUSAL_WINDOW_S = 0.5
 CAUSAL_MIN_STATES = 6
+#: refine_readout: rounds of three solves at most, the smallest spacing of the three
+#: readouts (below it the cost's differences near its minimum fall to the solver's
+#: convergence noise), and the largest readout tried (a frame interval at 30 fps).
+REFINE_ROUNDS = 6
+MIN_REFINE_STEP_S = 0.001
+MAX_READOUT_S = 1 / 30
 #: Solves of the flight in `smooth_rolling_shutter`: the first at the measured
 #: corners, then one per correction pass.
 DEFAULT_PASSES = 2
@@ -304,40 +310,48 @@ def refine_readout(frames: Sequence[FrameDetections], site: Site, camera: Camera
         cost(r) = solve(corners moved by readout r).final_error + (r - prior)^2 / (2 prior_sigma^2)
 
     (final_error is half the whitened squared residuals, so this is the negative log
-    posterior of r with the states profiled out). The move is linear in r, so the
-    cost is a parabola to first order: fitted on three readouts about the prior,
-    then on three about the first minimum with the motion solved there; the
-    sigma is 1 / sqrt(curvature). `prior_s` defaults to the camera's readout."""
+    posterior of r with the states profiled out), the motion taken from one solve at
+    the measured corners. The move is linear in r, so the cost is a parabola to first
+    order; far from its minimum the robust kernel flattens it. So three readouts are
+    solved, the parabola through them fitted, and the three moved: onto its vertex
+    when it lies outside them, closer about it (3 sigma apart) when inside, until the
+    vertex lies within readouts spaced by its own few sigma (at most REFINE_ROUNDS
+    times). The sigma is 1 / sqrt(curvature). The flight is then solved at the
+    estimate (`smooth_rolling_shutter`). `prior_s` defaults to the camera's readout."""
     prior = camera.readout_time_s if prior_s is None else float(prior_s)
     if not prior_sigma_s > 0:
         raise ValueError(f"prior_sigma_s: expected > 0, got {prior_sigma_s}")
     base = solve(frames, initial_site_T_cam)
     if not base.ok:
         return ReadoutEstimate(prior, prior_sigma_s, prior, prior_sigma_s, (), base)
-    costs: list[tuple[float, float]] = []
+    motion = motion_of(base, site)
+    seed = {c.frame: c.site_T_cam for c in base.cameras}
+    costs: dict[float, float] = {}
 
-    def cost_of(readout: float, motion: Motion, seed: Mapping[int, np.ndarray]) -> float:
-        moved = frame_time_corners(frames, site, camera, motion, readout)
-        solved = solve(moved, seed)
-        value = solved.final_error + 0.5 * ((readout - prior) / prior_sigma_s) ** 2
-        costs.append((readout, float(value)))
-        return value
+    def cost_of(readout: float) -> float:
+        if readout not in costs:
+            solved = solve(frame_time_corners(frames, site, camera, motion, readout), seed)
+            costs[readout] = float(solved.final_error + 0.5 * ((readout - prior) / prior_sigma_s) ** 2)
+        return costs[readout]
 
     estimate, sigma = prior, prior_sigma_s
-    reference = base
     centre, step = max(prior, 0.0), max(0.5 * prior_sigma_s, 0.005)
-    for _ in range(2):
-        motion = motion_of(reference, site)
-        seed = {c.frame: c.site_T_cam for c in reference.cameras}
-        low = max(centre - step, 0.0)  # a readout is never negative: the grid moves up
-        points = [(r, cost_of(r, motion, seed)) for r in (low, low + step, low + 2 * step) if r < 1.0]
-        fitted = _parabola(points) if len(points) == 3 else None
-        if fitted is None:
+    for _ in range(REFINE_ROUNDS):
+        step = min(step, 0.5 * MAX_READOUT_S)
+        low = max(min(centre - step, MAX_READOUT_S - 2 * step), 0.0)  # a readout is never negative
+        readouts = (low, low + step, low + 2 * step)
+        fitted = _parabola([(r, cost_of(r)) for r in readouts])
+        if fitted is None:  # no minimum between them: go where the cost is lowest, wider
+            centre, step = min(readouts, key=cost_of), 2 * step
+            continue
+        vertex, curvature = fitted
+        estimate, sigma = min(max(vertex, 0.0), MAX_READOUT_S), 1.0 / math.sqrt(curvature)
+        if not readouts[0] <= vertex <= readouts[-1]:
+            centre = min(max(vertex, readouts[0] - 2 * step), readouts[-1] + 2 * step)
+            continue
+        close = max(3.0 * sigma, MIN_REFINE_STEP_S)
+        if step <= 1.5 * close:
             break
-        estimate = min(max(fitted[0], 0.0), 0.999)
-        sigma = 1.0 / math.sqrt(fitted[1])
-        reference = smooth_rolling_shutter(frames, site, camera, solve, seed, passes, estimate)
-        if not reference.ok:
-            break
-        centre, step = estimate, max(3.0 * sigma, 0.002)
-    return ReadoutEstimate(estimate, sigma, prior, prior_sigma_s, tuple(costs), reference)
+        centre, step = estimate, close
+    result = smooth_rolling_shutter(frames, site, camera, solve, seed, passes, estimate)
+    return ReadoutEstimate(estimate, sigma, prior, prior_sigma_s, tuple(sorted(costs.items())), result)

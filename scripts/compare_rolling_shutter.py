@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import pickle
 import subprocess
 import sys
 import time
@@ -76,6 +77,22 @@ def render(case: str, shutter: str, args) -> Path:
 
 
 def pass1(flight: Path):
+    """The flight's detections and homographies as `skygraph track` reads them, kept
+    beside the video (keyed on the video file) for the next run."""
+    video_path = flight / "video.mp4"
+    stat = video_path.stat()
+    key = f"{stat.st_size}:{stat.st_mtime_ns}"
+    cached = flight / "pass1.pkl"
+    if cached.exists():
+        stored = pickle.loads(cached.read_bytes())
+        if stored[0] == key:
+            return stored[1]
+    run = _read(flight)
+    cached.write_bytes(pickle.dumps((key, run)))
+    return run
+
+
+def _read(flight: Path):
     from skygraph.datasets.video import iter_frames, probe_video
     from skygraph.frontend.markers import DetectorConfig, MarkerDetector
     from skygraph.paving.aids import GroundPairing, PairingConfig, homography_config
@@ -124,16 +141,19 @@ def run_case(case: str, args, seed: int) -> dict:
         draws.append(record)
         print(f"compare_rolling_shutter: {case} draw {draw}: " + ", ".join(
             f"{n} p95 {_p95_cm(r['errors']):.2f}" for n, r in record.items()), file=sys.stderr, flush=True)
-    # The readout from the flight itself, with the survey as given (one draw: the file's).
-    site = load_site(flights["rolling"] / "site.yaml")
-    run = runs["rolling"]
+    return {"case": case, "frames": args.frames, "draws": draws,
+            "refined_readout": refined_readout(flights["rolling"], runs["rolling"], unaware, args.readout)}
+
+
+def refined_readout(flight: Path, run, unaware, true_s: float) -> dict:
+    """`--refine-readout` from a readout unknown (prior 0 +- 20 ms), the survey as the
+    flight's site.yaml gives it."""
+    site = load_site(flight / "site.yaml")
     estimates = tuple(estimate_frame(d, unaware, site, TrackOptions().pnp) for d in run.detections)
     started = time.process_time()
     refined = solve("smoother", run.detections, estimates, unaware, site, SolveOptions(refine_readout=True),
                     SmootherAids(homographies=run.homographies))
-    found = refined.details.get("rolling_shutter", {})
-    return {"case": case, "frames": args.frames, "draws": draws,
-            "refined_readout": {**found, "true_s": args.readout, "cpu_s": time.process_time() - started}}
+    return {**refined.details.get("rolling_shutter", {}), "true_s": true_s, "cpu_s": time.process_time() - started}
 
 
 def _p95_cm(errors_m) -> float:
@@ -201,13 +221,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=5)
     parser.add_argument("--scratch", type=Path, default=SCRATCH)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "compare_rolling_shutter.json")
+    parser.add_argument("--refine-again", action="store_true",
+                        help="solve --refine-readout again on the kept cases (the survey draws are kept)")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     records = []
     for k, case in enumerate(args.cases):
         kept = args.scratch / f"{case}_w{args.width}_f{args.frames}_s{args.seed}" / f"records_d{args.draws}.json"
         if kept.exists():
-            records.append(json.loads(kept.read_text()))
+            record = json.loads(kept.read_text())
+            if args.refine_again:
+                flight = render(case, "rolling", args)
+                unaware = replace(load_camera(flight / "camera.yaml"), readout_time_s=0.0)
+                record["refined_readout"] = refined_readout(flight, pass1(flight), unaware, args.readout)
+                kept.write_text(json.dumps(record))
+            records.append(record)
             continue
         record = run_case(case, args, args.seed + 1000 * k)
         kept.write_text(json.dumps(record))
