@@ -85,6 +85,11 @@ of a consumer receiver and barometer)."""
 VELOCITY_SPAN_S = 2.0
 """A fix's velocity is taken from its neighbours within this time (central
 difference); without one, the fix is not moved to its frame's time."""
+VELOCITY_BASE_S = 0.4
+"""...and those neighbours at least this far apart: the SRT's fixes come at video
+rate, and an RTK drone's 2 cm of white noise over adjacent entries (40 ms) would be
+0.7 m/s of velocity noise; over 0.4 s it is 7 cm/s. A log at 5 Hz or slower has
+its adjacent fixes that far apart already."""
 SITE_MARGIN_M = 1000.0
 """A fix farther than this (horizontally) from the bounding box of the site's surveyed
 feature markers and its origin is not of this site. Generous: a rover drives to the
@@ -449,17 +454,21 @@ def join_fixes(log: FixLog, frames: Sequence[int], frame_ns: Sequence[int], fram
 
 
 def _velocity(stamp_ns: np.ndarray, site_t: np.ndarray) -> np.ndarray:
-    """(N, 3) m/s by the difference of the neighbours within VELOCITY_SPAN_S (one-sided
-    at an end or a gap); NaN where the fix has no neighbour that near."""
+    """(N, 3) m/s by the difference of the nearest fixes at least VELOCITY_BASE_S / 2
+    before and after (one-sided at an end or a gap), each within VELOCITY_SPAN_S; NaN
+    where the fix has no neighbour that near."""
     n = len(stamp_ns)
     t = stamp_ns * 1e-9
     out = np.full((n, 3), np.nan)
     if n < 2:
         return out
-    before = np.r_[False, np.diff(t) <= VELOCITY_SPAN_S]
-    after = np.r_[np.diff(t) <= VELOCITY_SPAN_S, False]
-    lo = np.where(before, np.arange(n) - 1, np.arange(n))
-    hi = np.where(after, np.arange(n) + 1, np.arange(n))
+    half = 0.5 * VELOCITY_BASE_S * 0.98  # a 5 Hz log's neighbours, 0.2 s apart, are far enough
+    index = np.arange(n)
+    lo = np.searchsorted(t, t - half, side="right") - 1
+    hi = np.searchsorted(t, t + half, side="left")
+    # Only strictly before and after, within the span; else the fix itself (one-sided).
+    lo = np.where((lo >= 0) & (lo < index) & (t - t[np.clip(lo, 0, n - 1)] <= VELOCITY_SPAN_S), lo, index)
+    hi = np.where((hi < n) & (hi > index) & (t[np.clip(hi, 0, n - 1)] - t <= VELOCITY_SPAN_S), hi, index)
     moved = hi > lo
     out[moved] = (site_t[hi[moved]] - site_t[lo[moved]]) / (t[hi[moved]] - t[lo[moved]])[:, None]
     return out
