@@ -72,15 +72,18 @@ def pass1(case: str):
     """The flight's detections, PnP estimates and homographies, as `skygraph track
     --method smoother --full-frame` reads them (cached per case, keyed on the video file;
     a pass 1 cut short by Ctrl-C is never cached)."""
+    return flight_pass1(SCRATCH / case / "flight", CACHE / f"{case}.pkl")
+
+
+def flight_pass1(flight: Path, cached: Path):
+    """`pass1` of the flight in `flight`, cached in the pickle `cached`."""
     from skygraph.datasets.video import iter_frames, probe_video
     from skygraph.frontend.markers import DetectorConfig, MarkerDetector
     from skygraph.paving.aids import GroundPairing, PairingConfig, homography_config
 
-    flight = SCRATCH / case / "flight"
     video_path = flight / "video.mp4"
     stat = video_path.stat()
     key = f"{video_path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-    cached = CACHE / f"{case}.pkl"
     if cached.exists():
         stored = pickle.loads(cached.read_bytes())
         if isinstance(stored, tuple) and stored[0] == key:
@@ -93,7 +96,7 @@ def pass1(case: str):
                        video.fps, video.frame_count, None, pairing)
     if run.partial:
         raise KeyboardInterrupt
-    CACHE.mkdir(parents=True, exist_ok=True)
+    cached.parent.mkdir(parents=True, exist_ok=True)
     cached.write_bytes(pickle.dumps((key, run)))
     return run
 
