@@ -195,7 +195,7 @@ def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step:
     clock = _FrameClock(stream.time_base, rate, damage)
     try:
         index, yielded, attempted, ended = 0, 0, 0, True
-        frames = _decoded_frames(container, stream) if stop is None or stop > 0 else iter(())
+        frames = _decoded_frames(container, stream, path) if stop is None or stop > 0 else iter(())
         for decoded in frames:
             wanted = index >= start and (index - start) % step == 0
             attempted += wanted
@@ -221,11 +221,23 @@ def iter_frames(path: str | Path, start: int = 0, stop: int | None = None, step:
         container.close()
 
 
-def _decoded_frames(container, stream) -> Iterator[av.VideoFrame | None]:
+def _decoded_frames(container, stream, path: Path) -> Iterator[av.VideoFrame | None]:
     """The stream's frames in presentation order, None for a packet the decoder
     rejected; ends quietly where the demuxer fails (a truncated or damaged file),
-    after flushing the frames the decoder still holds."""
-    packets = container.demux(stream)
+    after flushing the frames the decoder still holds, and after `_tail_again`."""
+    sent: list[int] = []  # pts of the packets sent
+    out: list[int] = []  # pts of the frames that came out
+    for decoded in _decode(container.demux(stream), stream, sent):
+        if decoded is not None and decoded.pts is not None:
+            out.append(int(decoded.pts))
+        yield decoded
+    if out and len(set(sent)) > len(out):
+        yield from _tail_again(path, out)
+
+
+def _decode(packets, stream, sent: list[int]) -> Iterator[av.VideoFrame | None]:
+    """Frames of the packets (None for one the decoder rejected), the decoder flushed
+    at the end; each packet's pts is added to `sent`."""
     flushed = False
     while True:
         try:
@@ -235,6 +247,8 @@ def _decoded_frames(container, stream) -> Iterator[av.VideoFrame | None]:
         except (av.FFmpegError, OSError):
             break
         flushed = packet.size == 0  # the demuxer's last packet of a stream flushes the decoder
+        if packet.size and packet.pts is not None:
+            sent.append(int(packet.pts))
         try:
             frames = packet.decode()
         except (av.FFmpegError, OSError):
@@ -246,6 +260,36 @@ def _decoded_frames(container, stream) -> Iterator[av.VideoFrame | None]:
             yield from stream.codec_context.decode(None)
         except (av.FFmpegError, OSError):
             pass
+
+
+def _tail_again(path: Path, out: list[int]) -> Iterator[av.VideoFrame]:
+    """The frames after the last one given (pts out[-1]) that a threaded decoder lost
+    at the end of a truncated file: frame threads hold several frames in flight, and
+    the packet the cut left incomplete takes them with it. Read again in one thread
+    from the keyframe before, and given while each follows the one before by a
+    regular spacing: past a frame never demuxed a frame would take its index."""
+    spacing = int(np.median(np.diff(sorted(out[-16:])))) if len(out) > 1 else None
+    if not spacing:
+        return
+    last = out[-1]
+    try:
+        with av.open(str(path)) as again:
+            stream = again.streams.video[0]
+            stream.thread_type = "NONE"
+            again.seek(last, backward=True, any_frame=False, stream=stream)
+            for decoded in _decode(again.demux(stream), stream, []):
+                if decoded is None:  # the packet the cut left incomplete; its frame counts as missing
+                    continue
+                if decoded.pts is None:
+                    return
+                if decoded.pts <= last:
+                    continue
+                if decoded.pts - last > 1.5 * spacing:
+                    return
+                last = int(decoded.pts)
+                yield decoded
+    except (av.FFmpegError, OSError):
+        return
 
 
 #: AVColorRange's full ("JPEG") range: FFmpeg's own conversion handles it.

@@ -13,6 +13,7 @@ import subprocess
 from fractions import Fraction
 from pathlib import Path
 
+import av
 import numpy as np
 import pytest
 
@@ -127,6 +128,34 @@ def test_a_truncated_file_yields_its_first_frames_and_says_how_many_are_missing(
     assert damage.ended and damage.missing_at_end == 40 - len(frames)
     (line,) = damage.messages()
     assert line.startswith(f"{cut}: the video ends after frame {len(frames) - 1}")
+
+
+@pytest.mark.parametrize("kept", [0.6, 0.8, 0.93])
+def test_a_truncated_file_loses_no_frame_a_single_thread_decodes_before_the_cut(tmp_path, kept):
+    """Frame threads hold frames in flight that the cut packet takes with it; they are
+    read again, as far as the frames run on without a gap."""
+    whole = tmp_path / "whole.mp4"
+    _ffmpeg("-f", "lavfi", "-i", f"testsrc2=size={SIZE}:rate=25", "-frames:v", "40", "-c:v", "libx264",
+            "-pix_fmt", "yuv420p", "-movflags", "+faststart", str(whole))
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(whole.read_bytes()[: int(whole.stat().st_size * kept)])
+    with av.open(str(cut)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "NONE"
+        pts = []
+        try:
+            for packet in container.demux(stream):
+                try:
+                    pts += [f.pts for f in packet.decode()]
+                except av.FFmpegError:
+                    pass
+        except av.FFmpegError:
+            pass
+    step = pts[1] - pts[0]
+    run = next((i for i, (a, b) in enumerate(zip(pts, pts[1:]), 1) if b - a != step), len(pts))
+    frames = list(iter_frames(cut))
+    assert len(frames) >= run and [f.frame for f in frames] == list(range(len(frames)))
+    assert [f.stamp_ns for f in frames] == [f.stamp_ns for f in iter_frames(whole)][: len(frames)]
 
 
 def test_a_corrupt_frame_is_skipped_and_the_others_keep_their_times(tmp_path):
