@@ -186,6 +186,7 @@ class OnlineSmoother:
         self._ground_pairs = 0
         self._ground_outliers = 0
         self._homographies_dropped = 0
+        self._row_times = rolling_shutter.FrameTimeMover(camera)  # a rolling shutter's corners to frame times
 
     # ----------------------------------------------------------------------------------
     # Feeding frames
@@ -196,7 +197,7 @@ class OnlineSmoother:
         that end at it (frame_b this frame, frame_a an earlier one); return the
         estimates it releases: usually this frame's; none while no feature marker
         has been seen yet (or after a failed update); the waiting frames too when
-        the first one is."""
+        the first one is (with a rolling shutter, the first frame's with the second's)."""
         started = time.perf_counter()
         if self._last is not None:
             if frame.frame <= self._last[0]:
@@ -214,8 +215,14 @@ class OnlineSmoother:
         self._last = (frame.frame, frame.stamp_ns)
         if self._failure is not None:
             return ()
-        if self.camera.readout_time_s > 0 and self._camera_states:
-            frame = self._at_frame_time(frame, site_T_cam)
+        if self.camera.readout_time_s == 0.0:
+            return self._take(frame, site_T_cam, homographies, started)
+        ready = self._row_times.offer(frame, site_T_cam, homographies)  # the first frame waits for the second
+        return sum((self._take(*item, started) if self._failure is None else () for item in ready), ())
+
+    def _take(self, frame: FrameDetections, site_T_cam: np.ndarray | None,
+              homographies: tuple[HomographyObservation, ...], started: float) -> tuple[OnlineEstimate, ...]:
+        """One frame's update (its corners at the frame's time); the estimates it releases."""
         problem = graphs.index_problem([frame], self.site, self.camera, self.options)
         self._unknown += problem.ignored_detections
         self._seen_any |= bool(problem.observations)
@@ -563,14 +570,6 @@ class OnlineSmoother:
         variance = head_var + twist_var * dt_s ** 2 + accel_psd * dt_s ** 3 / 3 + (o.sigma_px * ground_px_m) ** 2
         return miss_m / math.sqrt(variance)
 
-    def _at_frame_time(self, frame: FrameDetections, site_T_cam: np.ndarray | None) -> FrameDetections:
-        """A rolling-shutter frame's corners moved to the frame's time by the motion the
-        estimates so far carry on to it (skygraph.estimation.rolling_shutter.causal_motion)."""
-        predicted = site_T_cam if site_T_cam is not None else self._predict_camera(frame.stamp_ns).matrix()
-        tracks = {self.site.targets[t].marker_id: track.states for t, track in self._tracks.items()}
-        motion = rolling_shutter.causal_motion(frame, self.site, self.camera, predicted, self._camera_states, tracks)
-        return rolling_shutter.frame_time_corners([frame], self.site, self.camera, motion)[0]
-
     # ----------------------------------------------------------------------------------
     # Guesses
 
@@ -694,6 +693,9 @@ class OnlineSmoother:
         """Everything reported so far, in the batch smoother's structure: a camera per
         frame with a detection, each track from its first to its last sighting, the
         feature markers as the last update knows them."""
+        for held, given, ending in self._row_times.flush():  # a flight of one frame: as measured
+            if self._failure is None:
+                self._take(held, given, ending, time.perf_counter())
         latency = tuple(self._latencies)
         lag = self._solver.lag_s
         if not self._started:

@@ -29,10 +29,15 @@ Python CustomFactor per corner costs per variable on every call
 (scripts/bench_smoother.py); the moved corners keep every factor in C++ and
 every solve as fast as a global-shutter one.
 
+Online (`FrameTimeMover`, `image_rate_corners`) there is no solve of the frames
+after, and rates carried forward from past estimates lag the motion and feed
+their noise back; so each corner is moved by its own image velocity since the
+frame before, u - (du/dt) delta, which is causal and needs no estimate.
+
 The readout itself (`refine_readout`) is the minimum of the solve's cost over
 the readout, with a prior: the cost is quadratic in the readout to first order
-(the move is linear in it), so three solves give the parabola, its minimum and
-its curvature (the readout's sigma).
+(the move is linear in it), so solves three at a time walk the parabola onto its
+minimum, and its curvature gives the readout's sigma.
 """
 
 from __future__ import annotations
@@ -45,16 +50,13 @@ import gtsam
 import numpy as np
 
 from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
-from skygraph.estimation.factors import distort, marker_corners_local, normalised_to_pixels, undistort_normalised
+from skygraph.estimation.factors import distort, marker_corners_local, normalised_to_pixels
 from skygraph.estimation.row_time import rate_and_acceleration, window
-from skygraph.estimation.types import CameraState, SmootherResult, TargetState, TargetTrack
+from skygraph.estimation.types import CameraState, SmootherResult, TargetTrack
 
-#: The online smoother's window of past estimates, seconds, and the fewest it fits a
-#: rate on: a line carried forward from a few filtered estimates 33 ms apart would
-#: move corners by their noise (a centimetre over 33 ms is 0.3 m/s); with fewer,
-#: the frame's corners stay as measured.
-CAUSAL_WINDOW_S = 0.5
-CAUSAL_MIN_STATES = 6
+#: The longest time between two frames whose corners give an image velocity (the online
+#: smoother's move; a gap longer than this leaves a frame's corners as measured).
+MAX_IMAGE_GAP_S = 0.1
 #: refine_readout: rounds of three solves at most, the smallest spacing of the three
 #: readouts (below it the cost's differences near its minimum fall to the solver's
 #: convergence noise), and the largest readout tried (a frame interval at 30 fps).
@@ -132,57 +134,68 @@ def motion_of(result: SmootherResult, site: Site) -> Motion:
     return Motion(camera_motion(result.cameras), {c.frame: c.site_T_cam for c in result.cameras}, targets, features)
 
 
-def _fit_now(offsets_s: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-    """3xD (value, rate, acceleration) at offset 0 of the line fitted by least squares to
-    deltas at earlier offsets (a constant from one point). A line, not a quadratic:
-    carried forward past its last point, a quadratic's noise grows with the square of
-    the distance, while a drone's acceleration over a quarter second costs a line only
-    millimetres over a readout."""
-    s = np.asarray(offsets_s, dtype=np.float64)
-    deltas = np.asarray(deltas, dtype=np.float64)
-    degree = min(len(s), 2)
-    fitted = np.zeros((3, deltas.shape[1]))
-    fitted[:degree] = np.linalg.lstsq(np.c_[np.ones_like(s), s][:, :degree], deltas, rcond=None)[0]
-    return fitted
+def image_rate_corners(frame: FrameDetections, neighbour: FrameDetections | None,
+                       camera: CameraModel) -> FrameDetections:
+    """A frame's corners moved to its time by each corner's own image velocity, from the
+    same marker's corner in a neighbouring frame (the online smoother: the frame
+    before, causal and free of its estimates). Each corner was seen at its row's
+    time, so
 
+        velocity = (u - u_neighbour) / (row time - neighbour's row time),   u_frame = u - velocity x delay
 
-def causal_motion(frame: FrameDetections, site: Site, camera: CameraModel, site_T_cam: np.ndarray,
-                  cameras: Sequence[CameraState], tracks: Mapping[int, Sequence[TargetState]]) -> Motion:
-    """A new frame's motion from the estimates before it only (the online smoother):
-    the camera's rate, and each target's pose and rate, from the line fitted on the
-    last CAUSAL_WINDOW_S of estimates (at least CAUSAL_MIN_STATES of them, else
-    nothing moves) and carried on to the frame's time. `site_T_cam` is the frame's camera as predicted (the move
-    depends on it only through the depth of what it sees); the feature markers'
-    corners are their measured rays met with the plane at their survey's height;
-    `tracks`: marker id -> its states so far."""
-    now_s = frame.stamp_ns * 1e-9
-    surveyed = site.feature_by_id()
-    features = {}
+    (first order: over a frame interval the image's acceleration moves a corner by
+    hundredths of a pixel). A marker not in the neighbour, or a neighbour more than
+    MAX_IMAGE_GAP_S away, leaves the corners as measured. Rates from estimates
+    carried forward lag the motion and feed their own noise back (centimetres on a
+    follow); the image's own rate does neither."""
+    if neighbour is None or camera.readout_time_s == 0.0 or not 0 < abs(frame.t_s - neighbour.t_s) <= MAX_IMAGE_GAP_S:
+        return frame
+    before = neighbour.by_id()
+    markers = []
     for m in frame.markers:
-        if m.marker_id in surveyed:
-            rays = np.c_[undistort_normalised(camera, m.corners_px), np.ones(4)] @ site_T_cam[:3, :3].T
-            height = surveyed[m.marker_id].site_t_marker[2] - site_T_cam[2, 3]
-            if np.all(rays[:, 2] * height > 0):
-                features[m.marker_id] = site_T_cam[:3, 3] + rays * (height / rays[:, 2])[:, None]
-    recent = [c for c in cameras if 0 < now_s - c.stamp_ns * 1e-9 <= CAUSAL_WINDOW_S]
-    camera_rates = np.zeros((2, 6))
-    if len(recent) >= CAUSAL_MIN_STATES:
-        reference = gtsam.Pose3(site_T_cam)
-        offsets = np.array([c.stamp_ns * 1e-9 - now_s for c in recent])
-        deltas = np.array([gtsam.Pose3.Logmap(reference.between(gtsam.Pose3(c.site_T_cam))) for c in recent])
-        camera_rates = _fit_now(offsets, deltas)[1:]
-    targets = {}
-    for marker_id, states in tracks.items():
-        recent_states = [s for s in states if 0 < now_s - s.stamp_ns * 1e-9 <= CAUSAL_WINDOW_S]
-        if len(recent_states) < CAUSAL_MIN_STATES:
+        old = before.get(m.marker_id)
+        if old is None:
+            markers.append(m)
             continue
-        pose = np.array([[*s.site_t_target, s.yaw_rad] for s in recent_states])
-        deltas = pose - pose[-1]
-        deltas[:, 3] = np.arctan2(np.sin(deltas[:, 3]), np.cos(deltas[:, 3]))
-        fitted = _fit_now(np.array([s.stamp_ns * 1e-9 - now_s for s in recent_states]), deltas)
-        targets[(marker_id, frame.frame)] = (pose[-1] + fitted[0], fitted[1:])
-    return Motion({frame.frame: camera_rates}, {frame.frame: np.asarray(site_T_cam, dtype=np.float64)}, targets,
-                  features)
+        now_s = frame.t_s + camera.row_delay_s(m.corners_px[:, 1])
+        then_s = neighbour.t_s + camera.row_delay_s(old.corners_px[:, 1])
+        velocity = (m.corners_px - old.corners_px) / (now_s - then_s)[:, None]
+        delay = camera.row_delay_s(m.corners_px[:, 1])[:, None]
+        markers.append(replace(m, corners_px=m.corners_px - velocity * delay))
+    return replace(frame, markers=tuple(markers))
+
+
+class FrameTimeMover:
+    """The online smoother's rolling-shutter step: each frame offered comes back with its
+    corners moved to its time by their image velocity since the frame before
+    (`image_rate_corners`), with whatever rides along with it (its camera guess, its
+    homographies). The first frame has none before it: it is held and comes back with
+    the second, moved by its velocity to that one (left at its rows' times, it would
+    start a target's track off by the readout's shift, which the misread gate would
+    then hold against the next sightings)."""
+
+    def __init__(self, camera: CameraModel):
+        self.camera = camera
+        self._before: FrameDetections | None = None  # the frame before, as measured
+        self._held: tuple | None = None
+
+    def offer(self, frame: FrameDetections, *riders) -> list[tuple]:
+        """(moved frame, *riders) of the frames ready: none for the first, two for the second."""
+        before, self._before = self._before, frame
+        if before is None:
+            self._held = (frame, *riders)
+            return []
+        ready = []
+        if self._held is not None:
+            (held, *held_riders), self._held = self._held, None
+            ready.append((image_rate_corners(held, frame, self.camera), *held_riders))
+        ready.append((image_rate_corners(frame, before, self.camera), *riders))
+        return ready
+
+    def flush(self) -> list[tuple]:
+        """The held first frame, as measured, when no second came."""
+        held, self._held = self._held, None
+        return [] if held is None else [held]
 
 
 def _project(camera: CameraModel, cam_points: np.ndarray) -> np.ndarray:

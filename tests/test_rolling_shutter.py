@@ -237,7 +237,7 @@ def test_track_models_the_readout_camera_yaml_gives_and_refines_it_on_request(tm
     assert capsys.readouterr().err.strip().startswith("skygraph: error: --refine-readout: expected --method smoother")
 
 
-def test_the_online_smoother_moves_each_new_frames_corners_by_the_motion_before_it():
+def test_the_online_smoother_moves_each_new_frames_corners_by_their_image_velocity_since_the_frame_before():
     from skygraph.estimation.online import smooth_online
 
     rolling = flight(CAMERA)
@@ -245,10 +245,7 @@ def test_the_online_smoother_moves_each_new_frames_corners_by_the_motion_before_
     aware = smooth_online(rolling, SITE, CAMERA, OPTIONS)
     unaware = smooth_online(rolling, SITE, replace(CAMERA, readout_time_s=0.0), OPTIONS)
     reference = smooth_online(glob, SITE, replace(CAMERA, readout_time_s=0.0), OPTIONS)
-    # The first half second has too little history to carry a rate from.
-    settled = slice(int(0.5 * FPS), None)
-    car_a, car_u, car_g = (_errors_m(r)[1][settled] for r in (aware, unaware, reference))
+    car_a, car_u, car_g = (_errors_m(r)[1] for r in (aware, unaware, reference))
+    assert len(car_a) == len(car_g)  # the first frame waits for the second, and is reported
     assert np.percentile(car_u, 95) > 5 * np.percentile(car_g, 95)
-    # Causal rates lag the motion and carry the filtered estimates' noise: a third of
-    # the unaware smoother's error is left, not yet the global shutter's.
-    assert np.percentile(car_a, 95) < 0.4 * np.percentile(car_u, 95)
+    assert np.percentile(car_a, 95) < 1.3 * np.percentile(car_g, 95) + 0.002
