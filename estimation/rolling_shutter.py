@@ -165,6 +165,19 @@ def image_rate_corners(frame: FrameDetections, neighbour: FrameDetections | None
     return replace(frame, markers=tuple(markers))
 
 
+def frame_time_markers(frames: Sequence[FrameDetections], camera: CameraModel) -> list[FrameDetections]:
+    """A flight's marker detections, each frame's corners moved to its time by their
+    image velocity to the frame before (the frame after, for the first and after a
+    gap): `image_rate_corners`, for a solver that models no motion within a frame
+    (the parking smoother: the roof marker rides on a moving car)."""
+    moved = []
+    for i, frame in enumerate(frames):
+        before = frames[i - 1] if i > 0 and 0 < frame.t_s - frames[i - 1].t_s <= MAX_IMAGE_GAP_S else None
+        after = frames[i + 1] if before is None and i + 1 < len(frames) else None
+        moved.append(image_rate_corners(frame, before if before is not None else after, camera))
+    return moved
+
+
 class FrameTimeMover:
     """The online smoother's rolling-shutter step: each frame offered comes back with its
     corners moved to its time by their image velocity since the frame before

@@ -249,3 +249,18 @@ def test_the_online_smoother_moves_each_new_frames_corners_by_their_image_veloci
     assert len(car_a) == len(car_g)  # the first frame waits for the second, and is reported
     assert np.percentile(car_u, 95) > 5 * np.percentile(car_g, 95)
     assert np.percentile(car_a, 95) < 1.3 * np.percentile(car_g, 95) + 0.002
+
+
+def test_a_flights_markers_are_moved_to_their_frames_times_by_their_image_velocity():
+    """The parking smoother's move: each frame's corners by their image velocity to the
+    frame before (the first frame's to the frame after)."""
+    from skygraph.estimation.rolling_shutter import frame_time_markers
+
+    rolling = flight(CAMERA, n_frames=12, pixel_sigma=0.0)
+    glob = flight(replace(CAMERA, readout_time_s=0.0), n_frames=12, pixel_sigma=0.0)
+    moved = frame_time_markers(rolling, CAMERA)
+    for r, m, g in zip(rolling, moved, glob):
+        car_r, car_m, car_g = (f.by_id()[100].corners_px for f in (r, m, g))
+        assert np.abs(car_r - car_g).max() > 0.5  # the car sits in the upper rows: a smaller delay
+        assert np.abs(car_m - car_g).max() < 0.05
+    assert frame_time_markers(glob, replace(CAMERA, readout_time_s=0.0)) == list(glob)

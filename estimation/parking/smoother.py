@@ -40,6 +40,7 @@ from skygraph.estimation.parking.graph import (
 from skygraph.estimation.parking.types import (
     CornerDistances, ParkingCamera, ParkingOptions, ParkingResult, SpotCorner, VehicleState,
 )
+from skygraph.estimation.rolling_shutter import frame_time_markers
 from skygraph.estimation.types import DEGENERATE, FAILED, NO_DATA
 
 
@@ -58,6 +59,8 @@ def smooth_parking(
     observations (the same frames or not; a frame in either gets a car state).
     Expected failures are a status and a reason, not an exception."""
     started = time.perf_counter()
+    if camera.readout_time_s > 0:  # a rolling shutter: the roof marker's corners at their frames' times
+        markers = frame_time_markers(sorted(markers, key=lambda f: f.frame), camera)
     problem = index_parking(spots, markers, camera, vehicle, options)
     counts = dict(corner_observations=sum(not s.is_marker for s in problem.sightings),
                   marker_observations=len(problem.marker_frames), duplicate_spots=problem.duplicate_spots)
