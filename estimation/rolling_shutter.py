@@ -49,7 +49,7 @@ from typing import Callable, Mapping, Sequence
 import gtsam
 import numpy as np
 
-from skygraph.frontend.types import CameraModel, FrameDetections, MarkerDetection, Site
+from skygraph.frontend.types import CameraModel, FrameDetections, Site
 from skygraph.estimation.factors import distort, marker_corners_local, normalised_to_pixels
 from skygraph.estimation.row_time import rate_and_acceleration, window
 from skygraph.estimation.types import CameraState, SmootherResult, TargetTrack
