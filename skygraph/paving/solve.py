@@ -241,10 +241,10 @@ def targets_at_frame_times(detections: Sequence[FrameDetections], estimates: Seq
     t_s = np.array([e.stamp_ns for e in estimates], dtype=np.float64) * 1e-9
     cameras = np.full((len(estimates), 3), np.nan)
     camera_delays = np.zeros(len(estimates))
-    for i, (d, e) in enumerate(zip(detections, estimates)):
+    seen_by_frame = [d.by_id() for d in detections]
+    for i, (seen, e) in enumerate(zip(seen_by_frame, estimates)):
         if e.camera.ok:
             cameras[i] = e.camera.site_T_cam[:3, 3]
-            seen = d.by_id()
             rows = [seen[m].centre_px[1] for m in e.camera.marker_ids if m in seen]
             camera_delays[i] = float(np.mean(camera.row_delay_s(rows))) if rows else 0.0
     camera_velocity = track_velocities(t_s + camera_delays, cameras)
@@ -252,8 +252,8 @@ def targets_at_frame_times(detections: Sequence[FrameDetections], estimates: Seq
     for k, target in enumerate(site.targets):
         site_t = np.full((len(estimates), 3), np.nan)
         delays = np.zeros(len(estimates))
-        for i, (d, e) in enumerate(zip(detections, estimates)):
-            seen = d.by_id().get(target.marker_id)
+        for i, (by_id, e) in enumerate(zip(seen_by_frame, estimates)):
+            seen = by_id.get(target.marker_id)
             if e.targets[k].ok and seen is not None and np.all(np.isfinite(camera_velocity[i])):
                 delays[i] = float(camera.row_delay_s(seen.centre_px[1]))
                 site_t[i] = e.targets[k].site_t_target - camera_velocity[i] * (camera_delays[i] - delays[i])
